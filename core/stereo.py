@@ -1,0 +1,247 @@
+"""Stereo depth: disparity backends, disparity -> depth, and coloured pointclouds.
+
+The paper computes disparity with RAFT-Stereo on a GPU. Here any object satisfying
+:class:`DisparityBackend` can produce it; the CPU default is OpenCV semi-global matching
+(:class:`SgbmBackend`, 3-way mode) with its disparity search range derived from the rig and
+the depth range the scene can occupy, so no effort is spent on impossible matches. A learned
+backend (RAFT-Stereo, ...) plugs in by implementing the same ``compute``.
+
+Conventions: images are rectified (see :class:`core.camera.StereoRig`), a left pixel (u, v)
+with disparity d matches the right pixel (u - d, v); disparity maps are ``(H, W)`` float32
+pixels in the left image with NaN where there is no valid match. Pointclouds are in the left
+camera frame, metres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from core.camera import StereoRig
+from core.geometry import Array
+
+# A region of interest in the left image, pixels, half-open: (x0, y0, x1, y1).
+Roi = tuple[int, int, int, int]
+
+
+@runtime_checkable
+class DisparityBackend(Protocol):
+    """Anything that turns a rectified grey pair into a left disparity map."""
+
+    name: str
+
+    def compute(
+        self, left_gray: NDArray[np.uint8], right_gray: NDArray[np.uint8], roi: Roi | None = None
+    ) -> NDArray[np.float32]:
+        """(H, W) float32 disparity of the left image in px, NaN where invalid.
+
+        With ``roi`` only that part of the left image is matched (everything outside is NaN),
+        which is what makes per-frame stereo on a needle crop cheap.
+        """
+        ...
+
+
+def to_gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """(H, W) or (H, W, 3) RGB uint8 -> (H, W) uint8 grey."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        return img.astype(np.uint8, copy=False)
+    if img.ndim == 3 and img.shape[2] == 3:
+        return cv2.cvtColor(img.astype(np.uint8, copy=False), cv2.COLOR_RGB2GRAY)
+    raise ValueError(f"expected an (H, W) or (H, W, 3) image, got shape {img.shape}")
+
+
+def disparity_range(rig: StereoRig, z_min_m: float, z_max_m: float) -> tuple[int, int]:
+    """(min_disparity, num_disparities) covering depths z_min..z_max, num a multiple of 16.
+
+    d = fx * B / Z, so the far limit gives the smallest disparity and the near one the largest.
+    """
+    if not (0 < z_min_m < z_max_m) or not math.isfinite(z_max_m):
+        raise ValueError(f"depth range must satisfy 0 < z_min < z_max, got {z_min_m}, {z_max_m}")
+    fb = rig.intrinsics.fx * rig.baseline_m
+    d_min = max(0, int(math.floor(fb / z_max_m)))
+    d_max = int(math.ceil(fb / z_min_m))
+    num = max(16, int(math.ceil((d_max - d_min + 1) / 16.0)) * 16)
+    return d_min, num
+
+
+@dataclass(frozen=True)
+class SgbmParams:
+    """OpenCV StereoSGBM settings; P1/P2 follow OpenCV's advice 8 / 32 * block_size^2."""
+
+    min_disparity: int = 0
+    num_disparities: int = 64
+    block_size: int = 5
+    uniqueness_ratio: int = 10
+    speckle_window: int = 100
+    speckle_range: int = 2
+    disp12_max_diff: int = 1
+    pre_filter_cap: int = 63
+    min_texture: float = 1.0  # grey-level std in the block below which a match is refused
+    mode: int = cv2.STEREO_SGBM_MODE_SGBM_3WAY
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.num_disparities < 16 or self.num_disparities % 16:
+            raise ValueError(f"num_disparities must be a positive multiple of 16, got {self.num_disparities}")
+        if self.block_size < 1 or self.block_size % 2 == 0:
+            raise ValueError(f"block_size must be odd and positive, got {self.block_size}")
+        if self.min_disparity < 0:
+            raise ValueError(f"min_disparity must be >= 0, got {self.min_disparity}")
+
+    @property
+    def max_disparity(self) -> int:
+        return self.min_disparity + self.num_disparities
+
+
+class SgbmBackend:
+    """Semi-global matching (OpenCV StereoSGBM), the tuned CPU default."""
+
+    name = "sgbm"
+
+    def __init__(self, params: SgbmParams | None = None) -> None:
+        self.params = params or SgbmParams()
+
+    @classmethod
+    def for_rig(
+        cls, rig: StereoRig, z_min_m: float, z_max_m: float, **overrides: int
+    ) -> "SgbmBackend":
+        """SGBM searching exactly the disparities that depths z_min..z_max produce."""
+        d_min, num = disparity_range(rig, z_min_m, z_max_m)
+        return cls(SgbmParams(min_disparity=d_min, num_disparities=num, **overrides))
+
+    def _matcher(self) -> cv2.StereoSGBM:
+        p = self.params
+        cn_bs2 = p.block_size * p.block_size
+        return cv2.StereoSGBM.create(
+            minDisparity=p.min_disparity,
+            numDisparities=p.num_disparities,
+            blockSize=p.block_size,
+            P1=8 * cn_bs2,
+            P2=32 * cn_bs2,
+            disp12MaxDiff=p.disp12_max_diff,
+            preFilterCap=p.pre_filter_cap,
+            uniquenessRatio=p.uniqueness_ratio,
+            speckleWindowSize=p.speckle_window,
+            speckleRange=p.speckle_range,
+            mode=p.mode,
+        )
+
+    def compute(
+        self, left_gray: NDArray[np.uint8], right_gray: NDArray[np.uint8], roi: Roi | None = None
+    ) -> NDArray[np.float32]:
+        left, right = to_gray(left_gray), to_gray(right_gray)
+        if left.shape != right.shape:
+            raise ValueError(
+                f"left and right images differ in size: {left.shape[::-1]} vs {right.shape[::-1]}"
+            )
+        h, w = left.shape
+        x0, y0, x1, y1 = (0, 0, w, h) if roi is None else _clip_roi(roi, w, h)
+        p = self.params
+        # Matching a left column u needs right columns down to u - max_disparity, and the
+        # block (and SGM paths) needs a little context around the crop.
+        m = p.block_size
+        xs, ys = max(0, x0 - p.max_disparity - m), max(0, y0 - m)
+        xe, ye = min(w, x1 + m), min(h, y1 + m)
+        cv2.setNumThreads(p.threads)
+        raw = self._matcher().compute(
+            np.ascontiguousarray(left[ys:ye, xs:xe]), np.ascontiguousarray(right[ys:ye, xs:xe])
+        )
+        crop = raw[y0 - ys : y1 - ys, x0 - xs : x1 - xs]
+        out = np.full((h, w), np.nan, dtype=np.float32)
+        valid = crop >= p.min_disparity * 16
+        if p.min_texture > 0:
+            # SGM still "matches" flat regions (a black frame, a blown-out highlight) because
+            # every disparity costs the same there; refuse matches without texture instead.
+            valid &= _local_std(left[y0:y1, x0:x1], p.block_size) >= p.min_texture
+        out[y0:y1, x0:x1] = np.where(valid, crop.astype(np.float32) / 16.0, np.nan)
+        return out
+
+
+def _local_std(img: NDArray[np.uint8], k: int) -> NDArray[np.float32]:
+    """Grey-level standard deviation in each k x k window."""
+    f = img.astype(np.float32)
+    mean = cv2.boxFilter(f, -1, (k, k))
+    sq = cv2.boxFilter(f * f, -1, (k, k))
+    return np.sqrt(np.maximum(sq - mean * mean, 0.0))
+
+
+def _clip_roi(roi: Roi, w: int, h: int) -> Roi:
+    x0, y0, x1, y1 = (int(v) for v in roi)
+    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"region of interest {roi} does not overlap the {w}x{h} image")
+    return x0, y0, x1, y1
+
+
+def depth_from_disparity(disparity: Array, rig: StereoRig) -> NDArray[np.float64]:
+    """(H, W) disparity px -> depth Z m via the rig (NaN where the disparity is invalid)."""
+    return rig.depth_from_disparity(disparity)
+
+
+@dataclass(frozen=True)
+class PointCloud:
+    """A coloured pointcloud in the left camera frame.
+
+    ``points`` (N, 3) metres, ``colours`` (N, 3) uint8 RGB, ``pixels`` (N, 2) int (u, v) of
+    the left-image pixel each point came from.
+    """
+
+    points: NDArray[np.float64]
+    colours: NDArray[np.uint8]
+    pixels: NDArray[np.int32]
+
+    def __post_init__(self) -> None:
+        n = len(self.points)
+        if self.points.shape != (n, 3) or self.colours.shape != (n, 3) or self.pixels.shape != (n, 2):
+            raise ValueError("pointcloud arrays must be (N, 3), (N, 3) and (N, 2)")
+        for name in ("points", "colours", "pixels"):
+            getattr(self, name).setflags(write=False)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def select(self, index: NDArray) -> "PointCloud":
+        """The sub-cloud at a boolean mask or integer index over the points."""
+        return PointCloud(self.points[index], self.colours[index], self.pixels[index])
+
+    def in_mask(self, mask: NDArray[np.bool_]) -> "PointCloud":
+        """The points whose source pixel lies in an (H, W) boolean mask."""
+        return self.select(mask[self.pixels[:, 1], self.pixels[:, 0]])
+
+
+def pointcloud(
+    disparity: Array,
+    rig: StereoRig,
+    image_rgb: NDArray[np.uint8],
+    mask: NDArray[np.bool_] | None = None,
+) -> PointCloud:
+    """Deproject every valid disparity pixel (optionally only inside ``mask``).
+
+    Pixels with NaN, infinite or non-positive disparity are dropped, so no point is ever at
+    infinity. ``image_rgb`` (H, W, 3) or grey (H, W) gives the colours.
+    """
+    d = np.asarray(disparity)
+    K = rig.intrinsics
+    if d.shape != (K.height, K.width):
+        raise ValueError(
+            f"disparity is {d.shape[1]}x{d.shape[0]} but the rig's camera is {K.width}x{K.height}"
+        )
+    img = np.asarray(image_rgb)
+    if img.shape[:2] != d.shape:
+        raise ValueError(f"image {img.shape[:2]} and disparity {d.shape} differ in size")
+    ok = np.isfinite(d) & (d > 0)
+    if mask is not None:
+        if mask.shape != d.shape:
+            raise ValueError(f"mask {mask.shape} and disparity {d.shape} differ in size")
+        ok &= mask.astype(bool)
+    v, u = np.nonzero(ok)
+    z = K.fx * rig.baseline_m / d[v, u].astype(np.float64)
+    P = np.column_stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z])
+    rgb = img[v, u] if img.ndim == 3 else np.repeat(img[v, u][:, None], 3, axis=1)
+    return PointCloud(P, np.ascontiguousarray(rgb, dtype=np.uint8), np.column_stack([u, v]).astype(np.int32))
