@@ -122,6 +122,7 @@ class Appearance:
     needle_specularity: float = 0.8
     sensor_sigma: float = 2.0
     texture_seed: int = 0
+    light_position_m: tuple[float, float, float] = (-0.06, -0.12, 0.40)  # point light, world
 
 
 @dataclass(frozen=True)

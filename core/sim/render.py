@@ -1,0 +1,408 @@
+"""Stereo renderer of the simulated suturing scene: analytic ray casting, numpy/OpenCV only.
+
+* The pad (a finite rectangle, top at z = 0) and the wound ridge (a box standing on it) are
+  ray cast per pixel; their texture lives on the surfaces (``core.sim.texture``), so both
+  views see the same colour at the same 3D point. The cut is a dark slit along the ridge top.
+* Thin structures (needle wire, thread, gripper jaws and shafts) are capsules, rasterised as
+  impostors: each capsule's pixels in its image bounding box get the exact ray-capsule
+  closest approach, which gives anti-aliased coverage, depth and the surface normal.
+  Everything shares one z-buffer with the pad and ridge, and that z-buffer is the ground
+  truth (depth and labels are exactly what was drawn).
+* Shading: ambient + Lambert from a point light for everything, plus Blinn-Phong
+  highlights on the metal (the needle's bright, saturated specular spots). The phantom is
+  Lambertian so the two views agree photometrically.
+* ``render_clean`` gives the noise-free images (float32 grey levels) and the truth;
+  ``add_sensor_noise`` adds Gaussian noise and quantises, so a static scene seen many times
+  costs one render. The phantom layer (pad + ridge) is cached per rig and phantom, because
+  during a simulated suture only the needle, thread and grippers move.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from core.camera import Intrinsics, StereoRig
+from core.geometry import Array
+from core.sim.raster import Capsules, Fragments, concat_capsules, polyline_capsules, rasterize_capsules, single_capsules
+from core.sim.scene import Label, Scene
+from core.sim.texture import TEXEL_M, tissue_textures
+from core.sim.truth import (
+    NeedleTruth,
+    PlanTruth,
+    WoundTruth,
+    ground_truth_plan,
+    needle_truth,
+    wound_truth,
+)
+from core.sim.world import gripper_capsules
+
+__all__ = [
+    "FrameTruth",
+    "CleanPair",
+    "RenderedPair",
+    "NeedleTruth",
+    "WoundTruth",
+    "PlanTruth",
+    "render_clean",
+    "add_sensor_noise",
+    "render_stereo",
+]
+
+BACKGROUND_RGB = np.array([28.0, 32.0, 38.0], np.float32)
+SLIT_FACTOR = np.array([0.22, 0.10, 0.10], np.float32)
+AMBIENT = 0.28
+DIFFUSE = 0.78
+
+
+@dataclass(frozen=True)
+class FrameTruth:
+    """Ground truth of one stereo frame (left camera frame, metres).
+
+    ``depth_left`` is (H, W) float32 Z, NaN where nothing is hit; ``labels_*`` are (H, W)
+    uint8 :class:`~core.sim.scene.Label` ids.
+    """
+
+    depth_left: Array
+    labels_left: Array
+    labels_right: Array
+    needle: NeedleTruth | None
+    wound: WoundTruth
+    plan: PlanTruth
+
+
+@dataclass(frozen=True)
+class CleanPair:
+    """Noise-free images, (H, W, 3) float32 RGB grey levels in [0, 255], and the truth."""
+
+    left: Array
+    right: Array
+    truth: FrameTruth
+    sensor_sigma: float
+
+
+@dataclass(frozen=True)
+class RenderedPair:
+    """What the stereo camera delivers: (H, W, 3) uint8 RGB images, plus the truth."""
+
+    left: Array
+    right: Array
+    truth: FrameTruth
+
+
+# ----------------------------------------------------------------------------- materials
+# id: (base RGB, diffuse weight, specular weight, shininess)
+_NEEDLE, _THREAD, _GRIPPER = 0, 1, 2
+_MAT_RGB = np.array([[150.0, 152.0, 158.0], [45.0, 160.0, 60.0], [62.0, 64.0, 68.0]])
+_MAT_KD = np.array([0.55, 0.85, 0.6])
+_MAT_SHININESS = np.array([90.0, 12.0, 25.0])
+_MAT_LABEL = np.array([Label.NEEDLE, Label.THREAD, Label.GRIPPER], np.uint8)
+_BRAID_PITCH_M = 0.0008
+
+
+def _specular_weights(specularity: float) -> Array:
+    return np.array([900.0 * specularity, 18.0, 120.0])
+
+
+# ----------------------------------------------------------------------------- cameras
+@lru_cache(maxsize=8)
+def _pixel_rays(K: Intrinsics) -> tuple[Array, Array]:
+    """Per-column x/z and per-row y/z of the camera rays (rays are (dx, dy, 1))."""
+    dx = ((np.arange(K.width) - K.cx) / K.fx).astype(np.float32)
+    dy = ((np.arange(K.height) - K.cy) / K.fy).astype(np.float32)
+    dx.flags.writeable = False
+    dy.flags.writeable = False
+    return dx, dy
+
+
+@dataclass(frozen=True)
+class _Layer:
+    """One camera's phantom render: colour (H, W, 3) float32, depth Z (H, W), labels."""
+
+    colour: Array
+    depth: Array
+    labels: Array
+
+
+def _phantom_layer(
+    K: Intrinsics,
+    T_world_cam: Array,
+    scene: Scene,
+) -> _Layer:
+    """Ray cast the pad and the ridge for one camera."""
+    H, W = K.height, K.width
+    dx, dy = _pixel_rays(K)
+    R = T_world_cam[:3, :3].astype(np.float32)
+    o = T_world_cam[:3, 3]
+    # World ray directions (not unit: camera z component 1, so the ray parameter t is Z).
+    d = [R[i, 0] * dx[None, :] + (R[i, 1] * dy[:, None] + R[i, 2]) for i in range(3)]
+    light = np.asarray(scene.appearance.light_position_m, dtype=float)
+    intensity = scene.appearance.light_intensity
+
+    colour = np.empty((H, W, 3), np.float32)
+    colour[:] = BACKGROUND_RGB
+    depth = np.full((H, W), np.nan, np.float32)
+    labels = np.zeros((H, W), np.uint8)
+
+    # --- the pad: the plane z = 0 inside the rectangle pad_size.
+    hx, hy = scene.pad_size_m[0] / 2.0, scene.pad_size_m[1] / 2.0
+    wound = scene.wound
+    ridge_extent = (wound.length_m + 2 * wound.height_m, 2 * wound.height_m + wound.width_m)
+    pad_tex, ridge_tex = tissue_textures(scene.appearance.texture_seed, tuple(scene.pad_size_m), ridge_extent)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.float32(-o[2]) / d[2]
+    x = np.float32(o[0]) + t * d[0]
+    y = np.float32(o[1]) + t * d[1]
+    on_pad = (t > 0) & (np.abs(x) < hx) & (np.abs(y) < hy)
+    map_x = (x + np.float32(hx)) * np.float32(1.0 / TEXEL_M)
+    map_y = (y + np.float32(hy)) * np.float32(1.0 / TEXEL_M)
+    tex = cv2.remap(pad_tex, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    # Lambert from the point light; the pad normal is +z.
+    lx, ly, lz = (light - 0.0).astype(np.float32)
+    inv_dist = 1.0 / np.sqrt((lx - x) ** 2 + (ly - y) ** 2 + lz * lz)
+    shade = np.float32(intensity) * (np.float32(AMBIENT) + np.float32(DIFFUSE) * lz * inv_dist)
+    pad_colour = tex.astype(np.float32) * shade[..., None]
+    colour[on_pad] = pad_colour[on_pad]
+    depth[on_pad] = t[on_pad]
+    labels[on_pad] = Label.PAD
+
+    _ridge_into(K, T_world_cam, d, scene, ridge_tex, light, intensity, colour, depth, labels)
+    for a in (colour, depth, labels):
+        a.flags.writeable = False
+    return _Layer(colour, depth, labels)
+
+
+def _ridge_into(
+    K: Intrinsics,
+    T_world_cam: Array,
+    d: list[Array],
+    scene: Scene,
+    ridge_tex: Array,
+    light: Array,
+    intensity: float,
+    colour: Array,
+    depth: Array,
+    labels: Array,
+) -> None:
+    """Ray cast the ridge box (slab test) inside its image bounding box, in place."""
+    wound = scene.wound
+    Wd, Hd, Ld = wound.width_m, wound.height_m, wound.length_m
+    lo = np.array([-Wd / 2, -Ld / 2, 0.0])
+    hi = np.array([Wd / 2, Ld / 2, Hd])
+    corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
+    T_cam_world = np.linalg.inv(T_world_cam)
+    pc = corners @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    if np.any(pc[:, 2] <= 1e-3):
+        box = (0, K.width, 0, K.height)
+    else:
+        u = K.fx * pc[:, 0] / pc[:, 2] + K.cx
+        v = K.fy * pc[:, 1] / pc[:, 2] + K.cy
+        box = (
+            max(int(np.floor(u.min())) - 1, 0),
+            min(int(np.ceil(u.max())) + 2, K.width),
+            max(int(np.floor(v.min())) - 1, 0),
+            min(int(np.ceil(v.max())) + 2, K.height),
+        )
+    u0, u1, v0, v1 = box
+    if u0 >= u1 or v0 >= v1:
+        return
+    o = T_world_cam[:3, 3]
+    ds = [c[v0:v1, u0:u1].astype(np.float64) for c in d]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tmins, tmaxs = [], []
+        for i in range(3):
+            ta = (lo[i] - o[i]) / ds[i]
+            tb = (hi[i] - o[i]) / ds[i]
+            tmins.append(np.minimum(ta, tb))
+            tmaxs.append(np.maximum(ta, tb))
+    tmin = np.stack(tmins)
+    tnear = np.nanmax(tmin, axis=0)
+    tfar = np.nanmin(np.stack(tmaxs), axis=0)
+    sub_depth = depth[v0:v1, u0:u1]
+    hit = (tnear <= tfar) & (tnear > 0) & ~(sub_depth < tnear)
+    if not np.any(hit):
+        return
+    axis = np.argmax(np.where(np.isnan(tmin), -np.inf, tmin), axis=0)
+    t = tnear[hit]
+    ax = axis[hit]
+    dh = [c[hit] for c in ds]
+    P = np.stack([o[i] + t * dh[i] for i in range(3)], axis=1)
+    # Faces: normal sign is opposite the ray's direction along the entry axis.
+    sign = -np.sign(np.choose(ax, dh))
+    n = np.zeros_like(P)
+    n[np.arange(len(P)), ax] = sign
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    # Unfolded surface coordinates (u along the ridge, v around its cross-section).
+    u_c = y.copy()
+    v_c = np.where(ax == 2, Hd + x + Wd / 2, np.where(sign < 0, z, Hd + Wd + (Hd - z)))
+    ends = ax == 1
+    u_c[ends] = np.where(sign[ends] < 0, -Ld / 2 - (Hd - z[ends]), Ld / 2 + (Hd - z[ends]))
+    v_c[ends] = Hd + x[ends] + Wd / 2
+    map_x = ((u_c + Ld / 2 + Hd) / TEXEL_M).astype(np.float32)[None, :]
+    map_y = (v_c / TEXEL_M).astype(np.float32)[None, :]
+    tex = cv2.remap(ridge_tex, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)[0]
+    to_light = light[None, :] - P
+    lam = np.maximum(np.sum(n * to_light, axis=1) / np.linalg.norm(to_light, axis=1), 0.0)
+    shade = intensity * (AMBIENT + DIFFUSE * lam)
+    col = tex.astype(np.float64) * shade[:, None]
+    lab = np.full(len(P), Label.WOUND_SURFACE, np.uint8)
+    # The slit: a dark band |x| < slit/2 on the top face, anti-aliased over the pixel footprint.
+    top = ax == 2
+    footprint = t / K.fx
+    cover = np.clip((wound.slit_width_m / 2 - np.abs(x)) / footprint + 0.5, 0.0, 1.0) * top
+    col *= 1.0 - cover[:, None] * (1.0 - SLIT_FACTOR[None, :])
+    lab[cover >= 0.5] = Label.WOUND_CENTER
+    rows, cols = np.nonzero(hit)
+    rows += v0
+    cols += u0
+    colour[rows, cols] = col
+    depth[rows, cols] = t
+    labels[rows, cols] = lab
+
+
+def _layer_key(K: Intrinsics, T_world_cam: Array, scene: Scene) -> tuple:
+    a = scene.appearance
+    return (
+        K,
+        T_world_cam.tobytes(),
+        scene.wound,
+        tuple(scene.pad_size_m),
+        a.light_intensity,
+        tuple(a.light_position_m),
+        a.texture_seed,
+    )
+
+
+_LAYER_CACHE: dict[tuple, _Layer] = {}
+_LAYER_CACHE_SIZE = 4
+
+
+def _cached_layer(K: Intrinsics, T_world_cam: Array, scene: Scene) -> _Layer:
+    """The phantom layer, memoised: it depends only on the rig, phantom and light."""
+    key = _layer_key(K, T_world_cam, scene)
+    layer = _LAYER_CACHE.get(key)
+    if layer is None:
+        layer = _phantom_layer(K, T_world_cam, scene)
+        if len(_LAYER_CACHE) >= _LAYER_CACHE_SIZE:
+            _LAYER_CACHE.pop(next(iter(_LAYER_CACHE)))
+        _LAYER_CACHE[key] = layer
+    return layer
+
+
+# ----------------------------------------------------------------------------- tubes
+def _scene_capsules(scene: Scene) -> Capsules:
+    """Needle, thread, finished stitches and grippers as capsules (world frame)."""
+    parts: list[Capsules] = []
+    if scene.needle is not None:
+        parts.append(polyline_capsules(scene.needle.points_world(65), scene.needle.wire_diameter_m / 2, _NEEDLE))
+    diameter = scene.thread.diameter_m if scene.thread is not None else 0.0005
+    if scene.thread is not None and len(scene.thread.points_world) >= 2:
+        parts.append(polyline_capsules(scene.thread.points_world, diameter / 2, _THREAD))
+    for stitch in scene.stitches:
+        if len(stitch) >= 2:
+            parts.append(polyline_capsules(stitch, diameter / 2, _THREAD))
+    for g in scene.grippers:
+        parts.append(single_capsules(gripper_capsules(g), _GRIPPER))
+    return concat_capsules(parts)
+
+
+def _shade_tubes(frag: Fragments, T_cam_world: Array, scene: Scene) -> Array:
+    """(F, 3) RGB of tube fragments: ambient + Lambert + Blinn-Phong, braid on the thread."""
+    ap = scene.appearance
+    light = T_cam_world[:3, :3] @ np.asarray(ap.light_position_m, float) + T_cam_world[:3, 3]
+    p, n, m = frag.point, frag.normal, frag.material
+    L = light[None, :] - p
+    L /= np.linalg.norm(L, axis=1, keepdims=True)
+    V = -p / np.linalg.norm(p, axis=1, keepdims=True)
+    Hh = L + V
+    Hh /= np.linalg.norm(Hh, axis=1, keepdims=True)
+    lam = np.maximum(np.einsum("ij,ij->i", n, L), 0.0)
+    spec = np.maximum(np.einsum("ij,ij->i", n, Hh), 0.0) ** _MAT_SHININESS[m]
+    pattern = np.where(
+        m == _THREAD,
+        0.78 + 0.22 * np.cos(2 * np.pi * frag.along / _BRAID_PITCH_M + 2.5 * frag.across),
+        1.0,
+    )
+    I = ap.light_intensity
+    rgb = _MAT_RGB[m] * (I * (AMBIENT + _MAT_KD[m] * lam) * pattern)[:, None]
+    rgb += (I * _specular_weights(ap.needle_specularity)[m] * spec)[:, None]
+    return rgb
+
+
+# ----------------------------------------------------------------------------- public API
+def _render_camera(K: Intrinsics, T_world_cam: Array, scene: Scene, caps: Capsules) -> _Layer:
+    base = _cached_layer(K, T_world_cam, scene)
+    colour = base.colour.copy()
+    depth = base.depth.copy()
+    labels = base.labels.copy()
+    T_cam_world = np.linalg.inv(T_world_cam)
+    frag = rasterize_capsules(K, T_cam_world, caps, base.depth)
+    if frag is not None:
+        rgb = _shade_tubes(frag, T_cam_world, scene)
+        flat = colour.reshape(-1, 3)
+        a = frag.alpha[:, None]
+        flat[frag.pix] = a * rgb + (1.0 - a) * flat[frag.pix]
+        solid = frag.alpha >= 0.5
+        depth.reshape(-1)[frag.pix[solid]] = frag.depth[solid]
+        labels.reshape(-1)[frag.pix[solid]] = _MAT_LABEL[frag.material[solid]]
+    np.clip(colour, 0.0, 255.0, out=colour)
+    return _Layer(colour, depth, labels)
+
+
+def render_clean(rig: StereoRig, scene: Scene, n_sutures: int = 6) -> CleanPair:
+    """Noise-free stereo images of ``scene`` and the frame's ground truth."""
+    K = rig.intrinsics
+    caps = _scene_capsules(scene)
+    left = _render_camera(K, rig.T_world_left, scene, caps)
+    right = _render_camera(K, rig.T_world_right, scene, caps)
+    T_lw = rig.T_left_world
+    truth = FrameTruth(
+        depth_left=left.depth,
+        labels_left=left.labels,
+        labels_right=right.labels,
+        needle=None if scene.needle is None else needle_truth(scene.needle, T_lw),
+        wound=wound_truth(scene.wound, T_lw),
+        plan=ground_truth_plan(scene.wound, n_sutures, T_lw),
+    )
+    return CleanPair(left.colour, right.colour, truth, scene.appearance.sensor_sigma)
+
+
+@lru_cache(maxsize=16)
+def _gaussian_table(sigma: float) -> Array:
+    """256 equiprobable quantiles of N(0, sigma^2), rescaled to standard deviation sigma."""
+    from statistics import NormalDist
+
+    q = np.array([NormalDist().inv_cdf((k + 0.5) / 256.0) for k in range(256)])
+    table = (sigma * q / q.std()).astype(np.float32).reshape(256, 1)
+    table.flags.writeable = False
+    return table
+
+
+def add_sensor_noise(clean: CleanPair, sigma: float, rng: np.random.Generator) -> RenderedPair:
+    """Gaussian sensor noise of ``sigma`` grey levels (e.g. ``clean.sensor_sigma``), then uint8.
+
+    Each sample is one random byte from ``rng`` mapped through the inverse normal CDF
+    (256 equiprobable levels, tails at +-2.7 sigma): ~10x faster than drawing normals, and
+    deterministic by ``rng``.
+    """
+    s = float(sigma)
+    if not np.isfinite(s) or s < 0:
+        raise ValueError(f"sensor noise sigma must be finite and >= 0, got {s}")
+    out = []
+    for img in (clean.left, clean.right):
+        if s > 0:
+            idx = np.frombuffer(rng.bytes(img.size), np.uint8).reshape(img.shape)
+            noise = cv2.LUT(idx, _gaussian_table(s))
+            out.append(cv2.add(img, noise, dtype=cv2.CV_8U))
+        else:
+            out.append(cv2.add(img, np.zeros_like(img), dtype=cv2.CV_8U))
+    return RenderedPair(out[0], out[1], clean.truth)
+
+
+def render_stereo(rig: StereoRig, scene: Scene, rng: np.random.Generator, n_sutures: int = 6) -> RenderedPair:
+    """The stereo pair the camera would deliver (noisy uint8 RGB) and its ground truth."""
+    clean = render_clean(rig, scene, n_sutures)
+    return add_sensor_noise(clean, clean.sensor_sigma, rng)
