@@ -127,49 +127,103 @@ class _Layer:
     labels: Array
 
 
-def _phantom_layer(
-    K: Intrinsics,
-    T_world_cam: Array,
-    scene: Scene,
-) -> _Layer:
-    """Ray cast the pad and the ridge for one camera."""
+def _ridge_box(scene: Scene) -> tuple[Array, Array]:
+    w = scene.wound
+    return (
+        np.array([-w.width_m / 2, -w.length_m / 2, 0.0]),
+        np.array([w.width_m / 2, w.length_m / 2, w.height_m]),
+    )
+
+
+@lru_cache(maxsize=4)
+def _lit_pad_texture(
+    seed: int,
+    pad_size_m: tuple[float, float],
+    ridge_extent_m: tuple[float, float],
+    ridge_lo: tuple[float, float, float],
+    ridge_hi: tuple[float, float, float],
+    light: tuple[float, float, float],
+    intensity: float,
+) -> Array:
+    """The pad texture with its (static, view-independent) lighting baked in: float32 RGB.
+
+    Lambert from the point light, and the ridge's shadow (the box's silhouette seen from the
+    light, projected onto the pad, with a soft edge).
+    """
+    pad_tex, _ = tissue_textures(seed, pad_size_m, ridge_extent_m)
+    h, w = pad_tex.shape[:2]
+    hx, hy = pad_size_m[0] / 2.0, pad_size_m[1] / 2.0
+    x = (np.arange(w, dtype=np.float32) * TEXEL_M - hx)[None, :]
+    y = (np.arange(h, dtype=np.float32) * TEXEL_M - hy)[:, None]
+    lx, ly, lz = (np.float32(v) for v in light)
+    lam = lz / np.sqrt((lx - x) ** 2 + (ly - y) ** 2 + lz * lz)
+    lit = np.ones((h, w), np.float32)
+    lo, hi = np.array(ridge_lo), np.array(ridge_hi)
+    if lz > hi[2]:
+        corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
+        L = np.array(light)
+        k = L[2] / (L[2] - corners[:, 2])
+        shadow = L[None, :2] + (corners[:, :2] - L[None, :2]) * k[:, None]
+        poly = np.round(((shadow + [hx, hy]) / TEXEL_M) * 16).astype(np.int32)
+        hull = cv2.convexHull(poly)
+        mask = np.zeros((h, w), np.uint8)
+        cv2.fillConvexPoly(mask, hull, 255, lineType=cv2.LINE_AA, shift=4)
+        mask = cv2.GaussianBlur(mask, (0, 0), 2.5)
+        lit -= mask.astype(np.float32) / 255.0
+    shade = np.float32(intensity) * (np.float32(AMBIENT) + np.float32(DIFFUSE) * lam * lit)
+    out = np.minimum(pad_tex.astype(np.float32) * shade[..., None], 255.0)
+    out.flags.writeable = False
+    return out
+
+
+def _phantom_layer(K: Intrinsics, T_world_cam: Array, scene: Scene) -> _Layer:
+    """Render the pad (a homography of its lit texture) and ray cast the ridge, one camera."""
     H, W = K.height, K.width
-    dx, dy = _pixel_rays(K)
-    R = T_world_cam[:3, :3].astype(np.float32)
-    o = T_world_cam[:3, 3]
-    # World ray directions (not unit: camera z component 1, so the ray parameter t is Z).
-    d = [R[i, 0] * dx[None, :] + (R[i, 1] * dy[:, None] + R[i, 2]) for i in range(3)]
-    light = np.asarray(scene.appearance.light_position_m, dtype=float)
-    intensity = scene.appearance.light_intensity
-
-    colour = np.empty((H, W, 3), np.float32)
-    colour[:] = BACKGROUND_RGB
-    depth = np.full((H, W), np.nan, np.float32)
-    labels = np.zeros((H, W), np.uint8)
-
-    # --- the pad: the plane z = 0 inside the rectangle pad_size.
+    ap = scene.appearance
+    light = np.asarray(ap.light_position_m, dtype=float)
     hx, hy = scene.pad_size_m[0] / 2.0, scene.pad_size_m[1] / 2.0
     wound = scene.wound
     ridge_extent = (wound.length_m + 2 * wound.height_m, 2 * wound.height_m + wound.width_m)
-    pad_tex, ridge_tex = tissue_textures(scene.appearance.texture_seed, tuple(scene.pad_size_m), ridge_extent)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.float32(-o[2]) / d[2]
-    x = np.float32(o[0]) + t * d[0]
-    y = np.float32(o[1]) + t * d[1]
-    on_pad = (t > 0) & (np.abs(x) < hx) & (np.abs(y) < hy)
-    map_x = (x + np.float32(hx)) * np.float32(1.0 / TEXEL_M)
-    map_y = (y + np.float32(hy)) * np.float32(1.0 / TEXEL_M)
-    tex = cv2.remap(pad_tex, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    # Lambert from the point light; the pad normal is +z.
-    lx, ly, lz = (light - 0.0).astype(np.float32)
-    inv_dist = 1.0 / np.sqrt((lx - x) ** 2 + (ly - y) ** 2 + lz * lz)
-    shade = np.float32(intensity) * (np.float32(AMBIENT) + np.float32(DIFFUSE) * lz * inv_dist)
-    pad_colour = tex.astype(np.float32) * shade[..., None]
-    colour[on_pad] = pad_colour[on_pad]
-    depth[on_pad] = t[on_pad]
-    labels[on_pad] = Label.PAD
+    lo, hi = _ridge_box(scene)
+    pad_lit = _lit_pad_texture(
+        ap.texture_seed, tuple(scene.pad_size_m), ridge_extent, tuple(lo), tuple(hi),
+        tuple(float(v) for v in light), float(ap.light_intensity),
+    )
+    _, ridge_tex = tissue_textures(ap.texture_seed, tuple(scene.pad_size_m), ridge_extent)
 
-    _ridge_into(K, T_world_cam, d, scene, ridge_tex, light, intensity, colour, depth, labels)
+    # The pad plane z = 0 maps to the image by a homography: texel -> world -> image.
+    R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    Rt = R.T
+    H_img_world = K.K @ np.column_stack([Rt[:, 0], Rt[:, 1], -Rt @ o])
+    A = np.array([[TEXEL_M, 0.0, -hx], [0.0, TEXEL_M, -hy], [0.0, 0.0, 1.0]])
+    M = H_img_world @ A
+    colour = cv2.warpPerspective(
+        pad_lit, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+        borderValue=tuple(float(v) for v in BACKGROUND_RGB),
+    )
+    # Labels and a NaN-outside depth mask by warping the pad's footprint (nearest texel).
+    inside = np.zeros(pad_lit.shape[:2], np.uint8)
+    inside[:-1, :-1] = Label.PAD
+    labels = cv2.warpPerspective(inside, M, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+    nan_out = np.where(inside > 0, np.float32(1.0), np.float32(np.nan)).astype(np.float32)
+    nan_out = cv2.warpPerspective(
+        nan_out, M, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan")
+    )
+    # 1/Z is affine in the normalised ray (dx, dy): Z * (n_c . (dx, dy, 1)) = -o_z.
+    dx, dy = _pixel_rays(K)
+    n_c = Rt[:, 2]
+    a, b, c = (np.float32(-n_c[i] / o[2]) for i in range(3))
+    inv_z = a * dx[None, :] + b * dy[:, None] + c
+    if min(a * dx[j] + b * dy[i] + c for i in (0, -1) for j in (0, -1)) <= 0:
+        # The horizon is in view: the homography also maps points behind the camera.
+        behind = inv_z <= 0
+        colour[behind] = BACKGROUND_RGB
+        labels[behind] = Label.BACKGROUND
+        nan_out[behind] = np.nan
+        inv_z[behind] = 1.0
+    depth = (1.0 / inv_z) * nan_out
+
+    _ridge_into(K, T_world_cam, scene, ridge_tex, light, ap.light_intensity, colour, depth, labels)
     for a in (colour, depth, labels):
         a.flags.writeable = False
     return _Layer(colour, depth, labels)
@@ -178,7 +232,6 @@ def _phantom_layer(
 def _ridge_into(
     K: Intrinsics,
     T_world_cam: Array,
-    d: list[Array],
     scene: Scene,
     ridge_tex: Array,
     light: Array,
@@ -190,8 +243,7 @@ def _ridge_into(
     """Ray cast the ridge box (slab test) inside its image bounding box, in place."""
     wound = scene.wound
     Wd, Hd, Ld = wound.width_m, wound.height_m, wound.length_m
-    lo = np.array([-Wd / 2, -Ld / 2, 0.0])
-    hi = np.array([Wd / 2, Ld / 2, Hd])
+    lo, hi = _ridge_box(scene)
     corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
     T_cam_world = np.linalg.inv(T_world_cam)
     pc = corners @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
@@ -210,7 +262,11 @@ def _ridge_into(
     if u0 >= u1 or v0 >= v1:
         return
     o = T_world_cam[:3, 3]
-    ds = [c[v0:v1, u0:u1].astype(np.float64) for c in d]
+    dx, dy = _pixel_rays(K)
+    R = T_world_cam[:3, :3]
+    ddx = dx[u0:u1].astype(np.float64)[None, :]
+    ddy = dy[v0:v1].astype(np.float64)[:, None]
+    ds = [R[i, 0] * ddx + R[i, 1] * ddy + R[i, 2] for i in range(3)]
     with np.errstate(divide="ignore", invalid="ignore"):
         tmins, tmaxs = [], []
         for i in range(3):
