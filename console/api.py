@@ -1,0 +1,277 @@
+"""REST + WebSocket API of the console (documented at ``/docs``).
+
+Reads (status, events, metrics) are open to anyone who can reach the port; every control
+call needs ``Authorization: Bearer <operator token>`` except **pause**, which anyone may send
+(IEC 62443-3-3: logins must not hinder emergency actions); it is logged with whether the
+caller showed the token. Every request body is a pydantic model that forbids unknown keys
+and non-finite numbers, so bad input is a 422 that changes nothing. Commands the run cannot
+take in its current phase are a 409 with the reason; unknown commands a 404 naming the known
+ones. The bearer token is never sent automatically by a browser, so these routes are not
+open to cross-site request forgery.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import hmac
+import io
+import json
+from typing import Annotated, Any, Literal
+
+from fastapi.exceptions import RequestValidationError
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, WebSocket
+from fastapi.responses import JSONResponse, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel, ConfigDict, Field
+from starlette.websockets import WebSocketDisconnect
+
+from console.session import COMMANDS, CommandRejected, Session
+
+_bearer = HTTPBearer(auto_error=False, description="the operator token printed by `stitch demo`")
+
+
+class _Body(BaseModel):
+    """Strict request body: unknown keys and NaN/Infinity are rejected (422)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, str_strip_whitespace=True)
+
+
+Operator = Annotated[
+    str, Field(min_length=1, max_length=64, pattern=r"^[\w .@-]+$", description="who acts")
+]
+
+
+class ApproveRequest(_Body):
+    plan_hash: str = Field(
+        pattern=r"^[0-9a-f]{8,128}$", description="hash of the plan shown to the operator"
+    )
+    operator: Operator = "operator"
+
+
+class PauseRequest(_Body):
+    source: str = Field("api", min_length=1, max_length=64, pattern=r"^[\w .:@-]+$")
+
+
+class OperatorRequest(_Body):
+    operator: Operator = "operator"
+
+
+class HandBackRequest(_Body):
+    operator: Operator = "operator"
+    error_type: Literal["A", "T", "I", "M"] = Field(
+        description="(A)lignment, (T)hread, (I)nsertion or (M)issed grasp"
+    )
+    note: str = Field("", max_length=500)
+    choice: Literal["retry", "skip", "end"] = Field(
+        description="retry the current step, skip this suture, or end the trial"
+    )
+
+
+class SpeedRequest(_Body):
+    factor: float = Field(ge=0.1, le=20.0, description="simulated seconds per wall second")
+
+
+def get_session(request: Request) -> Session:
+    return request.app.state.session
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def _token_ok(request: Request, creds: HTTPAuthorizationCredentials | None) -> bool:
+    want: str = request.app.state.token
+    return creds is not None and hmac.compare_digest(creds.credentials.encode(), want.encode())
+
+
+def require_operator(
+    request: Request,
+    creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> None:
+    """Control calls: the operator token, or 401."""
+    if not _token_ok(request, creds):
+        raise HTTPException(
+            status_code=401,
+            detail={"error": "unauthorized", "message": "this call needs the operator token"},
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+
+
+OperatorAuth = Depends(require_operator)
+
+
+async def _do(coro) -> dict[str, Any]:
+    try:
+        return await coro
+    except CommandRejected as exc:
+        raise HTTPException(status_code=exc.status, detail=exc.detail()) from exc
+
+
+router = APIRouter(prefix="/api")
+
+
+@router.get("/status", summary="live state: phase, suture i of n, robot, last estimate, plan")
+async def status(session: SessionDep) -> dict[str, Any]:
+    return session.status()
+
+
+@router.post("/approve", dependencies=[OperatorAuth], summary="approve the displayed plan")
+async def approve(body: ApproveRequest, session: SessionDep) -> dict[str, Any]:
+    """Only in the approval state; ``plan_hash`` must be that of the plan shown (409 if the
+    plan changed). The approval is committed to the log before any motion it allows."""
+    return await _do(session.approve(body.plan_hash, body.operator))
+
+
+@router.post("/pause", summary="hold the robot now (no token needed; logged)")
+async def pause(
+    request: Request,
+    session: SessionDep,
+    creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    body: PauseRequest | None = None,
+) -> dict[str, Any]:
+    source = body.source if body is not None else "api"
+    return await _do(session.pause(source, authenticated=_token_ok(request, creds)))
+
+
+@router.post("/resume", dependencies=[OperatorAuth], summary="resume after a pause")
+async def resume(session: SessionDep, body: OperatorRequest | None = None) -> dict[str, Any]:
+    return await _do(session.resume((body or OperatorRequest()).operator))
+
+
+@router.post("/takeover", dependencies=[OperatorAuth], summary="hold; autonomy stops commanding")
+async def takeover(session: SessionDep, body: OperatorRequest | None = None) -> dict[str, Any]:
+    return await _do(session.takeover((body or OperatorRequest()).operator))
+
+
+@router.post("/handback", dependencies=[OperatorAuth], summary="record the error, hand back")
+async def handback(body: HandBackRequest, session: SessionDep) -> dict[str, Any]:
+    return await _do(session.handback(body.operator, body.error_type, body.note, body.choice))
+
+
+@router.post("/abort", dependencies=[OperatorAuth], summary="end the trial; the robot holds")
+async def abort(session: SessionDep, body: OperatorRequest | None = None) -> dict[str, Any]:
+    return await _do(session.abort((body or OperatorRequest()).operator))
+
+
+@router.post("/speed", dependencies=[OperatorAuth], summary="simulation pacing (sim s per s)")
+async def speed(body: SpeedRequest, session: SessionDep) -> dict[str, Any]:
+    return await _do(session.set_speed(body.factor))
+
+
+@router.get("/events", summary="the event log (hash-chained records)")
+async def events(
+    session: SessionDep,
+    after: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    limit: Annotated[int, Query(ge=1, le=10000)] = 500,
+    run: Annotated[str | None, Query(max_length=64, pattern=r"^[\w.-]+$")] = None,
+    all_runs: bool = False,
+) -> dict[str, Any]:
+    run_id = None if all_runs else (run or session.run_id)
+    recs = await asyncio.to_thread(session.store.records, run_id, after, limit)
+    return {"run_id": run_id, "events": [r.to_dict() for r in recs]}
+
+
+@router.get("/log/verify", summary="recompute the log's hash chain")
+async def log_verify(session: SessionDep) -> dict[str, Any]:
+    v = await asyncio.to_thread(session.store.verify)
+    return {"ok": v.ok, "records": v.records, "head_hash": v.head_hash,
+            "first_bad_seq": v.first_bad_seq, "reason": v.reason}
+
+
+@router.get("/metrics", summary="Table I metrics: this run and all runs in the log")
+async def metrics(
+    session: SessionDep, format: Literal["json", "csv"] = "json"
+) -> Response:
+    m = await asyncio.to_thread(session.metrics)
+    if format == "json":
+        return JSONResponse(
+            m, headers={"Content-Disposition": 'inline; filename="stitch-metrics.json"'}
+        )
+    buf = io.StringIO()
+    rows = [{"scope": "this_run", **_flat(m["this_run"])}, {"scope": "all_runs", **_flat(m["all_runs"])}]
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    w.writerows(rows)
+    return Response(
+        buf.getvalue(), media_type="text/csv",
+        headers={"Content-Disposition": 'attachment; filename="stitch-metrics.csv"'},
+    )
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}_"))
+        elif not isinstance(v, list):
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+@router.post("/{name}", include_in_schema=False)
+async def unknown_command(name: str) -> None:
+    raise HTTPException(
+        status_code=404,
+        detail={"error": "unknown_command",
+                "message": f"unknown command {name!r}; known: {', '.join(COMMANDS)}"},
+    )
+
+
+@router.websocket("/ws")
+async def live(ws: WebSocket) -> None:
+    """Live state. Send ``{"type": "auth", "token": ...}`` to count as a connected operator,
+    then ``{"type": "heartbeat"}`` at least every 0.5 s; the server pushes
+    ``{"type": "status", ...}`` at 10 Hz and ``{"type": "event", ...}`` as records commit."""
+    session: Session = ws.app.state.session
+    await ws.accept()
+    presence = session.presence.open_client("websocket")
+    queue = session.subscribe()
+
+    async def pump() -> None:
+        while True:
+            msg = await queue.get()
+            await ws.send_text(json.dumps(msg, allow_nan=False))
+
+    sender = asyncio.create_task(pump())
+    try:
+        await ws.send_text(json.dumps({"type": "status", "status": session.status()}))
+        while True:
+            try:
+                msg = json.loads(await ws.receive_text())
+            except json.JSONDecodeError:
+                await ws.send_text(json.dumps({"type": "error", "message": "not JSON"}))
+                continue
+            kind = msg.get("type") if isinstance(msg, dict) else None
+            if kind == "auth":
+                tok = str(msg.get("token", ""))
+                ok = hmac.compare_digest(tok.encode(), ws.app.state.token.encode())
+                if ok:
+                    presence.authenticate()
+                await ws.send_text(json.dumps({"type": "auth", "ok": ok}))
+            elif kind == "heartbeat":
+                presence.beat()
+            else:
+                await ws.send_text(json.dumps(
+                    {"type": "error", "message": f"unknown message type {kind!r}; "
+                     "known: auth, heartbeat (control goes through the REST calls)"}))
+    except WebSocketDisconnect:
+        pass
+    finally:
+        sender.cancel()
+        session.unsubscribe(queue)
+        presence.close()
+
+
+async def _invalid(_request: Request, exc: RequestValidationError) -> JSONResponse:
+    """422 that never echoes a non-finite input back (it would not be valid JSON)."""
+    errors = [
+        {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
+        for e in exc.errors()
+    ]
+    return JSONResponse(status_code=422, content={"detail": errors})
+
+
+def install(app: FastAPI) -> None:
+    app.include_router(router)
+    app.add_exception_handler(RequestValidationError, _invalid)

@@ -1,0 +1,371 @@
+"""The 3D view and its control panel (viser), in the simulator's world frame, metres.
+
+Scene nodes are created once in :meth:`Viewer.start` and afterwards only updated through
+their handles; the big arrays (scene pointcloud, camera image) are re-sent only when their
+``version`` changes, downsampled for the view, because software WebGL saturates on big
+clouds (FIELD-NOTES). Needle and insertion geometry use ``float32`` (viser's default
+``float16`` quantises to ~0.5 mm at 1 m).
+
+viser has no authentication and any client can fire any callback, including those of
+disabled buttons. So the panel is built per client, every click is re-checked here against
+that client's role and then again by the session against the run's phase, and only **Pause**
+works for a client that has not typed the operator token into its panel. Pause does not go
+through the queue: it calls the session's thread-safe hold at once, then the client gets an
+acknowledgement notification. The browser's 50 ms panel throttle can drop a click that is
+followed quickly by another panel message, so the dashboard's Pause (REST, acknowledged) is
+the primary path; the panel says so.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+# Colours (RGB 0-255).
+_SCENE_DEFAULT = (170, 140, 130)
+_NEEDLE = (230, 230, 240)
+_EKF = (255, 60, 200)
+_TIP = (255, 40, 40)
+_SWAGE = (40, 120, 255)
+_PLAN_IN = (255, 170, 0)
+_PLAN_OUT = (0, 200, 255)
+_PLAN_NEXT = (255, 255, 0)
+_CENTRE = (20, 20, 20)
+_THREAD = (40, 200, 60)
+_GRIPPER = {"g1": (230, 120, 30), "g2": (60, 160, 230)}
+
+MAX_SUTURE_LABELS = 20  # the scenario allows at most 20 sutures
+
+
+@dataclass(frozen=True)
+class NeedleCircle:
+    """The EKF estimate in the world frame: circle, endpoints and 1-sigma of the centre (m)."""
+
+    center: np.ndarray
+    normal: np.ndarray
+    radius_m: float
+    tip: np.ndarray
+    swage: np.ndarray
+    sigma_center_m: float
+    quality: str = ""
+
+
+@dataclass(frozen=True)
+class ViewFrame:
+    """Everything the 3D view shows at one moment (world frame, metres)."""
+
+    grippers: tuple[tuple[str, np.ndarray, float], ...] = ()  # (name, T_world_tool, jaw rad)
+    thread: np.ndarray | None = None  # (K, 3)
+    needle_points: np.ndarray | None = None  # (M, 3) the needle pointcloud perception used
+    needle: NeedleCircle | None = None
+    insertion: np.ndarray | None = None  # (n, 3)
+    extraction: np.ndarray | None = None  # (n, 3)
+    next_index: int = 0  # 0-based suture to do next
+    centreline: np.ndarray | None = None  # (2, 3)
+    scene_points: np.ndarray | None = None  # (N, 3), already downsampled
+    scene_colors: np.ndarray | None = None  # (N, 3) uint8
+    scene_version: int = 0
+    image: np.ndarray | None = None  # (H, W, 3) uint8, left camera
+    image_version: int = 0
+    T_world_left: np.ndarray | None = None
+    fov_y_rad: float = 0.6
+    aspect: float = 4 / 3
+
+
+class ViewerHooks(Protocol):
+    """What the panel needs from the session; all safe to call from any thread."""
+
+    def check_token(self, token: str) -> bool: ...
+    def pause_now(self, source: str, authenticated: bool) -> None: ...
+    def command(self, name: str, args: dict[str, Any]) -> concurrent.futures.Future: ...
+    def open_presence(self) -> Any: ...
+    def status_text(self) -> str: ...
+    def plan_hash(self) -> str | None: ...
+
+
+def _wxyz(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> unit quaternion (w, x, y, z), robust for every rotation."""
+    m = R
+    t = np.trace(m)
+    if t > 0:
+        s = 2.0 * np.sqrt(t + 1.0)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    q = np.asarray(q, dtype=float)
+    return q / np.linalg.norm(q)
+
+
+def _polyline_segments(p: np.ndarray) -> np.ndarray:
+    """(K, 3) polyline -> (K-1, 2, 3) segments."""
+    return np.stack([p[:-1], p[1:]], axis=1)
+
+
+def circle_points(center: np.ndarray, normal: np.ndarray, radius: float, n: int = 64) -> np.ndarray:
+    """(n+1, 3) closed circle of ``radius`` about ``center`` in the plane normal to ``normal``."""
+    nz = normal / np.linalg.norm(normal)
+    a = np.cross(nz, [1.0, 0.0, 0.0])
+    if np.linalg.norm(a) < 1e-6:
+        a = np.cross(nz, [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(nz, a)
+    t = np.linspace(0.0, 2 * np.pi, n + 1)
+    return center + radius * (np.outer(np.cos(t), a) + np.outer(np.sin(t), b))
+
+
+def _empty_segments() -> np.ndarray:
+    return np.zeros((1, 2, 3), dtype=np.float32)
+
+
+def _one_point() -> np.ndarray:
+    return np.zeros((1, 3), dtype=np.float32)
+
+
+@dataclass
+class _ClientPanel:
+    presence: Any
+    authorized: bool = False
+    handles: dict[str, Any] = field(default_factory=dict)
+
+
+class Viewer:
+    """The viser server: 3D scene for everyone, a control panel per client."""
+
+    def __init__(self, hooks: ViewerHooks, host: str = "127.0.0.1", port: int = 8080) -> None:
+        self.hooks, self.host, self.port = hooks, host, port
+        self._server: Any = None
+        self._h: dict[str, Any] = {}
+        self._labels: list[Any] = []
+        self._panels: dict[int, _ClientPanel] = {}
+        self._lock = threading.Lock()
+        self._scene_version = -1
+        self._image_version = -1
+
+    # -- life cycle ------------------------------------------------------------------------
+
+    def start(self) -> None:
+        import viser
+
+        self._server = viser.ViserServer(host=self.host, port=self.port, label="stitch", verbose=False)
+        self.port = self._server.get_port()
+        sc = self._server.scene
+        sc.set_up_direction("+z")
+        h = self._h
+        h["scene"] = sc.add_point_cloud("/scene/cloud", _one_point(), _SCENE_DEFAULT, point_size=0.0008, visible=False)
+        h["needle_cloud"] = sc.add_point_cloud(
+            "/needle/cloud", _one_point(), _NEEDLE, point_size=0.0005, precision="float32", visible=False
+        )
+        h["needle_circle"] = sc.add_line_segments("/needle/ekf_circle", _empty_segments(), _EKF, thickness=0.0004, visible=False)
+        h["needle_tip"] = sc.add_icosphere("/needle/tip", radius=0.0009, color=_TIP, visible=False)
+        h["needle_swage"] = sc.add_icosphere("/needle/swage", radius=0.0009, color=_SWAGE, visible=False)
+        h["needle_sigma"] = sc.add_icosphere(
+            "/needle/uncertainty", radius=1.0, color=_EKF, opacity=0.25, visible=False
+        )
+        h["plan_in"] = sc.add_point_cloud(
+            "/plan/insertion", _one_point(), _PLAN_IN, point_size=0.0016, precision="float32", point_shape="circle", visible=False
+        )
+        h["plan_out"] = sc.add_point_cloud(
+            "/plan/extraction", _one_point(), _PLAN_OUT, point_size=0.0016, precision="float32", point_shape="circle", visible=False
+        )
+        h["plan_next"] = sc.add_icosphere("/plan/next", radius=0.0015, color=_PLAN_NEXT, opacity=0.7, visible=False)
+        self._labels = [
+            sc.add_label(f"/plan/label/{i + 1}", f"{i + 1}", visible=False, font_screen_scale=0.8)
+            for i in range(MAX_SUTURE_LABELS)
+        ]
+        h["centreline"] = sc.add_line_segments("/wound/centreline", _empty_segments(), _CENTRE, thickness=0.0005, visible=False)
+        h["thread"] = sc.add_line_segments("/thread", _empty_segments(), _THREAD, thickness=0.0005, visible=False)
+        for name, colour in _GRIPPER.items():
+            h[f"{name}_frame"] = sc.add_frame(f"/grippers/{name}", axes_length=0.006, axes_radius=0.0004, visible=False)
+            h[f"{name}_jaw"] = sc.add_line_segments(f"/grippers/{name}/jaw", _empty_segments(), colour, thickness=0.0012)
+            h[f"{name}_label"] = sc.add_label(f"/grippers/{name}/label", name, position=(0.0, 0.0, -0.012))
+        h["camera"] = sc.add_camera_frustum("/camera/left", fov=0.6, aspect=4 / 3, scale=0.03, thickness=0.0006, visible=False)
+        self._server.on_client_connect(self._on_connect)
+        self._server.on_client_disconnect(self._on_disconnect)
+
+    def stop(self) -> None:
+        if self._server is not None:
+            self._server.stop()
+            self._server = None
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    # -- panel, per client -----------------------------------------------------------------
+
+    def _on_connect(self, client: Any) -> None:
+        panel = _ClientPanel(presence=self.hooks.open_presence())
+        with self._lock:
+            self._panels[client.client_id] = panel
+        g = client.gui
+        h = panel.handles
+        h["status"] = g.add_markdown(self.hooks.status_text())
+        h["pause"] = g.add_button("PAUSE (robot holds)", color="red", icon=None, hint="anyone may pause")
+        h["pause_note"] = g.add_markdown(
+            "_Pause from the dashboard is acknowledged over REST; use it when in doubt._"
+        )
+        with g.add_folder("Operator"):
+            h["token"] = g.add_text("Operator token", "", hint="shown by `stitch demo`")
+            h["role"] = g.add_markdown("Role: **observer** (pause only)")
+            h["approve"] = g.add_button("Approve plan", color="green")
+            h["resume"] = g.add_button("Resume")
+            h["takeover"] = g.add_button("Take over", color="orange")
+            h["abort"] = g.add_button("Abort trial", color="red")
+        with g.add_folder("Hand back"):
+            h["error_type"] = g.add_dropdown("Error type", ("A", "T", "I", "M"), initial_value="A")
+            h["note"] = g.add_text("Note", "")
+            h["choice"] = g.add_dropdown("Then", ("retry", "skip", "end"), initial_value="retry")
+            h["handback"] = g.add_button("Hand back")
+
+        @h["token"].on_update
+        def _(_event: Any) -> None:
+            ok = self.hooks.check_token(str(h["token"].value))
+            panel.authorized = ok
+            if ok and not panel.presence.authenticated:
+                panel.presence.authenticate()
+            h["role"].content = "Role: **operator**" if ok else "Role: **observer** (pause only; wrong token)"
+
+        @h["pause"].on_click
+        def _(_event: Any) -> None:
+            self.hooks.pause_now(f"viser:{client.client_id}", panel.authorized)
+            client.add_notification("Paused", "Robot holding (acknowledged).", color="red", auto_close_seconds=5.0)
+
+        def control(name: str, args: Callable[[], dict[str, Any]]) -> Callable[[Any], None]:
+            def on_click(_event: Any) -> None:
+                if not panel.authorized:  # re-checked here: disabled buttons still fire
+                    client.add_notification("Not allowed", "Type the operator token first.", color="yellow")
+                    return
+                fut = self.hooks.command(name, args())
+
+                def done(f: concurrent.futures.Future) -> None:
+                    exc = f.exception()
+                    if exc is None:
+                        client.add_notification(name.title(), "Done.", color="green", auto_close_seconds=3.0)
+                    else:
+                        client.add_notification(f"{name.title()} refused", str(exc), color="yellow")
+
+                fut.add_done_callback(done)
+
+            return on_click
+
+        h["approve"].on_click(control("approve", lambda: {"plan_hash": self.hooks.plan_hash() or "", "operator": f"viser:{client.client_id}"}))
+        h["resume"].on_click(control("resume", lambda: {"operator": f"viser:{client.client_id}"}))
+        h["takeover"].on_click(control("takeover", lambda: {"operator": f"viser:{client.client_id}"}))
+        h["abort"].on_click(control("abort", lambda: {"operator": f"viser:{client.client_id}"}))
+        h["handback"].on_click(
+            control(
+                "handback",
+                lambda: {
+                    "operator": f"viser:{client.client_id}",
+                    "error_type": str(h["error_type"].value),
+                    "note": str(h["note"].value)[:500],
+                    "choice": str(h["choice"].value),
+                },
+            )
+        )
+
+    def _on_disconnect(self, client: Any) -> None:
+        with self._lock:
+            panel = self._panels.pop(client.client_id, None)
+        if panel is not None:
+            panel.presence.close()
+
+    # -- scene updates ---------------------------------------------------------------------
+
+    def update(self, frame: ViewFrame) -> None:
+        """Push one frame; cheap nodes every call, big arrays only when their version moved."""
+        if self._server is None:
+            return
+        h = self._h
+        with self._server.atomic():
+            if frame.scene_points is not None and frame.scene_version != self._scene_version:
+                self._scene_version = frame.scene_version
+                h["scene"].points = np.asarray(frame.scene_points, dtype=np.float32)
+                h["scene"].colors = (
+                    frame.scene_colors if frame.scene_colors is not None else np.array(_SCENE_DEFAULT, np.uint8)
+                )
+                h["scene"].visible = True
+            if frame.image is not None and frame.image_version != self._image_version and frame.T_world_left is not None:
+                self._image_version = frame.image_version
+                cam = h["camera"]
+                cam.image = frame.image
+                cam.fov, cam.aspect = frame.fov_y_rad, frame.aspect
+                cam.wxyz = _wxyz(frame.T_world_left[:3, :3])
+                cam.position = frame.T_world_left[:3, 3]
+                cam.visible = True
+            self._update_needle(frame)
+            self._update_plan(frame)
+            if frame.centreline is not None:
+                h["centreline"].points = _polyline_segments(np.asarray(frame.centreline, np.float32))
+                h["centreline"].visible = True
+            if frame.thread is not None and len(frame.thread) >= 2:
+                h["thread"].points = _polyline_segments(np.asarray(frame.thread, np.float32))
+                h["thread"].visible = True
+            else:
+                h["thread"].visible = False
+            for name, T, jaw in frame.grippers:
+                if name not in _GRIPPER:
+                    continue
+                h[f"{name}_frame"].wxyz = _wxyz(T[:3, :3])
+                h[f"{name}_frame"].position = T[:3, 3]
+                h[f"{name}_frame"].visible = True
+                # two jaw fingers from the pivot (-z) to the tips, opened about the tool y axis
+                L, s = 0.009, np.sin(jaw / 2.0) * 0.009
+                jaws = np.array([[[0, 0, -L], [s, 0, 0.0012]], [[0, 0, -L], [-s, 0, 0.0012]], [[0, 0, -L], [0, 0, -L - 0.006]]], np.float32)
+                h[f"{name}_jaw"].points = jaws
+
+    def _update_needle(self, frame: ViewFrame) -> None:
+        h = self._h
+        if frame.needle_points is not None and len(frame.needle_points):
+            h["needle_cloud"].points = np.asarray(frame.needle_points, np.float32)
+            h["needle_cloud"].visible = True
+        n = frame.needle
+        for key in ("needle_circle", "needle_tip", "needle_swage", "needle_sigma"):
+            h[key].visible = n is not None
+        if n is None:
+            return
+        h["needle_circle"].points = _polyline_segments(circle_points(n.center, n.normal, n.radius_m).astype(np.float32))
+        h["needle_tip"].position = n.tip
+        h["needle_swage"].position = n.swage
+        h["needle_sigma"].position = n.center
+        h["needle_sigma"].scale = max(3.0 * n.sigma_center_m, 1e-4)
+
+    def _update_plan(self, frame: ViewFrame) -> None:
+        h = self._h
+        if frame.insertion is None or frame.extraction is None:
+            for key in ("plan_in", "plan_out", "plan_next"):
+                h[key].visible = False
+            for lab in self._labels:
+                lab.visible = False
+            return
+        ins = np.asarray(frame.insertion, np.float32)
+        h["plan_in"].points, h["plan_in"].visible = ins, True
+        h["plan_out"].points, h["plan_out"].visible = np.asarray(frame.extraction, np.float32), True
+        for i, lab in enumerate(self._labels):
+            lab.visible = i < len(ins)
+            if i < len(ins):
+                lab.position = ins[i] + np.array([-0.002, 0.0, 0.002], np.float32)
+        nxt = frame.next_index
+        h["plan_next"].visible = 0 <= nxt < len(ins)
+        if 0 <= nxt < len(ins):
+            h["plan_next"].position = ins[nxt]
+
+    def refresh_panels(self) -> None:
+        """Update each client's status text (a few Hz is plenty)."""
+        text = self.hooks.status_text()
+        with self._lock:
+            panels = list(self._panels.values())
+        for p in panels:
+            if "status" in p.handles:
+                p.handles["status"].content = text

@@ -1,0 +1,186 @@
+"""The REST + WebSocket API through TestClient (lifespan running), on a fast fake run."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from console.app import ConsoleConfig, create_app
+from tests.console_fakes import FakeRun, fake_bundle
+
+TOKEN = "test-token-123"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def make_client(tmp_path, run: FakeRun | None = None, **kw):
+    run = run or FakeRun(step_delay_s=0.01)
+    cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None,
+                        build_run=lambda _c: fake_bundle(run), **kw)
+    return TestClient(create_app(cfg)), run
+
+
+def wait_for(client, pred, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        s = client.get("/api/status").json()
+        if pred(s):
+            return s
+        time.sleep(0.02)
+    raise AssertionError(f"timed out; last status {s}")
+
+
+@pytest.fixture
+def client(tmp_path):
+    c, run = make_client(tmp_path)
+    with c:
+        c.run = run
+        yield c
+
+
+def kinds(client):
+    return [r["kind"] for r in client.get("/api/events").json()["events"]]
+
+
+def test_status_dashboard_and_openapi(client):
+    s = wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    assert s["suture"] == 1 and s["n_sutures"] == 2 and s["plan"]["hash"] == "ab" * 32
+    assert "approve" in s["allowed"] and "resume" not in s["allowed"]
+    page = client.get("/")
+    assert page.status_code == 200 and "PAUSE" in page.text
+    assert "http" not in client.get("/static/app.js").text.split("\n", 2)[0]  # no CDN
+    paths = client.get("/openapi.json").json()["paths"]
+    for p in ("/api/status", "/api/approve", "/api/pause", "/api/resume", "/api/takeover",
+              "/api/handback", "/api/abort", "/api/events", "/api/metrics"):
+        assert p in paths
+
+
+@pytest.mark.parametrize("path,body", [
+    ("/api/approve", {"plan_hash": "ab" * 32}),
+    ("/api/resume", {}), ("/api/takeover", {}), ("/api/abort", {}),
+    ("/api/handback", {"error_type": "A", "choice": "retry"}),
+    ("/api/speed", {"factor": 2.0}),
+])
+def test_control_needs_the_token_and_changes_nothing(client, path, body):
+    wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    before = kinds(client)
+    for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "Basic abc"}):
+        r = client.post(path, json=body, headers=headers)
+        assert r.status_code == 401, r.text
+        assert r.json()["detail"]["error"] == "unauthorized"
+    assert client.get("/api/status").json()["phase"] == "AWAITING_APPROVAL"
+    assert kinds(client) == before
+
+
+def test_pause_needs_no_token_and_is_logged_as_such(client):
+    wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    r = client.post("/api/pause")
+    assert r.status_code == 200 and r.json()["held"] is True and r.json()["seq"] > 0
+    s = wait_for(client, lambda s: s["phase"] == "PAUSED")
+    assert s["paused"] and "resume" in s["allowed"]
+    r2 = client.post("/api/pause", json={"source": "bedside"}, headers=AUTH)
+    assert r2.status_code == 200
+    recs = [r for r in client.get("/api/events").json()["events"] if r["kind"] == "console.pause_request"]
+    assert [(r["data"]["source"], r["data"]["authenticated"]) for r in recs] == [
+        ("api", False), ("bedside", True)]
+
+
+@pytest.mark.parametrize("raw", [
+    '{"factor": NaN}', '{"factor": Infinity}', '{"factor": -Infinity}', '{"factor": 1e400}',
+    '{"factor": 0.0}', '{"factor": 21}', '{"factor": "fast"}', '{"factor": 2, "extra": 1}',
+])
+def test_non_finite_or_out_of_range_numbers_are_422(client, raw):
+    r = client.post("/api/speed", content=raw, headers={**AUTH, "Content-Type": "application/json"})
+    assert r.status_code == 422, r.text
+
+
+@pytest.mark.parametrize("path,body", [
+    ("/api/approve", {"plan_hash": "not-hex"}),
+    ("/api/approve", {"plan_hash": "ab" * 32, "operator": "x" * 100}),
+    ("/api/handback", {"error_type": "Q", "choice": "retry"}),
+    ("/api/handback", {"error_type": "A", "choice": "later"}),
+    ("/api/handback", {"error_type": "A", "choice": "retry", "note": "n" * 501}),
+    ("/api/pause", {"source": "x" * 65}),
+    ("/api/pause", {"source": "ok", "speed": 1}),
+])
+def test_bad_bodies_are_422_and_change_nothing(client, path, body):
+    wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    before = kinds(client)
+    assert client.post(path, json=body, headers=AUTH).status_code == 422
+    assert kinds(client) == before
+
+
+def test_query_numbers_are_validated(client):
+    assert client.get("/api/events?limit=0").status_code == 422
+    assert client.get("/api/events?after=-1").status_code == 422
+    assert client.get("/api/events?limit=nan").status_code == 422
+
+
+def test_unknown_and_wrong_state_commands(client):
+    wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    before = kinds(client)
+    r = client.post("/api/fly", headers=AUTH)
+    assert r.status_code == 404 and "known: approve" in r.json()["detail"]["message"]
+    r = client.post("/api/resume", headers=AUTH)
+    assert r.status_code == 409 and "PAUSED" in r.json()["detail"]["message"]
+    r = client.post("/api/handback", json={"error_type": "T", "choice": "retry"}, headers=AUTH)
+    assert r.status_code == 409
+    r = client.post("/api/approve", json={"plan_hash": "cd" * 32}, headers=AUTH)
+    assert r.status_code == 409 and r.json()["detail"]["error"] == "plan_changed"
+    assert client.get("/api/status").json()["phase"] == "AWAITING_APPROVAL"
+    assert kinds(client) == before
+
+
+def test_whole_supervised_trial(client):
+    run = client.run
+    wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    r = client.post("/api/approve", json={"plan_hash": "ab" * 32, "operator": "dr-a"}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    wait_for(client, lambda s: s["phase"] in ("INSERTION", "THREAD_SWEEP", "EXTRACTION"))
+    assert client.post("/api/pause").status_code == 200
+    wait_for(client, lambda s: s["phase"] == "PAUSED")
+    assert client.post("/api/takeover", json={"operator": "dr-a"}, headers=AUTH).status_code == 200
+    wait_for(client, lambda s: s["phase"] == "TAKEN_OVER")
+    r = client.post("/api/handback", headers=AUTH,
+                    json={"operator": "dr-a", "error_type": "T", "note": "thread caught", "choice": "retry"})
+    assert r.status_code == 200, r.text
+    for _ in range(2):  # suture 1 (again), then suture 2
+        s = wait_for(client, lambda s: s["phase"] in ("AWAITING_APPROVAL", "DONE"))
+        if s["phase"] == "DONE":
+            break
+        client.post("/api/approve", json={"plan_hash": s["plan"]["hash"]}, headers=AUTH)
+        time.sleep(0.05)
+    s = wait_for(client, lambda s: s["phase"] == "DONE", timeout=10)
+    assert s["finished"] and s["allowed"] == ["pause"]
+    assert all(allowed for _, allowed in run.motions)
+    ks = kinds(client)
+    for k in ("console.approval", "approval", "pause", "takeover", "handback", "suture_done", "trial_end"):
+        assert k in ks
+    hb = [r for r in client.get("/api/events").json()["events"] if r["kind"] == "handback"][0]
+    assert hb["data"]["error_type"] == "T" and hb["data"]["note"] == "thread caught"
+    assert client.get("/api/log/verify").json()["ok"]
+
+
+def test_websocket_live_state_and_auth(client):
+    with client.websocket_connect("/api/ws") as ws:
+        first = ws.receive_json()
+        assert first["type"] == "status" and "phase" in first["status"]
+        ws.send_json({"type": "fly"})
+        while (msg := ws.receive_json())["type"] != "error":
+            pass
+        assert "unknown message type" in msg["message"]
+        ws.send_json({"type": "auth", "token": "wrong"})
+        while (msg := ws.receive_json())["type"] != "auth":
+            pass
+        assert msg["ok"] is False
+        assert client.get("/api/status").json()["operators"] == 0
+        ws.send_json({"type": "auth", "token": TOKEN})
+        while (msg := ws.receive_json())["type"] != "auth":
+            pass
+        assert msg["ok"] is True
+        assert client.get("/api/status").json()["operators"] == 1
+        client.post("/api/pause")
+        while (msg := ws.receive_json())["type"] != "event" or msg["record"]["kind"] != "console.pause_request":
+            pass
+    assert client.get("/api/status").json()["operators"] == 0
