@@ -153,28 +153,11 @@ def _split_long(q0: Array, q1: Array, caps: Capsules, K: Intrinsics) -> tuple:
     return q0[idx] + f0 * e[idx], q0[idx] + f1 * e[idx], sub
 
 
-def rasterize_capsules(K: Intrinsics, T_cam_world: Array, caps: Capsules, surface_depth: Array) -> Fragments | None:
-    """Per-pixel winning capsule fragments in front of ``surface_depth`` ((H, W), NaN = empty)."""
-    if len(caps) == 0:
-        return None
-    Rm, tv = T_cam_world[:3, :3], T_cam_world[:3, 3]
-    q0 = caps.p0 @ Rm.T + tv
-    q1 = caps.p1 @ Rm.T + tv
-    keep = (q0[:, 2] > 0.01) & (q1[:, 2] > 0.01)
-    if not np.any(keep):
-        return None
-    caps = Capsules(*(getattr(caps, f)[keep] for f in Capsules.__dataclass_fields__))
-    q0, q1 = q0[keep], q1[keep]
-    q0, q1, caps = _split_long(q0, q1, caps, K)
-    tan0 = caps.t0 @ Rm.T
-    tan1 = caps.t1 @ Rm.T
-    fx, fy, cx, cy = K.fx, K.fy, K.cx, K.cy
-    W, H = K.width, K.height
+def _outline_spans(u0, v0, u1, v1, R, W: int, H: int):
+    """Pixels inside each capsule's projected outline (a 2D stadium of radius R, in px).
 
-    # --- the projected outline of each capsule, row by row (a 2D stadium, slightly padded).
-    u0, v0 = fx * q0[:, 0] / q0[:, 2] + cx, fy * q0[:, 1] / q0[:, 2] + cy
-    u1, v1 = fx * q1[:, 0] / q1[:, 2] + cx, fy * q1[:, 1] / q1[:, 2] + cy
-    R = fx * caps.radius / np.minimum(q0[:, 2], q1[:, 2]) * 1.08 + 1.0
+    Returns (capsule index, column, row) per pixel, found row by row analytically.
+    """
     r_lo = np.clip(np.floor(np.minimum(v0, v1) - R), 0, H).astype(int)
     r_hi = np.clip(np.ceil(np.maximum(v0, v1) + R) + 1, 0, H).astype(int)
     nrows = np.maximum(r_hi - r_lo, 0)
@@ -199,96 +182,126 @@ def rasterize_capsules(K: Intrinsics, T_cam_world: Array, caps: Capsules, surfac
         band_empty = left > right
         left = np.where(has, np.where(band_empty, cu - half, np.minimum(left, cu - half)), left)
         right = np.where(has, np.where(band_empty, cu + half, np.maximum(right, cu + half)), right)
-    c_lo = np.clip(np.ceil(left), 0, W).astype(int)
-    c_hi = np.clip(np.floor(right) + 1, 0, W).astype(int)
+    c_lo = np.clip(np.ceil(left), 0, W).astype(np.int32)
+    c_hi = np.clip(np.floor(right) + 1, 0, W).astype(np.int32)
     n = np.maximum(c_hi - c_lo, 0)
     total = int(n.sum())
     if total == 0:
         return None
-    span = np.repeat(np.arange(len(n)), n)
-    px = c_lo[span] + np.arange(total) - np.repeat(np.cumsum(n) - n, n)
-    py = y[span].astype(int)
-    seg = ci[span]
+    span = np.repeat(np.arange(len(n), dtype=np.int32), n)
+    px = c_lo[span] + (np.arange(total, dtype=np.int32) - np.repeat((np.cumsum(n) - n).astype(np.int32), n))
+    py = y.astype(np.int32)[span]
+    return ci.astype(np.int32)[span], px, py
 
-    # --- exact closest approach of the ray t*(dx, dy, 1) and the axis a + s*e, s in [0, 1].
-    dxr = (px - cx) / fx
-    dyr = (py - cy) / fy
-    a = q0[seg]
-    e = (q1 - q0)[seg]
-    dd = dxr * dxr + dyr * dyr + 1.0
-    de = dxr * e[:, 0] + dyr * e[:, 1] + e[:, 2]
-    ee = np.einsum("ij,ij->i", e, e)
-    da = dxr * a[:, 0] + dyr * a[:, 1] + a[:, 2]
-    ea = np.einsum("ij,ij->i", e, a)
-    den = dd * ee - de * de
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(den > 1e-18 * dd * ee, (de * da - dd * ea) / den, 0.0)
-    s = np.clip(s, 0.0, 1.0)
-    t = (da + s * de) / dd
-    ox = t * dxr - (a[:, 0] + s * e[:, 0])
-    oy = t * dyr - (a[:, 1] + s * e[:, 1])
-    oz = t - (a[:, 2] + s * e[:, 2])
-    dist = np.sqrt(ox * ox + oy * oy + oz * oz)
-    r = caps.radius[seg]
-    alpha = np.clip((r - dist) * fx / t + 0.5, 0.0, 1.0)
+
+def rasterize_capsules(K: Intrinsics, T_cam_world: Array, caps: Capsules, surface_depth: Array) -> Fragments | None:
+    """Per-pixel winning capsule fragments in front of ``surface_depth`` ((H, W), NaN = empty).
+
+    Per-pixel arithmetic is float32 on a unit-axis parametrisation (well conditioned: errors
+    of ~1e-7 m against a pixel footprint of ~2e-4 m).
+    """
+    if len(caps) == 0:
+        return None
+    Rm, tv = T_cam_world[:3, :3], T_cam_world[:3, 3]
+    q0 = caps.p0 @ Rm.T + tv
+    q1 = caps.p1 @ Rm.T + tv
+    keep = (q0[:, 2] > 0.01) & (q1[:, 2] > 0.01)
+    if not np.any(keep):
+        return None
+    caps = Capsules(*(getattr(caps, f)[keep] for f in Capsules.__dataclass_fields__))
+    q0, q1 = q0[keep], q1[keep]
+    q0, q1, caps = _split_long(q0, q1, caps, K)
+    fx, fy, cx, cy = K.fx, K.fy, K.cx, K.cy
+    W, H = K.width, K.height
+
+    u0, v0 = fx * q0[:, 0] / q0[:, 2] + cx, fy * q0[:, 1] / q0[:, 2] + cy
+    u1, v1 = fx * q1[:, 0] / q1[:, 2] + cx, fy * q1[:, 1] / q1[:, 2] + cy
+    R = fx * caps.radius / np.minimum(q0[:, 2], q1[:, 2]) * 1.08 + 1.0
+    spans = _outline_spans(u0, v0, u1, v1, R, W, H)
+    if spans is None:
+        return None
+    seg, px, py = spans
+
+    # Per capsule: start a, unit axis e_hat, length; float32 from here on.
+    f4 = np.float32
+    e = q1 - q0
+    length = np.linalg.norm(e, axis=1)
+    e_hat = np.where(length[:, None] > 1e-12, e / np.maximum(length, 1e-12)[:, None], [0.0, 0.0, 1.0])
+    Ax, Ay, Az = (q0[:, i].astype(f4)[seg] for i in range(3))
+    Ex, Ey, Ez = (e_hat[:, i].astype(f4)[seg] for i in range(3))
+    EA = np.einsum("ij,ij->i", e_hat, q0).astype(f4)[seg]
+    Lg = length.astype(f4)[seg]
+    r = caps.radius.astype(f4)[seg]
+    dx_tab = ((np.arange(W) - cx) / fx).astype(f4)
+    dy_tab = ((np.arange(H) - cy) / fy).astype(f4)
+    dxr, dyr = dx_tab[px], dy_tab[py]
+
+    # Closest approach of the ray t*(dx, dy, 1) and the axis a + s*e_hat, s in [0, length].
+    b = dxr * Ex + dyr * Ey + Ez
+    dd = dxr * dxr + dyr * dyr + f4(1.0)
+    da = dxr * Ax + dyr * Ay + Az
+    den = dd - b * b
+    s = np.where(den > f4(1e-6) * dd, (b * da - dd * EA) / np.maximum(den, f4(1e-30)), f4(0.0))
+    np.clip(s, f4(0.0), Lg, out=s)
+    t = (da + s * b) / dd
+    ox = t * dxr - (Ax + s * Ex)
+    oy = t * dyr - (Ay + s * Ey)
+    oz = t - (Az + s * Ez)
+    dist2 = ox * ox + oy * oy + oz * oz
+    alpha = np.clip((r - np.sqrt(dist2)) * (f4(fx) / t) + f4(0.5), f4(0.0), f4(1.0))
+
+    # Entry depth: back off through the bulge (cylinder inside, sphere at a free cap).
+    inside = np.maximum(r * r - dist2, f4(0.0))
+    interior = (s > 0.0) & (s < Lg)
+    perp2 = np.where(interior, den, dd)
+    t_hit = t - np.sqrt(inside / np.maximum(perp2, f4(0.04) * dd))
     pix = py * W + px
-    live = alpha > 0.0
-    live &= ~(surface_depth.reshape(-1)[pix] <= t - r)  # cheap occlusion pre-test
-    if not np.any(live):
-        return None
-    seg, pix, dxr, dyr, s, t, dist, r, alpha, a, e, dd, de, ee = (
-        v[live] for v in (seg, pix, dxr, dyr, s, t, dist, r, alpha, a, e, dd, de, ee)
-    )
-    off = np.stack([ox[live], oy[live], oz[live]], axis=1)
-
-    # --- entry depth: back off through the bulge (cylinder inside, sphere at a free cap).
-    inside = np.clip(r * r - dist * dist, 0.0, None)
-    interior = (s > 0.0) & (s < 1.0)
-    perp2 = np.where(interior, dd - de * de / np.maximum(ee, 1e-30), dd)
-    t_hit = t - np.sqrt(inside / np.maximum(perp2, 0.04 * dd))
     surf = surface_depth.reshape(-1)[pix]
-    visible = ~(surf <= t_hit)
-    if not np.any(visible):
+    sel = np.nonzero((alpha > 0.0) & ~(surf <= t_hit))[0]
+    if len(sel) == 0:
         return None
 
-    # --- per pixel: nearest solid fragment, else the strongest fringe.
-    sel = np.nonzero(visible)[0]
-    solid = alpha[sel] >= 0.5
-    key = pix[sel] * 16.0 + np.where(solid, t_hit[sel], 10.0 - alpha[sel])
+    # Per pixel: the nearest solid fragment, else the strongest fringe.
+    a_sel = alpha[sel]
+    key = pix[sel].astype(np.float64) * 16.0 + np.where(a_sel >= 0.5, t_hit[sel], f4(10.0) - a_sel)
     order = sel[np.argsort(key, kind="stable")]
     ps = pix[order]
     first = np.ones(len(ps), bool)
     first[1:] = ps[1:] != ps[:-1]
     w = order[first]
 
-    sw, aw, ew, ew2, tw = seg[w], a[w], e[w], ee[w], t_hit[w]
+    # Winners only: the entry point, the smooth-tube normal, braid coordinates.
+    sw = seg[w]
+    tw = t_hit[w].astype(np.float64)
     hit = np.stack([tw * dxr[w], tw * dyr[w], tw], axis=1)
-    rel = hit - aw
-    s_raw = np.einsum("ij,ij->i", rel, ew) / np.maximum(ew2, 1e-30)
-    s_c = np.clip(s_raw, 0.0, 1.0)
-    tangent = (1 - s_c)[:, None] * tan0[sw] + s_c[:, None] * tan1[sw]
+    ew = e_hat[sw]
+    rel = hit - q0[sw]
+    s_raw = np.einsum("ij,ij->i", rel, ew)
+    Lw = length[sw]
+    s_c = np.clip(s_raw, 0.0, Lw)
+    frac = (s_c / np.maximum(Lw, 1e-12))[:, None]
+    tangent = (1 - frac) * (caps.t0[sw] @ Rm.T) + frac * (caps.t1[sw] @ Rm.T)
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
     radial = rel - s_c[:, None] * ew
     normal = radial - np.einsum("ij,ij->i", radial, tangent)[:, None] * tangent
-    free_end = ((s_raw < 0) & caps.cap0[sw]) | ((s_raw > 1) & caps.cap1[sw])
+    free_end = ((s_raw < 0) & caps.cap0[sw]) | ((s_raw > Lw) & caps.cap1[sw])
     normal[free_end] = radial[free_end]
     nl = np.linalg.norm(normal, axis=1)
     degenerate = nl < 1e-12
     normal = normal / np.where(degenerate, 1.0, nl)[:, None]
     normal[degenerate] = -hit[degenerate] / np.linalg.norm(hit[degenerate], axis=1, keepdims=True)
-
-    # Signed offset across the tube (for the braid pattern), in radii.
-    ray = np.stack([dxr[w], dyr[w], np.ones(len(w))], axis=1)
+    ray = np.stack([dxr[w], dyr[w], np.ones(len(w), f4)], axis=1).astype(np.float64)
     side = np.cross(ew, ray)
     side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
-    across = np.einsum("ij,ij->i", off[w], side) / r[w]
+    off = np.stack([ox[w], oy[w], oz[w]], axis=1).astype(np.float64)
+    across = np.einsum("ij,ij->i", off, side) / caps.radius[sw]
     return Fragments(
         pix=pix[w],
-        alpha=alpha[w],
+        alpha=alpha[w].astype(np.float64),
         depth=tw,
         point=hit,
         normal=normal,
         material=caps.material[sw],
-        along=caps.s0[sw] + s[w] * np.sqrt(ew2),
+        along=caps.s0[sw] + s[w].astype(np.float64),
         across=across,
     )

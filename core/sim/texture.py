@@ -38,13 +38,18 @@ def value_noise(shape: tuple[int, int], rng: np.random.Generator, cells: tuple[i
         amp = float(c) ** 0.5
         acc += amp * up[c : c + h, c : c + w]
         total += amp
-    acc /= total
-    lo, hi = np.percentile(acc, [1.0, 99.0])
-    return np.clip((acc - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
+    mean, std = cv2.meanStdDev(acc)
+    # Stretch to [0, 1] at +-2.3 standard deviations (about the 1st and 99th percentiles).
+    scale = 1.0 / max(4.6 * float(std[0, 0]), 1e-6)
+    return np.clip((acc - np.float32(mean[0, 0])) * np.float32(scale) + np.float32(0.5), 0.0, 1.0)
 
 
 def _colourise(noise: Array, dark: Array, light: Array) -> Array:
-    return (dark + noise[..., None] * (light - dark)).astype(np.uint8)
+    """(h, w) noise in [0, 1] -> (h, w, 3) uint8 RGB between ``dark`` and ``light``."""
+    ramp = np.linspace(0.0, 1.0, 256)[:, None]
+    lut = np.round(dark + ramp * (light - dark)).astype(np.uint8).reshape(256, 1, 3)
+    idx = cv2.convertScaleAbs(noise, alpha=255.0)
+    return cv2.LUT(cv2.merge([idx, idx, idx]), lut)
 
 
 @lru_cache(maxsize=4)
