@@ -297,9 +297,16 @@ def _ridge_into(
     ends = ax == 1
     u_c[ends] = np.where(sign[ends] < 0, -Ld / 2 - (Hd - z[ends]), Ld / 2 + (Hd - z[ends]))
     v_c[ends] = Hd + x[ends] + Wd / 2
-    map_x = ((u_c + Ld / 2 + Hd) / TEXEL_M).astype(np.float32)[None, :]
-    map_y = (v_c / TEXEL_M).astype(np.float32)[None, :]
-    tex = cv2.remap(ridge_tex, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)[0]
+    # cv2.remap needs maps narrower than SHRT_MAX: lay the N lookups out in rows of 4096.
+    n_px = len(u_c)
+    rows = -(-n_px // 4096)
+    map_x = np.zeros(rows * 4096, np.float32)
+    map_y = np.zeros(rows * 4096, np.float32)
+    map_x[:n_px] = (u_c + Ld / 2 + Hd) / TEXEL_M
+    map_y[:n_px] = v_c / TEXEL_M
+    tex = cv2.remap(ridge_tex, map_x.reshape(rows, 4096), map_y.reshape(rows, 4096),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    tex = tex.reshape(rows * 4096, -1)[:n_px]
     to_light = light[None, :] - P
     lam = np.maximum(np.sum(n * to_light, axis=1) / np.linalg.norm(to_light, axis=1), 0.0)
     shade = intensity * (AMBIENT + DIFFUSE * lam)
