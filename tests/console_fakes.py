@@ -10,6 +10,7 @@ subtask runs. It records every motion with whether the machine allowed it.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -39,7 +40,7 @@ class FakeRun:
         self.held = False
         self.pending_pause: str | None = None
         self.position = 0.0
-        self.motions: list[tuple[float, bool]] = []  # (t, allowed by may_move)
+        self.motions: list[tuple[float, bool]] = []  # (monotonic time, allowed by may_move)
         self.on_move: Callable[[m.MachineState], None] | None = None
         self._ticks = 0
         self._lock = threading.Lock()
@@ -51,6 +52,10 @@ class FakeRun:
             np.array([[0.0, -0.035, 0.01], [0.0, 0.035, 0.01]]),
         )
 
+    def hash_for(self, suture: int) -> str:
+        """Each suture's plan has its own hash (the plan changes as the wound closes)."""
+        return self.plan_hash if suture == 1 else f"{suture:02x}" * 32
+
     # thread-safe, immediate
     def request_pause(self, source: str) -> None:
         with self._lock:
@@ -58,8 +63,6 @@ class FakeRun:
             self.pending_pause = source
 
     def step(self):
-        import time
-
         if self.step_delay_s:
             time.sleep(self.step_delay_s)
         self.t += self.tick_s
@@ -73,16 +76,17 @@ class FakeRun:
             self.state, ev = m.start(s, t)
             return [event(t, "trial_start", config="fake", seed=0, n_sutures=s.n_sutures), *ev]
         if s.phase is m.Phase.PLANNING:
-            self.state, ev = m.plan_ready(s, self.plan_hash, t)
+            self.state, ev = m.plan_ready(s, self.hash_for(s.suture), t)
             return ev
         if s.phase in m.ACTIVE:
-            if self.held:
-                return []
             allowed = m.may_move(s)
             if self.on_move is not None:
                 self.on_move(s)
-            self.position += 0.001
-            self.motions.append((t, allowed))
+            with self._lock:  # the arm moves only if not held, checked atomically
+                if self.held:
+                    return []
+                self.position += 0.001
+                self.motions.append((time.monotonic(), allowed))
             self._ticks += 1
             if self._ticks >= self.ticks_per_subtask:
                 self._ticks = 0
@@ -121,8 +125,8 @@ class FakeRun:
                       "g2": "PAUSED" if self.held else "ENABLED"},
         }
 
-    def moved_since(self, t: float) -> int:
-        return sum(1 for tm, _ in self.motions if tm > t)
+    def moved_since(self, t_monotonic: float) -> int:
+        return sum(1 for tm, _ in self.motions if tm > t_monotonic)
 
 
 def fake_bundle(run: FakeRun):

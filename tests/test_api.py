@@ -16,6 +16,7 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 def make_client(tmp_path, run: FakeRun | None = None, **kw):
     run = run or FakeRun(step_delay_s=0.01)
+    kw.setdefault("presence_timeout_s", 60.0)  # the watchdog has its own tests
     cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None,
                         build_run=lambda _c: fake_bundle(run), **kw)
     return TestClient(create_app(cfg)), run

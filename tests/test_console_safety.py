@@ -1,0 +1,250 @@
+"""The console's safety behaviours, each tested: approval gate, pause, watchdog, viser roles."""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+
+import pytest
+
+from console.store import EventStore
+from tests.console_fakes import FakeRun
+from tests.test_api import AUTH, TOKEN, make_client, wait_for
+
+MOVING = ("PRE_INSERTION", "INSERTION", "THREAD_SWEEP", "EXTRACTION", "HANDOVER")
+
+
+@contextmanager
+def started(tmp_path, **kw):
+    run = kw.pop("run", None) or FakeRun(step_delay_s=0.01, ticks_per_subtask=kw.pop("ticks", 3))
+    c, run = make_client(tmp_path, run, **kw)
+    with c:
+        yield c, run
+
+
+def approve(c):
+    s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    r = c.post("/api/approve", json={"plan_hash": s["plan"]["hash"], "operator": "dr-a"}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    return r
+
+
+def test_no_motion_without_an_approval_of_that_plan(tmp_path):
+    with started(tmp_path, ticks=4) as (c, run):
+        wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL")
+        time.sleep(0.3)
+        assert run.motions == []
+        r = c.post("/api/approve", json={"plan_hash": "cd" * 32}, headers=AUTH)
+        assert r.status_code == 409 and r.json()["detail"]["error"] == "plan_changed"
+        time.sleep(0.2)
+        assert run.motions == []
+        approve(c)
+        # suture 1 runs, then suture 2 waits for its own approval: no motion meanwhile
+        s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL" and s["suture"] == 2)
+        n = len(run.motions)
+        assert n > 0 and all(ok for _, ok in run.motions)
+        time.sleep(0.3)
+        assert len(run.motions) == n
+        # the executed plan is the one shown: the approval carries the shown hash
+        apps = [r for r in c.get("/api/events").json()["events"] if r["kind"] == "approval"]
+        assert [a["data"]["plan_hash"] for a in apps] == ["ab" * 32]
+
+
+def test_approval_is_committed_before_the_motion_it_allows(tmp_path):
+    run = FakeRun(step_delay_s=0.01)
+    seen: list[bool] = []
+
+    def check(state):
+        store = EventStore(tmp_path / "log.db")  # a separate reader: only committed rows
+        ok = any(r.kind == "console.approval" and r.data["plan_hash"] == state.plan_hash
+                 and r.data["suture"] == state.suture for r in store.records())
+        store.close()
+        seen.append(ok)
+
+    run.on_move = check
+    with started(tmp_path, run=run) as (c, _):
+        approve(c)
+        wait_for(c, lambda s: s["suture"] == 2)
+    assert seen and all(seen)
+
+
+def test_handback_needs_a_new_approval(tmp_path):
+    with started(tmp_path, ticks=1000) as (c, run):
+        approve(c)
+        wait_for(c, lambda s: s["phase"] in MOVING)
+        assert c.post("/api/takeover", headers=AUTH).status_code == 200
+        c.post("/api/handback", json={"error_type": "I", "choice": "retry"}, headers=AUTH)
+        wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL")
+        n = len(run.motions)
+        time.sleep(0.3)
+        assert len(run.motions) == n
+
+
+def test_pause_holds_at_once_and_nothing_moves_after(tmp_path):
+    with started(tmp_path, ticks=1000) as (c, run):
+        approve(c)
+        for _ in range(5):
+            wait_for(c, lambda s: s["phase"] in MOVING)
+            time.sleep(0.05)
+            r = c.post("/api/pause", json={"source": "test"})
+            t_ack = time.monotonic()
+            assert r.status_code == 200 and r.json()["held"]
+            assert r.json()["hold_ms"] < 20.0
+            wait_for(c, lambda s: s["phase"] == "PAUSED")
+            time.sleep(0.2)
+            assert run.moved_since(t_ack) == 0
+            assert c.post("/api/resume", headers=AUTH).status_code == 200
+
+
+def test_watchdog_holds_without_operator_and_reconnect_never_resumes(tmp_path):
+    with started(tmp_path, ticks=100000, presence_timeout_s=1.0) as (c, run):
+        with c.websocket_connect("/api/ws") as ws:
+            ws.send_json({"type": "auth", "token": TOKEN})
+            approve(c)
+            for _ in range(8):  # an operator is present: the run moves
+                ws.send_json({"type": "heartbeat"})
+                time.sleep(0.2)
+            assert c.get("/api/status").json()["phase"] in MOVING
+        t_gone = time.monotonic()
+        s = wait_for(c, lambda s: s["phase"] == "PAUSED", timeout=3.0)
+        held_after = time.monotonic() - t_gone
+        assert 0.9 <= held_after <= 2.0, held_after
+        assert s["hold_reason"] == "watchdog"
+        t_held = time.monotonic()
+        with c.websocket_connect("/api/ws") as ws:  # reconnecting does not resume
+            ws.send_json({"type": "auth", "token": TOKEN})
+            for _ in range(6):
+                ws.send_json({"type": "heartbeat"})
+                time.sleep(0.2)
+            assert c.get("/api/status").json()["phase"] == "PAUSED"
+            assert run.moved_since(t_held + 0.05) == 0
+            # resuming after a watchdog hold leads to a fresh approval, not to motion
+            assert c.post("/api/resume", headers=AUTH).status_code == 200
+            s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL")
+            time.sleep(0.2)
+            assert run.moved_since(t_held + 0.05) == 0
+        kinds = [r["kind"] for r in c.get("/api/events").json()["events"]]
+        assert "console.watchdog" in kinds
+
+
+def test_a_frozen_dashboard_counts_as_gone(tmp_path):
+    with started(tmp_path, ticks=100000, presence_timeout_s=0.5) as (c, run):
+        with c.websocket_connect("/api/ws") as ws:
+            ws.send_json({"type": "auth", "token": TOKEN})  # then no heartbeats
+            approve(c)
+            s = wait_for(c, lambda s: s["phase"] == "PAUSED", timeout=3.0)
+            assert s["hold_reason"] == "watchdog"
+
+
+# --- the viser panel: every click re-checked against the client's role ---------------------
+
+
+class _Handle:
+    def __init__(self, value=None):
+        self.value, self.content, self.clicks, self.updates = value, "", [], []
+
+    def on_click(self, f):
+        self.clicks.append(f)
+        return f
+
+    def on_update(self, f):
+        self.updates.append(f)
+        return f
+
+
+class _Gui:
+    def __init__(self):
+        self.handles: dict[str, _Handle] = {}
+
+    def _add(self, label, value=None):
+        h = _Handle(value)
+        self.handles[label] = h
+        return h
+
+    def add_markdown(self, content):
+        return self._add(f"md{len(self.handles)}")
+
+    def add_button(self, label, **_):
+        return self._add(label)
+
+    def add_text(self, label, initial, **_):
+        return self._add(label, initial)
+
+    def add_dropdown(self, label, options, initial_value=None, **_):
+        return self._add(label, initial_value)
+
+    @contextmanager
+    def add_folder(self, _label):
+        yield
+
+
+class _Client:
+    client_id = 7
+
+    def __init__(self):
+        self.gui, self.notes = _Gui(), []
+
+    def add_notification(self, title, body, **_):
+        self.notes.append((title, body))
+
+
+class _Hooks:
+    def __init__(self):
+        self.calls: list[tuple] = []
+
+    def check_token(self, token):
+        return token == TOKEN
+
+    def pause_now(self, source, authenticated):
+        self.calls.append(("pause", authenticated))
+
+    def command(self, name, args):
+        import concurrent.futures
+
+        self.calls.append((name, args))
+        f = concurrent.futures.Future()
+        f.set_result({"ok": True})
+        return f
+
+    def open_presence(self):
+        from console.session import Presence
+
+        return Presence().open_client("viser", sticky=True)
+
+    def status_text(self):
+        return "status"
+
+    def plan_hash(self):
+        return "ab" * 32
+
+
+def _click(client, label):
+    for f in client.gui.handles[label].clicks:
+        f(None)
+
+
+def test_viser_clicks_without_the_token_only_pause():
+    from console.viewer import Viewer
+
+    hooks, client = _Hooks(), _Client()
+    v = Viewer(hooks)
+    v._on_connect(client)
+    for label in ("Approve plan", "Resume", "Take over", "Abort trial", "Hand back"):
+        _click(client, label)  # fires even if the button were shown disabled
+    assert hooks.calls == []
+    _click(client, "PAUSE (robot holds)")
+    assert hooks.calls == [("pause", False)]
+    token = client.gui.handles["Operator token"]
+    token.value = "wrong"
+    for f in token.updates:
+        f(None)
+    _click(client, "Approve plan")
+    assert len(hooks.calls) == 1
+    token.value = TOKEN
+    for f in token.updates:
+        f(None)
+    _click(client, "Approve plan")
+    assert hooks.calls[-1] == ("approve", {"plan_hash": "ab" * 32, "operator": "viser:7"})
+    _click(client, "PAUSE (robot holds)")
+    assert hooks.calls[-1] == ("pause", True)
+    v._on_disconnect(client)
