@@ -1,0 +1,1 @@
+"""The augmented-dexterity controller: state machine, subtasks, trial runner, supervisor."""

@@ -1,0 +1,102 @@
+"""The event stream of a suturing run: every transition, command and outcome, timestamped.
+
+Events are the single record of a run: the console logs them, the metrics of Table I are a
+pure function of them (:mod:`core.metrics`), and the same seed must give the same list.
+Times are simulated robot seconds passed in by the caller; ``core`` has no clock.
+
+Kinds and their ``data`` (all JSON-able):
+
+* ``trial_start``  config, seed, n_sutures
+* ``transition``   from, to, reason (phase names of :class:`core.control.machine.Phase`)
+* ``approval``     operator, plan_hash, suture (1-based)
+* ``pause``        source, phase (the interrupted phase)
+* ``resume``       operator, phase (where the run goes on)
+* ``takeover``     operator, phase, suture
+* ``handback``     operator, error_type (A/T/I/M or ''), note, choice (retry|skip|end)
+* ``abort``        operator, reason
+* ``failure``      error_type (A/T/I/M), detail, suture, subtask, corrected (bool)
+* ``needle_estimate``  config, subtask, suture, success (the pipeline found a needle),
+  n_measurements, compute_s (modelled perception time), and ``truth`` (bench only: errors
+  against the simulator's ground truth, never read by the controller)
+* ``subtask``      name, suture, outcome (ok or the failure's detail), duration_s
+* ``suture_done``  index (1-based), success, closed, duration_s
+* ``trial_end``    sutures (successful sutures), reason
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+KINDS = frozenset(
+    {
+        "trial_start",
+        "transition",
+        "approval",
+        "pause",
+        "resume",
+        "takeover",
+        "handback",
+        "abort",
+        "failure",
+        "needle_estimate",
+        "subtask",
+        "suture_done",
+        "trial_end",
+    }
+)
+
+ERROR_TYPES = ("A", "T", "I", "M")
+
+
+def _check_json(value: Any, path: str) -> Any:
+    """Return a plain-JSON copy of value (tuples become lists); reject NaN and objects."""
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, int):
+        return int(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f"event data {path}: non-finite number {value!r}")
+        return float(value)
+    if isinstance(value, Mapping):
+        return {str(k): _check_json(v, f"{path}.{k}") for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_check_json(v, f"{path}[{i}]") for i, v in enumerate(value)]
+    if hasattr(value, "item") and callable(value.item):  # numpy scalar
+        return _check_json(value.item(), path)
+    raise ValueError(f"event data {path}: {type(value).__name__} is not JSON-able")
+
+
+@dataclass(frozen=True)
+class Event:
+    """One timestamped record; ``data`` is validated JSON-able and copied on creation."""
+
+    t_s: float
+    kind: str
+    data: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"unknown event kind {self.kind!r} (known: {', '.join(sorted(KINDS))})")
+        if not math.isfinite(self.t_s):
+            raise ValueError(f"event time must be finite, got {self.t_s!r}")
+        object.__setattr__(self, "t_s", float(self.t_s))
+        object.__setattr__(self, "data", _check_json(dict(self.data), self.kind))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"t_s": self.t_s, "kind": self.kind, "data": json.loads(json.dumps(self.data))}
+
+    @staticmethod
+    def from_dict(d: Mapping[str, Any]) -> "Event":
+        missing = {"t_s", "kind"} - set(d)
+        if missing:
+            raise ValueError(f"event dict lacks {', '.join(sorted(missing))}")
+        return Event(float(d["t_s"]), str(d["kind"]), dict(d.get("data", {})))
+
+
+def event(t_s: float, kind: str, **data: Any) -> Event:
+    """Shorthand: ``event(3.2, 'pause', source='console', phase='INSERTION')``."""
+    return Event(t_s, kind, data)

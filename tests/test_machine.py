@@ -1,0 +1,162 @@
+"""The suturing state machine driven by scripted command sequences."""
+
+from dataclasses import replace
+
+import pytest
+
+from core.control import machine as m
+from core.control.machine import (
+    Abort,
+    Approve,
+    HandBack,
+    InvalidCommand,
+    MachineState,
+    Pause,
+    Phase,
+    Resume,
+    TakeOver,
+)
+from core.events import Event
+
+H = "abc123"
+
+
+def awaiting(suture: int = 1) -> MachineState:
+    s, _ = m.start(MachineState(n_sutures=3), 0.0)
+    s, _ = m.plan_ready(s, H, 1.0)
+    return replace(s, suture=suture, resume_phase=m.first_phase(suture))
+
+
+def at(phase: Phase, suture: int = 1) -> MachineState:
+    s, _ = m.apply(awaiting(suture), Approve(H, "ann"), 2.0)
+    return replace(s, phase=phase)
+
+
+def test_happy_path_visits_every_subtask_and_ends_done():
+    s, evs = m.start(MachineState(n_sutures=2), 0.0)
+    s, e = m.plan_ready(s, H, 1.0)
+    evs += e
+    seen = []
+    for _ in range(2):
+        assert s.phase is Phase.AWAITING_APPROVAL and not m.may_move(s)
+        s, e = m.apply(s, Approve(H, "ann"), 2.0)
+        evs += e
+        while s.phase in m.ACTIVE:
+            assert m.may_move(s)
+            seen.append((s.suture, s.phase))
+            s, e = m.subtask_done(s, 3.0)
+            evs += e
+    assert s.phase is Phase.DONE
+    assert [p for i, p in seen if i == 1] == [Phase.PRE_INSERTION, Phase.INSERTION,
+                                              Phase.THREAD_SWEEP, Phase.EXTRACTION]
+    assert [p for i, p in seen if i == 2][0] is Phase.HANDOVER
+    kinds = [e.kind for e in evs]
+    assert kinds.count("approval") == 2
+    assert all(isinstance(e, Event) for e in evs)
+    # Every transition is in the table.
+    for e in evs:
+        if e.kind == "transition":
+            assert Phase(e.data["to"]) in m.TRANSITIONS[Phase(e.data["from"])]
+
+
+def test_approval_withheld_or_wrong_hash_means_no_motion():
+    s = awaiting()
+    assert not m.may_move(s)
+    with pytest.raises(InvalidCommand, match="current plan"):
+        m.apply(s, Approve("other", "ann"), 2.0)
+    with pytest.raises(InvalidCommand, match="operator"):
+        m.apply(s, Approve(H, ""), 2.0)
+    assert s.phase is Phase.AWAITING_APPROVAL and not m.may_move(s)
+    # An approval of suture 1 does not carry over to suture 2.
+    s1, _ = m.apply(s, Approve(H, "ann"), 2.0)
+    s2 = replace(s1, phase=Phase.EXTRACTION)
+    s3, _ = m.subtask_done(s2, 3.0)
+    assert s3.phase is Phase.AWAITING_APPROVAL and s3.suture == 2 and not m.may_move(s3)
+    # A new plan voids the approval.
+    s4 = replace(s1, phase=Phase.PLANNING)
+    s5, _ = m.plan_ready(s4, "newhash", 4.0)
+    assert s5.approved is None
+
+
+@pytest.mark.parametrize("phase", [p for p in Phase if p not in m.TERMINAL and p is not Phase.PAUSED])
+def test_pause_accepted_from_every_non_terminal_state_and_resume_returns(phase):
+    s = replace(at(Phase.INSERTION), phase=phase)
+    p, evs = m.apply(s, Pause("console"), 5.0)
+    assert p.phase is Phase.PAUSED and not m.may_move(p)
+    assert evs[0].kind == "pause" and evs[0].data["phase"] == phase.value
+    with pytest.raises(InvalidCommand, match="already paused"):
+        m.apply(p, Pause("console"), 5.5)
+    r, evs = m.apply(p, Resume("ann"), 6.0)
+    assert r.phase is phase
+    assert evs[0].kind == "resume"
+
+
+def test_watchdog_pause_needs_a_new_approval():
+    s = at(Phase.EXTRACTION)
+    p, _ = m.apply(s, Pause("watchdog"), 5.0)
+    r, _ = m.apply(p, Resume("ann"), 6.0)
+    assert r.phase is Phase.AWAITING_APPROVAL and not m.may_move(r)
+    a, _ = m.apply(r, Approve(H, "ann"), 7.0)
+    assert a.phase is Phase.EXTRACTION and m.may_move(a)
+
+
+def test_terminal_states_refuse_everything():
+    s = replace(at(Phase.INSERTION), phase=Phase.DONE)
+    for cmd in (Pause("console"), Resume("a"), Approve(H, "a"), Abort("a"), TakeOver("a")):
+        with pytest.raises(InvalidCommand, match="ended"):
+            m.apply(s, cmd, 1.0)
+
+
+def test_failure_takeover_handback_retry_and_skip():
+    s = at(Phase.INSERTION)
+    f, evs = m.fail(s, 4.0, "I", "tip too high")
+    assert f.phase is Phase.FAILED and not m.may_move(f)
+    t, evs = m.apply(f, TakeOver("bob"), 5.0)
+    assert t.phase is Phase.TAKEN_OVER and evs[0].data["phase"] == "INSERTION"
+    with pytest.raises(InvalidCommand, match="choice"):
+        m.apply(t, HandBack("bob", "I", "", "later"), 6.0)
+    with pytest.raises(InvalidCommand, match="error type"):
+        m.apply(t, HandBack("bob", "X", "", "retry"), 6.0)
+    retry, evs = m.apply(t, HandBack("bob", "I", "re-seated needle", "retry"), 6.0)
+    assert retry.phase is Phase.AWAITING_APPROVAL and retry.resume_phase is Phase.INSERTION
+    assert evs[0].kind == "handback" and not m.may_move(retry)
+    skip, _ = m.apply(t, HandBack("bob", "I", "inserted by hand", "skip"), 6.0)
+    assert skip.resume_phase is Phase.THREAD_SWEEP and skip.suture == 1
+    # Skipping the extraction of the last suture finishes the run.
+    last = replace(t, failed_phase=Phase.EXTRACTION, suture=3)
+    d, _ = m.apply(last, HandBack("bob", "", "", "skip"), 6.0)
+    assert d.phase is Phase.DONE
+    mid = replace(t, failed_phase=Phase.EXTRACTION, suture=1)
+    n, _ = m.apply(mid, HandBack("bob", "", "", "skip"), 6.0)
+    assert n.suture == 2 and n.resume_phase is Phase.HANDOVER
+    e, _ = m.apply(t, HandBack("bob", "T", "", "end"), 6.0)
+    assert e.phase is Phase.ABORTED
+
+
+def test_wrong_state_commands_raise_and_change_nothing():
+    s = at(Phase.THREAD_SWEEP)
+    for cmd in (Approve(H, "a"), Resume("a"), HandBack("a", "", "", "retry")):
+        with pytest.raises(InvalidCommand):
+            m.apply(s, cmd, 1.0)
+    with pytest.raises(InvalidCommand):
+        m.transition(s, Phase.HANDOVER, 1.0, "skip ahead")
+    with pytest.raises(InvalidCommand):
+        m.plan_ready(s, H, 1.0)
+    assert s.phase is Phase.THREAD_SWEEP
+
+
+def test_abort_from_an_active_phase():
+    s, evs = m.apply(at(Phase.HANDOVER, 2), Abort("ann"), 3.0)
+    assert s.phase is Phase.ABORTED and evs[0].kind == "abort"
+
+
+def test_take_over_while_paused_and_hand_back():
+    s = at(Phase.EXTRACTION)
+    p, _ = m.apply(s, Pause("console"), 1.0)
+    t, _ = m.apply(p, TakeOver("bob"), 2.0)
+    assert t.phase is Phase.TAKEN_OVER and t.failed_phase is Phase.EXTRACTION
+    with pytest.raises(InvalidCommand):
+        m.apply(t, TakeOver("bob"), 2.5)
+    p2, _ = m.apply(t, Pause("console"), 3.0)
+    back, _ = m.apply(p2, Resume("bob"), 4.0)
+    assert back.phase is Phase.TAKEN_OVER
