@@ -5,7 +5,8 @@ needle pose estimator (the needle plane). Every fit is a vectorised numpy RANSAC
 passed ``numpy.random.Generator`` (so a seed reproduces it bit for bit, which Open3D's
 multi-threaded ``segment_plane`` does not promise, and importing Open3D alone costs ~1.4 s
 here), scored by MSAC (inliers weighted by their residual, so among hypotheses with equal
-support the tighter one wins) and then refined by total least squares on the inliers.
+support the tighter one wins) on a random subset of at most a few thousand points, and then
+refined by total least squares on all the inliers.
 
 Shapes: points are ``(N, 3)`` (lines also accept ``(N, 2)``); units are whatever the points
 are in (metres throughout stitch), thresholds in the same unit.
@@ -24,6 +25,8 @@ IndexArray = NDArray[np.intp]
 
 # Hypotheses are scored in chunks so that (chunk x N) distance matrices stay small.
 _CHUNK_ELEMS = 1_000_000
+# Hypotheses are ranked on at most this many points (see _score_set).
+_SCORE_POINTS = 4000
 # Refit-then-reselect rounds after RANSAC (converges in 1-2 for inlier sets this size).
 _REFINE_ROUNDS = 3
 
@@ -34,7 +37,7 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PlaneFit:
     """Plane ``normal . (x - point) = 0``; ``inliers`` index the fitted points.
 
@@ -72,7 +75,7 @@ class PlaneFit:
         return PlaneFit(self.point, -self.normal, self.inliers, self.rms)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class LineFit:
     """Line ``point + t * direction``; ``inliers`` index the fitted points.
 
@@ -167,10 +170,12 @@ def fit_plane_ransac(
 
     offsets = np.sum(normals * anchors, axis=1)
 
-    def residuals(i0: int, i1: int) -> Array:
-        return np.abs(P @ normals[i0:i1].T - offsets[i0:i1]).T
+    S = _score_set(P, rng)
 
-    best = _msac_select(residuals, len(normals), len(P), threshold_m)
+    def residuals(i0: int, i1: int) -> Array:
+        return np.abs(S @ normals[i0:i1].T - offsets[i0:i1]).T
+
+    best = _msac_select(residuals, len(normals), len(S), threshold_m)
     d = np.abs((P - anchors[best]) @ normals[best])
     inliers = np.flatnonzero(d <= threshold_m)
     for _ in range(_REFINE_ROUNDS):
@@ -216,13 +221,15 @@ def fit_line_ransac(
     dirs = u[ok] / norm[ok, None]
     anchors = a[ok]
 
+    S = _score_set(P, rng)
+
     def residuals(i0: int, i1: int) -> Array:
-        R = P[None, :, :] - anchors[i0:i1, None, :]
+        R = S[None, :, :] - anchors[i0:i1, None, :]
         t = np.einsum("hnk,hk->hn", R, dirs[i0:i1])
         sq = np.einsum("hnk,hnk->hn", R, R) - t * t
         return np.sqrt(np.maximum(sq, 0.0))
 
-    best = _msac_select(residuals, len(dirs), len(P), threshold)
+    best = _msac_select(residuals, len(dirs), len(S), threshold)
     line = LineFit(anchors[best], dirs[best], np.arange(0), 0.0)
     inliers = np.flatnonzero(point_line_distance(P, line) <= threshold)
     for _ in range(_REFINE_ROUNDS):
@@ -241,6 +248,17 @@ def fit_line_ransac(
     fit = LineFit(c, v, inliers, 0.0)
     rms = float(np.sqrt(np.mean(point_line_distance(P[inliers], fit) ** 2)))
     return LineFit(c, v, inliers, rms)
+
+
+def _score_set(P: Array, rng: np.random.Generator) -> Array:
+    """The points hypotheses are scored on: a seeded random subset of a large set.
+
+    Ranking hypotheses needs far fewer points than the final refinement (which uses them
+    all): with 4000 points an inlier fraction is known to about +-1.6 %.
+    """
+    if len(P) <= _SCORE_POINTS:
+        return P
+    return P[rng.choice(len(P), size=_SCORE_POINTS, replace=False)]
 
 
 def _msac_select(residuals, n_hyp: int, n_pts: int, threshold: float) -> int:

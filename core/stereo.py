@@ -80,7 +80,14 @@ class SgbmParams:
     uniqueness_ratio: int = 10
     speckle_window: int = 100
     speckle_range: int = 2
-    disp12_max_diff: int = 1
+    # Left-right consistency: a left match is kept only if the right image's own disparity
+    # at the matched pixel agrees within this many px (negative: no check). It removes the
+    # pixels seen by the left camera only (beside a depth edge), which SGM otherwise fills
+    # with the nearer surface's disparity ("fattening"). OpenCV's own disp12MaxDiff has no
+    # effect in this build (checked on rendered scenes), so the check is done here; it costs
+    # a second matching pass. Off by default: on Middlebury cones it trades 81 % -> 74 % valid
+    # for 4.6 % -> 3.1 % bad-2, and it hardly thins the fattening beside a raised edge.
+    lr_max_diff: float = -1.0
     pre_filter_cap: int = 63
     min_texture: float = 1.0  # grey-level std in the block below which a match is refused
     mode: int = cv2.STEREO_SGBM_MODE_SGBM_3WAY
@@ -124,7 +131,7 @@ class SgbmBackend:
             blockSize=p.block_size,
             P1=8 * cn_bs2,
             P2=32 * cn_bs2,
-            disp12MaxDiff=p.disp12_max_diff,
+            disp12MaxDiff=-1,
             preFilterCap=p.pre_filter_cap,
             uniquenessRatio=p.uniqueness_ratio,
             speckleWindowSize=p.speckle_window,
@@ -143,24 +150,51 @@ class SgbmBackend:
         h, w = left.shape
         x0, y0, x1, y1 = (0, 0, w, h) if roi is None else _clip_roi(roi, w, h)
         p = self.params
-        # Matching a left column u needs right columns down to u - max_disparity, and the
-        # block (and SGM paths) needs a little context around the crop.
+        lr = p.lr_max_diff >= 0
+        # Matching a left column u needs right columns down to u - max_disparity (and the
+        # right-to-left pass, left columns up to u + num_disparities); the block and the SGM
+        # paths need a little context around the crop.
         m = p.block_size
         xs, ys = max(0, x0 - p.max_disparity - m), max(0, y0 - m)
-        xe, ye = min(w, x1 + m), min(h, y1 + m)
+        xe, ye = min(w, x1 + m + (p.num_disparities if lr else 0)), min(h, y1 + m)
+        L = np.ascontiguousarray(left[ys:ye, xs:xe])
+        R = np.ascontiguousarray(right[ys:ye, xs:xe])
         cv2.setNumThreads(p.threads)
-        raw = self._matcher().compute(
-            np.ascontiguousarray(left[ys:ye, xs:xe]), np.ascontiguousarray(right[ys:ye, xs:xe])
-        )
-        crop = raw[y0 - ys : y1 - ys, x0 - xs : x1 - xs]
-        out = np.full((h, w), np.nan, dtype=np.float32)
-        valid = crop >= p.min_disparity * 16
+        matcher = self._matcher()
+        disp = _fixed_to_float(matcher.compute(L, R), p.min_disparity)
+        if lr:
+            # The right view's disparity: match the mirrored pair (right becomes the reference).
+            disp_r = _fixed_to_float(matcher.compute(R[:, ::-1].copy(), L[:, ::-1].copy())[:, ::-1], p.min_disparity)
+            disp = _lr_consistent(disp, disp_r, p.lr_max_diff)
+        crop = disp[y0 - ys : y1 - ys, x0 - xs : x1 - xs]
         if p.min_texture > 0:
             # SGM still "matches" flat regions (a black frame, a blown-out highlight) because
             # every disparity costs the same there; refuse matches without texture instead.
-            valid &= _local_std(left[y0:y1, x0:x1], p.block_size) >= p.min_texture
-        out[y0:y1, x0:x1] = np.where(valid, crop.astype(np.float32) / 16.0, np.nan)
+            crop[_local_std(left[y0:y1, x0:x1], p.block_size) < p.min_texture] = np.nan
+        out = np.full((h, w), np.nan, dtype=np.float32)
+        out[y0:y1, x0:x1] = crop
         return out
+
+
+def _fixed_to_float(raw: NDArray[np.int16], min_disparity: int) -> NDArray[np.float32]:
+    """OpenCV's 4-bit fixed-point disparity -> float px, NaN where it marks no match."""
+    out = raw.astype(np.float32) / 16.0
+    out[raw < min_disparity * 16] = np.nan
+    return out
+
+
+def _lr_consistent(disp_l: NDArray[np.float32], disp_r: NDArray[np.float32], tol: float) -> NDArray[np.float32]:
+    """Left disparities whose matched right pixel (u - d) carries the same disparity +- tol."""
+    h, w = disp_l.shape
+    u = np.arange(w, dtype=np.float32)[None, :]
+    ur = np.rint(u - np.nan_to_num(disp_l, nan=-1e6)).astype(np.int64)
+    inside = (ur >= 0) & (ur < w) & np.isfinite(disp_l)
+    rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+    back = np.full((h, w), np.nan, np.float32)
+    back[inside] = disp_r[rows[inside], ur[inside]]
+    with np.errstate(invalid="ignore"):
+        ok = np.abs(disp_l - back) <= tol
+    return np.where(ok, disp_l, np.nan).astype(np.float32)
 
 
 def _local_std(img: NDArray[np.uint8], k: int) -> NDArray[np.float32]:
@@ -179,12 +213,46 @@ def _clip_roi(roi: Roi, w: int, h: int) -> Roi:
     return x0, y0, x1, y1
 
 
+def right_view_disparity(
+    backend: DisparityBackend,
+    left_gray: NDArray[np.uint8],
+    right_gray: NDArray[np.uint8],
+    roi: Roi | None = None,
+) -> NDArray[np.float32]:
+    """(H, W) disparity of the RIGHT image: right pixel (x, v) matches left (x + d, v).
+
+    Any backend gives it by matching the mirrored pair with the right image as reference.
+    Each view's disparity is clean on one side of a raised object: the strip of background
+    seen by one camera only lies beside the object's image-left edge in the left view and
+    beside its image-right edge in the right view, and matching fills that strip with the
+    object's disparity. ``roi`` is a region of the RIGHT image.
+    """
+    R, L = to_gray(right_gray), to_gray(left_gray)
+    w = R.shape[1]
+    mirrored_roi = None if roi is None else (w - roi[2], roi[1], w - roi[0], roi[3])
+    mirrored = backend.compute(
+        np.ascontiguousarray(R[:, ::-1]), np.ascontiguousarray(L[:, ::-1]), mirrored_roi
+    )
+    return np.ascontiguousarray(mirrored[:, ::-1])
+
+
+def scaled_rig(rig: StereoRig, s: float) -> StereoRig:
+    """The same rig with its images resized by ``s`` (for a coarse, cheap pass)."""
+    return StereoRig(rig.intrinsics.scaled(s), rig.baseline_m, rig.T_world_left)
+
+
+def resize_image(image: NDArray[np.uint8], rig_scaled: StereoRig) -> NDArray[np.uint8]:
+    """An image resized (area-averaged) to a scaled rig's image size."""
+    K = rig_scaled.intrinsics
+    return cv2.resize(np.asarray(image), (K.width, K.height), interpolation=cv2.INTER_AREA)
+
+
 def depth_from_disparity(disparity: Array, rig: StereoRig) -> NDArray[np.float64]:
     """(H, W) disparity px -> depth Z m via the rig (NaN where the disparity is invalid)."""
     return rig.depth_from_disparity(disparity)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PointCloud:
     """A coloured pointcloud in the left camera frame.
 
@@ -220,21 +288,42 @@ def pointcloud(
     rig: StereoRig,
     image_rgb: NDArray[np.uint8],
     mask: NDArray[np.bool_] | None = None,
+    view: str = "left",
 ) -> PointCloud:
     """Deproject every valid disparity pixel (optionally only inside ``mask``).
 
     Pixels with NaN, infinite or non-positive disparity are dropped, so no point is ever at
-    infinity. ``image_rgb`` (H, W, 3) or grey (H, W) gives the colours.
+    infinity. ``image_rgb`` (H, W, 3) or grey (H, W) gives the colours. With ``view="right"``
+    the disparity, image and mask are the right camera's (see :func:`right_view_disparity`)
+    and ``pixels`` are right-image pixels; the points are still in the LEFT camera frame.
     """
+
+    img = np.asarray(image_rgb)
     d = np.asarray(disparity)
+    if img.shape[:2] != d.shape:
+        raise ValueError(f"image {img.shape[:2]} and disparity {d.shape} differ in size")
+    P, (u, v) = _deproject(d, rig, mask, view)
+    rgb = img[v, u] if img.ndim == 3 else np.repeat(img[v, u][:, None], 3, axis=1)
+    return PointCloud(P, np.ascontiguousarray(rgb, dtype=np.uint8), np.column_stack([u, v]).astype(np.int32))
+
+
+def points_from_disparity(
+    disparity: Array, rig: StereoRig, mask: NDArray[np.bool_] | None = None, view: str = "left"
+) -> NDArray[np.float64]:
+    """(N, 3) left-frame points of the valid pixels (as :func:`pointcloud`, without colours)."""
+    return _deproject(np.asarray(disparity), rig, mask, view)[0]
+
+
+def _deproject(
+    d: NDArray, rig: StereoRig, mask: NDArray[np.bool_] | None, view: str
+) -> tuple[NDArray[np.float64], tuple[NDArray[np.intp], NDArray[np.intp]]]:
+    if view not in ("left", "right"):
+        raise ValueError(f"view must be 'left' or 'right', got {view!r}")
     K = rig.intrinsics
     if d.shape != (K.height, K.width):
         raise ValueError(
             f"disparity is {d.shape[1]}x{d.shape[0]} but the rig's camera is {K.width}x{K.height}"
         )
-    img = np.asarray(image_rgb)
-    if img.shape[:2] != d.shape:
-        raise ValueError(f"image {img.shape[:2]} and disparity {d.shape} differ in size")
     ok = np.isfinite(d) & (d > 0)
     if mask is not None:
         if mask.shape != d.shape:
@@ -243,5 +332,6 @@ def pointcloud(
     v, u = np.nonzero(ok)
     z = K.fx * rig.baseline_m / d[v, u].astype(np.float64)
     P = np.column_stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z])
-    rgb = img[v, u] if img.ndim == 3 else np.repeat(img[v, u][:, None], 3, axis=1)
-    return PointCloud(P, np.ascontiguousarray(rgb, dtype=np.uint8), np.column_stack([u, v]).astype(np.int32))
+    if view == "right":
+        P[:, 0] += rig.baseline_m  # right camera frame -> left (T_left_right is +x baseline)
+    return P, (u, v)

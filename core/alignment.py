@@ -1,0 +1,673 @@
+"""3D suture alignment (the paper's Phase A): stereo pointclouds -> a :class:`SuturePlan`.
+
+The steps follow STITCH 2.0, Methods, "3D Suture Alignment", one function each:
+
+1. RANSAC planes of the wound top surface and of the phantom pad (:func:`fit_surface_plane`).
+2. Wound height H = distance between the two planes (:func:`wound_height`).
+3. The wound-centre points projected onto the top plane and a centre line fitted by RANSAC
+   (:func:`fit_centreline`); its ends give the wound length L.
+4. n suture positions evenly spaced along it with the margin of ``core.suture_rule``
+   (:func:`suture_positions`).
+5. The width direction = top-surface normal x centre line; its magnitude W from the extent of
+   the wound-surface points projected onto it (:func:`wound_width`).
+6. Insertion / extraction = position -/+ W/2 along the width direction and H/2 down
+   (:func:`insertion_extraction_points`): mid-height on the wound boundary. The insertion side
+   is the image-left (-x camera) wall, as in the simulator's ground truth.
+7. The per-suture thread length d and cinch distances D_i (``core.suture_rule``).
+
+Everything is in the left camera frame (OpenCV axes), metres. :func:`plan_from_images` runs
+the whole chain from a rectified stereo pair; :func:`align` runs the geometry alone on three
+segmented pointclouds (what the tests drive with synthetic clouds).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from core.camera import StereoRig
+from core.fitting import LineFit, PlaneFit, fit_line_ransac, fit_plane_ransac
+from core.geometry import Array, normalize
+from core.segmentation import GeometricWoundSegmenter, WoundSegmenter
+from core.stereo import (
+    DisparityBackend,
+    Roi,
+    SgbmBackend,
+    points_from_disparity,
+    resize_image,
+    right_view_disparity,
+    scaled_rig,
+    to_gray,
+)
+from core.suture_rule import (
+    cinch_distance,
+    suture_offsets,
+    suture_spacing,
+    thread_length_per_suture,
+)
+
+PLAN_VERSION = 1
+_PLAN_ARRAYS = (
+    "positions", "insertion", "extraction", "centreline", "direction", "width_direction", "cinch_m"
+)
+
+
+# Visibility of (N, 3) left-frame points: +1 hidden behind something nearer the camera,
+# -1 seen (the camera sees the point itself or past it), 0 unknown (no depth there).
+Visibility = Callable[[Array], np.ndarray]
+
+
+class AlignmentError(ValueError):
+    """The images or clouds do not support a plan; the message names the problem."""
+
+
+@dataclass(frozen=True)
+class AlignmentConfig:
+    """Tuning of the alignment; defaults suit a 250-450 mm working distance."""
+
+    top_threshold_m: float = 0.0008  # RANSAC inlier band of the wound top plane
+    pad_threshold_m: float = 0.0015  # ... of the pad plane (seen farther and more obliquely)
+    line_threshold_m: float = 0.0008  # ... of the centre line, in the top plane
+    iterations: int = 300
+    max_fit_points: int = 20000  # seeded random subsample above this (keeps RANSAC ~50 ms)
+    # W is read off the (q, 1-q) quantiles of the surface points across the wound and
+    # rescaled by 1 / (1 - 2q): the top face projects to a near-uniform distribution over
+    # [-W/2, W/2], for which that estimate is unbiased, while a few stray points beyond the
+    # edges (stereo "fattening" at the ridge's depth edge, segmentation leaks) cannot move it
+    # the way they would move a max - min extent.
+    width_quantile: float = 0.02
+    # Centre-line ends: the first and last inlier of the longest run without a gap larger
+    # than this along the line (isolated stray points beyond the ends are ignored), where a
+    # gap is bridged if the line there is hidden behind something nearer the camera (the
+    # needle or an instrument crossing the wound), since the wound continues under it.
+    end_gap_m: float = 0.002
+    occluder_margin_m: float = 0.002  # "nearer" means by at least this much
+    min_points: int = 50  # per segmented cloud
+    min_spacing_m: float = 0.003  # closer sutures than this cannot be placed distinctly
+    max_plane_angle_rad: float = float(np.deg2rad(15.0))  # top vs pad: the wound is flat
+
+
+@dataclass(frozen=True)
+class PlaneEstimate:
+    """A fitted plane in the left camera frame: unit ``normal`` towards the camera."""
+
+    point: tuple[float, float, float]
+    normal: tuple[float, float, float]
+    inliers: int
+    rms_m: float
+
+
+@dataclass(frozen=True)
+class PlanDiagnostics:
+    """How well the data supported the plan (counts of points, RANSAC residuals)."""
+
+    surface_points: int
+    phantom_points: int
+    centre_points: int
+    top_inliers: int
+    pad_inliers: int
+    centre_inliers: int
+    top_rms_m: float
+    pad_rms_m: float
+    centre_rms_m: float
+    plane_angle_deg: float  # between the top and pad normals (0 for a flat raised wound)
+    valid_depth_frac: float  # of the image's pixels with a valid disparity (1.0 from clouds)
+
+
+@dataclass(frozen=True, eq=False)
+class SuturePlan:
+    """Where to put n sutures, in the left camera frame (metres), and why.
+
+    ``positions`` (n, 3) lie on the centre line on the wound top; ``insertion`` and
+    ``extraction`` (n, 3) at mid-height on the -x (image-left) and +x walls. ``centreline``
+    (2, 3) is the measured start (near the camera) and end. ``thread_length_m`` is the paper's
+    d and ``cinch_m`` (n,) its D_i = n d - (i - 1) d.
+    """
+
+    n: int
+    positions: Array
+    insertion: Array
+    extraction: Array
+    centreline: Array
+    direction: Array  # (3,) unit, along the wound from start to end
+    width_direction: Array  # (3,) unit, across the wound towards the extraction side
+    top_plane: PlaneEstimate
+    pad_plane: PlaneEstimate
+    width_m: float
+    height_m: float
+    length_m: float
+    spacing_m: float
+    thread_length_m: float
+    cinch_m: Array
+    diagnostics: PlanDiagnostics
+    frame: str = "left_camera"
+    version: int = PLAN_VERSION
+
+    def __post_init__(self) -> None:
+        for name in _PLAN_ARRAYS:
+            a = np.array(getattr(self, name), dtype=float)
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+        n = self.n
+        shapes = {"positions": (n, 3), "insertion": (n, 3), "extraction": (n, 3),
+                  "centreline": (2, 3), "direction": (3,), "width_direction": (3,), "cinch_m": (n,)}
+        for name, shape in shapes.items():
+            if getattr(self, name).shape != shape:
+                raise ValueError(f"plan field {name} must have shape {shape}")
+        scalars = (self.width_m, self.height_m, self.length_m, self.spacing_m, self.thread_length_m)
+        if not all(np.all(np.isfinite(getattr(self, k))) for k in _PLAN_ARRAYS) or not np.all(
+            np.isfinite(scalars)
+        ):
+            raise ValueError("a suture plan must be finite (it holds NaN or infinite values)")
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k in ("version", "frame", "n", "width_m", "height_m", "length_m", "spacing_m",
+                  "thread_length_m"):
+            out[k] = getattr(self, k)
+        for k in _PLAN_ARRAYS:
+            out[k] = getattr(self, k).tolist()
+        out["top_plane"] = asdict(self.top_plane)
+        out["pad_plane"] = asdict(self.pad_plane)
+        out["diagnostics"] = asdict(self.diagnostics)
+        return out
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, indent=1)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SuturePlan":
+        if d.get("version") != PLAN_VERSION:
+            raise ValueError(f"unsupported suture plan version {d.get('version')!r}")
+        plane = lambda p: PlaneEstimate(tuple(p["point"]), tuple(p["normal"]), int(p["inliers"]),  # noqa: E731
+                                        float(p["rms_m"]))
+        return cls(
+            n=int(d["n"]),
+            positions=np.array(d["positions"]),
+            insertion=np.array(d["insertion"]),
+            extraction=np.array(d["extraction"]),
+            centreline=np.array(d["centreline"]),
+            direction=np.array(d["direction"]),
+            width_direction=np.array(d["width_direction"]),
+            top_plane=plane(d["top_plane"]),
+            pad_plane=plane(d["pad_plane"]),
+            width_m=float(d["width_m"]),
+            height_m=float(d["height_m"]),
+            length_m=float(d["length_m"]),
+            spacing_m=float(d["spacing_m"]),
+            thread_length_m=float(d["thread_length_m"]),
+            cinch_m=np.array(d["cinch_m"]),
+            diagnostics=PlanDiagnostics(**d["diagnostics"]),
+            frame=str(d["frame"]),
+            version=int(d["version"]),
+        )
+
+    @classmethod
+    def from_json(cls, text: str) -> "SuturePlan":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"suture plan is not valid JSON: {exc}") from exc
+        try:
+            return cls.from_dict(data)
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"suture plan JSON is missing or mistypes a field: {exc}") from exc
+
+    @property
+    def plan_hash(self) -> str:
+        """SHA-256 of the canonical JSON: what an approval refers to (stable across round trips)."""
+        canon = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canon.encode()).hexdigest()
+
+
+@dataclass(frozen=True, eq=False)
+class Centreline:
+    """The fitted wound centre line on the top plane: start/end (3,), unit direction."""
+
+    start: Array
+    end: Array
+    direction: Array
+    fit: LineFit
+
+    @property
+    def length(self) -> float:
+        return float(np.linalg.norm(self.end - self.start))
+
+
+# --- The paper's steps ---------------------------------------------------------------------
+
+
+def fit_surface_plane(
+    points: Array, threshold_m: float, cfg: AlignmentConfig, rng: np.random.Generator, what: str
+) -> PlaneFit:
+    """RANSAC plane of a segmented cloud, normal towards the camera (the left frame's origin)."""
+    if len(points) < cfg.min_points:
+        raise AlignmentError(f"too few {what} points with depth ({len(points)}) to fit its plane")
+    sample = _subsample(points, cfg.max_fit_points, rng)
+    try:
+        fit = fit_plane_ransac(sample, threshold_m, cfg.iterations, rng)
+    except ValueError as exc:
+        raise AlignmentError(f"cannot fit the {what} plane: {exc}") from exc
+    if len(fit.inliers) < cfg.min_points:
+        raise AlignmentError(f"the {what} is not planar: only {len(fit.inliers)} RANSAC inliers")
+    return fit.facing(np.zeros(3))
+
+
+def wound_height(top: PlaneFit, pad: PlaneFit) -> float:
+    """H: the distance of the top plane (at its inlier centroid) above the pad plane."""
+    return float(pad.signed_distance(top.point[None])[0])
+
+
+def fit_centreline(
+    centre_points: Array,
+    top: PlaneFit,
+    cfg: AlignmentConfig,
+    rng: np.random.Generator,
+    visibility: Visibility | None = None,
+    surface_points: Array | None = None,
+) -> Centreline:
+    """Project the wound-centre points onto the top plane and fit a line by RANSAC.
+
+    The direction is oriented from the near end to the far end of the wound (away from the
+    camera and up the image), the order in which sutures are numbered. The ends are where
+    the wound stops along the line: the extent of the centre-line inliers together with the
+    top-surface points (``surface_points``; the thin cut is hidden by a crossing needle far
+    more easily than the whole top face is).
+    """
+    if len(centre_points) < cfg.min_points:
+        raise AlignmentError(
+            f"too few wound-centre points with depth ({len(centre_points)}) to fit the centre line"
+        )
+    projected = top.project(_subsample(centre_points, cfg.max_fit_points, rng))
+    try:
+        fit = fit_line_ransac(projected, cfg.line_threshold_m, cfg.iterations, rng)
+    except ValueError as exc:
+        raise AlignmentError(f"cannot fit the wound centre line: {exc}") from exc
+    # Keep the line in the top plane exactly (the projected points are; the fit is to ~1e-16).
+    direction = normalize(fit.direction - (fit.direction @ top.normal) * top.normal)
+    if direction @ np.array([0.0, -1.0, 1.0]) < 0:
+        direction = -direction
+    fit = LineFit(top.project(fit.point[None])[0], direction, fit.inliers, fit.rms)
+    t = fit.parameters(projected[fit.inliers])
+    if surface_points is not None:
+        on_top = surface_points[np.abs(top.signed_distance(surface_points)) <= cfg.top_threshold_m]
+        t = np.concatenate([t, fit.parameters(top.project(on_top))])
+    t = np.sort(t)
+    t0, t1 = _longest_run(t, _gaps_to_keep(t, fit, cfg, visibility))
+    if visibility is not None:
+        for name, t_end, sign in (("near", t0, -1.0), ("far", t1, 1.0)):
+            _check_end_visible(fit, t_end, sign, cfg, visibility, name)
+    return Centreline(fit.at(t0)[0], fit.at(t1)[0], direction, fit)
+
+
+def _check_end_visible(
+    line: LineFit, t_end: float, sign: float, cfg: AlignmentConfig, visibility: Visibility, name: str
+) -> None:
+    """Refuse a plan whose wound end may be hidden: just past a real end the camera sees the
+    pad behind the line; past an instrument hiding the wound it sees the instrument."""
+    steps = t_end + sign * cfg.end_gap_m * np.arange(1, 7) / 2.0
+    vis = visibility(line.at(steps))
+    if np.count_nonzero(vis < 0) <= len(vis) // 2:
+        why = "hidden behind something nearer the camera" if np.any(vis > 0) else "outside the image or without depth"
+        raise AlignmentError(
+            f"the {name} end of the wound is not visible ({why}); clear the view of the whole "
+            "wound before planning"
+        )
+
+
+def _gaps_to_keep(
+    t: Array, line: LineFit, cfg: AlignmentConfig, visibility: Visibility | None
+) -> Array:
+    """Indices i of the real breaks t[i] -> t[i+1]: wider than ``end_gap_m`` and not hidden."""
+    gaps = np.flatnonzero(np.diff(t) > cfg.end_gap_m)
+    if visibility is None:
+        return gaps
+    keep = []
+    for i in gaps:
+        samples = line.at(np.arange(t[i] + 0.25 * cfg.end_gap_m, t[i + 1], 0.25 * cfg.end_gap_m))
+        # A real break shows what lies beyond the wound; under an occluder the camera sees
+        # the occluder, or (on an untextured instrument) nothing it can match.
+        if np.count_nonzero(visibility(samples) < 0) > len(samples) // 2:
+            keep.append(i)
+    return np.asarray(keep, dtype=np.intp)
+
+
+def suture_positions(centreline: Centreline, n: int, cfg: AlignmentConfig) -> tuple[Array, float]:
+    """(n, 3) positions evenly spaced along the centre line (margin s/2 at each end), and s."""
+    L = centreline.length
+    s = suture_spacing(L, n)
+    if s < cfg.min_spacing_m:
+        raise AlignmentError(
+            f"wound too short for {n} sutures: {L * 1000:.1f} mm gives {s * 1000:.1f} mm spacing, "
+            f"below the {cfg.min_spacing_m * 1000:.1f} mm minimum"
+        )
+    offsets = suture_offsets(L, n)
+    return centreline.start + offsets[:, None] * centreline.direction, s
+
+
+def wound_width(
+    surface_points: Array,
+    top: PlaneFit,
+    centreline: Centreline,
+    cfg: AlignmentConfig,
+    right_view_points: Array | None = None,
+) -> tuple[Array, float, float]:
+    """Width direction (top normal x centre line, towards image right), W, and the offset of
+    the surface's middle from the centre line across the wound (a diagnostic).
+
+    W is the extent of the top-surface points projected on that direction, read robustly
+    (see ``AlignmentConfig.width_quantile``). With ``right_view_points`` (the right camera's
+    points, in the left frame) the image-left edge is read from them and the image-right
+    edge from the left view's: in each view one edge borders a strip of pad that only that
+    camera sees, which stereo matching paints with the wound's depth and so widens it (by
+    ~0.5-0.8 mm at 350 mm); the other edge is clean.
+    """
+    w_dir = normalize(np.cross(top.normal, centreline.direction))
+    if w_dir[0] < 0:  # camera +x is image right: the extraction side
+        w_dir = -w_dir
+    q = cfg.width_quantile
+    x_left = _across(surface_points, top, centreline, w_dir, cfg)
+    if len(x_left) < cfg.min_points:
+        raise AlignmentError(f"too few wound-surface points on the top plane ({len(x_left)})")
+    lo, hi = np.quantile(x_left, [q, 1.0 - q])
+    if right_view_points is not None:
+        x_right = _across(right_view_points, top, centreline, w_dir, cfg)
+        # Only the wound's own top: the same across-wound corridor the left view found.
+        half = max(hi, -lo) + cfg.end_gap_m
+        x_right = x_right[np.abs(x_right) <= half]
+        if len(x_right) >= cfg.min_points:
+            lo = float(np.quantile(x_right, q))
+    W = float((hi - lo) / (1.0 - 2.0 * q))
+    return w_dir, W, float((hi + lo) / 2.0)
+
+
+def _across(
+    points: Array, top: PlaneFit, line: Centreline, w_dir: Array, cfg: AlignmentConfig
+) -> Array:
+    """Across-wound coordinates of the points on the top plane, between the wound's ends."""
+    P = points[np.abs(top.signed_distance(points)) <= cfg.top_threshold_m]
+    t = (P - line.start) @ line.direction
+    P = P[(t >= 0.0) & (t <= line.length)]
+    return (P - line.fit.point) @ w_dir
+
+
+def insertion_extraction_points(
+    positions: Array, w_dir: Array, W: float, up: Array, H: float
+) -> tuple[Array, Array]:
+    """Insertion (-W/2, image-left wall) and extraction (+W/2) points, H/2 below the top."""
+    down = -(H / 2.0) * up
+    return positions - (W / 2.0) * w_dir + down, positions + (W / 2.0) * w_dir + down
+
+
+# --- Putting it together --------------------------------------------------------------------
+
+
+def align(
+    surface: Array,
+    phantom: Array,
+    centre: Array,
+    n: int,
+    rng: np.random.Generator,
+    cfg: AlignmentConfig = AlignmentConfig(),
+    valid_depth_frac: float = 1.0,
+    right_view_points: Array | None = None,
+    visibility: Visibility | None = None,
+) -> SuturePlan:
+    """The suture plan from three segmented (N, 3) clouds in the left camera frame.
+
+    Optional: ``right_view_points``, the right camera's points (left frame) for the clean
+    image-left wound edge (see :func:`wound_width`), and ``visibility`` of points in the left
+    view, to follow the centre line under an occluding instrument (see ``end_gap_m``).
+    """
+    if n < 1:
+        raise AlignmentError(f"need at least one suture, got n = {n}")
+    surface, phantom, centre = (_finite(c) for c in (surface, phantom, centre))
+    top = fit_surface_plane(surface, cfg.top_threshold_m, cfg, rng, "wound surface")
+    pad = fit_surface_plane(phantom, cfg.pad_threshold_m, cfg, rng, "phantom pad")
+    angle = float(np.arccos(np.clip(top.normal @ pad.normal, -1.0, 1.0)))
+    if angle > cfg.max_plane_angle_rad:
+        raise AlignmentError(
+            f"wound top and pad planes differ by {np.degrees(angle):.1f} deg; the method assumes "
+            "a flat raised wound (check the segmentation)"
+        )
+    H = wound_height(top, pad)
+    if H <= 0:
+        raise AlignmentError(f"the wound top is not above the pad (height {H * 1000:.1f} mm)")
+    line = fit_centreline(centre, top, cfg, rng, visibility, surface)
+    positions, s = suture_positions(line, n, cfg)
+    right = None if right_view_points is None else _finite(right_view_points)
+    w_dir, W, _ = wound_width(surface, top, line, cfg, right)
+    insertion, extraction = insertion_extraction_points(positions, w_dir, W, top.normal, H)
+    d = thread_length_per_suture(s, W, H)
+    diag = PlanDiagnostics(
+        surface_points=len(surface),
+        phantom_points=len(phantom),
+        centre_points=len(centre),
+        top_inliers=len(top.inliers),
+        pad_inliers=len(pad.inliers),
+        centre_inliers=len(line.fit.inliers),
+        top_rms_m=top.rms,
+        pad_rms_m=pad.rms,
+        centre_rms_m=line.fit.rms,
+        plane_angle_deg=float(np.degrees(angle)),
+        valid_depth_frac=float(valid_depth_frac),
+    )
+    return SuturePlan(
+        n=n,
+        positions=positions,
+        insertion=insertion,
+        extraction=extraction,
+        centreline=np.vstack([line.start, line.end]),
+        direction=line.direction,
+        width_direction=w_dir,
+        top_plane=_estimate(top),
+        pad_plane=_estimate(pad),
+        width_m=W,
+        height_m=H,
+        length_m=line.length,
+        spacing_m=s,
+        thread_length_m=d,
+        cinch_m=np.array([cinch_distance(n, i, d) for i in range(1, n + 1)]),
+        diagnostics=diag,
+    )
+
+
+def plan_from_disparity(
+    left_rgb: Array,
+    disparity: Array,
+    rig: StereoRig,
+    segmenter: WoundSegmenter,
+    n: int,
+    rng: np.random.Generator,
+    cfg: AlignmentConfig = AlignmentConfig(),
+    disparity_right: Array | None = None,
+) -> SuturePlan:
+    """Segment the wound on the left image + disparity and align the sutures.
+
+    ``disparity_right`` (the right view's, see ``core.stereo.right_view_disparity``) is
+    optional and sharpens the width (see :func:`wound_width`).
+    """
+    disparity = np.asarray(disparity, dtype=np.float32)
+    valid = np.isfinite(disparity) & (disparity > 0)
+    frac = float(valid.mean()) if valid.size else 0.0
+    if frac < 0.01:
+        raise AlignmentError(
+            f"no usable depth: only {frac:.1%} of the pixels have a valid disparity "
+            "(NaN depth, a blank image or an uncalibrated pair?)"
+        )
+    try:
+        masks = segmenter.segment(left_rgb, disparity, rig, rng)
+    except ValueError as exc:
+        raise AlignmentError(str(exc)) from exc
+    clouds = [points_from_disparity(disparity, rig, m) for m in (masks.surface, masks.phantom, masks.centre)]
+    right = None
+    if disparity_right is not None:
+        right = points_from_disparity(np.asarray(disparity_right, dtype=np.float32), rig, view="right")
+    return align(
+        *clouds, n=n, rng=rng, cfg=cfg, valid_depth_frac=frac, right_view_points=right,
+        visibility=disparity_visibility(disparity, rig, cfg.occluder_margin_m),
+    )
+
+
+def disparity_visibility(disparity: Array, rig: StereoRig, margin_m: float) -> Visibility:
+    """Visibility of left-frame points against the left view's measured depth."""
+    K = rig.intrinsics
+    Z_map = rig.depth_from_disparity(disparity)
+
+    def visibility(points: Array) -> np.ndarray:
+        P = np.atleast_2d(points)
+        out = np.zeros(len(P), dtype=np.int8)
+        uv = np.rint(K.project(P))
+        ok = np.all(np.isfinite(uv), axis=1)
+        ok[ok] = (uv[ok, 0] >= 0) & (uv[ok, 0] < K.width) & (uv[ok, 1] >= 0) & (uv[ok, 1] < K.height)
+        idx = np.flatnonzero(ok)
+        Z = Z_map[uv[idx, 1].astype(int), uv[idx, 0].astype(int)]
+        known = np.isfinite(Z)
+        out[idx[known & (Z < P[idx, 2] - margin_m)]] = 1
+        out[idx[known & (Z >= P[idx, 2] - margin_m)]] = -1
+        return out
+
+    return visibility
+
+
+def plan_from_images(
+    left_rgb: Array,
+    right_rgb: Array,
+    rig: StereoRig,
+    backend: DisparityBackend,
+    segmenter: WoundSegmenter,
+    n: int,
+    rng: np.random.Generator,
+    cfg: AlignmentConfig = AlignmentConfig(),
+    coarse_backend: DisparityBackend | None = None,
+) -> SuturePlan:
+    """The full Phase A chain on a rectified stereo pair (uint8 RGB, the rig's image size).
+
+    With ``coarse_backend`` (a backend for the half-size rig, ``core.stereo.scaled_rig``) the
+    wound is first located on half-size images and full-resolution stereo runs only on a
+    region around it: the same plan for a fraction of the matching cost.
+    """
+    check_stereo_pair(left_rgb, right_rgb, rig)
+    left, right = to_gray(left_rgb), to_gray(right_rgb)
+    roi_left = roi_right = None
+    if coarse_backend is not None:
+        roi_left, roi_right = locate_wound(left_rgb, right_rgb, rig, coarse_backend, segmenter, rng)
+    disparity = backend.compute(left, right, roi_left)
+    disparity_right = right_view_disparity(backend, left, right, roi_right)
+    return plan_from_disparity(left_rgb, disparity, rig, segmenter, n, rng, cfg, disparity_right)
+
+
+def locate_wound(
+    left_rgb: Array,
+    right_rgb: Array,
+    rig: StereoRig,
+    coarse_backend: DisparityBackend,
+    segmenter: WoundSegmenter,
+    rng: np.random.Generator,
+    scale: float = 0.5,
+) -> tuple[Roi, Roi]:
+    """Regions of the left and right images (full resolution) that hold the wound and enough
+    pad around it for the pad plane, found on images resized by ``scale``."""
+    small = scaled_rig(rig, scale)
+    L, R = resize_image(left_rgb, small), resize_image(right_rgb, small)
+    disparity = coarse_backend.compute(to_gray(L), to_gray(R))
+    try:
+        masks = segmenter.segment(L, disparity, small, rng)
+    except ValueError as exc:
+        raise AlignmentError(str(exc)) from exc
+    ys, xs = np.nonzero(masks.surface)
+    d = disparity[ys, xs]
+    d = d[np.isfinite(d)]
+    K = rig.intrinsics
+    x0, x1 = xs.min() / scale, (xs.max() + 1) / scale
+    y0, y1 = ys.min() / scale, (ys.max() + 1) / scale
+    # Pad on either side of the ridge: 1.5 ridge widths, at least 48 px.
+    mx = max(48.0, 1.5 * (x1 - x0))
+    my = 48.0
+    roi_l = _int_roi(x0 - mx, y0 - my, x1 + mx, y1 + my, K.width, K.height)
+    # The same region in the right image sits one disparity to the left (a span of them:
+    # the pad beside the ridge is farther, so allow for its smaller disparity too).
+    d_lo, d_hi = (np.quantile(d, [0.01, 0.99]) / scale) if len(d) else (0.0, 0.0)
+    roi_r = _int_roi(roi_l[0] - d_hi - mx, roi_l[1], roi_l[2] - d_lo + mx, roi_l[3], K.width, K.height)
+    return roi_l, roi_r
+
+
+def _int_roi(x0: float, y0: float, x1: float, y1: float, w: int, h: int) -> Roi:
+    return (max(0, int(x0)), max(0, int(y0)), min(w, int(np.ceil(x1))), min(h, int(np.ceil(y1))))
+
+
+def check_stereo_pair(left: Array, right: Array, rig: StereoRig) -> None:
+    """Raise :class:`AlignmentError` naming what is wrong with a stereo pair, if anything."""
+    left, right = np.asarray(left), np.asarray(right)
+    if left.shape != right.shape:
+        raise AlignmentError(
+            f"left and right images differ in size: {left.shape[1::-1]} vs {right.shape[1::-1]}"
+        )
+    K = rig.intrinsics
+    if left.shape[:2] != (K.height, K.width):
+        raise AlignmentError(
+            f"images are {left.shape[1]}x{left.shape[0]} but the rig is calibrated for "
+            f"{K.width}x{K.height}"
+        )
+    for name, img in (("left", left), ("right", right)):
+        if img.dtype != np.uint8:
+            raise AlignmentError(f"{name} image must be uint8, got {img.dtype}")
+        if float(img.max()) < 8 or float(img.std()) < 1.0:
+            raise AlignmentError(f"{name} image is blank (black or uniform frame): no signal")
+
+
+def _estimate(fit: PlaneFit) -> PlaneEstimate:
+    return PlaneEstimate(
+        tuple(float(v) for v in fit.point), tuple(float(v) for v in fit.normal), len(fit.inliers),
+        fit.rms,
+    )
+
+
+def _finite(points: Array) -> Array:
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    return P[np.all(np.isfinite(P), axis=1)]
+
+
+def _subsample(points: Array, k: int, rng: np.random.Generator) -> Array:
+    if len(points) <= k:
+        return points
+    return points[rng.choice(len(points), size=k, replace=False)]
+
+
+def _longest_run(t_sorted: Array, breaks: Array) -> tuple[float, float]:
+    """(first, last) of the longest run of sorted values between the given break indices."""
+    starts = np.concatenate([[0], breaks + 1])
+    ends = np.concatenate([breaks, [len(t_sorted) - 1]])
+    k = int(np.argmax(t_sorted[ends] - t_sorted[starts]))
+    return float(t_sorted[starts[k]]), float(t_sorted[ends[k]])
+
+
+@dataclass(frozen=True)
+class SuturePlanner:
+    """The configured Phase A pipeline: disparity backends, segmenter and alignment tuning."""
+
+    backend: DisparityBackend
+    segmenter: WoundSegmenter
+    coarse_backend: DisparityBackend | None = None
+    cfg: AlignmentConfig = AlignmentConfig()
+
+    @classmethod
+    def default(cls, rig: StereoRig, z_min_m: float, z_max_m: float) -> "SuturePlanner":
+        """SGBM (full and half size) searching depths z_min..z_max, the geometric segmenter."""
+        return cls(
+            backend=SgbmBackend.for_rig(rig, z_min_m, z_max_m),
+            segmenter=GeometricWoundSegmenter(),
+            coarse_backend=SgbmBackend.for_rig(scaled_rig(rig, 0.5), z_min_m, z_max_m),
+        )
+
+    def plan(
+        self, left_rgb: Array, right_rgb: Array, rig: StereoRig, n: int, rng: np.random.Generator
+    ) -> SuturePlan:
+        return plan_from_images(
+            left_rgb, right_rgb, rig, self.backend, self.segmenter, n, rng, self.cfg,
+            self.coarse_backend,
+        )

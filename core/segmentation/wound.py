@@ -1,0 +1,224 @@
+"""Wound segmentation: masks of the wound centre, the wound (top) surface and the phantom pad.
+
+The paper prompts SAM for these three masks. :class:`WoundSegmenter` is the interface any
+segmenter implements (a SAM-based one can be added behind it). The default,
+:class:`GeometricWoundSegmenter`, needs no training and no ground truth; it reads the scene
+the way the method's own assumption describes it (a flat, raised linear wound on a flat pad):
+
+1. the pad is the dominant plane of the scene pointcloud (RANSAC);
+2. the wound's top surface is what stands above the pad by a common height (the mode of the
+   height histogram of everything raised more than ``min_height_m``: grippers, needle and
+   thread rise too, but not at one height), kept as the largest connected region in that
+   height band;
+3. the wound centre is the dark cut along that top surface: pixels much darker than the
+   surface around them (a ratio, so it holds under any lighting);
+4. the phantom is the rest of the pad plane, kept clear of the wound's edges.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from core.camera import StereoRig
+from core.fitting import PlaneFit, fit_plane_ransac
+from core.geometry import Array
+from core.stereo import to_gray
+
+Mask = NDArray[np.bool_]
+
+
+class SegmentationError(ValueError):
+    """The images show no wound (or no pad) that can be segmented; the message says why."""
+
+
+@dataclass(frozen=True, eq=False)
+class WoundMasks:
+    """(H, W) boolean masks over the left image."""
+
+    centre: Mask
+    surface: Mask
+    phantom: Mask
+
+    def __post_init__(self) -> None:
+        shapes = {m.shape for m in (self.centre, self.surface, self.phantom)}
+        if len(shapes) != 1 or len(next(iter(shapes))) != 2:
+            raise ValueError("wound masks must be three (H, W) arrays of one size")
+        for name in ("centre", "surface", "phantom"):
+            m = np.asarray(getattr(self, name), dtype=bool)
+            m.setflags(write=False)
+            object.__setattr__(self, name, m)
+
+
+@runtime_checkable
+class WoundSegmenter(Protocol):
+    """Anything that segments the wound centre, wound surface and phantom in the left image."""
+
+    def segment(
+        self,
+        left_rgb: NDArray[np.uint8],
+        disparity: NDArray[np.float32],
+        rig: StereoRig,
+        rng: np.random.Generator,
+    ) -> WoundMasks:
+        """Masks for the left image; raise :class:`SegmentationError` if there is no wound."""
+        ...
+
+
+@dataclass(frozen=True)
+class GeometricSegmenterConfig:
+    pad_threshold_m: float = 0.002  # RANSAC band of the pad plane
+    min_height_m: float = 0.002  # anything lower is pad (the shallowest wound is 2 mm)
+    max_height_m: float = 0.05  # anything higher is not phantom
+    height_bin_m: float = 0.0005  # histogram bin for the top-surface height
+    band_m: float = 0.0015  # half-width of the top-surface height band
+    dark_ratio: float = 0.45  # the cut is darker than this fraction of the surface around it
+    min_region_px: int = 200  # smaller raised regions are not a wound
+    min_elongation: float = 2.5  # length / width of the top surface region
+    pad_margin_px: int = 6  # phantom pixels kept this far from the wound's edge
+    max_fit_points: int = 20000
+    iterations: int = 200
+
+
+class GeometricWoundSegmenter:
+    """Depth and colour cues only: pad plane, raised flat top, dark cut (see the module)."""
+
+    def __init__(self, cfg: GeometricSegmenterConfig | None = None) -> None:
+        self.cfg = cfg or GeometricSegmenterConfig()
+
+    def segment(
+        self,
+        left_rgb: NDArray[np.uint8],
+        disparity: NDArray[np.float32],
+        rig: StereoRig,
+        rng: np.random.Generator,
+    ) -> WoundMasks:
+        cfg = self.cfg
+        P, valid = _pixel_points(disparity, rig)
+        pad = self.fit_pad(P[valid], rng)
+        height = np.full(valid.shape, np.nan)
+        height[valid] = pad.signed_distance(P[valid])
+        surface = self.top_surface(height)
+        centre = self.centre_cut(to_gray(left_rgb), surface)
+        keep_off = cv2.dilate(
+            surface.astype(np.uint8), np.ones((2 * cfg.pad_margin_px + 1,) * 2, np.uint8)
+        ).astype(bool)
+        with np.errstate(invalid="ignore"):
+            phantom = (np.abs(height) <= cfg.pad_threshold_m) & ~keep_off
+        return WoundMasks(centre=centre, surface=surface, phantom=phantom)
+
+    def fit_pad(self, points: Array, rng: np.random.Generator) -> PlaneFit:
+        """The dominant plane of the scene, normal towards the camera."""
+        cfg = self.cfg
+        if len(points) < 100:
+            raise SegmentationError(f"no wound in view: only {len(points)} pixels have depth")
+        if len(points) > cfg.max_fit_points:
+            points = points[rng.choice(len(points), cfg.max_fit_points, replace=False)]
+        try:
+            pad = fit_plane_ransac(points, cfg.pad_threshold_m, cfg.iterations, rng)
+        except ValueError as exc:
+            raise SegmentationError(f"no phantom pad in view: {exc}") from exc
+        if len(pad.inliers) < 0.2 * len(points):
+            raise SegmentationError(
+                "no phantom pad in view: no plane covers a fifth of the pixels with depth"
+            )
+        return pad.facing(np.zeros(3))
+
+    def top_surface(self, height: Array) -> Mask:
+        """The largest elongated region at the common height of what stands above the pad."""
+        cfg = self.cfg
+        with np.errstate(invalid="ignore"):
+            raised = (height > cfg.min_height_m) & (height < cfg.max_height_m)
+        h = height[raised]
+        if len(h) < cfg.min_region_px:
+            raise SegmentationError("no wound in view: nothing stands above the pad")
+        bins = np.arange(cfg.min_height_m, cfg.max_height_m + cfg.height_bin_m, cfg.height_bin_m)
+        counts, edges = np.histogram(h, bins=bins)
+        # Two-bin window, so a top face straddling a bin edge still wins.
+        k = int(np.argmax(counts[:-1] + counts[1:]))
+        in_peak = (h >= edges[k]) & (h < edges[k + 2])
+        h_top = float(np.median(h[in_peak]))
+        with np.errstate(invalid="ignore"):
+            band = np.abs(height - h_top) <= cfg.band_m
+        # Close small holes (the cut, missing matches) before taking components.
+        band_u8 = cv2.morphologyEx(band.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(band_u8, connectivity=8)
+        best, best_area = 0, 0
+        for i in range(1, n):
+            area = int(stats[i, cv2.CC_STAT_AREA])
+            if area < cfg.min_region_px or area <= best_area:
+                continue
+            if _elongation(lab == i) >= cfg.min_elongation:
+                best, best_area = i, area
+        if best == 0:
+            raise SegmentationError(
+                "no wound in view: no elongated raised surface found above the pad "
+                f"(largest raised height band at {h_top * 1000:.1f} mm)"
+            )
+        return _with_collinear_pieces(lab, stats, best, cfg.min_region_px // 10)
+
+    def centre_cut(self, gray: NDArray[np.uint8], surface: Mask) -> Mask:
+        """The dark cut: surface pixels far darker than the surface's typical brightness."""
+        cfg = self.cfg
+        # Fill the cut's gap in the surface mask so its pixels are candidates, then stay off
+        # the region's outer edge (shading and mixed pixels live there).
+        filled = cv2.morphologyEx(surface.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
+        inner = cv2.erode(filled, np.ones((5, 5), np.uint8)).astype(bool)
+        g = gray.astype(np.float32)
+        ref = float(np.median(g[inner & surface])) if np.any(inner & surface) else 0.0
+        if ref < 5.0:
+            raise SegmentationError("no wound in view: the wound surface is too dark to see the cut")
+        centre = inner & (g < cfg.dark_ratio * ref)
+        if centre.sum() < 20:
+            raise SegmentationError("no wound centre found: no dark cut along the raised surface")
+        return centre
+
+
+def _pixel_points(disparity: NDArray[np.float32], rig: StereoRig) -> tuple[Array, Mask]:
+    """(H, W, 3) left-frame points (NaN where invalid) and the (H, W) validity mask."""
+    d = np.asarray(disparity, dtype=np.float64)
+    K = rig.intrinsics
+    if d.shape != (K.height, K.width):
+        raise ValueError(f"disparity {d.shape} does not match the rig's {K.height}x{K.width} camera")
+    valid = np.isfinite(d) & (d > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Z = np.where(valid, K.fx * rig.baseline_m / d, np.nan)
+    u = np.arange(K.width, dtype=np.float64)[None, :]
+    v = np.arange(K.height, dtype=np.float64)[:, None]
+    P = np.stack([(u - K.cx) / K.fx * Z, (v - K.cy) / K.fy * Z, Z], axis=-1)
+    return P, valid
+
+
+def _with_collinear_pieces(lab: NDArray[np.int32], stats: NDArray, best: int, min_px: int) -> Mask:
+    """The chosen region plus the pieces of the band lying on its axis, within its width.
+
+    A needle or instrument crossing the wound cuts its top surface into pieces; those
+    beyond the crossing are still the wound.
+    """
+    ys, xs = np.nonzero(lab == best)
+    c = np.array([xs.mean(), ys.mean()])
+    _, vecs = np.linalg.eigh(np.cov(np.vstack([xs, ys]).astype(float)))
+    normal = vecs[:, 0]  # across the region
+    half = np.quantile(np.abs((np.column_stack([xs, ys]) - c) @ normal), 0.98) + 2.0
+    keep = lab == best
+    for i in range(1, len(stats)):
+        if i == best or stats[i, cv2.CC_STAT_AREA] < min_px:
+            continue
+        py, px = np.nonzero(lab == i)
+        off = np.abs((np.column_stack([px, py]) - c) @ normal)
+        if np.mean(off <= half) > 0.9:
+            keep |= lab == i
+    return keep
+
+
+def _elongation(mask: Mask) -> float:
+    """Length / width of a pixel region from its second moments."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) < 3:
+        return 0.0
+    ev = np.linalg.eigvalsh(np.cov(np.vstack([xs, ys]).astype(float)))
+    return float(np.sqrt(ev[1] / max(ev[0], 1e-9)))
