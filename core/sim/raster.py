@@ -272,36 +272,39 @@ def rasterize_capsules(K: Intrinsics, T_cam_world: Array, caps: Capsules, surfac
 
     # Winners only: the entry point, the smooth-tube normal, braid coordinates.
     sw = seg[w]
-    tw = t_hit[w].astype(np.float64)
-    hit = np.stack([tw * dxr[w], tw * dyr[w], tw], axis=1)
-    ew = e_hat[sw]
-    rel = hit - q0[sw]
-    s_raw = np.einsum("ij,ij->i", rel, ew)
-    Lw = length[sw]
-    s_c = np.clip(s_raw, 0.0, Lw)
-    frac = (s_c / np.maximum(Lw, 1e-12))[:, None]
-    tangent = (1 - frac) * (caps.t0[sw] @ Rm.T) + frac * (caps.t1[sw] @ Rm.T)
-    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
-    radial = rel - s_c[:, None] * ew
-    normal = radial - np.einsum("ij,ij->i", radial, tangent)[:, None] * tangent
-    free_end = ((s_raw < 0) & caps.cap0[sw]) | ((s_raw > Lw) & caps.cap1[sw])
-    normal[free_end] = radial[free_end]
-    nl = np.linalg.norm(normal, axis=1)
-    degenerate = nl < 1e-12
-    normal = normal / np.where(degenerate, 1.0, nl)[:, None]
-    normal[degenerate] = -hit[degenerate] / np.linalg.norm(hit[degenerate], axis=1, keepdims=True)
-    ray = np.stack([dxr[w], dyr[w], np.ones(len(w), f4)], axis=1).astype(np.float64)
-    side = np.cross(ew, ray)
-    side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
-    off = np.stack([ox[w], oy[w], oz[w]], axis=1).astype(np.float64)
-    across = np.einsum("ij,ij->i", off, side) / caps.radius[sw]
+    tw = t_hit[w]
+    dxw, dyw = dxr[w], dyr[w]
+    hx, hy, hz = tw * dxw, tw * dyw, tw
+    ex, ey, ez, lw = Ex[w], Ey[w], Ez[w], Lg[w]
+    rx, ry, rz = hx - Ax[w], hy - Ay[w], hz - Az[w]
+    s_raw = rx * ex + ry * ey + rz * ez
+    s_c = np.clip(s_raw, f4(0.0), lw)
+    frac = s_c / np.maximum(lw, f4(1e-12))
+    # Chain tangent, interpolated along the capsule (camera frame).
+    t0c = (caps.t0 @ Rm.T).astype(f4)[sw]
+    t1c = (caps.t1 @ Rm.T).astype(f4)[sw]
+    tg = t0c + frac[:, None] * (t1c - t0c)
+    tg /= np.maximum(np.sqrt(np.einsum("ij,ij->i", tg, tg)), f4(1e-12))[:, None]
+    radial = np.stack([rx - s_c * ex, ry - s_c * ey, rz - s_c * ez], axis=1)
+    along_t = np.einsum("ij,ij->i", radial, tg)
+    free_end = ((s_raw < 0) & caps.cap0[sw]) | ((s_raw > lw) & caps.cap1[sw])
+    normal = radial - np.where(free_end, f4(0.0), along_t)[:, None] * tg
+    nl = np.sqrt(np.einsum("ij,ij->i", normal, normal))
+    degenerate = nl < f4(1e-9)
+    normal /= np.where(degenerate, f4(1.0), nl)[:, None]
+    if np.any(degenerate):
+        normal[degenerate] = [0.0, 0.0, -1.0]
+    # Signed offset across the tube (braid pattern): off . (e_hat x ray) / |e_hat x ray| / r.
+    sx, sy, sz = ey - ez * dyw, ez * dxw - ex, ex * dyw - ey * dxw
+    sn = np.sqrt(sx * sx + sy * sy + sz * sz)
+    across = (ox[w] * sx + oy[w] * sy + oz[w] * sz) / (np.maximum(sn, f4(1e-12)) * r[w])
     return Fragments(
         pix=pix[w],
-        alpha=alpha[w].astype(np.float64),
+        alpha=alpha[w],
         depth=tw,
-        point=hit,
+        point=np.stack([hx, hy, hz], axis=1),
         normal=normal,
         material=caps.material[sw],
-        along=caps.s0[sw] + s[w].astype(np.float64),
+        along=caps.s0[sw].astype(f4) + s[w],
         across=across,
     )

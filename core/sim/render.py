@@ -166,10 +166,14 @@ def _lit_pad_texture(
         shadow = L[None, :2] + (corners[:, :2] - L[None, :2]) * k[:, None]
         poly = np.round(((shadow + [hx, hy]) / TEXEL_M) * 16).astype(np.int32)
         hull = cv2.convexHull(poly)
-        mask = np.zeros((h, w), np.uint8)
-        cv2.fillConvexPoly(mask, hull, 255, lineType=cv2.LINE_AA, shift=4)
-        mask = cv2.GaussianBlur(mask, (0, 0), 2.5)
-        lit -= mask.astype(np.float32) / 255.0
+        # Soft-edged shadow, blurred only around its bounding box.
+        bx0, by0 = np.maximum(hull.reshape(-1, 2).min(axis=0) // 16 - 12, 0)
+        bx1, by1 = np.minimum(hull.reshape(-1, 2).max(axis=0) // 16 + 13, [w, h])
+        if bx1 > bx0 and by1 > by0:
+            mask = np.zeros((by1 - by0, bx1 - bx0), np.uint8)
+            cv2.fillConvexPoly(mask, hull - np.array([bx0, by0]) * 16, 255, lineType=cv2.LINE_AA, shift=4)
+            mask = cv2.GaussianBlur(mask, (0, 0), 2.5)
+            lit[by0:by1, bx0:bx1] -= mask.astype(np.float32) / 255.0
     shade = np.float32(intensity) * (np.float32(AMBIENT) + np.float32(DIFFUSE) * lam * lit)
     out = np.minimum(pad_tex.astype(np.float32) * shade[..., None], 255.0)
     out.flags.writeable = False
@@ -201,14 +205,25 @@ def _phantom_layer(K: Intrinsics, T_world_cam: Array, scene: Scene) -> _Layer:
         pad_lit, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
         borderValue=tuple(float(v) for v in BACKGROUND_RGB),
     )
-    # Labels and a NaN-outside depth mask by warping the pad's footprint (nearest texel).
-    inside = np.zeros(pad_lit.shape[:2], np.uint8)
-    inside[:-1, :-1] = Label.PAD
-    labels = cv2.warpPerspective(inside, M, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
-    nan_out = np.where(inside > 0, np.float32(1.0), np.float32(np.nan)).astype(np.float32)
-    nan_out = cv2.warpPerspective(
-        nan_out, M, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan")
-    )
+    # Labels and a NaN-outside depth mask: the pad's image outline (a convex quadrilateral
+    # when all its corners are in front of the camera), else its warped footprint.
+    corners = np.array([[-hx, -hy, 0.0], [hx, -hy, 0.0], [hx, hy, 0.0], [-hx, hy, 0.0]])
+    pc = (corners - o) @ R
+    if np.all(pc[:, 2] > 1e-6):
+        uv = np.column_stack([K.fx * pc[:, 0] / pc[:, 2] + K.cx, K.fy * pc[:, 1] / pc[:, 2] + K.cy])
+        poly = np.round(uv * 16).astype(np.int32)
+        labels = np.zeros((H, W), np.uint8)
+        cv2.fillConvexPoly(labels, poly, int(Label.PAD), lineType=cv2.LINE_8, shift=4)
+        nan_out = np.full((H, W), np.nan, np.float32)
+        cv2.fillConvexPoly(nan_out, poly, 1.0, lineType=cv2.LINE_8, shift=4)
+    else:
+        inside = np.zeros(pad_lit.shape[:2], np.uint8)
+        inside[:-1, :-1] = Label.PAD
+        labels = cv2.warpPerspective(inside, M, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+        nan_out = np.where(inside > 0, np.float32(1.0), np.float32(np.nan)).astype(np.float32)
+        nan_out = cv2.warpPerspective(
+            nan_out, M, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan")
+        )
     # 1/Z is affine in the normalised ray (dx, dy): Z * (n_c . (dx, dy, 1)) = -o_z.
     dx, dy = _pixel_rays(K)
     n_c = Rt[:, 2]
@@ -310,7 +325,7 @@ def _ridge_into(
     to_light = light[None, :] - P
     lam = np.maximum(np.sum(n * to_light, axis=1) / np.linalg.norm(to_light, axis=1), 0.0)
     shade = intensity * (AMBIENT + DIFFUSE * lam)
-    col = tex.astype(np.float64) * shade[:, None]
+    col = np.minimum(tex.astype(np.float64) * shade[:, None], 255.0)
     lab = np.full(len(P), Label.WOUND_SURFACE, np.uint8)
     # The slit: a dark band |x| < slit/2 on the top face, anti-aliased over the pixel footprint.
     top = ax == 2
@@ -373,26 +388,27 @@ def _scene_capsules(scene: Scene) -> Capsules:
 
 
 def _shade_tubes(frag: Fragments, T_cam_world: Array, scene: Scene) -> Array:
-    """(F, 3) RGB of tube fragments: ambient + Lambert + Blinn-Phong, braid on the thread."""
+    """(F, 3) float32 RGB of tube fragments: ambient + Lambert + Blinn-Phong, braided thread."""
+    f4 = np.float32
     ap = scene.appearance
-    light = T_cam_world[:3, :3] @ np.asarray(ap.light_position_m, float) + T_cam_world[:3, 3]
+    light = (T_cam_world[:3, :3] @ np.asarray(ap.light_position_m, float) + T_cam_world[:3, 3]).astype(f4)
     p, n, m = frag.point, frag.normal, frag.material
     L = light[None, :] - p
-    L /= np.linalg.norm(L, axis=1, keepdims=True)
-    V = -p / np.linalg.norm(p, axis=1, keepdims=True)
+    L /= np.sqrt(np.einsum("ij,ij->i", L, L))[:, None]
+    V = p / -np.sqrt(np.einsum("ij,ij->i", p, p))[:, None]
     Hh = L + V
-    Hh /= np.linalg.norm(Hh, axis=1, keepdims=True)
-    lam = np.maximum(np.einsum("ij,ij->i", n, L), 0.0)
-    spec = np.maximum(np.einsum("ij,ij->i", n, Hh), 0.0) ** _MAT_SHININESS[m]
-    pattern = np.where(
-        m == _THREAD,
-        0.78 + 0.22 * np.cos(2 * np.pi * frag.along / _BRAID_PITCH_M + 2.5 * frag.across),
-        1.0,
-    )
-    I = ap.light_intensity
-    rgb = _MAT_RGB[m] * (I * (AMBIENT + _MAT_KD[m] * lam) * pattern)[:, None]
-    rgb += (I * _specular_weights(ap.needle_specularity)[m] * spec)[:, None]
-    return rgb
+    Hh /= np.maximum(np.sqrt(np.einsum("ij,ij->i", Hh, Hh)), f4(1e-12))[:, None]
+    lam = np.maximum(np.einsum("ij,ij->i", n, L), f4(0.0))
+    spec = np.maximum(np.einsum("ij,ij->i", n, Hh), f4(0.0)) ** _MAT_SHININESS.astype(f4)[m]
+    I = f4(ap.light_intensity)
+    diffuse = I * (f4(AMBIENT) + _MAT_KD.astype(f4)[m] * lam)
+    thread = m == _THREAD
+    if np.any(thread):
+        phase = f4(2 * np.pi / _BRAID_PITCH_M) * frag.along[thread] + f4(2.5) * frag.across[thread]
+        diffuse[thread] *= f4(0.78) + f4(0.22) * np.cos(phase)
+    rgb = _MAT_RGB.astype(f4)[m] * diffuse[:, None]
+    rgb += (I * _specular_weights(ap.needle_specularity).astype(f4)[m] * spec)[:, None]
+    return np.minimum(rgb, f4(255.0))
 
 
 # ----------------------------------------------------------------------------- public API
@@ -407,11 +423,10 @@ def _render_camera(K: Intrinsics, T_world_cam: Array, scene: Scene, caps: Capsul
         rgb = _shade_tubes(frag, T_cam_world, scene)
         flat = colour.reshape(-1, 3)
         a = frag.alpha[:, None]
-        flat[frag.pix] = a * rgb + (1.0 - a) * flat[frag.pix]
+        flat[frag.pix] = flat[frag.pix] + a * (rgb - flat[frag.pix])
         solid = frag.alpha >= 0.5
         depth.reshape(-1)[frag.pix[solid]] = frag.depth[solid]
         labels.reshape(-1)[frag.pix[solid]] = _MAT_LABEL[frag.material[solid]]
-    np.clip(colour, 0.0, 255.0, out=colour)
     return _Layer(colour, depth, labels)
 
 
