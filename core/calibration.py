@@ -195,27 +195,25 @@ def _image_size(data: Mapping[str, Any]) -> tuple[int, int]:
 def parse_opencv_yaml(text: str) -> StereoCalibration:
     """Parse an OpenCV FileStorage YAML stereo calibration."""
     data = _load_yaml(text, "OpenCV calibration")
-    k1 = _first_key(data, "K1", "M1", "cameraMatrix1")
-    k2 = _first_key(data, "K2", "M2", "cameraMatrix2")
-    d1 = _first_key(data, "D1", "distCoeffs1")
-    d2 = _first_key(data, "D2", "distCoeffs2")
-    for name, key in (("K1", k1), ("K2", k2), ("D1", d1), ("D2", d2)):
+
+    def get(name: str, aliases: tuple[str, ...], shape: tuple[int, int] | None) -> Array:
+        key = _first_key(data, name, *aliases)
         if key is None:
             raise CalibrationError(f"{name}: missing")
+        return _matrix(data, key, shape)
+
+    K1 = get("K1", ("M1", "cameraMatrix1"), (3, 3))
+    D1 = get("D1", ("distCoeffs1",), None).reshape(-1)
+    K2 = get("K2", ("M2", "cameraMatrix2"), (3, 3))
+    D2 = get("D2", ("distCoeffs2",), None).reshape(-1)
+    R = get("R", (), (3, 3))
+    T = get("T", (), None).reshape(-1)
+    size = _image_size(data)
     rect = {k: _matrix(data, k, None) for k in ("R1", "R2", "P1", "P2") if k in data}
     if rect and len(rect) != 4:
         missing = sorted({"R1", "R2", "P1", "P2"} - set(rect))
         raise CalibrationError(f"{missing[0]}: missing (R1, R2, P1, P2 go together)")
-    return StereoCalibration(
-        K1=_matrix(data, k1, (3, 3)),
-        D1=_matrix(data, d1, None).reshape(-1),
-        K2=_matrix(data, k2, (3, 3)),
-        D2=_matrix(data, d2, None).reshape(-1),
-        R=_matrix(data, "R", (3, 3)),
-        T=_matrix(data, "T", None).reshape(-1),
-        image_size=_image_size(data),
-        **rect,
-    )
+    return StereoCalibration(K1=K1, D1=D1, K2=K2, D2=D2, R=R, T=T, image_size=size, **rect)
 
 
 def opencv_yaml(calib: StereoCalibration) -> str:
