@@ -56,6 +56,7 @@ class ConsoleConfig:
     presence_timeout_s: float = 1.0
     view_hz: float = 5.0
     build_run: Callable[["ConsoleConfig"], RunBundle] | None = None
+    announce: Callable[[dict[str, Any]], None] | None = None  # called once everything runs
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -135,6 +136,8 @@ def create_app(config: ConsoleConfig) -> FastAPI:
             ]
             if viewer is not None and bundle.view is not None:
                 tasks.append(asyncio.create_task(_view_loop(viewer, bundle.view, config.view_hz), name="view"))
+            if config.announce is not None:
+                config.announce({"viser_port": app.state.viser_port, "run_id": session.run_id})
             yield
         finally:
             try:

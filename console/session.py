@@ -507,7 +507,11 @@ class Session:
 
     def metrics(self) -> dict[str, Any]:
         """Table I columns (``core.metrics``) from the durable log: this run and all runs."""
-        from core import metrics as core_metrics
+        try:
+            from core import metrics as core_metrics
+        except ImportError:  # the controller's metrics module is not installed
+            return {"run_id": self.run_id, "this_run": {"trials": 0}, "all_runs": {"trials": 0},
+                    "error": "core.metrics is not available"}
 
         def of(run_ids: list[str]) -> dict[str, Any]:
             trials = [_events_of(self.store.records(run_id=r)) for r in run_ids]

@@ -155,12 +155,23 @@ class Viewer:
     # -- life cycle ------------------------------------------------------------------------
 
     def start(self) -> None:
-        import viser
+        import contextlib
+        import io
 
-        self._server = viser.ViserServer(host=self.host, port=self.port, label="stitch", verbose=False)
+        import viser
+        from viser import _messages
+
+        with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner; ours says more
+            self._server = viser.ViserServer(host=self.host, port=self.port, label="stitch", verbose=False)
         self.port = self._server.get_port()
+        # Any client could ask viser to open a public share tunnel: refuse that outright.
+        with contextlib.suppress(AssertionError, AttributeError):
+            self._server._websock_server.unregister_handler(_messages.ShareUrlRequest)
         sc = self._server.scene
         sc.set_up_direction("+z")
+        cam = self._server.initial_camera  # the wound is ~7 cm long: look at it from the camera side
+        cam.position, cam.look_at = (0.0, -0.16, 0.13), (0.0, 0.0, 0.005)
+        cam.near, cam.far = 0.005, 5.0
         h = self._h
         h["scene"] = sc.add_point_cloud("/scene/cloud", _one_point(), _SCENE_DEFAULT, point_size=0.0008, visible=False)
         h["needle_cloud"] = sc.add_point_cloud(

@@ -49,7 +49,7 @@ async function pause() {
   for (let attempt = 1; attempt <= 5; attempt++) {
     try {
       const r = await post("/api/pause", { source: "dashboard" });
-      ack.textContent = `PAUSED: robot holding (hold in ${r.hold_ms.toFixed(1)} ms, logged #${r.seq})`;
+      ack.textContent = `PAUSED: robot holding (hold took ${r.hold_ms.toFixed(2)} ms, logged #${r.seq})`;
       ack.className = "ack-ok";
       return;
     } catch (e) {
@@ -107,6 +107,7 @@ $("token-form").addEventListener("submit", (e) => {
   state.token = $("token").value.trim();
   sessionStorage.setItem("stitch-token", state.token);
   if (state.ws) state.ws.close();
+  startPresence();
 });
 
 // ---- rendering ----
@@ -195,17 +196,43 @@ async function verify() {
   } catch (e) { /* offline */ }
 }
 
+// ---- operator presence: a worker of its own, so a busy page (software WebGL in the 3D
+// view) cannot delay the heartbeats that keep the robot allowed to move ----
+const PRESENCE = `
+let ws = null, beat = null, url = "", token = "";
+function open() {
+  ws = new WebSocket(url);
+  ws.onopen = () => {
+    ws.send(JSON.stringify({ type: "auth", token }));
+    beat = setInterval(() => ws.readyState === 1 && ws.send('{"type":"heartbeat"}'), 200);
+  };
+  ws.onmessage = (m) => { const d = JSON.parse(m.data); if (d.type === "auth") postMessage(d.ok); };
+  ws.onclose = () => { clearInterval(beat); postMessage(false); setTimeout(open, 500); };
+}
+onmessage = (e) => {
+  url = e.data.url; token = e.data.token;
+  if (ws) { ws.onclose = null; ws.close(); clearInterval(beat); }
+  if (token) open();
+};`;
+let presence = null;
+function startPresence() {
+  if (!presence) {
+    presence = new Worker(URL.createObjectURL(new Blob([PRESENCE], { type: "text/javascript" })));
+    presence.onmessage = (e) => { document.body.dataset.presence = String(e.data); };
+  }
+  const url = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/api/ws";
+  presence.postMessage({ url, token: state.token });
+}
+
 // ---- live connection ----
 function connect() {
   const ws = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/api/ws");
   state.ws = ws;
-  let beat = null;
   ws.onopen = () => {
     state.wsRetry = 500;
     $("conn").textContent = "live";
     $("conn").className = "badge on";
     if (state.token) ws.send(JSON.stringify({ type: "auth", token: state.token }));
-    beat = setInterval(() => ws.readyState === 1 && ws.send('{"type":"heartbeat"}'), 250);
     loadEvents();
   };
   ws.onmessage = (m) => {
@@ -219,7 +246,6 @@ function connect() {
     }
   };
   ws.onclose = () => {
-    clearInterval(beat);
     $("conn").textContent = "offline";
     $("conn").className = "badge off";
     $("role").textContent = "observer";
@@ -241,6 +267,7 @@ function connect() {
     }
   } catch (e) { /* the page still works without the 3D view */ }
   connect();
+  startPresence();
   loadMetrics();
   verify();
   setInterval(verify, 10000);

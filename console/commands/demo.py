@@ -1,0 +1,128 @@
+"""`stitch demo`: the supervisory console on the simulated dVRK (the README's first command)."""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import os
+import secrets
+import socket
+import sys
+from pathlib import Path
+
+from console.errors import UserError
+
+DEFAULT_DB = "runs/stitch.db"
+
+
+def register(add) -> None:
+    p = add(None, "demo", "start the supervisory console on the simulator (dashboard + 3D view)")
+    p.add_argument("--scenario", default=None, help="scenario YAML (default: built-in defaults)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="dashboard/API port (default 8000)")
+    p.add_argument("--viser-port", type=int, default=8080, help="3D view port (default 8080)")
+    p.add_argument("--db", default=DEFAULT_DB, help=f"durable event log (default {DEFAULT_DB})")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="simulated seconds per wall second, 0.1-20 (default 1 = real time)")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--no-3d", action="store_true", help="do not start the 3D view (viser)")
+    p.set_defaults(func=run)
+
+
+def _check_port(host: str, port: int, what: str) -> None:
+    if not 1 <= port <= 65535:
+        raise UserError(f"--{what}: must be a port number 1-65535, got {port}")
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise UserError(
+                f"--{what} {port}: cannot listen on {host}:{port} ({exc.strerror}); "
+                f"is another console running? choose another with --{what}"
+            ) from exc
+
+
+def _load_scenario(path: str | None):
+    from core.scenario import ScenarioError, parse_scenario, scenario_from_dict
+
+    if path is None:
+        return scenario_from_dict(None)
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"--scenario {path}: no such file")
+    try:
+        return parse_scenario(p.read_text())
+    except ScenarioError as exc:
+        raise UserError(f"{path}: {exc}") from exc
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+    import math
+
+    import uvicorn
+
+    from console.app import ConsoleConfig, create_app
+
+    scenario = _load_scenario(args.scenario)
+    if args.seed is not None:
+        if not 0 <= args.seed <= 2**31 - 1:
+            raise UserError(f"--seed: must be between 0 and {2**31 - 1}, got {args.seed}")
+        scenario = dataclasses.replace(scenario, seed=args.seed)
+    if not (math.isfinite(args.speed) and 0.1 <= args.speed <= 20.0):
+        raise UserError(f"--speed: must be between 0.1 and 20, got {args.speed}")
+    try:
+        loopback = ipaddress.ip_address(args.host).is_loopback
+    except ValueError as exc:
+        raise UserError(f"--host: not an IP address: {args.host!r}") from exc
+    _check_port(args.host, args.port, "port")
+    viser_port = None if args.no_3d else args.viser_port
+    if viser_port is not None:
+        if viser_port == args.port:
+            raise UserError("--viser-port must differ from --port")
+        _check_port(args.host, viser_port, "viser-port")
+    token = os.environ.get("STITCH_OPERATOR_TOKEN") or secrets.token_urlsafe(12)
+    if len(token) < 8:
+        raise UserError("STITCH_OPERATOR_TOKEN: use at least 8 characters")
+
+    shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+
+    def announce(info: dict) -> None:
+        lines = [
+            "",
+            "stitch console is running on the simulated dVRK",
+            f"  dashboard : http://{shown}:{args.port}/#token={token}",
+            f"  3D view   : http://{shown}:{info['viser_port']}/" if info.get("viser_port")
+            else "  3D view   : off (--no-3d)",
+            f"  API docs  : http://{shown}:{args.port}/docs",
+            f"  operator token: {token}"
+            + ("  (from STITCH_OPERATOR_TOKEN)" if os.environ.get("STITCH_OPERATOR_TOKEN") else ""),
+            f"  event log : {args.db}   (check it: stitch log verify --db {args.db})",
+            f"  pace      : x{args.speed:g} (change it in the dashboard)",
+            "  The robot moves only after you approve each suture's plan; PAUSE (or Space) holds it.",
+            "  Ctrl-C stops the console; the robot holds.",
+        ]
+        if not loopback:
+            lines.append(
+                f"  WARNING: bound to {args.host}: anyone on the network can watch and pause; "
+                "the 3D view has no authentication."
+            )
+        print("\n".join(lines) + "\n", flush=True)
+
+    config = ConsoleConfig(
+        db_path=Path(args.db),
+        token=token,
+        scenario=scenario,
+        viser_host=args.host,
+        viser_port=viser_port,
+        speed=args.speed,
+        announce=announce,
+    )
+    print("stitch: starting the console (building the simulated scene)...", file=sys.stderr, flush=True)
+    server = uvicorn.Server(
+        uvicorn.Config(create_app(config), host=args.host, port=args.port, log_level="warning",
+                       lifespan="on", ws_ping_interval=5.0, ws_ping_timeout=5.0)
+    )
+    server.run()
+    return 0
