@@ -43,6 +43,7 @@ class RunBundle:
     driver: Any = None  # a console.realtime.RealTimeDriver, started and stopped here
     view: Callable[[], Any] | None = None  # -> console.viewer.ViewFrame, called off the loop
     set_speed: Callable[[float], None] | None = None
+    T_world_left: Any = None  # (4, 4): plan and needle estimates are in the left camera frame
 
 
 @dataclass(frozen=True)
@@ -88,7 +89,7 @@ class _ViewerHooks:
         hold = "**HOLDING**" if s["paused"] else ("waiting for approval" if s["awaiting_approval"] else "")
         lines = [
             f"**Suture {s['suture']} of {s['n_sutures']}** · phase `{s['phase']}` {hold}",
-            f"Robot: {', '.join(f'{k} {v}' for k, v in s['robot'].items()) or '–'}",
+            f"Robot: {robot_text(s['robot'])}",
         ]
         n = s.get("needle")
         if n and n.get("found"):
@@ -98,10 +99,151 @@ class _ViewerHooks:
         return "  \n".join(lines)
 
 
-def _default_build_run(config: ConsoleConfig) -> RunBundle:
-    from console.simrun import build_simulated_run
+def robot_text(robot: dict[str, Any]) -> str:
+    """'g1 ENABLED (jaw 12°) · g2 PAUSED' for people."""
+    import math
 
+    parts = []
+    for name, v in robot.items():
+        if isinstance(v, dict):
+            jaw = v.get("jaw_rad")
+            extra = f" (jaw {math.degrees(jaw):.0f}°)" if isinstance(jaw, (int, float)) else ""
+            parts.append(f"{name} {v.get('operating_state', '?')}{extra}")
+        else:
+            parts.append(f"{name} {v}")
+    return " · ".join(parts) or "–"
+
+
+def _default_build_run(config: ConsoleConfig) -> RunBundle:
     return build_simulated_run(config)
+
+
+def build_simulated_run(config: ConsoleConfig) -> RunBundle:
+    """The controller on the simulated dVRK, with time passing in real time (x ``speed``).
+
+    The run builds its simulator with the driver's lock as the simulator's guard, so the
+    100 Hz stepping thread, the controller's worker thread and a pause from any thread
+    never interleave inside the simulator; then the run's time driver is swapped for the
+    real-time one (headless trials fast-forward instead).
+    """
+    import dataclasses as dc
+
+    from console.realtime import RealTimeDriver
+    from core.control.runner import SutureRun, trial_config
+    from core.scenario import scenario_from_dict
+
+    scenario = config.scenario or scenario_from_dict(None)
+    driver = RealTimeDriver(speed=config.speed)
+    run = SutureRun(
+        scenario, trial_config(config.extra.get("trial_config", "stitch2")), scenario.seed,
+        _perception(), model_perception_time=False, sim_guard=driver.lock,
+    )
+    run.sim.driver = driver
+    run.robot = dc.replace(run.robot, driver=driver)
+    driver.attach(run.sim.step, clock=lambda: run.sim.time_s)
+
+    def set_speed(factor: float) -> None:
+        driver.speed = factor
+
+    return RunBundle(
+        run=run, hold=lambda: run.robot.hold(), sim_time=lambda: run.t_s, driver=driver,
+        view=SimView(run).frame, set_speed=set_speed, T_world_left=run.rig.T_world_left,
+    )
+
+
+class SimView:
+    """Builds the 3D view's frames from the run's snapshots (world frame), off the loop.
+
+    The scene pointcloud is what the stereo camera measures (SGBM on a half-size pair of
+    the current scene, downsampled), recomputed only when the scene changed: a new plan or
+    a finished stitch. Plan and needle estimate come in the left camera frame.
+    """
+
+    MAX_SCENE_POINTS = 20000
+
+    def __init__(self, run: Any) -> None:
+        self.run = run
+        self.T_world_left = run.rig.T_world_left
+        self._scene_key: tuple | None = None
+        self._scene: tuple[Any, Any] | None = None
+        self._scene_version = 0
+        self._image_id: int | None = None
+        self._image_version = 0
+
+    def _scene_cloud(self) -> tuple[Any, Any]:
+        import numpy as np
+
+        from core.sim import physics as ph
+        from core.sim.render import render_stereo
+        from core.stereo import SgbmBackend, points_from_disparity, resize_image, scaled_rig
+
+        run = self.run
+        world = ph.with_rendered_thread(run.world)
+        pair = render_stereo(run.rig, world.scene, np.random.default_rng(0), world.n_sutures)
+        rig2 = scaled_rig(run.rig, 0.5)
+        L, R = resize_image(pair.left, rig2), resize_image(pair.right, rig2)
+        d = run.scenario.camera.distance_m
+        disp = SgbmBackend.for_rig(rig2, 0.6 * d, 1.5 * d).compute(L, R)
+        valid = np.isfinite(disp) & (disp > 0)
+        P = points_from_disparity(disp, rig2)
+        rgb = L[valid]
+        if len(P) > self.MAX_SCENE_POINTS:
+            idx = np.random.default_rng(0).choice(len(P), self.MAX_SCENE_POINTS, replace=False)
+            P, rgb = P[idx], rgb[idx]
+        Pw = P @ self.T_world_left[:3, :3].T + self.T_world_left[:3, 3]
+        return Pw.astype(np.float32), rgb.astype(np.uint8)
+
+    def frame(self) -> Any:
+        import numpy as np
+
+        from console.session import needle_world, plan_world
+        from console.viewer import NeedleCircle, ViewFrame
+
+        s = self.run.status()
+        plan = plan_world(s, self.T_world_left)
+        key = (s.plan_hash, len(s.stitches_world))
+        if plan is not None and key != self._scene_key:
+            self._scene_key = key
+            self._scene = self._scene_cloud()
+            self._scene_version += 1
+        if s.left_image is not None and id(s.left_image) != self._image_id:
+            self._image_id = id(s.left_image)
+            self._image_version += 1
+        n = needle_world(s, self.T_world_left)
+        needle = None
+        if n is not None and n.get("found"):
+            needle = NeedleCircle(np.array(n["center_world"]), np.array(n["normal_world"]), n["radius_m"],
+                                  np.array(n["tip_world"]), np.array(n["swage_world"]), n["sigma_m"],
+                                  str(n["quality"]))
+        K = self.run.rig.intrinsics
+        img = s.left_image
+        return ViewFrame(
+            grippers=tuple((g, T, float(s.robot.get(g, {}).get("jaw_rad", 0.0)))
+                           for g, T in s.gripper_poses_world.items()),
+            thread=s.thread_points_world,
+            stitches=tuple(s.stitches_world),
+            needle_points=s.needle_points_world,
+            needle=needle,
+            insertion=None if plan is None else plan["insertion"],
+            extraction=None if plan is None else plan["extraction"],
+            next_index=s.suture - 1,
+            centreline=None if plan is None else plan["centreline"],
+            scene_points=None if self._scene is None else self._scene[0],
+            scene_colors=None if self._scene is None else self._scene[1],
+            scene_version=self._scene_version,
+            image=None if img is None else img[::4, ::4].copy(),
+            image_version=self._image_version,
+            T_world_left=self.T_world_left,
+            fov_y_rad=float(2 * np.arctan(K.height / (2 * K.fy))),
+            aspect=K.width / K.height,
+        )
+
+
+def _perception() -> Any:
+    """The paper's perception pipeline (stereo alignment + needle EKF) behind the run's port."""
+    from core.control.perception import PipelinePerception
+
+    return PipelinePerception()
 
 
 def create_app(config: ConsoleConfig) -> FastAPI:
@@ -114,6 +256,7 @@ def create_app(config: ConsoleConfig) -> FastAPI:
         session = Session(
             store, bundle.run, presence_timeout_s=config.presence_timeout_s,
             sim_time=bundle.sim_time, set_speed=bundle.set_speed, speed=config.speed,
+            T_world_left=bundle.T_world_left,
         )
         app.state.session, app.state.token, app.state.config = session, config.token, config
         app.state.viser_port = None
@@ -133,6 +276,7 @@ def create_app(config: ConsoleConfig) -> FastAPI:
                 asyncio.create_task(session.owner(), name="owner"),
                 asyncio.create_task(session.watchdog(), name="watchdog"),
                 asyncio.create_task(session.broadcast_status(), name="broadcast"),
+                asyncio.create_task(session.refresh(), name="refresh"),
             ]
             if viewer is not None and bundle.view is not None:
                 tasks.append(asyncio.create_task(_view_loop(viewer, bundle.view, config.view_hz), name="view"))

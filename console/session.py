@@ -196,7 +196,9 @@ class Session:
         self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self._subscribers: set[asyncio.Queue] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._snapshot: Any = None
+        self._snapshot: Any = None  # taken by the owner after each step/submit: decisions
+        self._live: Any = None  # refreshed during steps too: display
+        self._version = 0
         self._accepting = True
         self.recovered_from: str | None = None
         self.hold_reason = ""
@@ -266,8 +268,22 @@ class Session:
     def _locked(self, fn: Callable[..., Any], *args: Any) -> Any:
         with self._run_lock:
             out = fn(*args)
-            self._snapshot = self.run.status()
+            self._snapshot = self._live = self.run.status()
+            self._version += 1
             return out
+
+    async def refresh(self, period_s: float = 0.1) -> None:
+        """Keep a live snapshot for the views while a long step runs in its worker.
+
+        ``SutureRun.status`` only reads immutable values and the simulator's guarded state,
+        so it may run beside ``step``; the owner's own snapshot stays the one it decides on.
+        """
+        while True:
+            await asyncio.sleep(period_s)
+            v = self._version
+            snap = await asyncio.to_thread(self.run.status)
+            if v == self._version:  # not older than what the owner took meanwhile
+                self._live = snap
 
     @property
     def phase(self) -> str:
@@ -441,6 +457,7 @@ class Session:
             if phase != "AWAITING_APPROVAL":
                 raise CommandRejected("wrong_state", f"nothing awaits approval: the run is {phase}",
                                       409, phase=phase)
+            await asyncio.to_thread(self._locked, lambda: None)  # a fresh snapshot to compare
             current = self.plan_hash()
             if args["plan_hash"] != current:
                 raise CommandRejected(
@@ -482,12 +499,12 @@ class Session:
 
     def status(self) -> dict[str, Any]:
         """A JSON snapshot (cheap: built from the snapshot the owner keeps)."""
-        s = self._snapshot
-        phase = self.phase
+        s = self._live if self._live is not None else self._snapshot
+        phase = _phase_name(s)
         return {
             "run_id": self.run_id,
             "phase": phase,
-            "suture": self.suture(),
+            "suture": int(_get(s, "suture", 0) or 0),
             "n_sutures": int(_get(s, "n_sutures", 0) or 0),
             "paused": phase == "PAUSED",
             "awaiting_approval": phase == "AWAITING_APPROVAL",
@@ -500,7 +517,7 @@ class Session:
             "seconds_without_operator": round(self.presence.seconds_without_operator(), 2),
             "speed": self._speed,
             "t_s": float(self._sim_time()),
-            "allowed": self.allowed(),
+            "allowed": list(_ALLOWED.get(phase, ("pause",))),
             "last_seq": self.last_seq,
             "recovered_from": self.recovered_from,
         }

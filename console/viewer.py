@@ -36,6 +36,7 @@ _PLAN_OUT = (0, 200, 255)
 _PLAN_NEXT = (255, 255, 0)
 _CENTRE = (20, 20, 20)
 _THREAD = (40, 200, 60)
+_STITCH = (20, 120, 40)
 _GRIPPER = {"g1": (230, 120, 30), "g2": (60, 160, 230)}
 
 MAX_SUTURE_LABELS = 20  # the scenario allows at most 20 sutures
@@ -60,6 +61,7 @@ class ViewFrame:
 
     grippers: tuple[tuple[str, np.ndarray, float], ...] = ()  # (name, T_world_tool, jaw rad)
     thread: np.ndarray | None = None  # (K, 3)
+    stitches: tuple[np.ndarray, ...] = ()  # finished stitches, (K, 3) polylines
     needle_points: np.ndarray | None = None  # (M, 3) the needle pointcloud perception used
     needle: NeedleCircle | None = None
     insertion: np.ndarray | None = None  # (n, 3)
@@ -196,6 +198,7 @@ class Viewer:
         ]
         h["centreline"] = sc.add_line_segments("/wound/centreline", _empty_segments(), _CENTRE, thickness=0.0005, visible=False)
         h["thread"] = sc.add_line_segments("/thread", _empty_segments(), _THREAD, thickness=0.0005, visible=False)
+        h["stitches"] = sc.add_line_segments("/stitches", _empty_segments(), _STITCH, thickness=0.0006, visible=False)
         for name, colour in _GRIPPER.items():
             h[f"{name}_frame"] = sc.add_frame(f"/grippers/{name}", axes_length=0.006, axes_radius=0.0004, visible=False)
             h[f"{name}_jaw"] = sc.add_line_segments(f"/grippers/{name}/jaw", _empty_segments(), colour, thickness=0.0012)
@@ -325,6 +328,10 @@ class Viewer:
                 h["thread"].visible = True
             else:
                 h["thread"].visible = False
+            segs = [_polyline_segments(np.asarray(p, np.float32)) for p in frame.stitches if len(p) >= 2]
+            if segs:
+                h["stitches"].points = np.concatenate(segs)
+            h["stitches"].visible = bool(segs)
             for name, T, jaw in frame.grippers:
                 if name not in _GRIPPER:
                     continue

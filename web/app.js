@@ -116,7 +116,9 @@ function render(s) {
   state.status = s;
   $("suture").textContent = s.n_sutures ? `${s.suture} of ${s.n_sutures}` : "–";
   $("phase").textContent = s.phase + (s.finished ? " (finished)" : "");
-  $("robot").textContent = Object.entries(s.robot || {}).map(([k, v]) => `${k}: ${v}`).join(" · ") || "–";
+  $("robot").textContent = Object.entries(s.robot || {}).map(([k, v]) => typeof v === "object" && v
+    ? `${k}: ${v.operating_state}` + (v.jaw_rad != null ? ` (jaw ${(v.jaw_rad * 180 / Math.PI).toFixed(0)}°)` : "")
+    : `${k}: ${v}`).join(" · ") || "–";
   const hold = s.paused ? `HOLDING (${s.hold_reason || "paused"})` : s.awaiting_approval ? "waiting for approval" : "moving";
   $("hold").textContent = hold + (s.needs_reapproval ? " · needs a new approval" : "");
   const n = s.needle;
