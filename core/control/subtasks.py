@@ -1,0 +1,379 @@
+"""The five subtasks of the augmented-dexterity controller as pure geometry.
+
+Each ``plan_*`` function turns the suture plan (``core.alignment.SuturePlan``), a fresh
+needle estimate (``core.needle.pose.NeedlePose``) and the grippers' measured poses into a
+:class:`SubtaskPlan`: an ordered tuple of :class:`Step` s, each a set of simultaneous
+gripper moves followed by one named physical event (a jaw closing, the insertion, a thread
+sweep ...). The runner executes the moves on the robot and lets the simulated world answer
+the events; on a real dVRK the same plans run and the world answers by itself.
+
+Everything is in the LEFT camera frame (metres, radians), through the site frame of suture
+i (:func:`site_frame`): origin at the suture position on the wound top, x across the wound
+towards the extraction wall (the plan's width direction), y along the wound, z up.
+
+The paper's parameters are the defaults of :class:`SubtaskParams`:
+
+* insertion: tip on the planned point, translate one wound width (9 mm), rotate 40 degrees
+  about the wound centre line's direction through the needle centre, translate 2 mm, release;
+* thread sweep: g1 down the wound centre, lift, move right (it then holds the thread during
+  extraction); g2 down the centre, lift on the other side, home;
+* extraction: g2 grasps 2 mm from the tip, twists out mirroring the insertion, pulls the
+  thread by D_i = n d - (i - 1) d;
+* alignment and handover: needle normal parallel to the wound, endpoints level, g1 grasps
+  2 mm below the swage end, g2 releases;
+* pre-insertion: normal along the wound, tip-to-centre line 20 degrees from vertical, g1 to
+  the next insertion point while g2 holds the thread forward.
+
+The needle estimate is assumed rigid in its jaw, so a needle target becomes a tool target by
+``T_tool_goal = T_needle_goal @ inv(T_needle_est) @ T_tool_now``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.alignment import SuturePlan
+from core.geometry import Array, axis_angle_to_R, invert_T, make_T, normalize
+from core.needle.pose import NeedlePose
+
+ARMS = ("g1", "g2")
+TRANSLATE_STEP = "translate one wound width"  # the insertion step the twist pivot belongs to
+JAW_OPEN_RAD = 0.5  # about 4.5 mm between the fingers at the grasp point
+JAW_CLOSED_RAD = 0.0
+
+
+@dataclass(frozen=True)
+class SubtaskParams:
+    """The controller's parameters (paper defaults; metres and radians)."""
+
+    insert_translate_m: float | None = None  # None: one wound width from the plan (9 mm)
+    insert_rotate_rad: float = math.radians(40.0)
+    insert_final_m: float = 0.002
+    insert_tilt_rad: float = math.radians(20.0)  # tip-to-centre line from vertical
+    standoff_m: float = 0.004  # pre-insertion tip distance in front of the wall
+    extract_grasp_from_tip_m: float = 0.002
+    extract_pullout_m: float = 0.015  # after the twist: clear the needle body of the tissue
+    handover_grasp_below_swage_m: float = 0.002
+    approach_m: float = 0.008  # jaw approach distance before a grasp
+    sweep_tip_clearance_m: float = 0.0003  # finger tips above the ridge top when sweeping
+    sweep_height_m: float = 0.010  # travel height above the ridge top
+    sweep_side_m: float = 0.010  # "move right" / "the other side"
+    retreat_m: float = 0.010
+    handover_height_m: float = 0.035  # needle centre above the ridge top at handover
+    twist_waypoints: int = 2
+    cinch_direction_site: tuple[float, float, float] = (-0.2, 0.7, 0.7)  # along the wound, up
+    jaw_tip_m: float = 0.0012  # finger tips beyond the grasp point (gripper geometry)
+
+    def translate_m(self, plan: SuturePlan) -> float:
+        return plan.width_m if self.insert_translate_m is None else self.insert_translate_m
+
+
+@dataclass(frozen=True)
+class Move:
+    """One gripper motion: a tool pose (``T_left_tool``), a jaw angle, or both in turn.
+
+    ``path`` (servo) streams a straight Cartesian line; otherwise ``move_cp`` is used.
+    """
+
+    arm: str
+    T_left_tool: Array | None = None
+    jaw_rad: float | None = None
+    path: bool = False
+
+    def __post_init__(self) -> None:
+        if self.arm not in ARMS:
+            raise ValueError(f"unknown arm {self.arm!r}")
+        if self.T_left_tool is None and self.jaw_rad is None:
+            raise ValueError("a move needs a pose or a jaw angle")
+
+
+@dataclass(frozen=True)
+class Step:
+    """Moves done together, then the physical event ``event`` (see ``EVENTS``)."""
+
+    name: str
+    moves: tuple[Move, ...] = ()
+    event: str = ""
+    arm: str = ""  # the arm the event concerns
+
+    def __post_init__(self) -> None:
+        if self.event not in EVENTS:
+            raise ValueError(f"unknown step event {self.event!r}")
+        if self.event and self.arm not in ARMS:
+            raise ValueError(f"step event {self.event!r} needs an arm")
+
+
+EVENTS = ("", "grasp", "release", "insert_start", "insert_end", "sweep", "sweep_hold",
+          "let_go_thread", "extract", "cinch")
+
+
+@dataclass(frozen=True)
+class SubtaskPlan:
+    """A subtask as steps; ``pivot_left`` is the commanded twist axis point (insertion),
+    ``pull_m`` the planned thread pull (extraction)."""
+
+    phase: str
+    suture: int
+    steps: tuple[Step, ...]
+    pivot_left: Array | None = None
+    pull_m: float = 0.0
+    info: dict = field(default_factory=dict)
+
+
+# --- frames ----------------------------------------------------------------------------------
+
+
+def site_frame(plan: SuturePlan, i: int) -> Array:
+    """T_left_site of suture i (1-based): x across (to extraction), y along, z up, at the top."""
+    if not 1 <= i <= plan.n:
+        raise ValueError(f"suture {i} outside 1..{plan.n}")
+    x = normalize(plan.width_direction)
+    y = normalize(plan.direction - (plan.direction @ x) * x)
+    z = np.cross(x, y)
+    return make_T(np.column_stack([x, y, z]), plan.positions[i - 1])
+
+
+def needle_frame(center: Array, tip_dir: Array, normal: Array) -> Array:
+    """T_left_needle with x towards the tip, z the normal (the ``Needle`` convention)."""
+    n = normalize(normal)
+    x = normalize(tip_dir - (tip_dir @ n) * n)
+    return make_T(np.column_stack([x, np.cross(n, x), n]), center)
+
+
+def tool_for_needle(T_left_tool: Array, T_left_needle_est: Array, T_left_needle_goal: Array) -> Array:
+    """Tool pose that brings the (rigidly held) estimated needle to ``T_left_needle_goal``."""
+    return T_left_needle_goal @ invert_T(T_left_needle_est) @ T_left_tool
+
+
+def rotate_about(T: Array, axis: Array, angle: float, point: Array) -> Array:
+    """T rotated by ``angle`` about the line through ``point`` along ``axis``."""
+    R = axis_angle_to_R(axis, angle)
+    return make_T(R, point - R @ point) @ T
+
+
+def translate(T: Array, v: Array) -> Array:
+    out = T.copy()
+    out[:3, 3] = out[:3, 3] + v
+    return out
+
+
+def arc_point(T_left_needle: Array, radius: float, t: float) -> tuple[Array, Array]:
+    """Point and unit tangent (towards the swage) at arc angle t of a needle frame."""
+    R, c = T_left_needle[:3, :3], T_left_needle[:3, 3]
+    p = c + radius * (R @ np.array([math.cos(t), math.sin(t), 0.0]))
+    tan = R @ np.array([-math.sin(t), math.cos(t), 0.0])
+    return p, tan
+
+
+def grasp_pose(point: Array, tangent: Array, approach: Array) -> Array:
+    """Jaw pose grasping a wire at ``point``: tool y along the wire, z the approach
+    (made perpendicular to the wire), x = y cross z (the opening direction)."""
+    y = normalize(tangent)
+    z = normalize(approach - (approach @ y) * y)
+    return make_T(np.column_stack([np.cross(y, z), y, z]), point)
+
+
+# --- targets ----------------------------------------------------------------------------------
+
+
+def insertion_needle_pose(plan: SuturePlan, i: int, radius: float, tilt_rad: float) -> Array:
+    """Needle pose with its tip on insertion point i, normal along the wound (+y of the site)
+    and the tip-to-centre line ``tilt_rad`` from vertical, the tip on the wound side, so the
+    tip's direction of travel points across the wound, ``tilt_rad`` above horizontal."""
+    S = site_frame(plan, i)
+    x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
+    tip_dir = math.sin(tilt_rad) * x - math.cos(tilt_rad) * z  # centre -> tip
+    tip = plan.insertion[i - 1]
+    return needle_frame(tip - radius * tip_dir, tip_dir, y)
+
+
+def _needle_target_keep_tilt(plan: SuturePlan, i: int, est: NeedlePose) -> Array:
+    """STITCH 1.0's pre-insertion: normal along the wound but the in-plane rotation kept
+    as the needle happens to hang (no 20 degree alignment)."""
+    S = site_frame(plan, i)
+    x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
+    v = est.tip - est.center
+    v = v - (v @ y) * y
+    if np.linalg.norm(v) < 1e-9:
+        v = -z
+    tip_dir = normalize(v)
+    tip = plan.insertion[i - 1]
+    return needle_frame(tip - est.radius_m * tip_dir, tip_dir, y)
+
+
+# --- subtasks ---------------------------------------------------------------------------------
+
+
+def plan_pre_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
+                       p: SubtaskParams, align_tilt: bool = True) -> SubtaskPlan:
+    """Rotate the needle (normal along the wound, tip-to-centre 20 degrees from vertical) and
+    bring the tip to ``standoff_m`` in front of insertion point i; g2 holds the thread
+    forward meanwhile (it pushes on the -x side, in front of the needle plane)."""
+    S = site_frame(plan, i)
+    x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
+    goal = (insertion_needle_pose(plan, i, est.radius_m, p.insert_tilt_rad) if align_tilt
+            else _needle_target_keep_tilt(plan, i, est))
+    goal = translate(goal, -p.standoff_m * x)
+    T_g1 = tool_for_needle(tools["g1"], est.T_left_needle, goal)
+    hold_point = plan.insertion[i - 1] - 0.012 * x - 0.006 * y + 0.004 * z
+    T_g2 = grasp_pose(hold_point, x, -z)
+    steps = (
+        Step("align needle, hold thread", (Move("g1", T_g1), Move("g2", T_g2, JAW_CLOSED_RAD))),
+    )
+    return SubtaskPlan("PRE_INSERTION", i, steps)
+
+
+def plan_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
+                   p: SubtaskParams, align_tilt: bool = True) -> SubtaskPlan:
+    """Tip to the insertion point, then the 3-step twist (9 mm, 40 degrees, 2 mm), release."""
+    S = site_frame(plan, i)
+    x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
+    goal = (insertion_needle_pose(plan, i, est.radius_m, p.insert_tilt_rad) if align_tilt
+            else _needle_target_keep_tilt(plan, i, est))
+    T0 = tool_for_needle(tools["g1"], est.T_left_needle, goal)
+    T1 = translate(T0, p.translate_m(plan) * x)
+    pivot = goal[:3, 3] + p.translate_m(plan) * x  # the estimated centre after the translation
+    twist = []
+    for k in range(1, p.twist_waypoints + 1):
+        twist.append(rotate_about(T1, -y, p.insert_rotate_rad * k / p.twist_waypoints, pivot))
+    T3 = translate(twist[-1], p.insert_final_m * x)
+    T_out = translate(T3, -p.retreat_m * x + p.retreat_m * z)
+    g2_home = tools.get("g2_home")
+    steps = [
+        Step("begin", (), "insert_start", "g1"),
+        Step("tip to insertion point", (Move("g1", T0, path=True),)
+             + ((Move("g2", g2_home),) if g2_home is not None else ())),
+        Step(TRANSLATE_STEP, (Move("g1", T1, path=True),)),
+    ]
+    steps += [Step(f"twist {k + 1}", (Move("g1", T, path=True),)) for k, T in enumerate(twist)]
+    steps += [
+        Step("translate 2 mm", (Move("g1", T3, path=True),), "insert_end", "g1"),
+        Step("release", (Move("g1", jaw_rad=JAW_OPEN_RAD),), "release", "g1"),
+        Step("retreat", (Move("g1", T_out),)),
+    ]
+    return SubtaskPlan("INSERTION", i, tuple(steps), pivot_left=pivot,
+                       info={"pivot_tool": invert_T(T1) @ np.append(pivot, 1.0)})
+
+
+def _sweep(plan: SuturePlan, i: int, arm: str, p: SubtaskParams, side: float, hold: bool,
+           approach: Array) -> list[Step]:
+    """One jaw down the wound centre towards suture i at thread height, then lifting aside."""
+    S = site_frame(plan, i)
+    x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
+    top = plan.positions[i - 1]
+    start = top - 0.8 * plan.spacing_m * y
+    end = top - 0.002 * y
+    low = p.sweep_tip_clearance_m + p.jaw_tip_m  # grasp point height so the tips clear the top
+    R = grasp_pose(np.zeros(3), x, approach)[:3, :3]
+    T_above = make_T(R, start + p.sweep_height_m * z)
+    T_down = make_T(R, start + low * z)
+    T_along = make_T(R, end + low * z)
+    T_lift = make_T(R, end + p.sweep_height_m * z + side * p.sweep_side_m * x)
+    ev = "sweep_hold" if hold else "sweep"
+    return [
+        Step(f"{arm} above the wound centre", (Move(arm, T_above, JAW_CLOSED_RAD),)),
+        Step(f"{arm} down to the thread", (Move(arm, T_down, path=True),)),
+        Step(f"{arm} down the wound centre", (Move(arm, T_along, path=True),), ev, arm),
+        Step(f"{arm} lift the thread", (Move(arm, T_lift, path=True),)),
+    ]
+
+
+def plan_thread_sweep(plan: SuturePlan, i: int, tools: dict[str, Array], p: SubtaskParams,
+                      mode: str) -> SubtaskPlan:
+    """``mode``: 'stitch2' (g1 then g2, g1 holds), 'push' (STITCH 1.0: g2 alone), 'none'."""
+    if mode not in ("stitch2", "push", "none"):
+        raise ValueError(f"unknown thread management {mode!r}")
+    S = site_frame(plan, i)
+    z = S[:3, 2]
+    x = S[:3, 0]
+    steps: list[Step] = []
+    down_left = normalize(-z - 0.4 * x)
+    down_right = normalize(-z + 0.4 * x)
+    if mode == "stitch2":
+        steps += _sweep(plan, i, "g1", p, +1.0, True, down_left)
+        steps += _sweep(plan, i, "g2", p, -1.0, False, down_right)
+    elif mode == "push":
+        steps += _sweep(plan, i, "g2", p, -1.0, True, down_right)
+    if mode != "none":
+        steps.append(Step("g2 home", (Move("g2", tools["g2_home"]),), "let_go_thread", "g2"))
+    return SubtaskPlan("THREAD_SWEEP", i, tuple(steps))
+
+
+def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
+                    p: SubtaskParams) -> SubtaskPlan:
+    """g2 grasps 2 mm from the tip, twists out (mirroring the insertion), pulls D_i."""
+    S = site_frame(plan, i)
+    x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
+    T_n = est.T_left_needle
+    t = p.extract_grasp_from_tip_m / est.radius_m
+    point, tan = arc_point(T_n, est.radius_m, t)
+    T_grasp = grasp_pose(point, tan, normalize(-z + 0.5 * x))
+    T_pre = translate(T_grasp, -p.approach_m * T_grasp[:3, 2])
+    pivot = est.center
+    twist = [rotate_about(T_grasp, -y, p.insert_rotate_rad * k / p.twist_waypoints, pivot)
+             for k in range(1, p.twist_waypoints + 1)]
+    pull_dir = normalize(x + z)
+    T_out = translate(twist[-1], p.extract_pullout_m * pull_dir)
+    D_i = float(plan.cinch_m[i - 1])
+    # Cinch: pull D_i along the wound (the way the running suture goes on) and up, clear of
+    # the tissue; one move, the thread following the jaw.
+    d = p.cinch_direction_site
+    cinch_dir = normalize(d[0] * x + d[1] * y + d[2] * z)
+    T_cinch = translate(T_out, D_i * cinch_dir)
+    cinch_moves = [Step("cinch", (Move("g2", T_cinch),), "cinch", "g2")]
+    g1_away = translate(tools["g1"], p.retreat_m * z)
+    steps = [
+        Step("g2 approach", (Move("g2", T_pre, JAW_OPEN_RAD),)),
+        Step("g2 to 2 mm from the tip", (Move("g2", T_grasp, path=True),)),
+        Step("g2 grasp", (Move("g2", jaw_rad=JAW_CLOSED_RAD),), "grasp", "g2"),
+    ]
+    steps += [Step(f"twist out {k + 1}", (Move("g2", T, path=True),)) for k, T in enumerate(twist)]
+    steps += [
+        Step("pull the needle out", (Move("g2", T_out, path=True),), "extract", "g2"),
+        Step("g1 lets go of the thread", (Move("g1", g1_away, JAW_OPEN_RAD),), "let_go_thread", "g1"),
+    ]
+    steps += cinch_moves
+    if i < plan.n:  # then the needle goes to the handover position over the next suture
+        nxt = site_frame(plan, i + 1)
+        T_hand = tool_for_needle(T_cinch, translate(T_n, T_cinch[:3, 3] - T_grasp[:3, 3]),
+                                 make_T(T_n[:3, :3], nxt[:3, 3] + p.handover_height_m * nxt[:3, 2]))
+        steps.append(Step("needle to the handover position", (Move("g2", T_hand),)))
+    return SubtaskPlan("EXTRACTION", i, tuple(steps), pivot_left=pivot, pull_m=D_i)
+
+
+def plan_handover(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
+                  p: SubtaskParams, align: bool = True) -> SubtaskPlan:
+    """Align the needle over suture i (normal along the wound, endpoints
+    level), g1 grasps 2 mm below the swage end, g2 releases and goes home.
+
+    The needle is where the extraction left it (over suture i). Without ``align``
+    (STITCH 1.0) it is not rotated and g1 grasps it as it hangs, approaching from above."""
+    S = site_frame(plan, i)
+    x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
+    centre_goal = est.center
+    if align:
+        # Endpoints level, the arc hanging below them (a U): tip towards +x, swage towards
+        # -x, normal along the wound (+y), the same face the insertion pose needs.
+        goal = needle_frame(centre_goal, x, y)
+        T_g2 = tool_for_needle(tools["g2"], est.T_left_needle, goal)
+        T_needle = goal
+    else:
+        T_g2 = tools["g2"]
+        T_needle = est.T_left_needle
+    t = math.pi - p.handover_grasp_below_swage_m / est.radius_m
+    point, tan = arc_point(T_needle, est.radius_m, t)
+    approach = normalize(-z - 0.5 * x) if align else -z
+    T_g1 = grasp_pose(point, tan, approach)
+    T_g1_pre = translate(T_g1, -p.approach_m * T_g1[:3, 2])
+    steps = (
+        Step("g2 aligns the needle", (Move("g2", T_g2),)),
+        Step("g1 approach", (Move("g1", T_g1_pre, JAW_OPEN_RAD),)),
+        Step("g1 to 2 mm below the swage end", (Move("g1", T_g1, path=True),)),
+        Step("g1 grasp", (Move("g1", jaw_rad=JAW_CLOSED_RAD),), "grasp", "g1"),
+        Step("g2 release", (Move("g2", jaw_rad=JAW_OPEN_RAD),), "release", "g2"),
+        Step("g2 home", (Move("g2", tools["g2_home"]),)),
+    )
+    return SubtaskPlan("HANDOVER", i, steps)
