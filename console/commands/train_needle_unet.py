@@ -1,0 +1,100 @@
+"""`stitch train needle-unet`: render a training set with the simulator, train, write weights.
+
+Reproducible from the command line: the seed fixes the scenes, the noise, the batches and
+the initial weights. Prints the held-out mask IoU, in distribution and for needle sizes and
+lighting outside the training ranges.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from console.errors import UserError
+
+
+def register(add) -> None:
+    p = add("train", "needle-unet", "train the needle segmentation U-Net on rendered scenes")
+    p.add_argument("--scenes", type=int, default=400, help="training scenes to render (default 400)")
+    p.add_argument("--eval-scenes", type=int, default=30, help="held-out scenes per test set")
+    p.add_argument("--steps", type=int, default=3000, help="optimiser steps (default 3000)")
+    p.add_argument("--batch", type=int, default=8, help="images per step (default 8)")
+    p.add_argument("--base", type=int, default=8, help="U-Net base channels (default 8)")
+    p.add_argument("--levels", type=int, default=3, help="U-Net poolings (default 3)")
+    p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate")
+    p.add_argument("--crop", type=int, default=128, help="training crop size, px (default 128)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="weights file (default: the shipped one)")
+    p.add_argument("--json", type=Path, default=None, help="also write the IoU report here")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.scenes < 1 or args.steps < 1 or args.batch < 1 or args.eval_scenes < 1:
+        raise UserError("--scenes, --eval-scenes, --steps and --batch must be positive")
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from core.segmentation.needle_dataset import HELD_OUT_RANGES, TRAIN_RANGES, render_dataset
+    from core.segmentation.unet import (
+        GRIPPER,
+        NEEDLE,
+        THREAD,
+        WEIGHTS_PATH,
+        UNet,
+        UNetSegmenter,
+        checkpoint,
+        mask_iou,
+        train_unet,
+    )
+
+    out = args.out or WEIGHTS_PATH
+    torch.manual_seed(args.seed)
+    t0 = time.perf_counter()
+    with tqdm(total=args.scenes, desc="render training scenes", file=sys.stderr) as bar:
+        fine, coarse = render_dataset(
+            args.scenes, np.random.default_rng(args.seed), TRAIN_RANGES, crop_px=160,
+            progress=bar.update,
+        )
+    model = UNet(base=args.base, levels=args.levels)
+    n_params = sum(p.numel() for p in model.parameters())
+    with tqdm(total=args.steps, desc=f"train U-Net ({n_params} params)", file=sys.stderr) as bar:
+
+        def tick(loss: float) -> None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.3f}", refresh=False)
+
+        losses = train_unet(model, [fine, coarse, fine], args.steps, args.batch, args.seed,
+                            lr=args.lr, crop_px=args.crop, progress=tick)
+    seg = UNetSegmenter(model)
+    report: dict = {"params": n_params, "train_scenes": args.scenes, "steps": args.steps,
+                    "seed": args.seed, "final_loss": float(np.mean(losses[-50:])), "held_out": {}}
+    for i, (name, ranges) in enumerate(HELD_OUT_RANGES.items()):
+        rng = np.random.default_rng(10_000 + 7919 * (i + 1) + args.seed)
+        with tqdm(total=args.eval_scenes, desc=f"render held-out {name}", file=sys.stderr) as bar:
+            f, c = render_dataset(args.eval_scenes, rng, ranges, progress=bar.update)
+        report["held_out"][name] = {
+            "needle_iou": round(mask_iou(seg, f, NEEDLE), 4),
+            "thread_iou": round(mask_iou(seg, f, THREAD), 4),
+            "gripper_iou": round(mask_iou(seg, f, GRIPPER), 4),
+            "coarse_needle_iou": round(mask_iou(seg, c, NEEDLE), 4),
+            "radius_mm": list(ranges.radius_mm),
+            "lighting": list(ranges.lighting),
+        }
+    report["minutes"] = round((time.perf_counter() - t0) / 60.0, 1)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(checkpoint(model, **report), out)
+    print(f"{'held-out set':28s} {'needle IoU':>10s} {'thread IoU':>10s} {'gripper IoU':>11s} "
+          f"{'coarse IoU':>10s}")
+    for name, r in report["held_out"].items():
+        print(f"{name:28s} {r['needle_iou']:10.3f} {r['thread_iou']:10.3f} {r['gripper_iou']:11.3f} "
+              f"{r['coarse_needle_iou']:10.3f}")
+    print(f"weights: {out} ({out.stat().st_size / 1e6:.2f} MB, {n_params} params, "
+          f"{report['minutes']} min)")
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2))
+    return 0

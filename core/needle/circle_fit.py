@@ -1,0 +1,454 @@
+"""One needle measurement from its pointcloud: RANSAC plane, 3D circle, endpoints, tip/swage.
+
+The paper's circle fit (from STITCH 1.0): a RANSAC plane removes pointcloud outliers and
+gives the needle's normal; the plane inliers projected onto the plane give the circle's
+centre and radius; the endpoints are the two farthest points along the arc. Two additions
+make it sub-millimetre:
+
+* the needle radius is known (the paper's assumption), so the in-plane fit has only the
+  centre to find, which a half circle pins down far better than centre *and* radius;
+* a final refinement moves centre and normal to minimise the points' distances to the 3D
+  circle, with the error along each camera ray weighted down by how much noisier stereo
+  depth is than the pixel position (about distance / baseline times), so the depth noise
+  of a needle turned away from the camera tilts the plane much less.
+
+Tip versus swage: the thread is attached at the swage end, so the endpoint with more
+thread pixels (from the segmentation's thread channel) next to its image projection is the
+swage end. The normal's sign then follows the needle model's convention (``core.needle.pose``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from core.camera import Intrinsics
+from core.fitting import fit_plane_ransac
+from core.geometry import Array, normalize
+from core.needle.pose import state_vector
+
+_GN_ITERATIONS = 8
+_HUBER_K = 2.0  # residuals beyond 2 sigma get linearly (not quadratically) growing cost
+
+
+@dataclass(frozen=True)
+class CircleMeasurement:
+    """One measurement: a needle circle in the left camera frame, endpoints labelled.
+
+    ``swage_evidence`` in [-1, 1]: +1 when all nearby thread pixels sat at the swage end
+    chosen here, 0 when there was no thread to tell the ends apart (the labels are a guess).
+    """
+
+    center: Array
+    normal: Array
+    radius_m: float
+    tip: Array
+    swage: Array
+    swage_evidence: float
+    n_points: int
+    n_inliers: int
+    rms_m: float
+
+    @property
+    def state(self) -> Array:
+        """The paper's 13-D state ``[c, l, r, n, radius]`` (l = tip, r = swage), ``(13,)``."""
+        return state_vector(self.center, self.tip, self.swage, self.normal, self.radius_m)
+
+
+@dataclass(frozen=True)
+class CircleFit:
+    """A 3D circle with the visible arc's two ends; ``normal`` is the plane's, sign unset.
+
+    Seen from ``+normal`` the visible arc runs counter-clockwise from ``end_a`` to ``end_b``.
+    """
+
+    center: Array
+    normal: Array
+    radius_m: float
+    end_a: Array
+    end_b: Array
+    n_points: int
+    n_inliers: int
+    rms_m: float
+
+
+def _cross(a: Array, b: Array) -> Array:
+    """Cross product of two (3,) vectors (np.cross costs ~10x more at this size)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def plane_basis(normal: Array) -> tuple[Array, Array]:
+    """Two unit vectors (e1, e2) with e1 x e2 = normal: the plane's 2D coordinate axes."""
+    n = normalize(normal)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = normalize(_cross(helper, n))
+    return e1, _cross(n, e1)
+
+
+def fit_circle_2d(xy: Array, radius: float | None = None) -> tuple[Array, float]:
+    """Geometric least-squares circle of (N, 2) points: (centre (2,), radius).
+
+    Starts from the algebraic (Kasa) fit and refines the orthogonal distances with
+    Gauss-Newton; with ``radius`` given only the centre is fitted.
+    """
+    x, y = xy[:, 0], xy[:, 1]
+    A = np.column_stack([2 * x, 2 * y, np.ones(len(xy))])
+    sol, *_ = np.linalg.lstsq(A, x * x + y * y, rcond=None)
+    c = sol[:2]
+    r = float(np.sqrt(max(sol[2] + c @ c, 1e-18)))
+    if radius is not None:
+        r = float(radius)
+    for _ in range(_GN_ITERATIONS):
+        d = xy - c
+        dist = np.linalg.norm(d, axis=1)
+        dist = np.maximum(dist, 1e-12)
+        res = dist - r
+        J = -d / dist[:, None]
+        if radius is None:
+            J = np.column_stack([J, -np.ones(len(xy))])
+        step, *_ = np.linalg.lstsq(J, -res, rcond=None)
+        c = c + step[:2]
+        if radius is None:
+            r = float(r + step[2])
+        if np.linalg.norm(step) < 1e-9:
+            break
+    return c, r
+
+
+def arc_ends(angles: Array) -> tuple[float, float]:
+    """The visible arc's ends (start, end) in radians from point angles about the centre.
+
+    The two farthest points along the arc bound its largest angular gap; the arc runs
+    counter-clockwise from ``start`` to ``end`` (``end`` may exceed ``start`` by up to 2 pi).
+    """
+    a = np.sort(np.mod(angles, 2 * np.pi))
+    gaps = np.diff(np.concatenate([a, [a[0] + 2 * np.pi]]))
+    g = int(np.argmax(gaps))
+    start = a[(g + 1) % len(a)]
+    end = a[g]
+    if end < start:
+        end += 2 * np.pi
+    return float(start), float(end)
+
+
+def _circle_residuals(
+    P: Array, rays: Array, c: Array, n: Array, radius: float, w_ray: float
+) -> Array:
+    """(N, 4) weighted residuals of points to the 3D circle: along the ray, and across it."""
+    d = P - c
+    inplane = d - np.outer(d @ n, n)
+    norm = np.maximum(np.linalg.norm(inplane, axis=1, keepdims=True), 1e-12)
+    e = d - radius * inplane / norm
+    along = np.sum(e * rays, axis=1)
+    across = e - along[:, None] * rays
+    return np.column_stack([w_ray * along, across])
+
+
+def refine_circle_3d(
+    P: Array, c: Array, n: Array, radius: float, depth_to_lateral: float
+) -> tuple[Array, Array]:
+    """Centre and normal minimising the points' ray-weighted distances to the 3D circle.
+
+    ``depth_to_lateral`` is how many times noisier a stereo point is along its camera ray
+    than across it (about distance / baseline); a robust (Huber) weight limits the pull of
+    the few points left from a wrong segmentation.
+    """
+    rays = P / np.linalg.norm(P, axis=1, keepdims=True)
+    w_ray = 1.0 / max(depth_to_lateral, 1.0)
+    for _ in range(_GN_ITERATIONS):
+        e1, e2 = plane_basis(n)
+
+        def res(theta: Array) -> Array:
+            nn = normalize(n + theta[3] * e1 + theta[4] * e2)
+            return _circle_residuals(P, rays, c + theta[:3], nn, radius, w_ray).ravel()
+
+        r0 = res(np.zeros(5))
+        scale = 1.4826 * np.median(np.abs(r0)) + 1e-9
+        a = np.abs(r0) / (_HUBER_K * scale)
+        w = np.sqrt(np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12)))
+        h = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
+        J = np.column_stack([(res(np.eye(5)[i] * h[i]) - r0) / h[i] for i in range(5)])
+        step, *_ = np.linalg.lstsq(J * w[:, None], -r0 * w, rcond=None)
+        c = c + step[:3]
+        n = normalize(n + step[3] * e1 + step[4] * e2)
+        if np.linalg.norm(step[:3]) < 1e-8 and np.linalg.norm(step[3:]) < 1e-7:
+            break
+    return c, n
+
+
+def circle_ransac_inliers(
+    P: Array, radius: float, threshold_m: float, iterations: int, rng: np.random.Generator
+) -> NDArray[np.intp]:
+    """Indices of the points near the best circle of about ``radius`` through 3 of them.
+
+    Wrong disparities come in runs (a stretch of wire along the epipolar lines matched at
+    the wrong shift), and a plane through the good stretch and a bad one can still collect
+    many points; a circle of the known radius cannot, so it selects the inliers first.
+    """
+    idx = rng.integers(0, len(P), size=(iterations, 3))
+    a, b, c = P[idx[:, 0]], P[idx[:, 1]], P[idx[:, 2]]
+    ab, ac = b - a, c - a
+    axn = np.cross(ab, ac)
+    den = 2.0 * np.sum(axn * axn, axis=1)
+    ok = den > 1e-18
+    centre = a[ok] + (
+        np.sum(ac * ac, axis=1)[ok, None] * np.cross(axn[ok], ab[ok])
+        + np.sum(ab * ab, axis=1)[ok, None] * np.cross(ac[ok], axn[ok])
+    ) / den[ok, None]
+    r = np.linalg.norm(centre - a[ok], axis=1)
+    good = np.abs(r - radius) < 0.2 * radius
+    if not np.any(good):
+        return np.arange(len(P))
+    centre, n = centre[good], axn[ok][good]
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    D = P[None, :, :] - centre[:, None, :]
+    h = np.einsum("hnk,hk->hn", D, n)
+    radial = np.linalg.norm(D - h[..., None] * n[:, None, :], axis=2) - radius
+    dist2 = h * h + radial * radial
+    cost = np.minimum(dist2, threshold_m**2).sum(axis=1)
+    best = int(np.argmin(cost))
+    return np.flatnonzero(dist2[best] <= threshold_m**2)
+
+
+def fit_needle_circle(
+    points: Array,
+    rng: np.random.Generator,
+    radius_m: float | None = None,
+    plane_threshold_m: float = 0.0015,
+    iterations: int = 200,
+    depth_to_lateral: float = 1.0,
+) -> CircleFit:
+    """The paper's circle fit on an (N, 3) needle pointcloud (left camera frame, metres).
+
+    [known radius: RANSAC circle inliers] -> RANSAC plane -> inliers projected onto the plane
+    -> 2D circle (centre; radius too unless ``radius_m`` is known) -> ray-weighted 3D
+    refinement -> the visible arc's two ends. ``n_points`` counts all the points given.
+    Raises ``ValueError`` for too few or degenerate points.
+    """
+    P = np.asarray(points, dtype=float)
+    if P.ndim != 2 or P.shape[1] != 3 or len(P) < 10:
+        raise ValueError(f"circle fit needs at least 10 points, got shape {P.shape}")
+    if radius_m is not None:
+        keep = circle_ransac_inliers(P, radius_m, plane_threshold_m, iterations, rng)
+        if len(keep) >= 10:
+            P = P[keep]
+    plane = fit_plane_ransac(P, plane_threshold_m, iterations, rng)
+    inl = P[plane.inliers]
+    if len(inl) < 10:
+        raise ValueError(f"circle fit: only {len(inl)} plane inliers")
+    e1, e2 = plane_basis(plane.normal)
+    Q = inl - plane.point
+    xy = np.column_stack([Q @ e1, Q @ e2])
+    c2, r = fit_circle_2d(xy, radius_m)
+    if not np.isfinite(r) or r <= 0:
+        raise ValueError("circle fit: degenerate circle")
+    c = plane.point + c2[0] * e1 + c2[1] * e2
+    n = plane.normal
+    if radius_m is not None:
+        c, n = refine_circle_3d(inl, c, n, r, depth_to_lateral)
+        e1, e2 = plane_basis(n)
+    d = inl - c
+    dist = np.abs(np.linalg.norm(d - np.outer(d @ n, n), axis=1) - r)
+    rms = float(np.sqrt(np.mean(dist**2 + (d @ n) ** 2)))
+    return circle_from_angles(c, n, r, np.arctan2(d @ e2, d @ e1), len(points), len(inl), rms)
+
+
+def circle_at(c: Array, n: Array, r: float, t: float) -> Array:
+    """The point at angle ``t`` (radians, in ``plane_basis(n)``) of a 3D circle."""
+    e1, e2 = plane_basis(n)
+    return c + r * (np.cos(t) * e1 + np.sin(t) * e2)
+
+
+def angle_on(c: Array, n: Array, p: Array) -> float:
+    """Angle of point ``p`` about the circle's centre, in ``plane_basis(n)``."""
+    e1, e2 = plane_basis(n)
+    return float(np.arctan2((p - c) @ e2, (p - c) @ e1))
+
+
+def circle_from_angles(
+    c: Array, n: Array, r: float, angles: Array, n_points: int, n_inliers: int, rms: float
+) -> CircleFit:
+    """A :class:`CircleFit` whose ends are the two farthest of ``angles`` along the arc."""
+    start, end = arc_ends(angles)
+    return CircleFit(c, n, r, circle_at(c, n, r, start), circle_at(c, n, r, end),
+                     n_points, n_inliers, rms)
+
+
+def complete_arc(
+    fit: CircleFit,
+    arc_rad: float,
+    gripper_mask: NDArray[np.bool_],
+    intrinsics: Intrinsics,
+    radius_px: float,
+    origin_uv: tuple[int, int] = (0, 0),
+    tolerance_rad: float = 0.15,
+) -> CircleFit:
+    """The ends of a needle of known arc (a half circle in the paper), seen partly hidden.
+
+    A visible arc as long as the needle's is centred on the needle: its ends move to the
+    middle -/+ half the arc, which cancels equal errors at both ends. A shorter one ends at a
+    jaw on one side (the segmentation's gripper pixels next to that end): that end is put
+    one arc length from the other. Otherwise (no jaw at either end, or a longer arc) the
+    fit is returned as it is.
+    """
+    c, n, r = fit.center, fit.normal, fit.radius_m
+    ta = angle_on(c, n, fit.end_a)
+    extent = float(np.mod(angle_on(c, n, fit.end_b) - ta, 2 * np.pi))
+    if abs(extent - arc_rad) <= tolerance_rad:
+        mid = ta + extent / 2.0
+        ta, tb = mid - arc_rad / 2.0, mid + arc_rad / 2.0
+    elif extent < arc_rad:
+        uv = intrinsics.project(np.stack([fit.end_a, fit.end_b]))
+        ga = mask_pixels_near(gripper_mask, uv[0], radius_px, origin_uv)
+        gb = mask_pixels_near(gripper_mask, uv[1], radius_px, origin_uv)
+        if ga == gb:
+            return fit
+        tb = ta + extent
+        if ga > gb:
+            ta = tb - arc_rad
+        else:
+            tb = ta + arc_rad
+    else:
+        return fit
+    return dataclasses.replace(fit, end_a=circle_at(c, n, r, ta), end_b=circle_at(c, n, r, tb))
+
+
+def mask_pixels_near(
+    mask: NDArray[np.bool_], uv: Array, radius_px: float, origin_uv: tuple[int, int] = (0, 0)
+) -> int:
+    """Number of mask pixels within ``radius_px`` of pixel ``uv`` (mask offset by origin)."""
+    if not np.all(np.isfinite(uv)):
+        return 0
+    u = uv[0] - origin_uv[0]
+    v = uv[1] - origin_uv[1]
+    h, w = mask.shape
+    r = int(np.ceil(radius_px))
+    u0, u1 = max(int(u) - r, 0), min(int(u) + r + 1, w)
+    v0, v1 = max(int(v) - r, 0), min(int(v) + r + 1, h)
+    if u0 >= u1 or v0 >= v1:
+        return 0
+    vv, uu = np.mgrid[v0:v1, u0:u1]
+    near = (uu - u) ** 2 + (vv - v) ** 2 <= radius_px**2
+    return int(np.count_nonzero(mask[v0:v1, u0:u1] & near))
+
+
+def label_tip_and_swage(
+    fit: CircleFit,
+    thread_mask: NDArray[np.bool_],
+    intrinsics: Intrinsics,
+    radius_px: float,
+    origin_uv: tuple[int, int] = (0, 0),
+) -> CircleMeasurement:
+    """Tell the tip from the swage end by the thread next to each in the left image.
+
+    The end with more thread pixels within ``radius_px`` of its projection is the swage
+    end; the normal is then signed so that the arc runs counter-clockwise about it from the
+    tip to the swage end.
+    """
+    uv = intrinsics.project(np.stack([fit.end_a, fit.end_b]))
+    na = mask_pixels_near(thread_mask, uv[0], radius_px, origin_uv)
+    nb = mask_pixels_near(thread_mask, uv[1], radius_px, origin_uv)
+    evidence = (nb - na) / (na + nb) if na + nb > 0 else 0.0
+    if nb >= na:  # end_b is the swage: tip -> swage is counter-clockwise about +normal
+        tip, swage, n, ev = fit.end_a, fit.end_b, fit.normal, evidence
+    else:
+        tip, swage, n, ev = fit.end_b, fit.end_a, -fit.normal, -evidence
+    return CircleMeasurement(
+        fit.center, n, fit.radius_m, tip, swage, float(ev), fit.n_points, fit.n_inliers, fit.rms_m
+    )
+
+
+def _project(K: Intrinsics, X: Array) -> tuple[Array, Array]:
+    """Pixels (N, 2) of camera-frame points (N, 3), and d(u, v)/dX as (N, 2, 3)."""
+    z = X[:, 2]
+    u = K.fx * X[:, 0] / z + K.cx
+    v = K.fy * X[:, 1] / z + K.cy
+    J = np.zeros((len(X), 2, 3))
+    J[:, 0, 0] = K.fx / z
+    J[:, 0, 2] = -K.fx * X[:, 0] / z**2
+    J[:, 1, 1] = K.fy / z
+    J[:, 1, 2] = -K.fy * X[:, 1] / z**2
+    return np.column_stack([u, v]), J
+
+
+def _circle_frame(n0: Array, e10: Array, delta: Array) -> tuple[Array, Array, Array]:
+    """Normal and in-plane axes after a small change ``delta[3:5]`` of the normal."""
+    n = normalize(n0 + delta[3] * e10 + delta[4] * _cross(n0, e10))
+    e1 = normalize(e10 - (e10 @ n) * n)
+    return n, e1, _cross(n, e1)
+
+
+def _huber_cost(r: Array, scale: float) -> float:
+    a = np.abs(r) / (_HUBER_K * scale)
+    return float(np.sum(np.where(a <= 1.0, a * a, 2.0 * a - 1.0)))
+
+
+def stereo_skeleton_refine(
+    c: Array,
+    n: Array,
+    radius: float,
+    uv_left: Array,
+    uv_right: Array,
+    intrinsics: Intrinsics,
+    baseline_m: float,
+    iterations: int = 12,
+) -> tuple[Array, Array, Array]:
+    """Centre and normal whose projections best follow both images' skeleton pixels.
+
+    The pointcloud circle fit inherits the matcher's errors where the wire runs along the
+    epipolar lines; the skeletons themselves are precise to a fraction of a pixel in both
+    images. Each skeleton pixel is paired with its nearest point on the projected circle and
+    the residual is its distance to the circle's projected tangent there (point-to-tangent,
+    as in ICP), Huber-weighted; Gauss-Newton on centre and normal, radius known.
+    Returns (centre, normal, the left pixels' angles about the centre in ``plane_basis``).
+    """
+    K = intrinsics
+    c0, n0 = c, n
+    views = [(np.asarray(uv_left, float), np.zeros(3)),
+             (np.asarray(uv_right, float), np.array([baseline_m, 0.0, 0.0]))]
+    t_dense = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
+    for _ in range(iterations):
+        e1, e2 = plane_basis(n)
+        P = c + radius * (np.outer(np.cos(t_dense), e1) + np.outer(np.sin(t_dense), e2))
+        assoc = [t_dense[cKDTree(_project(K, P - offset)[0]).query(uv)[1]] for uv, offset in views]
+
+        def residuals(delta: Array) -> Array:
+            nn, a1, a2 = _circle_frame(n, e1, delta)
+            cc = c + delta[:3]
+            out = []
+            for (uv, offset), t in zip(views, assoc):
+                X = cc + radius * (np.outer(np.cos(t), a1) + np.outer(np.sin(t), a2)) - offset
+                T = radius * (np.outer(-np.sin(t), a1) + np.outer(np.cos(t), a2))
+                s, J = _project(K, X)
+                t2 = np.einsum("nij,nj->ni", J, T)
+                t2 /= np.maximum(np.linalg.norm(t2, axis=1, keepdims=True), 1e-12)
+                out.append((uv[:, 0] - s[:, 0]) * -t2[:, 1] + (uv[:, 1] - s[:, 1]) * t2[:, 0])
+            return np.concatenate(out)
+
+        r0 = residuals(np.zeros(5))
+        scale = max(1.4826 * np.median(np.abs(r0)), 0.3)
+        a = np.abs(r0) / (_HUBER_K * scale)
+        w = np.sqrt(np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12)))
+        h = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
+        J = np.column_stack([(residuals(np.eye(5)[i] * h[i]) - r0) / h[i] for i in range(5)])
+        step, *_ = np.linalg.lstsq(J * w[:, None], -r0 * w, rcond=None)
+        cost0 = _huber_cost(r0, scale)
+        for _ in range(4):  # backtrack: a wrong pairing must not throw the circle away
+            if _huber_cost(residuals(step), scale) < cost0:
+                break
+            step = step / 2.0
+        else:
+            break
+        n, _, _ = _circle_frame(n, e1, step)
+        c = c + step[:3]
+        if np.linalg.norm(step[:3]) < 1e-7 and np.linalg.norm(step[3:]) < 1e-6:
+            break
+    if np.linalg.norm(c - c0) > radius / 2 or abs(n @ n0) < np.cos(np.radians(25.0)):
+        c, n = c0, n0  # diverged (nothing in the images matched): keep the pointcloud fit
+    e1, e2 = plane_basis(n)
+    P = c + radius * (np.outer(np.cos(t_dense), e1) + np.outer(np.sin(t_dense), e2))
+    return c, n, t_dense[cKDTree(_project(K, P)[0]).query(views[0][0])[1]]

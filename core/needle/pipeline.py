@@ -1,0 +1,456 @@
+"""The 6D needle pose estimator (the paper's Phase B), one function per step.
+
+One **measurement** (a rectified stereo pair in, a labelled circle out):
+
+1. find the needle: the U-Net on both images downscaled 4x (skipped when the previous
+   measurement's regions of interest are passed in: the needle is stationary while it is
+   measured), then the U-Net on full-resolution crops around it in both images;
+2. flood-fill the needle region in both crops with its mean colour (specular spots out);
+3. disparity of the flood-filled pair (semi-global matching, ``core.stereo``) on the
+   needle's region only, searching only the disparities the two masks allow;
+4. the Zhang-Suen skeleton of the left mask, applied to the depth: the needle pointcloud;
+5. RANSAC plane + 3D circle of known radius from the pointcloud, then (an addition to the
+   paper) the circle refined against both images' skeletons; endpoints along the arc,
+   completed to the known half circle where a jaw hides one end; tip and swage told apart
+   by the thread (``core.needle.circle_fit``).
+
+A full **estimate**: ``n_init + n_update`` measurements -> the EKF (``core.needle.ekf``) ->
+tip refinement on the last pair's disparity (``core.needle.tip``) -> a :class:`NeedlePose`.
+
+Configurations reproduce the paper's ablation: ``stitch1`` (full mask, no flood-fill, no
+skeleton, no EKF, no tip refinement), ``no-ekf`` (one measurement, no tip refinement),
+``stitch2`` (everything).
+
+``core`` reads no clock: pass ``clock`` (e.g. ``time.perf_counter``) to get per-stage
+timings in the results; without it they are empty.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, Sequence
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from core.camera import StereoRig
+from core.geometry import Array
+from core.needle.circle_fit import (
+    CircleMeasurement,
+    circle_from_angles,
+    complete_arc,
+    fit_needle_circle,
+    label_tip_and_swage,
+    stereo_skeleton_refine,
+)
+from core.needle.ekf import EkfConfig, ekf_needle_estimate
+from core.needle.flood_fill import flood_fill_mean
+from core.needle.pose import L, N, R, RADIUS, NeedleNotFound, NeedlePose, NeedleResult, Quality
+from core.needle.skeleton import skeletonize_mask
+from core.needle.tip import CROP_PX, refine_tip, tip_crop_window
+from core.stereo import SgbmBackend, SgbmParams, to_gray
+
+Box = tuple[int, int, int, int]  # (u0, v0, u1, v1) half-open pixels
+Image = NDArray[np.uint8]
+
+COARSE_SCALE = 4
+_COARSE_SHARE, _FINE_SHARE = 0.2, 0.02  # smaller mask components (share of the largest) are noise
+_MIN_POINTS = 15
+_THREAD_RADIUS_M = 0.003  # look for thread this close to an endpoint (its projection)
+_JAW_RADIUS_M = 0.0015  # a jaw this close to where the visible arc stops hides the rest
+# Depths the tip window's matcher searches, relative to the EKF tip: the needle itself and
+# the pad and ridge behind it, so the background gets its own (small) disparity.
+_TIP_DEPTH_RANGE_M = (-0.015, 0.12)
+# Nominal 1-sigma noise of a single measurement, for the covariance of one-shot poses.
+_SINGLE_STD = EkfConfig(min_std_position_m=0.002, min_std_normal=0.05, min_std_radius_m=0.0005)
+
+
+class NeedleMasks(Protocol):
+    """Per-pixel probabilities (H, W) in [0, 1] (``core.segmentation.unet.Masks``)."""
+
+    needle: NDArray[np.float32]
+    thread: NDArray[np.float32]
+    gripper: NDArray[np.float32]
+
+
+Segmenter = Callable[[Image], NeedleMasks]
+Clock = Callable[[], float]
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Which of the paper's steps run, and their parameters."""
+
+    name: str
+    flood_fill: bool = True
+    skeleton: bool = True
+    ekf: bool = True
+    refine_tip: bool = True
+    stereo_refine: bool = True
+    complete_arc: bool = True
+    n_init: int = 7
+    n_update: int = 3
+    radius_m: float | None = None  # the needle's known radius (the paper assumes it)
+    arc_rad: float = float(np.pi)  # the needle's arc: a half circle
+    mask_threshold: float = 0.5
+    roi_margin_px: int = 16
+    sgbm_block: int = 3
+    plane_threshold_m: float = 0.0015
+    ransac_iterations: int = 200
+    gate_sigma: float = 3.0
+
+    @property
+    def n_measurements(self) -> int:
+        return self.n_init + self.n_update if self.ekf else 1
+
+    @property
+    def ekf_config(self) -> EkfConfig:
+        return EkfConfig(n_init=self.n_init, n_update=self.n_update, gate_sigma=self.gate_sigma)
+
+
+CONFIGS = {
+    "stitch1": PipelineConfig("stitch1", flood_fill=False, skeleton=False, ekf=False, refine_tip=False,
+                              stereo_refine=False, complete_arc=False),
+    "no-ekf": PipelineConfig("no-ekf", ekf=False, refine_tip=False),
+    "stitch2": PipelineConfig("stitch2"),
+}
+
+
+def pipeline_config(name: str, radius_m: float | None = None, **overrides) -> PipelineConfig:
+    """A named configuration (``stitch1``, ``no-ekf``, ``stitch2``) with the known radius."""
+    if name not in CONFIGS:
+        raise ValueError(f"unknown needle pipeline configuration {name!r} (known: {', '.join(CONFIGS)})")
+    return dataclasses.replace(CONFIGS[name], radius_m=radius_m, **overrides)
+
+
+@dataclass(frozen=True)
+class NeedleRois:
+    """Where the needle is in each image (full-resolution boxes), for the next measurement."""
+
+    left: Box
+    right: Box
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One measurement's outcome: the circle, or why there is none; and what it cost."""
+
+    circle: CircleMeasurement | None
+    reason: str
+    rois: NeedleRois | None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    # Kept for the tip refinement of the last pair: full-resolution needle masks in the ROIs.
+    left_mask: NDArray[np.bool_] | None = None
+    right_mask: NDArray[np.bool_] | None = None
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A full estimate: the pose (or not found), its measurements and per-stage timings."""
+
+    result: NeedleResult
+    measurements: tuple[Measurement, ...]
+    timings_ms: dict[str, float]
+
+
+class _Stopwatch:
+    def __init__(self, clock: Clock | None) -> None:
+        self.clock = clock
+        self.ms: dict[str, float] = {}
+        self._t = clock() if clock else 0.0
+
+    def lap(self, stage: str) -> None:
+        if self.clock is None:
+            return
+        t = self.clock()
+        self.ms[stage] = self.ms.get(stage, 0.0) + 1000.0 * (t - self._t)
+        self._t = t
+
+
+# ----------------------------------------------------------------------------- step 1
+def mask_components(
+    prob: NDArray[np.float32], threshold: float, min_px: int, min_share: float
+) -> NDArray[np.bool_]:
+    """The thresholded mask without specks: components of ``min_px`` and a share of the largest.
+
+    A jaw can cut the needle in two; the short piece beyond it is kept (it holds an end).
+    """
+    m = (prob >= threshold).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n <= 1:
+        return np.zeros(m.shape, bool)
+    area = stats[1:, cv2.CC_STAT_AREA]
+    keep = np.flatnonzero(area >= max(min_px, min_share * area.max())) + 1
+    return np.isin(lab, keep)
+
+
+def bounding_box(mask: NDArray[np.bool_], margin: int, shape: tuple[int, int], scale: int = 1) -> Box | None:
+    """Box around a mask's pixels (scaled to full resolution), grown by ``margin``, clipped."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    h, w = shape
+    return (
+        max(int(xs.min()) * scale - margin, 0),
+        max(int(ys.min()) * scale - margin, 0),
+        min((int(xs.max()) + 1) * scale + margin, w),
+        min((int(ys.max()) + 1) * scale + margin, h),
+    )
+
+
+def locate_needle(left: Image, right: Image, segmenter: Segmenter, cfg: PipelineConfig) -> NeedleRois | None:
+    """Coarse regions of interest from the U-Net on both images downscaled 4x, or None."""
+    boxes = []
+    for image in (left, right):
+        h, w = image.shape[:2]
+        small = cv2.resize(image, (w // COARSE_SCALE, h // COARSE_SCALE), interpolation=cv2.INTER_AREA)
+        mask = mask_components(segmenter(small).needle, cfg.mask_threshold, 3, _COARSE_SHARE)
+        box = bounding_box(mask, cfg.roi_margin_px + COARSE_SCALE, (h, w), COARSE_SCALE)
+        if box is None:
+            return None
+        boxes.append(box)
+    return NeedleRois(boxes[0], boxes[1])
+
+
+def segment_crop(image: Image, box: Box, segmenter: Segmenter, cfg: PipelineConfig):
+    """Full-resolution needle, thread and gripper masks in ``box`` (crop coordinates)."""
+    u0, v0, u1, v1 = box
+    masks = segmenter(np.ascontiguousarray(image[v0:v1, u0:u1]))
+    needle = mask_components(masks.needle, cfg.mask_threshold, 12, _FINE_SHARE)
+    return needle, masks.thread >= cfg.mask_threshold, masks.gripper >= cfg.mask_threshold
+
+
+# ----------------------------------------------------------------------------- step 3
+def disparity_search(left_mask: NDArray, left_box: Box, right_mask: NDArray, right_box: Box) -> tuple[int, int] | None:
+    """(min_disparity, num_disparities) that the two needle masks allow, row by row."""
+    lo, hi = [], []
+    rows_l = {v + left_box[1]: np.flatnonzero(r) + left_box[0] for v, r in enumerate(left_mask) if r.any()}
+    for v, r in enumerate(right_mask):
+        vv = v + right_box[1]
+        if vv not in rows_l or not r.any():
+            continue
+        ul, ur = rows_l[vv], np.flatnonzero(r) + right_box[0]
+        lo.append(min(ul.min() - ur.min(), ul.max() - ur.max()))
+        hi.append(max(ul.min() - ur.min(), ul.max() - ur.max()))
+    if len(lo) < 3:
+        return None
+    d_lo = max(int(np.floor(np.percentile(lo, 2))) - 12, 0)
+    d_hi = int(np.ceil(np.percentile(hi, 98))) + 12
+    return d_lo, max(16, int(np.ceil((d_hi - d_lo) / 16.0)) * 16)
+
+
+def needle_disparity(
+    left: Image, right: Image, box: Box, search: tuple[int, int], block: int
+) -> NDArray[np.float32]:
+    """(H, W) left disparity, px, valid only in ``box`` (NaN elsewhere and where unmatched).
+
+    The texture gate is off: the flood-filled needle is uniform on purpose.
+    """
+    params = SgbmParams(min_disparity=search[0], num_disparities=search[1], block_size=block,
+                        min_texture=0.0, speckle_window=0)
+    return SgbmBackend(params).compute(left, right, roi=box)
+
+
+def flood_filled_grey(image: Image, mask: NDArray[np.bool_], box: Box) -> NDArray[np.uint8]:
+    """Grey image with the needle (``mask`` in ``box``) painted in its mean colour."""
+    u0, v0, u1, v1 = box
+    out = image.copy()
+    out[v0:v1, u0:u1] = flood_fill_mean(image[v0:v1, u0:u1], mask)
+    return to_gray(out)
+
+
+# ----------------------------------------------------------------------------- step 4
+def needle_points(
+    disparity: NDArray[np.float32], mask: NDArray[np.bool_], box: Box, rig: StereoRig
+) -> Array:
+    """(N, 3) left-camera points of the mask pixels (crop coordinates) with valid disparity."""
+    u0, v0, u1, v1 = box
+    d = disparity[v0:v1, u0:u1]
+    ok = mask & np.isfinite(d) & (d > 0)
+    vs, us = np.nonzero(ok)
+    z = rig.intrinsics.fx * rig.baseline_m / d[vs, us].astype(np.float64)
+    return rig.intrinsics.deproject(np.column_stack([us + u0, vs + v0]), z)
+
+
+# ----------------------------------------------------------------------------- one measurement
+def measure_needle(
+    left: Image,
+    right: Image,
+    rig: StereoRig,
+    segmenter: Segmenter,
+    cfg: PipelineConfig,
+    rng: np.random.Generator,
+    rois: NeedleRois | None = None,
+    clock: Clock | None = None,
+) -> Measurement:
+    """One measurement: stereo pair in, labelled circle (or the reason for none) out."""
+    K = rig.intrinsics
+    for name, img in (("left", left), ("right", right)):
+        if img.shape != (K.height, K.width, 3) or img.dtype != np.uint8:
+            raise ValueError(f"{name} image must be ({K.height}, {K.width}, 3) uint8, got {img.shape} {img.dtype}")
+    sw = _Stopwatch(clock)
+    if rois is None:
+        rois = locate_needle(left, right, segmenter, cfg)
+        sw.lap("locate")
+        if rois is None:
+            return Measurement(None, "no needle in view", None, sw.ms)
+    lmask, lthread, lgripper = segment_crop(left, rois.left, segmenter, cfg)
+    rmask, _, _ = segment_crop(right, rois.right, segmenter, cfg)
+    sw.lap("segment")
+    if not lmask.any() or not rmask.any():
+        return Measurement(None, "the segmentation found no needle", None, sw.ms)
+    shape = left.shape[:2]
+    lfull, rfull = _paste(lmask, rois.left, shape), _paste(rmask, rois.right, shape)
+    next_rois = NeedleRois(bounding_box(lfull, cfg.roi_margin_px, shape),
+                           bounding_box(rfull, cfg.roi_margin_px, shape))
+    search = disparity_search(lmask, rois.left, rmask, rois.right)
+    if search is None:
+        return Measurement(None, "the needle masks of the two images do not overlap", next_rois, sw.ms)
+    if cfg.flood_fill:
+        lg, rg = flood_filled_grey(left, lmask, rois.left), flood_filled_grey(right, rmask, rois.right)
+    else:
+        lg, rg = to_gray(left), to_gray(right)
+    sw.lap("flood_fill")
+    disp = needle_disparity(lg, rg, rois.left, search, cfg.sgbm_block)
+    sw.lap("stereo")
+    sample = skeletonize_mask(lmask) if cfg.skeleton else lmask
+    P = needle_points(disp, sample, rois.left, rig)
+    sw.lap("skeleton")
+    if len(P) < _MIN_POINTS:
+        reason = f"too few needle points with valid disparity ({len(P)})"
+        return Measurement(None, reason, next_rois, sw.ms)
+    z = float(np.median(P[:, 2]))
+    try:
+        fit = fit_needle_circle(P, rng, cfg.radius_m, cfg.plane_threshold_m, cfg.ransac_iterations,
+                                depth_to_lateral=z / rig.baseline_m)
+    except ValueError as exc:
+        return Measurement(None, f"circle fit failed: {exc}", next_rois, sw.ms)
+    sw.lap("circle_fit")
+    if cfg.stereo_refine and cfg.radius_m is not None:
+        uv_l = _pixels(sample if cfg.skeleton else skeletonize_mask(lmask), rois.left)
+        uv_r = _pixels(skeletonize_mask(rmask), rois.right)
+        c, n, angles = stereo_skeleton_refine(fit.center, fit.normal, fit.radius_m, uv_l, uv_r,
+                                              K, rig.baseline_m)
+        fit = circle_from_angles(c, n, fit.radius_m, angles, fit.n_points, fit.n_inliers, fit.rms_m)
+        sw.lap("stereo_refine")
+    origin = rois.left[:2]
+    if cfg.complete_arc:
+        fit = complete_arc(fit, cfg.arc_rad, lgripper, K, _JAW_RADIUS_M * K.fx / z, origin)
+    circle = label_tip_and_swage(fit, lthread, K, _THREAD_RADIUS_M * K.fx / z, origin)
+    sw.lap("endpoints")
+    return Measurement(circle, "", next_rois, sw.ms, lfull, rfull)
+
+
+def _pixels(mask: NDArray[np.bool_], box: Box) -> Array:
+    """(N, 2) full-image (u, v) of a crop mask's pixels."""
+    vs, us = np.nonzero(mask)
+    return np.column_stack([us + box[0], vs + box[1]]).astype(float)
+
+
+def _paste(mask: NDArray[np.bool_], box: Box, shape: tuple[int, int]) -> NDArray[np.bool_]:
+    out = np.zeros(shape, bool)
+    out[box[1] : box[3], box[0] : box[2]] = mask
+    return out
+
+
+# ----------------------------------------------------------------------------- full estimate
+def _pose_from_state(x: Array, P: Array, n: int, confidence: float, quality: Quality, note: str) -> NeedlePose:
+    return NeedlePose(center=x[:3], normal=x[N], radius_m=float(x[RADIUS]), tip=x[L], swage=x[R],
+                      covariance=P, n_measurements=n, confidence=float(np.clip(confidence, 0, 1)),
+                      quality=quality, note=note)
+
+
+def single_measurement_pose(circle: CircleMeasurement) -> NeedlePose:
+    """A pose from one measurement; its covariance is nominal (one fit has no spread)."""
+    conf = abs(circle.swage_evidence)
+    quality = Quality.GOOD if conf >= 0.5 else Quality.WEAK
+    note = "one measurement, nominal covariance"
+    if conf < 0.5:
+        note += "; the thread did not clearly mark the swage end"
+    return _pose_from_state(circle.state, np.diag(_SINGLE_STD.min_std**2), 1, conf, quality, note)
+
+
+def refine_pose_tip(
+    pose: NeedlePose, left: Image, right: Image, m: Measurement, rig: StereoRig
+) -> tuple[NeedlePose, bool]:
+    """The paper's tip refinement on the last pair: 200x200 disparity crop, ray vs circle."""
+    K = rig.intrinsics
+    uv = K.project(pose.tip[None])[0]
+    if not np.all(np.isfinite(uv)) or m.left_mask is None or m.right_mask is None:
+        return pose, False
+    win = tip_crop_window(uv, (K.height, K.width), CROP_PX)
+    fb = K.fx * rig.baseline_m
+    z = pose.tip[2]
+    d_lo = int(np.floor(fb / (z + _TIP_DEPTH_RANGE_M[1])))
+    d_hi = int(np.ceil(fb / max(z + _TIP_DEPTH_RANGE_M[0], 1e-3)))
+    search = (max(d_lo, 0), max(16, int(np.ceil((d_hi - d_lo) / 16.0)) * 16))
+    full = (0, 0, K.width, K.height)
+    lg = flood_filled_grey(left, m.left_mask, full)
+    rg = flood_filled_grey(right, m.right_mask, full)
+    disp = SgbmBackend(SgbmParams(min_disparity=search[0], num_disparities=search[1],
+                                  block_size=5, min_texture=0.0)).compute(lg, rg, roi=win)
+    crop = disp[win[1] : win[3], win[0] : win[2]]
+    tip = refine_tip(crop, win[:2], K, pose.center, pose.normal, pose.radius_m, pose.tip)
+    if tip is None:
+        return pose, False
+    return dataclasses.replace(pose, tip=tip), True
+
+
+def estimate_needle(
+    frames: Sequence[tuple[Image, Image]],
+    rig: StereoRig,
+    segmenter: Segmenter,
+    cfg: PipelineConfig,
+    rng: np.random.Generator,
+    clock: Clock | None = None,
+) -> Estimate:
+    """A full estimate from stereo pairs of a stationary needle (``cfg.n_measurements`` used).
+
+    Never returns a NaN pose: no usable measurement gives :class:`NeedleNotFound` with the
+    commonest reason; all EKF updates gated out gives the initial average, marked weak.
+    """
+    need = cfg.n_measurements
+    if len(frames) < need:
+        raise ValueError(f"configuration {cfg.name} needs {need} stereo pairs, got {len(frames)}")
+    sw = _Stopwatch(clock)
+    measurements: list[Measurement] = []
+    rois = None
+    for left, right in frames[:need]:
+        m = measure_needle(left, right, rig, segmenter, cfg, rng, rois, clock)
+        measurements.append(m)
+        rois = m.rois if m.circle is not None else None
+    sw.lap("measurements")
+    good = [(i, m) for i, m in enumerate(measurements) if m.circle is not None]
+    if not good:
+        reason = Counter(m.reason for m in measurements).most_common(1)[0][0]
+        return Estimate(NeedleNotFound(reason, need), tuple(measurements), sw.ms)
+    if not cfg.ekf:
+        pose = single_measurement_pose(good[0][1].circle)
+    else:
+        Z = np.stack([m.circle.state for _, m in good])
+        ev = np.array([m.circle.swage_evidence for _, m in good])
+        est = ekf_needle_estimate(Z, ev, cfg.ekf_config)
+        sw.lap("ekf")
+        attempted = min(len(Z), cfg.n_init) + est.n_updates + est.n_gated_out
+        used = est.n_init_used + est.n_updates
+        confidence = (used / max(attempted, 1)) * max(est.tip_agreement, 0.0)
+        notes = []
+        if est.n_updates == 0 and est.n_gated_out > 0:
+            notes.append("every update measurement was gated out; the initial average is used")
+        if len(good) < need:
+            notes.append(f"{need - len(good)} of {need} measurements found no needle")
+        if est.tip_agreement < 0.3:
+            notes.append("the thread did not clearly mark the swage end")
+        quality = Quality.WEAK if notes or est.n_updates == 0 else Quality.GOOD
+        pose = _pose_from_state(est.x, est.P, used, confidence, quality, "; ".join(notes))
+    if cfg.refine_tip:
+        last = good[-1][0]
+        pose, refined = refine_pose_tip(pose, *frames[last], measurements[last], rig)
+        sw.lap("tip_refinement")
+        if not refined:
+            note = "; ".join(filter(None, [pose.note, "tip refinement found no tip; EKF tip kept"]))
+            pose = dataclasses.replace(pose, note=note)
+    return Estimate(pose, tuple(measurements), sw.ms)

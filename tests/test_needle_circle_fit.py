@@ -1,0 +1,110 @@
+"""Circle fit on synthetic needle pointclouds with known answers (property tests)."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.camera import Intrinsics
+from core.geometry import angle_between, axis_angle_to_R
+from core.needle.circle_fit import (
+    CircleFit,
+    arc_ends,
+    fit_circle_2d,
+    fit_needle_circle,
+    label_tip_and_swage,
+)
+
+
+def _needle_points(rng, R_needle, centre, radius, n=300, depth_sigma=0.0, lateral_sigma=0.0):
+    t = np.linspace(0.0, np.pi, n)
+    P = centre + (radius * np.column_stack([np.cos(t), np.sin(t), 0 * t])) @ R_needle.T
+    rays = P / np.linalg.norm(P, axis=1, keepdims=True)
+    P = P + rng.normal(size=P.shape) * lateral_sigma + rays * rng.normal(size=(n, 1)) * depth_sigma
+    return P
+
+
+poses = st.tuples(
+    st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1), st.floats(0.0, 1.2),
+    st.floats(0.008, 0.018), st.floats(0.25, 0.45), st.integers(0, 2**31 - 1),
+)
+
+
+@settings(max_examples=40, deadline=None)
+@given(poses)
+def test_exact_points_give_the_exact_circle(p):
+    ax, ay, az, angle, radius, z, seed = p
+    rng = np.random.default_rng(seed)
+    axis = np.array([ax, ay, az]) if np.linalg.norm([ax, ay, az]) > 1e-3 else np.array([0, 0, 1.0])
+    Rn = axis_angle_to_R(axis, angle)
+    centre = np.array([0.01, -0.005, z])
+    P = _needle_points(rng, Rn, centre, radius)
+    for known in (None, radius):
+        fit = fit_needle_circle(P, rng, radius_m=known, depth_to_lateral=5.0)
+        assert np.linalg.norm(fit.center - centre) < 1e-6
+        assert abs(fit.radius_m - radius) < 1e-6
+        assert min(angle_between(fit.normal, Rn[:, 2]), angle_between(-fit.normal, Rn[:, 2])) < 1e-5
+        ends = {tuple(np.round(fit.end_a, 6)), tuple(np.round(fit.end_b, 6))}
+        assert ends == {tuple(np.round(P[0], 6)), tuple(np.round(P[-1], 6))}
+
+
+@settings(max_examples=25, deadline=None)
+@given(poses)
+def test_noisy_stereo_points_stay_submillimetre(p):
+    ax, ay, az, angle, radius, z, seed = p
+    rng = np.random.default_rng(seed)
+    axis = np.array([ax, ay, az]) if np.linalg.norm([ax, ay, az]) > 1e-3 else np.array([0, 0, 1.0])
+    Rn = axis_angle_to_R(axis, angle)
+    centre = np.array([0.0, 0.0, z])
+    P = _needle_points(rng, Rn, centre, radius, depth_sigma=3e-4, lateral_sigma=5e-5)
+    outliers = centre + rng.normal(size=(15, 3)) * 0.01  # a few gross outliers
+    fit = fit_needle_circle(np.vstack([P, outliers]), rng, radius_m=radius, depth_to_lateral=6.0)
+    assert np.linalg.norm(fit.center - centre) < 5e-4
+    n_err = min(angle_between(fit.normal, Rn[:, 2]), angle_between(-fit.normal, Rn[:, 2]))
+    assert np.degrees(n_err) < 3.0
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(0.0, 2 * np.pi), st.floats(0.5, 5.5), st.integers(0, 1000))
+def test_arc_ends_are_the_extreme_angles(start, extent, seed):
+    rng = np.random.default_rng(seed)
+    t = start + np.concatenate([[0.0, extent], rng.uniform(0, extent, 50)])
+    a, b = arc_ends(t)
+    assert np.isclose(np.mod(a - start, 2 * np.pi), 0.0, atol=1e-9) or np.isclose(
+        np.mod(a - start, 2 * np.pi), 2 * np.pi, atol=1e-9
+    )
+    assert np.isclose(b - a, extent, atol=1e-9)
+
+
+def test_circle_2d_fits_a_semicircle_with_and_without_radius():
+    t = np.linspace(0, np.pi, 100)
+    xy = np.column_stack([3 + 2 * np.cos(t), -1 + 2 * np.sin(t)])
+    c, r = fit_circle_2d(xy)
+    assert np.allclose(c, [3, -1]) and np.isclose(r, 2)
+    c, r = fit_circle_2d(xy + 0.3, radius=2.0)
+    assert np.allclose(c, [3.3, -0.7]) and r == 2.0
+
+
+def test_too_few_points_is_a_clear_error():
+    import pytest
+
+    with pytest.raises(ValueError, match="at least 10"):
+        fit_needle_circle(np.zeros((3, 3)), np.random.default_rng(0))
+
+
+def test_thread_near_one_end_marks_the_swage_and_signs_the_normal():
+    K = Intrinsics(1600, 1600, 640, 480, 1280, 960)
+    r = 0.01
+    c = np.array([0.0, 0.0, 0.3])
+    # Seen from +z (the camera looks along +z) the arc runs counter-clockwise from a to b.
+    fit = CircleFit(c, np.array([0, 0, 1.0]), r, c + [r, 0, 0], c + [-r, 0, 0], 100, 100, 0.0)
+    uv_a = K.project((c + [r, 0, 0])[None])[0]
+    uv_b = K.project((c + [-r, 0, 0])[None])[0]
+    thread = np.zeros((960, 1280), bool)
+    for uv, other in ((uv_b, fit.end_b), (uv_a, fit.end_a)):
+        thread[:] = False
+        thread[int(uv[1]) - 2 : int(uv[1]) + 3, int(uv[0]) - 12 : int(uv[0]) + 12] = True
+        m = label_tip_and_swage(fit, thread, K, radius_px=15)
+        assert np.allclose(m.swage, other)
+        assert m.swage_evidence == 1.0
+        # the arc runs counter-clockwise about the normal from the tip to the swage
+        assert np.cross(m.tip - c, np.array([0, r, 0])) @ m.normal > 0
