@@ -14,7 +14,8 @@ Kinds and their ``data`` (all JSON-able):
 * ``takeover``     operator, phase, suture
 * ``handback``     operator, error_type (A/T/I/M or ''), note, choice (retry|skip|end)
 * ``abort``        operator, reason
-* ``failure``      error_type (A/T/I/M), detail, suture, subtask, corrected (bool)
+* ``failure``      error_type (A/T/I/M), detail, suture, subtask (a later ``handback`` that
+  does not end the run marks it corrected)
 * ``needle_estimate``  config, subtask, suture, success (the pipeline found a needle),
   n_measurements, compute_s (modelled perception time), and ``truth`` (bench only: errors
   against the simulator's ground truth, never read by the controller)

@@ -1,0 +1,73 @@
+"""Table I metrics on hand-written event lists."""
+
+import pytest
+
+from core.events import Event, event
+from core.metrics import table_row, summarize_trial
+
+
+def trial(n_ok: int, closed: int, failure: str | None, corrected: str | None = None,
+          estimates: tuple[float, ...] = (), dur: float = 30.0) -> list[Event]:
+    evs = [event(0.0, "trial_start", config="x", seed=0, n_sutures=6)]
+    t = 0.0
+    for i in range(1, n_ok + 1):
+        if corrected and i == 2:
+            evs += [event(t, "failure", error_type=corrected, detail="", suture=i, subtask="INSERTION"),
+                    event(t, "takeover", operator="s", phase="INSERTION", suture=i),
+                    event(t, "handback", operator="s", error_type=corrected, note="", choice="skip")]
+        t += dur
+        evs.append(event(t, "suture_done", index=i, success=True, closed=i <= closed, duration_s=dur))
+    for err in estimates:
+        evs.append(event(t, "needle_estimate", config="stitch2", subtask="EXTRACTION", suture=1,
+                         success=err >= 0, n_measurements=10, compute_s=4.0,
+                         truth={} if err < 0 else {"center_err_mm": 0.5, "tip_err_mm": err,
+                                                   "swage_err_mm": 0.5, "normal_err_deg": 1.0}))
+    if failure:
+        evs.append(event(t, "failure", error_type=failure, detail="", suture=n_ok + 1, subtask="EXTRACTION"))
+    evs.append(event(t, "trial_end", sutures=n_ok, reason=""))
+    return evs
+
+
+def test_table_row_counts_and_rates():
+    trials = [trial(6, 6, None), trial(3, 2, "T"), trial(4, 3, "I", estimates=(0.5, 5.0, -1.0, 1.0))]
+    row = table_row(trials)
+    assert row["trials"] == 3
+    assert row["avg_sutures"] == pytest.approx(13 / 3)
+    assert row["std_sutures"] == pytest.approx(1.5275, abs=1e-3)  # sample std of 6, 3, 4
+    assert row["single_suture_success_rate"] == pytest.approx(100 * 13 / 15)
+    assert row["closure_rate"] == pytest.approx(100 * 11 / 18)
+    assert row["errors"] == {"A": 0, "T": 1, "I": 1, "M": 0, "total": 2}
+    assert row["needle_estimate_success_rate"] == pytest.approx(50.0)  # 0.5 and 1.0 pass
+    assert row["mean_time_per_suture_s"] == pytest.approx(30.0)
+    assert row["sutures_histogram"][6] == 1 and row["sutures_histogram"][3] == 1
+
+
+def test_corrected_failures_are_not_errors():
+    s = summarize_trial(trial(6, 6, None, corrected="A"))
+    assert s.failures == () and s.corrected == 1 and s.sutures == 6
+    row = table_row([trial(6, 6, None, corrected="M")] * 2)
+    assert row["single_suture_success_rate"] == 100.0 and row["errors"]["total"] == 0
+
+
+def test_handback_end_keeps_the_failure():
+    evs = trial(2, 2, "M")[:-1] + [event(9.0, "takeover", operator="a", phase="EXTRACTION", suture=3),
+                                   event(9.0, "handback", operator="a", error_type="M", note="",
+                                         choice="end"),
+                                   event(9.0, "trial_end", sutures=2, reason="")]
+    assert summarize_trial(evs).failures == ("M",)
+
+
+def test_empty_input_gives_zeros_not_nan():
+    row = table_row([])
+    assert row["trials"] == 0 and row["avg_sutures"] == 0.0 and row["closure_rate"] == 0.0
+
+
+def test_event_round_trip_and_validation():
+    e = event(1.5, "approval", operator="ann", plan_hash="h", suture=1)
+    assert Event.from_dict(e.to_dict()) == e
+    with pytest.raises(ValueError):
+        event(1.0, "nonsense")
+    with pytest.raises(ValueError):
+        event(float("nan"), "pause", source="x", phase="IDLE")
+    with pytest.raises(ValueError):
+        event(1.0, "failure", error_type="A", detail=float("inf"))
