@@ -220,8 +220,12 @@ class Session:
                              extra={"previous_run": previous})
 
     def _interrupted_run(self) -> str | None:
+        """The last run in the log if it had been approved to move and never ended."""
         last = self.store.last()
-        if last is None or last.kind in ("trial_end", "console.run_end"):
+        if last is None:
+            return None
+        kinds = {r.kind for r in self.store.records(run_id=last.run_id)}
+        if "trial_end" in kinds or "approval" not in kinds:
             return None
         return last.run_id
 

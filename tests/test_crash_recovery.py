@@ -53,3 +53,102 @@ def test_kill9_during_writes_loses_no_acknowledged_event(tmp_path):
     assert len(acked) > 20
     assert all(have.get(seq) == h for seq, h in acked.items())
     store.close()
+
+
+# --- the whole console killed mid-trial --------------------------------------------------
+
+_SERVER = """
+import sys
+import uvicorn
+from pathlib import Path
+from console.app import ConsoleConfig, create_app
+from tests.console_fakes import FakeRun, fake_bundle
+
+run = FakeRun(step_delay_s=0.01, ticks_per_subtask=100000)
+cfg = ConsoleConfig(db_path=Path(sys.argv[1]), token="crash-token", viser_port=None,
+                    presence_timeout_s=3600.0, build_run=lambda _c: fake_bundle(run))
+uvicorn.run(create_app(cfg), host="127.0.0.1", port=int(sys.argv[2]), log_level="warning")
+"""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(db, port):
+    import httpx
+
+    proc = subprocess.Popen([sys.executable, "-c", _SERVER, str(db), str(port)], cwd=ROOT)
+    base = f"http://127.0.0.1:{port}"
+    end = time.monotonic() + 30
+    while time.monotonic() < end:
+        try:
+            return proc, base, httpx.get(f"{base}/api/status", timeout=1.0).json()
+        except httpx.HTTPError:
+            time.sleep(0.1)
+    proc.kill()
+    raise AssertionError("the console did not start")
+
+
+def _wait(base, pred, timeout=10.0):
+    import httpx
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        s = httpx.get(f"{base}/api/status", timeout=2.0).json()
+        if pred(s):
+            return s
+        time.sleep(0.05)
+    raise AssertionError(f"timed out: {s}")
+
+
+def test_console_killed_mid_trial_comes_back_paused(tmp_path):
+    import httpx
+
+    db, port = tmp_path / "console.db", _free_port()
+    auth = {"Authorization": "Bearer crash-token"}
+    proc, base, _ = _start(db, port)
+    try:
+        s = _wait(base, lambda s: s["phase"] == "AWAITING_APPROVAL")
+        r = httpx.post(f"{base}/api/approve", json={"plan_hash": s["plan"]["hash"]}, headers=auth)
+        acked = {r.json()["seq"]}
+        _wait(base, lambda s: s["phase"] == "PRE_INSERTION")
+        for _ in range(3):  # acknowledged pauses and resumes, then killed while moving
+            acked.add(httpx.post(f"{base}/api/pause").json()["seq"])
+            _wait(base, lambda s: s["phase"] == "PAUSED")
+            acked.add(httpx.post(f"{base}/api/resume", headers=auth).json()["seq"])
+            _wait(base, lambda s: s["phase"] == "PRE_INSERTION")
+        seen = {r["seq"]: r["hash"] for r in httpx.get(f"{base}/api/events").json()["events"]}
+        first_run = s["run_id"]
+        time.sleep(0.2)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+    store = EventStore(db)
+    assert store.verify().ok
+    have = {r.seq: r.hash for r in store.records()}
+    assert acked <= set(have) and all(have[q] == h for q, h in seen.items())
+    store.close()
+
+    proc, base, s = _start(db, _free_port())
+    try:
+        s = _wait(base, lambda s: s["phase"] == "PAUSED")
+        assert s["recovered_from"] == first_run and s["hold_reason"] == "recovery"
+        time.sleep(1.0)  # it stays where it is
+        s = httpx.get(f"{base}/api/status").json()
+        assert s["phase"] == "PAUSED"
+        ev = httpx.get(f"{base}/api/events").json()["events"]
+        assert [e["kind"] for e in ev][:2] == ["console.run_start", "console.recovered"]
+        assert not any(e["kind"] in ("approval", "subtask") for e in ev)
+        # resuming goes back to waiting for an approval, not to motion
+        assert httpx.post(f"{base}/api/resume", headers=auth).status_code == 200
+        s = _wait(base, lambda s: s["phase"] == "AWAITING_APPROVAL")
+        assert httpx.get(f"{base}/api/log/verify").json()["ok"]
+    finally:
+        proc.terminate()
+        proc.wait(10)
