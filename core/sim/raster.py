@@ -98,7 +98,8 @@ class Fragments:
     """The winning tube fragment of each covered pixel, in one camera's frame.
 
     pix: (F,) flat pixel index; alpha: coverage in [0, 1]; depth: Z of the entry point;
-    point, normal: (F, 3) entry point and unit outward normal (camera frame); material;
+    point, normal, tangent: (F, 3) entry point, unit outward normal and unit tube direction
+    (camera frame); material;
     along: arc length along the chain; across: signed offset across the tube in radii.
     """
 
@@ -107,6 +108,7 @@ class Fragments:
     depth: Array
     point: Array
     normal: Array
+    tangent: Array
     material: Array
     along: Array
     across: Array
@@ -304,6 +306,7 @@ def rasterize_capsules(K: Intrinsics, T_cam_world: Array, caps: Capsules, surfac
         depth=tw,
         point=np.stack([hx, hy, hz], axis=1),
         normal=normal,
+        tangent=tg,
         material=caps.material[sw],
         along=caps.s0[sw].astype(f4) + s[w],
         across=across,

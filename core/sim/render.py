@@ -101,6 +101,9 @@ _MAT_KD = np.array([0.55, 0.85, 0.6])
 _MAT_SHININESS = np.array([90.0, 12.0, 25.0])
 _MAT_LABEL = np.array([Label.NEEDLE, Label.THREAD, Label.GRIPPER], np.uint8)
 _BRAID_PITCH_M = 0.0008
+_NEEDLE_SHARPNESS = 400.0  # Kajiya-Kay exponent along the wire (glint length)
+_NEEDLE_SPREAD = 6.0  # exponent across the wire (glint width)
+_SHADOW_STEP = 2  # tube shadows are drawn at 2 pad texels (0.4 mm): they are soft anyway
 
 
 def _specular_weights(specularity: float) -> Array:
@@ -180,6 +183,14 @@ def _lit_pad_texture(
     return out
 
 
+def _pad_homography(K: Intrinsics, T_world_cam: Array, scene: Scene) -> Array:
+    """3x3 map from pad texel (column, row) to image pixel: the plane z = 0 seen by a camera."""
+    hx, hy = scene.pad_size_m[0] / 2.0, scene.pad_size_m[1] / 2.0
+    Rt, o = T_world_cam[:3, :3].T, T_world_cam[:3, 3]
+    H_img_world = K.K @ np.column_stack([Rt[:, 0], Rt[:, 1], -Rt @ o])
+    return H_img_world @ np.array([[TEXEL_M, 0.0, -hx], [0.0, TEXEL_M, -hy], [0.0, 0.0, 1.0]])
+
+
 def _phantom_layer(K: Intrinsics, T_world_cam: Array, scene: Scene) -> _Layer:
     """Render the pad (a homography of its lit texture) and ray cast the ridge, one camera."""
     H, W = K.height, K.width
@@ -195,12 +206,9 @@ def _phantom_layer(K: Intrinsics, T_world_cam: Array, scene: Scene) -> _Layer:
     )
     _, ridge_tex = tissue_textures(ap.texture_seed, tuple(scene.pad_size_m), ridge_extent)
 
-    # The pad plane z = 0 maps to the image by a homography: texel -> world -> image.
     R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
     Rt = R.T
-    H_img_world = K.K @ np.column_stack([Rt[:, 0], Rt[:, 1], -Rt @ o])
-    A = np.array([[TEXEL_M, 0.0, -hx], [0.0, TEXEL_M, -hy], [0.0, 0.0, 1.0]])
-    M = H_img_world @ A
+    M = _pad_homography(K, T_world_cam, scene)
     colour = cv2.warpPerspective(
         pad_lit, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
         borderValue=tuple(float(v) for v in BACKGROUND_RGB),
@@ -400,6 +408,17 @@ def _shade_tubes(frag: Fragments, T_cam_world: Array, scene: Scene) -> Array:
     Hh /= np.maximum(np.sqrt(np.einsum("ij,ij->i", Hh, Hh)), f4(1e-12))[:, None]
     lam = np.maximum(np.einsum("ij,ij->i", n, L), f4(0.0))
     spec = np.maximum(np.einsum("ij,ij->i", n, Hh), f4(0.0)) ** _MAT_SHININESS.astype(f4)[m]
+    # The needle wire is a thin polished fibre: Kajiya-Kay highlights (sharp along the wire,
+    # spread across it), which on a curved wire make a few bright glints, not a streak.
+    wire = m == _NEEDLE
+    if np.any(wire):
+        hw, nw = Hh[wire], n[wire]
+        th = np.einsum("ij,ij->i", frag.tangent[wire], hw)
+        along = np.maximum(f4(1.0) - th * th, f4(0.0)) ** f4(_NEEDLE_SHARPNESS / 2)
+        h_perp = hw - th[:, None] * frag.tangent[wire]
+        h_perp /= np.maximum(np.sqrt(np.einsum("ij,ij->i", h_perp, h_perp)), f4(1e-9))[:, None]
+        across = np.maximum(np.einsum("ij,ij->i", nw, h_perp), f4(0.0)) ** f4(_NEEDLE_SPREAD)
+        spec[wire] = along * across
     I = f4(ap.light_intensity)
     diffuse = I * (f4(AMBIENT) + _MAT_KD.astype(f4)[m] * lam)
     thread = m == _THREAD
@@ -411,12 +430,96 @@ def _shade_tubes(frag: Fragments, T_cam_world: Array, scene: Scene) -> Array:
     return np.minimum(rgb, f4(255.0))
 
 
+@dataclass(frozen=True)
+class _Shadow:
+    """The tubes' shadow on the pad: mask (h, w) uint8 in shadow texels (``_SHADOW_STEP`` pad
+    texels each) at pad-texel offset (x0, y0), and the share of the light it takes away."""
+
+    mask: Array
+    x0: int
+    y0: int
+    strength: float
+
+
+def _tube_shadow(scene: Scene, caps: Capsules) -> _Shadow | None:
+    """Project every capsule from the point light onto the pad plane and draw it, soft-edged."""
+    if len(caps) == 0:
+        return None
+    L = np.asarray(scene.appearance.light_position_m, dtype=float)
+    below = (caps.p0[:, 2] < L[2] - 1e-3) & (caps.p1[:, 2] < L[2] - 1e-3)
+    if not np.any(below):
+        return None
+    hx, hy = scene.pad_size_m[0] / 2.0, scene.pad_size_m[1] / 2.0
+
+    def onto_pad(P: Array) -> tuple[Array, Array]:
+        k = L[2] / (L[2] - P[:, 2])  # magnification from the light
+        xy = L[None, :2] + (P[:, :2] - L[None, :2]) * k[:, None]
+        return (xy + [hx, hy]) / TEXEL_M, k
+
+    a, ka = onto_pad(caps.p0[below])
+    b, kb = onto_pad(caps.p1[below])
+    width = 2.0 * caps.radius[below] * np.maximum(ka, kb) / TEXEL_M
+    h_tex, w_tex = int(np.ceil(2 * hy / TEXEL_M)) + 2, int(np.ceil(2 * hx / TEXEL_M)) + 2
+    pad = 8
+    lo = np.floor(np.minimum(a, b).min(axis=0) - width.max() - pad).astype(int)
+    hi = np.ceil(np.maximum(a, b).max(axis=0) + width.max() + pad).astype(int)
+    x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+    x1, y1 = min(int(hi[0]), w_tex), min(int(hi[1]), h_tex)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    st = _SHADOW_STEP
+    mask = np.zeros((-(-(y1 - y0) // st), -(-(x1 - x0) // st)), np.uint8)
+    a16 = np.round((a - [x0, y0]) * (16 / st)).astype(np.int64)
+    b16 = np.round((b - [x0, y0]) * (16 / st)).astype(np.int64)
+    ok = np.all(np.abs(a16) < 2**28, axis=1) & np.all(np.abs(b16) < 2**28, axis=1)
+    thick = np.maximum(np.round(width / st), 1).astype(int)
+    for (pu, pv), (qu, qv), th in zip(a16[ok].tolist(), b16[ok].tolist(), thick[ok].tolist()):
+        cv2.line(mask, (pu, pv), (qu, qv), 255, th, cv2.LINE_AA, 4)
+    mask = cv2.GaussianBlur(mask, (0, 0), 0.8)
+    # Share of the pad's light that is direct, near the middle of the shadow.
+    c = np.array([(x0 + x1) / 2 * TEXEL_M - hx, (y0 + y1) / 2 * TEXEL_M - hy, 0.0])
+    lam = L[2] / np.linalg.norm(L - c)
+    strength = DIFFUSE * lam / (AMBIENT + DIFFUSE * lam)
+    return _Shadow(mask, x0, y0, float(strength))
+
+
+def _apply_shadow(K: Intrinsics, T_world_cam: Array, scene: Scene, shadow: _Shadow, colour: Array, labels: Array) -> None:
+    """Darken the pad pixels under the tubes' shadow (warped from pad texels), in place."""
+    st = _SHADOW_STEP
+    M = _pad_homography(K, T_world_cam, scene) @ np.array(
+        [[st, 0, shadow.x0 + (st - 1) / 2], [0, st, shadow.y0 + (st - 1) / 2], [0, 0, 1.0]]
+    )
+    h, w = shadow.mask.shape
+    corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], float) @ M.T
+    if np.any(corners[:, 2] <= 0):
+        return
+    uv = corners[:, :2] / corners[:, 2:]
+    u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int), 0)
+    u1 = min(int(np.ceil(uv[:, 0].max())) + 1, K.width)
+    v1 = min(int(np.ceil(uv[:, 1].max())) + 1, K.height)
+    if u1 <= u0 or v1 <= v0:
+        return
+    M_box = np.array([[1.0, 0, -u0], [0, 1.0, -v0], [0, 0, 1.0]]) @ M
+    m = cv2.warpPerspective(shadow.mask, M_box, (u1 - u0, v1 - v0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    rows, cols = np.nonzero(m)
+    rows += v0
+    cols += u0
+    on_pad = labels[rows, cols] == Label.PAD
+    rows, cols = rows[on_pad], cols[on_pad]
+    factor = 1.0 - np.float32(shadow.strength / 255.0) * m[rows - v0, cols - u0].astype(np.float32)
+    colour[rows, cols] *= factor[:, None]
+
+
 # ----------------------------------------------------------------------------- public API
-def _render_camera(K: Intrinsics, T_world_cam: Array, scene: Scene, caps: Capsules) -> _Layer:
+def _render_camera(
+    K: Intrinsics, T_world_cam: Array, scene: Scene, caps: Capsules, shadow: _Shadow | None
+) -> _Layer:
     base = _cached_layer(K, T_world_cam, scene)
     colour = base.colour.copy()
     depth = base.depth.copy()
     labels = base.labels.copy()
+    if shadow is not None:
+        _apply_shadow(K, T_world_cam, scene, shadow, colour, labels)
     T_cam_world = np.linalg.inv(T_world_cam)
     frag = rasterize_capsules(K, T_cam_world, caps, base.depth)
     if frag is not None:
@@ -434,8 +537,9 @@ def render_clean(rig: StereoRig, scene: Scene, n_sutures: int = 6) -> CleanPair:
     """Noise-free stereo images of ``scene`` and the frame's ground truth."""
     K = rig.intrinsics
     caps = _scene_capsules(scene)
-    left = _render_camera(K, rig.T_world_left, scene, caps)
-    right = _render_camera(K, rig.T_world_right, scene, caps)
+    shadow = _tube_shadow(scene, caps)
+    left = _render_camera(K, rig.T_world_left, scene, caps, shadow)
+    right = _render_camera(K, rig.T_world_right, scene, caps, shadow)
     T_lw = rig.T_left_world
     truth = FrameTruth(
         depth_left=left.depth,
