@@ -54,6 +54,7 @@ from core.robot import (
     OperatingState,
     PoseStamped,
     RobotFault,
+    TimeDriver,
     check_pose,
 )
 from core.sim import kinematic_error as ke
@@ -188,7 +189,9 @@ class SimDVRK:
 
     ``rng`` drives the repeatability noise; the arms' error constants are fixed per unit
     (``ARM_UNIT_SEEDS``) unless ``error_params`` is given. Arms start DISABLED at home;
-    :meth:`ready` enables and homes both.
+    :meth:`ready` enables and homes both. ``driver`` defaults to :class:`FastForward`; a
+    real-time driver steps :meth:`step` from its thread while holding the same lock that
+    is passed here as ``guard`` (``SimDVRK(rng, guard=rt.lock, driver=rt)``).
     """
 
     def __init__(
@@ -200,6 +203,7 @@ class SimDVRK:
         T_world_home: dict[str, Array] | None = None,
         error_params: dict[str, ke.KinematicErrorParams] | None = None,
         guard: ContextManager | None = None,
+        driver: TimeDriver | None = None,
     ) -> None:
         if not tick_s > 0:
             raise ValueError(f"tick_s must be positive, got {tick_s}")
@@ -227,7 +231,7 @@ class SimDVRK:
             T = check_pose(self._T_base_home[n], f"{n} home pose")
             self._check_workspace(T[:3, 3], f"{n} home pose")
             self._arms[n] = _Arm(n, T.copy(), ke.initial_state(self.error_params[n], T[:3, 3]))
-        self.driver = FastForward(self)
+        self.driver: TimeDriver = driver if driver is not None else FastForward(self)
         self.psms = {n: SimPSM(self, n) for n in ARM_NAMES}
 
     # ----------------------------------------------------------------- frames and truth
