@@ -301,3 +301,36 @@ def test_stitch_bench_render_prints_a_table_and_writes_json(tmp_path, capsys):
     assert "suture frames" in text and "new phantom" in text and "median" in text
     data = json.loads(out.read_text())
     assert data["median_ms"] > 0 and data["workloads"]["new phantom"]["total"]["n"] == 2
+
+
+def test_the_ridge_hides_the_part_of_the_needle_inside_the_tissue():
+    s = parse_scenario("camera: {width: 640, height: 480, focal_px: 800}")
+    rig = rig_from_camera(s.camera)
+    scene = make_scene(s, np.random.default_rng(0))
+    # A full circle across the wound (normal along y), centred on the ridge top: its lower
+    # half runs through the ridge and below the pad.
+    from core.geometry import make_T
+
+    R = np.column_stack([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    needle = dataclasses.replace(scene.needle, T_world_needle=make_T(R, np.array([0.0, 0.0, scene.wound.height_m])), arc_rad=2 * np.pi)
+    c = render_clean(rig, dataclasses.replace(scene, needle=needle, grippers=(), thread=None))
+    t = c.truth
+    P = _deproject_left(rig, t.labels_left == Label.NEEDLE, t.depth_left)
+    P_world = transform_points(rig.T_world_left, P)
+    inside = (np.abs(P_world[:, 0]) < scene.wound.width_m / 2 - 1e-3) & (P_world[:, 2] < scene.wound.height_m - 1e-3)
+    assert len(P) > 100 and not inside.any()
+    assert P_world[:, 2].min() > -1e-4  # nor is any of it seen through the pad
+    assert (P_world[:, 2] > scene.wound.height_m).any()
+
+
+def test_a_shaft_passing_beside_the_camera_is_clipped_not_dropped():
+    s = parse_scenario("camera: {width: 320, height: 240, focal_px: 400}")
+    rig = rig_from_camera(s.camera)
+    scene = make_scene(s, np.random.default_rng(0))
+    cam = rig.T_world_left[:3, 3]
+    # A gripper whose shaft runs from near the wound to well behind the camera.
+    from core.sim.world import parked_gripper
+
+    g = parked_gripper("g2", np.array([0.01, 0.0, 0.03]), (np.array([0.01, 0.0, 0.03]) - (cam + [0.0, 0.0, 0.1])), 0.0)
+    c = render_clean(rig, dataclasses.replace(scene, grippers=(g,)))
+    assert (c.truth.labels_left == Label.GRIPPER).sum() > 500

@@ -207,11 +207,18 @@ def rasterize_capsules(K: Intrinsics, T_cam_world: Array, caps: Capsules, surfac
     Rm, tv = T_cam_world[:3, :3], T_cam_world[:3, 3]
     q0 = caps.p0 @ Rm.T + tv
     q1 = caps.p1 @ Rm.T + tv
-    keep = (q0[:, 2] > 0.01) & (q1[:, 2] > 0.01)
+    # Clip at a near plane (a tool passing beside the camera), drop what is wholly behind it.
+    near = 0.01
+    keep = (q0[:, 2] > near) | (q1[:, 2] > near)
     if not np.any(keep):
         return None
     caps = Capsules(*(getattr(caps, f)[keep] for f in Capsules.__dataclass_fields__))
     q0, q1 = q0[keep], q1[keep]
+    for a, b in ((q0, q1), (q1, q0)):
+        cut = a[:, 2] < near
+        if np.any(cut):
+            f = (near - a[cut, 2]) / (b[cut, 2] - a[cut, 2])
+            a[cut] = a[cut] + f[:, None] * (b[cut] - a[cut])
     q0, q1, caps = _split_long(q0, q1, caps, K)
     fx, fy, cx, cy = K.fx, K.fy, K.cx, K.cy
     W, H = K.width, K.height
