@@ -136,7 +136,7 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
     driver = RealTimeDriver(speed=config.speed)
     run = SutureRun(
         scenario, trial_config(config.extra.get("trial_config", "stitch2")), scenario.seed,
-        _perception(), model_perception_time=False, sim_guard=driver.lock,
+        _perception(scenario), model_perception_time=False, sim_guard=driver.lock,
     )
     run.sim.driver = driver
     run.robot = dc.replace(run.robot, driver=driver)
@@ -239,11 +239,12 @@ class SimView:
         )
 
 
-def _perception() -> Any:
+def _perception(scenario: Any) -> Any:
     """The paper's perception pipeline (stereo alignment + needle EKF) behind the run's port."""
-    from core.control.perception import PipelinePerception
+    from core.control.runner import PipelinePerception
+    from core.sim.world import rig_from_camera
 
-    return PipelinePerception()
+    return PipelinePerception.default(rig_from_camera(scenario.camera), scenario)
 
 
 def create_app(config: ConsoleConfig) -> FastAPI:

@@ -298,7 +298,10 @@ class Session:
         return self.phase in ("DONE", "ABORTED")
 
     def _may_step(self) -> bool:
-        """Tick the run unless it waits for a person (approval, pause, take-over) or ended."""
+        """Tick the run unless it waits for a person (approval, pause, failure, take-over);
+        an ended run is ticked until it has closed its trial (``trial_end``)."""
+        if self.terminal:
+            return not getattr(self.run, "finished", True)
         return self.phase not in _WAITING
 
     def _moving(self) -> bool:

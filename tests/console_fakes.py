@@ -52,6 +52,10 @@ class FakeRun:
             np.array([[0.0, -0.035, 0.01], [0.0, 0.035, 0.01]]),
         )
 
+    @property
+    def finished(self) -> bool:
+        return self.state.terminal
+
     def hash_for(self, suture: int) -> str:
         """Each suture's plan has its own hash (the plan changes as the wound closes)."""
         return self.plan_hash if suture == 1 else f"{suture:02x}" * 32
