@@ -78,6 +78,47 @@ class Perception(Protocol):
         ...
 
 
+class PipelinePerception:
+    """The real perception: the 3D suture alignment and the 6D needle pose estimator, on
+    images only (they never see the simulator's state).
+
+    ``needle_segmenter`` is the needle U-Net (``core.segmentation.unet.UNetSegmenter``);
+    the needle's radius is its known specification (the paper's assumption 1).
+    """
+
+    def __init__(self, rig: StereoRig, planner: Any, needle_segmenter: Any, needle_radius_m: float,
+                 clock: Callable[[], float] | None = None) -> None:
+        self.rig, self.planner, self.segmenter = rig, planner, needle_segmenter
+        self.radius_m = needle_radius_m
+        self.clock = clock
+        self.timings_ms: list[dict[str, float]] = []
+
+    @classmethod
+    def default(cls, rig: StereoRig, scenario: Scenario, clock: Callable[[], float] | None = None
+                ) -> "PipelinePerception":
+        """SGBM alignment for the scenario's camera distance and the shipped U-Net weights."""
+        from core.alignment import SuturePlanner
+        from core.segmentation.unet import load_segmenter
+
+        d = scenario.camera.distance_m
+        planner = SuturePlanner.default(rig, 0.7 * d, 1.4 * d)
+        return cls(rig, planner, load_segmenter(), scenario.needle.radius_m, clock)
+
+    def plan(self, left: Array, right: Array, n: int, rng: np.random.Generator) -> SuturePlan:
+        return self.planner.plan(left, right, self.rig, n, rng)
+
+    def needle(self, frames: Callable[[int], Sequence[Frame]], config: str,
+               rng: np.random.Generator) -> tuple[NeedleResult, int]:
+        from core.needle.pipeline import estimate_needle, pipeline_config
+
+        cfg = pipeline_config(config, radius_m=self.radius_m)
+        k = cfg.n_measurements
+        est = estimate_needle(frames(k), self.rig, self.segmenter, cfg, rng, self.clock)
+        if self.clock is not None:
+            self.timings_ms.append(dict(est.timings_ms))
+        return est.result, k
+
+
 @dataclass(frozen=True)
 class TrialConfig:
     """One row of Table I: perception configuration, thread management, alignment, corrections."""
