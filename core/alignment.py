@@ -86,6 +86,7 @@ class AlignmentConfig:
     # needle or an instrument crossing the wound), since the wound continues under it.
     end_gap_m: float = 0.002
     occluder_margin_m: float = 0.002  # "nearer" means by at least this much
+    end_trim_m: float = 0.0005  # each end is read 0.5 mm inside the run (see _robust_end)
     min_points: int = 50  # per segmented cloud
     min_spacing_m: float = 0.003  # closer sutures than this cannot be placed distinctly
     max_plane_angle_rad: float = float(np.deg2rad(15.0))  # top vs pad: the wound is flat
@@ -298,6 +299,8 @@ def fit_centreline(
         t = np.concatenate([t, fit.parameters(top.project(on_top))])
     t = np.sort(t)
     t0, t1 = _longest_run(t, _gaps_to_keep(t, fit, cfg, visibility))
+    run = t[(t >= t0) & (t <= t1)]
+    t0, t1 = _robust_end(run, cfg.end_trim_m), -_robust_end(-run[::-1], cfg.end_trim_m)
     if visibility is not None:
         for name, t_end, sign in (("near", t0, -1.0), ("far", t1, 1.0)):
             _check_end_visible(fit, t_end, sign, cfg, visibility, name)
@@ -555,7 +558,11 @@ def plan_from_images(
     left, right = to_gray(left_rgb), to_gray(right_rgb)
     roi_left = roi_right = None
     if coarse_backend is not None:
-        roi_left, roi_right = locate_wound(left_rgb, right_rgb, rig, coarse_backend, segmenter, rng)
+        roi_left, roi_right, (d_lo, d_hi) = locate_wound(
+            left_rgb, right_rgb, rig, coarse_backend, segmenter, rng
+        )
+        if isinstance(backend, SgbmBackend):
+            backend = backend.narrowed(d_lo, d_hi)
     disparity = backend.compute(left, right, roi_left)
     disparity_right = right_view_disparity(backend, left, right, roi_right)
     return plan_from_disparity(left_rgb, disparity, rig, segmenter, n, rng, cfg, disparity_right)
@@ -569,9 +576,11 @@ def locate_wound(
     segmenter: WoundSegmenter,
     rng: np.random.Generator,
     scale: float = 0.5,
-) -> tuple[Roi, Roi]:
+    disparity_margin_px: float = 8.0,
+) -> tuple[Roi, Roi, tuple[float, float]]:
     """Regions of the left and right images (full resolution) that hold the wound and enough
-    pad around it for the pad plane, found on images resized by ``scale``."""
+    pad around it for the pad plane, and the span of (full-resolution) disparities in them,
+    found on images resized by ``scale``."""
     small = scaled_rig(rig, scale)
     L, R = resize_image(left_rgb, small), resize_image(right_rgb, small)
     disparity = coarse_backend.compute(to_gray(L), to_gray(R))
@@ -580,8 +589,6 @@ def locate_wound(
     except ValueError as exc:
         raise AlignmentError(str(exc)) from exc
     ys, xs = np.nonzero(masks.surface)
-    d = disparity[ys, xs]
-    d = d[np.isfinite(d)]
     K = rig.intrinsics
     x0, x1 = xs.min() / scale, (xs.max() + 1) / scale
     y0, y1 = ys.min() / scale, (ys.max() + 1) / scale
@@ -589,11 +596,16 @@ def locate_wound(
     mx = max(48.0, 1.5 * (x1 - x0))
     my = 48.0
     roi_l = _int_roi(x0 - mx, y0 - my, x1 + mx, y1 + my, K.width, K.height)
-    # The same region in the right image sits one disparity to the left (a span of them:
-    # the pad beside the ridge is farther, so allow for its smaller disparity too).
-    d_lo, d_hi = (np.quantile(d, [0.01, 0.99]) / scale) if len(d) else (0.0, 0.0)
-    roi_r = _int_roi(roi_l[0] - d_hi - mx, roi_l[1], roi_l[2] - d_lo + mx, roi_l[3], K.width, K.height)
-    return roi_l, roi_r
+    sx0, sy0, sx1, sy1 = (int(v * scale) for v in roi_l)
+    d = disparity[sy0:sy1, sx0:sx1]
+    d = d[np.isfinite(d)] / scale
+    if len(d) == 0:
+        raise AlignmentError("no usable depth around the wound")
+    d_lo, d_hi = np.quantile(d, [0.005, 0.995])
+    d_lo, d_hi = float(d_lo - disparity_margin_px), float(d_hi + disparity_margin_px)
+    # The same region in the right image sits one disparity to the left.
+    roi_r = _int_roi(roi_l[0] - d_hi, roi_l[1], roi_l[2] - d_lo, roi_l[3], K.width, K.height)
+    return roi_l, roi_r, (d_lo, d_hi)
 
 
 def _int_roi(x0: float, y0: float, x1: float, y1: float, w: int, h: int) -> Roi:
@@ -636,6 +648,24 @@ def _subsample(points: Array, k: int, rng: np.random.Generator) -> Array:
     if len(points) <= k:
         return points
     return points[rng.choice(len(points), size=k, replace=False)]
+
+
+def _robust_end(t_sorted: Array, trim: float, window: float = 0.004) -> float:
+    """The start of a sorted run of line coordinates, insensitive to its outermost points.
+
+    Depth noise scatters the last points a few tenths of a mm past a real end, so the
+    minimum overshoots. With rho the points' density per metre near the end, the k-th point
+    (k = rho * trim) lies k / rho past the end on average: step back from it by that much.
+    """
+    span = min(window, float(t_sorted[-1] - t_sorted[0]))
+    n = int(np.searchsorted(t_sorted, t_sorted[0] + span, side="right"))
+    if span <= 0 or n < 10:
+        return float(t_sorted[0])
+    rho = n / span
+    k = int(round(rho * trim))
+    if k < 1:
+        return float(t_sorted[0])
+    return float(t_sorted[k] - (k + 0.5) / rho)
 
 
 def _longest_run(t_sorted: Array, breaks: Array) -> tuple[float, float]:

@@ -273,17 +273,28 @@ def _msac_select(residuals, n_hyp: int, n_pts: int, threshold: float) -> int:
     return int(np.argmin(costs))
 
 
-def _lstsq_plane_or_none(P: Array) -> tuple[Array, Array | None, float]:
+def _principal_axes(P: Array) -> tuple[Array, Array, Array]:
+    """Centroid, singular values (descending) and right singular vectors (rows) of P - c.
+
+    Via the D x D scatter matrix rather than an SVD of the (N, D) data: the same answer
+    for well-conditioned data (relative to the points' spread) at a fraction of the cost.
+    """
     c = P.mean(axis=0)
-    _, s, Vt = np.linalg.svd(P - c, full_matrices=False)
-    if len(s) < 3 or s[1] <= 1e-9 * max(s[0], 1e-300):
+    Q = P - c
+    evals, evecs = np.linalg.eigh(Q.T @ Q)
+    order = np.argsort(evals)[::-1]
+    return c, np.sqrt(np.maximum(evals[order], 0.0)), evecs[:, order].T
+
+
+def _lstsq_plane_or_none(P: Array) -> tuple[Array, Array | None, float]:
+    c, s, Vt = _principal_axes(P)
+    if s[1] <= 1e-6 * max(s[0], 1e-300):
         return c, None, 0.0
     return c, Vt[2], float(s[2])
 
 
 def _lstsq_line_or_none(P: Array) -> tuple[Array, Array | None]:
-    c = P.mean(axis=0)
-    _, s, Vt = np.linalg.svd(P - c, full_matrices=False)
+    c, s, Vt = _principal_axes(P)
     if s[0] <= 1e-12:
         return c, None
     return c, _canonical_sign(Vt[0])

@@ -15,7 +15,7 @@ camera frame, metres.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol, runtime_checkable
 
 import cv2
@@ -126,7 +126,7 @@ class SgbmBackend:
         p = self.params
         cn_bs2 = p.block_size * p.block_size
         return cv2.StereoSGBM.create(
-            minDisparity=p.min_disparity,
+            minDisparity=0,  # the offset is applied by cropping (see compute)
             numDisparities=p.num_disparities,
             blockSize=p.block_size,
             P1=8 * cn_bs2,
@@ -151,35 +151,49 @@ class SgbmBackend:
         x0, y0, x1, y1 = (0, 0, w, h) if roi is None else _clip_roi(roi, w, h)
         p = self.params
         lr = p.lr_max_diff >= 0
-        # Matching a left column u needs right columns down to u - max_disparity (and the
-        # right-to-left pass, left columns up to u + num_disparities); the block and the SGM
-        # paths need a little context around the crop.
-        m = p.block_size
-        xs, ys = max(0, x0 - p.max_disparity - m), max(0, y0 - m)
-        xe, ye = min(w, x1 + m + (p.num_disparities if lr else 0)), min(h, y1 + m)
+        # Search d = min_disparity + d' with d' in [0, num): crop the right image shifted by
+        # min_disparity and match with OpenCV's minDisparity = 0, so the columns no match can
+        # reach are never computed. A left column u needs left context down to u - num (the
+        # first num columns of a crop cannot match) and, for the right-to-left pass, up to
+        # u + num; blocks and SGM paths need a little context around the crop.
+        m, dmin, num = p.block_size, p.min_disparity, p.num_disparities
+        xs, ys = max(dmin, x0 - num - m), max(0, y0 - m)
+        xe, ye = min(w, x1 + m + (num if lr else 0)), min(h, y1 + m)
+        out = np.full((h, w), np.nan, dtype=np.float32)
+        if xe - xs <= num:
+            return out  # nothing in the region can have a disparity in the searched range
         L = np.ascontiguousarray(left[ys:ye, xs:xe])
-        R = np.ascontiguousarray(right[ys:ye, xs:xe])
+        R = np.ascontiguousarray(right[ys:ye, xs - dmin : xe - dmin])
         cv2.setNumThreads(p.threads)
         matcher = self._matcher()
-        disp = _fixed_to_float(matcher.compute(L, R), p.min_disparity)
+        disp = _fixed_to_float(matcher.compute(L, R))
         if lr:
             # The right view's disparity: match the mirrored pair (right becomes the reference).
-            disp_r = _fixed_to_float(matcher.compute(R[:, ::-1].copy(), L[:, ::-1].copy())[:, ::-1], p.min_disparity)
+            disp_r = _fixed_to_float(matcher.compute(R[:, ::-1].copy(), L[:, ::-1].copy())[:, ::-1])
             disp = _lr_consistent(disp, disp_r, p.lr_max_diff)
-        crop = disp[y0 - ys : y1 - ys, x0 - xs : x1 - xs]
+        cx0, cx1 = max(x0, xs), x1
+        crop = disp[y0 - ys : y1 - ys, cx0 - xs : cx1 - xs] + np.float32(dmin)
         if p.min_texture > 0:
             # SGM still "matches" flat regions (a black frame, a blown-out highlight) because
             # every disparity costs the same there; refuse matches without texture instead.
-            crop[_local_std(left[y0:y1, x0:x1], p.block_size) < p.min_texture] = np.nan
-        out = np.full((h, w), np.nan, dtype=np.float32)
-        out[y0:y1, x0:x1] = crop
+            crop[_local_std(left[y0:y1, cx0:cx1], p.block_size) < p.min_texture] = np.nan
+        out[y0:y1, cx0:cx1] = crop
         return out
 
+    def narrowed(self, d_lo: float, d_hi: float) -> "SgbmBackend":
+        """The same matcher searching only disparities d_lo..d_hi (px), e.g. those a coarse
+        pass found around the region of interest; never wider than this backend's range."""
+        p = self.params
+        lo = max(p.min_disparity, int(np.floor(d_lo)))
+        hi = min(p.max_disparity, int(np.ceil(d_hi)))
+        num = max(16, int(np.ceil((hi - lo + 1) / 16.0)) * 16)
+        return SgbmBackend(replace(p, min_disparity=lo, num_disparities=num))
 
-def _fixed_to_float(raw: NDArray[np.int16], min_disparity: int) -> NDArray[np.float32]:
-    """OpenCV's 4-bit fixed-point disparity -> float px, NaN where it marks no match."""
+
+def _fixed_to_float(raw: NDArray[np.int16]) -> NDArray[np.float32]:
+    """OpenCV's 4-bit fixed-point disparity (minDisparity 0) -> float px, NaN for no match."""
     out = raw.astype(np.float32) / 16.0
-    out[raw < min_disparity * 16] = np.nan
+    out[raw < 0] = np.nan
     return out
 
 

@@ -15,26 +15,10 @@ DEPTH_RANGE = (0.7, 1.4)
 
 def register(add) -> None:
     p = add(None, "plan", "render a scenario, plan the sutures from its stereo pair, print the plan")
-    p.add_argument("--scenario", type=Path, help="scenario YAML (default: all defaults)")
+    p.add_argument("--scenario", help="scenario YAML (default: all defaults)")
     p.add_argument("--out", type=Path, help="write plan.json and overlay.png into this folder")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.set_defaults(func=run)
-
-
-def load_scenario(path: Path | None):
-    """The scenario in ``path`` (all defaults when None); a clear UserError if unusable."""
-    from core.scenario import ScenarioError, parse_scenario, scenario_from_dict
-
-    if path is None:
-        return scenario_from_dict(None)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise UserError(f"cannot read scenario {path}: {exc.strerror}") from exc
-    try:
-        return parse_scenario(text)
-    except ScenarioError as exc:
-        raise UserError(f"{path}: {exc}") from exc
 
 
 def planner_for(scenario, rig):
@@ -108,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from core.alignment import AlignmentError
+
+    from console.commands.render import load_scenario
 
     scenario = load_scenario(args.scenario)
     seed = scenario.seed if args.seed is None else args.seed

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from core.camera import StereoRig
 from core.fitting import PlaneFit, fit_plane_ransac
 from core.geometry import Array
-from core.stereo import to_gray
+from core.stereo import points_from_disparity, to_gray
 
 Mask = NDArray[np.bool_]
 
@@ -78,7 +78,7 @@ class GeometricSegmenterConfig:
     band_m: float = 0.0015  # half-width of the top-surface height band
     dark_ratio: float = 0.45  # the cut is darker than this fraction of the surface around it
     min_region_px: int = 200  # smaller raised regions are not a wound
-    min_elongation: float = 2.5  # length / width of the top surface region
+    min_elongation: float = 1.5  # length / width of the top surface region in the image (foreshortened)
     pad_margin_px: int = 6  # phantom pixels kept this far from the wound's edge
     max_fit_points: int = 20000
     iterations: int = 200
@@ -98,10 +98,15 @@ class GeometricWoundSegmenter:
         rng: np.random.Generator,
     ) -> WoundMasks:
         cfg = self.cfg
-        P, valid = _pixel_points(disparity, rig)
-        pad = self.fit_pad(P[valid], rng)
+        d = np.asarray(disparity)
+        K = rig.intrinsics
+        if d.shape != (K.height, K.width):
+            raise ValueError(f"disparity {d.shape} does not match the rig's {K.height}x{K.width} camera")
+        valid = np.isfinite(d) & (d > 0)
+        P = points_from_disparity(d, rig, valid)  # row-major order, as np.nonzero(valid)
+        pad = self.fit_pad(P, rng)
         height = np.full(valid.shape, np.nan)
-        height[valid] = pad.signed_distance(P[valid])
+        height[valid] = pad.signed_distance(P)
         surface = self.top_surface(height)
         centre = self.centre_cut(to_gray(left_rgb), surface)
         keep_off = cv2.dilate(
@@ -176,21 +181,6 @@ class GeometricWoundSegmenter:
         if centre.sum() < 20:
             raise SegmentationError("no wound centre found: no dark cut along the raised surface")
         return centre
-
-
-def _pixel_points(disparity: NDArray[np.float32], rig: StereoRig) -> tuple[Array, Mask]:
-    """(H, W, 3) left-frame points (NaN where invalid) and the (H, W) validity mask."""
-    d = np.asarray(disparity, dtype=np.float64)
-    K = rig.intrinsics
-    if d.shape != (K.height, K.width):
-        raise ValueError(f"disparity {d.shape} does not match the rig's {K.height}x{K.width} camera")
-    valid = np.isfinite(d) & (d > 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        Z = np.where(valid, K.fx * rig.baseline_m / d, np.nan)
-    u = np.arange(K.width, dtype=np.float64)[None, :]
-    v = np.arange(K.height, dtype=np.float64)[:, None]
-    P = np.stack([(u - K.cx) / K.fx * Z, (v - K.cy) / K.fy * Z, Z], axis=-1)
-    return P, valid
 
 
 def _with_collinear_pieces(lab: NDArray[np.int32], stats: NDArray, best: int, min_px: int) -> Mask:
