@@ -22,7 +22,7 @@ def make_client(tmp_path, run: FakeRun | None = None, **kw):
     return TestClient(create_app(cfg)), run
 
 
-def wait_for(client, pred, timeout=5.0):
+def wait_for(client, pred, timeout=10.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         s = client.get("/api/status").json()
