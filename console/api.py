@@ -272,6 +272,47 @@ async def _invalid(_request: Request, exc: RequestValidationError) -> JSONRespon
     return JSONResponse(status_code=422, content={"detail": errors})
 
 
+def api_docs_html(spec: dict[str, Any]) -> str:
+    """The OpenAPI document as one self-contained page (Swagger UI would need a CDN)."""
+    from html import escape
+
+    def schema_rows(ref: str | None) -> str:
+        if not ref:
+            return ""
+        sch = spec.get("components", {}).get("schemas", {}).get(ref.rsplit("/", 1)[-1], {})
+        rows = []
+        for name, f in sch.get("properties", {}).items():
+            lim = ", ".join(f"{k} {f[k]}" for k in ("minimum", "maximum", "exclusiveMinimum",
+                            "exclusiveMaximum", "minLength", "maxLength", "pattern", "enum") if k in f)
+            rows.append(f"<tr><td><code>{escape(name)}</code></td><td>{escape(str(f.get('type', '')))}"
+                        f"</td><td>{escape(lim)}</td><td>{escape(f.get('description', ''))}</td></tr>")
+        return "<table><tr><th>field</th><th>type</th><th>limits</th><th></th></tr>" + "".join(rows) + "</table>"
+
+    parts = [f"<h1>{escape(spec['info']['title'])} API</h1><p>{escape(spec['info'].get('description', ''))}</p>",
+             "<p>Machine-readable: <a href='/openapi.json'>/openapi.json</a>. Live state: WebSocket "
+             "<code>/api/ws</code> (send <code>{\"type\":\"auth\",\"token\":...}</code>, then heartbeats).</p>"]
+    for path, ops in spec["paths"].items():
+        for method, op in ops.items():
+            body = op.get("requestBody", {}).get("content", {}).get("application/json", {}).get("schema", {})
+            ref = body.get("$ref") or next((a.get("$ref") for a in body.get("anyOf", []) if "$ref" in a), None)
+            auth = ("no token needed (logged with who sent it)" if path.endswith("/pause")
+                    else "needs the operator token" if op.get("security") else "")
+            params = ", ".join(f"{p['name']}" for p in op.get("parameters", []))
+            parts.append(
+                f"<h3><code>{method.upper()} {escape(path)}</code> {escape(op.get('summary', ''))}</h3>"
+                f"<p>{escape(op.get('description', '') or '')}</p>"
+                + (f"<p>query: <code>{escape(params)}</code></p>" if params else "")
+                + (f"<p><b>{auth}</b></p>" if auth else "") + schema_rows(ref))
+    style = ("body{font-family:sans-serif;max-width:60rem;margin:1rem auto;padding:0 1rem}"
+             "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 6px;font-size:.85rem}")
+    return f"<!doctype html><meta charset=utf-8><title>stitch API</title><style>{style}</style>" + "".join(parts)
+
+
 def install(app: FastAPI) -> None:
     app.include_router(router)
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> Response:
+        return Response(api_docs_html(app.openapi()), media_type="text/html")
+
     app.add_exception_handler(RequestValidationError, _invalid)

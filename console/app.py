@@ -309,6 +309,8 @@ def create_app(config: ConsoleConfig) -> FastAPI:
             "from anyone and logged. Live state on the WebSocket `/api/ws`."
         ),
         lifespan=lifespan,
+        docs_url=None,  # Swagger UI and ReDoc load from a CDN: served offline by api.install
+        redoc_url=None,
     )
     api.install(app)
 

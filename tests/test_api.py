@@ -185,3 +185,12 @@ def test_websocket_live_state_and_auth(client):
         while (msg := ws.receive_json())["type"] != "event" or msg["record"]["kind"] != "console.pause_request":
             pass
     assert client.get("/api/status").json()["operators"] == 0
+
+
+def test_api_docs_page_is_offline_and_lists_every_call(client):
+    page = client.get("/docs")
+    assert page.status_code == 200
+    assert "cdn" not in page.text.lower() and "<script" not in page.text
+    for p in ("/api/approve", "/api/pause", "/api/handback", "/api/metrics"):
+        assert p in page.text
+    assert "maximum 20.0" in page.text  # the speed limits are documented
