@@ -1,0 +1,217 @@
+"""`stitch bench trials`: the paper's Table I experiment in simulation.
+
+Every configuration runs the same ``--trials`` scenes (trial k uses seed S + k, so the
+methods are compared on identical starts), each a full headless suturing trial: the real
+perception on rendered images, the calibrated simulated dVRK, the task physics, the
+scripted supervisor for the "+ k corrections" rows. Prints Table I beside the paper's
+figures, writes a histogram of sutures per method (the paper's figure) as PNG and, with
+``--json OUT``, the metrics per configuration (exactly the issue's keys) plus ``_meta``
+(seed, scenario, histograms, wall times).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from console.errors import UserError
+
+DEFAULT_CONFIGS = "stitch1,stitch1+2,no-thread,no-ekf,stitch2,stitch2+1,stitch2+2"
+JSON_KEYS = ("avg_sutures", "std_sutures", "single_suture_success_rate", "closure_rate",
+             "mean_time_per_suture_s", "errors", "needle_estimate_success_rate")
+
+
+def register(add) -> None:
+    p = add("bench", "trials", "Table I: suturing trials per method, with error types and a histogram")
+    p.add_argument("--scenario", type=Path, default=None, metavar="FILE", help="scenario YAML (default: defaults)")
+    p.add_argument("--trials", type=int, default=15, help="trials per configuration")
+    p.add_argument("--seed", type=int, default=0, help="trial k uses seed S + k")
+    p.add_argument("--configs", default=DEFAULT_CONFIGS, help="comma-separated configurations")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the metrics here")
+    p.add_argument("--png", type=Path, default=None, metavar="OUT",
+                   help="histogram PNG (default: next to --json, else trials_histogram.png)")
+    p.add_argument("--events", type=Path, default=None, metavar="OUT",
+                   help="write every trial's events as JSON lines")
+    p.set_defaults(func=run)
+
+
+# --- worker side (one process: perception and calibration loaded once) ---------------------
+
+_WORKER: dict = {}
+
+
+def _init_worker(scenario_dict: dict) -> None:
+    import cv2
+
+    from core.calibration_model import load_corrections
+    from core.control.runner import PipelinePerception
+    from core.scenario import scenario_from_dict
+    from core.sim.world import rig_from_camera
+
+    cv2.setNumThreads(1)
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    scenario = scenario_from_dict(scenario_dict)
+    rig = rig_from_camera(scenario.camera)
+    _WORKER.update(scenario=scenario, perception=PipelinePerception.default(rig, scenario),
+                   corrections=load_corrections())
+
+
+def _run_one(job: tuple[str, int]) -> tuple[str, int, list[dict], float]:
+    from core.control.runner import SutureRun, trial_config
+
+    name, seed = job
+    t0 = time.perf_counter()
+    run = SutureRun(_WORKER["scenario"], trial_config(name), seed, _WORKER["perception"],
+                    corrections=_WORKER["corrections"], auto_approve=True)
+    events = run.run_to_end()
+    return name, seed, [e.to_dict() for e in events], time.perf_counter() - t0
+
+
+# --- the table and the figure ------------------------------------------------------------------
+
+
+def _fmt(v, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def format_table(rows: dict[str, dict], paper: dict[str, dict]) -> str:
+    head = (f"{'method':<11} {'sutures':>13} {'succ %':>13} {'closure %':>13} {'s/suture':>15} "
+            f"{'A':>5} {'T':>5} {'I':>5} {'M':>5} {'total':>7} {'estimate %':>13}")
+    lines = [head, "  (ours | paper)", "-" * len(head)]
+    for name, r in rows.items():
+        p = paper.get(name, {})
+        pe = p.get("errors", {})
+
+        def pair(key, spec, r=r, p=p):
+            return f"{_fmt(r[key], spec)}|{_fmt(p.get(key), spec)}"
+
+        lines.append(
+            f"{name:<11} {_fmt(r['avg_sutures'], '.2f') + '±' + _fmt(r['std_sutures'], '.2f'):>8}"
+            f"|{_fmt(p.get('avg_sutures'), '.2f'):<4} {pair('single_suture_success_rate', '.1f'):>13} "
+            f"{pair('closure_rate', '.1f'):>13} {pair('mean_time_per_suture_s', '.1f'):>15} "
+            + " ".join(f"{str(r['errors'][k]) + '|' + _fmt(pe.get(k), 'd'):>5}" for k in "ATIM")
+            + f" {str(r['errors']['total']) + '|' + _fmt(pe.get('total'), 'd'):>7}"
+            f" {pair('needle_estimate_success_rate', '.1f'):>13}"
+        )
+    return "\n".join(lines)
+
+
+def draw_histogram(rows: dict[str, dict], n_sutures: int):
+    """Grouped bars: trials reaching k sutures, per method (uint8 BGR image)."""
+    import cv2
+    import numpy as np
+
+    W, H, left, bottom, top = 1000, 520, 70, 60, 40
+    img = np.full((H, W, 3), 255, np.uint8)
+    palette = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148),
+               (75, 86, 140), (194, 119, 227), (127, 127, 127)]
+    names = list(rows)
+    most = max([max(r["sutures_histogram"] or [0]) for r in rows.values()] + [1])
+    plot_w, plot_h = W - left - 20, H - bottom - top
+    group = plot_w / (n_sutures + 1)
+    bar = group * 0.8 / max(len(names), 1)
+    for k in range(n_sutures + 1):
+        x0 = left + k * group + group * 0.1
+        for j, name in enumerate(names):
+            hist = rows[name]["sutures_histogram"]
+            c = hist[k] if k < len(hist) else 0
+            h = int(round(plot_h * c / most))
+            xa = int(x0 + j * bar)
+            cv2.rectangle(img, (xa, H - bottom - h), (int(xa + bar) - 1, H - bottom), palette[j % len(palette)], -1)
+        cv2.putText(img, str(k), (int(x0 + group * 0.35), H - bottom + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    cv2.line(img, (left, H - bottom), (W - 20, H - bottom), (0, 0, 0), 1)
+    cv2.line(img, (left, H - bottom), (left, top), (0, 0, 0), 1)
+    for t in range(most + 1):
+        y = int(H - bottom - plot_h * t / most)
+        cv2.putText(img, str(t), (left - 30, y + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "number of sutures per trial", (W // 2 - 130, H - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
+                (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "trials", (8, top - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    for j, name in enumerate(names):
+        y = top + 18 * j
+        cv2.rectangle(img, (left + 15, y), (left + 30, y + 12), palette[j % len(palette)], -1)
+        cv2.putText(img, name, (left + 36, y + 11), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
+# --- the command --------------------------------------------------------------------------------
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+    from tqdm import tqdm
+
+    from core.control.runner import CONFIGS
+    from core.events import Event
+    from core.metrics import PAPER_TABLE, table_row
+    from core.scenario import ScenarioError, parse_scenario, scenario_to_dict, Scenario
+
+    configs = [c.strip() for c in args.configs.split(",") if c.strip()]
+    unknown = [c for c in configs if c not in CONFIGS]
+    if unknown or not configs:
+        raise UserError(f"--configs: unknown {', '.join(unknown) or '(none given)'} (known: {', '.join(CONFIGS)})")
+    if args.trials < 1 or args.workers < 1:
+        raise UserError("--trials and --workers must be >= 1")
+    scenario = Scenario()
+    if args.scenario is not None:
+        if not args.scenario.is_file():
+            raise UserError(f"--scenario: no such file: {args.scenario}")
+        try:
+            scenario = parse_scenario(args.scenario.read_text())
+        except ScenarioError as exc:
+            raise UserError(f"{args.scenario}: {exc}") from None
+    sdict = json.loads(json.dumps(scenario_to_dict(scenario)))  # plain data for the workers
+    jobs = [(c, args.seed + k) for c in configs for k in range(args.trials)]
+    results: dict[tuple[str, int], list[dict]] = {}
+    walls: list[float] = []
+    bar = tqdm(total=len(jobs), desc="trials", unit="trial", file=sys.stderr)
+    if args.workers == 1:
+        _init_worker(sdict)
+        for job in jobs:
+            name, seed, evs, wall = _run_one(job)
+            results[(name, seed)], _ = evs, walls.append(wall)
+            bar.update(1)
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(args.workers, initializer=_init_worker, initargs=(sdict,)) as pool:
+            for name, seed, evs, wall in pool.imap_unordered(_run_one, jobs):
+                results[(name, seed)] = evs
+                walls.append(wall)
+                bar.update(1)
+    bar.close()
+    rows = {}
+    for c in configs:
+        trials = [[Event.from_dict(d) for d in results[(c, args.seed + k)]] for k in range(args.trials)]
+        rows[c] = table_row(trials)
+    print(format_table(rows, PAPER_TABLE))
+    walls.sort()
+    print(f"\n{len(jobs)} trials, wall time per trial: median {walls[len(walls) // 2]:.1f} s, "
+          f"max {walls[-1]:.1f} s ({args.workers} worker{'s' if args.workers > 1 else ''})")
+    png = args.png or (args.json.with_suffix(".png") if args.json else Path("trials_histogram.png"))
+    cv2.imwrite(str(png), draw_histogram(rows, scenario.wound.sutures))
+    print(f"histogram: {png}")
+    if args.json is not None:
+        out: dict = {c: {k: rows[c][k] for k in JSON_KEYS} for c in configs}
+        out["_meta"] = {"seed": args.seed, "trials": args.trials, "scenario": sdict,
+                        "sutures_histogram": {c: rows[c]["sutures_histogram"] for c in configs},
+                        "wall_s_median": walls[len(walls) // 2], "wall_s_max": walls[-1]}
+        args.json.write_text(json.dumps(out, indent=1))
+        print(f"json: {args.json}")
+    if args.events is not None:
+        with args.events.open("w") as f:
+            for (c, seed), evs in sorted(results.items()):
+                for e in evs:
+                    f.write(json.dumps({"config": c, "seed": seed, **e}) + "\n")
+    return 0

@@ -1,0 +1,149 @@
+"""End-to-end trials on the simulator with a ground-truth perception double (tests only)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from core.control import machine as m
+from core.control.runner import SutureRun, trial_config
+from core.metrics import table_row
+from core.needle.pose import NeedlePose, Quality
+from core.robot import OperatingState
+from core.scenario import Scenario, WoundConfig
+from core.sim import kinematic_error as ke
+from core.sim.truth import needle_truth
+from test_subtasks import make_plan
+
+SCENARIO = Scenario(wound=WoundConfig(sutures=2))
+
+
+class TruthPerception:
+    """Plan and needle from the simulator's truth plus noise: a stand-in for the pipeline."""
+
+    def __init__(self, sigma_m: float = 0.0002, normal_bias_m: dict | None = None):
+        self.run: SutureRun | None = None
+        self.sigma = sigma_m
+        self.bias = normal_bias_m or {}
+        self.calls = 0
+
+    def plan(self, left, right, n, rng):
+        assert left.dtype == np.uint8 and left.ndim == 3  # it was handed an image
+        return make_plan(self.run.rig.T_left_world, n)
+
+    def needle(self, frames, config, rng):
+        self.calls += 1
+        left, _ = frames(1)[0]
+        assert left.dtype == np.uint8
+        t = needle_truth(self.run.world.needle, self.run.rig.T_left_world)
+        e = lambda: rng.normal(0, self.sigma, 3)  # noqa: E731
+        b = self.bias.get(self.run.state.phase.value, 0.0) * t.normal  # the whole circle shifted
+        pose = NeedlePose(center=t.center + e() + b, normal=t.normal, radius_m=t.radius,
+                          tip=t.tip + e() + b, swage=t.swage + e() + b, covariance=np.eye(13) * 1e-8,
+                          n_measurements=10, confidence=1.0, quality=Quality.GOOD)
+        return pose, 10
+
+
+def ideal_arms() -> dict:
+    z = np.zeros(3)
+    p = ke.KinematicErrorParams(z, z, np.zeros((1, 3)), np.zeros(1), np.zeros((1, 3)), z,
+                                np.zeros((3, 3)), np.zeros((1, 3)), np.zeros(1), noise_sigma_m=0.0)
+    return {"g1": p, "g2": p}
+
+
+def new_run(config="stitch2", seed=0, perception=None, auto=True, scenario=SCENARIO) -> SutureRun:
+    perc = perception or TruthPerception()
+    run = SutureRun(scenario, trial_config(config), seed, perc, auto_approve=auto, arm_errors=ideal_arms())
+    perc.run = run
+    return run
+
+
+@pytest.mark.slow
+def test_short_trial_end_to_end_and_same_seed_same_events():
+    a = new_run(seed=4).run_to_end()
+    kinds = [e.kind for e in a]
+    assert kinds[0] == "trial_start" and kinds[-1] == "trial_end"
+    assert kinds.count("approval") == 2 and kinds.count("suture_done") == 2
+    assert a[-1].data["sutures"] == 2
+    row = table_row([a])
+    assert row["avg_sutures"] == 2 and row["single_suture_success_rate"] == 100.0
+    assert row["errors"]["total"] == 0 and row["needle_estimate_success_rate"] == 100.0
+    # Per suture: pre-insertion, insertion, extraction (+ handover from suture 2) estimates.
+    assert kinds.count("needle_estimate") == 3 + 4
+    # Every motion happened inside an approved subtask: times between approval and done.
+    b = new_run(seed=4).run_to_end()
+    assert [e.to_dict() for e in a] == [e.to_dict() for e in b]
+
+
+def test_no_motion_without_approval():
+    run = new_run(auto=False)
+    run.step(), run.step(), run.step()  # start, plan
+    assert run.state.phase is m.Phase.AWAITING_APPROVAL
+    before = {n: run.sim.true_T_world_tool(n) for n in ("g1", "g2")}
+    t0 = run.t_s
+    for _ in range(5):
+        assert run.step() == []
+    assert run.t_s == t0
+    assert all(np.array_equal(before[n], run.sim.true_T_world_tool(n)) for n in before)
+    with pytest.raises(m.InvalidCommand):
+        run.submit(m.Approve("not-the-plan", "ann"))
+    assert run.state.phase is m.Phase.AWAITING_APPROVAL
+    evs = run.submit(m.Approve(run.state.plan_hash, "ann"))
+    assert evs[0].kind == "approval" and run.state.phase is m.Phase.PRE_INSERTION
+
+
+def test_pause_during_motion_holds_and_resume_finishes_the_subtask():
+    run = new_run()
+    while run.state.phase is not m.Phase.INSERTION:
+        run.step()
+    driver = run.robot.driver
+    real_wait = driver.wait_until
+    calls = {"n": 0}
+
+    def wait_until(done, timeout_s=None):  # the console's pause arrives mid-insertion
+        calls["n"] += 1
+        if calls["n"] == 3:
+            run.request_pause("console")
+        return real_wait(done, timeout_s)
+
+    driver.wait_until = wait_until
+    holder_before = run.world.holder
+    evs = run.step()
+    driver.wait_until = real_wait
+    assert run.state.phase is m.Phase.PAUSED and run.state.interrupted is m.Phase.INSERTION
+    assert [e.kind for e in evs][-2:] == ["pause", "transition"]
+    assert all(run.robot.arm(n).operating_state() is OperatingState.PAUSED for n in ("g1", "g2"))
+    assert run.world.holder == holder_before and run.world.bite is None  # nothing half-applied
+    still = {n: run.sim.true_T_world_tool(n) for n in ("g1", "g2")}
+    run.sim.step(0.5)
+    assert all(np.allclose(still[n], run.sim.true_T_world_tool(n)) for n in still)
+    assert run.step() == []  # waiting for a person
+    with pytest.raises(m.InvalidCommand):
+        run.submit(m.Pause("console"))
+    run.submit(m.Resume("ann"))
+    assert run.state.phase is m.Phase.INSERTION
+    run.step()
+    assert run.state.phase is m.Phase.THREAD_SWEEP and run.world.holder == "tissue"
+
+
+def test_missed_grasp_ends_the_trial_or_is_corrected_by_the_supervisor():
+    bias = {"EXTRACTION": 0.005}  # the needle estimated 5 mm off its plane: g2 closes beside it
+    plain = new_run("stitch2", perception=TruthPerception(normal_bias_m=bias)).run_to_end()
+    failures = [e for e in plain if e.kind == "failure"]
+    assert len(failures) == 1 and failures[0].data["error_type"] == "M"
+    assert plain[-1].data["sutures"] == 0 and table_row([plain])["errors"]["M"] == 1
+    helped = new_run("stitch2+2", perception=TruthPerception(normal_bias_m=bias)).run_to_end()
+    kinds = [e.kind for e in helped]
+    assert kinds.count("takeover") == 2 and kinds.count("handback") == 2
+    row = table_row([helped])
+    assert row["avg_sutures"] == 2 and row["errors"]["total"] == 0 and row["closure_rate"] == 100.0
+
+
+def test_status_snapshot_is_frozen_and_complete():
+    run = new_run()
+    run.step(), run.step()
+    s = run.status()
+    assert s.phase is m.Phase.AWAITING_APPROVAL and s.plan_hash == run.plan.plan_hash
+    assert s.needle_points_world.shape == (64, 3) and s.robot["g1"]["operating_state"] == "ENABLED"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.phase = m.Phase.DONE
