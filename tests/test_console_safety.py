@@ -248,3 +248,40 @@ def test_viser_clicks_without_the_token_only_pause():
     _click(client, "PAUSE (robot holds)")
     assert hooks.calls[-1] == ("pause", True)
     v._on_disconnect(client)
+
+
+# --- the real-time driver on the real simulated dVRK ----------------------------------------
+
+
+def test_realtime_driver_hold_stops_the_simulated_arm_for_good():
+    import numpy as np
+
+    from console.realtime import RealTimeDriver
+    from core.sim.dvrk import SimDVRK
+
+    driver = RealTimeDriver(speed=1.0)
+    sim = SimDVRK(np.random.default_rng(0), guard=driver.lock)
+    sim.ready()  # fast-forward while nobody else steps
+    sim.driver = driver
+    driver.attach(sim.step, clock=lambda: sim.time_s)
+    driver.start()
+    try:
+        psm = sim.psms["g1"]
+        goal = psm.measured_cp().T.copy()
+        goal[:3, 3] += [0.0, 0.02, -0.005]  # 2 cm: about a second of motion
+        handle = psm.move_cp(goal)
+        t0 = sim.time_s
+        driver.sleep(0.2)
+        assert 0.15 <= sim.time_s - t0 < 0.5 and handle.is_busy()
+        psm.hold()
+        psm.state_command("pause")
+        at_hold = (psm.measured_cp().T.copy(), sim.true_cp("g1").T.copy())
+        driver.sleep(0.3)
+        assert not handle.is_busy() and handle.outcome().value == "STOPPED"
+        assert np.array_equal(psm.measured_cp().T, at_hold[0])
+        assert np.array_equal(sim.true_cp("g1").T, at_hold[1])
+        assert driver.wait_until(lambda: False, timeout_s=0.05) is False
+        assert driver.overruns <= driver.ticks  # it kept stepping
+    finally:
+        driver.stop()
+    assert driver.error is None
