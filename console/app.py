@@ -257,7 +257,7 @@ def create_app(config: ConsoleConfig) -> FastAPI:
         session = Session(
             store, bundle.run, presence_timeout_s=config.presence_timeout_s,
             sim_time=bundle.sim_time, set_speed=bundle.set_speed, speed=config.speed,
-            T_world_left=bundle.T_world_left,
+            T_world_left=bundle.T_world_left, hold_fallback=bundle.hold,
         )
         app.state.session, app.state.token, app.state.config = session, config.token, config
         app.state.viser_port = None

@@ -182,6 +182,7 @@ class Session:
         set_speed: Callable[[float], None] | None = None,
         speed: float = 1.0,
         T_world_left: np.ndarray | None = None,
+        hold_fallback: Callable[[], None] | None = None,
     ) -> None:
         self.store = store
         self.run = run
@@ -192,6 +193,7 @@ class Session:
         self._set_speed = set_speed
         self._speed = speed
         self.T_world_left = T_world_left
+        self._hold_fallback = hold_fallback
         self._run_lock = threading.Lock()  # step/submit/status never overlap
         self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self._subscribers: set[asyncio.Queue] = set()
@@ -348,7 +350,13 @@ class Session:
     def pause_now(self, source: str) -> float:
         """Hold both arms at once (thread-safe, no queue); returns the hold time in ms."""
         t0 = time.perf_counter()
-        self.run.request_pause(source)
+        try:
+            self.run.request_pause(source)
+        except Exception:  # never let one arm's error keep the other moving
+            log.exception("request_pause failed; holding each arm directly")
+            if self._hold_fallback is None:
+                raise
+            self._hold_fallback()
         self.hold_reason = source
         return (time.perf_counter() - t0) * 1000.0
 
