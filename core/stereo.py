@@ -157,11 +157,16 @@ class SgbmBackend:
         # first num columns of a crop cannot match) and, for the right-to-left pass, up to
         # u + num; blocks and SGM paths need a little context around the crop.
         m, dmin, num = p.block_size, p.min_disparity, p.num_disparities
-        xs, ys = max(dmin, x0 - num - m), max(0, y0 - m)
-        xe, ye = min(w, x1 + m + (num if lr else 0)), min(h, y1 + m)
-        out = np.full((h, w), np.nan, dtype=np.float32)
-        if xe - xs <= num:
-            return out  # nothing in the region can have a disparity in the searched range
+        # Columns left of the image are black padding: a pixel near the left border whose
+        # match lies inside the right image is still matched (OpenCV would give up on the
+        # first min + num columns, which can be most of a wide-baseline close-up frame).
+        pad = max(0, dmin + num + m - x0)
+        if pad:
+            left = cv2.copyMakeBorder(left, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
+            right = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
+        px0, px1, pw = x0 + pad, x1 + pad, w + pad
+        xs, ys = px0 - num - m, max(0, y0 - m)
+        xe, ye = min(pw, px1 + m + (num if lr else 0)), min(h, y1 + m)
         L = np.ascontiguousarray(left[ys:ye, xs:xe])
         R = np.ascontiguousarray(right[ys:ye, xs - dmin : xe - dmin])
         cv2.setNumThreads(p.threads)
@@ -171,13 +176,15 @@ class SgbmBackend:
             # The right view's disparity: match the mirrored pair (right becomes the reference).
             disp_r = _fixed_to_float(matcher.compute(R[:, ::-1].copy(), L[:, ::-1].copy())[:, ::-1])
             disp = _lr_consistent(disp, disp_r, p.lr_max_diff)
-        cx0, cx1 = max(x0, xs), x1
-        crop = disp[y0 - ys : y1 - ys, cx0 - xs : cx1 - xs] + np.float32(dmin)
+        crop = disp[y0 - ys : y1 - ys, px0 - xs : px1 - xs] + np.float32(dmin)
+        # A match in the padding (u - d < 0) is no match, and d = 0 is a point at infinity.
+        crop[(np.arange(x0, x1, dtype=np.float32)[None, :] - crop < 0) | (crop <= 0)] = np.nan
         if p.min_texture > 0:
             # SGM still "matches" flat regions (a black frame, a blown-out highlight) because
             # every disparity costs the same there; refuse matches without texture instead.
-            crop[_local_std(left[y0:y1, cx0:cx1], p.block_size) < p.min_texture] = np.nan
-        out[y0:y1, cx0:cx1] = crop
+            crop[_local_std(left[y0:y1, px0:px1], p.block_size) < p.min_texture] = np.nan
+        out = np.full((h, w), np.nan, dtype=np.float32)
+        out[y0:y1, x0:x1] = crop
         return out
 
     def narrowed(self, d_lo: float, d_hi: float) -> "SgbmBackend":

@@ -48,8 +48,18 @@ def test_sgbm_recovers_constant_subpixel_disparity():
     core = D[10:-10, 60:-10]
     assert np.isfinite(core).mean() > 0.95
     assert abs(np.nanmedian(core) - 23.4) < 0.25
-    # No match is possible in the leftmost columns: those must be NaN, not zero.
-    assert np.all(np.isnan(D[:, :10]))
+    # Left of column 23 the match lies outside the right image: (almost) all NaN, never 0.
+    assert np.isnan(D[:, :23]).mean() > 0.95
+    assert np.all(np.isnan(D) | (D > 0))
+
+
+def test_pixels_near_the_left_border_are_matched_when_their_match_is_in_view():
+    """OpenCV gives up on the first min + num columns; the padded search does not."""
+    left, right, _ = _pair_with_disparity(23.4)
+    D = SgbmBackend(SgbmParams(min_disparity=16, num_disparities=48)).compute(left, right)
+    band = D[10:-10, 30:60]  # 30 <= u < 64 = min + num
+    assert np.isfinite(band).mean() > 0.9
+    assert abs(np.nanmedian(band) - 23.4) < 0.25
 
 
 def test_sgbm_slanted_plane_and_min_disparity_offset():
