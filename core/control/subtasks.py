@@ -168,12 +168,24 @@ def arc_point(T_left_needle: Array, radius: float, t: float) -> tuple[Array, Arr
     return p, tan
 
 
-def grasp_pose(point: Array, tangent: Array, approach: Array) -> Array:
+def grasp_pose(point: Array, tangent: Array, approach: Array, near: Array | None = None) -> Array:
     """Jaw pose grasping a wire at ``point``: tool y along the wire, z the approach
-    (made perpendicular to the wire), x = y cross z (the opening direction)."""
+    (made perpendicular to the wire), x = y cross z (the opening direction).
+
+    The two jaws are alike, so the pose rolled half a turn about z grasps the same way; with
+    ``near`` (a current tool pose) the one needing the smaller wrist rotation is returned."""
     y = normalize(tangent)
     z = normalize(approach - (approach @ y) * y)
-    return make_T(np.column_stack([np.cross(y, z), y, z]), point)
+    T = make_T(np.column_stack([np.cross(y, z), y, z]), point)
+    if near is not None:
+        flipped = T @ np.diag([-1.0, -1.0, 1.0, 1.0])
+        if _rot_angle(flipped[:3, :3], near[:3, :3]) < _rot_angle(T[:3, :3], near[:3, :3]):
+            return flipped
+    return T
+
+
+def _rot_angle(Ra: Array, Rb: Array) -> float:
+    return float(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1.0) / 2.0, -1.0, 1.0)))
 
 
 # --- targets ----------------------------------------------------------------------------------
@@ -219,7 +231,7 @@ def plan_pre_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[st
     goal = translate(goal, -p.standoff_m * x)
     T_g1 = tool_for_needle(tools["g1"], est.T_left_needle, goal)
     hold_point = plan.insertion[i - 1] - 0.012 * x - 0.006 * y + 0.004 * z
-    T_g2 = grasp_pose(hold_point, x, -z)
+    T_g2 = grasp_pose(hold_point, x, -z, near=tools["g2"])
     steps = (
         Step("align needle, hold thread", (Move("g1", T_g1), Move("g2", T_g2, JAW_CLOSED_RAD))),
     )
@@ -259,7 +271,7 @@ def plan_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, A
 
 
 def _sweep(plan: SuturePlan, i: int, arm: str, p: SubtaskParams, side: float, hold: bool,
-           approach: Array) -> list[Step]:
+           approach: Array, near: Array) -> list[Step]:
     """One jaw down the wound centre towards suture i at thread height, then lifting aside."""
     S = site_frame(plan, i)
     x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
@@ -267,7 +279,7 @@ def _sweep(plan: SuturePlan, i: int, arm: str, p: SubtaskParams, side: float, ho
     start = top - 0.8 * plan.spacing_m * y
     end = top - 0.002 * y
     low = p.sweep_tip_clearance_m + p.jaw_tip_m  # grasp point height so the tips clear the top
-    R = grasp_pose(np.zeros(3), x, approach)[:3, :3]
+    R = grasp_pose(np.zeros(3), x, approach, near=near)[:3, :3]
     T_above = make_T(R, start + p.sweep_height_m * z)
     T_down = make_T(R, start + low * z)
     T_along = make_T(R, end + low * z)
@@ -293,10 +305,13 @@ def plan_thread_sweep(plan: SuturePlan, i: int, tools: dict[str, Array], p: Subt
     down_left = normalize(-z - 0.4 * x)
     down_right = normalize(-z + 0.4 * x)
     if mode == "stitch2":
-        steps += _sweep(plan, i, "g1", p, +1.0, True, down_left)
-        steps += _sweep(plan, i, "g2", p, -1.0, False, down_right)
+        g1 = _sweep(plan, i, "g1", p, +1.0, True, down_left, tools["g1"])
+        g2 = _sweep(plan, i, "g2", p, -1.0, False, down_right, tools["g2"])
+        # g2 travels to its start above the wound while g1 lifts the thread aside.
+        lift = g1[-1]
+        steps += g1[:-1] + [Step(lift.name + "; g2 above the wound centre", lift.moves + g2[0].moves)] + g2[1:]
     elif mode == "push":
-        steps += _sweep(plan, i, "g2", p, -1.0, True, down_right)
+        steps += _sweep(plan, i, "g2", p, -1.0, True, down_right, tools["g2"])
     if mode != "none":
         steps.append(Step("g2 home", (Move("g2", tools["g2_home"]),), "let_go_thread", "g2"))
     return SubtaskPlan("THREAD_SWEEP", i, tuple(steps))
@@ -310,7 +325,7 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
     T_n = est.T_left_needle
     t = p.extract_grasp_from_tip_m / est.radius_m
     point, tan = arc_point(T_n, est.radius_m, t)
-    T_grasp = grasp_pose(point, tan, normalize(-z + 0.5 * x))
+    T_grasp = grasp_pose(point, tan, normalize(-z + 0.5 * x), near=tools["g2"])
     T_pre = translate(T_grasp, -p.approach_m * T_grasp[:3, 2])
     pivot = est.center
     twist = [rotate_about(T_grasp, -y, p.insert_rotate_rad * k / p.twist_waypoints, pivot)
@@ -332,8 +347,9 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
     ]
     steps += [Step(f"twist out {k + 1}", (Move("g2", T, path=True),)) for k, T in enumerate(twist)]
     steps += [
-        Step("pull the needle out", (Move("g2", T_out, path=True),), "extract", "g2"),
-        Step("g1 lets go of the thread", (Move("g1", g1_away, JAW_OPEN_RAD),), "let_go_thread", "g1"),
+        Step("pull the needle out; g1 lets go of the thread",
+             (Move("g2", T_out, path=True), Move("g1", g1_away, JAW_OPEN_RAD)), "extract", "g2"),
+        Step("thread free of g1", (), "let_go_thread", "g1"),
     ]
     steps += cinch_moves
     if i < plan.n:  # then the needle goes to the handover position over the next suture
@@ -366,11 +382,10 @@ def plan_handover(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Ar
     t = math.pi - p.handover_grasp_below_swage_m / est.radius_m
     point, tan = arc_point(T_needle, est.radius_m, t)
     approach = normalize(-z - 0.5 * x) if align else -z
-    T_g1 = grasp_pose(point, tan, approach)
+    T_g1 = grasp_pose(point, tan, approach, near=tools["g1"])
     T_g1_pre = translate(T_g1, -p.approach_m * T_g1[:3, 2])
     steps = (
-        Step("g2 aligns the needle", (Move("g2", T_g2),)),
-        Step("g1 approach", (Move("g1", T_g1_pre, JAW_OPEN_RAD),)),
+        Step("g2 aligns the needle; g1 approaches", (Move("g2", T_g2), Move("g1", T_g1_pre, JAW_OPEN_RAD))),
         Step("g1 to 2 mm below the swage end", (Move("g1", T_g1, path=True),)),
         Step("g1 grasp", (Move("g1", jaw_rad=JAW_CLOSED_RAD),), "grasp", "g1"),
         Step("g2 release", (Move("g2", jaw_rad=JAW_OPEN_RAD),), "release", "g2"),
