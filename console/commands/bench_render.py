@@ -3,7 +3,7 @@
 Two workloads, because the renderer caches the static phantom:
 
 * **suture frames**: what a simulated suture does, frame after frame: the phantom stays,
-  the needle, g1 and the thread move, new sensor noise each frame;
+  the needle, g1 and the thread move, new sensor noise each frame (the headline number);
 * **new phantom**: every pair a new scene (new texture seed, needle pose), nothing cached
   but the per-camera ray tables: the cost of the first frame of a scene.
 """
@@ -80,14 +80,16 @@ def run(args: argparse.Namespace) -> int:
         "new phantom": lambda k: make_scene(dataclasses.replace(scenario, seed=scenario.seed + 1 + k), np.random.default_rng(scenario.seed + 1 + k)),
     }
     for name, scene_of in workloads.items():
-        times: dict[str, list[float]] = {"clean": [], "noise": [], "total": []}
+        times: dict[str, list[float]] = {"clean": [], "noise": [], "total": [], "cpu": []}
         for k in tqdm(range(args.repeats), desc=f"bench render: {name}", leave=False):
             scene = scene_of(k)
+            c0 = time.process_time()
             t0 = time.perf_counter()
             clean = render_clean(rig, scene, n)
             t1 = time.perf_counter()
             add_sensor_noise(clean, sigma, rng)
             t2 = time.perf_counter()
+            times["cpu"].append((time.process_time() - c0) * 1e3)
             times["clean"].append((t1 - t0) * 1e3)
             times["noise"].append((t2 - t1) * 1e3)
             times["total"].append((t2 - t0) * 1e3)
@@ -95,18 +97,22 @@ def run(args: argparse.Namespace) -> int:
 
     K = rig.intrinsics
     print(f"stitch bench render: {K.width}x{K.height} stereo pairs, {args.repeats} per workload")
-    print(f"{'workload':<16} {'clean med':>10} {'noise med':>10} {'total med':>10} {'total p90':>10}  (ms per pair)")
+    print(f"{'workload':<16} {'clean med':>10} {'noise med':>10} {'total med':>10} {'total p90':>10} {'cpu med':>8}  (ms per pair)")
     summary = {}
     for name, t in results.items():
         s = {k: _stats(v) for k, v in t.items()}
         summary[name] = s
         print(
             f"{name:<16} {s['clean']['median_ms']:>10.1f} {s['noise']['median_ms']:>10.1f} "
-            f"{s['total']['median_ms']:>10.1f} {s['total']['p90_ms']:>10.1f}"
+            f"{s['total']['median_ms']:>10.1f} {s['total']['p90_ms']:>10.1f} {s['cpu']['median_ms']:>8.1f}"
         )
     target = 150.0
     headline = summary["suture frames"]["total"]["median_ms"]
-    print(f"median per pair (suture frames): {headline:.1f} ms, target <= {target:.0f} ms: {'met' if headline <= target else 'NOT met'}")
+    print(
+        f"median per pair (suture frames): {headline:.1f} ms wall, target <= {target:.0f} ms: "
+        f"{'met' if headline <= target else 'NOT met'} (cpu = this process's CPU time; wall grows when "
+        "other work shares the cores)"
+    )
     if args.json_out:
         Path(args.json_out).write_text(
             json.dumps(

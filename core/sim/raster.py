@@ -225,32 +225,35 @@ def rasterize_capsules(K: Intrinsics, T_cam_world: Array, caps: Capsules, surfac
 
     u0, v0 = fx * q0[:, 0] / q0[:, 2] + cx, fy * q0[:, 1] / q0[:, 2] + cy
     u1, v1 = fx * q1[:, 0] / q1[:, 2] + cx, fy * q1[:, 1] / q1[:, 2] + cy
-    R = fx * caps.radius / np.minimum(q0[:, 2], q1[:, 2]) * 1.08 + 1.0
+    # Projected radius at the nearest end (conservative), plus the anti-aliasing fringe.
+    R = fx * caps.radius / np.minimum(q0[:, 2], q1[:, 2]) * 1.01 + 0.75
     spans = _outline_spans(u0, v0, u1, v1, R, W, H)
     if spans is None:
         return None
     seg, px, py = spans
 
-    # Per capsule: start a, unit axis e_hat, length; float32 from here on.
+    # Per capsule: start a, unit axis e_hat, length; float32 from here on. (np.take and
+    # arithmetic masks rather than fancy indexing and np.where: several times faster.)
     f4 = np.float32
+    take = np.take
     e = q1 - q0
     length = np.linalg.norm(e, axis=1)
     e_hat = np.where(length[:, None] > 1e-12, e / np.maximum(length, 1e-12)[:, None], [0.0, 0.0, 1.0])
-    Ax, Ay, Az = (q0[:, i].astype(f4)[seg] for i in range(3))
-    Ex, Ey, Ez = (e_hat[:, i].astype(f4)[seg] for i in range(3))
-    EA = np.einsum("ij,ij->i", e_hat, q0).astype(f4)[seg]
-    Lg = length.astype(f4)[seg]
-    r = caps.radius.astype(f4)[seg]
-    dx_tab = ((np.arange(W) - cx) / fx).astype(f4)
-    dy_tab = ((np.arange(H) - cy) / fy).astype(f4)
-    dxr, dyr = dx_tab[px], dy_tab[py]
+    Ax, Ay, Az = (take(q0[:, i].astype(f4), seg) for i in range(3))
+    Ex, Ey, Ez = (take(e_hat[:, i].astype(f4), seg) for i in range(3))
+    EA = take(np.einsum("ij,ij->i", e_hat, q0).astype(f4), seg)
+    Lg = take(length.astype(f4), seg)
+    r = take(caps.radius.astype(f4), seg)
+    dxr = take(((np.arange(W) - cx) / fx).astype(f4), px)
+    dyr = take(((np.arange(H) - cy) / fy).astype(f4), py)
 
-    # Closest approach of the ray t*(dx, dy, 1) and the axis a + s*e_hat, s in [0, length].
+    # Closest approach of the ray t*(dx, dy, 1) and the axis a + s*e_hat, s in [0, length]
+    # (s = 0 when the ray runs along the axis).
     b = dxr * Ex + dyr * Ey + Ez
     dd = dxr * dxr + dyr * dyr + f4(1.0)
     da = dxr * Ax + dyr * Ay + Az
     den = dd - b * b
-    s = np.where(den > f4(1e-6) * dd, (b * da - dd * EA) / np.maximum(den, f4(1e-30)), f4(0.0))
+    s = (b * da - dd * EA) / np.maximum(den, f4(1e-30)) * (den > f4(1e-6) * dd)
     np.clip(s, f4(0.0), Lg, out=s)
     t = (da + s * b) / dd
     ox = t * dxr - (Ax + s * Ex)
@@ -262,59 +265,69 @@ def rasterize_capsules(K: Intrinsics, T_cam_world: Array, caps: Capsules, surfac
     # Entry depth: back off through the bulge (cylinder inside, sphere at a free cap).
     inside = np.maximum(r * r - dist2, f4(0.0))
     interior = (s > 0.0) & (s < Lg)
-    perp2 = np.where(interior, den, dd)
+    perp2 = dd + interior * (den - dd)
     t_hit = t - np.sqrt(inside / np.maximum(perp2, f4(0.04) * dd))
     pix = py * W + px
-    surf = surface_depth.reshape(-1)[pix]
+    surf = take(surface_depth.reshape(-1), pix)
     sel = np.nonzero((alpha > 0.0) & ~(surf <= t_hit))[0]
     if len(sel) == 0:
         return None
 
     # Per pixel: the nearest solid fragment, else the strongest fringe.
-    a_sel = alpha[sel]
-    key = pix[sel].astype(np.float64) * 16.0 + np.where(a_sel >= 0.5, t_hit[sel], f4(10.0) - a_sel)
-    order = sel[np.argsort(key, kind="stable")]
-    ps = pix[order]
+    a_sel = take(alpha, sel)
+    solid = a_sel >= 0.5
+    score = solid * take(t_hit, sel) + (~solid) * (f4(10.0) - a_sel)
+    key = take(pix, sel).astype(np.float64) * 16.0 + score
+    order = take(sel, np.argsort(key, kind="stable"))
+    ps = take(pix, order)
     first = np.ones(len(ps), bool)
     first[1:] = ps[1:] != ps[:-1]
     w = order[first]
 
     # Winners only: the entry point, the smooth-tube normal, braid coordinates.
-    sw = seg[w]
-    tw = t_hit[w]
-    dxw, dyw = dxr[w], dyr[w]
+    sw = take(seg, w)
+    tw = take(t_hit, w)
+    dxw, dyw = take(dxr, w), take(dyr, w)
     hx, hy, hz = tw * dxw, tw * dyw, tw
-    ex, ey, ez, lw = Ex[w], Ey[w], Ez[w], Lg[w]
-    rx, ry, rz = hx - Ax[w], hy - Ay[w], hz - Az[w]
+    ex, ey, ez, lw = take(Ex, w), take(Ey, w), take(Ez, w), take(Lg, w)
+    rx, ry, rz = hx - take(Ax, w), hy - take(Ay, w), hz - take(Az, w)
     s_raw = rx * ex + ry * ey + rz * ez
     s_c = np.clip(s_raw, f4(0.0), lw)
-    frac = s_c / np.maximum(lw, f4(1e-12))
-    # Chain tangent, interpolated along the capsule (camera frame).
-    t0c = (caps.t0 @ Rm.T).astype(f4)[sw]
-    t1c = (caps.t1 @ Rm.T).astype(f4)[sw]
-    tg = t0c + frac[:, None] * (t1c - t0c)
-    tg /= np.maximum(np.sqrt(np.einsum("ij,ij->i", tg, tg)), f4(1e-12))[:, None]
-    radial = np.stack([rx - s_c * ex, ry - s_c * ey, rz - s_c * ez], axis=1)
-    along_t = np.einsum("ij,ij->i", radial, tg)
-    free_end = ((s_raw < 0) & caps.cap0[sw]) | ((s_raw > lw) & caps.cap1[sw])
-    normal = radial - np.where(free_end, f4(0.0), along_t)[:, None] * tg
-    nl = np.sqrt(np.einsum("ij,ij->i", normal, normal))
+    # Tube direction: the capsule axis, or for chains (needle, thread) the chain tangent
+    # interpolated along the capsule, so a polyline shades as a smooth tube.
+    tx, ty, tz = ex.copy(), ey.copy(), ez.copy()
+    chain = np.nonzero(take(~(caps.cap0 & caps.cap1), sw))[0]
+    if len(chain):
+        cs = take(sw, chain)
+        frac = take(s_c, chain) / np.maximum(take(lw, chain), f4(1e-12))
+        T0, T1 = (caps.t0 @ Rm.T).astype(f4), (caps.t1 @ Rm.T).astype(f4)
+        g = [take(T0[:, i], cs) + frac * (take(T1[:, i], cs) - take(T0[:, i], cs)) for i in range(3)]
+        inv_g = f4(1.0) / np.maximum(np.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]), f4(1e-12))
+        tx[chain], ty[chain], tz[chain] = g[0] * inv_g, g[1] * inv_g, g[2] * inv_g
+    nx, ny, nz = rx - s_c * ex, ry - s_c * ey, rz - s_c * ez  # radial offset from the axis
+    free_end = ((s_raw < 0) & take(caps.cap0, sw)) | ((s_raw > lw) & take(caps.cap1, sw))
+    along_t = (nx * tx + ny * ty + nz * tz) * ~free_end
+    nx -= along_t * tx
+    ny -= along_t * ty
+    nz -= along_t * tz
+    nl = np.sqrt(nx * nx + ny * ny + nz * nz)
     degenerate = nl < f4(1e-9)
-    normal /= np.where(degenerate, f4(1.0), nl)[:, None]
+    inv = f4(1.0) / np.maximum(nl, f4(1e-9))
+    normal = np.stack([nx * inv, ny * inv, nz * inv], axis=1)
     if np.any(degenerate):
         normal[degenerate] = [0.0, 0.0, -1.0]
     # Signed offset across the tube (braid pattern): off . (e_hat x ray) / |e_hat x ray| / r.
     sx, sy, sz = ey - ez * dyw, ez * dxw - ex, ex * dyw - ey * dxw
     sn = np.sqrt(sx * sx + sy * sy + sz * sz)
-    across = (ox[w] * sx + oy[w] * sy + oz[w] * sz) / (np.maximum(sn, f4(1e-12)) * r[w])
+    across = (take(ox, w) * sx + take(oy, w) * sy + take(oz, w) * sz) / (np.maximum(sn, f4(1e-12)) * take(r, w))
     return Fragments(
-        pix=pix[w],
-        alpha=alpha[w],
+        pix=take(pix, w),
+        alpha=take(alpha, w),
         depth=tw,
         point=np.stack([hx, hy, hz], axis=1),
         normal=normal,
-        tangent=tg,
-        material=caps.material[sw],
-        along=caps.s0[sw].astype(f4) + s[w],
+        tangent=np.stack([tx, ty, tz], axis=1),
+        material=take(caps.material, sw),
+        along=take(caps.s0.astype(f4), sw) + take(s, w),
         across=across,
     )

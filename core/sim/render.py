@@ -396,38 +396,52 @@ def _scene_capsules(scene: Scene) -> Capsules:
 
 
 def _shade_tubes(frag: Fragments, T_cam_world: Array, scene: Scene) -> Array:
-    """(F, 3) float32 RGB of tube fragments: ambient + Lambert + Blinn-Phong, braided thread."""
+    """(F, 3) float32 RGB of tube fragments: ambient + Lambert + Blinn-Phong, braided thread.
+
+    Written per component: numpy is several times slower on (F, 3) arrays with broadcasting.
+    """
     f4 = np.float32
     ap = scene.appearance
     light = (T_cam_world[:3, :3] @ np.asarray(ap.light_position_m, float) + T_cam_world[:3, 3]).astype(f4)
-    p, n, m = frag.point, frag.normal, frag.material
-    L = light[None, :] - p
-    L /= np.sqrt(np.einsum("ij,ij->i", L, L))[:, None]
-    V = p / -np.sqrt(np.einsum("ij,ij->i", p, p))[:, None]
-    Hh = L + V
-    Hh /= np.maximum(np.sqrt(np.einsum("ij,ij->i", Hh, Hh)), f4(1e-12))[:, None]
-    lam = np.maximum(np.einsum("ij,ij->i", n, L), f4(0.0))
-    spec = np.maximum(np.einsum("ij,ij->i", n, Hh), f4(0.0)) ** _MAT_SHININESS.astype(f4)[m]
+    px, py, pz = (np.ascontiguousarray(frag.point[:, i]) for i in range(3))
+    nx, ny, nz = (np.ascontiguousarray(frag.normal[:, i]) for i in range(3))
+    m = frag.material
+    lx, ly, lz = light[0] - px, light[1] - py, light[2] - pz
+    il = f4(1.0) / np.sqrt(lx * lx + ly * ly + lz * lz)
+    lx *= il
+    ly *= il
+    lz *= il
+    iv = f4(-1.0) / np.sqrt(px * px + py * py + pz * pz)
+    hx, hy, hz = lx + px * iv, ly + py * iv, lz + pz * iv
+    ih = f4(1.0) / np.maximum(np.sqrt(hx * hx + hy * hy + hz * hz), f4(1e-12))
+    hx *= ih
+    hy *= ih
+    hz *= ih
+    lam = np.maximum(nx * lx + ny * ly + nz * lz, f4(0.0))
+    spec = np.maximum(nx * hx + ny * hy + nz * hz, f4(0.0)) ** np.take(_MAT_SHININESS.astype(f4), m)
     # The needle wire is a thin polished fibre: Kajiya-Kay highlights (sharp along the wire,
     # spread across it), which on a curved wire make a few bright glints, not a streak.
-    wire = m == _NEEDLE
-    if np.any(wire):
-        hw, nw = Hh[wire], n[wire]
-        th = np.einsum("ij,ij->i", frag.tangent[wire], hw)
+    wire = np.nonzero(m == _NEEDLE)[0]
+    if len(wire):
+        tx, ty, tz = (np.take(frag.tangent[:, i], wire) for i in range(3))
+        wx, wy, wz = np.take(hx, wire), np.take(hy, wire), np.take(hz, wire)
+        th = tx * wx + ty * wy + tz * wz
         along = np.maximum(f4(1.0) - th * th, f4(0.0)) ** f4(_NEEDLE_SHARPNESS / 2)
-        h_perp = hw - th[:, None] * frag.tangent[wire]
-        h_perp /= np.maximum(np.sqrt(np.einsum("ij,ij->i", h_perp, h_perp)), f4(1e-9))[:, None]
-        across = np.maximum(np.einsum("ij,ij->i", nw, h_perp), f4(0.0)) ** f4(_NEEDLE_SPREAD)
-        spec[wire] = along * across
+        qx, qy, qz = wx - th * tx, wy - th * ty, wz - th * tz
+        iq = f4(1.0) / np.maximum(np.sqrt(qx * qx + qy * qy + qz * qz), f4(1e-9))
+        cos_q = (np.take(nx, wire) * qx + np.take(ny, wire) * qy + np.take(nz, wire) * qz) * iq
+        spec[wire] = along * np.maximum(cos_q, f4(0.0)) ** f4(_NEEDLE_SPREAD)
     I = f4(ap.light_intensity)
-    diffuse = I * (f4(AMBIENT) + _MAT_KD.astype(f4)[m] * lam)
-    thread = m == _THREAD
-    if np.any(thread):
-        phase = f4(2 * np.pi / _BRAID_PITCH_M) * frag.along[thread] + f4(2.5) * frag.across[thread]
+    diffuse = I * (f4(AMBIENT) + np.take(_MAT_KD.astype(f4), m) * lam)
+    thread = np.nonzero(m == _THREAD)[0]
+    if len(thread):
+        phase = f4(2 * np.pi / _BRAID_PITCH_M) * np.take(frag.along, thread) + f4(2.5) * np.take(frag.across, thread)
         diffuse[thread] *= f4(0.78) + f4(0.22) * np.cos(phase)
-    rgb = _MAT_RGB.astype(f4)[m] * diffuse[:, None]
-    rgb += (I * _specular_weights(ap.needle_specularity).astype(f4)[m] * spec)[:, None]
-    return np.minimum(rgb, f4(255.0))
+    highlight = I * np.take(_specular_weights(ap.needle_specularity).astype(f4), m) * spec
+    rgb = np.empty((len(m), 3), f4)
+    for i in range(3):
+        rgb[:, i] = np.minimum(np.take(_MAT_RGB[:, i].astype(f4), m) * diffuse + highlight, f4(255.0))
+    return rgb
 
 
 @dataclass(frozen=True)
@@ -502,21 +516,37 @@ def _apply_shadow(K: Intrinsics, T_world_cam: Array, scene: Scene, shadow: _Shad
     M_box = np.array([[1.0, 0, -u0], [0, 1.0, -v0], [0, 0, 1.0]]) @ M
     m = cv2.warpPerspective(shadow.mask, M_box, (u1 - u0, v1 - v0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     rows, cols = np.nonzero(m)
-    rows += v0
-    cols += u0
-    on_pad = labels[rows, cols] == Label.PAD
-    rows, cols = rows[on_pad], cols[on_pad]
-    factor = 1.0 - np.float32(shadow.strength / 255.0) * m[rows - v0, cols - u0].astype(np.float32)
-    colour[rows, cols] *= factor[:, None]
+    darkness = np.take(m.reshape(-1), rows * m.shape[1] + cols)
+    pix = (rows + v0) * K.width + (cols + u0)
+    on_pad = np.nonzero(np.take(labels.reshape(-1), pix) == Label.PAD)[0]
+    pix = np.take(pix, on_pad)
+    factor = 1.0 - np.float32(shadow.strength / 255.0) * np.take(darkness, on_pad).astype(np.float32)
+    vals = np.take(colour.reshape(-1, 3), pix, axis=0)
+    for c in range(3):
+        vals[:, c] *= factor
+    _put_rows(colour, pix, vals)
+
+
+def _put_rows(image: Array, pix: Array, rows: Array) -> None:
+    """image.reshape(-1, 3)[pix] = rows, through a 12-byte void view (much faster)."""
+    void = np.dtype((np.void, 12))
+    image.reshape(-1, 3).view(void).reshape(-1)[pix] = np.ascontiguousarray(rows, np.float32).view(void).reshape(-1)
 
 
 # ----------------------------------------------------------------------------- public API
 def _render_camera(
-    K: Intrinsics, T_world_cam: Array, scene: Scene, caps: Capsules, shadow: _Shadow | None
+    K: Intrinsics,
+    T_world_cam: Array,
+    scene: Scene,
+    caps: Capsules,
+    shadow: _Shadow | None,
+    want_depth: bool,
 ) -> _Layer:
+    """One camera's image, labels and (if wanted) depth: the cached phantom, the tubes'
+    shadow, then the tubes composited by z-buffer."""
     base = _cached_layer(K, T_world_cam, scene)
     colour = base.colour.copy()
-    depth = base.depth.copy()
+    depth = base.depth.copy() if want_depth else base.depth
     labels = base.labels.copy()
     if shadow is not None:
         _apply_shadow(K, T_world_cam, scene, shadow, colour, labels)
@@ -524,12 +554,15 @@ def _render_camera(
     frag = rasterize_capsules(K, T_cam_world, caps, base.depth)
     if frag is not None:
         rgb = _shade_tubes(frag, T_cam_world, scene)
-        flat = colour.reshape(-1, 3)
-        a = frag.alpha[:, None]
-        flat[frag.pix] = flat[frag.pix] + a * (rgb - flat[frag.pix])
-        solid = frag.alpha >= 0.5
-        depth.reshape(-1)[frag.pix[solid]] = frag.depth[solid]
-        labels.reshape(-1)[frag.pix[solid]] = _MAT_LABEL[frag.material[solid]]
+        under = np.take(colour.reshape(-1, 3), frag.pix, axis=0)
+        for c in range(3):
+            under[:, c] += frag.alpha * (rgb[:, c] - under[:, c])
+        _put_rows(colour, frag.pix, under)
+        solid = np.nonzero(frag.alpha >= 0.5)[0]
+        sp = np.take(frag.pix, solid)
+        if want_depth:
+            depth.reshape(-1)[sp] = np.take(frag.depth, solid)
+        labels.reshape(-1)[sp] = np.take(_MAT_LABEL, np.take(frag.material, solid))
     return _Layer(colour, depth, labels)
 
 
@@ -538,8 +571,8 @@ def render_clean(rig: StereoRig, scene: Scene, n_sutures: int = 6) -> CleanPair:
     K = rig.intrinsics
     caps = _scene_capsules(scene)
     shadow = _tube_shadow(scene, caps)
-    left = _render_camera(K, rig.T_world_left, scene, caps, shadow)
-    right = _render_camera(K, rig.T_world_right, scene, caps, shadow)
+    left = _render_camera(K, rig.T_world_left, scene, caps, shadow, want_depth=True)
+    right = _render_camera(K, rig.T_world_right, scene, caps, shadow, want_depth=False)
     T_lw = rig.T_left_world
     truth = FrameTruth(
         depth_left=left.depth,
