@@ -24,12 +24,13 @@ microseconds) so the hot path has no torch.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import math
 from dataclasses import dataclass
 from importlib import resources
-from typing import Callable, Iterable, Iterator
+from typing import Callable, ContextManager, Iterable, Iterator
 
 import numpy as np
 
@@ -41,6 +42,10 @@ K_HIST = 8  # history samples in the window (covers the last 8 mm of path)
 REL_SCALE_M = 0.005  # feature scale of positions relative to the candidate
 ABS_SCALE_M = 0.05  # feature scale of positions relative to the workspace centre
 HIDDEN = 32
+# Calibration volume: a box about the wound centre in the base frame (the base axes are tilted
+# ~45 deg from the world's), large enough for every needle interaction; outside it the
+# correction extrapolates.
+CAL_HALF_EXTENT_M = (0.05, 0.05, 0.04)
 FORMAT = "stitch-kinematics-v1"
 SHIPPED_WEIGHTS = "weights/kinematics.pt"  # package resource in ``core``
 
@@ -240,13 +245,18 @@ class CorrectedPSM:
 
     ``move_cp`` / ``servo_cp`` take the desired true pose and command the inner arm with
     :meth:`KinematicCorrection.command_for`; ``measured_cp`` / ``setpoint_cp`` return the
-    model's estimate of the true pose. Everything else is the inner arm's.
+    model's estimate of the true pose. Everything else is the inner arm's. The command
+    history is this object's only state; pass ``guard`` (the simulator's lock) when several
+    threads use the arm.
     """
 
-    def __init__(self, inner: PSM, correction: KinematicCorrection) -> None:
+    def __init__(
+        self, inner: PSM, correction: KinematicCorrection, guard: ContextManager | None = None
+    ) -> None:
         if correction.arm != inner.name:
             raise ValueError(f"correction for {correction.arm!r} given to arm {inner.name!r}")
         self.inner, self.correction = inner, correction
+        self._guard = guard if guard is not None else contextlib.nullcontext()
         self._hist: CommandHistory | None = None
         self._window: Array | None = None
         self._state: HistoryState | None = None  # GRU summary of _window
@@ -272,27 +282,32 @@ class CorrectedPSM:
         return self.inner.jaw
 
     def measured_cp(self) -> PoseStamped:
-        window, h, _ = self._sync()
-        m = self.inner.measured_cp()
-        return PoseStamped(self.correction.estimate_true(window, m.T, h), m.t_s)
+        with self._guard:
+            window, h, _ = self._sync()
+            m = self.inner.measured_cp()
+            return PoseStamped(self.correction.estimate_true(window, m.T, h), m.t_s)
 
     def setpoint_cp(self) -> PoseStamped:
-        window, h, sp = self._sync()
-        return PoseStamped(self.correction.estimate_true(window, sp.T, h), sp.t_s)
+        with self._guard:
+            window, h, sp = self._sync()
+            return PoseStamped(self.correction.estimate_true(window, sp.T, h), sp.t_s)
 
     def command_for(self, goal: Array) -> Array:
         """The kinematic command the inner arm gets for the desired true pose ``goal``."""
         T = np.asarray(goal, dtype=float)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             return T  # let the inner arm fault on it, with its message
-        window, h, _ = self._sync()
-        return self.correction.command_for(window, T, state=h)
+        with self._guard:
+            window, h, _ = self._sync()
+            return self.correction.command_for(window, T, state=h)
 
     def move_cp(self, goal: Array) -> MotionHandle:
-        return self.inner.move_cp(self.command_for(goal))
+        with self._guard:
+            return self.inner.move_cp(self.command_for(goal))
 
     def servo_cp(self, goal: Array) -> None:
-        self.inner.servo_cp(self.command_for(goal))
+        with self._guard:
+            self.inner.servo_cp(self.command_for(goal))
 
     def hold(self) -> None:
         self.inner.hold()
@@ -313,12 +328,16 @@ class CorrectedPSM:
         self.inner.state_command(cmd)
 
 
-def corrected_robot(robot: Bimanual, corrections: dict[str, KinematicCorrection]) -> Bimanual:
+def corrected_robot(
+    robot: Bimanual,
+    corrections: dict[str, KinematicCorrection],
+    guard: ContextManager | None = None,
+) -> Bimanual:
     """``robot`` with both arms wrapped in :class:`CorrectedPSM` (same registrations)."""
     return dataclasses.replace(
         robot,
-        g1=CorrectedPSM(robot.g1, corrections["g1"]),
-        g2=CorrectedPSM(robot.g2, corrections["g2"]),
+        g1=CorrectedPSM(robot.g1, corrections["g1"], guard),
+        g2=CorrectedPSM(robot.g2, corrections["g2"], guard),
     )
 
 
@@ -345,13 +364,13 @@ def calibration_goals(
     n: int,
     T_start: Array,
     centre: Array,
-    half_extent_m: Array = np.array([0.04, 0.04, 0.03]),
+    half_extent_m: tuple[float, float, float] = CAL_HALF_EXTENT_M,
     max_tilt_rad: float = np.radians(30.0),
 ) -> Iterator[Array]:
     """Random calibration motions about ``centre`` (base frame): a mix of long moves, short
     servo-like steps (0.3-2 mm) and jumps, with the tool tilted up to ``max_tilt`` from the
     start orientation. Step lengths are log-uniform so both regimes of the hysteresis show."""
-    lo, hi = centre - half_extent_m, centre + half_extent_m
+    lo, hi = centre - np.asarray(half_extent_m), centre + np.asarray(half_extent_m)
     p = np.clip(T_start[:3, 3], lo, hi)
     R0 = T_start[:3, :3]
     R = R0

@@ -67,7 +67,7 @@ def held_out_errors(name, correction, n, seed):
     """Position errors (mm) after n held-out moves, raw and corrected, same goals."""
     out = []
     for corrected in (False, True):
-        sim = SimDVRK(np.random.default_rng(seed))
+        sim = SimDVRK(np.random.default_rng(seed), tick_s=0.05)
         sim.ready()
         arm = cm.CorrectedPSM(sim.psms[name], correction) if corrected else sim.psms[name]
         goals = cm.calibration_goals(

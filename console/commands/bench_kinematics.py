@@ -40,6 +40,30 @@ def _errors(arm, sim, goals) -> tuple[list[float], list[float]]:
     return pos, rot
 
 
+def _inference_us(corr, arm, n: int = 300) -> dict:
+    """Median microseconds per command: after a move (history summary cached) and while
+    streaming servo_cp (the history changed, so its GRU summary is recomputed too)."""
+    import numpy as np
+
+    from core.calibration_model import CommandHistory
+
+    T = arm.inner.setpoint_cp().T
+    window = CommandHistory(T[:3, 3]).window()
+    state = corr.history_state(window)
+    out = {}
+    for key, call in (
+        ("cached", lambda: corr.command_for(window, T, state=state)),
+        ("new_history", lambda: corr.command_for(window, T)),
+    ):
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            call()
+            times.append(time.perf_counter() - t0)
+        out[key] = float(np.median(times) * 1e6)
+    return out
+
+
 def _stats(values) -> dict:
     import numpy as np
 
@@ -81,13 +105,7 @@ def run(args: argparse.Namespace) -> int:
         for mode, (arm, sim) in arms.items():
             pos, rot = _errors(arm, sim, tqdm(goals, desc=f"{name} {mode}", file=sys.stderr))
             row[mode] = {"position_mm": _stats(pos), "rotation_deg": _stats(rot)}
-        corr_arm = arms["corrected"][0]
-        T = corr_arm.measured_cp().T
-        n = 300
-        t0 = time.perf_counter()
-        for _ in range(n):
-            corr_arm.command_for(T)
-        row["inference_us_per_command"] = (time.perf_counter() - t0) / n * 1e6
+        row["inference_us"] = _inference_us(corrections[name], arms["corrected"][0])
         results[name] = row
     print(f"{'arm':4} {'mode':12} {'pos median':>11} {'pos p95':>9} {'rot median':>11}")
     for name, row in results.items():
@@ -97,7 +115,11 @@ def run(args: argparse.Namespace) -> int:
                 f"{name:4} {mode:12} {r['position_mm']['median']:8.2f} mm {r['position_mm']['p95']:6.2f} mm"
                 f" {r['rotation_deg']['median']:7.2f} deg"
             )
-        print(f"{name:4} inference {row['inference_us_per_command']:.0f} us per command")
+        us = row["inference_us"]
+        print(
+            f"{name:4} inference per command: {us['cached']:.0f} us after a move, "
+            f"{us['new_history']:.0f} us while streaming"
+        )
     print("paper's target: about 0.5 mm residual after RNN calibration (Hwang et al. 2020)")
     if args.json:
         out = {"moves_per_arm": args.moves, "seed": args.seed, "arms": results}

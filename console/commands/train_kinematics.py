@@ -18,7 +18,7 @@ DEFAULT_OUT = Path(__file__).resolve().parents[2] / "core" / "weights" / "kinema
 
 def register(add) -> None:
     p = add("train", "kinematics", "train the learned kinematic correction of g1 and g2")
-    p.add_argument("--samples", type=int, default=15000, help="calibration motions per arm")
+    p.add_argument("--samples", type=int, default=20000, help="calibration motions per arm")
     p.add_argument("--epochs", type=int, default=40)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--arms", default="g1,g2", help="comma-separated arm names")
