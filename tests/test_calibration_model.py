@@ -146,3 +146,26 @@ def test_numpy_inference_matches_torch_gru():
         _, h = gru(torch.tensor(cm.features(window, c, corr.centre)[None], dtype=torch.float32))
     want = corr.W_out @ h[0, 0].double().numpy() + corr.b_out
     np.testing.assert_allclose(corr.predict(window, c), want, atol=1e-4)
+
+
+def test_corrected_servo_path_stays_on_the_desired_line():
+    corr = cm.load_corrections()["g1"]
+    devs = []
+    for corrected in (False, True):
+        sim = SimDVRK(np.random.default_rng(9))
+        sim.ready()
+        arm = cm.CorrectedPSM(sim.psms["g1"], corr) if corrected else sim.psms["g1"]
+        T0 = sim.psms["g1"].measured_cp().T
+        arm.move_cp(T0).wait()
+        d = np.array([0.0, 0.6, -0.8])
+        worst = 0.0
+        for k in range(1, 121):  # 12 mm at 10 mm/s, one setpoint per tick
+            goal = T0.copy()
+            goal[:3, 3] += d * 0.0001 * k
+            arm.servo_cp(goal)
+            sim.driver.sleep(sim.tick_s)
+            p = sim.true_cp("g1").position - T0[:3, 3]
+            worst = max(worst, float(np.linalg.norm(p - (p @ d) * d)))
+        devs.append(worst)
+    raw, corrected = devs
+    assert corrected < 0.8e-3 and corrected < 0.5 * raw

@@ -7,8 +7,10 @@ real-time driver in a thread. All mutable state lives in ``SimDVRK`` (``_arms``,
 and every public entry point runs under ``guard`` (a context manager, e.g. a
 ``threading.RLock`` the console passes in; ``core`` itself has no threads).
 
-Motion model (limits chosen for autonomous suturing, where the dVRK scripts of STITCH run
-at about 1-2 cm/s; 20 mm/s keeps a 1 mm stop overshoot budget at well under 100 ms):
+Motion model. The default limits are those of supervised autonomous motion on a dVRK
+(scripted moves run at about 1-3 cm/s): at 20 mm/s a 1 mm overshoot budget leaves 50 ms
+from a pause to standstill, and the simulator stops within one 10 ms tick. Headless trials
+may pass faster limits (``SimArmConfig``) to reproduce the paper's robot time per suture.
 
 * ``move_cp``: a joint-space trajectory, as on the dVRK: the RCM joints (yaw, pitch,
   insertion) are interpolated linearly, orientation by slerp, along one trapezoidal profile
@@ -508,7 +510,7 @@ class SimDVRK:
             elif cmd == "home":
                 if s is not OperatingState.ENABLED:
                     raise CommandRejected(f"{name}: home refused: arm is {s.value}")
-                arm.homed = True
+                arm.homed = True  # at once; the move home then runs like a move_cp
                 self._start_move(arm, self._T_base_home[name].copy())
             elif cmd == "unhome":
                 if s in (OperatingState.ENABLED, OperatingState.PAUSED) and arm.motion is not None:
