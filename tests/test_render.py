@@ -334,3 +334,11 @@ def test_a_shaft_passing_beside_the_camera_is_clipped_not_dropped():
     g = parked_gripper("g2", np.array([0.01, 0.0, 0.03]), (np.array([0.01, 0.0, 0.03]) - (cam + [0.0, 0.0, 0.1])), 0.0)
     c = render_clean(rig, dataclasses.replace(scene, grippers=(g,)))
     assert (c.truth.labels_left == Label.GRIPPER).sum() > 500
+
+
+def test_render_stereo_equals_clean_render_plus_noise(default):
+    rig, scene, clean, _ = default
+    a = render_stereo(rig, scene, np.random.default_rng(9))
+    b = add_sensor_noise(clean, scene.appearance.sensor_sigma, np.random.default_rng(9))
+    assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
+    assert np.array_equal(a.truth.depth_left, b.truth.depth_left, equal_nan=True)

@@ -178,7 +178,7 @@ def _lit_pad_texture(
             mask = cv2.GaussianBlur(mask, (0, 0), 2.5)
             lit[by0:by1, bx0:bx1] -= mask.astype(np.float32) / 255.0
     shade = np.float32(intensity) * (np.float32(AMBIENT) + np.float32(DIFFUSE) * lam * lit)
-    out = np.minimum(pad_tex.astype(np.float32) * shade[..., None], 255.0)
+    out = np.minimum(cv2.multiply(pad_tex.astype(np.float32), cv2.merge([shade, shade, shade])), 255.0)
     out.flags.writeable = False
     return out
 
@@ -497,8 +497,10 @@ def _tube_shadow(scene: Scene, caps: Capsules) -> _Shadow | None:
     return _Shadow(mask, x0, y0, float(strength))
 
 
-def _apply_shadow(K: Intrinsics, T_world_cam: Array, scene: Scene, shadow: _Shadow, colour: Array, labels: Array) -> None:
-    """Darken the pad pixels under the tubes' shadow (warped from pad texels), in place."""
+def _shadow_edits(
+    K: Intrinsics, T_world_cam: Array, scene: Scene, shadow: _Shadow, base: _Layer
+) -> tuple[Array, Array] | None:
+    """(sorted pixels, darkened RGB) of the pad pixels under the tubes' shadow."""
     st = _SHADOW_STEP
     M = _pad_homography(K, T_world_cam, scene) @ np.array(
         [[st, 0, shadow.x0 + (st - 1) / 2], [0, st, shadow.y0 + (st - 1) / 2], [0, 0, 1.0]]
@@ -506,31 +508,51 @@ def _apply_shadow(K: Intrinsics, T_world_cam: Array, scene: Scene, shadow: _Shad
     h, w = shadow.mask.shape
     corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], float) @ M.T
     if np.any(corners[:, 2] <= 0):
-        return
+        return None
     uv = corners[:, :2] / corners[:, 2:]
     u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int), 0)
     u1 = min(int(np.ceil(uv[:, 0].max())) + 1, K.width)
     v1 = min(int(np.ceil(uv[:, 1].max())) + 1, K.height)
     if u1 <= u0 or v1 <= v0:
-        return
+        return None
     M_box = np.array([[1.0, 0, -u0], [0, 1.0, -v0], [0, 0, 1.0]]) @ M
     m = cv2.warpPerspective(shadow.mask, M_box, (u1 - u0, v1 - v0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     rows, cols = np.nonzero(m)
     darkness = np.take(m.reshape(-1), rows * m.shape[1] + cols)
     pix = (rows + v0) * K.width + (cols + u0)
-    on_pad = np.nonzero(np.take(labels.reshape(-1), pix) == Label.PAD)[0]
+    on_pad = np.nonzero(np.take(base.labels.reshape(-1), pix) == Label.PAD)[0]
+    if len(on_pad) == 0:
+        return None
     pix = np.take(pix, on_pad)
     factor = 1.0 - np.float32(shadow.strength / 255.0) * np.take(darkness, on_pad).astype(np.float32)
-    vals = np.take(colour.reshape(-1, 3), pix, axis=0)
+    vals = np.take(base.colour.reshape(-1, 3), pix, axis=0)
     for c in range(3):
         vals[:, c] *= factor
-    _put_rows(colour, pix, vals)
+    return pix, vals
 
 
 def _put_rows(image: Array, pix: Array, rows: Array) -> None:
-    """image.reshape(-1, 3)[pix] = rows, through a 12-byte void view (much faster)."""
-    void = np.dtype((np.void, 12))
-    image.reshape(-1, 3).view(void).reshape(-1)[pix] = np.ascontiguousarray(rows, np.float32).view(void).reshape(-1)
+    """image.reshape(-1, 3)[pix] = rows, through a void view of one pixel (much faster)."""
+    void = np.dtype((np.void, 3 * image.itemsize))
+    src = np.ascontiguousarray(rows, image.dtype)
+    image.reshape(-1, 3).view(void).reshape(-1)[pix] = src.view(void).reshape(-1)
+
+
+@dataclass(frozen=True)
+class _View:
+    """One camera's frame as the cached phantom plus sparse edits (shadow and tubes):
+    ``rgb`` (E, 3) float32 are the clean colours at the (E,) unique pixels ``pix``."""
+
+    base: Array
+    pix: Array
+    rgb: Array
+    depth: Array
+    labels: Array
+
+    def colour(self) -> Array:
+        out = self.base.copy()
+        _put_rows(out, self.pix, self.rgb)
+        return out
 
 
 # ----------------------------------------------------------------------------- public API
@@ -541,33 +563,40 @@ def _render_camera(
     caps: Capsules,
     shadow: _Shadow | None,
     want_depth: bool,
-) -> _Layer:
-    """One camera's image, labels and (if wanted) depth: the cached phantom, the tubes'
-    shadow, then the tubes composited by z-buffer."""
+) -> _View:
+    """One camera's frame: the cached phantom, the tubes' shadow on it, then the tubes
+    composited by z-buffer; labels and (if wanted) depth are full copies."""
     base = _cached_layer(K, T_world_cam, scene)
-    colour = base.colour.copy()
     depth = base.depth.copy() if want_depth else base.depth
     labels = base.labels.copy()
-    if shadow is not None:
-        _apply_shadow(K, T_world_cam, scene, shadow, colour, labels)
+    empty = (np.zeros(0, np.int64), np.zeros((0, 3), np.float32))
+    pix_s, val_s = (_shadow_edits(K, T_world_cam, scene, shadow, base) if shadow is not None else None) or empty
     T_cam_world = np.linalg.inv(T_world_cam)
     frag = rasterize_capsules(K, T_cam_world, caps, base.depth)
-    if frag is not None:
-        rgb = _shade_tubes(frag, T_cam_world, scene)
-        under = np.take(colour.reshape(-1, 3), frag.pix, axis=0)
-        for c in range(3):
-            under[:, c] += frag.alpha * (rgb[:, c] - under[:, c])
-        _put_rows(colour, frag.pix, under)
-        solid = np.nonzero(frag.alpha >= 0.5)[0]
-        sp = np.take(frag.pix, solid)
-        if want_depth:
-            depth.reshape(-1)[sp] = np.take(frag.depth, solid)
-        labels.reshape(-1)[sp] = np.take(_MAT_LABEL, np.take(frag.material, solid))
-    return _Layer(colour, depth, labels)
+    if frag is None:
+        return _View(base.colour, pix_s, val_s, depth, labels)
+    pix_t = frag.pix.astype(np.int64)  # sorted: fragments are resolved per pixel in order
+    rgb = _shade_tubes(frag, T_cam_world, scene)
+    under = np.take(base.colour.reshape(-1, 3), pix_t, axis=0)
+    if len(pix_s):
+        # Tube pixels over the shadow blend with the shadowed colour.
+        j = np.minimum(np.searchsorted(pix_s, pix_t), len(pix_s) - 1)
+        over = np.nonzero(np.take(pix_s, j) == pix_t)[0]
+        under[over] = np.take(val_s, np.take(j, over), axis=0)
+        k = np.minimum(np.searchsorted(pix_t, pix_s), len(pix_t) - 1)
+        only_shadow = np.nonzero(np.take(pix_t, k) != pix_s)[0]
+        pix_s, val_s = np.take(pix_s, only_shadow), np.take(val_s, only_shadow, axis=0)
+    for c in range(3):
+        under[:, c] += frag.alpha * (rgb[:, c] - under[:, c])
+    solid = np.nonzero(frag.alpha >= 0.5)[0]
+    sp = np.take(pix_t, solid)
+    if want_depth:
+        depth.reshape(-1)[sp] = np.take(frag.depth, solid)
+    labels.reshape(-1)[sp] = np.take(_MAT_LABEL, np.take(frag.material, solid))
+    return _View(base.colour, np.concatenate([pix_s, pix_t]), np.concatenate([val_s, under]), depth, labels)
 
 
-def render_clean(rig: StereoRig, scene: Scene, n_sutures: int = 6) -> CleanPair:
-    """Noise-free stereo images of ``scene`` and the frame's ground truth."""
+def _render_views(rig: StereoRig, scene: Scene, n_sutures: int) -> tuple[_View, _View, FrameTruth]:
     K = rig.intrinsics
     caps = _scene_capsules(scene)
     shadow = _tube_shadow(scene, caps)
@@ -582,7 +611,13 @@ def render_clean(rig: StereoRig, scene: Scene, n_sutures: int = 6) -> CleanPair:
         wound=wound_truth(scene.wound, T_lw),
         plan=ground_truth_plan(scene.wound, n_sutures, T_lw),
     )
-    return CleanPair(left.colour, right.colour, truth, scene.appearance.sensor_sigma)
+    return left, right, truth
+
+
+def render_clean(rig: StereoRig, scene: Scene, n_sutures: int = 6) -> CleanPair:
+    """Noise-free stereo images of ``scene`` and the frame's ground truth."""
+    left, right, truth = _render_views(rig, scene, n_sutures)
+    return CleanPair(left.colour(), right.colour(), truth, scene.appearance.sensor_sigma)
 
 
 @lru_cache(maxsize=16)
@@ -596,6 +631,19 @@ def _gaussian_table(sigma: float) -> Array:
     return table
 
 
+def _noise(shape: tuple[int, ...], sigma: float, rng: np.random.Generator) -> Array:
+    """Gaussian noise image: one random byte per sample through the inverse normal CDF."""
+    idx = np.frombuffer(rng.bytes(int(np.prod(shape))), np.uint8).reshape(shape)
+    return cv2.LUT(idx, _gaussian_table(sigma))
+
+
+def _check_sigma(sigma: float) -> float:
+    s = float(sigma)
+    if not np.isfinite(s) or s < 0:
+        raise ValueError(f"sensor noise sigma must be finite and >= 0, got {s}")
+    return s
+
+
 def add_sensor_noise(clean: CleanPair, sigma: float, rng: np.random.Generator) -> RenderedPair:
     """Gaussian sensor noise of ``sigma`` grey levels (e.g. ``clean.sensor_sigma``), then uint8.
 
@@ -603,21 +651,32 @@ def add_sensor_noise(clean: CleanPair, sigma: float, rng: np.random.Generator) -
     (256 equiprobable levels, tails at +-2.7 sigma): ~10x faster than drawing normals, and
     deterministic by ``rng``.
     """
-    s = float(sigma)
-    if not np.isfinite(s) or s < 0:
-        raise ValueError(f"sensor noise sigma must be finite and >= 0, got {s}")
+    s = _check_sigma(sigma)
     out = []
     for img in (clean.left, clean.right):
-        if s > 0:
-            idx = np.frombuffer(rng.bytes(img.size), np.uint8).reshape(img.shape)
-            noise = cv2.LUT(idx, _gaussian_table(s))
-            out.append(cv2.add(img, noise, dtype=cv2.CV_8U))
-        else:
-            out.append(cv2.add(img, np.zeros_like(img), dtype=cv2.CV_8U))
+        noise = _noise(img.shape, s, rng) if s > 0 else np.zeros_like(img)
+        out.append(cv2.add(img, noise, dtype=cv2.CV_8U))
     return RenderedPair(out[0], out[1], clean.truth)
 
 
+def _noisy_view(view: _View, sigma: float, rng: np.random.Generator) -> Array:
+    """uint8 image of a view with noise, without materialising its clean colour image: the
+    cached phantom plus noise, then the edited pixels redone (the same numbers as
+    ``add_sensor_noise`` on the clean image)."""
+    noise = _noise(view.base.shape, sigma, rng) if sigma > 0 else np.zeros_like(view.base)
+    out = cv2.add(view.base, noise, dtype=cv2.CV_8U)
+    if len(view.pix):
+        edited = view.rgb + np.take(noise.reshape(-1, 3), view.pix, axis=0)
+        _put_rows(out, view.pix, np.clip(np.rint(edited), 0, 255).astype(np.uint8))
+    return out
+
+
 def render_stereo(rig: StereoRig, scene: Scene, rng: np.random.Generator, n_sutures: int = 6) -> RenderedPair:
-    """The stereo pair the camera would deliver (noisy uint8 RGB) and its ground truth."""
-    clean = render_clean(rig, scene, n_sutures)
-    return add_sensor_noise(clean, clean.sensor_sigma, rng)
+    """The stereo pair the camera would deliver (noisy uint8 RGB) and its ground truth.
+
+    Equal to ``add_sensor_noise(render_clean(rig, scene, n), scene's sigma, rng)``, but
+    faster: the clean images are never built in full.
+    """
+    left, right, truth = _render_views(rig, scene, n_sutures)
+    s = _check_sigma(scene.appearance.sensor_sigma)
+    return RenderedPair(_noisy_view(left, s, rng), _noisy_view(right, s, rng), truth)
