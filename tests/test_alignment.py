@@ -282,9 +282,9 @@ def test_render_without_wound_in_view_and_too_short_wound():
 
     sc = scenario_from_dict(None)
     rig, scene, pair = _render(sc)
-    # Look 70 mm to the side: only pad in view.
+    # Look 190 mm to the side: the wound is out of the image, only an edge of the pad in it.
     T = rig.T_world_left.copy()
-    T[0, 3] += 0.07
+    T[0, 3] += 0.19
     away = StereoRig(rig.intrinsics, rig.baseline_m, T)
     from core.sim.render import render_stereo
 
