@@ -529,7 +529,10 @@ def load_corrections(data: bytes | None = None) -> dict[str, KinematicCorrection
 
     if data is None:
         data = resources.files("core").joinpath(SHIPPED_WEIGHTS).read_bytes()
-    blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    try:
+        blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several kinds for a damaged or foreign file
+        raise ValueError(f"not a {FORMAT} weights file ({type(exc).__name__}: {exc})") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise ValueError(f"not a {FORMAT} weights file")
     out = {}

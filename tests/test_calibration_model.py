@@ -118,8 +118,9 @@ def test_a_few_training_steps_on_tiny_data_reduce_the_loss_and_round_trip():
     assert pred.shape == (6,) and np.all(np.isfinite(pred))
     again = cm.load_corrections(cm.save_corrections({"g1": model}, {"note": "test"}))["g1"]
     np.testing.assert_allclose(again.predict(data.windows[0], data.commands[0]), pred, atol=1e-5)
-    with pytest.raises(ValueError, match="weights"):
-        cm.load_corrections(_not_stitch_blob())
+    for bad in (_not_stitch_blob(), b"not a zip file"):
+        with pytest.raises(ValueError, match="weights"):
+            cm.load_corrections(bad)
 
 
 def _not_stitch_blob():

@@ -83,7 +83,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--moves must be >= 10")
     if args.weights is not None and not args.weights.is_file():
         raise UserError(f"--weights: no such file: {args.weights}")
-    corrections = load_corrections(args.weights.read_bytes() if args.weights else None)
+    try:
+        corrections = load_corrections(args.weights.read_bytes() if args.weights else None)
+    except ValueError as exc:
+        raise UserError(f"--weights: {exc}") from None
     results = {}
     for k, name in enumerate(ARM_NAMES):
         if name not in corrections:
