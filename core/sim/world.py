@@ -133,14 +133,24 @@ def thread_from_swage(
     s = np.linspace(0.0, 1.0, n_drop)[:, None]
     ctrl = np.array([min(swage[0] - 0.002, x_max), swage[1] - 0.004, r])
     drop_pts = (1 - s) ** 2 * swage + 2 * (1 - s) * s * ctrl + s**2 * land
-    # A smooth meander on the pad: heading turns by a random, slowly varying curvature.
+    # A smooth meander on the pad: the heading turns with a random, slowly varying curvature
+    # and is steered away from the allowed region's edges (the ridge side, the pad's rim).
     n_pad = max(2, n - n_drop)
     step = max(length_m - drop, 0.01) / n_pad
-    heading = np.deg2rad(-120.0) + rng.uniform(-0.4, 0.4)
-    curvature = np.cumsum(rng.normal(0.0, 0.8, n_pad)) * 0.05 + rng.uniform(-3, 3)
+    heading = np.deg2rad(-135.0) + rng.uniform(-0.5, 0.5)
+    curvature = np.cumsum(rng.normal(0.0, 0.8, n_pad)) * 0.05 + rng.uniform(-2, 2)
+    lo = np.array([-pad_half + 0.005, -pad_half + 0.005])
+    hi = np.array([x_max - r - 0.002, pad_half - 0.005])
+    margin = 0.012
     pts = [land]
     for k in range(n_pad - 1):
-        heading += curvature[k] * step * 10
+        p_xy = pts[-1][:2]
+        push = np.clip((lo + margin - p_xy) / margin, 0, 1) - np.clip((p_xy - (hi - margin)) / margin, 0, 1)
+        turn = curvature[k] * step * 10
+        if np.any(push):
+            want = np.arctan2(push[1], push[0])
+            turn += 0.35 * np.linalg.norm(push) * np.angle(np.exp(1j * (want - heading)))
+        heading += turn
         p = pts[-1] + step * np.array([np.cos(heading), np.sin(heading), 0.0])
         p[0] = min(p[0], x_max - r)
         p[:2] = np.clip(p[:2], -pad_half, pad_half)
