@@ -27,9 +27,35 @@ def register(add) -> None:
     p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate")
     p.add_argument("--crop", type=int, default=128, help="training crop size, px (default 128)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch CPU threads (default: torch's choice; 1 is faster on a busy machine)")
+    p.add_argument("--data-cache", type=Path, default=None,
+                   help="keep the rendered training set in this .npz (reused if seed and scenes match)")
     p.add_argument("--out", type=Path, default=None, help="weights file (default: the shipped one)")
     p.add_argument("--json", type=Path, default=None, help="also write the IoU report here")
     p.set_defaults(func=run)
+
+
+def _training_set(args, render_dataset, ranges, tqdm):
+    """Render the training set, or reload it from ``--data-cache`` if made with these args."""
+    import numpy as np
+
+    from core.segmentation.needle_dataset import SegmentationSet
+
+    key = np.array([args.seed, args.scenes])
+    cache = args.data_cache
+    if cache is not None and cache.exists():
+        with np.load(cache) as z:
+            if np.array_equal(z["key"], key):
+                return (SegmentationSet(z["fine_images"], z["fine_targets"]),
+                        SegmentationSet(z["coarse_images"], z["coarse_targets"]))
+    with tqdm(total=args.scenes, desc="render training scenes", file=sys.stderr) as bar:
+        fine, coarse = render_dataset(args.scenes, np.random.default_rng(args.seed), ranges,
+                                      crop_px=160, progress=bar.update)
+    if cache is not None:
+        np.savez(cache, key=key, fine_images=fine.images, fine_targets=fine.targets,
+                 coarse_images=coarse.images, coarse_targets=coarse.targets)
+    return fine, coarse
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,13 +79,11 @@ def run(args: argparse.Namespace) -> int:
     )
 
     out = args.out or WEIGHTS_PATH
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     t0 = time.perf_counter()
-    with tqdm(total=args.scenes, desc="render training scenes", file=sys.stderr) as bar:
-        fine, coarse = render_dataset(
-            args.scenes, np.random.default_rng(args.seed), TRAIN_RANGES, crop_px=160,
-            progress=bar.update,
-        )
+    fine, coarse = _training_set(args, render_dataset, TRAIN_RANGES, tqdm)
     model = UNet(base=args.base, levels=args.levels)
     n_params = sum(p.numel() for p in model.parameters())
     with tqdm(total=args.steps, desc=f"train U-Net ({n_params} params)", file=sys.stderr) as bar:

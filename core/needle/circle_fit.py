@@ -33,6 +33,7 @@ from core.needle.pose import state_vector
 
 _GN_ITERATIONS = 8
 _HUBER_K = 2.0  # residuals beyond 2 sigma get linearly (not quadratically) growing cost
+_MAX_PIXELS = 160  # skeleton pixels per image used by the stereo refinement
 
 
 @dataclass(frozen=True)
@@ -221,12 +222,14 @@ def fit_needle_circle(
     plane_threshold_m: float = 0.0015,
     iterations: int = 200,
     depth_to_lateral: float = 1.0,
+    refine: bool = True,
 ) -> CircleFit:
     """The paper's circle fit on an (N, 3) needle pointcloud (left camera frame, metres).
 
     [known radius: RANSAC circle inliers] -> RANSAC plane -> inliers projected onto the plane
     -> 2D circle (centre; radius too unless ``radius_m`` is known) -> ray-weighted 3D
-    refinement -> the visible arc's two ends. ``n_points`` counts all the points given.
+    refinement (with a known radius, unless ``refine`` is off because a better refinement
+    follows) -> the visible arc's two ends. ``n_points`` counts all the points given.
     Raises ``ValueError`` for too few or degenerate points.
     """
     P = np.asarray(points, dtype=float)
@@ -248,7 +251,7 @@ def fit_needle_circle(
         raise ValueError("circle fit: degenerate circle")
     c = plane.point + c2[0] * e1 + c2[1] * e2
     n = plane.normal
-    if radius_m is not None:
+    if radius_m is not None and refine:
         c, n = refine_circle_3d(inl, c, n, r, depth_to_lateral)
         e1, e2 = plane_basis(n)
     d = inl - c
@@ -362,24 +365,17 @@ def label_tip_and_swage(
     )
 
 
-def _project(K: Intrinsics, X: Array) -> tuple[Array, Array]:
-    """Pixels (N, 2) of camera-frame points (N, 3), and d(u, v)/dX as (N, 2, 3)."""
-    z = X[:, 2]
-    u = K.fx * X[:, 0] / z + K.cx
-    v = K.fy * X[:, 1] / z + K.cy
-    J = np.zeros((len(X), 2, 3))
-    J[:, 0, 0] = K.fx / z
-    J[:, 0, 2] = -K.fx * X[:, 0] / z**2
-    J[:, 1, 1] = K.fy / z
-    J[:, 1, 2] = -K.fy * X[:, 1] / z**2
-    return np.column_stack([u, v]), J
+def _project(K: Intrinsics, X: Array) -> Array:
+    """(N, 2) pixels of (N, 3) camera-frame points in front of the camera."""
+    return np.column_stack([K.fx * X[:, 0] / X[:, 2] + K.cx, K.fy * X[:, 1] / X[:, 2] + K.cy])
 
 
-def _circle_frame(n0: Array, e10: Array, delta: Array) -> tuple[Array, Array, Array]:
-    """Normal and in-plane axes after a small change ``delta[3:5]`` of the normal."""
-    n = normalize(n0 + delta[3] * e10 + delta[4] * _cross(n0, e10))
-    e1 = normalize(e10 - (e10 @ n) * n)
-    return n, e1, _cross(n, e1)
+def _subsample(uv: Array, k: int) -> Array:
+    """At most ``k`` of the (N, 2) pixels, evenly spread over their order."""
+    uv = np.asarray(uv, dtype=float)
+    if len(uv) <= k:
+        return uv
+    return uv[np.linspace(0, len(uv) - 1, k).astype(int)]
 
 
 def _huber_cost(r: Array, scale: float) -> float:
@@ -408,42 +404,53 @@ def stereo_skeleton_refine(
     """
     K = intrinsics
     c0, n0 = c, n
-    views = [(np.asarray(uv_left, float), np.zeros(3)),
-             (np.asarray(uv_right, float), np.array([baseline_m, 0.0, 0.0]))]
+    uv_l, uv_r = _subsample(uv_left, _MAX_PIXELS), _subsample(uv_right, _MAX_PIXELS)
+    uv = np.vstack([uv_l, uv_r])
+    offset = np.zeros((len(uv), 3))
+    offset[len(uv_l):, 0] = baseline_m
     t_dense = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
+    h = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
     for _ in range(iterations):
         e1, e2 = plane_basis(n)
         P = c + radius * (np.outer(np.cos(t_dense), e1) + np.outer(np.sin(t_dense), e2))
-        assoc = [t_dense[cKDTree(_project(K, P - offset)[0]).query(uv)[1]] for uv, offset in views]
+        t = np.concatenate([
+            t_dense[cKDTree(_project(K, P)).query(uv_l)[1]],
+            t_dense[cKDTree(_project(K, P - [baseline_m, 0.0, 0.0])).query(uv_r)[1]],
+        ])
+        cos_t, sin_t = np.cos(t)[None, :, None], np.sin(t)[None, :, None]
 
-        def residuals(delta: Array) -> Array:
-            nn, a1, a2 = _circle_frame(n, e1, delta)
-            cc = c + delta[:3]
-            out = []
-            for (uv, offset), t in zip(views, assoc):
-                X = cc + radius * (np.outer(np.cos(t), a1) + np.outer(np.sin(t), a2)) - offset
-                T = radius * (np.outer(-np.sin(t), a1) + np.outer(np.cos(t), a2))
-                s, J = _project(K, X)
-                t2 = np.einsum("nij,nj->ni", J, T)
-                t2 /= np.maximum(np.linalg.norm(t2, axis=1, keepdims=True), 1e-12)
-                out.append((uv[:, 0] - s[:, 0]) * -t2[:, 1] + (uv[:, 1] - s[:, 1]) * t2[:, 0])
-            return np.concatenate(out)
+        def residuals(deltas: Array) -> Array:
+            """(D, M) point-to-tangent residuals, px, for D parameter changes (D, 5)."""
+            nn = n + deltas[:, 3:4] * e1 + deltas[:, 4:5] * e2
+            nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+            a1 = e1 - (nn @ e1)[:, None] * nn
+            a1 /= np.linalg.norm(a1, axis=1, keepdims=True)
+            a2 = np.cross(nn, a1)
+            X = (c + deltas[:, :3])[:, None, :] + radius * (cos_t * a1[:, None] + sin_t * a2[:, None]) - offset
+            T = -sin_t * a1[:, None] + cos_t * a2[:, None]
+            Z = X[..., 2]
+            u = K.fx * X[..., 0] / Z + K.cx
+            v = K.fy * X[..., 1] / Z + K.cy
+            du = K.fx * (T[..., 0] * Z - X[..., 0] * T[..., 2])
+            dv = K.fy * (T[..., 1] * Z - X[..., 1] * T[..., 2])
+            norm = np.maximum(np.hypot(du, dv), 1e-18)
+            return ((uv[:, 0] - u) * -dv + (uv[:, 1] - v) * du) / norm
 
-        r0 = residuals(np.zeros(5))
+        R = residuals(np.vstack([np.zeros(5), np.diag(h)]))
+        r0 = R[0]
         scale = max(1.4826 * np.median(np.abs(r0)), 0.3)
         a = np.abs(r0) / (_HUBER_K * scale)
         w = np.sqrt(np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12)))
-        h = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
-        J = np.column_stack([(residuals(np.eye(5)[i] * h[i]) - r0) / h[i] for i in range(5)])
+        J = ((R[1:] - r0) / h[:, None]).T
         step, *_ = np.linalg.lstsq(J * w[:, None], -r0 * w, rcond=None)
         cost0 = _huber_cost(r0, scale)
         for _ in range(4):  # backtrack: a wrong pairing must not throw the circle away
-            if _huber_cost(residuals(step), scale) < cost0:
+            if _huber_cost(residuals(step[None])[0], scale) < cost0:
                 break
             step = step / 2.0
         else:
             break
-        n, _, _ = _circle_frame(n, e1, step)
+        n = normalize(n + step[3] * e1 + step[4] * e2)
         c = c + step[:3]
         if np.linalg.norm(step[:3]) < 1e-7 and np.linalg.norm(step[3:]) < 1e-6:
             break
@@ -451,4 +458,4 @@ def stereo_skeleton_refine(
         c, n = c0, n0  # diverged (nothing in the images matched): keep the pointcloud fit
     e1, e2 = plane_basis(n)
     P = c + radius * (np.outer(np.cos(t_dense), e1) + np.outer(np.sin(t_dense), e2))
-    return c, n, t_dense[cKDTree(_project(K, P)[0]).query(views[0][0])[1]]
+    return c, n, t_dense[cKDTree(_project(K, P)).query(np.asarray(uv_left, float))[1]]

@@ -97,6 +97,7 @@ class PipelineConfig:
     arc_rad: float = float(np.pi)  # the needle's arc: a half circle
     mask_threshold: float = 0.5
     roi_margin_px: int = 16
+    max_roi_px: int = 640  # a needle region larger than this is a segmentation failure
     sgbm_block: int = 3
     plane_threshold_m: float = 0.0015
     ransac_iterations: int = 200
@@ -202,14 +203,21 @@ def bounding_box(mask: NDArray[np.bool_], margin: int, shape: tuple[int, int], s
 
 
 def locate_needle(left: Image, right: Image, segmenter: Segmenter, cfg: PipelineConfig) -> NeedleRois | None:
-    """Coarse regions of interest from the U-Net on both images downscaled 4x, or None."""
+    """Coarse regions of interest from the U-Net on both images downscaled 4x, or None.
+
+    A region larger than any needle in view (``max_roi_px``) keeps only the largest piece;
+    if that is still too large, nothing was found.
+    """
     boxes = []
     for image in (left, right):
         h, w = image.shape[:2]
         small = cv2.resize(image, (w // COARSE_SCALE, h // COARSE_SCALE), interpolation=cv2.INTER_AREA)
         mask = mask_components(segmenter(small).needle, cfg.mask_threshold, 3, _COARSE_SHARE)
         box = bounding_box(mask, cfg.roi_margin_px + COARSE_SCALE, (h, w), COARSE_SCALE)
-        if box is None:
+        if box is not None and max(box[2] - box[0], box[3] - box[1]) > cfg.max_roi_px:
+            box = bounding_box(mask_components(mask.astype(np.float32), 0.5, 3, 1.0),
+                               cfg.roi_margin_px + COARSE_SCALE, (h, w), COARSE_SCALE)
+        if box is None or max(box[2] - box[0], box[3] - box[1]) > cfg.max_roi_px:
             return None
         boxes.append(box)
     return NeedleRois(boxes[0], boxes[1])
@@ -242,33 +250,56 @@ def disparity_search(left_mask: NDArray, left_box: Box, right_mask: NDArray, rig
     return d_lo, max(16, int(np.ceil((d_hi - d_lo) / 16.0)) * 16)
 
 
-def needle_disparity(
-    left: Image, right: Image, box: Box, search: tuple[int, int], block: int
-) -> NDArray[np.float32]:
-    """(H, W) left disparity, px, valid only in ``box`` (NaN elsewhere and where unmatched).
+def _fill_into(window: Image, origin: tuple[int, int], mask: NDArray[np.bool_], box: Box) -> None:
+    """Flood-fill, in place, the part of ``mask`` (in ``box``) inside the image window."""
+    wx, wy = origin
+    h, w = window.shape[:2]
+    u0, v0 = max(box[0], wx), max(box[1], wy)
+    u1, v1 = min(box[2], wx + w), min(box[3], wy + h)
+    if u1 <= u0 or v1 <= v0:
+        return
+    sub = mask[v0 - box[1] : v1 - box[1], u0 - box[0] : u1 - box[0]]
+    region = window[v0 - wy : v1 - wy, u0 - wx : u1 - wx]
+    region[:] = flood_fill_mean(region, sub)
 
-    The texture gate is off: the flood-filled needle is uniform on purpose.
+
+def roi_disparity(
+    left: Image,
+    right: Image,
+    roi: Box,
+    search: tuple[int, int],
+    block: int,
+    fill: tuple[tuple[NDArray, Box], tuple[NDArray, Box]] | None = None,
+) -> NDArray[np.float32]:
+    """Disparity (px, NaN = unmatched) of the left image's ``roi``, shaped like the roi.
+
+    Only the window the matcher needs is cut from the pair (the roi, plus the search range
+    to its left), flood-filled if ``fill`` gives the (mask, box) of each image's needle, and
+    matched with semi-global matching (``core.stereo``). The texture gate is off: the
+    flood-filled needle is uniform on purpose.
     """
+    h, w = left.shape[:2]
+    x0, y0, x1, y1 = roi
+    xs, ys = max(0, x0 - search[0] - search[1] - block), max(0, y0 - block)
+    xe, ye = min(w, x1 + block), min(h, y1 + block)
+    L = left[ys:ye, xs:xe].copy()
+    R = right[ys:ye, xs:xe].copy()
+    if fill is not None:
+        _fill_into(L, (xs, ys), *fill[0])
+        _fill_into(R, (xs, ys), *fill[1])
     params = SgbmParams(min_disparity=search[0], num_disparities=search[1], block_size=block,
                         min_texture=0.0, speckle_window=0)
-    return SgbmBackend(params).compute(left, right, roi=box)
-
-
-def flood_filled_grey(image: Image, mask: NDArray[np.bool_], box: Box) -> NDArray[np.uint8]:
-    """Grey image with the needle (``mask`` in ``box``) painted in its mean colour."""
-    u0, v0, u1, v1 = box
-    out = image.copy()
-    out[v0:v1, u0:u1] = flood_fill_mean(image[v0:v1, u0:u1], mask)
-    return to_gray(out)
+    disp = SgbmBackend(params).compute(to_gray(L), to_gray(R), roi=(x0 - xs, y0 - ys, x1 - xs, y1 - ys))
+    return disp[y0 - ys : y1 - ys, x0 - xs : x1 - xs]
 
 
 # ----------------------------------------------------------------------------- step 4
 def needle_points(
     disparity: NDArray[np.float32], mask: NDArray[np.bool_], box: Box, rig: StereoRig
 ) -> Array:
-    """(N, 3) left-camera points of the mask pixels (crop coordinates) with valid disparity."""
-    u0, v0, u1, v1 = box
-    d = disparity[v0:v1, u0:u1]
+    """(N, 3) left-camera points of the mask pixels with valid disparity (both box-shaped)."""
+    u0, v0 = box[:2]
+    d = disparity
     ok = mask & np.isfinite(d) & (d > 0)
     vs, us = np.nonzero(ok)
     z = rig.intrinsics.fx * rig.baseline_m / d[vs, us].astype(np.float64)
@@ -309,12 +340,8 @@ def measure_needle(
     search = disparity_search(lmask, rois.left, rmask, rois.right)
     if search is None:
         return Measurement(None, "the needle masks of the two images do not overlap", next_rois, sw.ms)
-    if cfg.flood_fill:
-        lg, rg = flood_filled_grey(left, lmask, rois.left), flood_filled_grey(right, rmask, rois.right)
-    else:
-        lg, rg = to_gray(left), to_gray(right)
-    sw.lap("flood_fill")
-    disp = needle_disparity(lg, rg, rois.left, search, cfg.sgbm_block)
+    fill = ((lmask, rois.left), (rmask, rois.right)) if cfg.flood_fill else None
+    disp = roi_disparity(left, right, rois.left, search, cfg.sgbm_block, fill)
     sw.lap("stereo")
     sample = skeletonize_mask(lmask) if cfg.skeleton else lmask
     P = needle_points(disp, sample, rois.left, rig)
@@ -325,7 +352,7 @@ def measure_needle(
     z = float(np.median(P[:, 2]))
     try:
         fit = fit_needle_circle(P, rng, cfg.radius_m, cfg.plane_threshold_m, cfg.ransac_iterations,
-                                depth_to_lateral=z / rig.baseline_m)
+                                depth_to_lateral=z / rig.baseline_m, refine=not cfg.stereo_refine)
     except ValueError as exc:
         return Measurement(None, f"circle fit failed: {exc}", next_rois, sw.ms)
     sw.lap("circle_fit")
@@ -388,11 +415,7 @@ def refine_pose_tip(
     d_hi = int(np.ceil(fb / max(z + _TIP_DEPTH_RANGE_M[0], 1e-3)))
     search = (max(d_lo, 0), max(16, int(np.ceil((d_hi - d_lo) / 16.0)) * 16))
     full = (0, 0, K.width, K.height)
-    lg = flood_filled_grey(left, m.left_mask, full)
-    rg = flood_filled_grey(right, m.right_mask, full)
-    disp = SgbmBackend(SgbmParams(min_disparity=search[0], num_disparities=search[1],
-                                  block_size=5, min_texture=0.0)).compute(lg, rg, roi=win)
-    crop = disp[win[1] : win[3], win[0] : win[2]]
+    crop = roi_disparity(left, right, win, search, 5, ((m.left_mask, full), (m.right_mask, full)))
     tip = refine_tip(crop, win[:2], K, pose.center, pose.normal, pose.radius_m, pose.tip)
     if tip is None:
         return pose, False

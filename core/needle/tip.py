@@ -41,6 +41,7 @@ def adaptive_disparity_mask(disparity: Array, block_px: int = 31, offset_px: flo
 
     The mean over a ``block_px`` window is the OpenCV mean-adaptive threshold, done in float
     so sub-pixel disparity is not quantised; invalid (NaN) disparity counts as far away.
+    Pinholes are closed (3x3).
     """
     d = np.asarray(disparity, dtype=np.float32)
     ok = np.isfinite(d)
@@ -48,7 +49,9 @@ def adaptive_disparity_mask(disparity: Array, block_px: int = 31, offset_px: flo
         return np.zeros(d.shape, bool)
     filled = np.where(ok, d, np.float32(np.nanmin(d)))
     mean = cv2.boxFilter(filled, -1, (block_px, block_px), borderType=cv2.BORDER_REPLICATE)
-    return ok & (filled > mean + offset_px)
+    mask = (ok & (filled > mean + offset_px)).astype(np.uint8)
+    # Close the pinholes of unmatched pixels: a hole in the band would loop the skeleton.
+    return cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)).astype(bool)
 
 
 def skeleton_tip_pixel(mask: NDArray, near_uv: Array, max_dist_px: float) -> Array | None:

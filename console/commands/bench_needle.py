@@ -1,0 +1,202 @@
+"""`stitch bench needle`: the paper's needle-estimate ablation on rendered suturing scenes.
+
+Each scene draws a scenario (or uses ``--scenario FILE``'s values) and a suturing needle
+pose (held and partly hidden by a jaw, hovering at handover, facing the camera, turned
+away), renders it once and draws 10 noisy stereo pairs of the stationary needle. Every
+configuration estimates the needle from those pairs with the shipped U-Net. Success is
+defined in 3D: both endpoints within 2 mm and the normal within 5 degrees of the truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from console.errors import UserError
+
+SUCCESS_ENDPOINT_MM = 2.0
+SUCCESS_NORMAL_DEG = 5.0
+_BINS = {  # scenario value -> bin edges, for the "same accuracy across ranges" table
+    "radius_mm": (8.0, 11.5, 14.5, 18.0),
+    "distance_mm": (250.0, 317.0, 383.0, 450.0),
+    "baseline_mm": (40.0, 53.0, 67.0, 80.0),
+    "lighting": (0.6, 0.87, 1.13, 1.4),
+    "specularity": (0.0, 0.33, 0.67, 1.0),
+}
+
+
+def register(add) -> None:
+    p = add("bench", "needle", "needle pose estimation ablation: stitch1 / no-ekf / stitch2")
+    p.add_argument("--scenario", type=Path, default=None,
+                   help="scenario YAML; default: draw camera, needle and light per scene")
+    p.add_argument("--scenarios", type=int, default=100, help="number of scenes (default 100)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--configs", default="stitch1,no-ekf,stitch2",
+                   help="comma-separated configurations (default: all three)")
+    p.add_argument("--weights", type=Path, default=None, help="U-Net weights (default: shipped)")
+    p.add_argument("--json", type=Path, default=None, help="write the results here")
+    p.set_defaults(func=run)
+
+
+def _stats(values: list[float]) -> dict:
+    v = np.asarray([x for x in values if np.isfinite(x)], dtype=float)
+    if len(v) == 0:
+        return {"median": None, "p95": None}
+    return {"median": round(float(np.median(v)), 4), "p95": round(float(np.percentile(v, 95)), 4)}
+
+
+def _bin_of(value: float, edges: tuple[float, ...]) -> str:
+    k = int(np.clip(np.searchsorted(edges, value, side="right") - 1, 0, len(edges) - 2))
+    return f"{edges[k]:g}-{edges[k + 1]:g}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from core.geometry import angle_between
+    from core.needle.pipeline import CONFIGS, estimate_needle, pipeline_config
+    from core.scenario import Scenario, ScenarioError, parse_scenario
+    from core.sim.needle_poses import POSE_KINDS, SceneRanges, random_scenario, sample_needle_scene
+    from core.sim.render import add_sensor_noise, render_clean
+    from core.sim.world import make_scene, rig_from_camera
+
+    names = [c.strip() for c in args.configs.split(",") if c.strip()]
+    unknown = [c for c in names if c not in CONFIGS]
+    if unknown or not names:
+        raise UserError(f"--configs: unknown {', '.join(unknown) or '(none)'}; known: {', '.join(CONFIGS)}")
+    if args.scenarios < 1:
+        raise UserError("--scenarios must be at least 1")
+    fixed: Scenario | None = None
+    if args.scenario is not None:
+        try:
+            fixed = parse_scenario(args.scenario.read_text())
+        except OSError as exc:
+            raise UserError(f"cannot read {args.scenario}: {exc}") from exc
+        except ScenarioError as exc:
+            raise UserError(f"{args.scenario}: {exc}") from exc
+    segmenter = _load_segmenter(args.weights)
+    from tqdm import tqdm
+
+    rng = np.random.default_rng(args.seed)
+    n_frames = max(pipeline_config(c).n_measurements for c in names)
+    rows: dict[str, list[dict]] = {c: [] for c in names}
+    for i in tqdm(range(args.scenarios), desc="needle scenes", file=sys.stderr):
+        sc = fixed if fixed is not None else random_scenario(Scenario(), SceneRanges(), rng)
+        rig = rig_from_camera(sc.camera)
+        kind = POSE_KINDS[i % len(POSE_KINDS)]
+        scene = sample_needle_scene(make_scene(sc, rng), rig, kind, rng)
+        clean = render_clean(rig, scene)
+        frames = [(p.left, p.right) for p in
+                  (add_sensor_noise(clean, clean.sensor_sigma, rng) for _ in range(n_frames))]
+        truth = clean.truth.needle
+        values = {"radius_mm": sc.needle.radius_mm, "distance_mm": sc.camera.distance_mm,
+                  "baseline_mm": sc.camera.baseline_mm, "lighting": sc.lighting.intensity,
+                  "specularity": sc.needle.specularity}
+        for name in names:
+            cfg = pipeline_config(name, radius_m=sc.needle.radius_m)
+            t0 = time.perf_counter()
+            est = estimate_needle(frames, rig, segmenter, cfg, np.random.default_rng(args.seed + i),
+                                  clock=time.perf_counter)
+            row = {"kind": kind, "estimate_s": time.perf_counter() - t0, **values,
+                   "measurements_ms": [sum(m.timings_ms.values()) for m in est.measurements],
+                   "stages_ms": [m.timings_ms for m in est.measurements], "timings_ms": est.timings_ms}
+            pose = est.result
+            if pose.found:
+                e_tip = 1000 * float(np.linalg.norm(pose.tip - truth.tip))
+                e_swage = 1000 * float(np.linalg.norm(pose.swage - truth.swage))
+                e_n = float(np.degrees(angle_between(pose.normal, truth.normal)))
+                row.update(found=True, tip=e_tip, swage=e_swage, normal=e_n,
+                           center=1000 * float(np.linalg.norm(pose.center - truth.center)),
+                           quality=pose.quality.value,
+                           success=bool(max(e_tip, e_swage) <= SUCCESS_ENDPOINT_MM and e_n <= SUCCESS_NORMAL_DEG))
+            else:
+                row.update(found=False, tip=np.nan, swage=np.nan, normal=np.nan, center=np.nan,
+                           quality="not_found", success=False, reason=pose.reason)
+            rows[name].append(row)
+    report = {"scenes": args.scenarios, "seed": args.seed,
+              "scenario": str(args.scenario) if args.scenario else "random per scene",
+              "success_definition": f"both endpoints within {SUCCESS_ENDPOINT_MM} mm and the normal "
+                                    f"within {SUCCESS_NORMAL_DEG} degrees of the truth",
+              "configs": {name: _summary(r) for name, r in rows.items()}}
+    _print_table(report)
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _load_segmenter(path: Path | None):
+    import torch
+
+    from core.segmentation.unet import WEIGHTS_PATH, UNetSegmenter
+
+    path = path or WEIGHTS_PATH
+    if not path.exists():
+        raise UserError(f"no U-Net weights at {path}; run `stitch train needle-unet` first")
+    return UNetSegmenter.from_state(torch.load(path, map_location="cpu", weights_only=False))
+
+
+def _summary(rows: list[dict]) -> dict:
+    meas = [t for r in rows for t in r["measurements_ms"]]
+    first = [r["measurements_ms"][0] for r in rows if r["measurements_ms"]]
+    stages: dict[str, list[float]] = {}
+    for r in rows:
+        for st in r["stages_ms"]:
+            for k, v in st.items():
+                stages.setdefault(k, []).append(v)
+        for k, v in r["timings_ms"].items():
+            if k != "measurements":
+                stages.setdefault(k, []).append(v)
+    out = {
+        "success_rate": round(float(np.mean([r["success"] for r in rows])), 4),
+        "not_found": int(sum(not r["found"] for r in rows)),
+        "weak": int(sum(r["quality"] == "weak" for r in rows)),
+        "tip_error_mm": _stats([r["tip"] for r in rows]),
+        "swage_error_mm": _stats([r["swage"] for r in rows]),
+        "center_error_mm": _stats([r["center"] for r in rows]),
+        "normal_error_deg": _stats([r["normal"] for r in rows]),
+        "measurement_ms": {**_stats(meas), "first_with_locate_median": _stats(first)["median"]},
+        "estimate_s": _stats([r["estimate_s"] for r in rows]),
+        "stage_ms_median": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
+        "by_pose": {},
+        "by_range": {},
+    }
+    for kind in sorted({r["kind"] for r in rows}):
+        sel = [r for r in rows if r["kind"] == kind]
+        out["by_pose"][kind] = {"n": len(sel), "success_rate": round(float(np.mean([r["success"] for r in sel])), 3),
+                                "tip_error_mm_median": _stats([r["tip"] for r in sel])["median"]}
+    for key, edges in _BINS.items():
+        groups: dict[str, list[dict]] = {}
+        for r in rows:
+            groups.setdefault(_bin_of(r[key], edges), []).append(r)
+        out["by_range"][key] = {
+            b: {"n": len(g), "success_rate": round(float(np.mean([r["success"] for r in g])), 3),
+                "tip_error_mm_median": _stats([r["tip"] for r in g])["median"]}
+            for b, g in sorted(groups.items(), key=lambda kv: float(kv[0].split("-")[0]))
+        }
+    reasons = [r.get("reason") for r in rows if not r["found"]]
+    if reasons:
+        out["not_found_reasons"] = {x: reasons.count(x) for x in set(reasons)}
+    return out
+
+
+def _print_table(report: dict) -> None:
+    def f(x):
+        return "-" if x is None else f"{x:.2f}"
+
+    print(f"needle estimate on {report['scenes']} scenes ({report['scenario']}); success: "
+          f"{report['success_definition']}")
+    head = (f"{'config':9s} {'success':>8s} {'tip mm med/p95':>15s} {'centre mm':>10s} "
+            f"{'normal deg':>11s} {'meas ms':>8s} {'estimate s':>11s}")
+    print(head)
+    for name, s in report["configs"].items():
+        print(f"{name:9s} {100 * s['success_rate']:7.1f}% {f(s['tip_error_mm']['median']):>7s}/"
+              f"{f(s['tip_error_mm']['p95']):<7s} {f(s['center_error_mm']['median']):>10s} "
+              f"{f(s['normal_error_deg']['median']):>11s} {f(s['measurement_ms']['median']):>8s} "
+              f"{f(s['estimate_s']['median']):>11s}")
+    for name, s in report["configs"].items():
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in s["stage_ms_median"].items())
+        print(f"  {name} stage medians (ms): {stages}")

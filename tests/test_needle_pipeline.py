@@ -1,0 +1,160 @@
+"""The needle pipeline end to end on rendered scenes, and its "not found" results.
+
+Most tests replace the U-Net by the renderer's own label images (an oracle segmenter,
+wired in where the pipeline segments), so they check the geometry and the control flow and
+do not depend on trained weights; the slow test at the end runs the shipped U-Net.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+import core.needle.pipeline as pl
+from core.geometry import angle_between
+from core.needle.pose import Quality
+from core.scenario import Scenario
+from core.sim.needle_poses import sample_needle_scene
+from core.sim.render import add_sensor_noise, render_clean
+from core.sim.scene import Label
+from core.sim.world import make_scene, rig_from_camera
+
+
+@dataclass
+class _Masks:
+    needle: np.ndarray
+    thread: np.ndarray
+    gripper: np.ndarray
+
+
+def _oracle(monkeypatch, labels_by_image):
+    """Segment by the truth labels of whichever rendered image the pipeline looks at."""
+
+    def locate(left, right, segmenter, cfg):
+        boxes = [pl.bounding_box(labels_by_image[id(im)] == Label.NEEDLE, cfg.roi_margin_px,
+                                 im.shape[:2]) for im in (left, right)]
+        return None if None in boxes else pl.NeedleRois(*boxes)
+
+    def segment(image, box, segmenter, cfg):
+        lab = labels_by_image[id(image)][box[1] : box[3], box[0] : box[2]]
+        return lab == Label.NEEDLE, lab == Label.THREAD, lab == Label.GRIPPER
+
+    monkeypatch.setattr(pl, "locate_needle", locate)
+    monkeypatch.setattr(pl, "segment_crop", segment)
+
+
+def _frames(kind, seed, n=10, monkeypatch=None):
+    rng = np.random.default_rng(seed)
+    sc = Scenario()
+    rig = rig_from_camera(sc.camera)
+    scene = sample_needle_scene(make_scene(sc, rng), rig, kind, rng)
+    clean = render_clean(rig, scene)
+    frames = [(p.left, p.right) for p in (add_sensor_noise(clean, 2.0, rng) for _ in range(n))]
+    if monkeypatch is not None:
+        labels = {}
+        for left, right in frames:
+            labels[id(left)], labels[id(right)] = clean.truth.labels_left, clean.truth.labels_right
+        _oracle(monkeypatch, labels)
+    return rig, sc, clean.truth.needle, frames
+
+
+def _no_segmenter(image):
+    raise AssertionError("the oracle replaces the segmenter")
+
+
+@pytest.mark.parametrize("kind,seed", [("facing", 1), ("turned_away", 2)])
+def test_render_to_estimate_is_submillimetre(kind, seed, monkeypatch):
+    rig, sc, truth, frames = _frames(kind, seed, monkeypatch=monkeypatch)
+    cfg = pl.pipeline_config("stitch2", radius_m=sc.needle.radius_m)
+    est = pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0))
+    pose = est.result
+    assert pose.found, pose
+    assert np.linalg.norm(pose.tip - truth.tip) < 1.0e-3
+    assert np.linalg.norm(pose.swage - truth.swage) < 1.5e-3
+    assert np.degrees(angle_between(pose.normal, truth.normal)) < 3.0
+    assert pose.n_measurements == 10 and pose.covariance.shape == (13, 13)
+    # the measurements after the first reuse its region of interest (no "locate" stage)
+    assert est.measurements[1].rois is not None
+
+
+def test_single_measurement_configs_and_roi_reuse(monkeypatch):
+    rig, sc, truth, frames = _frames("held", 3, n=2, monkeypatch=monkeypatch)
+    for name in ("stitch1", "no-ekf"):
+        cfg = pl.pipeline_config(name, radius_m=sc.needle.radius_m)
+        est = pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0))
+        assert len(est.measurements) == 1
+        assert est.result.found and est.result.n_measurements == 1
+    m0 = pl.measure_needle(*frames[0], rig, _no_segmenter, cfg, np.random.default_rng(0),
+                           clock=iter(np.arange(0, 100, 0.001)).__next__)
+    assert "locate" in m0.timings_ms
+    m1 = pl.measure_needle(*frames[1], rig, _no_segmenter, cfg, np.random.default_rng(0),
+                           rois=m0.rois, clock=iter(np.arange(0, 100, 0.001)).__next__)
+    assert "locate" not in m1.timings_ms and m1.circle is not None
+
+
+def test_no_needle_in_view_is_a_result_not_a_crash():
+    rig = rig_from_camera(Scenario().camera)
+    K = rig.intrinsics
+    blank = np.full((K.height, K.width, 3), (200, 110, 110), np.uint8)  # bare pad
+
+    def nothing(image):
+        z = np.zeros(image.shape[:2], np.float32)
+        return _Masks(z, z, z)
+
+    cfg = pl.pipeline_config("stitch2", radius_m=0.0127)
+    est = pl.estimate_needle([(blank, blank)] * 10, rig, nothing, cfg, np.random.default_rng(0))
+    assert not est.result.found and "no needle in view" in est.result.reason
+
+    def everything(image):
+        o = np.ones(image.shape[:2], np.float32)
+        return _Masks(o, 0 * o, 0 * o)
+
+    est = pl.estimate_needle([(blank, blank)] * 10, rig, everything, cfg, np.random.default_rng(0))
+    assert not est.result.found  # a "needle" filling the image is a segmentation failure
+    with pytest.raises(ValueError, match="uint8"):
+        pl.measure_needle(blank[:10], blank, rig, nothing, cfg, np.random.default_rng(0))
+
+
+def test_nan_disparity_gives_not_found(monkeypatch):
+    rig, sc, truth, frames = _frames("facing", 4, n=10, monkeypatch=monkeypatch)
+    monkeypatch.setattr(pl, "roi_disparity", lambda left, right, roi, *a, **k: np.full(
+        (roi[3] - roi[1], roi[2] - roi[0]), np.nan, np.float32))
+    cfg = pl.pipeline_config("stitch2", radius_m=sc.needle.radius_m)
+    est = pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0))
+    assert not est.result.found and "valid disparity" in est.result.reason
+
+
+def test_all_updates_gated_out_is_a_weak_pose(monkeypatch):
+    rig, sc, truth, frames = _frames("facing", 5, n=10, monkeypatch=monkeypatch)
+    real = pl.measure_needle
+    calls = []
+
+    def shifted(*a, **k):
+        m = real(*a, **k)
+        calls.append(1)
+        if len(calls) > 7 and m.circle is not None:  # the update measurements jump 3 cm
+            c = m.circle
+            m = pl.dataclasses.replace(m, circle=pl.dataclasses.replace(
+                c, center=c.center + 0.03, tip=c.tip + 0.03, swage=c.swage + 0.03))
+        return m
+
+    monkeypatch.setattr(pl, "measure_needle", shifted)
+    cfg = pl.pipeline_config("stitch2", radius_m=sc.needle.radius_m, refine_tip=False)
+    pose = pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0)).result
+    assert pose.found and pose.quality is Quality.WEAK and "gated out" in pose.note
+    assert np.all(np.isfinite(pose.state))
+    assert np.linalg.norm(pose.center - truth.center) < 1e-3
+
+
+@pytest.mark.slow
+def test_shipped_unet_end_to_end():
+    torch = pytest.importorskip("torch")
+    from core.segmentation.unet import WEIGHTS_PATH, UNetSegmenter
+
+    seg = UNetSegmenter.from_state(torch.load(WEIGHTS_PATH, map_location="cpu", weights_only=False))
+    rig, sc, truth, frames = _frames("held", 6)
+    cfg = pl.pipeline_config("stitch2", radius_m=sc.needle.radius_m)
+    pose = pl.estimate_needle(frames, rig, seg, cfg, np.random.default_rng(0)).result
+    assert pose.found, pose
+    assert np.linalg.norm(pose.tip - truth.tip) < 1.0e-3
+    assert np.degrees(angle_between(pose.normal, truth.normal)) < 5.0
