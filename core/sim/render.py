@@ -252,65 +252,34 @@ def _phantom_layer(K: Intrinsics, T_world_cam: Array, scene: Scene) -> _Layer:
     return _Layer(colour, depth, labels)
 
 
-def _ridge_into(
-    K: Intrinsics,
-    T_world_cam: Array,
-    scene: Scene,
-    ridge_tex: Array,
-    light: Array,
-    intensity: float,
-    colour: Array,
-    depth: Array,
-    labels: Array,
-) -> None:
-    """Ray cast the ridge box (slab test) inside its image bounding box, in place."""
-    wound = scene.wound
-    Wd, Hd, Ld = wound.width_m, wound.height_m, wound.length_m
-    lo, hi = _ridge_box(scene)
-    corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
-    T_cam_world = np.linalg.inv(T_world_cam)
-    pc = corners @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-    if np.any(pc[:, 2] <= 1e-3):
-        box = (0, K.width, 0, K.height)
-    else:
-        u = K.fx * pc[:, 0] / pc[:, 2] + K.cx
-        v = K.fy * pc[:, 1] / pc[:, 2] + K.cy
-        box = (
-            max(int(np.floor(u.min())) - 1, 0),
-            min(int(np.ceil(u.max())) + 2, K.width),
-            max(int(np.floor(v.min())) - 1, 0),
-            min(int(np.ceil(v.max())) + 2, K.height),
-        )
-    u0, u1, v0, v1 = box
-    if u0 >= u1 or v0 >= v1:
-        return
-    o = T_world_cam[:3, 3]
-    dx, dy = _pixel_rays(K)
-    R = T_world_cam[:3, :3]
-    ddx = dx[u0:u1].astype(np.float64)[None, :]
-    ddy = dy[v0:v1].astype(np.float64)[:, None]
-    ds = [R[i, 0] * ddx + R[i, 1] * ddy + R[i, 2] for i in range(3)]
+def _ridge_hits(o: Array, d: list[Array], lo: Array, hi: Array) -> tuple[Array, Array, Array, Array]:
+    """Slab test of rays o + t*d (d: three (N,) components) against the ridge box.
+
+    Returns (hit mask, t, entry axis, outward normal sign along that axis), all (N,).
+    """
     with np.errstate(divide="ignore", invalid="ignore"):
         tmins, tmaxs = [], []
         for i in range(3):
-            ta = (lo[i] - o[i]) / ds[i]
-            tb = (hi[i] - o[i]) / ds[i]
+            ta = (lo[i] - o[i]) / d[i]
+            tb = (hi[i] - o[i]) / d[i]
             tmins.append(np.minimum(ta, tb))
             tmaxs.append(np.maximum(ta, tb))
     tmin = np.stack(tmins)
     tnear = np.nanmax(tmin, axis=0)
     tfar = np.nanmin(np.stack(tmaxs), axis=0)
-    sub_depth = depth[v0:v1, u0:u1]
-    hit = (tnear <= tfar) & (tnear > 0) & ~(sub_depth < tnear)
-    if not np.any(hit):
-        return
+    hit = (tnear <= tfar) & (tnear > 0)
     axis = np.argmax(np.where(np.isnan(tmin), -np.inf, tmin), axis=0)
-    t = tnear[hit]
-    ax = axis[hit]
-    dh = [c[hit] for c in ds]
-    P = np.stack([o[i] + t * dh[i] for i in range(3)], axis=1)
-    # Faces: normal sign is opposite the ray's direction along the entry axis.
-    sign = -np.sign(np.choose(ax, dh))
+    # The outward normal's sign is opposite the ray's direction along the entry axis.
+    sign = -np.sign(np.choose(axis, d))
+    return hit, tnear, axis, sign
+
+
+def _ridge_colour(
+    P: Array, t: Array, ax: Array, sign: Array, scene: Scene, ridge_tex: Array, light: Array, intensity: float, fx: float
+) -> tuple[Array, Array]:
+    """(N, 3) colour and (N,) labels of ridge surface points P (N, 3) on faces (ax, sign)."""
+    wound = scene.wound
+    Wd, Hd, Ld = wound.width_m, wound.height_m, wound.length_m
     n = np.zeros_like(P)
     n[np.arange(len(P)), ax] = sign
     x, y, z = P[:, 0], P[:, 1], P[:, 2]
@@ -336,17 +305,101 @@ def _ridge_into(
     col = np.minimum(tex.astype(np.float64) * shade[:, None], 255.0)
     lab = np.full(len(P), Label.WOUND_SURFACE, np.uint8)
     # The slit: a dark band |x| < slit/2 on the top face, anti-aliased over the pixel footprint.
-    top = ax == 2
-    footprint = t / K.fx
-    cover = np.clip((wound.slit_width_m / 2 - np.abs(x)) / footprint + 0.5, 0.0, 1.0) * top
+    footprint = t / fx
+    cover = np.clip((wound.slit_width_m / 2 - np.abs(x)) / footprint + 0.5, 0.0, 1.0) * (ax == 2)
     col *= 1.0 - cover[:, None] * (1.0 - SLIT_FACTOR[None, :])
     lab[cover >= 0.5] = Label.WOUND_CENTER
-    rows, cols = np.nonzero(hit)
-    rows += v0
-    cols += u0
-    colour[rows, cols] = col
-    depth[rows, cols] = t
-    labels[rows, cols] = lab
+    return col, lab
+
+
+def _ridge_into(
+    K: Intrinsics,
+    T_world_cam: Array,
+    scene: Scene,
+    ridge_tex: Array,
+    light: Array,
+    intensity: float,
+    colour: Array,
+    depth: Array,
+    labels: Array,
+) -> None:
+    """Ray cast the ridge box inside its image bounding box, in place.
+
+    Depth and labels come from the pixel centre; pixels on the ridge's outline or on an edge
+    between two faces are anti-aliased by averaging 2x2 sub-pixel samples.
+    """
+    lo, hi = _ridge_box(scene)
+    corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
+    T_cam_world = np.linalg.inv(T_world_cam)
+    pc = corners @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    if np.any(pc[:, 2] <= 1e-3):
+        box = (0, K.width, 0, K.height)
+    else:
+        u = K.fx * pc[:, 0] / pc[:, 2] + K.cx
+        v = K.fy * pc[:, 1] / pc[:, 2] + K.cy
+        box = (
+            max(int(np.floor(u.min())) - 1, 0),
+            min(int(np.ceil(u.max())) + 2, K.width),
+            max(int(np.floor(v.min())) - 1, 0),
+            min(int(np.ceil(v.max())) + 2, K.height),
+        )
+    u0, u1, v0, v1 = box
+    if u0 >= u1 or v0 >= v1:
+        return
+    o = T_world_cam[:3, 3]
+    R = T_world_cam[:3, :3]
+
+    def rays(du: Array, dv: Array) -> list[Array]:
+        """World directions (camera z = 1) of pixels at (column, row) du, dv."""
+        ddx = (du - K.cx) / K.fx
+        ddy = (dv - K.cy) / K.fy
+        return [R[i, 0] * ddx + R[i, 1] * ddy + R[i, 2] for i in range(3)]
+
+    cols_g, rows_g = np.meshgrid(np.arange(u0, u1, dtype=float), np.arange(v0, v1, dtype=float))
+    d = rays(cols_g.ravel(), rows_g.ravel())
+    hit, t, ax, sign = _ridge_hits(o, d, lo, hi)
+    pad_depth = depth[v0:v1, u0:u1].ravel()
+    hit &= ~(pad_depth < t)
+    if not np.any(hit):
+        return
+    idx = np.nonzero(hit)[0]
+    P = np.stack([o[i] + t[idx] * d[i][idx] for i in range(3)], axis=1)
+    col, lab = _ridge_colour(P, t[idx], ax[idx], sign[idx], scene, ridge_tex, light, intensity, K.fx)
+
+    # Outline and face-edge pixels: average 2x2 sub-pixel samples (a miss shows the pad).
+    face = np.full(len(hit), -1, int)
+    face[idx] = ax[idx] * 2 + (sign[idx] > 0)
+    g = face.reshape(v1 - v0, u1 - u0)
+    edge = np.zeros_like(g, bool)
+    edge[:, 1:] |= g[:, 1:] != g[:, :-1]
+    edge[:, :-1] |= g[:, 1:] != g[:, :-1]
+    edge[1:, :] |= g[1:, :] != g[:-1, :]
+    edge[:-1, :] |= g[1:, :] != g[:-1, :]
+    e_idx = np.nonzero(edge.ravel())[0]
+    under = colour[v0:v1, u0:u1].reshape(-1, 3)
+    centre = under.astype(np.float64)
+    centre[idx] = col
+    if len(e_idx):
+        acc = np.zeros((len(e_idx), 3))
+        eu, ev = cols_g.ravel()[e_idx], rows_g.ravel()[e_idx]
+        for su, sv in ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)):
+            ds = rays(eu + su, ev + sv)
+            h, ts, axs, sg = _ridge_hits(o, ds, lo, hi)
+            h &= ~(pad_depth[e_idx] < ts)
+            sample = under[e_idx].astype(np.float64)
+            k = np.nonzero(h)[0]
+            if len(k):
+                Ps = np.stack([o[i] + ts[k] * ds[i][k] for i in range(3)], axis=1)
+                sample[k] = _ridge_colour(Ps, ts[k], axs[k], sg[k], scene, ridge_tex, light, intensity, K.fx)[0]
+            acc += sample
+        centre[e_idx] = acc / 4.0
+    colour[v0:v1, u0:u1] = centre.reshape(v1 - v0, u1 - u0, 3)
+    sub_depth = depth[v0:v1, u0:u1].reshape(-1)
+    sub_labels = labels[v0:v1, u0:u1].reshape(-1)
+    sub_depth[idx] = t[idx]
+    sub_labels[idx] = lab
+    depth[v0:v1, u0:u1] = sub_depth.reshape(v1 - v0, u1 - u0)
+    labels[v0:v1, u0:u1] = sub_labels.reshape(v1 - v0, u1 - u0)
 
 
 def _layer_key(K: Intrinsics, T_world_cam: Array, scene: Scene) -> tuple:
