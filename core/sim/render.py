@@ -1,20 +1,23 @@
-"""Stereo renderer of the simulated suturing scene: analytic ray casting, numpy/OpenCV only.
+"""Stereo renderer of the simulated suturing scene: analytic, numpy/OpenCV only.
 
-* The pad (a finite rectangle, top at z = 0) and the wound ridge (a box standing on it) are
-  ray cast per pixel; their texture lives on the surfaces (``core.sim.texture``), so both
+* The pad (a finite rectangle, top at z = 0) is the image of its texture under the plane's
+  homography, with the (view-independent) lighting and the ridge's shadow baked into the
+  texture; the wound ridge (a box on the pad) is ray cast per pixel in its bounding box,
+  anti-aliased on its outline. Textures live on the surfaces (``core.sim.texture``), so both
   views see the same colour at the same 3D point. The cut is a dark slit along the ridge top.
-* Thin structures (needle wire, thread, gripper jaws and shafts) are capsules, rasterised as
-  impostors: each capsule's pixels in its image bounding box get the exact ray-capsule
-  closest approach, which gives anti-aliased coverage, depth and the surface normal.
-  Everything shares one z-buffer with the pad and ridge, and that z-buffer is the ground
-  truth (depth and labels are exactly what was drawn).
-* Shading: ambient + Lambert from a point light for everything, plus Blinn-Phong
-  highlights on the metal (the needle's bright, saturated specular spots). The phantom is
-  Lambertian so the two views agree photometrically.
+* Thin structures (needle wire, thread, gripper jaws and shafts) are capsules rasterised as
+  impostors (``core.sim.raster``): exact ray-capsule closest approach per covered pixel, which
+  gives anti-aliased coverage, depth and the surface normal. Everything shares one z-buffer
+  with the phantom, and that z-buffer is the ground truth (depth and labels are what was
+  drawn). The tubes cast soft shadows on the pad.
+* Shading: ambient + Lambert from a point light; Blinn-Phong on the grippers and thread,
+  Kajiya-Kay glints on the needle wire (bright and saturated, strength = specularity). The
+  phantom is Lambertian, so the two views agree photometrically.
 * ``render_clean`` gives the noise-free images (float32 grey levels) and the truth;
   ``add_sensor_noise`` adds Gaussian noise and quantises, so a static scene seen many times
-  costs one render. The phantom layer (pad + ridge) is cached per rig and phantom, because
-  during a simulated suture only the needle, thread and grippers move.
+  costs one render; ``render_stereo`` does both without building the clean images. The
+  phantom layer is cached per rig, phantom and light, because during a simulated suture
+  only the needle, thread and grippers move.
 """
 
 from __future__ import annotations
