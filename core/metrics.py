@@ -13,8 +13,10 @@ Definitions (the paper's, made exact for an event log):
   seconds, modelled perception time included).
 * errors A/T/I/M: uncorrected failures by type.
 * needle-estimate success rate: estimates that found the needle and, where the event carries
-  the simulator's truth, put the centre and both endpoints within ``ESTIMATE_TOL_MM`` of it
-  (the paper judged by eye that the overlaid endpoint circles contain the endpoints).
+  the simulator's truth, put both endpoints within ``ESTIMATE_TOL_MM`` and the normal within
+  ``ESTIMATE_TOL_DEG`` of it (the paper judged by eye that the overlaid endpoint circles
+  contain the endpoints and the circle follows the wire; ``stitch bench needle`` uses the
+  same numbers).
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ from typing import Iterable, Sequence
 
 from core.events import ERROR_TYPES, Event
 
-ESTIMATE_TOL_MM = 2.5
+ESTIMATE_TOL_MM = 2.0
+ESTIMATE_TOL_DEG = 5.0
 
 
 @dataclass(frozen=True)
@@ -44,8 +47,8 @@ def estimate_ok(e: Event, tol_mm: float = ESTIMATE_TOL_MM) -> bool:
     if not e.data.get("success"):
         return False
     truth = e.data.get("truth") or {}
-    errs = [truth[k] for k in ("center_err_mm", "tip_err_mm", "swage_err_mm") if k in truth]
-    return all(v <= tol_mm for v in errs)
+    errs = [truth[k] for k in ("tip_err_mm", "swage_err_mm") if k in truth]
+    return all(v <= tol_mm for v in errs) and truth.get("normal_err_deg", 0.0) <= ESTIMATE_TOL_DEG
 
 
 def summarize_trial(events: Iterable[Event], tol_mm: float = ESTIMATE_TOL_MM) -> TrialSummary:

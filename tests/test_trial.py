@@ -147,3 +147,24 @@ def test_status_snapshot_is_frozen_and_complete():
     assert s.needle_points_world.shape == (64, 3) and s.robot["g1"]["operating_state"] == "ENABLED"
     with pytest.raises(dataclasses.FrozenInstanceError):
         s.phase = m.Phase.DONE
+
+
+@pytest.mark.slow
+def test_family_run_with_forks_equals_separate_runs():
+    from core.control.runner import run_family
+
+    bias = {"EXTRACTION": 0.005}
+
+    def make(cfg):
+        perc = TruthPerception(normal_bias_m=bias)
+        perc.copy_with_run = True
+        run = SutureRun(SCENARIO, cfg, 7, perc, auto_approve=True, arm_errors=ideal_arms())
+        perc.run = run
+        return run
+
+    names = ["stitch2", "stitch2+1", "stitch2+2"]
+    fam = run_family([trial_config(n) for n in names], make)
+    for n in names:
+        alone = make(trial_config(n)).run_to_end()
+        assert [e.to_dict() for e in fam[n]] == [e.to_dict() for e in alone], n
+    assert fam["stitch2"][-1].data["sutures"] == 0 and fam["stitch2+2"][-1].data["sutures"] == 2

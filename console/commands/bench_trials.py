@@ -31,6 +31,7 @@ def register(add) -> None:
     p.add_argument("--seed", type=int, default=0, help="trial k uses seed S + k")
     p.add_argument("--configs", default=DEFAULT_CONFIGS, help="comma-separated configurations")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--weights", type=Path, default=None, help="needle U-Net weights (default: shipped)")
     p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the metrics here")
     p.add_argument("--png", type=Path, default=None, metavar="OUT",
                    help="histogram PNG (default: next to --json, else trials_histogram.png)")
@@ -44,7 +45,19 @@ def register(add) -> None:
 _WORKER: dict = {}
 
 
-def _init_worker(scenario_dict: dict) -> None:
+def load_needle_segmenter(path: Path | None):
+    """The needle U-Net from ``path`` (default: the weights shipped with ``core``)."""
+    import torch
+
+    from core.segmentation.unet import WEIGHTS_PATH, UNetSegmenter
+
+    path = WEIGHTS_PATH if path is None else path
+    if not path.is_file():
+        raise UserError(f"no needle U-Net weights at {path}; run `stitch train needle-unet` first")
+    return UNetSegmenter.from_state(torch.load(path, map_location="cpu", weights_only=False))
+
+
+def _init_worker(scenario_dict: dict, weights: str | None) -> None:
     import cv2
 
     from core.calibration_model import load_corrections
@@ -61,19 +74,25 @@ def _init_worker(scenario_dict: dict) -> None:
         pass
     scenario = scenario_from_dict(scenario_dict)
     rig = rig_from_camera(scenario.camera)
-    _WORKER.update(scenario=scenario, perception=PipelinePerception.default(rig, scenario),
+    segmenter = load_needle_segmenter(None if weights is None else Path(weights))
+    _WORKER.update(scenario=scenario, perception=PipelinePerception.default(rig, scenario, segmenter),
                    corrections=load_corrections())
 
 
-def _run_one(job: tuple[str, int]) -> tuple[str, int, list[dict], float]:
-    from core.control.runner import SutureRun, trial_config
+def _run_family(job: tuple[tuple[str, ...], int]) -> tuple[int, dict[str, list[dict]], float]:
+    """One seed's trials of one method under every requested number of corrections; the
+    run forks where a correction is first needed (identical events, a fraction of the work)."""
+    from core.control.runner import SutureRun, run_family, trial_config
 
-    name, seed = job
+    names, seed = job
     t0 = time.perf_counter()
-    run = SutureRun(_WORKER["scenario"], trial_config(name), seed, _WORKER["perception"],
-                    corrections=_WORKER["corrections"], auto_approve=True)
-    events = run.run_to_end()
-    return name, seed, [e.to_dict() for e in events], time.perf_counter() - t0
+
+    def make(cfg):
+        return SutureRun(_WORKER["scenario"], cfg, seed, _WORKER["perception"],
+                         corrections=_WORKER["corrections"], auto_approve=True)
+
+    fam = run_family([trial_config(n) for n in names], make)
+    return seed, {n: [e.to_dict() for e in evs] for n, evs in fam.items()}, time.perf_counter() - t0
 
 
 # --- the table and the figure ------------------------------------------------------------------
@@ -171,25 +190,35 @@ def run(args: argparse.Namespace) -> int:
         except ScenarioError as exc:
             raise UserError(f"{args.scenario}: {exc}") from None
     sdict = json.loads(json.dumps(scenario_to_dict(scenario)))  # plain data for the workers
-    jobs = [(c, args.seed + k) for c in configs for k in range(args.trials)]
+    weights = None if args.weights is None else str(args.weights)
+    if args.weights is not None and not args.weights.is_file():
+        raise UserError(f"--weights: no such file: {args.weights}")
+    families: dict[tuple, list[str]] = {}
+    for c in configs:
+        cfg = CONFIGS[c]
+        families.setdefault((cfg.needle_config, cfg.thread, cfg.align), []).append(c)
+    jobs = [(tuple(names), args.seed + k) for k in range(args.trials) for names in families.values()]
     results: dict[tuple[str, int], list[dict]] = {}
-    walls: list[float] = []
-    bar = tqdm(total=len(jobs), desc="trials", unit="trial", file=sys.stderr)
+    walls: list[float] = []  # per job: a method's trials of one seed (forks included)
+    bar = tqdm(total=len(jobs) and len(configs) * args.trials, desc="trials", unit="trial", file=sys.stderr)
+
+    def collect(seed: int, fam: dict, wall: float) -> None:
+        for n, evs in fam.items():
+            results[(n, seed)] = evs
+        walls.append(wall)
+        bar.update(len(fam))
+
     if args.workers == 1:
-        _init_worker(sdict)
+        _init_worker(sdict, weights)
         for job in jobs:
-            name, seed, evs, wall = _run_one(job)
-            results[(name, seed)], _ = evs, walls.append(wall)
-            bar.update(1)
+            collect(*_run_family(job))
     else:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        with ctx.Pool(args.workers, initializer=_init_worker, initargs=(sdict,)) as pool:
-            for name, seed, evs, wall in pool.imap_unordered(_run_one, jobs):
-                results[(name, seed)] = evs
-                walls.append(wall)
-                bar.update(1)
+        with ctx.Pool(args.workers, initializer=_init_worker, initargs=(sdict, weights)) as pool:
+            for out in pool.imap_unordered(_run_family, jobs):
+                collect(*out)
     bar.close()
     rows = {}
     for c in configs:
@@ -197,7 +226,8 @@ def run(args: argparse.Namespace) -> int:
         rows[c] = table_row(trials)
     print(format_table(rows, PAPER_TABLE))
     walls.sort()
-    print(f"\n{len(jobs)} trials, wall time per trial: median {walls[len(walls) // 2]:.1f} s, "
+    print(f"\n{len(configs) * args.trials} trials in {len(jobs)} runs (a method's correction "
+          f"variants fork from one run); wall time per run: median {walls[len(walls) // 2]:.1f} s, "
           f"max {walls[-1]:.1f} s ({args.workers} worker{'s' if args.workers > 1 else ''})")
     png = args.png or (args.json.with_suffix(".png") if args.json else Path("trials_histogram.png"))
     cv2.imwrite(str(png), draw_histogram(rows, scenario.wound.sutures))

@@ -94,15 +94,26 @@ class PipelinePerception:
         self.timings_ms: list[dict[str, float]] = []
 
     @classmethod
-    def default(cls, rig: StereoRig, scenario: Scenario, clock: Callable[[], float] | None = None
-                ) -> "PipelinePerception":
-        """SGBM alignment for the scenario's camera distance and the shipped U-Net weights."""
+    def default(cls, rig: StereoRig, scenario: Scenario, needle_segmenter: Any = None,
+                clock: Callable[[], float] | None = None) -> "PipelinePerception":
+        """The default alignment (SGBM over 0.7-1.4 x the scenario's camera distance, the
+        geometric wound segmenter) with the given needle U-Net (default: the shipped weights,
+        a read-only package asset)."""
         from core.alignment import SuturePlanner
-        from core.segmentation.unet import load_segmenter
 
+        if needle_segmenter is None:
+            import torch
+
+            from core.segmentation.unet import WEIGHTS_PATH, UNetSegmenter
+
+            if not WEIGHTS_PATH.is_file():
+                raise FileNotFoundError(f"no needle U-Net weights at {WEIGHTS_PATH}; "
+                                        "run `stitch train needle-unet` first")
+            needle_segmenter = UNetSegmenter.from_state(
+                torch.load(WEIGHTS_PATH, map_location="cpu", weights_only=False))
         d = scenario.camera.distance_m
         planner = SuturePlanner.default(rig, 0.7 * d, 1.4 * d)
-        return cls(rig, planner, load_segmenter(), scenario.needle.radius_m, clock)
+        return cls(rig, planner, needle_segmenter, scenario.needle.radius_m, clock)
 
     def plan(self, left: Array, right: Array, n: int, rng: np.random.Generator) -> SuturePlan:
         return self.planner.plan(left, right, self.rig, n, rng)
@@ -139,6 +150,35 @@ CONFIGS: dict[str, TrialConfig] = {
     "stitch2+1": TrialConfig("stitch2+1", "stitch2", "stitch2", True, 1),
     "stitch2+2": TrialConfig("stitch2+2", "stitch2", "stitch2", True, 2),
 }
+
+
+def run_family(configs: Sequence[TrialConfig], make_run: Callable[[TrialConfig], "SutureRun"],
+               max_steps: int = 2000) -> dict[str, list[Event]]:
+    """Trials of one seed under configurations that differ only in corrections, run once.
+
+    The run with the fewest corrections goes first; where it meets a failure it may not
+    correct but a later configuration may, a fork continues under that configuration.
+    Returns each configuration's events (identical to running it alone)."""
+    cfgs = sorted(configs, key=lambda c: c.corrections)
+    out: dict[str, list[Event]] = {}
+    pending = [(make_run(cfgs[0]), 0)]
+    while pending:
+        run, j = pending.pop()
+        forked = False
+        for _ in range(max_steps):
+            if run.finished:
+                break
+            if (not forked and run.state.phase is Phase.FAILED and not run.supervisor.may_correct()
+                    and j + 1 < len(cfgs) and cfgs[j + 1].corrections > run.supervisor.used):
+                pending.append((run.fork(cfgs[j + 1]), j + 1))
+                forked = True
+            run.step()
+        out[cfgs[j].name] = list(run.events)
+        if not forked:  # no failure it could not correct: the later configurations run the same
+            for c in cfgs[j + 1:]:
+                out[c.name] = [dataclasses.replace(e, data={**e.data, "config": c.name})
+                               if e.kind == "trial_start" else e for e in run.events]
+    return {c.name: out[c.name] for c in configs}
 
 
 def trial_config(name: str) -> TrialConfig:
@@ -240,6 +280,9 @@ class SutureRun:
             raw = dataclasses.replace(raw, g1=CorrectedPSM(raw.g1, corrections["g1"]),
                                       g2=CorrectedPSM(raw.g2, corrections["g2"]))
         self.robot: Bimanual = raw
+        # The trial starts from the scene's start: g1 holding the needle where the scene has it.
+        g1_start = next(g.T_world_tool for g in scene.grippers if g.name == "g1")
+        self.robot.g1.move_cp(invert_T(self.robot.T_left_base("g1")) @ self.rig.T_left_world @ g1_start).wait()
         n = scenario.wound.sutures
         self.world: WorldState = initial_world(scene, n, initial_gap_m=scene.wound.slit_width_m,
                                                thread_seed=int(r_scene.integers(2**31 - 1)))
@@ -330,6 +373,28 @@ class SutureRun:
                 break
             self.step()
         return list(self.events)
+
+    def fork(self, config: TrialConfig) -> "SutureRun":
+        """An independent copy of this run that goes on under ``config`` (perception shared).
+
+        Runs of one seed whose configurations differ only in the corrections allowed are
+        identical until a failure the supervisor may correct in one and not the other, so a
+        bench can run the family once and fork at that point; the fork's events are exactly
+        those of a run started under ``config`` (its ``trial_start`` names ``config``)."""
+        import copy
+
+        same = (config.needle_config, config.thread, config.align)
+        if same != (self.config.needle_config, self.config.thread, self.config.align):
+            raise ValueError(f"cannot fork {self.config.name} into {config.name}: not the same method")
+        # A perception that belongs to its run (a test double reading the simulator sets
+        # ``copy_with_run``) is copied with it; the real one only looks at images: shared.
+        shared = not getattr(self.perception, "copy_with_run", False)
+        new = copy.deepcopy(self, memo={id(self.perception): self.perception} if shared else {})
+        new.config = config
+        new.supervisor.k = config.corrections
+        new.events = [dataclasses.replace(e, data={**e.data, "config": config.name})
+                      if e.kind == "trial_start" else e for e in new.events]
+        return new
 
     def status(self) -> RunStatus:
         w = self.world
