@@ -204,6 +204,7 @@ class Session:
         self._accepting = True
         self.recovered_from: str | None = None
         self.hold_reason = ""
+        self.last_reason = ""  # why the run is where it is (the last transition's reason)
         self.last_seq = 0
         self._ended = False
 
@@ -312,6 +313,8 @@ class Session:
     async def _after(self, events: list[Any]) -> list[Record]:
         recs = []
         for ev in events:
+            if ev.kind == "transition":
+                self.last_reason = str(ev.data.get("reason", ""))
             recs.append(await self._log(ev.kind, dict(ev.data), t_s=ev.t_s))
         return recs
 
@@ -525,6 +528,7 @@ class Session:
             "awaiting_approval": phase == "AWAITING_APPROVAL",
             "finished": phase in ("DONE", "ABORTED"),
             "hold_reason": self.hold_reason or _get(s, "pause_source", "") or "",
+            "reason": self.last_reason,
             "plan": jsonable(plan_world(s, self.T_world_left)),
             "needle": jsonable(needle_world(s, self.T_world_left)),
             "robot": jsonable(_get(s, "robot", {}) or {}),

@@ -155,7 +155,9 @@ def test_whole_supervised_trial(client):
     s = wait_for(client, lambda s: s["phase"] == "DONE", timeout=10)
     assert s["finished"] and s["allowed"] == ["pause"]
     assert all(allowed for _, allowed in run.motions)
-    ks = kinds(client)
+    end = time.monotonic() + 5
+    while "trial_end" not in (ks := kinds(client)) and time.monotonic() < end:
+        time.sleep(0.05)  # the status can show DONE a moment before the last records commit
     for k in ("console.approval", "approval", "pause", "takeover", "handback", "suture_done", "trial_end"):
         assert k in ks
     hb = [r for r in client.get("/api/events").json()["events"] if r["kind"] == "handback"][0]

@@ -115,7 +115,8 @@ const mm = (v) => (v == null ? "–" : v.map((x) => (x * 1000).toFixed(1)).join(
 function render(s) {
   state.status = s;
   $("suture").textContent = s.n_sutures ? `${s.suture} of ${s.n_sutures}` : "–";
-  $("phase").textContent = s.phase + (s.finished ? " (finished)" : "");
+  $("phase").textContent = s.phase;
+  $("reason").textContent = s.reason || "";
   $("robot").textContent = Object.entries(s.robot || {}).map(([k, v]) => typeof v === "object" && v
     ? `${k}: ${v.operating_state}` + (v.jaw_rad != null ? ` (jaw ${(v.jaw_rad * 180 / Math.PI).toFixed(0)}°)` : "")
     : `${k}: ${v}`).join(" · ") || "–";
