@@ -163,6 +163,14 @@ def test_whole_supervised_trial(client):
     hb = [r for r in client.get("/api/events").json()["events"] if r["kind"] == "handback"][0]
     assert hb["data"]["error_type"] == "T" and hb["data"]["note"] == "thread caught"
     assert client.get("/api/log/verify").json()["ok"]
+    m = client.get("/api/metrics").json()
+    assert m["this_run"]["trials"] == 1 and m["this_run"]["avg_sutures"] == 2
+    assert m["this_run"]["errors"]["total"] == 0  # core.metrics counts failures; a corrected take-over is none
+    assert m["all_runs"]["trials"] == 1
+    csv_ = client.get("/api/metrics?format=csv")
+    assert csv_.headers["content-type"].startswith("text/csv")
+    header, this_run, all_runs = csv_.text.strip().splitlines()
+    assert "avg_sutures" in header and this_run.startswith("this_run,") and all_runs.startswith("all_runs,")
 
 
 def test_websocket_live_state_and_auth(client):
