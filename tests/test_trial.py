@@ -53,7 +53,8 @@ def ideal_arms() -> dict:
 
 def new_run(config="stitch2", seed=0, perception=None, auto=True, scenario=SCENARIO) -> SutureRun:
     perc = perception or TruthPerception()
-    run = SutureRun(scenario, trial_config(config), seed, perc, auto_approve=auto, arm_errors=ideal_arms())
+    run = SutureRun(scenario, trial_config(config), seed, perc, auto_approve=auto, arm_errors=ideal_arms(),
+                    corrections=None)
     perc.run = run
     return run
 
@@ -158,7 +159,8 @@ def test_family_run_with_forks_equals_separate_runs():
     def make(cfg):
         perc = TruthPerception(normal_bias_m=bias)
         perc.copy_with_run = True
-        run = SutureRun(SCENARIO, cfg, 7, perc, auto_approve=True, arm_errors=ideal_arms())
+        run = SutureRun(SCENARIO, cfg, 7, perc, auto_approve=True, arm_errors=ideal_arms(),
+                        corrections=None)
         perc.run = run
         return run
 

@@ -245,7 +245,12 @@ class _Interrupted(Exception):
 
 
 class SutureRun:
-    """Owns one trial: machine, simulated world and dVRK, camera and perception."""
+    """Owns one trial: machine, simulated world and dVRK, camera and perception.
+
+    ``corrections``: the learned kinematic calibration of each arm ('shipped' = the weights
+    shipped with ``core``, a dict of ``KinematicCorrection``, or None for raw arms);
+    ``arm_errors``: the simulated arms' error constants (default: the simulator's units).
+    """
 
     def __init__(
         self,
@@ -254,7 +259,7 @@ class SutureRun:
         seed: int,
         perception: Perception,
         *,
-        corrections: dict | None = None,
+        corrections: dict | str | None = "shipped",
         auto_approve: bool = False,
         operator: str = "auto",
         model_perception_time: bool = True,
@@ -274,6 +279,10 @@ class SutureRun:
         self.sim = SimDVRK(r_robot, config=TRIAL_ARM_CONFIG, guard=sim_guard, error_params=arm_errors)
         self.sim.ready()
         raw = self.sim.robot(self.rig.T_left_world)
+        if corrections == "shipped":  # the paper's assumption 6: the arms are RNN-calibrated
+            from core.calibration_model import load_corrections
+
+            corrections = load_corrections()
         if corrections is not None:
             from core.calibration_model import CorrectedPSM
 
@@ -325,7 +334,9 @@ class SutureRun:
         if isinstance(cmd, m.Pause):
             self.request_pause(cmd.source)
         self.state = new
-        if isinstance(cmd, m.Pause):
+        if isinstance(cmd, (m.Pause, m.TakeOver, m.Abort)):
+            # the machine now holds by itself: a hold requested just before is served
+            # (the console holds at once before it queues a take-over or an abort)
             self._pause_request = None
         if isinstance(cmd, (m.Resume, m.Approve)) and new.phase in m.ACTIVE:
             self._resume_arms()
