@@ -106,7 +106,6 @@ _MAT_LABEL = np.array([Label.NEEDLE, Label.THREAD, Label.GRIPPER], np.uint8)
 _BRAID_PITCH_M = 0.0008
 _NEEDLE_SHARPNESS = 400.0  # Kajiya-Kay exponent along the wire (glint length)
 _NEEDLE_SPREAD = 6.0  # exponent across the wire (glint width)
-_SHADOW_STEP = 2  # tube shadows are drawn at 2 pad texels (0.4 mm): they are soft anyway
 
 
 def _specular_weights(specularity: float) -> Array:
@@ -502,67 +501,100 @@ def _shade_tubes(frag: Fragments, T_cam_world: Array, scene: Scene) -> Array:
 
 @dataclass(frozen=True)
 class _Shadow:
-    """The tubes' shadow on the pad: mask (h, w) uint8 in shadow texels (``_SHADOW_STEP`` pad
-    texels each) at pad-texel offset (x0, y0), and the share of the light it takes away."""
+    """The tubes' shadow on one horizontal surface z = z0 (the pad, or the ridge top).
+
+    ``mask`` (h, w) uint8: texel (c, r) is centred on world (x0 + c*step, y0 + r*step, z0);
+    it darkens pixels labelled one of ``labels`` by up to ``strength`` (the share of their
+    light that comes directly from the lamp).
+    """
 
     mask: Array
-    x0: int
-    y0: int
+    x0: float
+    y0: float
+    step: float
+    z0: float
     strength: float
+    labels: tuple[int, ...]
 
 
-def _tube_shadow(scene: Scene, caps: Capsules) -> _Shadow | None:
-    """Project every capsule from the point light onto the pad plane and draw it, soft-edged."""
+_SHADOW_STEP_M = 2 * TEXEL_M  # 0.4 mm: shadows are soft anyway
+
+
+def _plane_shadow(
+    scene: Scene, caps: Capsules, z0: float, bounds: tuple[float, float, float, float], labels: tuple[int, ...]
+) -> _Shadow | None:
+    """Project the capsules above z = z0 from the point light onto that plane, within
+    ``bounds`` = (x_min, x_max, y_min, y_max), and draw them soft-edged."""
     if len(caps) == 0:
         return None
     L = np.asarray(scene.appearance.light_position_m, dtype=float)
-    below = (caps.p0[:, 2] < L[2] - 1e-3) & (caps.p1[:, 2] < L[2] - 1e-3)
-    if not np.any(below):
+    p0, p1 = caps.p0.copy(), caps.p1.copy()
+    top = np.maximum(p0[:, 2], p1[:, 2])
+    keep = (top > z0 + 1e-5) & (np.maximum(p0[:, 2], p1[:, 2]) < L[2] - 1e-3)
+    if not np.any(keep):
         return None
-    hx, hy = scene.pad_size_m[0] / 2.0, scene.pad_size_m[1] / 2.0
+    p0, p1, radius = p0[keep], p1[keep], caps.radius[keep]
+    for a, b in ((p0, p1), (p1, p0)):  # clip the part below the surface (inside the tissue)
+        cut = a[:, 2] < z0
+        if np.any(cut):
+            f = (z0 - a[cut, 2]) / (b[cut, 2] - a[cut, 2])
+            a[cut] = a[cut] + f[:, None] * (b[cut] - a[cut])
+    step = _SHADOW_STEP_M
+    x_min, x_max, y_min, y_max = bounds
 
-    def onto_pad(P: Array) -> tuple[Array, Array]:
-        k = L[2] / (L[2] - P[:, 2])  # magnification from the light
+    def onto(P: Array) -> tuple[Array, Array]:
+        k = (L[2] - z0) / (L[2] - P[:, 2])  # magnification from the light
         xy = L[None, :2] + (P[:, :2] - L[None, :2]) * k[:, None]
-        return (xy + [hx, hy]) / TEXEL_M, k
+        return (xy - [x_min, y_min]) / step, k
 
-    a, ka = onto_pad(caps.p0[below])
-    b, kb = onto_pad(caps.p1[below])
-    width = 2.0 * caps.radius[below] * np.maximum(ka, kb) / TEXEL_M
-    h_tex, w_tex = int(np.ceil(2 * hy / TEXEL_M)) + 2, int(np.ceil(2 * hx / TEXEL_M)) + 2
-    pad = 8
-    lo = np.floor(np.minimum(a, b).min(axis=0) - width.max() - pad).astype(int)
-    hi = np.ceil(np.maximum(a, b).max(axis=0) + width.max() + pad).astype(int)
-    x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
-    x1, y1 = min(int(hi[0]), w_tex), min(int(hi[1]), h_tex)
-    if x1 <= x0 or y1 <= y0:
+    a, ka = onto(p0)
+    b, kb = onto(p1)
+    width = 2.0 * radius * np.maximum(ka, kb) / step
+    full = (int(np.ceil((x_max - x_min) / step)), int(np.ceil((y_max - y_min) / step)))
+    margin = 4
+    lo = np.floor(np.minimum(a, b).min(axis=0) - width.max() - margin).astype(int)
+    hi = np.ceil(np.maximum(a, b).max(axis=0) + width.max() + margin).astype(int)
+    c0, r0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+    c1, r1 = min(int(hi[0]), full[0]), min(int(hi[1]), full[1])
+    if c1 <= c0 or r1 <= r0:
         return None
-    st = _SHADOW_STEP
-    mask = np.zeros((-(-(y1 - y0) // st), -(-(x1 - x0) // st)), np.uint8)
-    a16 = np.round((a - [x0, y0]) * (16 / st)).astype(np.int64)
-    b16 = np.round((b - [x0, y0]) * (16 / st)).astype(np.int64)
+    mask = np.zeros((r1 - r0, c1 - c0), np.uint8)
+    a16 = np.round((a - [c0, r0]) * 16).astype(np.int64)
+    b16 = np.round((b - [c0, r0]) * 16).astype(np.int64)
     ok = np.all(np.abs(a16) < 2**28, axis=1) & np.all(np.abs(b16) < 2**28, axis=1)
-    thick = np.maximum(np.round(width / st), 1).astype(int)
+    thick = np.maximum(np.round(width), 1).astype(int)
     for (pu, pv), (qu, qv), th in zip(a16[ok].tolist(), b16[ok].tolist(), thick[ok].tolist()):
         cv2.line(mask, (pu, pv), (qu, qv), 255, th, cv2.LINE_AA, 4)
+    if not mask.any():
+        return None
     mask = cv2.GaussianBlur(mask, (0, 0), 0.8)
-    # Share of the pad's light that is direct, near the middle of the shadow.
-    c = np.array([(x0 + x1) / 2 * TEXEL_M - hx, (y0 + y1) / 2 * TEXEL_M - hy, 0.0])
-    lam = L[2] / np.linalg.norm(L - c)
+    centre = np.array([x_min + (c0 + c1) / 2 * step, y_min + (r0 + r1) / 2 * step, z0])
+    lam = (L[2] - z0) / np.linalg.norm(L - centre)
     strength = DIFFUSE * lam / (AMBIENT + DIFFUSE * lam)
-    return _Shadow(mask, x0, y0, float(strength))
+    return _Shadow(mask, x_min + c0 * step, y_min + r0 * step, step, z0, float(strength), labels)
+
+
+def _tube_shadows(scene: Scene, caps: Capsules) -> list[_Shadow]:
+    """The tubes' shadows on the pad and on the ridge top."""
+    hx, hy = scene.pad_size_m[0] / 2.0, scene.pad_size_m[1] / 2.0
+    w = scene.wound
+    pad = _plane_shadow(scene, caps, 0.0, (-hx, hx, -hy, hy), (int(Label.PAD),))
+    top = _plane_shadow(
+        scene, caps, w.height_m, (-w.width_m / 2, w.width_m / 2, -w.length_m / 2, w.length_m / 2),
+        (int(Label.WOUND_SURFACE), int(Label.WOUND_CENTER)),
+    )
+    return [s for s in (pad, top) if s is not None]
 
 
 def _shadow_edits(
-    K: Intrinsics, T_world_cam: Array, scene: Scene, shadow: _Shadow, base: _Layer
+    K: Intrinsics, T_world_cam: Array, shadow: _Shadow, base: _Layer
 ) -> tuple[Array, Array] | None:
-    """(sorted pixels, darkened RGB) of the pad pixels under the tubes' shadow."""
-    st = _SHADOW_STEP
-    M = _pad_homography(K, T_world_cam, scene) @ np.array(
-        [[st, 0, shadow.x0 + (st - 1) / 2], [0, st, shadow.y0 + (st - 1) / 2], [0, 0, 1.0]]
-    )
+    """(pixels, darkened RGB) of the shadow's surface pixels in one camera."""
+    Rt, o = T_world_cam[:3, :3].T, T_world_cam[:3, 3]
+    H_img_plane = K.K @ np.column_stack([Rt[:, 0], Rt[:, 1], Rt[:, 2] * shadow.z0 - Rt @ o])
+    M = H_img_plane @ np.array([[shadow.step, 0, shadow.x0], [0, shadow.step, shadow.y0], [0, 0, 1.0]])
     h, w = shadow.mask.shape
-    corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], float) @ M.T
+    corners = np.array([[-0.5, -0.5, 1], [w, -0.5, 1], [-0.5, h, 1], [w, h, 1]], float) @ M.T
     if np.any(corners[:, 2] <= 0):
         return None
     uv = corners[:, :2] / corners[:, 2:]
@@ -576,11 +608,11 @@ def _shadow_edits(
     rows, cols = np.nonzero(m)
     darkness = np.take(m.reshape(-1), rows * m.shape[1] + cols)
     pix = (rows + v0) * K.width + (cols + u0)
-    on_pad = np.nonzero(np.take(base.labels.reshape(-1), pix) == Label.PAD)[0]
-    if len(on_pad) == 0:
+    on = np.nonzero(np.isin(np.take(base.labels.reshape(-1), pix), shadow.labels))[0]
+    if len(on) == 0:
         return None
-    pix = np.take(pix, on_pad)
-    factor = 1.0 - np.float32(shadow.strength / 255.0) * np.take(darkness, on_pad).astype(np.float32)
+    pix = np.take(pix, on)
+    factor = 1.0 - np.float32(shadow.strength / 255.0) * np.take(darkness, on).astype(np.float32)
     vals = np.take(base.colour.reshape(-1, 3), pix, axis=0)
     for c in range(3):
         vals[:, c] *= factor
@@ -617,7 +649,7 @@ def _render_camera(
     T_world_cam: Array,
     scene: Scene,
     caps: Capsules,
-    shadow: _Shadow | None,
+    shadows: list[_Shadow],
     want_depth: bool,
 ) -> _View:
     """One camera's frame: the cached phantom, the tubes' shadow on it, then the tubes
@@ -625,8 +657,12 @@ def _render_camera(
     base = _cached_layer(K, T_world_cam, scene)
     depth = base.depth.copy() if want_depth else base.depth
     labels = base.labels.copy()
-    empty = (np.zeros(0, np.int64), np.zeros((0, 3), np.float32))
-    pix_s, val_s = (_shadow_edits(K, T_world_cam, scene, shadow, base) if shadow is not None else None) or empty
+    edits = [e for e in (_shadow_edits(K, T_world_cam, sh, base) for sh in shadows) if e is not None]
+    pix_s = np.concatenate([np.zeros(0, np.int64)] + [e[0] for e in edits])
+    val_s = np.concatenate([np.zeros((0, 3), np.float32)] + [e[1] for e in edits])
+    if len(edits) > 1:  # the surfaces are disjoint; keep the pixels sorted
+        order = np.argsort(pix_s, kind="stable")
+        pix_s, val_s = pix_s[order], val_s[order]
     T_cam_world = np.linalg.inv(T_world_cam)
     frag = rasterize_capsules(K, T_cam_world, caps, base.depth)
     if frag is None:
@@ -655,9 +691,9 @@ def _render_camera(
 def _render_views(rig: StereoRig, scene: Scene, n_sutures: int) -> tuple[_View, _View, FrameTruth]:
     K = rig.intrinsics
     caps = _scene_capsules(scene)
-    shadow = _tube_shadow(scene, caps)
-    left = _render_camera(K, rig.T_world_left, scene, caps, shadow, want_depth=True)
-    right = _render_camera(K, rig.T_world_right, scene, caps, shadow, want_depth=False)
+    shadows = _tube_shadows(scene, caps)
+    left = _render_camera(K, rig.T_world_left, scene, caps, shadows, want_depth=True)
+    right = _render_camera(K, rig.T_world_right, scene, caps, shadows, want_depth=False)
     T_lw = rig.T_left_world
     truth = FrameTruth(
         depth_left=left.depth,
