@@ -159,7 +159,7 @@ def grasp_check(T_world_tool: Array, T_world_needle: Array, radius: float, arc: 
         tan = T_tool_needle[:3, :3] @ np.array([-math.sin(t), math.cos(t), 0.0])
         return p, tan
 
-    t = min(roots, key=lambda r: float(np.linalg.norm(local(r)[0])))
+    t = min(roots, key=lambda r: float(np.linalg.norm(local(r)[0])))  # nearest the jaw centre
     p, tan = local(t)
     offset = abs(float(p[0]))
     misfit = math.asin(min(1.0, abs(float(tan[0]))))
@@ -230,9 +230,8 @@ def open_jaw(world: WorldState, arm: str, T_world_tool: Array) -> WorldState:
         other = w.second
         T_other_needle = w.T_second_needle
         T_world_other = w.needle.T_world_needle @ invert_T(T_other_needle)
-        roots = _wire_crossing(T_other_needle, w.needle.radius_m, w.needle.arc_rad)
-        t = min(roots, key=lambda r: abs(r - math.pi / 2)) if roots else 0.0
-        seated = seat_in_jaw(T_other_needle, w.needle.radius_m, t)
+        res = grasp_check(T_world_other, w.needle.T_world_needle, w.needle.radius_m, w.needle.arc_rad)
+        seated = seat_in_jaw(T_other_needle, w.needle.radius_m, res.t_arc)
         w = dataclasses.replace(w, holder=other, T_tool_needle=seated, second="", T_second_needle=None)
         return with_needle_pose(w, T_world_other @ seated)
     if w.bite is not None and w.bite.stable and not _extracted(w):
