@@ -18,6 +18,7 @@ its stored R1/R2/P1/P2), giving the rectified rig and the remap tables for both 
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -341,6 +342,14 @@ def _rectification(calib: StereoCalibration, alpha: float) -> tuple[Array, Array
         flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha,
     )
     return R1, R2, P1, P2
+
+
+def with_rectification(calib: StereoCalibration, alpha: float = 0.0) -> StereoCalibration:
+    """``calib`` with its rectification (R1, R2, P1, P2) filled in (computed if unknown)."""
+    if calib.R1 is not None:
+        return calib
+    R1, R2, P1, P2 = _rectification(calib, alpha)
+    return dataclasses.replace(calib, R1=R1, R2=R2, P1=P1, P2=P2)
 
 
 def rectify(

@@ -174,3 +174,31 @@ def test_bad_ros_files_name_the_camera_and_key():
         parse_ros_camera_info(left.replace("plumb_bob", "fisheye"), right)
     with pytest.raises(CalibrationError, match="image size: left"):
         parse_ros_camera_info(left, right.replace("image_width: 1280", "image_width: 640"))
+
+
+def test_stitch_calib_rectifies_and_converts_between_the_formats(tmp_path, capsys):
+    from console.cli import main
+
+    raw = tmp_path / "stereo.yaml"
+    raw.write_text(opencv_yaml(unrectified()))
+    out, ros = tmp_path / "rect.yaml", tmp_path / "ros"
+    assert main(["calib", "--opencv", str(raw), "--out", str(out), "--ros-out", str(ros)]) == 0
+    assert "rectified with OpenCV" in capsys.readouterr().out
+    written = parse_opencv_yaml(out.read_text())
+    assert written.R1 is not None  # the rectification is stored
+    expected = rectify(unrectified()).rig
+    for calib in (written, parse_ros_camera_info((ros / "left.yaml").read_text(), (ros / "right.yaml").read_text())):
+        rig = rectify(calib).rig
+        assert rig.intrinsics == expected.intrinsics
+        assert rig.baseline_m == pytest.approx(expected.baseline_m)
+
+
+def test_stitch_calib_reports_bad_files_clearly(tmp_path, capsys):
+    from console.cli import main
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("K1: [1, 2, 3]\n")
+    assert main(["calib", "--opencv", str(bad)]) == 2
+    assert f"{bad}: K1: expected 3x3" in capsys.readouterr().err
+    assert main(["calib", "--ros", str(tmp_path / "l.yaml"), str(tmp_path / "r.yaml")]) == 2
+    assert "calibration file not found" in capsys.readouterr().err
