@@ -62,7 +62,7 @@ class ViewFrame:
     grippers: tuple[tuple[str, np.ndarray, float], ...] = ()  # (name, T_world_tool, jaw rad)
     thread: np.ndarray | None = None  # (K, 3)
     stitches: tuple[np.ndarray, ...] = ()  # finished stitches, (K, 3) polylines
-    needle_points: np.ndarray | None = None  # (M, 3) the needle pointcloud perception used
+    needle_points: np.ndarray | None = None  # (M, 3) the needle as simulated (to compare with the estimate)
     needle: NeedleCircle | None = None
     insertion: np.ndarray | None = None  # (n, 3)
     extraction: np.ndarray | None = None  # (n, 3)
@@ -177,7 +177,7 @@ class Viewer:
         h = self._h
         h["scene"] = sc.add_point_cloud("/scene/cloud", _one_point(), _SCENE_DEFAULT, point_size=0.0008, visible=False)
         h["needle_cloud"] = sc.add_point_cloud(
-            "/needle/cloud", _one_point(), _NEEDLE, point_size=0.0005, precision="float32", visible=False
+            "/needle/simulated", _one_point(), _NEEDLE, point_size=0.0005, precision="float32", visible=False
         )
         h["needle_circle"] = sc.add_line_segments("/needle/ekf_circle", _empty_segments(), _EKF, thickness=0.0004, visible=False)
         h["needle_tip"] = sc.add_icosphere("/needle/tip", radius=0.0009, color=_TIP, visible=False)

@@ -120,9 +120,23 @@ def run(args: argparse.Namespace) -> int:
         announce=announce,
     )
     print("stitch: starting the console (building the simulated scene)...", file=sys.stderr, flush=True)
-    server = uvicorn.Server(
-        uvicorn.Config(create_app(config), host=args.host, port=args.port, log_level="warning",
-                       lifespan="on", ws_ping_interval=5.0, ws_ping_timeout=5.0)
+    app = create_app(config)
+
+    class Server(uvicorn.Server):
+        def handle_exit(self, sig: int, frame) -> None:
+            # Hold first (thread-safe), then let uvicorn close connections and run the
+            # lifespan's ordered shutdown, which logs the hold and stops every loop.
+            session = getattr(app.state, "session", None)
+            if session is not None:
+                try:
+                    session.pause_now("shutdown")
+                except Exception as exc:  # the lifespan's final hold still follows
+                    print(f"stitch: hold on exit failed: {exc}", file=sys.stderr)
+            super().handle_exit(sig, frame)
+
+    server = Server(
+        uvicorn.Config(app, host=args.host, port=args.port, log_level="warning", lifespan="on",
+                       ws_ping_interval=5.0, ws_ping_timeout=5.0, timeout_graceful_shutdown=3)
     )
     server.run()
     return 0
