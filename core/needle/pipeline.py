@@ -102,6 +102,8 @@ class PipelineConfig:
     plane_threshold_m: float = 0.0015
     ransac_iterations: int = 200
     gate_sigma: float = 3.0
+    tip_fusion: bool = True  # the refined tip updates the EKF tip (False: replaces it)
+    tip_pixel_sigma_px: float = 1.5  # 1-sigma image error of the refined tip pixel
 
     @property
     def n_measurements(self) -> int:
@@ -117,6 +119,8 @@ CONFIGS = {
                               stereo_refine=False, complete_arc=False),
     "no-ekf": PipelineConfig("no-ekf", ekf=False, refine_tip=False),
     "stitch2": PipelineConfig("stitch2"),
+    # The paper's tip step verbatim: the refined tip replaces the EKF's (for the ablation).
+    "stitch2-replace-tip": PipelineConfig("stitch2-replace-tip", tip_fusion=False),
 }
 
 
@@ -401,9 +405,16 @@ def single_measurement_pose(circle: CircleMeasurement) -> NeedlePose:
 
 
 def refine_pose_tip(
-    pose: NeedlePose, left: Image, right: Image, m: Measurement, rig: StereoRig
+    pose: NeedlePose, left: Image, right: Image, m: Measurement, rig: StereoRig, cfg: PipelineConfig
 ) -> tuple[NeedlePose, bool]:
-    """The paper's tip refinement on the last pair: 200x200 disparity crop, ray vs circle."""
+    """The paper's tip refinement on the last pair: 200x200 disparity crop, ray vs circle.
+
+    With ``cfg.tip_fusion`` the refined tip is one more measurement of the state's tip,
+    with its own noise (``tip_pixel_sigma_px`` in the image), fused by a Kalman update on
+    the tip block; without, it replaces the EKF tip as in the paper. (On the simulator the
+    skeleton-based EKF tip is already better than a tip pixel from disparity, so replacing
+    it loses accuracy: see the bench's ``stitch2-replace-tip``.)
+    """
     K = rig.intrinsics
     uv = K.project(pose.tip[None])[0]
     if not np.all(np.isfinite(uv)) or m.left_mask is None or m.right_mask is None:
@@ -419,7 +430,17 @@ def refine_pose_tip(
     tip = refine_tip(crop, win[:2], K, pose.center, pose.normal, pose.radius_m, pose.tip)
     if tip is None:
         return pose, False
-    return dataclasses.replace(pose, tip=tip), True
+    if not cfg.tip_fusion:
+        return dataclasses.replace(pose, tip=tip), True
+    P = pose.covariance.copy()
+    R_tip = np.eye(3) * (cfg.tip_pixel_sigma_px * z / K.fx) ** 2
+    gain = P[L, L] @ np.linalg.inv(P[L, L] + R_tip)
+    fused = pose.tip + gain @ (tip - pose.tip)
+    q = fused - pose.center
+    q -= (q @ pose.normal) * pose.normal  # back onto the circle the tip lies on
+    fused = pose.center + pose.radius_m * q / max(np.linalg.norm(q), 1e-12)
+    P[L, L] = (np.eye(3) - gain) @ P[L, L]
+    return dataclasses.replace(pose, tip=fused, covariance=0.5 * (P + P.T)), True
 
 
 def estimate_needle(
@@ -471,7 +492,7 @@ def estimate_needle(
         pose = _pose_from_state(est.x, est.P, used, confidence, quality, "; ".join(notes))
     if cfg.refine_tip:
         last = good[-1][0]
-        pose, refined = refine_pose_tip(pose, *frames[last], measurements[last], rig)
+        pose, refined = refine_pose_tip(pose, *frames[last], measurements[last], rig, cfg)
         sw.lap("tip_refinement")
         if not refined:
             note = "; ".join(filter(None, [pose.note, "tip refinement found no tip; EKF tip kept"]))

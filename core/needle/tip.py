@@ -107,19 +107,54 @@ def refine_tip(
     radius: float,
     tip: Array,
     max_shift_px: float = 25.0,
+    max_shift_m: float = 0.003,
+    band_px: int = 6,
 ) -> Array | None:
     """The refined 3D tip (left camera frame), or None when the crop shows no tip.
 
     ``disparity_crop`` is the disparity image (px, NaN = invalid) of the window
-    ``crop_origin_uv`` + its shape, around the EKF tip ``tip``.
+    ``crop_origin_uv`` + its shape, around the EKF tip ``tip``. Only the thresholded pixels
+    within ``band_px`` of the EKF circle's projection count; a tip more than
+    ``max_shift_m`` from the EKF's is not believed (None: keep the EKF tip).
     """
     uv = intrinsics.project(tip[None])[0]
     if not np.all(np.isfinite(uv)):
         return None
-    near = uv - np.asarray(crop_origin_uv, dtype=float)
-    mask = adaptive_disparity_mask(disparity_crop)
+    origin = np.asarray(crop_origin_uv, dtype=float)
+    near = uv - origin
+    mask = adaptive_disparity_mask(disparity_crop) & circle_band(
+        disparity_crop.shape, origin, intrinsics, center, normal, radius, band_px)
     px = skeleton_tip_pixel(mask, near, max_shift_px)
     if px is None:
         return None
-    ray = intrinsics.rays((px + np.asarray(crop_origin_uv, dtype=float))[None])[0]
-    return ray_circle_point(ray, center, normal, radius, tip)
+    ray = intrinsics.rays((px + origin)[None])[0]
+    refined = ray_circle_point(ray, center, normal, radius, tip)
+    if np.linalg.norm(refined - tip) > max_shift_m:
+        return None
+    return refined
+
+
+def circle_band(
+    shape: tuple[int, int],
+    origin_uv: Array,
+    intrinsics: Intrinsics,
+    center: Array,
+    normal: Array,
+    radius: float,
+    band_px: int,
+) -> NDArray[np.bool_]:
+    """Pixels of a crop within ``band_px`` of the EKF circle's projection.
+
+    What stands out of the disparity next to the needle (a jaw holding it, the thread) is
+    not the needle; the EKF circle says where the wire runs, so only a band around it counts.
+    """
+    e1, e2 = plane_basis(normal)
+    t = np.linspace(0.0, 2 * np.pi, 361)
+    P = center + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
+    uv = intrinsics.project(P) - origin_uv
+    band = np.zeros(shape, np.uint8)
+    ok = np.all(np.isfinite(uv), axis=1)
+    if ok.sum() >= 2:
+        pts = np.round(uv[ok] * 16).astype(np.int32)
+        cv2.polylines(band, [pts], False, 1, 2 * band_px + 1, cv2.LINE_8, shift=4)
+    return band.astype(bool)
