@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from console.app import ConsoleConfig, create_app
+    from console.app import ConsoleConfig, build_simulated_run, create_app
 
     scenario = _load_scenario(args.scenario)
     if args.seed is not None:
@@ -120,6 +120,11 @@ def run(args: argparse.Namespace) -> int:
         announce=announce,
     )
     print("stitch: starting the console (building the simulated scene)...", file=sys.stderr, flush=True)
+    try:  # build before serving, so a missing model or a bad scene is a clear error
+        bundle = build_simulated_run(config)
+    except (OSError, ValueError, RuntimeError) as exc:
+        raise UserError(f"cannot start the simulated robot: {exc}") from exc
+    config = dataclasses.replace(config, build_run=lambda _c: bundle)
     app = create_app(config)
 
     class Server(uvicorn.Server):
