@@ -27,6 +27,7 @@ import json
 from dataclasses import asdict, dataclass
 from typing import Any, Callable
 
+import cv2
 import numpy as np
 
 from core.camera import StereoRig
@@ -56,8 +57,8 @@ _PLAN_ARRAYS = (
 )
 
 
-# Visibility of (N, 3) left-frame points: +1 hidden behind something nearer the camera,
-# -1 seen (the camera sees the point itself or past it), 0 unknown (no depth there).
+# Visibility of (N, 3) left-frame points: what the camera sees along the ray to each point.
+NEARER, AT, BEYOND, UNKNOWN = 1, 2, -1, 0  # something in front / a surface at it / past it / no depth
 Visibility = Callable[[Array], np.ndarray]
 
 
@@ -72,7 +73,7 @@ class AlignmentConfig:
     top_threshold_m: float = 0.0008  # RANSAC inlier band of the wound top plane
     pad_threshold_m: float = 0.0015  # ... of the pad plane (seen farther and more obliquely)
     line_threshold_m: float = 0.0008  # ... of the centre line, in the top plane
-    iterations: int = 300
+    iterations: int = 150  # at >= 50 % inliers a 3-point sample misses 150 times with p < 1e-8
     max_fit_points: int = 20000  # seeded random subsample above this (keeps RANSAC ~50 ms)
     # W is read off the (q, 1-q) quantiles of the surface points across the wound and
     # rescaled by 1 / (1 - 2q): the top face projects to a near-uniform distribution over
@@ -80,12 +81,13 @@ class AlignmentConfig:
     # edges (stereo "fattening" at the ridge's depth edge, segmentation leaks) cannot move it
     # the way they would move a max - min extent.
     width_quantile: float = 0.02
+    width_slice_m: float = 0.005  # W is the median over slices this long (see wound_width)
     # Centre-line ends: the first and last inlier of the longest run without a gap larger
     # than this along the line (isolated stray points beyond the ends are ignored), where a
     # gap is bridged if the line there is hidden behind something nearer the camera (the
     # needle or an instrument crossing the wound), since the wound continues under it.
     end_gap_m: float = 0.002
-    occluder_margin_m: float = 0.002  # "nearer" means by at least this much
+    depth_margin_m: float = 0.0015  # "nearer" / "beyond" a point means by more than this
     end_trim_m: float = 0.0005  # each end is read 0.5 mm inside the run (see _robust_end)
     min_points: int = 50  # per segmented cloud
     min_spacing_m: float = 0.003  # closer sutures than this cannot be placed distinctly
@@ -310,16 +312,23 @@ def fit_centreline(
 def _check_end_visible(
     line: LineFit, t_end: float, sign: float, cfg: AlignmentConfig, visibility: Visibility, name: str
 ) -> None:
-    """Refuse a plan whose wound end may be hidden: just past a real end the camera sees the
-    pad behind the line; past an instrument hiding the wound it sees the instrument."""
-    steps = t_end + sign * cfg.end_gap_m * np.arange(1, 7) / 2.0
+    """Refuse a plan whose wound end is not seen to be one: 1-4 mm past a real end the camera
+    sees past the line (the pad or the end wall behind it); past an instrument hiding the
+    wound it sees the instrument, and where the segmentation stopped short, more wound."""
+    steps = t_end + sign * np.arange(0.001, 0.0041, 0.0005)
     vis = visibility(line.at(steps))
-    if np.count_nonzero(vis < 0) <= len(vis) // 2:
-        why = "hidden behind something nearer the camera" if np.any(vis > 0) else "outside the image or without depth"
+    if np.count_nonzero(vis == BEYOND) > len(vis) // 2:
+        return
+    if np.count_nonzero(vis == AT) > len(vis) // 2:
         raise AlignmentError(
-            f"the {name} end of the wound is not visible ({why}); clear the view of the whole "
-            "wound before planning"
+            f"the wound seems to continue past its {name} end (part of it was not segmented); "
+            "check the view and the lighting"
         )
+    why = "hidden behind something nearer the camera" if np.any(vis == NEARER) else "outside the image or without depth"
+    raise AlignmentError(
+        f"the {name} end of the wound is not visible ({why}); clear the view of the whole "
+        "wound before planning"
+    )
 
 
 def _gaps_to_keep(
@@ -334,7 +343,7 @@ def _gaps_to_keep(
         samples = line.at(np.arange(t[i] + 0.25 * cfg.end_gap_m, t[i + 1], 0.25 * cfg.end_gap_m))
         # A real break shows what lies beyond the wound; under an occluder the camera sees
         # the occluder, or (on an untextured instrument) nothing it can match.
-        if np.count_nonzero(visibility(samples) < 0) > len(samples) // 2:
+        if np.count_nonzero(visibility(samples) == BEYOND) > len(samples) // 2:
             keep.append(i)
     return np.asarray(keep, dtype=np.intp)
 
@@ -362,40 +371,49 @@ def wound_width(
     """Width direction (top normal x centre line, towards image right), W, and the offset of
     the surface's middle from the centre line across the wound (a diagnostic).
 
-    W is the extent of the top-surface points projected on that direction, read robustly
-    (see ``AlignmentConfig.width_quantile``). With ``right_view_points`` (the right camera's
-    points, in the left frame) the image-left edge is read from them and the image-right
-    edge from the left view's: in each view one edge borders a strip of pad that only that
-    camera sees, which stereo matching paints with the wound's depth and so widens it (by
-    ~0.5-0.8 mm at 350 mm); the other edge is clean.
+    W is the extent of the top-surface points projected on that direction, read robustly:
+    per slice of the wound (``width_slice_m`` along it) from quantiles (see
+    ``AlignmentConfig.width_quantile``), and the median over the slices, so that junk beside
+    a few mm of the wound (an instrument's matching artefacts at the wound's height, a
+    thread) cannot move it. With ``right_view_points`` (the right camera's points, in the
+    left frame) the image-left edge is read from them and the image-right edge from the
+    left view's: in each view one edge borders a strip of pad that only that camera sees,
+    which stereo matching paints with the wound's depth and so widens it (by ~0.5-0.8 mm at
+    350 mm); the other edge is clean.
     """
     w_dir = normalize(np.cross(top.normal, centreline.direction))
     if w_dir[0] < 0:  # camera +x is image right: the extraction side
         w_dir = -w_dir
     q = cfg.width_quantile
-    x_left = _across(surface_points, top, centreline, w_dir, cfg)
-    if len(x_left) < cfg.min_points:
-        raise AlignmentError(f"too few wound-surface points on the top plane ({len(x_left)})")
-    lo, hi = np.quantile(x_left, [q, 1.0 - q])
-    if right_view_points is not None:
-        x_right = _across(right_view_points, top, centreline, w_dir, cfg)
-        # Only the wound's own top: the same across-wound corridor the left view found.
-        half = max(hi, -lo) + cfg.end_gap_m
-        x_right = x_right[np.abs(x_right) <= half]
-        if len(x_right) >= cfg.min_points:
-            lo = float(np.quantile(x_right, q))
-    W = float((hi - lo) / (1.0 - 2.0 * q))
-    return w_dir, W, float((hi + lo) / 2.0)
+    t_l, x_l = _along_across(surface_points, top, centreline, w_dir, cfg)
+    if len(x_l) < cfg.min_points:
+        raise AlignmentError(f"too few wound-surface points on the top plane ({len(x_l)})")
+    t_r, x_r = (t_l, x_l) if right_view_points is None else _along_across(
+        right_view_points, top, centreline, w_dir, cfg
+    )
+    n_slices = max(1, int(centreline.length // cfg.width_slice_m))
+    edges = np.linspace(0.0, centreline.length, n_slices + 1)
+    lo_s, hi_s = [], []
+    for a, b in zip(edges[:-1], edges[1:]):
+        xl, xr = x_l[(t_l >= a) & (t_l < b)], x_r[(t_r >= a) & (t_r < b)]
+        if len(xl) >= cfg.min_points and len(xr) >= cfg.min_points:
+            hi_s.append(np.quantile(xl, 1.0 - q))
+            lo_s.append(np.quantile(xr, q))
+    if not hi_s:
+        raise AlignmentError("too few wound-surface points along the wound to measure its width")
+    lo, hi = float(np.median(lo_s)), float(np.median(hi_s))
+    W = (hi - lo) / (1.0 - 2.0 * q)
+    return w_dir, W, (hi + lo) / 2.0
 
 
-def _across(
+def _along_across(
     points: Array, top: PlaneFit, line: Centreline, w_dir: Array, cfg: AlignmentConfig
-) -> Array:
-    """Across-wound coordinates of the points on the top plane, between the wound's ends."""
+) -> tuple[Array, Array]:
+    """Along- and across-wound coordinates of the points on the top plane, between the ends."""
     P = points[np.abs(top.signed_distance(points)) <= cfg.top_threshold_m]
     t = (P - line.start) @ line.direction
-    P = P[(t >= 0.0) & (t <= line.length)]
-    return (P - line.fit.point) @ w_dir
+    keep = (t >= 0.0) & (t <= line.length)
+    return t[keep], (P[keep] - line.fit.point) @ w_dir
 
 
 def insertion_extraction_points(
@@ -509,11 +527,27 @@ def plan_from_disparity(
     clouds = [points_from_disparity(disparity, rig, m) for m in (masks.surface, masks.phantom, masks.centre)]
     right = None
     if disparity_right is not None:
-        right = points_from_disparity(np.asarray(disparity_right, dtype=np.float32), rig, view="right")
+        right_mask = surface_in_right_view(masks.surface, disparity)
+        right = points_from_disparity(np.asarray(disparity_right, dtype=np.float32), rig, right_mask, view="right")
     return align(
         *clouds, n=n, rng=rng, cfg=cfg, valid_depth_frac=frac, right_view_points=right,
-        visibility=disparity_visibility(disparity, rig, cfg.occluder_margin_m),
+        visibility=disparity_visibility(disparity, rig, cfg.depth_margin_m),
     )
+
+
+def surface_in_right_view(surface: np.ndarray, disparity: Array, grow_px: int = 3) -> np.ndarray:
+    """The wound surface's pixels in the right image: the left mask carried over by its
+    disparity (u -> u - d) and grown a little, so that only the wound's own top (and not an
+    instrument at the same height beside it) gives the right view's points."""
+    ys, xs = np.nonzero(surface)
+    d = disparity[ys, xs]
+    ok = np.isfinite(d)
+    xr = np.rint(xs[ok] - d[ok]).astype(int)
+    inside = (xr >= 0) & (xr < surface.shape[1])
+    out = np.zeros(surface.shape, np.uint8)
+    out[ys[ok][inside], xr[inside]] = 1
+    k = np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8)
+    return cv2.dilate(out, k).astype(bool)
 
 
 def disparity_visibility(disparity: Array, rig: StereoRig, margin_m: float) -> Visibility:
@@ -523,15 +557,17 @@ def disparity_visibility(disparity: Array, rig: StereoRig, margin_m: float) -> V
 
     def visibility(points: Array) -> np.ndarray:
         P = np.atleast_2d(points)
-        out = np.zeros(len(P), dtype=np.int8)
+        out = np.full(len(P), UNKNOWN, dtype=np.int8)
         uv = np.rint(K.project(P))
         ok = np.all(np.isfinite(uv), axis=1)
         ok[ok] = (uv[ok, 0] >= 0) & (uv[ok, 0] < K.width) & (uv[ok, 1] >= 0) & (uv[ok, 1] < K.height)
         idx = np.flatnonzero(ok)
         Z = Z_map[uv[idx, 1].astype(int), uv[idx, 0].astype(int)]
         known = np.isfinite(Z)
-        out[idx[known & (Z < P[idx, 2] - margin_m)]] = 1
-        out[idx[known & (Z >= P[idx, 2] - margin_m)]] = -1
+        dz = Z - P[idx, 2]
+        out[idx[known & (dz < -margin_m)]] = NEARER
+        out[idx[known & (np.abs(dz) <= margin_m)]] = AT
+        out[idx[known & (dz > margin_m)]] = BEYOND
         return out
 
     return visibility
@@ -592,9 +628,10 @@ def locate_wound(
     K = rig.intrinsics
     x0, x1 = xs.min() / scale, (xs.max() + 1) / scale
     y0, y1 = ys.min() / scale, (ys.max() + 1) / scale
-    # Pad on either side of the ridge: 1.5 ridge widths, at least 48 px.
+    # Pad on either side of the ridge: 1.5 ridge widths, at least 48 px; along it a third
+    # of its length more (the coarse pass may lose a piece beyond a crossing needle).
     mx = max(48.0, 1.5 * (x1 - x0))
-    my = 48.0
+    my = max(48.0, (y1 - y0) / 3.0)
     roi_l = _int_roi(x0 - mx, y0 - my, x1 + mx, y1 + my, K.width, K.height)
     sx0, sy0, sx1, sy1 = (int(v * scale) for v in roi_l)
     d = disparity[sy0:sy1, sx0:sx1]
@@ -628,7 +665,8 @@ def check_stereo_pair(left: Array, right: Array, rig: StereoRig) -> None:
     for name, img in (("left", left), ("right", right)):
         if img.dtype != np.uint8:
             raise AlignmentError(f"{name} image must be uint8, got {img.dtype}")
-        if float(img.max()) < 8 or float(img.std()) < 1.0:
+        sample = img[::4, ::4]  # a blank frame is blank everywhere: a sparse look suffices
+        if float(sample.max()) < 8 or float(sample.std()) < 1.0:
             raise AlignmentError(f"{name} image is blank (black or uniform frame): no signal")
 
 

@@ -11,6 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core.alignment import (
+    AT,
+    BEYOND,
+    NEARER,
     AlignmentConfig,
     AlignmentError,
     SuturePlan,
@@ -157,9 +160,9 @@ def test_centreline_follows_the_wound_under_an_occluder_and_refuses_a_hidden_end
     gap = lambda P: (world_y(P) > 0.005) & (world_y(P) < 0.012)  # noqa: E731
     cut = centre[~gap(centre)]
 
-    def hidden_in_gap(P):  # the camera sees the line except behind the "needle" in the gap
-        out = -np.ones(len(P), np.int8)
-        out[gap(P)] = 1
+    def hidden_in_gap(P):  # the camera sees past the line, except behind the "needle" in the gap
+        out = np.full(len(P), BEYOND, np.int8)
+        out[gap(P)] = NEARER
         return out
 
     line = fit_centreline(cut, top, CFG, rng, hidden_in_gap)
@@ -168,13 +171,21 @@ def test_centreline_follows_the_wound_under_an_occluder_and_refuses_a_hidden_end
     assert fit_centreline(cut, top, CFG, rng).length < 0.05
 
     def far_end_hidden(P):  # something nearer hides the line beyond y = 0.03
-        out = -np.ones(len(P), np.int8)
-        out[world_y(P) > 0.03] = 1
+        out = np.full(len(P), BEYOND, np.int8)
+        out[world_y(P) > 0.03] = NEARER
         return out
 
     short = centre[world_y(centre) <= 0.03]
     with pytest.raises(AlignmentError, match="far end of the wound is not visible"):
         fit_centreline(short, top, CFG, rng, far_end_hidden)
+
+    def wound_goes_on(P):  # the camera sees a surface on the line beyond y = 0.03: more wound
+        out = np.full(len(P), BEYOND, np.int8)
+        out[world_y(P) > 0.03] = AT
+        return out
+
+    with pytest.raises(AlignmentError, match="continue past its far end"):
+        fit_centreline(short, top, CFG, rng, wound_goes_on)
 
 
 def test_bad_clouds_give_clear_errors():

@@ -11,7 +11,7 @@ the way the method's own assumption describes it (a flat, raised linear wound on
    thread rise too, but not at one height), kept as the largest connected region in that
    height band;
 3. the wound centre is the dark cut along that top surface: pixels much darker than the
-   surface around them (a ratio, so it holds under any lighting);
+   surface right around them (a local ratio, so it holds under any lighting and shadows);
 4. the phantom is the rest of the pad plane, kept clear of the wound's edges.
 """
 
@@ -81,7 +81,7 @@ class GeometricSegmenterConfig:
     min_elongation: float = 1.5  # length / width of the top surface region in the image (foreshortened)
     pad_margin_px: int = 6  # phantom pixels kept this far from the wound's edge
     max_fit_points: int = 20000
-    iterations: int = 200
+    iterations: int = 100
 
 
 class GeometricWoundSegmenter:
@@ -167,20 +167,34 @@ class GeometricWoundSegmenter:
         return _with_collinear_pieces(lab, stats, best, cfg.min_region_px // 10)
 
     def centre_cut(self, gray: NDArray[np.uint8], surface: Mask) -> Mask:
-        """The dark cut: surface pixels far darker than the surface's typical brightness."""
+        """The dark cut: surface pixels far darker than the surface right around them.
+
+        The reference is local (a grey-level closing wider than the cut but narrower than
+        the surface), so a shadow across the wound, dark as it is, is not taken for the cut.
+        """
         cfg = self.cfg
         # Fill the cut's gap in the surface mask so its pixels are candidates, then stay off
         # the region's outer edge (shading and mixed pixels live there).
         filled = cv2.morphologyEx(surface.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
         inner = cv2.erode(filled, np.ones((5, 5), np.uint8)).astype(bool)
+        if not np.any(inner & surface):
+            raise SegmentationError("no wound centre found: the raised surface is too thin")
         g = gray.astype(np.float32)
-        ref = float(np.median(g[inner & surface])) if np.any(inner & surface) else 0.0
-        if ref < 5.0:
+        if float(np.median(g[inner & surface])) < 5.0:
             raise SegmentationError("no wound in view: the wound surface is too dark to see the cut")
-        centre = inner & (g < cfg.dark_ratio * ref)
+        k = max(5, int(0.4 * _region_width_px(filled.astype(bool))) | 1)
+        around = cv2.morphologyEx(g, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        centre = inner & (g < cfg.dark_ratio * np.maximum(around, 1.0))
         if centre.sum() < 20:
             raise SegmentationError("no wound centre found: no dark cut along the raised surface")
         return centre
+
+
+def _region_width_px(mask: Mask) -> float:
+    """Width of an elongated pixel region: sqrt(12) x its spread across its axis."""
+    ys, xs = np.nonzero(mask)
+    ev = np.linalg.eigvalsh(np.cov(np.vstack([xs, ys]).astype(float)))
+    return float(np.sqrt(12.0 * max(ev[0], 0.0)))
 
 
 def _with_collinear_pieces(lab: NDArray[np.int32], stats: NDArray, best: int, min_px: int) -> Mask:
