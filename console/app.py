@@ -187,11 +187,13 @@ class SimView:
         valid = np.isfinite(disp) & (disp > 0)
         P = points_from_disparity(disp, rig2)
         rgb = L[valid]
+        Pw = P @ self.T_world_left[:3, :3].T + self.T_world_left[:3, 3]
+        keep = (np.abs(Pw[:, 0]) < 0.09) & (np.abs(Pw[:, 1]) < 0.09) & (Pw[:, 2] > -0.01) & (Pw[:, 2] < 0.08)
+        P, rgb = Pw[keep], rgb[keep]  # the work site, not stereo outliers far off
         if len(P) > self.MAX_SCENE_POINTS:
             idx = np.random.default_rng(0).choice(len(P), self.MAX_SCENE_POINTS, replace=False)
             P, rgb = P[idx], rgb[idx]
-        Pw = P @ self.T_world_left[:3, :3].T + self.T_world_left[:3, 3]
-        return Pw.astype(np.float32), rgb.astype(np.uint8)
+        return P.astype(np.float32), rgb.astype(np.uint8)
 
     def frame(self) -> Any:
         import numpy as np

@@ -175,7 +175,7 @@ class Viewer:
         cam.position, cam.look_at = (0.0, -0.16, 0.13), (0.0, 0.0, 0.005)
         cam.near, cam.far = 0.005, 5.0
         h = self._h
-        h["scene"] = sc.add_point_cloud("/scene/cloud", _one_point(), _SCENE_DEFAULT, point_size=0.0008, visible=False)
+        h["scene"] = sc.add_point_cloud("/scene/cloud", _one_point(), _SCENE_DEFAULT, point_size=0.0005, visible=False)
         h["needle_cloud"] = sc.add_point_cloud(
             "/needle/simulated", _one_point(), _NEEDLE, point_size=0.0005, precision="float32", visible=False
         )
