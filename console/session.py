@@ -205,6 +205,7 @@ class Session:
         self.recovered_from: str | None = None
         self.hold_reason = ""
         self.last_reason = ""  # why the run is where it is (the last transition's reason)
+        self.error = ""  # set once the controller failed: the robot holds for good
         self.last_seq = 0
         self._ended = False
 
@@ -239,14 +240,27 @@ class Session:
                 while not self._queue.empty():
                     await self._handle(self._queue.get_nowait())
                 if self._may_step():
-                    events = await asyncio.to_thread(self._locked, self.run.step)
-                    await self._after(events)
+                    try:
+                        events = await asyncio.to_thread(self._locked, self.run.step)
+                        await self._after(events)
+                    except Exception as exc:  # a controller or log error: hold for good
+                        await self._broke(exc)
                     continue
             try:
                 item = await asyncio.wait_for(self._queue.get(), timeout=0.1)
             except asyncio.TimeoutError:
                 continue
             await self._handle(item)
+
+    async def _broke(self, exc: Exception) -> None:
+        """The controller (or the log) failed: the robot holds and the run steps no more."""
+        log.exception("the run failed")
+        self.pause_now("error")
+        self.error = f"{type(exc).__name__}: {exc}"
+        try:
+            await self._log("console.error", {"error": self.error, "phase": self.phase})
+        except Exception:
+            log.exception("cannot log the failure")
 
     async def watchdog(self, period_s: float = 0.05) -> None:
         """Hold when no operator has been seen for the timeout during autonomous motion."""
@@ -263,7 +277,7 @@ class Session:
         if not self.terminal:
             try:
                 await self._hold("shutdown", log_kind="console.shutdown")
-            except Exception:  # the hold itself happened first; the log may be gone
+            except Exception:  # noqa: BLE001 - the hold itself happened first; the log may be gone
                 log.exception("shutdown: could not log the hold")
         while not self._queue.empty():
             p = self._queue.get_nowait()
@@ -303,6 +317,8 @@ class Session:
     def _may_step(self) -> bool:
         """Tick the run unless it waits for a person (approval, pause, failure, take-over);
         an ended run is ticked until it has closed its trial (``trial_end``)."""
+        if self.error:
+            return False
         if self.terminal:
             return not getattr(self.run, "finished", True)
         return self.phase not in _WAITING
@@ -460,6 +476,9 @@ class Session:
         from core.control import machine as m
 
         phase = self.phase
+        if self.error and name not in ("pause",):
+            raise CommandRejected("controller_failed", f"the controller failed ({self.error}); "
+                                  "the robot holds: restart the console", 409)
         if name == "pause":  # the hold already happened; move the machine to PAUSED
             if phase in ("PAUSED", "DONE", "ABORTED"):
                 return {"ok": True, "phase": phase}
@@ -529,6 +548,7 @@ class Session:
             "finished": phase in ("DONE", "ABORTED"),
             "hold_reason": self.hold_reason or _get(s, "pause_source", "") or "",
             "reason": self.last_reason,
+            "error": self.error,
             "plan": jsonable(plan_world(s, self.T_world_left)),
             "needle": jsonable(needle_world(s, self.T_world_left)),
             "robot": jsonable(_get(s, "robot", {}) or {}),
@@ -536,7 +556,7 @@ class Session:
             "seconds_without_operator": round(self.presence.seconds_without_operator(), 2),
             "speed": self._speed,
             "t_s": float(self._sim_time()),
-            "allowed": list(_ALLOWED.get(phase, ("pause",))),
+            "allowed": ["pause"] if self.error else list(_ALLOWED.get(phase, ("pause",))),
             "last_seq": self.last_seq,
             "recovered_from": self.recovered_from,
         }

@@ -285,3 +285,21 @@ def test_realtime_driver_hold_stops_the_simulated_arm_for_good():
     finally:
         driver.stop()
     assert driver.error is None
+
+
+def test_a_controller_error_holds_for_good(tmp_path):
+    class Broken(FakeRun):
+        def step(self):
+            if self.state.phase.value in MOVING:
+                raise RuntimeError("simulated controller bug")
+            return super().step()
+
+    with started(tmp_path, run=Broken(step_delay_s=0.01)) as (c, run):
+        approve(c)
+        s = wait_for(c, lambda s: s["error"])
+        assert "simulated controller bug" in s["error"] and s["allowed"] == ["pause"]
+        assert run.held and run.motions == []
+        r = c.post("/api/resume", headers=AUTH)
+        assert r.status_code == 409 and r.json()["detail"]["error"] == "controller_failed"
+        assert c.post("/api/pause").status_code == 200
+        assert "console.error" in [r["kind"] for r in c.get("/api/events").json()["events"]]

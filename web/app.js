@@ -123,7 +123,7 @@ function render(s) {
     ? `${k}: ${v.operating_state}` + (v.jaw_rad != null ? ` (jaw ${(v.jaw_rad * 180 / Math.PI).toFixed(0)}°)` : "")
     : `${k}: ${v}`).join(" · ") || "–";
   const hold = s.paused ? `HOLDING (${s.hold_reason || "paused"})` : s.awaiting_approval ? "waiting for approval" : "moving";
-  $("hold").textContent = hold + (s.needs_reapproval ? " · needs a new approval" : "");
+  $("hold").textContent = s.error ? `CONTROLLER FAILED, robot holding: ${s.error}` : hold;
   const n = s.needle;
   $("needle").textContent = !n ? "–" : n.found
     ? `centre ${mm(n.center_world)} mm · ${n.quality} · conf ${n.confidence.toFixed(2)} · σ ${(n.sigma_m * 1000).toFixed(2)} mm`
