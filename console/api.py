@@ -165,10 +165,20 @@ async def events(
     limit: Annotated[int, Query(ge=1, le=10000)] = 500,
     run: Annotated[str | None, Query(max_length=64, pattern=r"^[\w.-]+$")] = None,
     all_runs: bool = False,
-) -> dict[str, Any]:
+    format: Literal["json", "csv"] = "json",
+) -> Any:
     run_id = None if all_runs else (run or session.run_id)
     recs = await asyncio.to_thread(session.store.records, run_id, after, limit)
-    return {"run_id": run_id, "events": [r.to_dict() for r in recs]}
+    if format == "json":
+        return {"run_id": run_id, "events": [r.to_dict() for r in recs]}
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["seq", "run_id", "t_wall", "t_s", "kind", "data", "prev_hash", "hash"])
+    for r in recs:
+        w.writerow([r.seq, r.run_id, r.t_wall, r.t_s, r.kind,
+                    json.dumps(r.data, sort_keys=True), r.prev_hash, r.hash])
+    return Response(buf.getvalue(), media_type="text/csv",
+                    headers={"Content-Disposition": 'attachment; filename="stitch-events.csv"'})
 
 
 @router.get("/log/verify", summary="recompute the log's hash chain")

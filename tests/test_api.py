@@ -171,6 +171,8 @@ def test_whole_supervised_trial(client):
     assert csv_.headers["content-type"].startswith("text/csv")
     header, this_run, all_runs = csv_.text.strip().splitlines()
     assert "avg_sutures" in header and this_run.startswith("this_run,") and all_runs.startswith("all_runs,")
+    ev_csv = client.get("/api/events?format=csv&all_runs=true").text.splitlines()
+    assert ev_csv[0].startswith("seq,run_id") and len(ev_csv) == len(ks) + 1
 
 
 def test_websocket_live_state_and_auth(client):
