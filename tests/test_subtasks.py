@@ -182,9 +182,6 @@ def test_pre_insertion_tilt_and_standoff():
     assert np.allclose(tip, plan.insertion[3] - [p.standoff_m, 0, 0], atol=1e-9)
     assert math.isclose(angle_between(needle[:3, 3] - tip, [0, 0, 1]), math.radians(20), abs_tol=1e-9)
     assert {m.arm for m in sub.steps[0].moves} == {"g1", "g2"}  # g2 holds the thread meanwhile
-    kept = st.plan_pre_insertion(plan, 4, est, tl, p, align_tilt=False)
-    n2 = moved_needle(kept.steps[0].moves[0], tl["g1"], est)
-    assert np.allclose(n2[:3, 2], plan.direction, atol=1e-9)
 
 
 def test_thread_sweep_modes():

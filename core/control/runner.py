@@ -137,7 +137,7 @@ class TrialConfig:
     name: str
     needle_config: str  # 'stitch1', 'no-ekf', 'stitch2' (core.needle.pipeline)
     thread: str  # 'stitch2', 'push' (STITCH 1.0), 'none'
-    align: bool  # handover alignment (normal, level) and the 20 degree pre-insertion tilt
+    align: bool  # STITCH 2.0's handover alignment (normal along the wound, endpoints level)
     corrections: int  # scripted human corrections allowed
 
 
@@ -542,9 +542,9 @@ class SutureRun:
             return None, evs, f"no needle estimate ({est.reason})"
         tools = self._tools()
         if phase is Phase.PRE_INSERTION:
-            sub = st.plan_pre_insertion(plan, i, est, tools, p, align_tilt=cfg.align)
+            sub = st.plan_pre_insertion(plan, i, est, tools, p)
         elif phase is Phase.INSERTION:
-            sub = st.plan_insertion(plan, i, est, tools, p, align_tilt=cfg.align)
+            sub = st.plan_insertion(plan, i, est, tools, p)
         elif phase is Phase.EXTRACTION:
             sub = st.plan_extraction(plan, i, est, tools, p)
         else:

@@ -202,33 +202,17 @@ def insertion_needle_pose(plan: SuturePlan, i: int, radius: float, tilt_rad: flo
     return needle_frame(tip - radius * tip_dir, tip_dir, y)
 
 
-def _needle_target_keep_tilt(plan: SuturePlan, i: int, est: NeedlePose) -> Array:
-    """STITCH 1.0's pre-insertion: normal along the wound but the in-plane rotation kept
-    as the needle happens to hang (no 20 degree alignment)."""
-    S = site_frame(plan, i)
-    x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
-    v = est.tip - est.center
-    v = v - (v @ y) * y
-    if np.linalg.norm(v) < 1e-9:
-        v = -z
-    tip_dir = normalize(v)
-    tip = plan.insertion[i - 1]
-    return needle_frame(tip - est.radius_m * tip_dir, tip_dir, y)
-
-
 # --- subtasks ---------------------------------------------------------------------------------
 
 
 def plan_pre_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
-                       p: SubtaskParams, align_tilt: bool = True) -> SubtaskPlan:
+                       p: SubtaskParams) -> SubtaskPlan:
     """Rotate the needle (normal along the wound, tip-to-centre 20 degrees from vertical) and
     bring the tip to ``standoff_m`` in front of insertion point i; g2 holds the thread
     forward meanwhile (it pushes on the -x side, in front of the needle plane)."""
     S = site_frame(plan, i)
     x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
-    goal = (insertion_needle_pose(plan, i, est.radius_m, p.insert_tilt_rad) if align_tilt
-            else _needle_target_keep_tilt(plan, i, est))
-    goal = translate(goal, -p.standoff_m * x)
+    goal = translate(insertion_needle_pose(plan, i, est.radius_m, p.insert_tilt_rad), -p.standoff_m * x)
     T_g1 = tool_for_needle(tools["g1"], est.T_left_needle, goal)
     hold_point = plan.insertion[i - 1] - 0.012 * x - 0.006 * y + 0.004 * z
     T_g2 = grasp_pose(hold_point, x, -z, near=tools["g2"])
@@ -239,12 +223,11 @@ def plan_pre_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[st
 
 
 def plan_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
-                   p: SubtaskParams, align_tilt: bool = True) -> SubtaskPlan:
+                   p: SubtaskParams) -> SubtaskPlan:
     """Tip to the insertion point, then the 3-step twist (9 mm, 40 degrees, 2 mm), release."""
     S = site_frame(plan, i)
     x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
-    goal = (insertion_needle_pose(plan, i, est.radius_m, p.insert_tilt_rad) if align_tilt
-            else _needle_target_keep_tilt(plan, i, est))
+    goal = insertion_needle_pose(plan, i, est.radius_m, p.insert_tilt_rad)
     T0 = tool_for_needle(tools["g1"], est.T_left_needle, goal)
     T1 = translate(T0, p.translate_m(plan) * x)
     pivot = goal[:3, 3] + p.translate_m(plan) * x  # the estimated centre after the translation
@@ -360,6 +343,14 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
     return SubtaskPlan("EXTRACTION", i, tuple(steps), pivot_left=pivot, pull_m=D_i)
 
 
+def _arc_angle(est: NeedlePose, point: Array) -> float:
+    """Arc angle (0 at the tip, counter-clockwise about the normal) of a point near the circle."""
+    T = est.T_left_needle
+    v = T[:3, :3].T @ (point - T[:3, 3])
+    t = math.atan2(v[1], v[0])
+    return t if t >= -0.5 else t + 2 * math.pi
+
+
 def plan_handover(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
                   p: SubtaskParams, align: bool = True) -> SubtaskPlan:
     """Align the needle over suture i (normal along the wound, endpoints
@@ -379,7 +370,9 @@ def plan_handover(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Ar
     else:
         T_g2 = tools["g2"]
         T_needle = est.T_left_needle
-    t = math.pi - p.handover_grasp_below_swage_m / est.radius_m
+    # 2 mm along the arc from the estimated swage end (its own estimate, not the semicircle's
+    # far end from the tip), towards the tip.
+    t = _arc_angle(est, est.swage) - p.handover_grasp_below_swage_m / est.radius_m
     point, tan = arc_point(T_needle, est.radius_m, t)
     approach = normalize(-z - 0.5 * x) if align else -z
     T_g1 = grasp_pose(point, tan, approach, near=tools["g1"])

@@ -9,7 +9,8 @@ never sees any of this; it sees images.
 Model and constants (metres / radians; W, H the ridge width and height):
 
 Grasp (``close_jaw``). The jaw plane (tool x-z) must cut the needle wire: the wire point
-with tool y = 0 is found on the arc (none: the jaw closed past an end of the needle -> miss).
+with tool y = 0 is found on the arc (none, and no end of the wire within the fingers' width
+``JAW_RADIUS_M`` of that plane: the jaw closed past an end of the needle -> miss).
 It is caught if it lies within the closing jaws: ``|x| <= JAW_CAPTURE_HALF_M`` (half the
 opening at the grasp point) and ``JAW_Z_MIN_M <= z <= JAW_Z_MAX_M`` (between the pivot and
 the finger tips), with the wire no more than ``GRASP_MAX_TILT_RAD`` off the jaw's y axis.
@@ -58,7 +59,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.geometry import Array, axis_angle_to_R, invert_T, make_T, normalize, transform_points
-from core.sim.world import JAW_LENGTH_M, JAW_TIP_M, thread_from_swage
+from core.sim.world import JAW_LENGTH_M, JAW_RADIUS_M, JAW_TIP_M, thread_from_swage
 from core.sim.world_state import (
     Bite,
     Stitch,
@@ -151,6 +152,10 @@ def grasp_check(T_world_tool: Array, T_world_needle: Array, radius: float, arc: 
     """Would a jaw closing at ``T_world_tool`` catch the wire? (Pure geometry.)"""
     T_tool_needle = invert_T(T_world_tool) @ T_world_needle
     roots = _wire_crossing(T_tool_needle, radius, arc)
+    if not roots:  # the fingers are 2 JAW_RADIUS_M wide: an end within that is still pinched
+        ends = [(t, transform_points(T_tool_needle, radius * np.array([math.cos(t), math.sin(t), 0.0])))
+                for t in (0.0, arc)]
+        roots = [t for t, p in ends if abs(p[1]) <= JAW_RADIUS_M]
     if not roots:
         return GraspResult(False, "past the needle end")
 
