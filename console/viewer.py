@@ -204,6 +204,10 @@ class Viewer:
             h[f"{name}_jaw"] = sc.add_line_segments(f"/grippers/{name}/jaw", _empty_segments(), colour, thickness=0.0012)
             h[f"{name}_label"] = sc.add_label(f"/grippers/{name}/label", name, position=(0.0, 0.0, -0.012))
         h["camera"] = sc.add_camera_frustum("/camera/left", fov=0.6, aspect=4 / 3, scale=0.03, thickness=0.0006, visible=False)
+        # Shared and read-only: the left camera image, also drawn in its frustum.
+        h["image_panel"] = self._server.gui.add_image(
+            np.zeros((60, 80, 3), np.uint8), label="Left camera", format="jpeg", order=1000.0, visible=False
+        )
         self._server.on_client_connect(self._on_connect)
         self._server.on_client_disconnect(self._on_disconnect)
 
@@ -318,6 +322,8 @@ class Viewer:
                 cam.wxyz = _wxyz(frame.T_world_left[:3, :3])
                 cam.position = frame.T_world_left[:3, 3]
                 cam.visible = True
+                h["image_panel"].image = frame.image
+                h["image_panel"].visible = True
             self._update_needle(frame)
             self._update_plan(frame)
             if frame.centreline is not None:
