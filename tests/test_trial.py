@@ -170,3 +170,15 @@ def test_family_run_with_forks_equals_separate_runs():
         alone = make(trial_config(n)).run_to_end()
         assert [e.to_dict() for e in fam[n]] == [e.to_dict() for e in alone], n
     assert fam["stitch2"][-1].data["sutures"] == 0 and fam["stitch2+2"][-1].data["sutures"] == 2
+
+
+def test_bench_table_and_histogram_render():
+    from console.commands.bench_trials import JSON_KEYS, draw_histogram, format_table
+    from core.metrics import PAPER_TABLE
+
+    rows = {"stitch2": table_row([new_run().run_to_end()])}
+    text = format_table(rows, PAPER_TABLE)
+    assert "stitch2" in text and "4.87" in text  # ours beside the paper's
+    assert set(JSON_KEYS) <= set(rows["stitch2"])
+    img = draw_histogram(rows, 2)
+    assert img.shape == (520, 1000, 3) and img.dtype == np.uint8 and (img < 255).any()
