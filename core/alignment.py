@@ -15,6 +15,12 @@ The steps follow STITCH 2.0, Methods, "3D Suture Alignment", one function each:
    is the image-left (-x camera) wall, as in the simulator's ground truth.
 7. The per-suture thread length d and cinch distances D_i (``core.suture_rule``).
 
+Beyond the paper's description, three things make it hold up on real stereo: the wound's
+ends are checked against what the camera sees past them (a plan is refused rather than cut
+short when an instrument hides an end), W is read per slice along the wound with each edge
+taken from the view in which stereo matching does not widen it, and the stereo itself runs
+coarse-to-fine (the wound located at half size, full resolution only around it).
+
 Everything is in the left camera frame (OpenCV axes), metres. :func:`plan_from_images` runs
 the whole chain from a rectified stereo pair; :func:`align` runs the geometry alone on three
 segmented pointclouds (what the tests drive with synthetic clouds).
@@ -38,6 +44,7 @@ from core.stereo import (
     DisparityBackend,
     Roi,
     SgbmBackend,
+    cropped_rig,
     points_from_disparity,
     resize_image,
     right_view_disparity,
@@ -82,10 +89,10 @@ class AlignmentConfig:
     # the way they would move a max - min extent.
     width_quantile: float = 0.02
     width_slice_m: float = 0.005  # W is the median over slices this long (see wound_width)
-    # Centre-line ends: the first and last inlier of the longest run without a gap larger
+    # Centre-line ends: the first and last point of the longest run without a gap larger
     # than this along the line (isolated stray points beyond the ends are ignored), where a
-    # gap is bridged if the line there is hidden behind something nearer the camera (the
-    # needle or an instrument crossing the wound), since the wound continues under it.
+    # gap is bridged unless the camera sees past the line there: a needle or instrument
+    # crossing the wound hides it, and the wound continues under it.
     end_gap_m: float = 0.002
     depth_margin_m: float = 0.0015  # "nearer" / "beyond" a point means by more than this
     end_trim_m: float = 0.0005  # each end is read 0.5 mm inside the run (see _robust_end)
@@ -591,17 +598,25 @@ def plan_from_images(
     region around it: the same plan for a fraction of the matching cost.
     """
     check_stereo_pair(left_rgb, right_rgb, rig)
-    left, right = to_gray(left_rgb), to_gray(right_rgb)
-    roi_left = roi_right = None
-    if coarse_backend is not None:
-        roi_left, roi_right, (d_lo, d_hi) = locate_wound(
-            left_rgb, right_rgb, rig, coarse_backend, segmenter, rng
-        )
-        if isinstance(backend, SgbmBackend):
-            backend = backend.narrowed(d_lo, d_hi)
-    disparity = backend.compute(left, right, roi_left)
-    disparity_right = right_view_disparity(backend, left, right, roi_right)
-    return plan_from_disparity(left_rgb, disparity, rig, segmenter, n, rng, cfg, disparity_right)
+    if coarse_backend is None:
+        left, right = to_gray(left_rgb), to_gray(right_rgb)
+        disparity = backend.compute(left, right)
+        disparity_right = right_view_disparity(backend, left, right)
+        return plan_from_disparity(left_rgb, disparity, rig, segmenter, n, rng, cfg, disparity_right)
+    roi_l, roi_r, (d_lo, d_hi) = locate_wound(left_rgb, right_rgb, rig, coarse_backend, segmenter, rng)
+    if isinstance(backend, SgbmBackend):
+        backend = backend.narrowed(d_lo, d_hi)
+    # Work on the crop holding both regions: the same rectified pair, with the principal
+    # point moved, so every later step touches only the pixels around the wound.
+    x0, y0 = min(roi_l[0], roi_r[0]), min(roi_l[1], roi_r[1])
+    x1, y1 = max(roi_l[2], roi_r[2]), max(roi_l[3], roi_r[3])
+    crop = cropped_rig(rig, (x0, y0, x1, y1))
+    left_rgb_c = np.ascontiguousarray(left_rgb[y0:y1, x0:x1])
+    left, right = to_gray(left_rgb_c), to_gray(np.ascontiguousarray(right_rgb[y0:y1, x0:x1]))
+    shift = lambda r: (r[0] - x0, r[1] - y0, r[2] - x0, r[3] - y0)  # noqa: E731
+    disparity = backend.compute(left, right, shift(roi_l))
+    disparity_right = right_view_disparity(backend, left, right, shift(roi_r))
+    return plan_from_disparity(left_rgb_c, disparity, crop, segmenter, n, rng, cfg, disparity_right)
 
 
 def locate_wound(

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from core.camera import StereoRig
+from core.camera import Intrinsics, StereoRig
 from core.geometry import Array
 
 # A region of interest in the left image, pixels, half-open: (x0, y0, x1, y1).
@@ -260,6 +260,16 @@ def right_view_disparity(
 def scaled_rig(rig: StereoRig, s: float) -> StereoRig:
     """The same rig with its images resized by ``s`` (for a coarse, cheap pass)."""
     return StereoRig(rig.intrinsics.scaled(s), rig.baseline_m, rig.T_world_left)
+
+
+def cropped_rig(rig: StereoRig, roi: Roi) -> StereoRig:
+    """The rig seen through the same crop ``roi`` of both images: the principal point moves
+    and the image shrinks; frames, baseline and disparities are unchanged."""
+    x0, y0, x1, y1 = roi
+    K = rig.intrinsics
+    return StereoRig(
+        Intrinsics(K.fx, K.fy, K.cx - x0, K.cy - y0, x1 - x0, y1 - y0), rig.baseline_m, rig.T_world_left
+    )
 
 
 def resize_image(image: NDArray[np.uint8], rig_scaled: StereoRig) -> NDArray[np.uint8]:

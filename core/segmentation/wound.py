@@ -157,7 +157,7 @@ class GeometricWoundSegmenter:
             area = int(stats[i, cv2.CC_STAT_AREA])
             if area < cfg.min_region_px or area <= best_area:
                 continue
-            if _elongation(lab == i) >= cfg.min_elongation:
+            if _elongation(_component(lab, stats, i)) >= cfg.min_elongation:
                 best, best_area = i, area
         if best == 0:
             raise SegmentationError(
@@ -173,20 +173,29 @@ class GeometricWoundSegmenter:
         the surface), so a shadow across the wound, dark as it is, is not taken for the cut.
         """
         cfg = self.cfg
+        # The local reference: a closing k wide, k = 0.4 x the surface's width (the cut is
+        # about a tenth of it). Work in the surface's bounding box, with room for the filters.
+        k = max(5, int(0.4 * _region_width_px(surface)) | 1)
+        ys, xs = np.nonzero(surface)
+        m = k + 9
+        y0, y1 = max(0, ys.min() - m), min(surface.shape[0], ys.max() + m + 1)
+        x0, x1 = max(0, xs.min() - m), min(surface.shape[1], xs.max() + m + 1)
+        surf = surface[y0:y1, x0:x1]
         # Fill the cut's gap in the surface mask so its pixels are candidates, then stay off
         # the region's outer edge (shading and mixed pixels live there).
-        filled = cv2.morphologyEx(surface.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
+        filled = cv2.morphologyEx(surf.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
         inner = cv2.erode(filled, np.ones((5, 5), np.uint8)).astype(bool)
-        if not np.any(inner & surface):
+        if not np.any(inner & surf):
             raise SegmentationError("no wound centre found: the raised surface is too thin")
-        g = gray.astype(np.float32)
-        if float(np.median(g[inner & surface])) < 5.0:
+        g = gray[y0:y1, x0:x1].astype(np.float32)
+        if float(np.median(g[inner & surf])) < 5.0:
             raise SegmentationError("no wound in view: the wound surface is too dark to see the cut")
-        k = max(5, int(0.4 * _region_width_px(filled.astype(bool))) | 1)
         around = cv2.morphologyEx(g, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-        centre = inner & (g < cfg.dark_ratio * np.maximum(around, 1.0))
-        if centre.sum() < 20:
+        cut = inner & (g < cfg.dark_ratio * np.maximum(around, 1.0))
+        if cut.sum() < 20:
             raise SegmentationError("no wound centre found: no dark cut along the raised surface")
+        centre = np.zeros_like(surface)
+        centre[y0:y1, x0:x1] = cut
         return centre
 
 
@@ -203,7 +212,7 @@ def _with_collinear_pieces(lab: NDArray[np.int32], stats: NDArray, best: int, mi
     A needle or instrument crossing the wound cuts its top surface into pieces; those
     beyond the crossing are still the wound.
     """
-    ys, xs = np.nonzero(lab == best)
+    ys, xs = _component(lab, stats, best)
     c = np.array([xs.mean(), ys.mean()])
     _, vecs = np.linalg.eigh(np.cov(np.vstack([xs, ys]).astype(float)))
     normal = vecs[:, 0]  # across the region
@@ -212,16 +221,24 @@ def _with_collinear_pieces(lab: NDArray[np.int32], stats: NDArray, best: int, mi
     for i in range(1, len(stats)):
         if i == best or stats[i, cv2.CC_STAT_AREA] < min_px:
             continue
-        py, px = np.nonzero(lab == i)
+        py, px = _component(lab, stats, i)
         off = np.abs((np.column_stack([px, py]) - c) @ normal)
         if np.mean(off <= half) > 0.9:
-            keep |= lab == i
+            keep[py, px] = True
     return keep
 
 
-def _elongation(mask: Mask) -> float:
-    """Length / width of a pixel region from its second moments."""
-    ys, xs = np.nonzero(mask)
+def _component(lab: NDArray[np.int32], stats: NDArray, i: int) -> tuple[Array, Array]:
+    """Pixel coordinates (ys, xs) of component i, looked up inside its bounding box only."""
+    x, y = stats[i, cv2.CC_STAT_LEFT], stats[i, cv2.CC_STAT_TOP]
+    w, h = stats[i, cv2.CC_STAT_WIDTH], stats[i, cv2.CC_STAT_HEIGHT]
+    ys, xs = np.nonzero(lab[y : y + h, x : x + w] == i)
+    return ys + y, xs + x
+
+
+def _elongation(pixels: tuple[Array, Array]) -> float:
+    """Length / width of a pixel region (ys, xs) from its second moments."""
+    ys, xs = pixels
     if len(xs) < 3:
         return 0.0
     ev = np.linalg.eigvalsh(np.cov(np.vstack([xs, ys]).astype(float)))
