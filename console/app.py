@@ -81,9 +81,6 @@ class _ViewerHooks:
     def open_presence(self) -> Any:
         return self.session.presence.open_client("viser", sticky=True)
 
-    def plan_hash(self) -> str | None:
-        return self.session.plan_hash()
-
     def status_text(self) -> str:
         s = self.session.status()
         hold = "**HOLDING**" if s["paused"] else ("waiting for approval" if s["awaiting_approval"] else "")
@@ -226,6 +223,7 @@ class SimView:
             stitches=tuple(s.stitches_world),
             needle_points=s.needle_points_world,
             needle=needle,
+            plan_hash="" if plan is None else plan["hash"],
             insertion=None if plan is None else plan["insertion"],
             extraction=None if plan is None else plan["extraction"],
             next_index=s.suture - 1,

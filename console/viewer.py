@@ -64,6 +64,7 @@ class ViewFrame:
     stitches: tuple[np.ndarray, ...] = ()  # finished stitches, (K, 3) polylines
     needle_points: np.ndarray | None = None  # (M, 3) the needle as simulated (to compare with the estimate)
     needle: NeedleCircle | None = None
+    plan_hash: str = ""  # the hash of the plan drawn (what an Approve click approves)
     insertion: np.ndarray | None = None  # (n, 3)
     extraction: np.ndarray | None = None  # (n, 3)
     next_index: int = 0  # 0-based suture to do next
@@ -86,7 +87,6 @@ class ViewerHooks(Protocol):
     def command(self, name: str, args: dict[str, Any]) -> concurrent.futures.Future: ...
     def open_presence(self) -> Any: ...
     def status_text(self) -> str: ...
-    def plan_hash(self) -> str | None: ...
 
 
 def _wxyz(R: np.ndarray) -> np.ndarray:
@@ -153,6 +153,7 @@ class Viewer:
         self._lock = threading.Lock()
         self._scene_version = -1
         self._image_version = -1
+        self.shown_plan_hash = ""  # the plan in the 3D view now: an Approve click approves it
 
     # -- life cycle ------------------------------------------------------------------------
 
@@ -277,7 +278,7 @@ class Viewer:
 
             return on_click
 
-        h["approve"].on_click(control("approve", lambda: {"plan_hash": self.hooks.plan_hash() or "", "operator": f"viser:{client.client_id}"}))
+        h["approve"].on_click(control("approve", lambda: {"plan_hash": self.shown_plan_hash, "operator": f"viser:{client.client_id}"}))
         h["resume"].on_click(control("resume", lambda: {"operator": f"viser:{client.client_id}"}))
         h["takeover"].on_click(control("takeover", lambda: {"operator": f"viser:{client.client_id}"}))
         h["abort"].on_click(control("abort", lambda: {"operator": f"viser:{client.client_id}"}))
@@ -367,6 +368,7 @@ class Viewer:
 
     def _update_plan(self, frame: ViewFrame) -> None:
         h = self._h
+        self.shown_plan_hash = frame.plan_hash if frame.insertion is not None else ""
         if frame.insertion is None or frame.extraction is None:
             for key in ("plan_in", "plan_out", "plan_next"):
                 h[key].visible = False

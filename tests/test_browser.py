@@ -44,6 +44,7 @@ def _fake_view(run: FakeRun):
         T[:3, 3] = [-0.01 + run.position % 0.01, 0.0, 0.02]
         return ViewFrame(
             grippers=(("g1", T, 0.3), ("g2", np.eye(4), 0.0)),
+            plan_hash=run.state.plan_hash,
             insertion=run.plan.insertion, extraction=run.plan.extraction,
             next_index=run.state.suture - 1, centreline=run.plan.centreline,
             needle=NeedleCircle(np.array([0, 0, 0.02]), np.array([0, 1.0, 0]), 0.0127,

@@ -214,9 +214,6 @@ class _Hooks:
     def status_text(self):
         return "status"
 
-    def plan_hash(self):
-        return "ab" * 32
-
 
 def _click(client, label):
     for f in client.gui.handles[label].clicks:
@@ -228,6 +225,7 @@ def test_viser_clicks_without_the_token_only_pause():
 
     hooks, client = _Hooks(), _Client()
     v = Viewer(hooks)
+    v.shown_plan_hash = "ab" * 32  # as if the 3D view had drawn that plan
     v._on_connect(client)
     for label in ("Approve plan", "Resume", "Take over", "Abort trial", "Hand back"):
         _click(client, label)  # fires even if the button were shown disabled
