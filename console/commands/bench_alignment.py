@@ -69,17 +69,13 @@ def _stats(values) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    import dataclasses
-
     import numpy as np
     from tqdm import tqdm
 
-    from console.commands.plan import planner_for
+    from console.commands.plan import planner_for, render_scenario
     from console.commands.render import load_scenario
     from console.errors import UserError
     from core.alignment import AlignmentError
-    from core.sim.render import render_stereo
-    from core.sim.world import make_scene, rig_from_camera
 
     if args.scenarios < 1:
         raise UserError(f"--scenarios: must be >= 1, got {args.scenarios}")
@@ -88,12 +84,7 @@ def run(args: argparse.Namespace) -> int:
     point_err, width_err, height_err, plan_s, scenes, refused = [], [], [], [], [], []
     for k in tqdm(range(args.scenarios), desc="alignment", unit="scene"):
         sc = draw_scenario(base, draws)
-        rng = np.random.default_rng(sc.seed)
-        rig = rig_from_camera(sc.camera)
-        scene = make_scene(sc, rng)
-        if not args.instruments:
-            scene = dataclasses.replace(scene, needle=None, thread=None, grippers=())
-        pair = render_stereo(rig, scene, rng, sc.wound.sutures)
+        rig, _, pair = render_scenario(sc, sc.seed, clear_view=not args.instruments)
         planner = planner_for(sc, rig)
         record = {
             "seed": sc.seed,

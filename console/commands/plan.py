@@ -18,6 +18,8 @@ def register(add) -> None:
     p.add_argument("--scenario", help="scenario YAML (default: all defaults)")
     p.add_argument("--out", type=Path, help="write plan.json and overlay.png into this folder")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument("--clear-view", action="store_true",
+                   help="withdraw the needle and instruments from the view before imaging")
     p.set_defaults(func=run)
 
 
@@ -28,8 +30,11 @@ def planner_for(scenario, rig):
     return SuturePlanner.default(rig, DEPTH_RANGE[0] * d, DEPTH_RANGE[1] * d)
 
 
-def render_scenario(scenario, seed: int):
-    """(rig, RenderedPair) of the scenario's default suturing start, deterministic by seed."""
+def render_scenario(scenario, seed: int, clear_view: bool = False):
+    """(rig, scene, RenderedPair) of the scenario's default suturing start (without needle,
+    thread and grippers when ``clear_view``), deterministic by seed."""
+    import dataclasses
+
     import numpy as np
 
     from core.sim.render import render_stereo
@@ -38,6 +43,8 @@ def render_scenario(scenario, seed: int):
     rng = np.random.default_rng(seed)
     rig = rig_from_camera(scenario.camera)
     scene = make_scene(scenario, rng)
+    if clear_view:
+        scene = dataclasses.replace(scene, needle=None, thread=None, grippers=())
     return rig, scene, render_stereo(rig, scene, rng, scenario.wound.sutures)
 
 
@@ -97,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     seed = scenario.seed if args.seed is None else args.seed
-    rig, _, pair = render_scenario(scenario, seed)
+    rig, _, pair = render_scenario(scenario, seed, args.clear_view)
     planner = planner_for(scenario, rig)
     t0 = time.perf_counter()
     try:
