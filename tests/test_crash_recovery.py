@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from console.store import EventStore
 
@@ -152,3 +153,102 @@ def test_console_killed_mid_trial_comes_back_paused(tmp_path):
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+# --- the same with the real controller on the simulated dVRK (`stitch demo`) ---------------
+
+
+class _Operator:
+    """An operator page: authenticated WebSocket with heartbeats, in a thread."""
+
+    def __init__(self, base: str, token: str) -> None:
+        import threading
+
+        self.url, self.token, self.stop = base.replace("http", "ws") + "/api/ws", token, False
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        from websockets.sync.client import connect
+
+        with connect(self.url) as ws:
+            ws.send('{"type": "auth", "token": "%s"}' % self.token)
+            while not self.stop:
+                ws.send('{"type": "heartbeat"}')
+                time.sleep(0.2)
+
+    def close(self) -> None:
+        self.stop = True
+        self.thread.join(5)
+
+
+def _positions(s):
+    return [s["robot"][a]["position_left_m"] for a in ("g1", "g2")]
+
+
+@pytest.mark.slow
+def test_stitch_demo_killed_while_moving_comes_back_paused(tmp_path):
+    import httpx
+
+    from core.segmentation.unet import WEIGHTS_PATH
+
+    if not Path(WEIGHTS_PATH).exists():
+        pytest.skip(f"no needle U-Net weights at {WEIGHTS_PATH}")
+    db, token = tmp_path / "demo.db", "crash-demo-token"
+    env = {**os.environ, "STITCH_OPERATOR_TOKEN": token}
+    auth = {"Authorization": f"Bearer {token}"}
+
+    def start():
+        port = _free_port()
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "console.cli", "demo", "--no-3d", "--speed", "5",
+             "--port", str(port), "--db", str(db)], cwd=ROOT, env=env,
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        base = f"http://127.0.0.1:{port}"
+        end = time.monotonic() + 120
+        while time.monotonic() < end:
+            try:
+                httpx.get(f"{base}/api/status", timeout=1.0)
+                return proc, base
+            except httpx.HTTPError:
+                assert proc.poll() is None, proc.stderr.read().decode()
+                time.sleep(0.2)
+        proc.kill()
+        raise AssertionError("stitch demo did not start")
+
+    proc, base = start()
+    op = _Operator(base, token)
+    try:
+        s = _wait(base, lambda s: s["phase"] == "AWAITING_APPROVAL", timeout=120)
+        acked = {httpx.post(f"{base}/api/approve", json={"plan_hash": s["plan"]["hash"]},
+                            headers=auth).json()["seq"]}
+        p0 = _positions(s)
+        _wait(base, lambda s: _positions(s) != p0, timeout=600)  # the arms are moving
+        seen = {r["seq"]: r["hash"] for r in httpx.get(f"{base}/api/events").json()["events"]}
+        first_run = s["run_id"]
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        op.close()
+    store = EventStore(db)
+    assert store.verify().ok
+    have = {r.seq: r.hash for r in store.records()}
+    assert acked <= set(have) and all(have[q] == h for q, h in seen.items())
+    store.close()
+
+    proc, base = start()
+    op = _Operator(base, token)
+    try:
+        s = _wait(base, lambda s: s["phase"] == "PAUSED", timeout=60)
+        assert s["recovered_from"] == first_run
+        p1 = _positions(s)
+        time.sleep(2.0)
+        assert _positions(httpx.get(f"{base}/api/status").json()) == p1
+        assert httpx.post(f"{base}/api/resume", headers=auth).status_code == 200
+        s = _wait(base, lambda s: s["phase"] == "AWAITING_APPROVAL", timeout=120)
+        time.sleep(1.0)
+        assert _positions(httpx.get(f"{base}/api/status").json()) == p1  # never moves by itself
+    finally:
+        op.close()
+        proc.terminate()
+        proc.wait(20)
