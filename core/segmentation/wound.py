@@ -207,10 +207,12 @@ def _region_width_px(mask: Mask) -> float:
 
 
 def _with_collinear_pieces(lab: NDArray[np.int32], stats: NDArray, best: int, min_px: int) -> Mask:
-    """The chosen region plus the pieces of the band lying on its axis, within its width.
+    """The chosen region plus the parts of other band pieces lying on its axis, within its
+    width.
 
     A needle or instrument crossing the wound cuts its top surface into pieces; those
-    beyond the crossing are still the wound.
+    beyond the crossing are still the wound (and may be joined, through matching artefacts
+    at the same height, to things beside it: only their part in the corridor is kept).
     """
     ys, xs = _component(lab, stats, best)
     c = np.array([xs.mean(), ys.mean()])
@@ -222,9 +224,9 @@ def _with_collinear_pieces(lab: NDArray[np.int32], stats: NDArray, best: int, mi
         if i == best or stats[i, cv2.CC_STAT_AREA] < min_px:
             continue
         py, px = _component(lab, stats, i)
-        off = np.abs((np.column_stack([px, py]) - c) @ normal)
-        if np.mean(off <= half) > 0.9:
-            keep[py, px] = True
+        inside = np.abs((np.column_stack([px, py]) - c) @ normal) <= half
+        if np.count_nonzero(inside) >= min_px:
+            keep[py[inside], px[inside]] = True
     return keep
 
 
