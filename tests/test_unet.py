@@ -47,10 +47,10 @@ def test_a_few_training_steps_reduce_the_loss_and_round_trip_the_weights():
     data = _tiny_set()
     torch.manual_seed(0)
     model = UNet(base=4, levels=2)
-    seg = UNetSegmenter(model)
-    iou0 = mask_iou(seg, data)
+    iou0 = mask_iou(UNetSegmenter(model), data)
     losses = train_unet(model, [data], steps=60, batch=4, seed=0, lr=2e-2, crop_px=32)
     assert np.mean(losses[-5:]) < 0.75 * np.mean(losses[:5])
+    seg = UNetSegmenter(model)  # a fused inference copy of the trained weights
     assert mask_iou(seg, data) > max(0.5, iou0 + 0.2)
     again = UNetSegmenter.from_state(checkpoint(model, note="test"))
     img = data.images[0]

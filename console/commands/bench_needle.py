@@ -39,6 +39,9 @@ def register(add) -> None:
     p.add_argument("--configs", default="stitch1,no-ekf,stitch2",
                    help="comma-separated configurations (default: all three)")
     p.add_argument("--weights", type=Path, default=None, help="U-Net weights (default: shipped)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: on a shared 2-core machine two threads "
+                        "spin against the other processes and run ~10x slower)")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     p.set_defaults(func=run)
 
@@ -77,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"cannot read {args.scenario}: {exc}") from exc
         except ScenarioError as exc:
             raise UserError(f"{args.scenario}: {exc}") from exc
-    segmenter = _load_segmenter(args.weights)
+    segmenter = _load_segmenter(args.weights, args.threads)
     from tqdm import tqdm
 
     rng = np.random.default_rng(args.seed)
@@ -128,9 +131,11 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_segmenter(path: Path | None):
+def _load_segmenter(path: Path | None, threads: int):
     import torch
 
+    if threads > 0:
+        torch.set_num_threads(threads)
     from core.segmentation.unet import WEIGHTS_PATH, UNetSegmenter
 
     path = path or WEIGHTS_PATH

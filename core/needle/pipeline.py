@@ -206,25 +206,42 @@ def bounding_box(mask: NDArray[np.bool_], margin: int, shape: tuple[int, int], s
     )
 
 
-def locate_needle(left: Image, right: Image, segmenter: Segmenter, cfg: PipelineConfig) -> NeedleRois | None:
-    """Coarse regions of interest from the U-Net on both images downscaled 4x, or None.
+def coarse_box(image: Image, window: Box, segmenter: Segmenter, cfg: PipelineConfig) -> Box | None:
+    """Full-resolution box of the needle found by the U-Net in ``window`` downscaled 4x.
 
     A region larger than any needle in view (``max_roi_px``) keeps only the largest piece;
     if that is still too large, nothing was found.
     """
-    boxes = []
-    for image in (left, right):
-        h, w = image.shape[:2]
-        small = cv2.resize(image, (w // COARSE_SCALE, h // COARSE_SCALE), interpolation=cv2.INTER_AREA)
-        mask = mask_components(segmenter(small).needle, cfg.mask_threshold, 3, _COARSE_SHARE)
-        box = bounding_box(mask, cfg.roi_margin_px + COARSE_SCALE, (h, w), COARSE_SCALE)
-        if box is not None and max(box[2] - box[0], box[3] - box[1]) > cfg.max_roi_px:
-            box = bounding_box(mask_components(mask.astype(np.float32), 0.5, 3, 1.0),
-                               cfg.roi_margin_px + COARSE_SCALE, (h, w), COARSE_SCALE)
-        if box is None or max(box[2] - box[0], box[3] - box[1]) > cfg.max_roi_px:
-            return None
-        boxes.append(box)
-    return NeedleRois(boxes[0], boxes[1])
+    u0, v0, u1, v1 = window
+    small = cv2.resize(image[v0:v1, u0:u1], ((u1 - u0) // COARSE_SCALE, (v1 - v0) // COARSE_SCALE),
+                       interpolation=cv2.INTER_AREA)
+    mask = mask_components(segmenter(small).needle, cfg.mask_threshold, 3, _COARSE_SHARE)
+    shape = (v1 - v0, u1 - u0)
+    margin = cfg.roi_margin_px + COARSE_SCALE
+    box = bounding_box(mask, margin, shape, COARSE_SCALE)
+    if box is not None and max(box[2] - box[0], box[3] - box[1]) > cfg.max_roi_px:
+        box = bounding_box(mask_components(mask.astype(np.float32), 0.5, 3, 1.0), margin, shape,
+                           COARSE_SCALE)
+    if box is None or max(box[2] - box[0], box[3] - box[1]) > cfg.max_roi_px:
+        return None
+    return (box[0] + u0, box[1] + v0, box[2] + u0, box[3] + v0)
+
+
+def locate_needle(left: Image, right: Image, segmenter: Segmenter, cfg: PipelineConfig) -> NeedleRois | None:
+    """Coarse regions of interest from the U-Net on the images downscaled 4x, or None.
+
+    The right image is searched only where the left box allows: the same rows (rectified)
+    and columns left of its right edge (disparity is positive).
+    """
+    h, w = left.shape[:2]
+    lbox = coarse_box(left, (0, 0, w, h), segmenter, cfg)
+    if lbox is None:
+        return None
+    band = (0, lbox[1], lbox[2], lbox[3])
+    if band[2] - band[0] < 2 * COARSE_SCALE or band[3] - band[1] < 2 * COARSE_SCALE:
+        return None
+    rbox = coarse_box(right, band, segmenter, cfg)
+    return None if rbox is None else NeedleRois(lbox, rbox)
 
 
 def segment_crop(image: Image, box: Box, segmenter: Segmenter, cfg: PipelineConfig):

@@ -12,6 +12,7 @@ module imports torch, so ``core.needle`` takes a segmenter object rather than th
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -79,11 +80,23 @@ class Masks:
     gripper: NDArray[np.float32]
 
 
+def _fused(model: UNet) -> UNet:
+    """An inference copy with each BatchNorm folded into its convolution (same outputs)."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    m = copy.deepcopy(model).eval()
+    for block in list(m.down) + list(m.dec):
+        for i in (0, 3):
+            block[i] = fuse_conv_bn_eval(block[i], block[i + 1])
+            block[i + 1] = nn.Identity()
+    return m
+
+
 class UNetSegmenter:
     """Runs a trained :class:`UNet` on uint8 RGB images of any size (padded internally)."""
 
     def __init__(self, model: UNet) -> None:
-        self.model = model.eval()
+        self.model = _fused(model)
         self._multiple = 2**model.levels
 
     @classmethod
@@ -116,15 +129,20 @@ def checkpoint(model: UNet, **meta: object) -> dict:
     return {"config": cfg, "state_dict": model.state_dict(), "meta": dict(meta)}
 
 
+def _soft_dice(p: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    return 1.0 - (2.0 * (p * t).sum() + 1.0) / (p.sum() + t.sum() + 1.0)
+
+
 def segmentation_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """BCE on every channel plus a soft Dice on the needle (a thin, rare structure)."""
+    """BCE on every channel plus soft Dice per channel (the needle and thread are thin and
+    rare: with BCE alone their channels settle on "never")."""
     t = target.float()
     bce = nn.functional.binary_cross_entropy_with_logits(
-        logits, t, pos_weight=torch.tensor([4.0, 2.0, 1.0]).view(1, 3, 1, 1)
+        logits, t, pos_weight=torch.tensor([4.0, 4.0, 1.0]).view(1, 3, 1, 1)
     )
-    p = torch.sigmoid(logits[:, NEEDLE])
-    inter = (p * t[:, NEEDLE]).sum()
-    dice = 1.0 - (2.0 * inter + 1.0) / (p.sum() + t[:, NEEDLE].sum() + 1.0)
+    p = torch.sigmoid(logits)
+    dice = (_soft_dice(p[:, NEEDLE], t[:, NEEDLE]) + 0.5 * _soft_dice(p[:, THREAD], t[:, THREAD])
+            + 0.5 * _soft_dice(p[:, GRIPPER], t[:, GRIPPER]))
     return bce + dice
 
 
