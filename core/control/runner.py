@@ -524,8 +524,8 @@ class SutureRun:
             "center_err_mm": 1000 * float(np.linalg.norm(est.center - t.center)),
             "tip_err_mm": 1000 * float(np.linalg.norm(est.tip - t.tip)),
             "swage_err_mm": 1000 * float(np.linalg.norm(est.swage - t.swage)),
-            "normal_err_deg": math.degrees(min(angle_between(est.normal, t.normal),
-                                               angle_between(est.normal, -t.normal))),
+            # Signed: with the endpoints, the normal's sign says which half circle is the wire.
+            "normal_err_deg": math.degrees(angle_between(est.normal, t.normal)),
         }
 
     # ----------------------------------------------------------------- subtasks
