@@ -39,7 +39,7 @@ def test_exact_points_give_the_exact_circle(p):
     centre = np.array([0.01, -0.005, z])
     P = _needle_points(rng, Rn, centre, radius)
     for known in (None, radius):
-        fit = fit_needle_circle(P, rng, radius_m=known, depth_to_lateral=5.0)
+        fit = fit_needle_circle(P, rng, radius_m=known)
         assert np.linalg.norm(fit.center - centre) < 1e-6
         assert abs(fit.radius_m - radius) < 1e-6
         assert min(angle_between(fit.normal, Rn[:, 2]), angle_between(-fit.normal, Rn[:, 2])) < 1e-5
@@ -57,7 +57,7 @@ def test_noisy_stereo_points_stay_submillimetre(p):
     centre = np.array([0.0, 0.0, z])
     P = _needle_points(rng, Rn, centre, radius, depth_sigma=3e-4, lateral_sigma=5e-5)
     outliers = centre + rng.normal(size=(15, 3)) * 0.01  # a few gross outliers
-    fit = fit_needle_circle(np.vstack([P, outliers]), rng, radius_m=radius, depth_to_lateral=6.0)
+    fit = fit_needle_circle(np.vstack([P, outliers]), rng, radius_m=radius)
     assert np.linalg.norm(fit.center - centre) < 5e-4
     n_err = min(angle_between(fit.normal, Rn[:, 2]), angle_between(-fit.normal, Rn[:, 2]))
     assert np.degrees(n_err) < 3.0
@@ -108,3 +108,47 @@ def test_thread_near_one_end_marks_the_swage_and_signs_the_normal():
         assert m.swage_evidence == 1.0
         # the arc runs counter-clockwise about the normal from the tip to the swage
         assert np.cross(m.tip - c, np.array([0, r, 0])) @ m.normal > 0
+
+
+@settings(max_examples=20, deadline=None)
+@given(poses)
+def test_stereo_skeleton_refinement_recovers_the_circle(p):
+    from core.needle.circle_fit import plane_basis, stereo_skeleton_refine
+
+    ax, ay, az, angle, radius, z, seed = p
+    rng = np.random.default_rng(seed)
+    axis = np.array([ax, ay, az]) if np.linalg.norm([ax, ay, az]) > 1e-3 else np.array([0, 0, 1.0])
+    n = axis_angle_to_R(axis, angle) @ np.array([0.0, 0.0, -1.0])  # within 70 deg of facing
+    c = np.array([0.003, -0.002, z])
+    K = Intrinsics(1600.0, 1600.0, 639.5, 479.5, 1280, 960)
+    e1, e2 = plane_basis(n)
+    t = np.linspace(0.0, np.pi, 300)
+    P = c + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
+    uv_l = K.project(P) + rng.normal(size=(300, 2)) * 0.3  # skeleton pixels, 0.3 px noise
+    uv_r = K.project(P - [0.06, 0, 0]) + rng.normal(size=(300, 2)) * 0.3
+    c0 = c + rng.normal(size=3) * 0.001  # a pointcloud fit about a millimetre off
+    n0 = n + rng.normal(size=3) * 0.05
+    c1, n1, angles = stereo_skeleton_refine(c0, n0 / np.linalg.norm(n0), radius, uv_l, uv_r, K, 0.06)
+    assert np.linalg.norm(c1 - c) < 3e-4
+    assert np.degrees(min(angle_between(n1, n), angle_between(-n1, n))) < 2.0
+    assert angles.shape == (300,)
+
+
+def test_a_jaw_at_one_end_puts_that_end_one_half_circle_from_the_other():
+    from core.needle.circle_fit import angle_on, circle_at, complete_arc
+
+    K = Intrinsics(1600, 1600, 640, 480, 1280, 960)
+    c, n, r = np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.0, -1.0]), 0.01
+    a, b = 0.3, 0.3 + 2.6  # visible arc 2.6 rad: 0.54 rad of a half circle hidden
+    fit = CircleFit(c, n, r, circle_at(c, n, r, a), circle_at(c, n, r, b), 100, 100, 0.0)
+    jaw = np.zeros((960, 1280), bool)
+    uv_b = K.project(fit.end_b[None])[0]
+    jaw[int(uv_b[1]) - 3 : int(uv_b[1]) + 4, int(uv_b[0]) - 3 : int(uv_b[0]) + 4] = True
+    done = complete_arc(fit, np.pi, jaw, K, radius_px=8)
+    assert np.allclose(done.end_a, fit.end_a)
+    assert np.isclose(np.mod(angle_on(c, n, done.end_b) - a, 2 * np.pi), np.pi)
+    # no jaw at either end: nothing to complete; a full half circle is centred
+    assert complete_arc(fit, np.pi, np.zeros_like(jaw), K, 8) == fit
+    full = CircleFit(c, n, r, circle_at(c, n, r, 0.0), circle_at(c, n, r, np.pi + 0.1), 100, 100, 0.0)
+    centred = complete_arc(full, np.pi, jaw, K, 8)
+    assert np.isclose(angle_on(c, n, centred.end_a), 0.05)

@@ -2,15 +2,14 @@
 
 The paper's circle fit (from STITCH 1.0): a RANSAC plane removes pointcloud outliers and
 gives the needle's normal; the plane inliers projected onto the plane give the circle's
-centre and radius; the endpoints are the two farthest points along the arc. Two additions
+centre and radius; the endpoints are the two farthest points along the arc. Additions that
 make it sub-millimetre:
 
 * the needle radius is known (the paper's assumption), so the in-plane fit has only the
-  centre to find, which a half circle pins down far better than centre *and* radius;
-* a final refinement moves centre and normal to minimise the points' distances to the 3D
-  circle, with the error along each camera ray weighted down by how much noisier stereo
-  depth is than the pixel position (about distance / baseline times), so the depth noise
-  of a needle turned away from the camera tilts the plane much less.
+  centre to find, and a RANSAC over circles of that radius picks the inliers first;
+* the circle is then refined against the skeletons of *both* images (sub-pixel curves,
+  unlike the matcher's disparity where the wire runs along the epipolar lines);
+* where a jaw hides one end, the known half-circle arc puts that end back.
 
 Tip versus swage: the thread is attached at the swage end, so the endpoint with more
 thread pixels (from the segmentation's thread channel) next to its image projection is the
@@ -136,51 +135,6 @@ def arc_ends(angles: Array) -> tuple[float, float]:
     return float(start), float(end)
 
 
-def _circle_residuals(
-    P: Array, rays: Array, c: Array, n: Array, radius: float, w_ray: float
-) -> Array:
-    """(N, 4) weighted residuals of points to the 3D circle: along the ray, and across it."""
-    d = P - c
-    inplane = d - np.outer(d @ n, n)
-    norm = np.maximum(np.linalg.norm(inplane, axis=1, keepdims=True), 1e-12)
-    e = d - radius * inplane / norm
-    along = np.sum(e * rays, axis=1)
-    across = e - along[:, None] * rays
-    return np.column_stack([w_ray * along, across])
-
-
-def refine_circle_3d(
-    P: Array, c: Array, n: Array, radius: float, depth_to_lateral: float
-) -> tuple[Array, Array]:
-    """Centre and normal minimising the points' ray-weighted distances to the 3D circle.
-
-    ``depth_to_lateral`` is how many times noisier a stereo point is along its camera ray
-    than across it (about distance / baseline); a robust (Huber) weight limits the pull of
-    the few points left from a wrong segmentation.
-    """
-    rays = P / np.linalg.norm(P, axis=1, keepdims=True)
-    w_ray = 1.0 / max(depth_to_lateral, 1.0)
-    for _ in range(_GN_ITERATIONS):
-        e1, e2 = plane_basis(n)
-
-        def res(theta: Array) -> Array:
-            nn = normalize(n + theta[3] * e1 + theta[4] * e2)
-            return _circle_residuals(P, rays, c + theta[:3], nn, radius, w_ray).ravel()
-
-        r0 = res(np.zeros(5))
-        scale = 1.4826 * np.median(np.abs(r0)) + 1e-9
-        a = np.abs(r0) / (_HUBER_K * scale)
-        w = np.sqrt(np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12)))
-        h = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
-        J = np.column_stack([(res(np.eye(5)[i] * h[i]) - r0) / h[i] for i in range(5)])
-        step, *_ = np.linalg.lstsq(J * w[:, None], -r0 * w, rcond=None)
-        c = c + step[:3]
-        n = normalize(n + step[3] * e1 + step[4] * e2)
-        if np.linalg.norm(step[:3]) < 1e-8 and np.linalg.norm(step[3:]) < 1e-7:
-            break
-    return c, n
-
-
 def circle_ransac_inliers(
     P: Array, radius: float, threshold_m: float, iterations: int, rng: np.random.Generator
 ) -> NDArray[np.intp]:
@@ -221,15 +175,12 @@ def fit_needle_circle(
     radius_m: float | None = None,
     plane_threshold_m: float = 0.0015,
     iterations: int = 200,
-    depth_to_lateral: float = 1.0,
-    refine: bool = True,
 ) -> CircleFit:
     """The paper's circle fit on an (N, 3) needle pointcloud (left camera frame, metres).
 
     [known radius: RANSAC circle inliers] -> RANSAC plane -> inliers projected onto the plane
-    -> 2D circle (centre; radius too unless ``radius_m`` is known) -> ray-weighted 3D
-    refinement (with a known radius, unless ``refine`` is off because a better refinement
-    follows) -> the visible arc's two ends. ``n_points`` counts all the points given.
+    -> 2D circle (centre; radius too unless ``radius_m`` is known) -> the visible arc's
+    two ends. ``n_points`` counts all the points given.
     Raises ``ValueError`` for too few or degenerate points.
     """
     P = np.asarray(points, dtype=float)
@@ -251,9 +202,6 @@ def fit_needle_circle(
         raise ValueError("circle fit: degenerate circle")
     c = plane.point + c2[0] * e1 + c2[1] * e2
     n = plane.normal
-    if radius_m is not None and refine:
-        c, n = refine_circle_3d(inl, c, n, r, depth_to_lateral)
-        e1, e2 = plane_basis(n)
     d = inl - c
     dist = np.abs(np.linalg.norm(d - np.outer(d @ n, n), axis=1) - r)
     rms = float(np.sqrt(np.mean(dist**2 + (d @ n) ** 2)))

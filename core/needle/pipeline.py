@@ -372,8 +372,7 @@ def measure_needle(
         return Measurement(None, reason, next_rois, sw.ms)
     z = float(np.median(P[:, 2]))
     try:
-        fit = fit_needle_circle(P, rng, cfg.radius_m, cfg.plane_threshold_m, cfg.ransac_iterations,
-                                depth_to_lateral=z / rig.baseline_m, refine=not cfg.stereo_refine)
+        fit = fit_needle_circle(P, rng, cfg.radius_m, cfg.plane_threshold_m, cfg.ransac_iterations)
     except ValueError as exc:
         return Measurement(None, f"circle fit failed: {exc}", next_rois, sw.ms)
     sw.lap("circle_fit")
