@@ -295,3 +295,46 @@ def test_sleep_advances_whole_ticks():
     assert sim.time_s - t0 == pytest.approx(0.1)
     assert not sim.driver.wait_until(lambda: False, timeout_s=0.05)
     assert sim.time_s - t0 == pytest.approx(0.15)
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.lists(st.floats(-0.009, 0.009), min_size=3, max_size=3),
+            st.floats(0.0, 0.4),
+            st.integers(1, 30),
+        ),
+        min_size=1,
+        max_size=6,
+    )
+)
+def test_servo_limits_hold_for_any_streamed_goals(stream):
+    """Any stream of reachable setpoints: per-tick speeds within the limits, then arrival."""
+    cfg = SimArmConfig()
+    sim = ready_sim()
+    arm = sim.psms["g1"]
+    seen = [arm.measured_cp().T]
+    goal = seen[0]
+    for dp, angle, ticks in stream:
+        dp = np.array(dp) * min(1.0, 0.009 / max(np.linalg.norm(dp), 1e-12))  # reachable
+        sp = arm.setpoint_cp().T
+        goal = offset(sp, dp, axis_angle_to_R([0.3, -0.5, 0.8], angle))
+        arm.servo_cp(goal)
+        for _ in range(ticks):
+            sim.step()
+            seen.append(arm.measured_cp().T)
+    for _ in range(1000):  # at most 10 s to settle on the last goal
+        if not arm.is_busy():
+            break
+        sim.step()
+        seen.append(arm.measured_cp().T)
+    np.testing.assert_allclose(seen[-1], goal, atol=1e-9)
+    Ts = np.array(seen)
+    v = np.linalg.norm(np.diff(Ts[:, :3, 3], axis=0), axis=1) / sim.tick_s
+    assert v.max() <= cfg.v_max * (1 + 1e-9)
+    vel = np.diff(Ts[:, :3, 3], axis=0) / sim.tick_s
+    acc = np.linalg.norm(np.diff(vel, axis=0), axis=1) / sim.tick_s
+    assert np.max(acc, initial=0.0) <= cfg.a_max * (1 + 1e-6)
+    w = [R_to_axis_angle(Ts[i + 1, :3, :3] @ Ts[i, :3, :3].T)[1] for i in range(len(Ts) - 1)]
+    assert max(w) / sim.tick_s <= cfg.w_max * (1 + 1e-6)

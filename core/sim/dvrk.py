@@ -106,6 +106,34 @@ def default_T_world_home(name: str) -> Array:
     return make_T(R, [0.03 * side, 0.0, 0.04])
 
 
+def _braking_speed(d: float, a: float, dt: float) -> float:
+    """Fastest speed from which steps of ``dt``, slowing by ``a dt`` each, stop within ``d``
+    (the discrete-time form of sqrt(2 a d): v^2 / 2a + v dt / 2 = d)."""
+    return a * (np.sqrt(0.25 * dt * dt + 2.0 * d / a) - 0.5 * dt)
+
+
+def _track(e: Array, v: Array, v_max: float, a_max: float, dt: float) -> tuple[Array, Array, bool]:
+    """One tick of a speed- and acceleration-limited chase of the error vector ``e``.
+
+    Returns the new velocity, the step to take and whether this step lands on the goal. A goal that cannot be reached without braking harder than
+    ``a_max`` (one that moved behind a moving arm) is overshot and approached again.
+    """
+    d = float(np.linalg.norm(e))
+    v_des = e * (min(v_max, _braking_speed(d, a_max, dt)) / d) if d > 0 else np.zeros(3)
+    dv = v_des - v
+    n = float(np.linalg.norm(dv))
+    if n > a_max * dt:
+        dv = dv * (a_max * dt / n)
+    # Snap when stepping exactly onto the goal and stopping there both stay within a_max;
+    # the snap step's velocity is kept, so the next tick (stop, or a new goal) is limited
+    # relative to it.
+    tol = a_max * dt * (1 + 1e-9)
+    if d <= tol * dt and float(np.linalg.norm(e / dt - v)) <= tol:
+        return e / dt, e, True
+    v = v + dv
+    return v, v * dt, False
+
+
 def _trapezoid(v: float, a: float) -> tuple[float, float, float]:
     """(t_acc, v_peak, T) of a rest-to-rest trapezoid over distance 1."""
     if v * v / a >= 1.0:
@@ -166,7 +194,7 @@ class _Move:
 class _Servo:
     goal: Array
     v: Array = field(default_factory=lambda: np.zeros(3))  # m/s
-    w: float = 0.0  # rad/s about the current error axis
+    w: Array = field(default_factory=lambda: np.zeros(3))  # rad/s, angular velocity
 
 
 @dataclass
@@ -318,40 +346,25 @@ class SimDVRK:
             arm.err = ke.update(self.error_params[arm.name], arm.err, arm.T_sp[:3, 3], self._rng)
 
     def _advance_servo(self, arm: _Arm, m: _Servo, dt: float) -> bool:
+        """Chase the streamed goal: position and orientation each by :func:`_track`."""
         c = self.config
         p, R = arm.T_sp[:3, 3], arm.T_sp[:3, :3]
-        e = m.goal[:3, 3] - p
-        d = float(np.linalg.norm(e))
-        R_err = m.goal[:3, :3] @ R.T
-        axis, ang = R_to_axis_angle(R_err)
-        if d < 1e-9 and ang < _MIN_ANGLE:
-            m.v[:] = 0.0
-            m.w = 0.0
+        axis, ang = R_to_axis_angle(m.goal[:3, :3] @ R.T)
+        if ang < _MIN_ANGLE:
+            ang = 0.0
+        e_p, e_r = m.goal[:3, 3] - p, axis * ang
+        if not (e_p.any() or ang or m.v.any() or m.w.any()):
+            arm.T_sp = m.goal.copy()  # at most a rotation below arccos' resolution left
             return False
-        T = arm.T_sp.copy()
-        if d >= 1e-9:
-            v_des = e / d * min(c.v_max, np.sqrt(2 * c.a_max * d))
-            dv = v_des - m.v
-            n = float(np.linalg.norm(dv))
-            if n > c.a_max * dt:
-                dv *= c.a_max * dt / n
-            m.v = m.v + dv
-            step = m.v * dt
-            if d <= float(np.linalg.norm(step)):
-                T[:3, 3] = m.goal[:3, 3]
-                m.v[:] = 0.0
-            else:
-                T[:3, 3] = p + step
-        if ang >= _MIN_ANGLE:
-            w_des = min(c.w_max, np.sqrt(2 * c.alpha_max * ang))
-            m.w = float(np.clip(w_des, m.w - c.alpha_max * dt, m.w + c.alpha_max * dt))
-            if m.w * dt >= ang:
-                T[:3, :3] = m.goal[:3, :3]
-                m.w = 0.0
-            else:
-                T[:3, :3] = axis_angle_to_R(axis, m.w * dt) @ R
-        else:
+        m.v, step_p, snap_p = _track(e_p, m.v, c.v_max, c.a_max, dt)
+        m.w, step_r, snap_r = _track(e_r, m.w, c.w_max, c.alpha_max, dt)
+        T = np.eye(4)
+        T[:3, 3] = m.goal[:3, 3] if snap_p else p + step_p
+        if snap_r:
             T[:3, :3] = m.goal[:3, :3]
+        else:
+            t = float(np.linalg.norm(step_r))
+            T[:3, :3] = axis_angle_to_R(step_r, t) @ R if t > 1e-12 else R
         arm.T_sp = T
         return True
 
@@ -606,7 +619,7 @@ class SimPSM:
 
 def _servo_pending(a: _Arm) -> bool:
     m = a.motion
-    return bool(np.abs(m.goal - a.T_sp).max() > 1e-12 or np.any(m.v) or m.w)
+    return bool(np.abs(m.goal - a.T_sp).max() > 1e-12 or m.v.any() or m.w.any())
 
 
 class FastForward:
