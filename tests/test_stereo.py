@@ -139,3 +139,15 @@ def test_pointcloud_rejects_size_mismatch():
     rig = _rig()
     with pytest.raises(ValueError, match="rig's camera"):
         pointcloud(np.ones((10, 10), np.float32), rig, np.zeros((10, 10, 3), np.uint8))
+
+
+def test_left_right_check_keeps_consistent_matches_and_drops_inconsistent_ones():
+    left, right, _ = _pair_with_disparity(20.0)
+    lr = SgbmBackend(SgbmParams(num_disparities=32, lr_max_diff=1.0))
+    D = lr.compute(left, right)
+    assert np.isfinite(D[10:-10, 40:-10]).mean() > 0.9
+    # Against an unrelated right image the two directions rarely agree.
+    noise = np.random.default_rng(9).integers(0, 255, left.shape, dtype=np.uint8)
+    plain = SgbmBackend(SgbmParams(num_disparities=32, uniqueness_ratio=0)).compute(left, noise)
+    checked = SgbmBackend(SgbmParams(num_disparities=32, uniqueness_ratio=0, lr_max_diff=1.0)).compute(left, noise)
+    assert np.isfinite(checked).sum() < 0.5 * np.isfinite(plain).sum()
