@@ -23,9 +23,16 @@ that difference, as a pure function of the commanded (kinematic) pose and a smal
   only while the arm moves (sigma per axis, correlation length), so a held arm stands still.
 
 The constants of one arm (its "unit", like a robot's serial number) are drawn once from a
-generator seeded per arm (``sample_params``); trials only vary the noise. The defaults give
-an uncorrected position error of about 2-4 mm (median), in line with what Hwang et al.
-report for the dVRK before calibration.
+generator seeded per arm (``sample_params``); trials only vary the noise. With the shipped units
+(``core.sim.dvrk.ARM_UNIT_SEEDS``) the uncorrected position error is about 3.4 mm (g1) and
+1.9 mm (g2) median, p95 4-6 mm, and about 1 degree in orientation: the few-mm scale that
+Hwang et al. report for the dVRK before calibration.
+
+Constants (``sample_params``): b0 ~ N(0, 1.2 mm) per axis; J = 4 waves, amplitudes
+N(0, 0.8 mm) per axis, wavelengths 120-250 mm; rho: offset N(0, 0.5 deg) per axis, gradient
+N(0, 0.5 deg) per 50 mm; M = 3 plays per joint, widths 2, 4, 8 mrad (yaw, pitch) and 0.2,
+0.4, 0.8 mm (insertion), each x U(0.8, 1.2) per joint, weights 0.5 (a lag of up to ~1 mm
+at the wound); noise sigma 0.1 mm per axis, correlation length 5 mm of path.
 """
 
 from __future__ import annotations
