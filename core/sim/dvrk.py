@@ -18,8 +18,10 @@ may pass faster limits (``SimArmConfig``) to reproduce the paper's robot time pe
   (50 mm/s^2), angular speed <= ``w_max`` (0.5 rad/s, about 29 deg/s), angular acceleration
   <= ``alpha_max`` (1.5 rad/s^2). The path bows slightly away from the straight line.
 * ``servo_cp``: the setpoint chases the latest streamed goal in a straight line under the
-  same limits (decelerating so it stops on the goal); a goal more than ``servo_max_jump``
-  (10 mm) away is a fault, like a dVRK tracking error.
+  same limits, braking so it stops on the goal (a goal moved behind the moving arm is
+  overshot and re-approached, never braked beyond ``a_max``); a goal more than
+  ``servo_max_jump`` (10 mm) away is a fault, like a dVRK tracking error. A ``move_cp``
+  issued while moving replans from standstill at the current setpoint.
 * ``jaw.move_jp``: constant speed ``jaw_speed`` (1 rad/s) within ``jaw_range``.
 * ``hold`` / ``pause`` / ``disable``: the setpoint stops where it is, at once.
 * FAULT on impossible requests: non-finite or non-rigid goals, goals outside the workspace
