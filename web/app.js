@@ -122,15 +122,21 @@ function render(s) {
   $("robot").textContent = Object.entries(s.robot || {}).map(([k, v]) => typeof v === "object" && v
     ? `${k}: ${v.operating_state}` + (v.jaw_rad != null ? ` (jaw ${(v.jaw_rad * 180 / Math.PI).toFixed(0)}°)` : "")
     : `${k}: ${v}`).join(" · ") || "–";
-  const hold = s.paused ? `HOLDING (${s.hold_reason || "paused"})` : s.awaiting_approval ? "waiting for approval" : "moving";
+  const hold = s.finished ? "trial ended; robot holding"
+    : s.paused ? `HOLDING (${s.hold_reason || "paused"})`
+    : s.awaiting_approval ? "waiting for approval"
+    : s.phase === "FAILED" ? "failure detected: robot holding, take over"
+    : s.phase === "TAKEN_OVER" ? "taken over: autonomy not commanding"
+    : ["IDLE", "PLANNING"].includes(s.phase) ? "planning (no motion)" : "autonomous";
   $("hold").textContent = s.error ? `CONTROLLER FAILED, robot holding: ${s.error}` : hold;
   const n = s.needle;
   $("needle").textContent = !n ? "–" : n.found
-    ? `centre ${mm(n.center_world)} mm · ${n.quality} · conf ${n.confidence.toFixed(2)} · σ ${(n.sigma_m * 1000).toFixed(2)} mm`
+    ? `centre (${mm(n.center_world)}) mm · ${n.quality} · conf ${n.confidence.toFixed(2)} · σ ${(n.sigma_m * 1000).toFixed(2)} mm`
     : "not found";
   $("operators").textContent = String(s.operators);
   $("run-id").textContent = s.run_id + (s.recovered_from ? ` (recovered from ${s.recovered_from})` : "");
   $("simtime").textContent = s.t_s.toFixed(1) + " s at ×" + s.speed;
+  if (document.activeElement !== $("speed")) $("speed").value = s.speed;
   const plan = s.plan;
   $("plan-hash").textContent = plan ? plan.hash.slice(0, 16) : "–";
   const tb = $("plan-table").querySelector("tbody");
