@@ -220,7 +220,7 @@ def _phantom_layer(K: Intrinsics, T_world_cam: Array, scene: Scene) -> _Layer:
     corners = np.array([[-hx, -hy, 0.0], [hx, -hy, 0.0], [hx, hy, 0.0], [-hx, hy, 0.0]])
     pc = (corners - o) @ R
     if np.all(pc[:, 2] > 1e-6):
-        uv = np.column_stack([K.fx * pc[:, 0] / pc[:, 2] + K.cx, K.fy * pc[:, 1] / pc[:, 2] + K.cy])
+        uv = K.project(pc)
         poly = np.round(uv * 16).astype(np.int32)
         labels = np.zeros((H, W), np.uint8)
         cv2.fillConvexPoly(labels, poly, int(Label.PAD), lineType=cv2.LINE_8, shift=4)
@@ -337,8 +337,7 @@ def _ridge_into(
     if np.any(pc[:, 2] <= 1e-3):
         box = (0, K.width, 0, K.height)
     else:
-        u = K.fx * pc[:, 0] / pc[:, 2] + K.cx
-        v = K.fy * pc[:, 1] / pc[:, 2] + K.cy
+        u, v = K.project(pc).T
         box = (
             max(int(np.floor(u.min())) - 1, 0),
             min(int(np.ceil(u.max())) + 2, K.width),
