@@ -14,6 +14,7 @@ hold of both arms:
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import logging
 from dataclasses import dataclass, field
@@ -252,6 +253,10 @@ def create_app(config: ConsoleConfig) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # Worker threads for the controller's step, the views and the log: never starve
+        # the log writes that acknowledge a pause behind a long step.
+        asyncio.get_running_loop().set_default_executor(
+            concurrent.futures.ThreadPoolExecutor(16, thread_name_prefix="stitch-worker"))
         store = EventStore(config.db_path)
         bundle = await asyncio.to_thread(config.build_run or _default_build_run, config)
         session = Session(

@@ -301,3 +301,17 @@ def test_a_controller_error_holds_for_good(tmp_path):
         assert r.status_code == 409 and r.json()["detail"]["error"] == "controller_failed"
         assert c.post("/api/pause").status_code == 200
         assert "console.error" in [r["kind"] for r in c.get("/api/events").json()["events"]]
+
+
+def test_viser_refuses_share_tunnel_requests():
+    from viser import _messages
+
+    from console.viewer import Viewer
+
+    v = Viewer(_Hooks(), port=0)
+    v.start()
+    try:  # any client could otherwise open a public tunnel to this console
+        assert _messages.ShareUrlRequest not in v._server._websock_server._incoming_handlers
+        assert v.host == "127.0.0.1"
+    finally:
+        v.stop()
