@@ -60,6 +60,7 @@ def _load_scenario(path: str | None):
 def run(args: argparse.Namespace) -> int:
     import dataclasses
     import math
+    from urllib.parse import quote
 
     import uvicorn
 
@@ -92,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         lines = [
             "",
             "stitch console is running on the simulated dVRK",
-            f"  dashboard : http://{shown}:{args.port}/#token={token}",
+            f"  dashboard : http://{shown}:{args.port}/#token={quote(token, safe='')}",
             f"  3D view   : http://{shown}:{info['viser_port']}/" if info.get("viser_port")
             else "  3D view   : off (--no-3d)",
             f"  API docs  : http://{shown}:{args.port}/docs",
