@@ -101,6 +101,7 @@ def test_supervise_from_the_browser(served, tmp_path):
         expect(page.locator("#phase")).to_have_text("AWAITING_APPROVAL")
         expect(page.locator("#suture")).to_have_text("1 of 2")
 
+        page.fill("#operator", "dr-b")
         page.click("#approve")
         expect(page.locator("#message")).to_contain_text("approve: ")
         expect(page.locator("#message")).not_to_contain_text("refused")
@@ -121,7 +122,9 @@ def test_supervise_from_the_browser(served, tmp_path):
         expect(log).to_have_count(1)
         expect(log).to_contain_text('"error_type":"T"')
         expect(log).to_contain_text("thread caught on g2")
-        expect(page.locator("#events tbody tr[data-kind='console.approval']")).to_have_count(1)
+        approval = page.locator("#events tbody tr[data-kind='console.approval']")
+        expect(approval).to_have_count(1)
+        expect(approval).to_contain_text('"operator":"dr-b"')  # who approved, in the log
         expect(page.locator("#verify")).to_contain_text("chain ok")
         # the dashboard kept the operator present all along: no watchdog hold
         expect(page.locator("#events tbody tr[data-kind='console.watchdog']")).to_have_count(0)

@@ -68,7 +68,13 @@ document.addEventListener("keydown", (e) => {
 });
 
 // ---- commands ----
-function operator() { return "dashboard"; }
+// Who acts: recorded with every approval and hand-back (21 CFR Part 11: who, when, what).
+$("operator").value = localStorage.getItem("stitch-operator") || "surgeon";
+$("operator").addEventListener("change", () => localStorage.setItem("stitch-operator", operator()));
+function operator() {
+  const name = $("operator").value.trim().replace(/[^\w .@-]/g, "").slice(0, 64);
+  return name || "surgeon";
+}
 async function command(cmd) {
   try {
     let body = { operator: operator() };
