@@ -416,20 +416,33 @@ def _layer_key(K: Intrinsics, T_world_cam: Array, scene: Scene) -> tuple:
     )
 
 
-_LAYER_CACHE: dict[tuple, _Layer] = {}
-_LAYER_CACHE_SIZE = 4
+class _LayerInputs:
+    """What a phantom layer is made from, hashed and compared by ``_layer_key`` only."""
+
+    __slots__ = ("key", "K", "T_world_cam", "scene")
+
+    def __init__(self, K: Intrinsics, T_world_cam: Array, scene: Scene) -> None:
+        self.key = _layer_key(K, T_world_cam, scene)
+        self.K, self.T_world_cam, self.scene = K, T_world_cam.copy(), scene
+
+    def __hash__(self) -> int:
+        return hash(self.key)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _LayerInputs) and self.key == other.key
+
+
+@lru_cache(maxsize=4)
+def _layer_for(inputs: _LayerInputs) -> _Layer:
+    return _phantom_layer(inputs.K, inputs.T_world_cam, inputs.scene)
 
 
 def _cached_layer(K: Intrinsics, T_world_cam: Array, scene: Scene) -> _Layer:
-    """The phantom layer, memoised: it depends only on the rig, phantom and light."""
-    key = _layer_key(K, T_world_cam, scene)
-    layer = _LAYER_CACHE.get(key)
-    if layer is None:
-        layer = _phantom_layer(K, T_world_cam, scene)
-        if len(_LAYER_CACHE) >= _LAYER_CACHE_SIZE:
-            _LAYER_CACHE.pop(next(iter(_LAYER_CACHE)))
-        _LAYER_CACHE[key] = layer
-    return layer
+    """The phantom layer, memoised: it depends only on the rig, phantom and light.
+
+    ``lru_cache`` keeps this safe when the console's view and the controller render from two
+    threads at once (a plain dict's evict-then-insert could raise in one of them)."""
+    return _layer_for(_LayerInputs(K, T_world_cam, scene))
 
 
 # ----------------------------------------------------------------------------- tubes
