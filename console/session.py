@@ -20,6 +20,7 @@ Safety rules enforced here, on top of the state machine's own gates:
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import dataclasses
 import enum
 import itertools
@@ -188,7 +189,6 @@ class Session:
         self.run = run
         self.run_id = run_id or new_run_id()
         self.presence = Presence(presence_timeout_s, clock)
-        self._clock = clock
         self._sim_time = sim_time
         self._set_speed = set_speed
         self._speed = speed
@@ -207,7 +207,6 @@ class Session:
         self.last_reason = ""  # why the run is where it is (the last transition's reason)
         self.error = ""  # set once the controller failed: the robot holds for good
         self.last_seq = 0
-        self._ended = False
 
     # -- life cycle ------------------------------------------------------------------------
 
@@ -436,10 +435,8 @@ class Session:
     async def set_speed(self, factor: float) -> dict[str, Any]:
         return await self._command("speed", factor=factor)
 
-    def command_threadsafe(self, name: str, args: dict[str, Any]) -> "concurrent.futures.Future":
+    def command_threadsafe(self, name: str, args: dict[str, Any]) -> concurrent.futures.Future:
         """For viser's threads: run one command on the session's loop."""
-        import concurrent.futures  # noqa: F401  (type only)
-
         coro = {
             "approve": lambda: self.approve(args["plan_hash"], args["operator"]),
             "resume": lambda: self.resume(args["operator"]),
@@ -530,9 +527,6 @@ class Session:
 
     def suture(self) -> int:
         return int(_get(self._snapshot, "suture", 0) or 0)
-
-    def allowed(self) -> list[str]:
-        return list(_ALLOWED.get(self.phase, ("pause",)))
 
     def status(self) -> dict[str, Any]:
         """A JSON snapshot (cheap: built from the snapshot the owner keeps)."""

@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 
-import pytest
 
 from console.store import EventStore
 from tests.console_fakes import FakeRun
