@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 
-
 from console.store import EventStore
 from tests.console_fakes import FakeRun
 from tests.test_api import AUTH, TOKEN, make_client, wait_for
