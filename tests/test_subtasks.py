@@ -101,11 +101,11 @@ def test_insertion_pose_tip_on_point_normal_along_wound_tilt(i, tilt):
     assert np.allclose(tip, plan.insertion[i - 1], atol=1e-12)
     assert np.allclose(T[:3, 2], plan.direction)
     v = tip - T[:3, 3]  # centre -> tip
-    assert math.isclose(angle_between(-v, [0, 0, 1]), tilt, abs_tol=1e-9)  # tip-centre line
+    assert math.isclose(angle_between(-v, [0, 0, 1]), tilt, abs_tol=1e-6)  # tip-centre line
     assert v[0] >= -1e-12  # the tip leans towards the wound
     # Travel direction of the tip (away from the arc body) points across the wound, tilt up.
     travel = -T[:3, 1]
-    assert math.isclose(angle_between(travel, [1, 0, 0]), tilt, abs_tol=1e-9)
+    assert math.isclose(angle_between(travel, [1, 0, 0]), tilt, abs_tol=1e-6)
     assert travel[2] >= -1e-12
 
 

@@ -60,7 +60,7 @@ class SubtaskParams:
     approach_m: float = 0.008  # jaw approach distance before a grasp
     sweep_tip_clearance_m: float = 0.0003  # finger tips above the ridge top when sweeping
     sweep_height_m: float = 0.010  # travel height above the ridge top
-    sweep_side_m: float = 0.010  # "move right" / "the other side"
+    sweep_side_m: float = 0.022  # "move right" / "the other side": clear of the needle tip
     retreat_m: float = 0.010
     handover_height_m: float = 0.035  # needle centre above the ridge top at handover
     twist_waypoints: int = 2
@@ -214,7 +214,9 @@ def plan_pre_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[st
     x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
     goal = translate(insertion_needle_pose(plan, i, est.radius_m, p.insert_tilt_rad), -p.standoff_m * x)
     T_g1 = tool_for_needle(tools["g1"], est.T_left_needle, goal)
-    hold_point = plan.insertion[i - 1] - 0.012 * x - 0.006 * y + 0.004 * z
+    # Low on the insertion side, beyond the needle's reach, so g2's shaft does not hide the
+    # needle from the camera when the insertion measures it.
+    hold_point = plan.insertion[i - 1] - 0.030 * x - 0.008 * y + 0.003 * z
     T_g2 = grasp_pose(hold_point, x, -z, near=tools["g2"])
     steps = (
         Step("align needle, hold thread", (Move("g1", T_g1), Move("g2", T_g2, JAW_CLOSED_RAD))),
@@ -308,7 +310,10 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
     T_n = est.T_left_needle
     t = p.extract_grasp_from_tip_m / est.radius_m
     point, tan = arc_point(T_n, est.radius_m, t)
-    T_grasp = grasp_pose(point, tan, normalize(-z + 0.5 * x), near=tools["g2"])
+    # The wire there runs in the wound's cross-section, so the jaw comes in across it, from
+    # behind the needle plane (far from the camera) and above: the shaft stays behind the
+    # needle in the camera's view while it is measured and handed over.
+    T_grasp = grasp_pose(point, tan, normalize(-z - 0.5 * x - 0.8 * y), near=tools["g2"])
     T_pre = translate(T_grasp, -p.approach_m * T_grasp[:3, 2])
     pivot = est.center
     twist = [rotate_about(T_grasp, -y, p.insert_rotate_rad * k / p.twist_waypoints, pivot)
@@ -322,7 +327,8 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
     cinch_dir = normalize(d[0] * x + d[1] * y + d[2] * z)
     T_cinch = translate(T_out, D_i * cinch_dir)
     cinch_moves = [Step("cinch", (Move("g2", T_cinch),), "cinch", "g2")]
-    g1_away = translate(tools["g1"], p.retreat_m * z)
+    # g1 lets go and clears the view of the handover over the next suture.
+    g1_away = make_T(tools["g1"][:3, :3], plan.positions[i - 1] - 0.035 * x + 0.030 * z)
     steps = [
         Step("g2 approach", (Move("g2", T_pre, JAW_OPEN_RAD),)),
         Step("g2 to 2 mm from the tip", (Move("g2", T_grasp, path=True),)),
@@ -374,7 +380,10 @@ def plan_handover(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Ar
     # far end from the tip), towards the tip.
     t = _arc_angle(est, est.swage) - p.handover_grasp_below_swage_m / est.radius_m
     point, tan = arc_point(T_needle, est.radius_m, t)
-    approach = normalize(-z - 0.5 * x) if align else -z
+    # The U's ends are vertical there, so g1 comes in level from its own (-x) side: its
+    # shaft then stays clear of the needle, and once the needle is turned for insertion the
+    # jaw points down the wall with the shaft up towards g1's remote centre.
+    approach = x if align else -z
     T_g1 = grasp_pose(point, tan, approach, near=tools["g1"])
     T_g1_pre = translate(T_g1, -p.approach_m * T_g1[:3, 2])
     steps = (

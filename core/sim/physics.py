@@ -428,9 +428,22 @@ def stitch_polylines(world: WorldState) -> tuple[Array, ...]:
 
 
 def thread_points(world: WorldState) -> Array:
-    """(N, 3) the free thread from the swage (deterministic by the world's thread seed)."""
+    """(N, 3) the free thread from the swage (deterministic by the world's thread seed).
+
+    Before the first stitch, or while the needle is in the tissue, the slack runs from the
+    swage down to the pad on the insertion side; once a stitch is done and the needle is
+    out, the thread sags from the swage to the last stitch's exit point."""
+    swage = world.needle.swage
+    if world.stitches and world.holder != "tissue" and world.bite is None:
+        anchor = world.stitches[-1].exit
+        mid = 0.5 * (swage + anchor)
+        sag = np.array([0.0, 0.0, -0.25 * float(np.linalg.norm(swage - anchor))])
+        ctrl = mid + sag
+        ctrl[2] = max(ctrl[2], 0.0005)
+        s = np.linspace(0.0, 1.0, 40)[:, None]
+        return (1 - s) ** 2 * swage + 2 * (1 - s) * s * ctrl + s**2 * anchor
     rng = np.random.default_rng(world.thread_seed + 7919 * len(world.stitches))
-    return thread_from_swage(world.needle.swage, world.scene.wound, rng)
+    return thread_from_swage(swage, world.scene.wound, rng)
 
 
 def with_rendered_thread(world: WorldState) -> WorldState:
