@@ -50,7 +50,9 @@ def test_status_dashboard_and_openapi(client):
     assert "approve" in s["allowed"] and "resume" not in s["allowed"]
     page = client.get("/")
     assert page.status_code == 200 and "PAUSE" in page.text
-    assert "http" not in client.get("/static/app.js").text.split("\n", 2)[0]  # no CDN
+    for asset in ("/", "/static/app.js", "/static/style.css"):  # nothing from the internet
+        text = client.get(asset).text
+        assert "http://" not in text and "https://" not in text and "//cdn" not in text
     paths = client.get("/openapi.json").json()["paths"]
     for p in ("/api/status", "/api/approve", "/api/pause", "/api/resume", "/api/takeover",
               "/api/handback", "/api/abort", "/api/events", "/api/metrics"):
