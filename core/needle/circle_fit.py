@@ -237,13 +237,14 @@ def complete_arc(
     radius_px: float,
     origin_uv: tuple[int, int] = (0, 0),
     tolerance_rad: float = 0.15,
+    beyond_m: float = 0.0015,
 ) -> CircleFit:
     """The ends of a needle of known arc (a half circle in the paper), seen partly hidden.
 
     A visible arc as long as the needle's is centred on the needle: its ends move to the
     middle -/+ half the arc, which cancels equal errors at both ends. A shorter one ends at a
-    jaw on one side (the segmentation's gripper pixels next to that end): that end is put
-    one arc length from the other. Otherwise (no jaw at either end, or a longer arc) the
+    jaw on one side (the segmentation's gripper pixels where the wire would continue,
+    ``beyond_m`` past that end): that end is put one arc length from the other. Otherwise (no jaw at either end, or a longer arc) the
     fit is returned as it is.
     """
     c, n, r = fit.center, fit.normal, fit.radius_m
@@ -253,7 +254,11 @@ def complete_arc(
         mid = ta + extent / 2.0
         ta, tb = mid - arc_rad / 2.0, mid + arc_rad / 2.0
     elif extent < arc_rad:
-        uv = intrinsics.project(np.stack([fit.end_a, fit.end_b]))
+        # Where the wire would go on past each end: a jaw there hides it.
+        beyond_rad = beyond_m / r
+        beyond = np.stack([circle_at(c, n, r, ta - beyond_rad),
+                           circle_at(c, n, r, ta + extent + beyond_rad)])
+        uv = intrinsics.project(beyond)
         ga = mask_pixels_near(gripper_mask, uv[0], radius_px, origin_uv)
         gb = mask_pixels_near(gripper_mask, uv[1], radius_px, origin_uv)
         if ga == gb:

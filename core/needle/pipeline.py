@@ -59,6 +59,7 @@ Image = NDArray[np.uint8]
 COARSE_SCALE = 4
 _COARSE_SHARE, _FINE_SHARE = 0.2, 0.02  # smaller mask components (share of the largest) are noise
 _MIN_POINTS = 15
+_GROW_PX, _MAX_GROW = 48, 3  # how a crop that cuts the needle is grown
 _THREAD_RADIUS_M = 0.003  # look for thread this close to an endpoint (its projection)
 _JAW_RADIUS_M = 0.0015  # a jaw this close to where the visible arc stops hides the rest
 # Depths the tip window's matcher searches, relative to the EKF tip: the needle itself and
@@ -227,11 +228,14 @@ def coarse_box(image: Image, window: Box, segmenter: Segmenter, cfg: PipelineCon
     return (box[0] + u0, box[1] + v0, box[2] + u0, box[3] + v0)
 
 
-def locate_needle(left: Image, right: Image, segmenter: Segmenter, cfg: PipelineConfig) -> NeedleRois | None:
+def locate_needle(
+    left: Image, right: Image, segmenter: Segmenter, cfg: PipelineConfig, baseline_m: float
+) -> NeedleRois | None:
     """Coarse regions of interest from the U-Net on the images downscaled 4x, or None.
 
     The right image is searched only where the left box allows: the same rows (rectified)
-    and columns left of its right edge (disparity is positive).
+    and columns left of its right edge (disparity is positive). With a known radius both
+    boxes grow by one needle radius.
     """
     h, w = left.shape[:2]
     lbox = coarse_box(left, (0, 0, w, h), segmenter, cfg)
@@ -241,7 +245,21 @@ def locate_needle(left: Image, right: Image, segmenter: Segmenter, cfg: Pipeline
     if band[2] - band[0] < 2 * COARSE_SCALE or band[3] - band[1] < 2 * COARSE_SCALE:
         return None
     rbox = coarse_box(right, band, segmenter, cfg)
-    return None if rbox is None else NeedleRois(lbox, rbox)
+    if rbox is None:
+        return None
+    if cfg.radius_m is not None:
+        # A jaw or a dim stretch can hide part of the wire from the coarse search; the rest
+        # of the needle lies within one radius of what was seen. The radius in pixels is
+        # r * d / baseline, with d the disparity between the two boxes.
+        d = 0.5 * (lbox[0] + lbox[2] - rbox[0] - rbox[2])
+        grow = int(np.clip(cfg.radius_m * d / baseline_m, 0, cfg.max_roi_px / 4)) if d > 0 else 0
+        lbox, rbox = (_grown(b, grow, (h, w)) for b in (lbox, rbox))
+    return NeedleRois(lbox, rbox)
+
+
+def _grown(box: Box, px: int, shape: tuple[int, int]) -> Box:
+    h, w = shape
+    return (max(box[0] - px, 0), max(box[1] - px, 0), min(box[2] + px, w), min(box[3] + px, h))
 
 
 def segment_crop(image: Image, box: Box, segmenter: Segmenter, cfg: PipelineConfig):
@@ -250,6 +268,37 @@ def segment_crop(image: Image, box: Box, segmenter: Segmenter, cfg: PipelineConf
     masks = segmenter(np.ascontiguousarray(image[v0:v1, u0:u1]))
     needle = mask_components(masks.needle, cfg.mask_threshold, 12, _FINE_SHARE)
     return needle, masks.thread >= cfg.mask_threshold, masks.gripper >= cfg.mask_threshold
+
+
+def grow_box(mask: NDArray[np.bool_], box: Box, shape: tuple[int, int], step: int) -> Box:
+    """``box`` grown by ``step`` on each side where the mask (in it) touches its edge."""
+    h, w = shape
+    u0, v0, u1, v1 = box
+    if mask[:, :2].any():
+        u0 = max(u0 - step, 0)
+    if mask[:, -2:].any():
+        u1 = min(u1 + step, w)
+    if mask[:2].any():
+        v0 = max(v0 - step, 0)
+    if mask[-2:].any():
+        v1 = min(v1 + step, h)
+    return (u0, v0, u1, v1)
+
+
+def segment_whole_needle(image: Image, box: Box, segmenter: Segmenter, cfg: PipelineConfig):
+    """(box, masks) of :func:`segment_crop`, the box grown until the needle is inside it.
+
+    The coarse search can miss a dim or half-hidden stretch of wire, and a crop that cuts
+    the needle would cut the arc: where the mask reaches the crop's edge, look further.
+    """
+    shape = image.shape[:2]
+    for _ in range(_MAX_GROW):
+        masks = segment_crop(image, box, segmenter, cfg)
+        bigger = grow_box(masks[0], box, shape, _GROW_PX)
+        if bigger == box or max(bigger[2] - bigger[0], bigger[3] - bigger[1]) > cfg.max_roi_px:
+            return box, masks
+        box = bigger
+    return box, segment_crop(image, box, segmenter, cfg)
 
 
 # ----------------------------------------------------------------------------- step 3
@@ -345,12 +394,13 @@ def measure_needle(
             raise ValueError(f"{name} image must be ({K.height}, {K.width}, 3) uint8, got {img.shape} {img.dtype}")
     sw = _Stopwatch(clock)
     if rois is None:
-        rois = locate_needle(left, right, segmenter, cfg)
+        rois = locate_needle(left, right, segmenter, cfg, rig.baseline_m)
         sw.lap("locate")
         if rois is None:
             return Measurement(None, "no needle in view", None, sw.ms)
-    lmask, lthread, lgripper = segment_crop(left, rois.left, segmenter, cfg)
-    rmask, _, _ = segment_crop(right, rois.right, segmenter, cfg)
+    box_l, (lmask, lthread, lgripper) = segment_whole_needle(left, rois.left, segmenter, cfg)
+    box_r, (rmask, _, _) = segment_whole_needle(right, rois.right, segmenter, cfg)
+    rois = NeedleRois(box_l, box_r)
     sw.lap("segment")
     if not lmask.any() or not rmask.any():
         return Measurement(None, "the segmentation found no needle", None, sw.ms)

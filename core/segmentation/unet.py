@@ -147,13 +147,14 @@ def segmentation_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tenso
 
 
 def _augment(x: torch.Tensor, y: torch.Tensor, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """Flips and a per-image gain/offset: the needle looks the same mirrored or dimmer."""
+    """Flips and a per-image gain (0.6-1.4) and offset: the needle is the same mirrored,
+    dimmer or brighter, also beyond the light levels rendered for training."""
     if torch.rand(1, generator=g).item() < 0.5:
         x, y = x.flip(-1), y.flip(-1)
     if torch.rand(1, generator=g).item() < 0.5:
         x, y = x.flip(-2), y.flip(-2)
     b = x.shape[0]
-    gain = 0.8 + 0.4 * torch.rand(b, 1, 1, 1, generator=g)
+    gain = 0.6 + 0.8 * torch.rand(b, 1, 1, 1, generator=g)  # wider than the rendered light
     offset = 20.0 * (torch.rand(b, 1, 1, 1, generator=g) - 0.5)
     return (x * gain + offset).clamp(0, 255), y
 
