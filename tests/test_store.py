@@ -116,3 +116,18 @@ def test_log_verify_command(tmp_path, capsys):
     assert "BROKEN at seq 4" in capsys.readouterr().out
     assert main(["log", "verify", "--db", str(tmp_path / "missing.db")]) == 2
     assert log_verify.DEFAULT_DB.endswith(".db")
+
+
+def test_log_verify_command_detects_a_cut_tail_with_the_head(tmp_path, capsys):
+    from console.cli import main
+
+    db = tmp_path / "log.db"
+    s = EventStore(db)
+    _fill(s)
+    head = s.head_hash()
+    s.close()
+    _tamper(db, "DELETE FROM events WHERE seq=5;")
+    assert main(["log", "verify", "--db", str(db)]) == 0
+    capsys.readouterr()
+    assert main(["log", "verify", "--db", str(db), "--head", head]) == 1
+    assert "cut tail" in capsys.readouterr().out
