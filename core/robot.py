@@ -244,12 +244,16 @@ class Bimanual:
         return (self.T_left_base_g1 if name == "g1" else self.T_left_base_g2).copy()
 
     def hold(self) -> None:
-        """Hold both arms (the safety action: never raises for one arm before the other)."""
-        errors = []
+        """Hold both arms (the safety action: never raises for one arm before the other).
+
+        Whatever the first arm raises (a robot error, a real backend's ``OSError``, a bug),
+        the second is still held; then the first error is re-raised.
+        """
+        errors: list[BaseException] = []
         for arm in (self.g1, self.g2):
             try:
                 arm.hold()
-            except RobotError as exc:  # still hold the other arm
+            except Exception as exc:  # noqa: BLE001 - still hold the other arm
                 errors.append(exc)
         if errors:
             raise errors[0]

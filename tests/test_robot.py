@@ -38,22 +38,32 @@ def test_check_pose_rejects_bad_goals():
 
 
 class _Arm:
-    def __init__(self, fail):
+    def __init__(self, fail: Exception | None):
         self.held = False
         self.fail = fail
 
     def hold(self):
         self.held = True
-        if self.fail:
-            raise RobotError("feed lost")
+        if self.fail is not None:
+            raise self.fail
 
 
-def test_bimanual_hold_reaches_both_arms_even_if_one_fails():
-    g1, g2 = _Arm(fail=True), _Arm(fail=False)
+@pytest.mark.parametrize("error", [RobotError("feed lost"), OSError("connection reset"), ValueError("bug")])
+def test_bimanual_hold_reaches_both_arms_even_if_one_fails(error):
+    g1, g2 = _Arm(fail=error), _Arm(fail=None)
     robot = Bimanual(g1, g2, np.eye(4), np.eye(4), driver=None)  # type: ignore[arg-type]
-    with pytest.raises(RobotError):
+    with pytest.raises(type(error)) as info:
         robot.hold()
+    assert info.value is error
     assert g1.held and g2.held
     assert robot.arm("g2") is g2
     with pytest.raises(KeyError):
         robot.arm("psm3")
+
+
+def test_bimanual_hold_re_raises_the_first_error_when_both_fail():
+    g1, g2 = _Arm(fail=OSError("socket closed")), _Arm(fail=RobotError("feed lost"))
+    robot = Bimanual(g1, g2, np.eye(4), np.eye(4), driver=None)  # type: ignore[arg-type]
+    with pytest.raises(OSError, match="socket closed"):
+        robot.hold()
+    assert g1.held and g2.held
