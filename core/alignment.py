@@ -21,6 +21,12 @@ short when an instrument hides an end), W is read per slice along the wound with
 taken from the view in which stereo matching does not widen it, and the stereo itself runs
 coarse-to-fine (the wound located at half size, full resolution only around it).
 
+The RANSAC fits are ``core.fitting``'s seeded numpy RANSAC, not Open3D's ``segment_plane``
+(which the issue names): a plan must be reproducible bit for bit from its seed (the plan hash
+is what the operator approves), Open3D's multi-threaded RANSAC does not promise that, and
+importing Open3D alone costs ~1.4 s of the planning budget. Open3D does the display
+downsampling (``core.stereo.voxel_downsample``).
+
 Everything is in the left camera frame (OpenCV axes), metres. :func:`plan_from_images` runs
 the whole chain from a rectified stereo pair; :func:`align` runs the geometry alone on three
 segmented pointclouds (what the tests drive with synthetic clouds).

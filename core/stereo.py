@@ -6,6 +6,11 @@ The paper computes disparity with RAFT-Stereo on a GPU. Here any object satisfyi
 the depth range the scene can occupy, so no effort is spent on impossible matches. A learned
 backend (RAFT-Stereo, ...) plugs in by implementing the same ``compute``.
 
+Open3D is used for one thing only, :func:`voxel_downsample` (a display-sized scene cloud),
+and imported inside it: the planes and lines are fitted by the seeded numpy RANSAC of
+``core.fitting`` (reproducible bit for bit from a ``Generator``, which Open3D's
+multi-threaded ``segment_plane`` is not, and without Open3D's ~1.4 s import).
+
 Conventions: images are rectified (see :class:`core.camera.StereoRig`), a left pixel (u, v)
 with disparity d matches the right pixel (u - d, v); disparity maps are ``(H, W)`` float32
 pixels in the left image with NaN where there is no valid match. Pointclouds are in the left
@@ -366,3 +371,27 @@ def _deproject(
     if view == "right":
         P[:, 0] += rig.baseline_m  # right camera frame -> left (T_left_right is +x baseline)
     return P, (u, v)
+
+
+def voxel_downsample(cloud: PointCloud, voxel_m: float) -> PointCloud:
+    """One point per occupied ``voxel_m`` cube (Open3D): the mean of its points and colours.
+
+    Each output point keeps the left-image pixel of the first input point in its voxel (a
+    representative; the mean point need not project onto any single pixel). An empty cloud
+    gives an empty cloud.
+    """
+    if not (math.isfinite(voxel_m) and voxel_m > 0):
+        raise ValueError(f"voxel size must be a positive number of metres, got {voxel_m}")
+    if len(cloud) == 0:
+        return cloud
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(np.array(cloud.points, dtype=np.float64))  # a writeable copy
+    pcd.colors = o3d.utility.Vector3dVector(np.asarray(cloud.colours, dtype=np.float64) / 255.0)
+    down, _, members = pcd.voxel_down_sample_and_trace(
+        voxel_m, pcd.get_min_bound(), pcd.get_max_bound(), False
+    )
+    first = np.fromiter((m[0] for m in members), dtype=np.intp, count=len(members))
+    colours = np.clip(np.rint(np.asarray(down.colors) * 255.0), 0, 255).astype(np.uint8)
+    return PointCloud(np.asarray(down.points, dtype=np.float64), colours, cloud.pixels[first].copy())

@@ -12,8 +12,10 @@ from core.stereo import (
     SgbmBackend,
     SgbmParams,
     depth_from_disparity,
+    PointCloud,
     disparity_range,
     pointcloud,
+    voxel_downsample,
 )
 
 
@@ -151,3 +153,30 @@ def test_left_right_check_keeps_consistent_matches_and_drops_inconsistent_ones()
     plain = SgbmBackend(SgbmParams(num_disparities=32, uniqueness_ratio=0)).compute(left, noise)
     checked = SgbmBackend(SgbmParams(num_disparities=32, uniqueness_ratio=0, lr_max_diff=1.0)).compute(left, noise)
     assert np.isfinite(checked).sum() < 0.5 * np.isfinite(plain).sum()
+
+
+def test_voxel_downsample_averages_points_and_colours_per_voxel():
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0.0, 0.004, (40, 3))  # one 10 mm voxel at the cloud's min corner
+    b = 0.053 + rng.uniform(0.0, 0.004, (60, 3))  # another, inside the sixth voxel along each axis
+    pts = np.vstack([a, b])
+    cols = np.vstack([np.full((40, 3), (10, 20, 30)), rng.integers(0, 256, (60, 3))]).astype(np.uint8)
+    pix = np.column_stack([np.arange(100), np.arange(100) * 2]).astype(np.int32)
+    down = voxel_downsample(PointCloud(pts, cols, pix), 0.01)
+    assert len(down) == 2
+    order = np.argsort(down.points[:, 0])
+    np.testing.assert_allclose(down.points[order], [a.mean(axis=0), b.mean(axis=0)], atol=1e-12)
+    np.testing.assert_array_equal(down.colours[order[0]], (10, 20, 30))
+    np.testing.assert_allclose(down.colours[order[1]], cols[40:].mean(axis=0), atol=0.51)
+    assert {tuple(p) for p in down.pixels} <= {tuple(p) for p in pix}  # pixels of input points
+    # A voxel finer than the spacing keeps every point.
+    assert len(voxel_downsample(PointCloud(pts, cols, pix), 1e-6)) == 100
+
+
+def test_voxel_downsample_empty_and_bad_voxel():
+    empty = PointCloud(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 2), np.int32))
+    assert len(voxel_downsample(empty, 0.001)) == 0
+    one = PointCloud(np.zeros((1, 3)), np.zeros((1, 3), np.uint8), np.zeros((1, 2), np.int32))
+    for bad in (0.0, -0.001, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="voxel size"):
+            voxel_downsample(one, bad)
