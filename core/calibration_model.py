@@ -28,6 +28,8 @@ import contextlib
 import dataclasses
 import io
 import math
+import pickle
+import re
 from dataclasses import dataclass
 from importlib import resources
 from typing import Callable, ContextManager, Iterable, Iterator
@@ -532,11 +534,28 @@ def load_corrections(data: bytes | None = None) -> dict[str, KinematicCorrection
     try:
         blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several kinds for a damaged or foreign file
-        raise ValueError(f"not a {FORMAT} weights file ({type(exc).__name__}: {exc})") from None
+        raise ValueError(f"not a {FORMAT} weights file ({_load_failure(exc)})") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise ValueError(f"not a {FORMAT} weights file")
-    out = {}
-    for name, state in blob["arms"].items():
-        state = {k: (v.numpy() if hasattr(v, "numpy") else v) for k, v in state.items()}
-        out[name] = KinematicCorrection.from_state(state)
+    try:
+        out = {}
+        for name, state in blob["arms"].items():
+            state = {k: (v.numpy() if hasattr(v, "numpy") else v) for k, v in state.items()}
+            out[name] = KinematicCorrection.from_state(state)
+    except (AttributeError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"damaged {FORMAT} weights file ({type(exc).__name__}: {exc})") from None
     return out
+
+
+def _load_failure(exc: Exception) -> str:
+    """One line saying why torch could not read the bytes.
+
+    torch's own text runs over several lines and suggests ``weights_only=False``, which
+    would run arbitrary code from the file: never the advice to pass on.
+    """
+    if isinstance(exc, pickle.UnpicklingError):
+        return "damaged, or holds more than tensors and plain data"
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    first = re.sub(r"\x1b\[[0-9;]*m", "", lines[0]) if lines else ""
+    first = first if len(first) <= 120 else first[:117] + "..."
+    return f"{type(exc).__name__}: {first}" if first else type(exc).__name__

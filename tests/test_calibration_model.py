@@ -118,9 +118,23 @@ def test_a_few_training_steps_on_tiny_data_reduce_the_loss_and_round_trip():
     assert pred.shape == (6,) and np.all(np.isfinite(pred))
     again = cm.load_corrections(cm.save_corrections({"g1": model}, {"note": "test"}))["g1"]
     np.testing.assert_allclose(again.predict(data.windows[0], data.commands[0]), pred, atol=1e-5)
-    for bad in (_not_stitch_blob(), b"not a zip file"):
-        with pytest.raises(ValueError, match="weights"):
+    good = cm.save_corrections({"g1": model}, {"note": "test"})
+    for bad in (_not_stitch_blob(), _foreign_pickle(), b"not a zip file", good[: len(good) // 2], b""):
+        with pytest.raises(ValueError, match="weights") as info:
             cm.load_corrections(bad)
+        why = str(info.value)
+        assert "\n" not in why and "weights_only" not in why and len(why) < 200, why
+
+
+def _foreign_pickle():
+    import datetime
+    import io
+
+    import torch
+
+    buf = io.BytesIO()
+    torch.save({"format": cm.FORMAT, "when": datetime.datetime(2026, 1, 1)}, buf)
+    return buf.getvalue()
 
 
 def _not_stitch_blob():
