@@ -45,7 +45,7 @@ import numpy as np
 from core.camera import StereoRig
 from core.fitting import LineFit, PlaneFit, fit_line_ransac, fit_plane_ransac
 from core.geometry import Array, normalize
-from core.segmentation import GeometricWoundSegmenter, WoundSegmenter
+from core.segmentation import GeometricWoundSegmenter, WoundMasks, WoundNotElongatedError, WoundSegmenter
 from core.stereo import (
     DisparityBackend,
     Roi,
@@ -533,10 +533,7 @@ def plan_from_disparity(
             f"no usable depth: only {frac:.1%} of the pixels have a valid disparity "
             "(NaN depth, a blank image or an uncalibrated pair?)"
         )
-    try:
-        masks = segmenter.segment(left_rgb, disparity, rig, rng)
-    except ValueError as exc:
-        raise AlignmentError(str(exc)) from exc
+    masks = _segment(segmenter, left_rgb, disparity, rig, rng, n, cfg)
     clouds = [points_from_disparity(disparity, rig, m) for m in (masks.surface, masks.phantom, masks.centre)]
     right = None
     if disparity_right is not None:
@@ -609,7 +606,9 @@ def plan_from_images(
         disparity = backend.compute(left, right)
         disparity_right = right_view_disparity(backend, left, right)
         return plan_from_disparity(left_rgb, disparity, rig, segmenter, n, rng, cfg, disparity_right)
-    roi_l, roi_r, (d_lo, d_hi) = locate_wound(left_rgb, right_rgb, rig, coarse_backend, segmenter, rng)
+    roi_l, roi_r, (d_lo, d_hi) = locate_wound(
+        left_rgb, right_rgb, rig, coarse_backend, segmenter, rng, n=n, cfg=cfg
+    )
     if isinstance(backend, SgbmBackend):
         backend = backend.narrowed(d_lo, d_hi)
     # Work on the crop holding both regions: the same rectified pair, with the principal
@@ -634,17 +633,16 @@ def locate_wound(
     rng: np.random.Generator,
     scale: float = 0.5,
     disparity_margin_px: float = 8.0,
+    n: int | None = None,
+    cfg: AlignmentConfig = AlignmentConfig(),
 ) -> tuple[Roi, Roi, tuple[float, float]]:
     """Regions of the left and right images (full resolution) that hold the wound and enough
     pad around it for the pad plane, and the span of (full-resolution) disparities in them,
-    found on images resized by ``scale``."""
+    found on images resized by ``scale``. ``n`` (sutures) lets a too-short wound be named."""
     small = scaled_rig(rig, scale)
     L, R = resize_image(left_rgb, small), resize_image(right_rgb, small)
     disparity = coarse_backend.compute(to_gray(L), to_gray(R))
-    try:
-        masks = segmenter.segment(L, disparity, small, rng)
-    except ValueError as exc:
-        raise AlignmentError(str(exc)) from exc
+    masks = _segment(segmenter, L, disparity, small, rng, n, cfg)
     ys, xs = np.nonzero(masks.surface)
     K = rig.intrinsics
     x0, x1 = xs.min() / scale, (xs.max() + 1) / scale
@@ -664,6 +662,37 @@ def locate_wound(
     # The same region in the right image sits one disparity to the left.
     roi_r = _int_roi(roi_l[0] - d_hi, roi_l[1], roi_l[2] - d_lo, roi_l[3], K.width, K.height)
     return roi_l, roi_r, (d_lo, d_hi)
+
+
+def _segment(
+    segmenter: WoundSegmenter,
+    left_rgb: Array,
+    disparity: Array,
+    rig: StereoRig,
+    rng: np.random.Generator,
+    n: int | None,
+    cfg: AlignmentConfig,
+) -> WoundMasks:
+    """The segmenter's masks, its refusal as an :class:`AlignmentError`; a raised region
+    that is no elongated wound is named against the length n sutures need."""
+    try:
+        return segmenter.segment(left_rgb, disparity, rig, rng)
+    except WoundNotElongatedError as exc:
+        if n is None:
+            raise AlignmentError(f"no wound in view: {exc}") from exc
+        need = n * cfg.min_spacing_m
+        found = f"the raised region found is {exc.length_m * 1000:.1f} mm long ({exc.width_m * 1000:.1f} mm wide)"
+        if exc.length_m < need:
+            raise AlignmentError(
+                f"wound too short for {n} sutures: {found}; {n} sutures at the "
+                f"{cfg.min_spacing_m * 1000:.1f} mm minimum spacing need at least {need * 1000:.1f} mm"
+            ) from exc
+        raise AlignmentError(
+            f"no linear wound in view: {found}, not elongated enough to be a wound "
+            f"(n = {n} would need {need * 1000:.1f} mm)"
+        ) from exc
+    except ValueError as exc:
+        raise AlignmentError(str(exc)) from exc
 
 
 def _int_roi(x0: float, y0: float, x1: float, y1: float, w: int, h: int) -> Roi:

@@ -306,3 +306,22 @@ def test_render_without_wound_in_view_and_too_short_wound():
     rig, _, p3 = _render(short)
     with pytest.raises(AlignmentError, match="wound too short for 10 sutures"):
         _planner(short, rig).plan(p3.left, p3.right, rig, 10, np.random.default_rng(0))
+
+
+def test_a_raised_region_too_short_to_be_elongated_is_named_against_n():
+    from core.scenario import scenario_from_dict
+
+    # A 10 mm x 9 mm ridge is no elongated region in the image: the refusal is about its
+    # length (measured, ~10 mm) against what n sutures need, not "no wound in view".
+    sc = scenario_from_dict({"wound": {"length_mm": 10, "sutures": 6}})
+    rig, _, pair = _render(sc)
+    planner = _planner(sc, rig)
+    with pytest.raises(AlignmentError, match="wound too short for 6 sutures") as err:
+        planner.plan(pair.left, pair.right, rig, 6, np.random.default_rng(0))
+    msg = str(err.value)
+    assert "need at least 18.0 mm" in msg
+    measured = float(msg.split("found is ")[1].split(" mm")[0])
+    assert 8.0 < measured < 14.0
+    # Few enough sutures for its length: still no linear wound, and it says so with sizes.
+    with pytest.raises(AlignmentError, match="no linear wound in view: .* mm long"):
+        planner.plan(pair.left, pair.right, rig, 2, np.random.default_rng(0))

@@ -5,6 +5,7 @@ from core.segmentation.wound import (
     GeometricWoundSegmenter,
     SegmentationError,
     WoundMasks,
+    WoundNotElongatedError,
     WoundSegmenter,
 )
 
@@ -13,5 +14,6 @@ __all__ = [
     "GeometricWoundSegmenter",
     "SegmentationError",
     "WoundMasks",
+    "WoundNotElongatedError",
     "WoundSegmenter",
 ]

@@ -18,7 +18,7 @@ the way the method's own assumption describes it (a flat, raised linear wound on
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Callable, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -34,6 +34,17 @@ Mask = NDArray[np.bool_]
 
 class SegmentationError(ValueError):
     """The images show no wound (or no pad) that can be segmented; the message says why."""
+
+
+class WoundNotElongatedError(SegmentationError):
+    """A raised flat region stands on the pad but is not a linear wound: too short for its
+    width. ``length_m`` and ``width_m`` are its measured 3D extent along and across its
+    longest axis, so the caller (who knows n) can say whether it is too short for n sutures."""
+
+    def __init__(self, message: str, length_m: float, width_m: float) -> None:
+        super().__init__(message)
+        self.length_m = length_m
+        self.width_m = width_m
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,7 +118,7 @@ class GeometricWoundSegmenter:
         pad = self.fit_pad(P, rng)
         height = np.full(valid.shape, np.nan)
         height[valid] = pad.signed_distance(P)
-        surface = self.top_surface(height)
+        surface = self.top_surface(height, lambda m: points_from_disparity(d, rig, m & valid))
         centre = self.centre_cut(to_gray(left_rgb), surface)
         keep_off = cv2.dilate(
             surface.astype(np.uint8), np.ones((2 * cfg.pad_margin_px + 1,) * 2, np.uint8)
@@ -133,8 +144,13 @@ class GeometricWoundSegmenter:
             )
         return pad.facing(np.zeros(3))
 
-    def top_surface(self, height: Array) -> Mask:
-        """The largest elongated region at the common height of what stands above the pad."""
+    def top_surface(self, height: Array, points_of: Callable[[Mask], Array] | None = None) -> Mask:
+        """The largest elongated region at the common height of what stands above the pad.
+
+        If the band holds raised regions but none is elongated, the largest is measured in
+        3D (``points_of`` gives a mask's (N, 3) points) and :class:`WoundNotElongatedError`
+        says how long and wide it is.
+        """
         cfg = self.cfg
         with np.errstate(invalid="ignore"):
             raised = (height > cfg.min_height_m) & (height < cfg.max_height_m)
@@ -152,13 +168,23 @@ class GeometricWoundSegmenter:
         # Close small holes (the cut, missing matches) before taking components.
         band_u8 = cv2.morphologyEx(band.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
         n, lab, stats, _ = cv2.connectedComponentsWithStats(band_u8, connectivity=8)
-        best, best_area = 0, 0
+        best, best_area, largest, largest_area = 0, 0, 0, 0
         for i in range(1, n):
             area = int(stats[i, cv2.CC_STAT_AREA])
-            if area < cfg.min_region_px or area <= best_area:
+            if area < cfg.min_region_px:
                 continue
-            if _elongation(_component(lab, stats, i)) >= cfg.min_elongation:
+            if area > largest_area:
+                largest, largest_area = i, area
+            if area > best_area and _elongation(_component(lab, stats, i)) >= cfg.min_elongation:
                 best, best_area = i, area
+        if best == 0 and largest and points_of is not None:
+            L, W = _extent_m(points_of(lab == largest))
+            if L > 0:
+                raise WoundNotElongatedError(
+                    f"the raised region on the pad is {L * 1000:.1f} mm long and {W * 1000:.1f} mm "
+                    f"wide (at {h_top * 1000:.1f} mm height): not an elongated wound",
+                    L, W,
+                )
         if best == 0:
             raise SegmentationError(
                 "no wound in view: no elongated raised surface found above the pad "
@@ -197,6 +223,17 @@ class GeometricWoundSegmenter:
         centre = np.zeros_like(surface)
         centre[y0:y1, x0:x1] = cut
         return centre
+
+
+def _extent_m(points: Array) -> tuple[float, float]:
+    """(length, width) of a flat (N, 3) patch: the 1-99 % quantile spans along its first two
+    principal axes (stray edge points do not stretch it); (0, 0) for too few points."""
+    P = np.asarray(points, dtype=float)
+    if len(P) < 10:
+        return 0.0, 0.0
+    _, vecs = np.linalg.eigh(np.cov((P - P.mean(axis=0)).T))
+    spans = [np.subtract(*np.quantile(P @ vecs[:, k], [0.99, 0.01])) for k in (2, 1)]
+    return float(spans[0]), float(spans[1])
 
 
 def _region_width_px(mask: Mask) -> float:
