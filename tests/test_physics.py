@@ -160,9 +160,13 @@ def test_cinch_closes_only_a_clean_even_bite_with_enough_pull():
     out, stitch, why = ph.cinch(w2, 2, 0.1, 0.1)
     assert why == "" and stitch.closed and out.gap_m[1] == 0.0 and out.bite is None
     assert len(out.stitches) == 1
-    low = dataclasses.replace(w, bite=dataclasses.replace(good, entry=good.entry - [0, 0, 0.0015]))
-    _, stitch, why = ph.cinch(low, 2, 0.1, 0.1)
+    uneven = dataclasses.replace(w, bite=dataclasses.replace(good, entry=good.entry - [0, 0, 0.0015]))
+    _, stitch, why = ph.cinch(uneven, 2, 0.1, 0.1)
     assert why == "" and not stitch.closed  # formed, but the gap stays open
+    low = dataclasses.replace(w, bite=Bite(2, good.entry - [0, 0, 0.0025], good.exit - [0, 0, 0.0025], True))
+    assert not ph.cinch(low, 2, 0.1, 0.1)[1].closed  # level but too shallow a hold of the wall
+    level = dataclasses.replace(w, bite=Bite(2, good.entry - [0, 0, 0.0012], good.exit - [0, 0, 0.0012], True))
+    assert ph.cinch(level, 2, 0.1, 0.1)[1].closed
     assert ph.cinch(w2, 2, 0.05, 0.1)[2] == "short pull"
     tangled = dataclasses.replace(w2, thread=ThreadState(caught_on="g2"))
     assert ph.cinch(tangled, 2, 0.1, 0.1)[2] == "thread caught on g2"

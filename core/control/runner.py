@@ -3,7 +3,8 @@
 A :class:`SutureRun` is advanced by its caller, one unit of work at a time:
 
 * ``run.step() -> list[Event]``: plan the sutures, run one subtask (a fresh needle estimate
-  from rendered images first, then the motions, with the task physics answering every jaw
+  from rendered images first, except that the insertion carries the pre-insertion estimate
+  along g1's measured motion, see ``_new_subtask``; then the motions, with the task physics answering every jaw
   closing, insertion and thread sweep), let the scripted supervisor correct a failure, or
   end the trial. Waiting states (approval, pause, take-over) do nothing unless the run
   auto-approves (headless trials), which it does through the same approval gate.
@@ -303,6 +304,7 @@ class SutureRun:
         self.supervisor = Supervisor(config.corrections)
         self.events: list[Event] = []
         self._progress: _Progress | None = None
+        self._carried: tuple[NeedlePose, Array] | None = None  # pre-insertion estimate, g1 then
         self._pause_request: str | None = None
         self._g2_home_left = self._tool_left("g2")
         self._last_left: Array | None = None
@@ -342,6 +344,7 @@ class SutureRun:
             self._resume_arms()
         if isinstance(cmd, m.TakeOver):
             self._progress = None  # the person changes the world: the subtask starts afresh
+            self._carried = None
             self._resume_arms()  # the person drives the arms (teleoperation)
         if isinstance(cmd, m.HandBack):
             self._progress = None
@@ -537,12 +540,23 @@ class SutureRun:
         assert plan is not None
         if phase is Phase.THREAD_SWEEP:
             return st.plan_thread_sweep(plan, i, self._tools(), p, cfg.thread), [], ""
+        carried, self._carried = self._carried, None
+        if phase is Phase.INSERTION and carried is not None:
+            # The needle has not left g1's jaw since the pre-insertion estimate: that estimate
+            # carried along g1's measured motion is used. Measured here, a fresh one with the
+            # tip at the wall is worse (the thread of the last stitch runs past the tip and
+            # swaps tip and swage; the wire against the tissue biases the depth by 2-5 mm).
+            est0, T_then = carried
+            est = st.carried_estimate(est0, T_then, self._tool_left("g1"))
+            self.needle_est = est
+            return st.plan_insertion(plan, i, est, self._tools(), p), [], ""
         est, evs = self._estimate(phase.value)
         if not est.found:
             return None, evs, f"no needle estimate ({est.reason})"
         tools = self._tools()
         if phase is Phase.PRE_INSERTION:
             sub = st.plan_pre_insertion(plan, i, est, tools, p)
+            self._carried = (est, tools["g1"])
         elif phase is Phase.INSERTION:
             sub = st.plan_insertion(plan, i, est, tools, p)
         elif phase is Phase.EXTRACTION:

@@ -188,6 +188,16 @@ def _rot_angle(Ra: Array, Rb: Array) -> float:
     return float(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1.0) / 2.0, -1.0, 1.0)))
 
 
+def carried_estimate(est: NeedlePose, T_left_tool_then: Array, T_left_tool_now: Array) -> NeedlePose:
+    """The estimate of a needle held rigidly in a jaw, carried along the jaw's measured motion."""
+    import dataclasses
+
+    T = T_left_tool_now @ invert_T(T_left_tool_then)
+    move = lambda q: T[:3, :3] @ q + T[:3, 3]  # noqa: E731
+    return dataclasses.replace(est, center=move(est.center), tip=move(est.tip), swage=move(est.swage),
+                               normal=T[:3, :3] @ est.normal)
+
+
 # --- targets ----------------------------------------------------------------------------------
 
 

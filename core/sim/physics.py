@@ -45,9 +45,10 @@ needle plane, else it ends crossed under the needle (a cross-stitch); both are t
 
 Cinching and closure (``cinch``). A stitch forms when the needle is out and the pull reaches
 ``CINCH_MIN_FRACTION`` of the planned D_i with a clean thread. It closes the wound gap at its
-site if the bite is within ``CLOSE_HEIGHT_TOL`` (= H / 10) of mid-height at both walls and
-within ``CLOSE_ALONG_TOL`` (a quarter of the suture spacing) of its site along the wound: an
-uneven bite pulls the wall edges past each other instead of together.
+site if the bite is level (entry and exit heights within ``close_height_tol`` = H / 10 of
+each other: an uneven bite pulls the wall edges past each other instead of together), holds
+the full wall (both within ``close_depth_tol`` = H / 5 of mid-height) and lies within a
+quarter of the suture spacing of its site along the wound.
 """
 
 from __future__ import annotations
@@ -98,6 +99,10 @@ def insert_height_tol(height_m: float) -> float:
 
 def close_height_tol(height_m: float) -> float:
     return height_m / 10.0
+
+
+def close_depth_tol(height_m: float) -> float:
+    return height_m / 5.0
 
 
 @dataclass(frozen=True)
@@ -400,10 +405,11 @@ def cinch(world: WorldState, suture: int, pull_m: float, planned_m: float) -> tu
     wound = world.scene.wound
     H = wound.height_m
     site = world.suture_sites_world()[suture - 1]
-    tol = close_height_tol(H)
+    depth = close_depth_tol(H)
     closed = (
-        abs(bite.entry[2] - H / 2.0) <= tol
-        and abs(bite.exit[2] - H / 2.0) <= tol
+        abs(bite.entry[2] - bite.exit[2]) <= close_height_tol(H)
+        and abs(bite.entry[2] - H / 2.0) <= depth
+        and abs(bite.exit[2] - H / 2.0) <= depth
         and abs(0.5 * (bite.entry[1] + bite.exit[1]) - site[1]) <= world.spacing_m / 4.0
     )
     stitch = Stitch(suture=suture, entry=bite.entry, exit=bite.exit, closed=bool(closed))
