@@ -525,8 +525,13 @@ def save_corrections(corrections: dict[str, KinematicCorrection], meta: dict) ->
 
 
 def load_corrections(data: bytes | None = None) -> dict[str, KinematicCorrection]:
-    """Corrections from ``.pt`` bytes; ``None`` reads the weights shipped with ``core``
-    (a read-only package asset, the one file this module reads)."""
+    """Corrections (one per arm) from the bytes of a ``.pt`` weights file.
+
+    Pass the bytes: ``console.weights.read_shipped_kinematics()`` for the shipped weights,
+    or a file's contents. Called without ``data`` it still reads the shipped file itself
+    (file I/O in ``core``), only until the remaining callers pass bytes; do not add more.
+    A damaged or foreign file raises ValueError with a one-line reason.
+    """
     import torch
 
     if data is None:

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from console.weights import read_shipped_kinematics
 from core import calibration_model as cm
 from core.geometry import axis_angle_to_R, make_T
 from core.robot import PSM
@@ -84,15 +85,25 @@ def held_out_errors(name, correction, n, seed):
 
 @pytest.mark.parametrize("name", ["g1", "g2"])
 def test_shipped_weights_reduce_the_error_on_held_out_motions(name):
-    corrections = cm.load_corrections()
+    corrections = cm.load_corrections(read_shipped_kinematics())
     raw, corrected = held_out_errors(name, corrections[name], n=80, seed=77)
     assert np.median(raw) > 1.5
     assert np.median(corrected) < 0.8
     assert np.median(corrected) < 0.3 * np.median(raw)
 
 
+def test_console_reads_the_shipped_weights_core_only_parses_bytes():
+    data = read_shipped_kinematics()
+    assert isinstance(data, bytes) and len(data) > 1000
+    from_bytes = cm.load_corrections(data)
+    legacy = cm.load_corrections()  # the no-argument path kept for callers not yet switched
+    assert set(from_bytes) == {"g1", "g2"} == set(legacy)
+    for name in from_bytes:
+        np.testing.assert_array_equal(from_bytes[name].W_hh, legacy[name].W_hh)
+
+
 def test_corrected_measured_cp_estimates_the_true_pose():
-    corr = cm.load_corrections()["g1"]
+    corr = cm.load_corrections(read_shipped_kinematics())["g1"]
     sim = SimDVRK(np.random.default_rng(5))
     sim.ready()
     arm = cm.CorrectedPSM(sim.psms["g1"], corr)
@@ -150,7 +161,7 @@ def _not_stitch_blob():
 def test_numpy_inference_matches_torch_gru():
     import torch
 
-    corr = cm.load_corrections()["g1"]
+    corr = cm.load_corrections(read_shipped_kinematics())["g1"]
     rng = np.random.default_rng(0)
     window = corr.centre + np.cumsum(rng.normal(0, 0.001, (cm.K_HIST + 1, 3)), axis=0)
     c = window[-1] + rng.normal(0, 0.003, 3)
@@ -164,7 +175,7 @@ def test_numpy_inference_matches_torch_gru():
 
 
 def test_corrected_servo_path_stays_on_the_desired_line():
-    corr = cm.load_corrections()["g1"]
+    corr = cm.load_corrections(read_shipped_kinematics())["g1"]
     devs = []
     for corrected in (False, True):
         sim = SimDVRK(np.random.default_rng(9))

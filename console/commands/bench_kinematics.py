@@ -75,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
+    from console.weights import read_shipped_kinematics
     from core.calibration_model import CorrectedPSM, calibration_goals, load_corrections
     from core.robot import ARM_NAMES
     from core.sim.dvrk import SimDVRK
@@ -84,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
     if args.weights is not None and not args.weights.is_file():
         raise UserError(f"--weights: no such file: {args.weights}")
     try:
-        corrections = load_corrections(args.weights.read_bytes() if args.weights else None)
+        data = args.weights.read_bytes() if args.weights else read_shipped_kinematics()
+        corrections = load_corrections(data)
     except ValueError as exc:
         raise UserError(f"--weights: {exc}") from None
     results = {}
