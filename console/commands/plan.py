@@ -1,4 +1,5 @@
-"""`stitch plan`: render a scenario's stereo pair, plan the sutures, print (and save) the plan."""
+"""`stitch plan`: plan the sutures from a stereo pair (a rendered scenario's, or the user's own
+images with their calibration), print (and save) the plan."""
 
 from __future__ import annotations
 
@@ -11,15 +12,38 @@ from console.errors import UserError
 # The stereo search covers depths from 0.7x to 1.4x the scenario's working distance: the
 # pad seen at up to 45 deg tilt across the image, with room for the wound and instruments.
 DEPTH_RANGE = (0.7, 1.4)
+# For the user's own images, without a scenario: the paper's working distances with room.
+IMAGE_DEPTH_MM = (200.0, 500.0)
+MAX_SUTURES = 20
 
 
 def register(add) -> None:
-    p = add(None, "plan", "render a scenario, plan the sutures from its stereo pair, print the plan")
+    p = add(None, "plan", "plan the sutures from a stereo pair: a rendered scenario's or your own images")
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = """\
+Two sources:
+  stitch plan [--scenario S.yaml] [--seed N] [--clear-view]      render a scenario, plan it
+  stitch plan --left L.png --right R.png --calib rig.yaml        your own stereo pair
+With --calib alone it is an OpenCV FileStorage YAML (K1 D1 K2 D2 R T, image size; as
+`stitch calib --out` or `stitch render` write it); with --ros-right it is the LEFT camera's
+ROS camera_info YAML and --ros-right the right camera's. Raw images are rectified with the
+calibration (already-rectified calibrations are used as they are). The plan is in the
+(rectified) left camera frame, metres in plan.json, mm on screen."""
     p.add_argument("--scenario", help="scenario YAML (default: all defaults)")
     p.add_argument("--out", type=Path, help="write plan.json and overlay.png into this folder")
-    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument("--seed", type=int, help="override the scenario's seed (images: RANSAC seed, default 0)")
     p.add_argument("--clear-view", action="store_true",
                    help="withdraw the needle and instruments from the view before imaging")
+    own = p.add_argument_group("your own images")
+    own.add_argument("--left", type=Path, help="left camera image (PNG, JPEG, ...)")
+    own.add_argument("--right", type=Path, help="right camera image")
+    own.add_argument("--calib", type=Path, help="stereo calibration YAML (see below)")
+    own.add_argument("--ros-right", type=Path, metavar="RIGHT.yaml",
+                     help="right camera's ROS camera_info YAML (then --calib is the left one's)")
+    own.add_argument("--sutures", type=int, help="number of sutures n (default: the scenario's, 6)")
+    own.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN_MM", "MAX_MM"),
+                     help=f"depths the stereo search covers, mm (default {IMAGE_DEPTH_MM[0]:g} "
+                          f"{IMAGE_DEPTH_MM[1]:g})")
     p.set_defaults(func=run)
 
 
@@ -95,31 +119,107 @@ def overlay(image_rgb, plan, rig):
 
 
 def run(args: argparse.Namespace) -> int:
-    import cv2
     import numpy as np
+
+    from core.alignment import SuturePlanner
+
+    own = [args.left, args.right, args.calib]
+    if any(v is not None for v in own) or args.ros_right is not None:
+        if args.scenario is not None or args.clear_view:
+            raise UserError("--scenario and --clear-view are for rendered scenarios, not with --left/--right/--calib")
+        if any(v is None for v in own):
+            raise UserError("planning from your own images needs all of --left, --right and --calib")
+        rig, left, right = load_stereo_pair(args.left, args.right, args.calib, args.ros_right)
+        z_min, z_max = _depth_range_m(args.depth_range)
+        n = _sutures(args.sutures, 6)
+        planner = SuturePlanner.default(rig, z_min, z_max)
+        seed = 0 if args.seed is None else args.seed
+    else:
+        if args.depth_range is not None:
+            raise UserError("--depth-range is for your own images (a scenario sets its own)")
+        from console.commands.render import load_scenario
+
+        scenario = load_scenario(args.scenario)
+        seed = scenario.seed if args.seed is None else args.seed
+        rig, _, pair = render_scenario(scenario, seed, args.clear_view)
+        left, right = pair.left, pair.right
+        n = _sutures(args.sutures, scenario.wound.sutures)
+        planner = planner_for(scenario, rig)
+    return _plan_and_report(planner, left, right, rig, n, np.random.default_rng(seed), args.out)
+
+
+def _plan_and_report(planner, left, right, rig, n: int, rng, out: Path | None) -> int:
+    import cv2
 
     from core.alignment import AlignmentError
 
-    from console.commands.render import load_scenario
-
-    scenario = load_scenario(args.scenario)
-    seed = scenario.seed if args.seed is None else args.seed
-    rig, _, pair = render_scenario(scenario, seed, args.clear_view)
-    planner = planner_for(scenario, rig)
     t0 = time.perf_counter()
     try:
-        plan = planner.plan(pair.left, pair.right, rig, scenario.wound.sutures, np.random.default_rng(seed))
+        plan = planner.plan(left, right, rig, n, rng)
     except AlignmentError as exc:
         raise UserError(f"cannot plan: {exc}") from exc
     dt = time.perf_counter() - t0
     print(format_plan(plan))
     print(f"  planned in {dt:.2f} s")
-    if args.out is not None:
+    if out is not None:
         try:
-            args.out.mkdir(parents=True, exist_ok=True)
-            (args.out / "plan.json").write_text(plan.to_json() + "\n")
-            cv2.imwrite(str(args.out / "overlay.png"), overlay(pair.left, plan, rig)[:, :, ::-1])
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "plan.json").write_text(plan.to_json() + "\n")
+            cv2.imwrite(str(out / "overlay.png"), overlay(left, plan, rig)[:, :, ::-1])
         except OSError as exc:
-            raise UserError(f"cannot write to {args.out}: {exc.strerror}") from exc
-        print(f"wrote {args.out / 'plan.json'} and {args.out / 'overlay.png'}")
+            raise UserError(f"cannot write to {out}: {exc.strerror}") from exc
+        print(f"wrote {out / 'plan.json'} and {out / 'overlay.png'}")
     return 0
+
+
+def _sutures(n: int | None, default: int) -> int:
+    n = default if n is None else n
+    if not 1 <= n <= MAX_SUTURES:
+        raise UserError(f"--sutures: must be between 1 and {MAX_SUTURES}, got {n}")
+    return n
+
+
+def _depth_range_m(mm: list[float] | None) -> tuple[float, float]:
+    lo, hi = IMAGE_DEPTH_MM if mm is None else mm
+    if not (0 < lo < hi < 10_000):
+        raise UserError(f"--depth-range: need 0 < MIN_MM < MAX_MM (< 10 m), got {lo:g} {hi:g}")
+    return lo / 1000.0, hi / 1000.0
+
+
+def read_image(path: Path, which: str):
+    """An image file as (H, W, 3) uint8 RGB; UserError naming the file if it cannot be read."""
+    import cv2
+
+    if not path.is_file():
+        raise UserError(f"{path}: {which} image not found")
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise UserError(f"{path}: cannot read the {which} image (not an image file OpenCV reads?)")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def load_stereo_pair(left: Path, right: Path, calib: Path, ros_right: Path | None = None):
+    """(rectified rig, left RGB, right RGB): the images read, checked against the
+    calibration's image size and rectified with it."""
+    from core.calibration import CalibrationError, rectify
+
+    from console.commands.calib import load_calibration
+
+    if ros_right is None:
+        cal = load_calibration(opencv=str(calib))
+    else:
+        cal = load_calibration(ros=(str(calib), str(ros_right)))
+    try:
+        rect = rectify(cal)
+    except (CalibrationError, ValueError) as exc:
+        raise UserError(f"{calib}: cannot rectify this calibration: {exc}") from None
+    L, R = read_image(left, "left"), read_image(right, "right")
+    w, h = cal.image_size
+    for path, img in ((left, L), (right, R)):
+        if img.shape[:2] != (h, w):
+            raise UserError(
+                f"{path}: image is {img.shape[1]}x{img.shape[0]} but the calibration is for "
+                f"{w}x{h} (images from another camera mode, or resized?)"
+            )
+    L, R = rect.apply(L, R)
+    return rect.rig, L, R
