@@ -298,7 +298,7 @@ class CorrectedPSM:
         """The kinematic command the inner arm gets for the desired true pose ``goal``."""
         T = np.asarray(goal, dtype=float)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            return T  # let the inner arm fault on it, with its message
+            return T  # the inner arm rejects it, with its message
         with self._guard:
             window, h, _ = self._sync()
             return self.correction.command_for(window, T, state=h)

@@ -12,9 +12,13 @@ Contracts a controller may rely on:
 * Motion commands are accepted only when the arm is ENABLED and homed; otherwise they raise
   :class:`MotionRejected` and nothing moves. A PAUSED arm refuses motion until
   ``state_command('resume')``: that is how a console pause guarantees zero motion after hold.
-* An impossible request (non-finite pose, not a rotation, outside the workspace, jaw angle
-  out of range) puts the arm in FAULT and raises :class:`RobotFault`; FAULT has no automatic
-  recovery (``disable`` then ``enable`` and ``home``).
+* An invalid goal (non-finite pose, not a rotation, outside the workspace, jaw angle out of
+  range) raises :class:`GoalRejected` naming the problem: the arm holds where it is (as
+  ``hold()``) and stays ENABLED. Safety first: with a needle in tissue the arm must stay
+  put and commandable, not need a disable/enable/home.
+* FAULT is for what the arm really cannot go on from, as a real arm's tracking error (a
+  ``servo_cp`` setpoint beyond the tracking limit): it raises :class:`RobotFault`, and
+  FAULT has no automatic recovery (``disable`` then ``enable`` and ``home``).
 * ``move_cp`` is a joint-space trajectory, as on the dVRK: its path is not a straight line.
   Stream straight Cartesian paths (the insertion twist) with ``servo_cp``.
 * ``hold()`` ends every motion of the arm (and its jaw) at once; a cut-short handle reports
@@ -51,11 +55,17 @@ class CommandRejected(RobotError):
 
 
 class MotionRejected(CommandRejected):
-    """A motion command refused because the arm is not ENABLED (or not homed); nothing moved."""
+    """A motion command refused: the arm is not ENABLED (or not homed), or see
+    :class:`GoalRejected`; nothing new moved."""
+
+
+class GoalRejected(MotionRejected):
+    """A motion command refused for its goal (non-finite, not rigid, outside the workspace,
+    jaw angle out of range): the arm holds where it is and stays ENABLED."""
 
 
 class RobotFault(RobotError):
-    """The request was impossible (non-finite, outside the workspace...): the arm is in FAULT."""
+    """The arm went to FAULT (a tracking error): it needs disable, enable and home."""
 
 
 class StaleData(RobotError):

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from core.geometry import R_to_axis_angle, axis_angle_to_R
 from core.robot import (
     CommandRejected,
+    GoalRejected,
     Jaw,
     MotionHandle,
     MotionOutcome,
@@ -148,15 +149,48 @@ def test_pause_rejects_motion_until_resume():
         (lambda T: np.diag([2.0, 1, 1, 1]) @ T, "rigid"),
     ],
 )
-def test_impossible_goal_faults_without_recovery(make_goal, why):
+@pytest.mark.parametrize("command", ["move_cp", "servo_cp"])
+def test_invalid_goal_is_rejected_and_the_arm_holds_enabled(make_goal, why, command):
+    sim = ready_sim()
+    arm = sim.psms["g1"]
+    T = arm.measured_cp().T
+    h = arm.move_cp(offset(T, [0.01, 0, 0]))
+    jaw = arm.jaw.move_jp(0.5)
+    sim.step()
+    with pytest.raises(GoalRejected, match=why):
+        getattr(arm, command)(make_goal(T))
+    assert arm.operating_state() is OperatingState.ENABLED and arm.fault_reason() is None
+    assert h.outcome() is MotionOutcome.STOPPED and jaw.outcome() is MotionOutcome.STOPPED
+    held = arm.measured_cp().T
+    trace(sim, "g1", 20)
+    np.testing.assert_array_equal(arm.measured_cp().T, held)
+    assert not arm.is_busy()
+    assert arm.move_cp(T).wait()  # carries on at once: no disable / enable / home
+
+
+def test_invalid_goal_while_streaming_stops_the_stream():
+    sim = ready_sim()
+    arm = sim.psms["g2"]
+    T = arm.measured_cp().T
+    arm.servo_cp(offset(T, [0.005, 0, 0]))
+    trace(sim, "g2", 5)
+    with pytest.raises(GoalRejected, match="outside the workspace"):
+        arm.servo_cp(offset(T, [0.0, 0.0, 0.5]))
+    held = arm.measured_cp().T
+    trace(sim, "g2", 50)
+    np.testing.assert_array_equal(arm.measured_cp().T, held)
+    assert arm.operating_state() is OperatingState.ENABLED
+
+
+def test_servo_jump_faults_without_recovery():
     sim = ready_sim()
     arm = sim.psms["g1"]
     T = arm.measured_cp().T
     h = arm.move_cp(offset(T, [0.01, 0, 0]))
     sim.step()
-    with pytest.raises(RobotFault, match=why):
-        arm.move_cp(make_goal(T))
-    assert arm.operating_state() is OperatingState.FAULT and why in arm.fault_reason()
+    with pytest.raises(RobotFault, match="tracking error"):
+        arm.servo_cp(offset(arm.measured_cp().T, [0.0, 0.0, 0.02]))
+    assert arm.operating_state() is OperatingState.FAULT and "tracking error" in arm.fault_reason()
     assert h.outcome() is MotionOutcome.FAULTED
     stopped = arm.measured_cp().T
     trace(sim, "g1", 20)
@@ -172,17 +206,19 @@ def test_impossible_goal_faults_without_recovery(make_goal, why):
     assert arm.move_cp(T).wait()
 
 
-def test_servo_jump_and_bad_jaw_goal_fault():
+@pytest.mark.parametrize("bad", [float("nan"), 3.0, -1.0, "open", []])
+def test_bad_jaw_goal_is_rejected_and_the_jaw_holds(bad):
     sim = ready_sim()
-    g1, g2 = sim.psms["g1"], sim.psms["g2"]
-    with pytest.raises(RobotFault, match="tracking error"):
-        g1.servo_cp(offset(g1.measured_cp().T, [0.0, 0.0, 0.02]))
-    for bad in (float("nan"), 3.0):
-        g2.state_command("disable")
-        g2.state_command("enable")
-        with pytest.raises(RobotFault, match="jaw"):
-            g2.jaw.move_jp(bad)
-    assert g2.operating_state() is OperatingState.FAULT
+    g2 = sim.psms["g2"]
+    h = g2.jaw.move_jp(1.0)
+    sim.driver.sleep(0.3)
+    with pytest.raises(GoalRejected, match="jaw goal"):
+        g2.jaw.move_jp(bad)
+    assert g2.operating_state() is OperatingState.ENABLED and h.outcome() is MotionOutcome.STOPPED
+    held = g2.jaw.measured_js().position[0]
+    sim.driver.sleep(0.3)
+    assert g2.jaw.measured_js().position[0] == held
+    assert g2.jaw.move_jp(0.0).wait()
 
 
 def test_jaw_moves_at_its_speed_limit():

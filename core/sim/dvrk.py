@@ -20,12 +20,13 @@ may pass faster limits (``SimArmConfig``) to reproduce the paper's robot time pe
 * ``servo_cp``: the setpoint chases the latest streamed goal in a straight line under the
   same limits, braking so it stops on the goal (a goal moved behind the moving arm is
   overshot and re-approached, never braked beyond ``a_max``); a goal more than
-  ``servo_max_jump`` (10 mm) away is a fault, like a dVRK tracking error. A ``move_cp``
+  ``servo_max_jump`` (10 mm) away is a FAULT, like a dVRK tracking error. A ``move_cp``
   issued while moving replans from standstill at the current setpoint.
 * ``jaw.move_jp``: constant speed ``jaw_speed`` (1 rad/s) within ``jaw_range``.
 * ``hold`` / ``pause`` / ``disable``: the setpoint stops where it is, at once.
-* FAULT on impossible requests: non-finite or non-rigid goals, goals outside the workspace
-  box (in the base frame), servo jumps, jaw angles out of range. No automatic recovery.
+* Invalid goals (non-finite or non-rigid, outside the workspace box in the base frame, jaw
+  angles out of range) raise ``GoalRejected``: the arm holds and stays ENABLED.
+* FAULT only on a servo jump beyond ``servo_max_jump``. No automatic recovery.
 
 ``measured_cp`` = ``setpoint_cp`` = the kinematic pose (perfect joint tracking); the tool's
 true pose differs by the cable error of ``core.sim.kinematic_error`` and is available to the
@@ -52,6 +53,7 @@ from core.robot import (
     ARM_NAMES,
     Bimanual,
     CommandRejected,
+    GoalRejected,
     JointState,
     MotionOutcome,
     MotionRejected,
@@ -405,6 +407,11 @@ class SimDVRK:
             arm.jaw_handle._outcome = outcome
         arm.jaw_goal, arm.jaw_handle, arm.jaw_v = None, None, 0.0
 
+    def _reject(self, arm: _Arm, reason: str) -> GoalRejected:
+        """Refuse a command for its goal: the arm holds where it is and stays ENABLED."""
+        self._stop(arm, MotionOutcome.STOPPED)
+        return GoalRejected(f"{arm.name}: {reason}; command refused, the arm holds (still ENABLED)")
+
     def _enter_fault(self, arm: _Arm, reason: str) -> RobotFault:
         self._stop(arm, MotionOutcome.FAULTED)
         arm.state, arm.fault = OperatingState.FAULT, reason
@@ -422,7 +429,7 @@ class SimDVRK:
             T = check_pose(goal, what)
             self._check_workspace(T[:3, 3], what)
         except ValueError as exc:
-            raise self._enter_fault(arm, str(exc)) from None
+            raise self._reject(arm, str(exc)) from None
         return T.copy()
 
     def move_cp(self, name: str, goal: Array) -> _Handle:
@@ -485,10 +492,13 @@ class SimDVRK:
         with self._guard:
             arm = self._arm(name)
             self._accepting(arm, "jaw move_jp")
-            a = float(np.asarray(angle_rad, dtype=float).reshape(-1)[0])
             lo, hi = self.config.jaw_range
+            try:
+                a = float(np.asarray(angle_rad, dtype=float).reshape(-1)[0])
+            except (TypeError, ValueError, IndexError):
+                a = float("nan")
             if not (np.isfinite(a) and lo <= a <= hi):
-                raise self._enter_fault(
+                raise self._reject(
                     arm, f"jaw goal {angle_rad!r} rad is outside {lo}..{hi} rad or not finite"
                 )
             if arm.jaw_handle is not None:
