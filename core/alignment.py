@@ -86,7 +86,9 @@ class AlignmentConfig:
     top_threshold_m: float = 0.0008  # RANSAC inlier band of the wound top plane
     pad_threshold_m: float = 0.0015  # ... of the pad plane (seen farther and more obliquely)
     line_threshold_m: float = 0.0008  # ... of the centre line, in the top plane
-    iterations: int = 150  # at >= 50 % inliers a 3-point sample misses 150 times with p < 1e-8
+    # At >= 50 % inliers a 3-point sample misses 150 times with p < 1e-8; with more inliers
+    # the fit stops earlier at the same p (adaptive RANSAC, see core.fitting).
+    iterations: int = 150
     max_fit_points: int = 20000  # seeded random subsample above this (keeps RANSAC ~50 ms)
     # W is read off the (q, 1-q) quantiles of the surface points across the wound and
     # rescaled by 1 / (1 - 2q): the top face projects to a near-uniform distribution over

@@ -27,6 +27,10 @@ IndexArray = NDArray[np.intp]
 _CHUNK_ELEMS = 1_000_000
 # Hypotheses are ranked on at most this many points (see _score_set).
 _SCORE_POINTS = 4000
+# Hypotheses are scored this many at a time, checking after each batch whether enough have
+# been (see _msac_select), at a chance below _MISS_PROBABILITY of missing every good sample.
+_ADAPTIVE_CHUNK = 8
+_MISS_PROBABILITY = 1e-8
 # Refit-then-reselect rounds after RANSAC (converges in 1-2 for inlier sets this size).
 _REFINE_ROUNDS = 3
 
@@ -175,7 +179,7 @@ def fit_plane_ransac(
     def residuals(i0: int, i1: int) -> Array:
         return np.abs(S @ normals[i0:i1].T - offsets[i0:i1]).T
 
-    best = _msac_select(residuals, len(normals), len(S), threshold_m)
+    best = _msac_select(residuals, len(normals), len(S), threshold_m, 3)
     d = np.abs((P - anchors[best]) @ normals[best])
     inliers = np.flatnonzero(d <= threshold_m)
     for _ in range(_REFINE_ROUNDS):
@@ -229,7 +233,7 @@ def fit_line_ransac(
         sq = np.einsum("hnk,hnk->hn", R, R) - t * t
         return np.sqrt(np.maximum(sq, 0.0))
 
-    best = _msac_select(residuals, len(dirs), len(S), threshold)
+    best = _msac_select(residuals, len(dirs), len(S), threshold, 2)
     line = LineFit(anchors[best], dirs[best], np.arange(0), 0.0)
     inliers = np.flatnonzero(point_line_distance(P, line) <= threshold)
     for _ in range(_REFINE_ROUNDS):
@@ -261,16 +265,40 @@ def _score_set(P: Array, rng: np.random.Generator) -> Array:
     return P[rng.choice(len(P), size=_SCORE_POINTS, replace=False)]
 
 
-def _msac_select(residuals, n_hyp: int, n_pts: int, threshold: float) -> int:
-    """Index of the hypothesis with the lowest MSAC cost sum(min(r^2, t^2))."""
+def _msac_select(residuals, n_hyp: int, n_pts: int, threshold: float, sample_size: int) -> int:
+    """Index of the hypothesis with the lowest MSAC cost sum(min(r^2, t^2)) among the first
+    ones scored, stopping once enough have been (the adaptive RANSAC rule).
+
+    With w the inlier fraction of the best hypothesis so far (a lower bound on the true
+    one), k hypotheses all miss an all-inlier sample with probability (1 - w^m)^k; scoring
+    stops when that falls below ``_MISS_PROBABILITY``. On a pad seen at 80 % inliers that is
+    ~25 of the plane's 3-point samples instead of all of them. The hypotheses are drawn
+    beforehand either way, so the generator's stream (and reproducibility) is unchanged.
+    """
     t2 = threshold * threshold
-    chunk = max(1, _CHUNK_ELEMS // max(n_pts, 1))
-    costs = np.empty(n_hyp)
+    chunk = max(1, min(_ADAPTIVE_CHUNK, _CHUNK_ELEMS // max(n_pts, 1)))
+    costs = np.full(n_hyp, np.inf)
+    support = np.zeros(n_hyp, dtype=np.intp)
     for i0 in range(0, n_hyp, chunk):
         i1 = min(n_hyp, i0 + chunk)
         r = residuals(i0, i1)
         costs[i0:i1] = np.minimum(r * r, t2).sum(axis=1)
+        support[i0:i1] = np.count_nonzero(r <= threshold, axis=1)
+        w = support[int(np.argmin(costs[:i1]))] / max(n_pts, 1)
+        if i1 >= _needed_hypotheses(w, sample_size):
+            break
     return int(np.argmin(costs))
+
+
+def _needed_hypotheses(w: float, m: int) -> float:
+    """Samples of m points needed so that all miss the inliers (fraction w) with probability
+    below ``_MISS_PROBABILITY``."""
+    p_good = w**m
+    if p_good >= 1.0:
+        return 1.0
+    if p_good <= 0.0:
+        return np.inf
+    return float(np.log(_MISS_PROBABILITY) / np.log1p(-p_good))
 
 
 def _principal_axes(P: Array) -> tuple[Array, Array, Array]:

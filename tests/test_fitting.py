@@ -145,3 +145,19 @@ def test_line_ransac_recovers_line_despite_outliers(direction, seed, dims):
 def test_line_ransac_rejects_bad_input(points, message):
     with pytest.raises(ValueError, match=message):
         fit_line_ransac(points, 0.001, 50, np.random.default_rng(0))
+
+
+def test_adaptive_ransac_stops_early_only_when_inliers_are_many():
+    from core.fitting import _needed_hypotheses
+
+    # (1 - w^m)^k < 1e-8: 3-point samples at 50 % inliers need ~138, at 90 % ~15.
+    assert 130 < _needed_hypotheses(0.5, 3) < 145
+    assert 10 < _needed_hypotheses(0.9, 3) < 20
+    assert _needed_hypotheses(0.0, 3) == np.inf and _needed_hypotheses(1.0, 2) == 1.0
+    # A plane holding only a quarter of the points is still found (no early stop there).
+    rng = np.random.default_rng(5)
+    n_true = normalize(np.array([0.2, -0.3, 1.0]))
+    P = np.vstack([_plane_points(rng, n_true, np.zeros(3), 250, 0.0002), rng.uniform(-0.05, 0.05, (750, 3))])
+    fit = fit_plane_ransac(P, 0.001, 2000, np.random.default_rng(0))
+    assert abs(abs(fit.normal @ n_true) - 1.0) < 1e-4
+    assert np.isin(np.arange(250), fit.inliers).mean() > 0.97
