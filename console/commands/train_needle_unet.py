@@ -18,13 +18,13 @@ from console.errors import UserError
 
 def register(add) -> None:
     p = add("train", "needle-unet", "train the needle segmentation U-Net on rendered scenes")
-    p.add_argument("--scenes", type=int, default=400, help="training scenes to render (default 400)")
-    p.add_argument("--eval-scenes", type=int, default=30, help="held-out scenes per test set")
-    p.add_argument("--steps", type=int, default=3000, help="optimiser steps (default 3000)")
+    p.add_argument("--scenes", type=int, default=240, help="training scenes to render (default 240)")
+    p.add_argument("--eval-scenes", type=int, default=20, help="held-out scenes per test set")
+    p.add_argument("--steps", type=int, default=1600, help="optimiser steps (default 1600)")
     p.add_argument("--batch", type=int, default=8, help="images per step (default 8)")
     p.add_argument("--base", type=int, default=8, help="U-Net base channels (default 8)")
     p.add_argument("--levels", type=int, default=3, help="U-Net poolings (default 3)")
-    p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate")
+    p.add_argument("--lr", type=float, default=4e-3, help="peak learning rate")
     p.add_argument("--crop", type=int, default=128, help="training crop size, px (default 128)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0,
