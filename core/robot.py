@@ -24,7 +24,8 @@ Contracts a controller may rely on:
 * ``hold()`` ends every motion of the arm (and its jaw) at once; a cut-short handle reports
   :attr:`MotionOutcome.STOPPED`.
 * Reads raise :class:`StaleData` instead of returning old values when the backend has lost
-  its feed (a real arm whose state stream stopped).
+  its feed (a real arm whose state stream stopped, a simulator whose real-time driver
+  stopped stepping: see :class:`StepWatch`). ``hold()`` and state queries still answer.
 * Time is not read from a clock: a :class:`TimeDriver` decides what ``MotionHandle.wait()``
   does (simulated fast-forward in headless runs, real time in the console, the real arm's
   own clock on hardware).
@@ -159,6 +160,21 @@ class TimeDriver(Protocol):
 
     def wait_until(self, done: Callable[[], bool], timeout_s: float | None = None) -> bool:
         """Let time pass until ``done()``; False if ``timeout_s`` passed first."""
+        ...
+
+
+@runtime_checkable
+class StepWatch(Protocol):
+    """A :class:`TimeDriver` that can tell how long it has not advanced the backend.
+
+    A real-time driver's thread can die or stall; the arm's state then stops changing and
+    reads would return old values as if current. A backend given such a driver raises
+    :class:`StaleData` from its reads once this passes its limit. The seconds are the
+    driver's own (wall) clock: ``core`` has none.
+    """
+
+    def seconds_since_step(self) -> float:
+        """Seconds since the driver last advanced the backend (0 while it steps on time)."""
         ...
 
 

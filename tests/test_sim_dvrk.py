@@ -16,10 +16,12 @@ from core.robot import (
     OperatingState,
     PSM,
     RobotFault,
+    StaleData,
+    StepWatch,
     TimeDriver,
 )
 from core.sim import kinematic_error as ke
-from core.sim.dvrk import SimArmConfig, SimDVRK
+from core.sim.dvrk import FastForward, SimArmConfig, SimDVRK
 
 
 def ready_sim(seed=0, **kw):
@@ -374,3 +376,55 @@ def test_servo_limits_hold_for_any_streamed_goals(stream):
     assert np.max(acc, initial=0.0) <= cfg.a_max * (1 + 1e-6)
     w = [R_to_axis_angle(Ts[i + 1, :3, :3] @ Ts[i, :3, :3].T)[1] for i in range(len(Ts) - 1)]
     assert max(w) / sim.tick_s <= cfg.w_max * (1 + 1e-6)
+
+
+class _WatchedDriver:
+    """A time driver that reports how long ago it stepped (as a real-time thread would)."""
+
+    def __init__(self, sim):
+        self.ff = FastForward(sim)
+        self.age_s = 0.0
+
+    def now_s(self):
+        return self.ff.now_s()
+
+    def sleep(self, duration_s):
+        self.ff.sleep(duration_s)
+
+    def wait_until(self, done, timeout_s=None):
+        return self.ff.wait_until(done, timeout_s)
+
+    def seconds_since_step(self):
+        return self.age_s
+
+
+def test_reads_raise_stale_data_when_a_watched_driver_stops_stepping():
+    sim = ready_sim(stale_after_s=0.2)
+    assert isinstance(sim.driver, FastForward) and not isinstance(sim.driver, StepWatch)
+    driver = _WatchedDriver(sim)
+    sim.driver = driver
+    assert isinstance(driver, StepWatch)
+    arm = sim.psms["g1"]
+    reads = (arm.measured_cp, arm.setpoint_cp, arm.jaw.measured_js, arm.jaw.setpoint_js)
+    driver.age_s = 0.19
+    for read in reads:
+        read()
+    for age in (0.21, float("inf"), float("nan")):
+        driver.age_s = age
+        for read in reads:
+            with pytest.raises(StaleData, match="stopped stepping"):
+                read()
+        arm.hold()  # the safety action and the state still answer
+        assert arm.operating_state() is OperatingState.ENABLED and not arm.is_busy()
+    driver.age_s = 0.0
+    assert arm.measured_cp().t_s == sim.time_s
+
+
+def test_fast_forward_never_goes_stale():
+    sim = ready_sim(stale_after_s=1e-9)
+    arm = sim.psms["g2"]
+    sim.driver.sleep(5.0)
+    arm.measured_cp()
+    arm.jaw.measured_js()
+    with pytest.raises(ValueError, match="stale_after_s"):
+        SimDVRK(np.random.default_rng(0), stale_after_s=0.0)

@@ -60,6 +60,8 @@ from core.robot import (
     OperatingState,
     PoseStamped,
     RobotFault,
+    StaleData,
+    StepWatch,
     TimeDriver,
     check_pose,
 )
@@ -226,6 +228,12 @@ class SimDVRK:
     :meth:`ready` enables and homes both. ``driver`` defaults to :class:`FastForward`; a
     real-time driver steps :meth:`step` from its thread while holding the same lock that
     is passed here as ``guard`` (``SimDVRK(rng, guard=rt.lock, driver=rt)``).
+
+    A driver that is also a :class:`~core.robot.StepWatch` is watched: pose and jaw reads
+    raise :class:`~core.robot.StaleData` once it has not stepped for ``stale_after_s``
+    (default 0.5 s: 50 missed 100 Hz ticks, beyond the scheduling hiccups of a loaded
+    machine, well before an operator would act on a frozen view). ``FastForward`` steps
+    on demand, so it never goes stale.
     """
 
     def __init__(
@@ -238,9 +246,13 @@ class SimDVRK:
         error_params: dict[str, ke.KinematicErrorParams] | None = None,
         guard: ContextManager | None = None,
         driver: TimeDriver | None = None,
+        stale_after_s: float = 0.5,
     ) -> None:
         if not tick_s > 0:
             raise ValueError(f"tick_s must be positive, got {tick_s}")
+        if not stale_after_s > 0:
+            raise ValueError(f"stale_after_s must be positive, got {stale_after_s}")
+        self.stale_after_s = float(stale_after_s)
         self.config = config
         self.tick_s = float(tick_s)
         self._rng = rng
@@ -265,10 +277,30 @@ class SimDVRK:
             T = check_pose(self._T_base_home[n], f"{n} home pose")
             self._check_workspace(T[:3, 3], f"{n} home pose")
             self._arms[n] = _Arm(n, T.copy(), ke.initial_state(self.error_params[n], T[:3, 3]))
-        self.driver: TimeDriver = driver if driver is not None else FastForward(self)
+        self.driver = driver if driver is not None else FastForward(self)
         self.psms = {n: SimPSM(self, n) for n in ARM_NAMES}
 
     # ----------------------------------------------------------------- frames and truth
+    @property
+    def driver(self) -> TimeDriver:
+        return self._driver
+
+    @driver.setter
+    def driver(self, driver: TimeDriver) -> None:
+        self._driver = driver
+        self._watch = driver if isinstance(driver, StepWatch) else None
+
+    def check_fresh(self, name: str) -> None:
+        """Raise :class:`StaleData` if a watched driver has stopped stepping (see class doc)."""
+        if self._watch is None:
+            return
+        age = self._watch.seconds_since_step()
+        if not age <= self.stale_after_s:  # also a NaN age
+            raise StaleData(
+                f"{name}: no state update for {age:.2f} s (limit {self.stale_after_s:.2f} s): "
+                "the time driver has stopped stepping"
+            )
+
     @property
     def time_s(self) -> float:
         return self._t_s
@@ -557,12 +589,14 @@ class SimJaw:
         self._sim, self._name = sim, name
 
     def measured_js(self) -> JointState:
+        self._sim.check_fresh(self._name)
         return self._sim.read(
             self._name,
             lambda a: JointState(np.array([a.jaw]), np.array([a.jaw_v]), self._sim.time_s),
         )
 
     def setpoint_js(self) -> JointState:
+        self._sim.check_fresh(self._name)
         return self._sim.read(
             self._name,
             lambda a: JointState(
@@ -591,6 +625,7 @@ class SimPSM:
         return self._jaw
 
     def measured_cp(self) -> PoseStamped:
+        self._sim.check_fresh(self._name)
         return self._sim.read(self._name, lambda a: PoseStamped(a.T_sp.copy(), self._sim.time_s))
 
     def setpoint_cp(self) -> PoseStamped:
