@@ -50,9 +50,9 @@ from core.sim.truth import needle_truth
 from core.sim.world import JAW_TIP_M, make_scene, rig_from_camera
 from core.sim.world_state import WorldState, initial_world, with_grippers
 
-# Modelled compute time of one stereo measurement of the needle (s). Measured median of the
-# stitch2 pipeline per stereo pair on this 2-core CPU, rounded up (see the module README).
-PERCEPTION_S_PER_FRAME = 0.4
+# Modelled compute time of one stereo measurement of the needle (s): the stitch2 pipeline
+# measured 0.10-0.12 s per stereo pair on this 2-core CPU (one thread), rounded up.
+PERCEPTION_S_PER_FRAME = 0.15
 # Modelled compute time of the suture plan (stereo + segmentation + RANSAC), s.
 PLANNING_S = 2.0
 # A person's correction in a take-over (the scripted supervisor), s.
@@ -234,6 +234,8 @@ class _Progress:
     grasp: ph.GraspResult | None = None
     insertion: ph.InsertionResult | None = None
     extracted: bool | None = None
+    extract_failure: str = ""
+    extract_pivot_err: float = 0.0
     pull_start: Array | None = None
     pull_m: float = 0.0
     cinch_reason: str = ""
@@ -658,6 +660,10 @@ class SutureRun:
             self.world, prog.grasp = ph.close_jaw(self.world, arm, T[arm])
             if prog.sub.phase == "EXTRACTION" and prog.grasp.caught:
                 self.world = ph.catch_thread_on_grasp(self.world, arm)
+                # The twist-out pivot rides with g2 from here: where it truly is.
+                pivot = (T[arm] @ prog.sub.info["pivot_tool"])[:3]
+                prog.extract_pivot_err = float(np.linalg.norm(
+                    np.cross(pivot - self.world.needle.center, self.world.needle.normal)))
         elif ev == "release":
             self.world = ph.open_jaw(self.world, arm, T[arm])
             if prog.sub.phase == "INSERTION":
@@ -681,7 +687,8 @@ class SutureRun:
         elif ev == "let_go_thread":
             self.world = ph.let_go_thread(self.world, arm)
         elif ev == "extract":
-            self.world, prog.extracted = ph.extract(self.world, arm)
+            self.world, prog.extract_failure = ph.extract(self.world, arm, prog.extract_pivot_err)
+            prog.extracted = not prog.extract_failure
             prog.pull_start = T[arm][:3, 3].copy()
         elif ev == "cinch":
             prog.pull_m = float(np.linalg.norm(T[arm][:3, 3] - prog.pull_start)) if prog.pull_start is not None else 0.0
@@ -719,7 +726,9 @@ class SutureRun:
             if self.world.thread.caught_on:
                 return "T", f"thread caught on {self.world.thread.caught_on} with the needle"
             if not prog.extracted:
-                return "M", "the needle slipped from g2 during extraction"
+                # The grasp held but the twist-out, planned from the estimate, failed: the
+                # paper counts pose-estimate failures at extraction as missed grasps.
+                return "M", f"extraction: {prog.extract_failure or 'not done'}"
             if prog.cinch_reason:
                 return "T", f"cinch failed: {prog.cinch_reason}"
         if phase is Phase.HANDOVER:

@@ -356,7 +356,8 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
         T_hand = tool_for_needle(T_cinch, translate(T_n, T_cinch[:3, 3] - T_grasp[:3, 3]),
                                  make_T(T_n[:3, :3], nxt[:3, 3] + p.handover_height_m * nxt[:3, 2]))
         steps.append(Step("needle to the handover position", (Move("g2", T_hand),)))
-    return SubtaskPlan("EXTRACTION", i, tuple(steps), pivot_left=pivot, pull_m=D_i)
+    return SubtaskPlan("EXTRACTION", i, tuple(steps), pivot_left=pivot, pull_m=D_i,
+                       info={"pivot_tool": invert_T(T_grasp) @ np.append(pivot, 1.0)})
 
 
 def _arc_angle(est: NeedlePose, point: Array) -> float:

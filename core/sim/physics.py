@@ -43,6 +43,9 @@ closes on the needle tip with the thread behind the needle, the thread is caught
 with the needle (a tangle) if it lies within ``JAW_CAPTURE_HALF_M + THREAD_CATCH_M`` of the
 needle plane, else it ends crossed under the needle (a cross-stitch); both are thread errors.
 
+Extraction (``extract``): the needle is out if the jaw holding it twisted it about a pivot
+within ``INSERT_PIVOT_TOL_M`` of its true centre and no part of it is left inside the ridge.
+
 Cinching and closure (``cinch``). A stitch forms when the needle is out and the pull reaches
 ``CINCH_MIN_FRACTION`` of the planned D_i with a clean thread. It closes the wound gap at its
 site if the bite is level (entry and exit heights within ``close_height_tol`` = H / 10 of
@@ -379,11 +382,19 @@ def untangle(world: WorldState) -> WorldState:
 # --- extraction, cinching, closure -------------------------------------------------------------
 
 
-def extract(world: WorldState, arm: str) -> tuple[WorldState, bool]:
-    """After ``arm`` twisted the needle out: out if that jaw held it and it left the ridge."""
+def extract(world: WorldState, arm: str, pivot_err_m: float) -> tuple[WorldState, str]:
+    """After ``arm`` twisted the needle out and pulled: '' if it is out, else why not.
+
+    ``pivot_err_m``: how far the twist's commanded pivot truly was from the needle's centre
+    (as for the insertion, a twist about another point drags the needle through the tissue).
+    """
     if world.holder != arm:
-        return world, False
-    return world, _extracted(world)
+        return world, f"{arm} does not hold the needle"
+    if pivot_err_m > INSERT_PIVOT_TOL_M:
+        return world, "the twist-out dragged the needle off its arc through the tissue"
+    if not _extracted(world):
+        return world, "the needle is still in the tissue after the twist-out"
+    return world, ""
 
 
 def cinch(world: WorldState, suture: int, pull_m: float, planned_m: float) -> tuple[WorldState, Stitch | None, str]:
