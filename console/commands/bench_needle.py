@@ -182,6 +182,11 @@ def _summary(rows: list[dict]) -> dict:
                 "tip_error_mm_median": _stats([r["tip"] for r in g])["median"]}
             for b, g in sorted(groups.items(), key=lambda kv: float(kv[0].split("-")[0]))
         }
+    out["scenes"] = [
+        {k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()
+         if k not in ("measurements_ms", "stages_ms", "timings_ms")}
+        for r in rows
+    ]
     reasons = [r.get("reason") for r in rows if not r["found"]]
     if reasons:
         out["not_found_reasons"] = {x: reasons.count(x) for x in set(reasons)}

@@ -208,6 +208,14 @@ def fit_needle_circle(
     return circle_from_angles(c, n, r, np.arctan2(d @ e2, d @ e1), len(points), len(inl), rms)
 
 
+def circle_distance(points: Array, c: Array, n: Array, r: float) -> Array:
+    """(N,) 3D distances of (N, 3) points to the circle (centre c, unit normal n, radius r)."""
+    d = np.asarray(points, dtype=float) - c
+    h = d @ n
+    radial = np.linalg.norm(d - np.outer(h, n), axis=1) - r
+    return np.sqrt(h * h + radial * radial)
+
+
 def circle_at(c: Array, n: Array, r: float, t: float) -> Array:
     """The point at angle ``t`` (radians, in ``plane_basis(n)``) of a 3D circle."""
     e1, e2 = plane_basis(n)
@@ -344,6 +352,8 @@ def stereo_skeleton_refine(
     uv_right: Array,
     intrinsics: Intrinsics,
     baseline_m: float,
+    points: Array | None = None,
+    px_per_m: float = 0.0,
     iterations: int = 12,
 ) -> tuple[Array, Array, Array]:
     """Centre and normal whose projections best follow both images' skeleton pixels.
@@ -353,6 +363,10 @@ def stereo_skeleton_refine(
     images. Each skeleton pixel is paired with its nearest point on the projected circle and
     the residual is its distance to the circle's projected tangent there (point-to-tangent,
     as in ICP), Huber-weighted; Gauss-Newton on centre and normal, radius known.
+
+    A needle facing the camera tilts its image only to second order, so the pointcloud's
+    depth is kept in the cost too: ``points`` (the fit's inliers) add their 3D distance to
+    the circle, times ``px_per_m`` (image noise over depth noise), as residuals in pixels.
     Returns (centre, normal, the left pixels' angles about the centre in ``plane_basis``).
     """
     K = intrinsics
@@ -363,6 +377,7 @@ def stereo_skeleton_refine(
     offset[len(uv_l):, 0] = baseline_m
     t_dense = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
     h = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
+    Q = None if points is None or px_per_m <= 0 else _subsample(points, _MAX_PIXELS)
     for _ in range(iterations):
         e1, e2 = plane_basis(n)
         P = c + radius * (np.outer(np.cos(t_dense), e1) + np.outer(np.sin(t_dense), e2))
@@ -387,7 +402,13 @@ def stereo_skeleton_refine(
             du = K.fx * (T[..., 0] * Z - X[..., 0] * T[..., 2])
             dv = K.fy * (T[..., 1] * Z - X[..., 1] * T[..., 2])
             norm = np.maximum(np.hypot(du, dv), 1e-18)
-            return ((uv[:, 0] - u) * -dv + (uv[:, 1] - v) * du) / norm
+            img = ((uv[:, 0] - u) * -dv + (uv[:, 1] - v) * du) / norm
+            if Q is None:
+                return img
+            d = Q[None] - (c + deltas[:, :3])[:, None, :]
+            hh = np.einsum("dkj,dj->dk", d, nn)
+            radial = np.linalg.norm(d - hh[..., None] * nn[:, None, :], axis=2) - radius
+            return np.concatenate([img, px_per_m * np.sqrt(hh * hh + radial * radial)], axis=1)
 
         R = residuals(np.vstack([np.zeros(5), np.diag(h)]))
         r0 = R[0]

@@ -40,6 +40,7 @@ from core.camera import StereoRig
 from core.geometry import Array
 from core.needle.circle_fit import (
     CircleMeasurement,
+    circle_distance,
     circle_from_angles,
     complete_arc,
     fit_needle_circle,
@@ -429,8 +430,11 @@ def measure_needle(
     if cfg.stereo_refine and cfg.radius_m is not None:
         uv_l = _pixels(sample if cfg.skeleton else skeletonize_mask(lmask), rois.left)
         uv_r = _pixels(skeletonize_mask(rmask), rois.right)
+        inliers = P[circle_distance(P, fit.center, fit.normal, fit.radius_m) <= cfg.plane_threshold_m]
+        # Image and depth residuals in the same unit: half a pixel in the image against half
+        # a pixel of disparity, which is z^2 / (f b) / 2 metres of depth.
         c, n, angles = stereo_skeleton_refine(fit.center, fit.normal, fit.radius_m, uv_l, uv_r,
-                                              K, rig.baseline_m)
+                                              K, rig.baseline_m, inliers, K.fx * rig.baseline_m / z**2)
         fit = circle_from_angles(c, n, fit.radius_m, angles, fit.n_points, fit.n_inliers, fit.rms_m)
         sw.lap("stereo_refine")
     origin = rois.left[:2]
