@@ -319,12 +319,13 @@ def insert(world: WorldState, suture: int, tool_path: list[Array], pivot_world: 
     c_twist = (tool_path[min(twist_index, len(tool_path) - 1)] @ world.T_tool_needle)[:3, 3]
     pivot_err = float(np.linalg.norm((pivot_world - c_twist)[[0, 2]]))
     h_err = float(entry[2] - H / 2.0)
+    # A misaligned needle fails whatever else goes wrong with it: alignment is checked first.
     checks = [
+        (plane_err <= INSERT_PLANE_TOL_RAD, "needle plane not across the wound", True),
+        (tilt_err <= INSERT_TILT_TOL_RAD, "needle tilt wrong for the wall", True),
         (exit_ is not None, "the tip never came out of the +x wall", False),
         (WALL_MARGIN_M <= entry[2] <= H - WALL_MARGIN_M, "entry outside the wall", False),
         (exit_ is None or WALL_MARGIN_M <= exit_[2] <= H - WALL_MARGIN_M, "exit outside the wall", False),
-        (plane_err <= INSERT_PLANE_TOL_RAD, "needle plane not across the wound", True),
-        (tilt_err <= INSERT_TILT_TOL_RAD, "needle tilt wrong for the wall", True),
         (abs(h_err) <= insert_height_tol(H), "tip at the wrong height", False),
         (pivot_err <= INSERT_PIVOT_TOL_M, "twist dragged the needle off its arc", False),
     ]
