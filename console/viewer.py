@@ -173,7 +173,7 @@ class Viewer:
         sc = self._server.scene
         sc.set_up_direction("+z")
         cam = self._server.initial_camera  # the wound is ~7 cm long: look at it from the camera side
-        cam.position, cam.look_at = (0.0, -0.16, 0.13), (0.0, 0.0, 0.005)
+        cam.position, cam.look_at = (0.0, -0.10, 0.085), (0.0, 0.0, 0.005)
         cam.near, cam.far = 0.005, 5.0
         h = self._h
         h["scene"] = sc.add_point_cloud("/scene/cloud", _one_point(), _SCENE_DEFAULT, point_size=0.0005, visible=False)
