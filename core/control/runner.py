@@ -413,7 +413,7 @@ class SutureRun:
         return new
 
     def status(self) -> RunStatus:
-        w = self.world
+        w = self._synced()  # the grippers (and a held needle) where they are right now
         robot = {}
         for name in ("g1", "g2"):
             psm = self.robot.arm(name)
