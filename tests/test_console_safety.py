@@ -38,7 +38,7 @@ def test_no_motion_without_an_approval_of_that_plan(tmp_path):
         assert run.motions == []
         approve(c)
         # suture 1 runs, then suture 2 waits for its own approval: no motion meanwhile
-        s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL" and s["suture"] == 2)
+        wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL" and s["suture"] == 2)
         n = len(run.motions)
         assert n > 0 and all(ok for _, ok in run.motions)
         time.sleep(0.3)

@@ -11,7 +11,7 @@ import pytest
 from console.cli import main
 from core.calibration import parse_opencv_yaml, rectify
 from core.geometry import transform_points
-from core.scenario import CameraConfig, Scenario, parse_scenario
+from core.scenario import Scenario, parse_scenario
 from core.sim.render import add_sensor_noise, render_clean, render_stereo
 from core.sim.scene import Gripper, Label, Needle
 from core.sim.world import gripper_capsules, grasp_needle, make_scene, needle_tangent, rig_from_camera

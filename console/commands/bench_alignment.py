@@ -15,7 +15,6 @@ time of the planner alone (rendering excluded).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -73,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from console.commands.plan import planner_for, render_scenario
-    from console.commands.render import load_scenario
+    from console.files import load_scenario, write_json
     from console.errors import UserError
     from core.alignment import AlignmentError
 
@@ -137,9 +136,5 @@ def run(args: argparse.Namespace) -> int:
     for r in refused[:5]:
         print(f"  refused seed {r['seed']}: {r['reason']}")
     if args.json_out is not None:
-        try:
-            args.json_out.parent.mkdir(parents=True, exist_ok=True)
-            args.json_out.write_text(json.dumps(result, indent=1) + "\n")
-        except OSError as exc:
-            raise UserError(f"cannot write {args.json_out}: {exc.strerror}") from exc
+        write_json(args.json_out, result)
     return 0

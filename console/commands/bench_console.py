@@ -18,13 +18,13 @@ Then it resumes and waits for the next random moment.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
 from pathlib import Path
 
 from console.errors import UserError
+from console.files import write_json
 
 
 def register(add) -> None:
@@ -192,6 +192,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"motion after hold: {result['motion_after_hold_m']:.3g} m, jaw "
           f"{result['jaw_motion_after_hold_rad']:.3g} rad over {result['pauses']} pauses (must be 0)")
     if args.json_out:
-        Path(args.json_out).write_text(json.dumps(result, indent=2))
+        write_json(args.json_out, result)
     ok = result["pauses"] > 0 and result["motion_after_hold_m"] == 0.0 and result["jaw_motion_after_hold_rad"] == 0.0
     return 0 if ok else 1

@@ -8,12 +8,12 @@ compared with the desired one. Prints a table and writes JSON with ``--json OUT`
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 from console.errors import UserError
+from console.files import write_json
 
 
 def register(add) -> None:
@@ -128,7 +128,6 @@ def run(args: argparse.Namespace) -> int:
     print("paper's target: about 0.5 mm residual after RNN calibration (Hwang et al. 2020)")
     if args.json:
         out = {"moves_per_arm": args.moves, "seed": args.seed, "arms": results}
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=2))
+        write_json(args.json, out)
         print(f"wrote {args.json}")
     return 0

@@ -11,9 +11,7 @@ Two workloads, because the renderer caches the static phantom:
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 
 def register(add) -> None:
@@ -59,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from console.commands.render import load_scenario
+    from console.files import load_scenario, write_json
     from console.errors import UserError
     from core.sim.render import add_sensor_noise, render_clean
     from core.sim.world import make_scene, rig_from_camera
@@ -114,16 +112,14 @@ def run(args: argparse.Namespace) -> int:
         "other work shares the cores)"
     )
     if args.json_out:
-        Path(args.json_out).write_text(
-            json.dumps(
-                {
-                    "image_size": [K.width, K.height],
-                    "repeats": args.repeats,
-                    "target_median_ms": target,
-                    "median_ms": headline,
-                    "workloads": summary,
-                },
-                indent=2,
-            )
+        write_json(
+            args.json_out,
+            {
+                "image_size": [K.width, K.height],
+                "repeats": args.repeats,
+                "target_median_ms": target,
+                "median_ms": headline,
+                "workloads": summary,
+            },
         )
     return 0

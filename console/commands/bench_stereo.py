@@ -13,7 +13,6 @@ Two sets:
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -123,7 +122,7 @@ def bench_rendered(base, n: int, seed: int) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.commands.render import load_scenario
+    from console.files import load_scenario, write_json
     from console.errors import UserError
 
     if args.scenarios < 0:
@@ -145,9 +144,5 @@ def run(args: argparse.Namespace) -> int:
         row(f"rendered x{args.scenarios} (median)", rendered)
         print(f"  wound top depth error, median of scene medians: {rendered['wound_depth_error_mm']:.3f} mm")
     if args.json_out is not None:
-        try:
-            args.json_out.parent.mkdir(parents=True, exist_ok=True)
-            args.json_out.write_text(json.dumps(result, indent=1) + "\n")
-        except OSError as exc:
-            raise UserError(f"cannot write {args.json_out}: {exc.strerror}") from exc
+        write_json(args.json_out, result)
     return 0

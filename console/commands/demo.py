@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from console.errors import UserError
+from console.files import load_scenario
 
 DEFAULT_DB = "runs/stitch.db"
 
@@ -43,20 +44,6 @@ def _check_port(host: str, port: int, what: str) -> None:
             ) from exc
 
 
-def _load_scenario(path: str | None):
-    from core.scenario import ScenarioError, parse_scenario, scenario_from_dict
-
-    if path is None:
-        return scenario_from_dict(None)
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"--scenario {path}: no such file")
-    try:
-        return parse_scenario(p.read_text())
-    except ScenarioError as exc:
-        raise UserError(f"{path}: {exc}") from exc
-
-
 def run(args: argparse.Namespace) -> int:
     import dataclasses
     import math
@@ -66,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
 
     from console.app import ConsoleConfig, build_simulated_run, create_app
 
-    scenario = _load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario)
     if args.seed is not None:
         if not 0 <= args.seed <= 2**31 - 1:
             raise UserError(f"--seed: must be between 0 and {2**31 - 1}, got {args.seed}")

@@ -137,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         if args.depth_range is not None:
             raise UserError("--depth-range is for your own images (a scenario sets its own)")
-        from console.commands.render import load_scenario
+        from console.files import load_scenario
 
         scenario = load_scenario(args.scenario)
         seed = scenario.seed if args.seed is None else args.seed

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from console.errors import UserError
+from console.files import load_scenario
 
 LEGEND = {
     0: "background (nothing hit)",
@@ -41,25 +42,6 @@ def register(add) -> None:
     p.add_argument("--out", required=True, help="output folder (created if missing)")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.set_defaults(func=run)
-
-
-def load_scenario(path: str | None):
-    """Read and validate a scenario file; a bad file is a UserError naming file and key."""
-    from core.scenario import Scenario, ScenarioError, parse_scenario
-
-    if path is None:
-        return Scenario()
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise UserError(f"{p}: scenario file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{p}: cannot read the scenario ({exc})") from None
-    try:
-        return parse_scenario(text)
-    except ScenarioError as exc:
-        raise UserError(f"{p}: {exc}") from None
 
 
 def truth_json(truth, rig) -> dict:
