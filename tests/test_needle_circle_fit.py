@@ -128,7 +128,8 @@ def test_stereo_skeleton_refinement_recovers_the_circle(p):
     uv_r = K.project(P - [0.06, 0, 0]) + rng.normal(size=(300, 2)) * 0.3
     c0 = c + rng.normal(size=3) * 0.001  # a pointcloud fit about a millimetre off
     n0 = n + rng.normal(size=3) * 0.05
-    c1, n1, angles = stereo_skeleton_refine(c0, n0 / np.linalg.norm(n0), radius, uv_l, uv_r, K, 0.06)
+    c1, n1, angles, misfit = stereo_skeleton_refine(c0, n0 / np.linalg.norm(n0), radius, uv_l, uv_r, K, 0.06)
+    assert misfit < 0.6
     assert np.linalg.norm(c1 - c) < 5e-4
     # (facing the camera the normal is a second-order effect in the image: a few degrees)
     assert np.degrees(min(angle_between(n1, n), angle_between(-n1, n))) < 4.0

@@ -11,9 +11,9 @@ make it sub-millimetre:
   unlike the matcher's disparity where the wire runs along the epipolar lines);
 * where a jaw hides one end, the known half-circle arc puts that end back.
 
-Tip versus swage: the thread is attached at the swage end, so the endpoint with more
-thread pixels (from the segmentation's thread channel) next to its image projection is the
-swage end. The normal's sign then follows the needle model's convention (``core.needle.pose``).
+Tip versus swage: the thread is attached at the swage end, so the endpoint whose image
+projection is nearer to the thread (the segmentation's thread channel) is the swage end:
+the thread starts there and touches it, while elsewhere it can only pass by. The normal's sign then follows the needle model's convention (``core.needle.pose``).
 """
 
 from __future__ import annotations
@@ -300,6 +300,21 @@ def mask_pixels_near(
     return int(np.count_nonzero(mask[v0:v1, u0:u1] & near))
 
 
+def distance_to_mask(mask: NDArray[np.bool_], uv: Array, origin_uv: tuple[int, int], cap_px: float) -> float:
+    """Distance in px from pixel ``uv`` to the nearest mask pixel, at most ``cap_px``."""
+    h, w = mask.shape
+    u, v = int(round(uv[0] - origin_uv[0])), int(round(uv[1] - origin_uv[1]))
+    if not (np.all(np.isfinite(uv)) and 0 <= u < w and 0 <= v < h) or not mask.any():
+        return float(cap_px)
+    r = int(np.ceil(cap_px))
+    sub = mask[max(v - r, 0) : v + r + 1, max(u - r, 0) : u + r + 1]
+    ys, xs = np.nonzero(sub)
+    if len(ys) == 0:
+        return float(cap_px)
+    d = np.hypot(xs + max(u - r, 0) - u, ys + max(v - r, 0) - v).min()
+    return float(min(d, cap_px))
+
+
 def label_tip_and_swage(
     fit: CircleFit,
     thread_mask: NDArray[np.bool_],
@@ -307,17 +322,18 @@ def label_tip_and_swage(
     radius_px: float,
     origin_uv: tuple[int, int] = (0, 0),
 ) -> CircleMeasurement:
-    """Tell the tip from the swage end by the thread next to each in the left image.
+    """Tell the tip from the swage end by the thread in the left image.
 
-    The end with more thread pixels within ``radius_px`` of its projection is the swage
-    end; the normal is then signed so that the arc runs counter-clockwise about it from the
-    tip to the swage end.
+    The thread *starts* at the swage end, touching it, while elsewhere it may only pass
+    by: the end nearer to a thread pixel (distances capped at ``radius_px``) is the swage
+    end. The normal is then signed so that the arc runs counter-clockwise about it from
+    the tip to the swage. ``swage_evidence`` is (d_tip - d_swage) / (d_tip + d_swage).
     """
     uv = intrinsics.project(np.stack([fit.end_a, fit.end_b]))
-    na = mask_pixels_near(thread_mask, uv[0], radius_px, origin_uv)
-    nb = mask_pixels_near(thread_mask, uv[1], radius_px, origin_uv)
-    evidence = (nb - na) / (na + nb) if na + nb > 0 else 0.0
-    if nb >= na:  # end_b is the swage: tip -> swage is counter-clockwise about +normal
+    da = distance_to_mask(thread_mask, uv[0], origin_uv, radius_px)
+    db = distance_to_mask(thread_mask, uv[1], origin_uv, radius_px)
+    evidence = (da - db) / (da + db) if da + db > 0 else 0.0
+    if db <= da:  # end_b is the swage: tip -> swage is counter-clockwise about +normal
         tip, swage, n, ev = fit.end_a, fit.end_b, fit.normal, evidence
     else:
         tip, swage, n, ev = fit.end_b, fit.end_a, -fit.normal, -evidence
@@ -355,7 +371,7 @@ def stereo_skeleton_refine(
     points: Array | None = None,
     px_per_m: float = 0.0,
     iterations: int = 12,
-) -> tuple[Array, Array, Array]:
+) -> tuple[Array, Array, Array, float]:
     """Centre and normal whose projections best follow both images' skeleton pixels.
 
     The pointcloud circle fit inherits the matcher's errors where the wire runs along the
@@ -367,7 +383,9 @@ def stereo_skeleton_refine(
     A needle facing the camera tilts its image only to second order, so the pointcloud's
     depth is kept in the cost too: ``points`` (the fit's inliers) add their 3D distance to
     the circle, times ``px_per_m`` (image noise over depth noise), as residuals in pixels.
-    Returns (centre, normal, the left pixels' angles about the centre in ``plane_basis``).
+    Returns (centre, normal, the left pixels' angles about the centre in ``plane_basis``,
+    the median distance in px of the skeleton pixels from the projected circles: a check
+    that the circle is the needle's).
     """
     K = intrinsics
     c0, n0 = c, n
@@ -432,4 +450,7 @@ def stereo_skeleton_refine(
         c, n = c0, n0  # diverged (nothing in the images matched): keep the pointcloud fit
     e1, e2 = plane_basis(n)
     P = c + radius * (np.outer(np.cos(t_dense), e1) + np.outer(np.sin(t_dense), e2))
-    return c, n, t_dense[cKDTree(_project(K, P)).query(np.asarray(uv_left, float))[1]]
+    misfit = [cKDTree(_project(K, P - [off, 0.0, 0.0])).query(uv_i)[0]
+              for uv_i, off in ((uv_l, 0.0), (uv_r, baseline_m))]
+    left_angles = t_dense[cKDTree(_project(K, P)).query(np.asarray(uv_left, float))[1]]
+    return c, n, left_angles, float(np.median(np.concatenate(misfit)))

@@ -116,9 +116,10 @@ def initial_state(Z_init: Array, cfg: EkfConfig) -> tuple[Array, Array, Array, i
     floor = cfg.min_std
     med = np.median(Z, axis=0)
     mad_std = np.maximum(1.4826 * np.median(np.abs(Z - med), axis=0), floor)
-    keep = np.all(np.abs(Z - med) <= cfg.gate_sigma * mad_std, axis=1)
-    if keep.sum() < max(1, (len(Z) + 1) // 2):
-        keep = np.ones(len(Z), bool)
+    score = np.max(np.abs(Z - med) / mad_std, axis=1)
+    keep = score <= cfg.gate_sigma
+    if keep.sum() < (len(Z) + 1) // 2:  # at least the better half is averaged
+        keep = score <= np.sort(score)[(len(Z) + 1) // 2 - 1]
     K = Z[keep]
     x0 = renormalise(K.mean(axis=0))
     std = K.std(axis=0, ddof=1) if len(K) > 1 else np.zeros(STATE_DIM)

@@ -104,6 +104,7 @@ class PipelineConfig:
     plane_threshold_m: float = 0.0015
     ransac_iterations: int = 200
     gate_sigma: float = 3.0
+    max_misfit_px: float = 1.5  # a circle farther from the skeletons is not the needle
     tip_fusion: bool = True  # the refined tip updates the EKF tip (False: replaces it)
     tip_pixel_sigma_px: float = 1.5  # 1-sigma image error of the refined tip pixel
 
@@ -359,7 +360,7 @@ def roi_disparity(
         _fill_into(L, (xs, ys), *fill[0])
         _fill_into(R, (xs, ys), *fill[1])
     params = SgbmParams(min_disparity=search[0], num_disparities=search[1], block_size=block,
-                        min_texture=0.0, speckle_window=0)
+                        min_texture=0.0, speckle_window=0, uniqueness_ratio=0)
     disp = SgbmBackend(params).compute(to_gray(L), to_gray(R), roi=(x0 - xs, y0 - ys, x1 - xs, y1 - ys))
     return disp[y0 - ys : y1 - ys, x0 - xs : x1 - xs]
 
@@ -433,10 +434,14 @@ def measure_needle(
         inliers = P[circle_distance(P, fit.center, fit.normal, fit.radius_m) <= cfg.plane_threshold_m]
         # Image and depth residuals in the same unit: half a pixel in the image against half
         # a pixel of disparity, which is z^2 / (f b) / 2 metres of depth.
-        c, n, angles = stereo_skeleton_refine(fit.center, fit.normal, fit.radius_m, uv_l, uv_r,
-                                              K, rig.baseline_m, inliers, K.fx * rig.baseline_m / z**2)
-        fit = circle_from_angles(c, n, fit.radius_m, angles, fit.n_points, fit.n_inliers, fit.rms_m)
+        c, n, angles, misfit = stereo_skeleton_refine(
+            fit.center, fit.normal, fit.radius_m, uv_l, uv_r, K, rig.baseline_m, inliers,
+            K.fx * rig.baseline_m / z**2)
         sw.lap("stereo_refine")
+        if misfit > cfg.max_misfit_px:
+            reason = f"the fitted circle misses the needle's skeletons by {misfit:.1f} px"
+            return Measurement(None, reason, next_rois, sw.ms)
+        fit = circle_from_angles(c, n, fit.radius_m, angles, fit.n_points, fit.n_inliers, fit.rms_m)
     origin = rois.left[:2]
     if cfg.complete_arc:
         fit = complete_arc(fit, cfg.arc_rad, lgripper, K, _JAW_RADIUS_M * K.fx / z, origin)
