@@ -9,6 +9,14 @@ interleave with a half-done step: once ``hold()`` returns no later step moves an
 It implements ``core.robot.TimeDriver``: ``sleep`` and ``wait_until`` block the *calling*
 thread (the controller's worker thread, never the event loop) until enough simulated time
 has passed on the stepping thread.
+
+It is also a ``core.robot.StepWatch``: :meth:`RealTimeDriver.seconds_since_step` is the wall
+time since the last completed tick, so a ``SimDVRK`` given this driver raises ``StaleData``
+from its reads once the thread has died or stalled. A waiter (the controller's worker) gets
+``StaleData`` too after ``stale_after_s`` without a tick, instead of waiting for simulated
+time that no longer passes. A deliberate :meth:`RealTimeDriver.stop` is not special: the
+simulator is no longer stepped, so its state ages like that of a dead thread (the console
+stops the driver only at shutdown, after holding both arms).
 """
 
 from __future__ import annotations
@@ -18,7 +26,10 @@ import threading
 import time
 from typing import Callable
 
+from core.robot import StaleData
+
 RATE_HZ = 100.0
+STALE_AFTER_S = 0.5  # as core.sim.dvrk.SimDVRK's default: 50 missed ticks
 
 
 class RealTimeDriver:
@@ -31,9 +42,14 @@ class RealTimeDriver:
         speed: float = 1.0,
         lock: threading.RLock | None = None,
         clock: Callable[[], float] | None = None,
+        stale_after_s: float = STALE_AFTER_S,
     ) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be positive, got {rate_hz!r}")
+        if not (math.isfinite(stale_after_s) and stale_after_s > 0):
+            raise ValueError(f"stale_after_s must be positive, got {stale_after_s!r}")
+        self.stale_after_s = float(stale_after_s)
+        self._last_step: float | None = None  # time.monotonic() after the last tick
         self._step = step
         self._clock = clock
         self.rate_hz = rate_hz
@@ -71,6 +87,7 @@ class RealTimeDriver:
         if self._step is None:
             raise RuntimeError("nothing to step: attach() the simulator first")
         self._running = True
+        self._last_step = time.monotonic()  # a tick is due within one period from now
         self._thread = threading.Thread(target=self._loop, name="stitch-sim-100Hz", daemon=True)
         self._thread.start()
 
@@ -85,6 +102,13 @@ class RealTimeDriver:
     @property
     def running(self) -> bool:
         return self._running
+
+    def seconds_since_step(self) -> float:
+        """``core.robot.StepWatch``: wall seconds since the last tick; 0 before the first
+        start (the simulator is still stepped on demand while it is built). After
+        :meth:`stop` or a failed step it keeps growing: nothing updates the state."""
+        last = self._last_step
+        return 0.0 if last is None else max(0.0, time.monotonic() - last)
 
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz
@@ -104,6 +128,7 @@ class RealTimeDriver:
             with self._cv:
                 self._t_s += dt
                 self.ticks += 1
+                self._last_step = time.monotonic()
                 self._cv.notify_all()
             next_t += period
             lag = time.perf_counter() - next_t
@@ -130,7 +155,11 @@ class RealTimeDriver:
         return self._wait(done, deadline)
 
     def _wait(self, done: Callable[[], bool], deadline: float | None) -> bool:
-        """Evaluate ``done`` after every tick (outside our locks); False on timeout or stop."""
+        """Evaluate ``done`` after every tick (outside our locks); False on timeout or stop.
+
+        Raises ``StaleData`` once no tick came for ``stale_after_s`` while running (a
+        stalled thread: simulated deadlines would never pass), and ``RuntimeError`` when
+        the stepping thread died of a failed step."""
         while True:
             if done():
                 return True
@@ -141,6 +170,10 @@ class RealTimeDriver:
                     if self.error is not None:
                         raise RuntimeError("the simulator's time driver stopped") from self.error
                     return False
+                age = self.seconds_since_step()
+                if age > self.stale_after_s:
+                    raise StaleData(f"the simulator's 100 Hz stepping has stalled: no step for "
+                                    f"{age:.2f} s (limit {self.stale_after_s:.2f} s)")
                 tick = self.ticks
                 while self.ticks == tick and self._running:
                     self._cv.wait(0.1)

@@ -14,7 +14,11 @@ Safety rules enforced here, on top of the state machine's own gates:
 * if no operator client has been seen for ``presence_timeout_s`` during autonomous motion
   the robot holds and needs a fresh approval: reconnecting never resumes by itself;
 * a run found unfinished in the log at start-up (the server was killed) comes back paused
-  and needs a fresh approval.
+  and needs a fresh approval;
+* a controller step that meets ``core.robot.StaleData`` (the robot's state feed stopped: in
+  the simulator, its real-time stepping thread stalled or died) holds both arms, logs
+  ``console.stale_data`` with the reason and pauses as the watchdog does: resuming goes
+  back to AWAITING_APPROVAL, so only a fresh approval moves again.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from console.store import EventStore, Record
+from core.robot import StaleData
 
 log = logging.getLogger("stitch.session")
 
@@ -242,6 +247,8 @@ class Session:
                     try:
                         events = await asyncio.to_thread(self._locked, self.run.step)
                         await self._after(events)
+                    except StaleData as exc:  # the feed stopped: hold, approve again
+                        await self._stale(exc)
                     except Exception as exc:  # a controller or log error: hold for good
                         await self._broke(exc)
                     continue
@@ -260,6 +267,14 @@ class Session:
             await self._log("console.error", {"error": self.error, "phase": self.phase})
         except Exception:
             log.exception("cannot log the failure")
+
+    async def _stale(self, exc: StaleData) -> None:
+        """The robot's state is no longer current: hold, and pause as the watchdog does
+        (``core.control.machine``: resuming a watchdog pause needs a fresh approval)."""
+        log.warning("stale robot data: %s", exc)
+        await self._hold("watchdog", log_kind="console.stale_data",
+                         extra={"reason": f"stale robot data: {exc}"})
+        self.hold_reason = f"stale robot data ({exc})"
 
     async def watchdog(self, period_s: float = 0.05) -> None:
         """Hold when no operator has been seen for the timeout during autonomous motion."""

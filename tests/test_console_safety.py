@@ -313,3 +313,100 @@ def test_viser_refuses_share_tunnel_requests():
         assert v.host == "127.0.0.1"
     finally:
         v.stop()
+
+
+def test_a_stalled_simulator_holds_and_needs_a_fresh_approval(tmp_path):
+    """The 100 Hz thread stops stepping mid-suture: the SimDVRK's reads go stale, the run
+    holds with the reason on the dashboard, and only resume + a new approval move again."""
+    import threading
+
+    import numpy as np
+    from fastapi.testclient import TestClient
+
+    from console.app import ConsoleConfig, RunBundle, create_app
+    from console.realtime import RealTimeDriver
+    from core.sim.dvrk import SimDVRK
+    from tests.test_api import TOKEN
+
+    driver = RealTimeDriver(speed=1.0)
+    sim = SimDVRK(np.random.default_rng(0), guard=driver.lock)
+    sim.ready()
+    sim.driver = driver
+    stalled, stall_began = threading.Event(), threading.Event()
+
+    def step(dt_s: float) -> None:
+        if stalled.is_set():  # the thread is not scheduled: it holds no lock meanwhile
+            driver.lock.release()
+            try:
+                stall_began.set()
+                while stalled.is_set():
+                    time.sleep(0.01)
+            finally:
+                driver.lock.acquire()
+        sim.step(dt_s)
+
+    driver.attach(step, clock=lambda: sim.time_s)
+    run = FakeRun(step_delay_s=0.01, ticks_per_subtask=40)
+    run.on_move = lambda _s: sim.psms["g1"].measured_cp()  # raises StaleData when stale
+    bundle = RunBundle(run=run, hold=lambda: run.request_pause("shutdown"), sim_time=lambda: run.t,
+                       driver=driver)
+    cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None,
+                        presence_timeout_s=60.0, build_run=lambda _c: bundle)
+    with TestClient(create_app(cfg)) as c:
+        approve(c)
+        wait_for(c, lambda s: s["phase"] in MOVING and len(run.motions) > 2)
+        stalled.set()
+        assert stall_began.wait(2.0)
+        t_stall = time.monotonic()
+        s = wait_for(c, lambda s: s["paused"])
+        assert "stale robot data" in s["hold_reason"] and "no state update" in s["hold_reason"]
+        assert s["allowed"] == ["resume", "takeover", "abort", "pause"] and not s["error"]
+        assert time.monotonic() - t_stall < 2.0 and run.held
+        recs = [r for r in c.get("/api/events").json()["events"] if r["kind"] == "console.stale_data"]
+        assert len(recs) == 1 and "stale robot data" in recs[0]["data"]["reason"]
+        n = len(run.motions)
+        stalled.clear()  # the thread steps again: still no motion without a person
+        time.sleep(0.3)
+        assert len(run.motions) == n and driver.seconds_since_step() < 0.1
+        r = c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH)
+        assert r.status_code == 200 and r.json()["phase"] == "AWAITING_APPROVAL", r.text
+        time.sleep(0.2)
+        assert len(run.motions) == n
+        approve(c)
+        wait_for(c, lambda s: len(run.motions) > n)
+    assert driver.error is None and not driver.running
+
+
+def test_realtime_driver_reports_and_raises_a_stall():
+    import threading
+
+    from console.realtime import RealTimeDriver
+    from core.robot import StaleData, StepWatch
+
+    gate = threading.Event()
+    driver = RealTimeDriver(step=lambda _dt: gate.wait(), stale_after_s=0.2)
+    assert isinstance(driver, StepWatch) and driver.seconds_since_step() == 0.0
+    gate.set()
+    driver.start()
+    try:
+        time.sleep(0.1)
+        assert driver.seconds_since_step() < 0.1 and driver.ticks > 0
+        gate.clear()  # the next tick blocks
+        time.sleep(0.3)
+        assert driver.seconds_since_step() > 0.2
+        t0 = time.monotonic()
+        try:
+            driver.sleep(10.0)
+        except StaleData as exc:
+            assert "stalled" in str(exc)
+        else:
+            raise AssertionError("a waiter on a stalled driver must get StaleData")
+        assert time.monotonic() - t0 < 0.5
+        gate.set()
+        time.sleep(0.1)
+        assert driver.seconds_since_step() < 0.1
+    finally:
+        gate.set()
+        driver.stop()
+    time.sleep(0.1)
+    assert driver.seconds_since_step() >= 0.1  # a stopped driver no longer steps: data ages
