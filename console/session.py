@@ -93,6 +93,11 @@ class ClientPresence:
         self.last_beat = self._owner.clock()
         self.authenticated = True
 
+    def revoke(self) -> None:
+        """Back to observer (the token was changed to a wrong one): no longer an operator;
+        the watchdog counts the time without one from now."""
+        self._owner._revoke(self)
+
     def beat(self) -> None:
         self.last_beat = self._owner.clock()
 
@@ -125,6 +130,13 @@ class Presence:
                 now = self.clock()
                 seen = now if c.alive(now) else c.last_beat
                 self._last_operator = max(self._last_operator, seen)
+
+    def _revoke(self, c: ClientPresence) -> None:
+        with self._lock:
+            if c.authenticated:
+                now = self.clock()
+                self._last_operator = max(self._last_operator, now if c.alive(now) else c.last_beat)
+                c.authenticated = False
 
     def operators(self) -> int:
         now = self.clock()

@@ -253,6 +253,8 @@ class Viewer:
             panel.authorized = ok
             if ok and not panel.presence.authenticated:
                 panel.presence.authenticate()
+            elif not ok and panel.presence.authenticated:
+                panel.presence.revoke()  # presence follows the role
             h["role"].content = "Role: **operator**" if ok else "Role: **observer** (pause only; wrong token)"
 
         @h["pause"].on_click

@@ -246,6 +246,42 @@ def test_viser_clicks_without_the_token_only_pause():
     v._on_disconnect(client)
 
 
+def test_viser_presence_follows_the_role():
+    """A correct token then a wrong one: no longer authorized, and no longer an operator
+    the watchdog would count as watching."""
+    from console.session import Presence
+    from console.viewer import Viewer
+
+    now = [0.0]
+    presence = Presence(timeout_s=1.0, clock=lambda: now[0])
+    hooks, client = _Hooks(), _Client()
+    hooks.open_presence = lambda: presence.open_client("viser", sticky=True)
+    v = Viewer(hooks)
+    v.shown_plan_hash = "ab" * 32
+    v._on_connect(client)
+    token = client.gui.handles["Operator token"]
+
+    def type_token(text):
+        token.value = text
+        for f in token.updates:
+            f(None)
+
+    type_token(TOKEN)
+    assert presence.operators() == 1
+    now[0] = 5.0
+    assert presence.seconds_without_operator() == 0.0
+    type_token("wrong")
+    assert presence.operators() == 0
+    now[0] = 6.5
+    assert presence.seconds_without_operator() == 1.5  # counted from the revocation
+    _click(client, "Approve plan")
+    assert hooks.calls == []
+    type_token(TOKEN)
+    assert presence.operators() == 1 and presence.seconds_without_operator() == 0.0
+    v._on_disconnect(client)
+    assert presence.operators() == 0
+
+
 # --- the real-time driver on the real simulated dVRK ----------------------------------------
 
 
