@@ -192,8 +192,8 @@ def test_stitch_demo_killed_while_moving_comes_back_paused(tmp_path):
 
     from core.segmentation.unet import WEIGHTS_PATH
 
-    if not Path(WEIGHTS_PATH).exists():
-        pytest.skip(f"no needle U-Net weights at {WEIGHTS_PATH}")
+    # The weights ship with the repository: a missing file fails here, never skips.
+    assert Path(WEIGHTS_PATH).is_file(), f"the shipped needle U-Net weights are missing: {WEIGHTS_PATH}"
     db, token = tmp_path / "demo.db", "crash-demo-token"
     env = {**os.environ, "STITCH_OPERATOR_TOKEN": token}
     auth = {"Authorization": f"Bearer {token}"}

@@ -1,0 +1,83 @@
+"""The console on the real controller (``SutureRun``, perception, simulated dVRK), not FakeRun.
+
+One slow test: approve the first suture through the API, let it move, pause and check that
+the simulator's TRUE gripper poses stay put, then resume, take over and hand back.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from console.app import ConsoleConfig, create_app
+from tests.test_api import AUTH, TOKEN, wait_for
+
+MOVING = ("HANDOVER", "PRE_INSERTION", "INSERTION", "THREAD_SWEEP", "EXTRACTION")
+
+
+def _true_poses(run) -> np.ndarray:
+    return np.stack([run.sim.true_cp(a).T for a in ("g1", "g2")])
+
+
+@pytest.mark.slow
+def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
+    cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None, speed=4.0,
+                        presence_timeout_s=600.0)  # no operator client here: the watchdog has its own tests
+    t0 = time.monotonic()
+    with TestClient(create_app(cfg)) as c:
+        run = c.app.state.session.run
+        assert type(run).__name__ == "SutureRun"
+        s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL", timeout=60)
+        assert s["plan"]["n"] >= 1 and s["suture"] == 1
+        before = _true_poses(run)
+        time.sleep(0.3)
+        assert np.array_equal(_true_poses(run), before)  # no motion without an approval
+        r = c.post("/api/approve", json={"plan_hash": s["plan"]["hash"], "operator": "dr-a"},
+                   headers=AUTH)
+        assert r.status_code == 200, r.text
+
+        end = time.monotonic() + 30
+        while np.abs(_true_poses(run) - before).max() < 1e-3 and time.monotonic() < end:
+            time.sleep(0.05)
+        assert np.abs(_true_poses(run) - before).max() >= 1e-3, "the arms did not move"
+        assert c.get("/api/status").json()["phase"] in MOVING
+
+        r = c.post("/api/pause")
+        assert r.status_code == 200 and r.json()["held"], r.text
+        held = _true_poses(run)
+        s = wait_for(c, lambda s: s["paused"], timeout=10)
+        assert all(s["robot"][a]["operating_state"] == "PAUSED" for a in ("g1", "g2"))
+        t_sim = run.sim.time_s
+        time.sleep(1.0)  # 4 simulated seconds at x4
+        assert run.sim.time_s > t_sim + 1.0  # time passes ...
+        assert np.array_equal(_true_poses(run), held)  # ... and nothing moves
+        assert c.post("/api/approve", json={"plan_hash": s["plan"]["hash"]},
+                      headers=AUTH).status_code == 409
+
+        r = c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH)
+        assert r.status_code == 200 and r.json()["phase"] in MOVING, r.text
+        end = time.monotonic() + 20
+        while np.array_equal(_true_poses(run), held) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert not np.array_equal(_true_poses(run), held), "no motion after resume"
+
+        r = c.post("/api/takeover", json={"operator": "dr-a"}, headers=AUTH)
+        assert r.status_code == 200 and r.json()["phase"] == "TAKEN_OVER", r.text
+        taken = _true_poses(run)
+        time.sleep(0.5)
+        assert np.array_equal(_true_poses(run), taken)  # autonomy commands nothing now
+        r = c.post("/api/handback", json={"operator": "dr-a", "error_type": "I",
+                                          "note": "test", "choice": "retry"}, headers=AUTH)
+        assert r.status_code == 200 and r.json()["phase"] == "AWAITING_APPROVAL", r.text
+        s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL" and s["plan"], timeout=20)
+        time.sleep(0.3)
+        assert np.array_equal(_true_poses(run), taken)  # a new approval is needed
+
+        kinds = [r["kind"] for r in c.get("/api/events").json()["events"]]
+        for k in ("console.approval", "approval", "console.pause_request", "pause", "resume",
+                  "takeover", "handback"):
+            assert k in kinds, (k, kinds)
+    assert time.monotonic() - t0 < 90
