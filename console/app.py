@@ -153,11 +153,11 @@ class SimView:
     """Builds the 3D view's frames from the run's snapshots (world frame), off the loop.
 
     The scene pointcloud is what the stereo camera measures (SGBM on a half-size pair of
-    the current scene, downsampled), recomputed only when the scene changed: a new plan or
-    a finished stitch. Plan and needle estimate come in the left camera frame.
+    the current scene, voxel-downsampled), recomputed only when the scene changed: a new
+    plan or a finished stitch. Plan and needle estimate come in the left camera frame.
     """
 
-    MAX_SCENE_POINTS = 20000
+    SCENE_VOXEL_M = 0.0015  # ~15k points over the 18 cm work site: light for the browser
 
     def __init__(self, run: Any) -> None:
         self.run = run
@@ -173,7 +173,7 @@ class SimView:
 
         from core.sim import physics as ph
         from core.sim.render import render_stereo
-        from core.stereo import SgbmBackend, points_from_disparity, resize_image, scaled_rig
+        from core.stereo import SgbmBackend, pointcloud, resize_image, scaled_rig, voxel_downsample
 
         run = self.run
         world = ph.with_rendered_thread(run.world)
@@ -182,16 +182,13 @@ class SimView:
         L, R = resize_image(pair.left, rig2), resize_image(pair.right, rig2)
         d = run.scenario.camera.distance_m
         disp = SgbmBackend.for_rig(rig2, 0.6 * d, 1.5 * d).compute(L, R)
-        valid = np.isfinite(disp) & (disp > 0)
-        P = points_from_disparity(disp, rig2)
-        rgb = L[valid]
-        Pw = P @ self.T_world_left[:3, :3].T + self.T_world_left[:3, 3]
+        cloud = pointcloud(disp, rig2, L)  # left camera frame
+        Pw = cloud.points @ self.T_world_left[:3, :3].T + self.T_world_left[:3, 3]
         keep = (np.abs(Pw[:, 0]) < 0.09) & (np.abs(Pw[:, 1]) < 0.09) & (Pw[:, 2] > -0.01) & (Pw[:, 2] < 0.08)
-        P, rgb = Pw[keep], rgb[keep]  # the work site, not stereo outliers far off
-        if len(P) > self.MAX_SCENE_POINTS:
-            idx = np.random.default_rng(0).choice(len(P), self.MAX_SCENE_POINTS, replace=False)
-            P, rgb = P[idx], rgb[idx]
-        return P.astype(np.float32), rgb.astype(np.uint8)
+        # the work site, not stereo outliers far off; one point per voxel: even density
+        down = voxel_downsample(cloud.select(keep), self.SCENE_VOXEL_M)
+        Pw = down.points @ self.T_world_left[:3, :3].T + self.T_world_left[:3, 3]
+        return Pw.astype(np.float32), np.asarray(down.colours, dtype=np.uint8)
 
     def frame(self) -> Any:
         import numpy as np

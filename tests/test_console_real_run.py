@@ -81,3 +81,23 @@ def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
                   "takeover", "handback"):
             assert k in kinds, (k, kinds)
     assert time.monotonic() - t0 < 90
+
+
+@pytest.mark.slow
+def test_3d_view_scene_cloud_is_voxel_downsampled_work_site():
+    from console.app import SimView, _perception
+    from core.control.runner import SutureRun, trial_config
+    from core.scenario import scenario_from_dict
+
+    sc = scenario_from_dict(None)
+    run = SutureRun(sc, trial_config("stitch2"), sc.seed, _perception(sc), model_perception_time=False)
+    P, rgb = SimView(run)._scene_cloud()
+    assert P.dtype == np.float32 and rgb.dtype == np.uint8 and P.shape == rgb.shape
+    assert 2000 < len(P) < 20000 and np.all(np.isfinite(P))
+    assert np.all(np.abs(P[:, :2]) < 0.09) and np.all((P[:, 2] > -0.01) & (P[:, 2] < 0.08))
+    # one point per voxel of Open3D's grid (left camera frame): any voxel-sized cube meets
+    # at most 8 of its voxels, so it holds at most 8 points
+    T = run.rig.T_world_left
+    P_left = (P.astype(float) - T[:3, 3]) @ T[:3, :3]
+    cells = np.floor(P_left / SimView.SCENE_VOXEL_M).astype(int)
+    assert np.unique(cells, axis=0, return_counts=True)[1].max() <= 8
