@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import sqlite3
 
@@ -116,6 +117,10 @@ def test_log_verify_command(tmp_path, capsys):
     assert "BROKEN at seq 4" in capsys.readouterr().out
     assert main(["log", "verify", "--db", str(tmp_path / "missing.db")]) == 2
     assert log_verify.DEFAULT_DB.endswith(".db")
+    out = tmp_path / "new" / "dir" / "verify.json"  # folders are created
+    assert main(["log", "verify", "--db", str(db), "--json", str(out)]) == 1
+    got = json.loads(out.read_text())
+    assert got["ok"] is False and got["first_bad_seq"] == 4 and got["records"] == 3
 
 
 def test_log_verify_command_detects_a_cut_tail_with_the_head(tmp_path, capsys):

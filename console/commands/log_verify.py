@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from console.errors import UserError
@@ -42,17 +41,14 @@ def run(args: argparse.Namespace) -> int:
         where = f" at seq {v.first_bad_seq}" if v.first_bad_seq is not None else ""
         print(f"BROKEN{where}: {v.reason} ({v.records} records verified before it)")
     if args.json_out:
-        Path(args.json_out).write_text(
-            json.dumps(
-                {
-                    "ok": v.ok,
-                    "records": v.records,
-                    "runs": runs,
-                    "head_hash": v.head_hash,
-                    "first_bad_seq": v.first_bad_seq,
-                    "reason": v.reason,
-                },
-                indent=2,
-            )
-        )
+        from console.files import write_json
+
+        write_json(args.json_out, {
+            "ok": v.ok,
+            "records": v.records,
+            "runs": runs,
+            "head_hash": v.head_hash,
+            "first_bad_seq": v.first_bad_seq,
+            "reason": v.reason,
+        })
     return 0 if v.ok else 1
