@@ -481,6 +481,10 @@ class Session:
             result = await self._dispatch(p.name, p.args)
         except CommandRejected as exc:
             result = exc
+        except StaleData as exc:  # the command met a lost feed: hold, as in a step
+            await self._stale(exc)
+            result = CommandRejected("stale_data", f"{p.name} refused: {self.hold_reason}; "
+                                     "the robot holds", 409)
         except Exception as exc:  # an InvalidCommand from the machine, or a bug: hold
             if type(exc).__name__ == "InvalidCommand":
                 result = CommandRejected("wrong_state", str(exc), 409, phase=self.phase)

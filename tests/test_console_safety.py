@@ -446,3 +446,22 @@ def test_realtime_driver_reports_and_raises_a_stall():
         driver.stop()
     time.sleep(0.1)
     assert driver.seconds_since_step() >= 0.1  # a stopped driver no longer steps: data ages
+
+
+def test_a_command_meeting_stale_data_holds_and_is_refused(tmp_path):
+    from core.robot import StaleData
+
+    class StaleOnApprove(FakeRun):
+        def submit(self, cmd):
+            if type(cmd).__name__ == "Approve":
+                raise StaleData("g1 measured_cp: no state update for 0.70 s (limit 0.50 s)")
+            return super().submit(cmd)
+
+    with started(tmp_path, run=StaleOnApprove(step_delay_s=0.01)) as (c, run):
+        s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL")
+        r = c.post("/api/approve", json={"plan_hash": s["plan"]["hash"]}, headers=AUTH)
+        assert r.status_code == 409 and r.json()["detail"]["error"] == "stale_data", r.text
+        assert "no state update" in r.json()["detail"]["message"]
+        s = wait_for(c, lambda s: s["paused"])
+        assert "stale robot data" in s["hold_reason"] and not s["error"]
+        assert run.held and run.motions == []
