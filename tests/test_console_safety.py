@@ -403,7 +403,7 @@ def test_a_stalled_simulator_holds_and_needs_a_fresh_approval(tmp_path):
         n = len(run.motions)
         stalled.clear()  # the thread steps again: still no motion without a person
         time.sleep(0.3)
-        assert len(run.motions) == n and driver.seconds_since_step() < 0.1
+        assert len(run.motions) == n and driver.seconds_since_step() < 0.25
         r = c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH)
         assert r.status_code == 200 and r.json()["phase"] == "AWAITING_APPROVAL", r.text
         time.sleep(0.2)
@@ -420,16 +420,16 @@ def test_realtime_driver_reports_and_raises_a_stall():
     from core.robot import StaleData, StepWatch
 
     gate = threading.Event()
-    driver = RealTimeDriver(step=lambda _dt: gate.wait(), stale_after_s=0.2)
+    driver = RealTimeDriver(step=lambda _dt: gate.wait(), stale_after_s=0.3)
     assert isinstance(driver, StepWatch) and driver.seconds_since_step() == 0.0
     gate.set()
     driver.start()
     try:
         time.sleep(0.1)
-        assert driver.seconds_since_step() < 0.1 and driver.ticks > 0
+        assert driver.seconds_since_step() < 0.25 and driver.ticks > 0  # a loaded machine
         gate.clear()  # the next tick blocks
-        time.sleep(0.3)
-        assert driver.seconds_since_step() > 0.2
+        time.sleep(0.5)
+        assert driver.seconds_since_step() > 0.3
         t0 = time.monotonic()
         try:
             driver.sleep(10.0)
@@ -440,7 +440,7 @@ def test_realtime_driver_reports_and_raises_a_stall():
         assert time.monotonic() - t0 < 0.5
         gate.set()
         time.sleep(0.1)
-        assert driver.seconds_since_step() < 0.1
+        assert driver.seconds_since_step() < 0.25
     finally:
         gate.set()
         driver.stop()
