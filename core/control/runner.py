@@ -59,6 +59,9 @@ PLANNING_S = 2.0
 CORRECTION_S = 20.0
 # Estimates tried before a subtask fails for want of a needle.
 ESTIMATE_TRIES = 2
+# Where g1 holds the needle at the start relative to the scene's start pose (world, m): beside
+# the wound on g1's side, so the suture plan sees the wound whole.
+START_ASIDE_WORLD = np.array([-0.025, 0.0, 0.0])
 # Straight servo paths are streamed as waypoints this far apart (the arm faults on > 10 mm).
 SERVO_STEP_M = 0.004
 
@@ -292,8 +295,10 @@ class SutureRun:
             raw = dataclasses.replace(raw, g1=CorrectedPSM(raw.g1, corrections["g1"]),
                                       g2=CorrectedPSM(raw.g2, corrections["g2"]))
         self.robot: Bimanual = raw
-        # The trial starts from the scene's start: g1 holding the needle where the scene has it.
-        g1_start = next(g.T_world_tool for g in scene.grippers if g.name == "g1")
+        # The trial starts from the scene's start, g1 holding the needle, moved aside to g1's
+        # side of the wound so the planning image sees the whole wound.
+        g1_start = next(g.T_world_tool for g in scene.grippers if g.name == "g1").copy()
+        g1_start[:3, 3] += START_ASIDE_WORLD
         self.robot.g1.move_cp(invert_T(self.robot.T_left_base("g1")) @ self.rig.T_left_world @ g1_start).wait()
         n = scenario.wound.sutures
         self.world: WorldState = initial_world(scene, n, initial_gap_m=scene.wound.slit_width_m,
@@ -700,15 +705,37 @@ class SutureRun:
         failure = self._outcome(phase, prog)
         dur = self.t_s - prog.t0_s
         out = self._emit([event(self.t_s, "subtask", name=phase.value, suture=self.state.suture,
-                                outcome=failure[1] if failure else "ok", duration_s=dur)])
+                                outcome=failure[1] if failure else "ok", duration_s=dur,
+                                measured=self._measured(prog))])
         self._progress = None
         if failure:
             return out + self._fail(*failure)
+        if phase is Phase.EXTRACTION and not prog.stitch_closed and self.supervisor.may_correct():
+            # The stitch formed but does not close the gap: the supervisor re-tensions it by
+            # hand (with two corrections the paper closes every gap).
+            out += self.submit(m.TakeOver("supervisor"))
+            self.supervisor.used += 1
+            self._wait_s(CORRECTION_S)
+            return out + self.submit(m.HandBack("supervisor", "", "stitch re-tensioned to close the gap", "skip"))
         if phase is Phase.EXTRACTION:
             out += self._suture_done(bool(prog.stitch_closed))
         s, evs = m.subtask_done(self.state, self.t_s)
         self.state = s
         return out + self._emit(evs)
+
+    def _measured(self, prog: _Progress) -> dict[str, float]:
+        """What the physics measured in the subtask (mm, degrees), for the log."""
+        out: dict[str, float] = {}
+        if prog.insertion is not None:
+            r = prog.insertion
+            out |= {"height_err_mm": 1000 * r.height_err_m, "plane_err_deg": math.degrees(r.plane_err_rad),
+                    "tilt_err_deg": math.degrees(r.tilt_err_rad), "pivot_err_mm": 1000 * r.pivot_err_m,
+                    "entry_z_mm": 1000 * float(r.entry[2]), "exit_z_mm": 1000 * float(r.exit[2])}
+        if prog.grasp is not None and math.isfinite(prog.grasp.offset_m):
+            out |= {"grasp_offset_mm": 1000 * prog.grasp.offset_m, "grasp_depth_mm": 1000 * prog.grasp.depth_m}
+        if prog.sub.phase == "EXTRACTION":
+            out |= {"pull_mm": 1000 * prog.pull_m, "twist_pivot_err_mm": 1000 * prog.extract_pivot_err}
+        return out
 
     def _outcome(self, phase: Phase, prog: _Progress) -> tuple[str, str] | None:
         """The paper's error type and a detail, from what the physics measured; None = ok."""

@@ -6,8 +6,8 @@ needle. :func:`correct` is that person's effect on the simulated world; the head
 scripted supervisor and the console's take-over in simulation both apply it:
 
 * ``choice='skip'``: the person completes the failed subtask by hand (inserts the needle
-  along the planned bite, extracts and cinches it, hands it over to g1), so the run goes on
-  with the next subtask;
+  along the planned bite, extracts and cinches it, re-tensions a stitch that left the gap
+  open, hands the needle over to g1), so the run goes on with the next subtask;
 * ``choice='retry'``: the person restores a state the failed subtask can be redone from
   (needle back in the jaw that held it before, thread freed) and the controller redoes it.
 
@@ -106,6 +106,13 @@ def correct(world: WorldState, phase: str, suture: int, T_world_tool: dict[str, 
         return ph.thread_falls(with_needle_pose(w, T_needle), rng)
     if phase == "THREAD_SWEEP":
         return w
+    if phase == "EXTRACTION" and any(st.suture == suture for st in w.stitches):
+        # The stitch formed but left the gap open: re-tensioned by hand, the edges meet.
+        stitches = tuple(dataclasses.replace(st, closed=True) if st.suture == suture else st
+                         for st in w.stitches)
+        gap = list(w.gap_m)
+        gap[suture - 1] = 0.0
+        return dataclasses.replace(w, stitches=stitches, gap_m=tuple(gap))
     if phase == "EXTRACTION":
         bite = w.bite if (w.bite is not None and w.bite.stable) else ideal_inserted_needle(w, suture)[1]
         T_needle = w.needle.T_world_needle if w.holder == "tissue" else ideal_inserted_needle(w, suture)[0]
