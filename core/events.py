@@ -19,7 +19,8 @@ Kinds and their ``data`` (all JSON-able):
 * ``needle_estimate``  config, subtask, suture, success (the pipeline found a needle),
   n_measurements, compute_s (modelled perception time), and ``truth`` (bench only: errors
   against the simulator's ground truth, never read by the controller)
-* ``subtask``      name, suture, outcome (ok or the failure's detail), duration_s
+* ``subtask``      name, suture, outcome (ok or the failure's detail), duration_s, measured
+  (what the task physics measured: bite heights and angles, grasp offsets, pull; mm / deg)
 * ``suture_done``  index (1-based), success, closed, duration_s
 * ``trial_end``    sutures (successful sutures), reason
 """

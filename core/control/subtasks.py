@@ -25,7 +25,9 @@ The paper's parameters are the defaults of :class:`SubtaskParams`:
   the next insertion point while g2 holds the thread forward.
 
 The needle estimate is assumed rigid in its jaw, so a needle target becomes a tool target by
-``T_tool_goal = T_needle_goal @ inv(T_needle_est) @ T_tool_now``.
+``T_tool_goal = T_needle_goal @ inv(T_needle_est) @ T_tool_now``; for the same reason the
+insertion may use the pre-insertion estimate carried along the jaw's measured motion
+(:func:`carried_estimate`), which is what the runner does.
 """
 
 from __future__ import annotations
