@@ -183,3 +183,12 @@ def test_bench_table_and_histogram_render():
     assert set(JSON_KEYS) <= set(rows["stitch2"])
     img = draw_histogram(rows, 2)
     assert img.shape == (520, 1000, 3) and img.dtype == np.uint8 and (img < 255).any()
+
+
+def test_stitch_off_its_site_forms_but_stays_open_unless_the_supervisor_retensions_it():
+    bias = {"PRE_INSERTION": 0.010}  # the needle put 10 mm (> spacing / 4) along the wound
+    plain = table_row([new_run("stitch2", perception=TruthPerception(normal_bias_m=bias)).run_to_end()])
+    assert plain["avg_sutures"] == 2 and plain["closure_rate"] == 0.0 and plain["errors"]["total"] == 0
+    helped = new_run("stitch2+2", perception=TruthPerception(normal_bias_m=bias)).run_to_end()
+    assert [e.data["note"] for e in helped if e.kind == "handback"] == ["stitch re-tensioned to close the gap"] * 2
+    assert table_row([helped])["closure_rate"] == 100.0
