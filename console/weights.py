@@ -8,8 +8,12 @@ the user names.
 from __future__ import annotations
 
 from importlib import resources
+from pathlib import Path
 
+from console.errors import UserError
 from core.calibration_model import SHIPPED_WEIGHTS
+
+NEEDLE_UNET = "segmentation/weights/needle_unet.pt"  # package resource in ``core``
 
 
 def read_shipped_kinematics() -> bytes:
@@ -18,3 +22,33 @@ def read_shipped_kinematics() -> bytes:
     Read as a package resource, so it works from a source tree, a wheel or a zip.
     """
     return resources.files("core").joinpath(SHIPPED_WEIGHTS).read_bytes()
+
+
+def read_shipped_unet() -> bytes:
+    """The bytes of the needle U-Net weights shipped in ``core/segmentation/weights/``.
+
+    For ``core.segmentation.unet.load_unet``; read as a package resource like the above.
+    Raises FileNotFoundError if the package was built without them.
+    """
+    return resources.files("core").joinpath(NEEDLE_UNET).read_bytes()
+
+
+def load_needle_segmenter(path: Path | None = None):
+    """The needle U-Net segmenter from ``path`` (default: the shipped weights).
+
+    A missing, unreadable, damaged or foreign file is a UserError naming it; nothing in the
+    file is executed (``core.segmentation.unet.load_unet`` reads tensors and plain data only).
+    """
+    from core.segmentation.unet import load_unet
+
+    name = "the shipped needle U-Net weights" if path is None else str(path)
+    try:
+        data = read_shipped_unet() if path is None else Path(path).read_bytes()
+    except FileNotFoundError:
+        raise UserError(f"{name}: not found; run `stitch train needle-unet` first") from None
+    except OSError as exc:
+        raise UserError(f"{name}: cannot read ({exc.strerror or exc})") from None
+    try:
+        return load_unet(data)
+    except ValueError as exc:
+        raise UserError(f"{name}: {exc}") from None

@@ -148,10 +148,9 @@ def test_all_updates_gated_out_is_a_weak_pose(monkeypatch):
 
 @pytest.mark.slow
 def test_shipped_unet_end_to_end():
-    torch = pytest.importorskip("torch")
-    from core.segmentation.unet import WEIGHTS_PATH, UNetSegmenter
+    from console.weights import load_needle_segmenter
 
-    seg = UNetSegmenter.from_state(torch.load(WEIGHTS_PATH, map_location="cpu", weights_only=False))
+    seg = load_needle_segmenter()
     rig, sc, truth, frames = _frames("held", 6)
     cfg = pl.pipeline_config("stitch2", radius_m=sc.needle.radius_m)
     pose = pl.estimate_needle(frames, rig, seg, cfg, np.random.default_rng(0)).result

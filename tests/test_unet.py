@@ -1,16 +1,22 @@
 """The needle U-Net: shapes, padding to any image size, and that a few training steps learn."""
 
+import io
+import pickle
+
 import numpy as np
 import pytest
+import torch
 
-torch = pytest.importorskip("torch")
-
-from core.segmentation.needle_dataset import SegmentationSet  # noqa: E402
-from core.segmentation.unet import (  # noqa: E402
+from console.errors import UserError
+from console.weights import load_needle_segmenter, read_shipped_unet
+from core.segmentation.needle_dataset import SegmentationSet
+from core.segmentation.unet import (
     NEEDLE,
+    WEIGHTS_PATH,
     UNet,
     UNetSegmenter,
     checkpoint,
+    load_unet,
     mask_iou,
     segmentation_loss,
     train_unet,
@@ -71,3 +77,56 @@ def test_loss_is_lower_for_the_right_answer():
     t[0, NEEDLE, 2:4] = 1
     good = (t * 2 - 1) * 8.0
     assert segmentation_loss(good, t) < segmentation_loss(-good, t)
+
+
+def _saved(state) -> bytes:
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    return buf.getvalue()
+
+
+def test_load_unet_round_trips_the_saved_bytes():
+    torch.manual_seed(1)
+    model = UNet(base=4, levels=2)
+    img = _tiny_set(n=1).images[0]
+    again = load_unet(_saved(checkpoint(model, note="test", iou={"a": 0.5})))
+    assert np.allclose(again(img).needle, UNetSegmenter(model)(img).needle)
+
+
+class _RunsCode:
+    def __reduce__(self):
+        return (print, ("this must never run",))
+
+
+@pytest.mark.parametrize("data", [
+    b"",
+    b"not a torch file at all",
+    pickle.dumps({"config": {}, "state_dict": _RunsCode()}),
+], ids=["empty", "text", "pickled-code"])
+def test_load_unet_refuses_damaged_or_code_carrying_files_in_one_line(data, capsys):
+    with pytest.raises(ValueError) as info:
+        load_unet(data)
+    why = str(info.value)
+    assert "\n" not in why and "weights_only" not in why and len(why) < 220, why
+    assert "this must never run" not in capsys.readouterr().out
+
+
+def test_load_unet_refuses_a_foreign_or_mismatched_checkpoint():
+    with pytest.raises(ValueError, match="no config and state_dict"):
+        load_unet(_saved({"arms": {}}))
+    state = checkpoint(UNet(base=4, levels=2))
+    state["config"]["base"] = 8  # tensors of the wrong shape for the network
+    with pytest.raises(ValueError, match="damaged"):
+        load_unet(_saved(state))
+
+
+def test_shipped_weights_read_as_a_resource_and_load_safely(tmp_path):
+    data = read_shipped_unet()
+    assert data == WEIGHTS_PATH.read_bytes()
+    assert isinstance(load_unet(data), UNetSegmenter)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"junk")
+    with pytest.raises(UserError, match="bad.pt"):
+        load_needle_segmenter(bad)
+    with pytest.raises(UserError, match="not found"):
+        load_needle_segmenter(tmp_path / "missing.pt")

@@ -134,14 +134,11 @@ def run(args: argparse.Namespace) -> int:
 def _load_segmenter(path: Path | None, threads: int):
     import torch
 
+    from console.weights import load_needle_segmenter
+
     if threads > 0:
         torch.set_num_threads(threads)
-    from core.segmentation.unet import WEIGHTS_PATH, UNetSegmenter
-
-    path = path or WEIGHTS_PATH
-    if not path.exists():
-        raise UserError(f"no U-Net weights at {path}; run `stitch train needle-unet` first")
-    return UNetSegmenter.from_state(torch.load(path, map_location="cpu", weights_only=False))
+    return load_needle_segmenter(path)
 
 
 def _summary(rows: list[dict]) -> dict:

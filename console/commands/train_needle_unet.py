@@ -58,6 +58,31 @@ def _training_set(args, render_dataset, ranges, tqdm):
     return fine, coarse
 
 
+def _save_weights(out: Path, state: dict) -> None:
+    """Write the checkpoint atomically and read it back the way every user will
+    (``load_unet``: tensors and plain data only), so a file that would not load never ships."""
+    import io
+    import os
+
+    import torch
+
+    from core.segmentation.unet import load_unet
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    try:
+        load_unet(buf.getvalue())
+    except ValueError as exc:
+        raise UserError(f"the trained checkpoint does not read back: {exc}") from None
+    tmp = out.with_name(out.name + ".tmp")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_bytes(buf.getvalue())
+        os.replace(tmp, out)
+    except OSError as exc:
+        raise UserError(f"cannot write {out}: {exc.strerror or exc}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     if args.scenes < 1 or args.steps < 1 or args.batch < 1 or args.eval_scenes < 1:
         raise UserError("--scenes, --eval-scenes, --steps and --batch must be positive")
@@ -110,8 +135,7 @@ def run(args: argparse.Namespace) -> int:
             "lighting": list(ranges.lighting),
         }
     report["minutes"] = round((time.perf_counter() - t0) / 60.0, 1)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(checkpoint(model, **report), out)
+    _save_weights(out, checkpoint(model, **report))
     print(f"{'held-out set':28s} {'needle IoU':>10s} {'thread IoU':>10s} {'gripper IoU':>11s} "
           f"{'coarse IoU':>10s}")
     for name, r in report["held_out"].items():

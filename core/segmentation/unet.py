@@ -13,6 +13,8 @@ module imports torch, so ``core.needle`` takes a segmenter object rather than th
 from __future__ import annotations
 
 import copy
+import io
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +23,8 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
+# Where `stitch train needle-unet` writes by default; read it with
+# ``console.weights.read_shipped_unet()`` (a package resource), never from here.
 WEIGHTS_PATH = Path(__file__).resolve().parent / "weights" / "needle_unet.pt"
 NEEDLE, THREAD, GRIPPER = 0, 1, 2  # output channels
 # RGB normalisation (grey levels of the simulator's phantom and metal), fixed at training.
@@ -120,6 +124,32 @@ class UNetSegmenter:
         with torch.inference_mode():
             p = torch.sigmoid(self.model(x))[0, :, :h, :w].numpy()
         return Masks(p[NEEDLE], p[THREAD], p[GRIPPER])
+
+
+def load_unet(data: bytes) -> UNetSegmenter:
+    """A segmenter from the bytes of a weights file written by ``torch.save(checkpoint(...))``.
+
+    Only tensors and plain data are unpickled (``weights_only=True``): a weights file the
+    user names cannot run code. A damaged or foreign file raises ValueError, one line.
+    The bytes come from ``console.weights.read_shipped_unet()`` or a file the user names.
+    """
+    try:
+        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several kinds for a damaged or foreign file
+        if isinstance(exc, pickle.UnpicklingError):
+            why = "damaged, or holds more than tensors and plain data"
+        else:
+            first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), "")
+            why = f"{type(exc).__name__}: {first[:120]}" if first else type(exc).__name__
+        raise ValueError(f"not a needle U-Net weights file ({why})") from None
+    if not isinstance(state, dict) or not {"config", "state_dict"} <= state.keys():
+        raise ValueError("not a needle U-Net weights file (no config and state_dict)")
+    try:
+        return UNetSegmenter.from_state(state)
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), "")
+        raise ValueError(f"damaged needle U-Net weights file ({type(exc).__name__}: "
+                         f"{first[:120]})") from None
 
 
 def checkpoint(model: UNet, **meta: object) -> dict:
