@@ -30,31 +30,87 @@ def register(add) -> None:
     p.add_argument("--threads", type=int, default=0,
                    help="torch CPU threads (default: torch's choice; 1 is faster on a busy machine)")
     p.add_argument("--data-cache", type=Path, default=None,
-                   help="keep the rendered training set in this .npz (reused if seed and scenes match)")
+                   help="keep the rendered training set in this .npz (reused only if made with the same "
+                        "dataset arguments and rendering code)")
     p.add_argument("--out", type=Path, default=None, help="weights file (default: the shipped one)")
     p.add_argument("--json", type=Path, default=None, help="also write the IoU report here")
     p.set_defaults(func=run)
 
 
-def _training_set(args, render_dataset, ranges, tqdm):
-    """Render the training set, or reload it from ``--data-cache`` if made with these args."""
+_CROP_PX = 160  # fine training crops, px
+
+
+def _dataset_key(args, ranges) -> str:
+    """A digest of everything that decides the rendered training set: the dataset version,
+    seed, scene count, crop size, scene ranges and base scenario, and the source of the
+    modules that render and label it (an edited renderer must not reuse old images)."""
+    import dataclasses
+    import hashlib
+
+    import core.segmentation.needle_dataset as nd
+    import core.sim.needle_poses
+    import core.sim.render
+    import core.sim.scene
+    import core.sim.world
+    from core.scenario import Scenario
+
+    h = hashlib.sha256(json.dumps({
+        "version": nd.DATASET_VERSION, "seed": args.seed, "scenes": args.scenes,
+        "crop_px": _CROP_PX, "ranges": dataclasses.asdict(ranges), "base": repr(Scenario()),
+    }, sort_keys=True).encode())
+    for mod in (nd, core.sim.needle_poses, core.sim.render, core.sim.scene, core.sim.world):
+        h.update(Path(mod.__file__).read_bytes())
+    return h.hexdigest()
+
+
+def _read_cache(cache: Path, key: str):
+    """The cached (fine, coarse) sets if ``cache`` holds this key, else None (a damaged or
+    foreign file is reported and rendered again, never trusted)."""
+    import zipfile
+
     import numpy as np
 
     from core.segmentation.needle_dataset import SegmentationSet
 
-    key = np.array([args.seed, args.scenes])
+    try:
+        with np.load(cache, allow_pickle=False) as z:
+            if str(z["key"]) != key:
+                print(f"{cache}: made with other dataset arguments or code; rendering again",
+                      file=sys.stderr)
+                return None
+            return (SegmentationSet(z["fine_images"], z["fine_targets"]),
+                    SegmentationSet(z["coarse_images"], z["coarse_targets"]))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        print(f"{cache}: unreadable data cache ({type(exc).__name__}); rendering again",
+              file=sys.stderr)
+        return None
+
+
+def _training_set(args, render_dataset, ranges, tqdm):
+    """Render the training set, or reload it from ``--data-cache`` if made with these args."""
+    import os
+
+    import numpy as np
+
+    key = _dataset_key(args, ranges)
     cache = args.data_cache
     if cache is not None and cache.exists():
-        with np.load(cache) as z:
-            if np.array_equal(z["key"], key):
-                return (SegmentationSet(z["fine_images"], z["fine_targets"]),
-                        SegmentationSet(z["coarse_images"], z["coarse_targets"]))
+        cached = _read_cache(cache, key)
+        if cached is not None:
+            return cached
     with tqdm(total=args.scenes, desc="render training scenes", file=sys.stderr) as bar:
         fine, coarse = render_dataset(args.scenes, np.random.default_rng(args.seed), ranges,
-                                      crop_px=160, progress=bar.update)
+                                      crop_px=_CROP_PX, progress=bar.update)
     if cache is not None:
-        np.savez(cache, key=key, fine_images=fine.images, fine_targets=fine.targets,
-                 coarse_images=coarse.images, coarse_targets=coarse.targets)
+        tmp = cache.with_name(cache.name + ".tmp")
+        try:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            with open(tmp, "wb") as f:
+                np.savez(f, key=np.array(key), fine_images=fine.images, fine_targets=fine.targets,
+                         coarse_images=coarse.images, coarse_targets=coarse.targets)
+            os.replace(tmp, cache)
+        except OSError as exc:
+            raise UserError(f"cannot write the data cache {cache}: {exc.strerror or exc}") from None
     return fine, coarse
 
 

@@ -30,6 +30,9 @@ from core.sim.render import add_sensor_noise, render_clean
 from core.sim.scene import Label
 from core.sim.world import make_scene, rig_from_camera
 
+# Bump when render_dataset's output changes for the same arguments (labels, crops, scenes):
+# `stitch train needle-unet --data-cache` keys its cache on it.
+DATASET_VERSION = 1
 COARSE_SCALE = 4
 _NO_NEEDLE_SHARE = 0.05
 _COARSE_COVER = 0.3  # share of a 4x4 block the needle must cover to be labelled needle
