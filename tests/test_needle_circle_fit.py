@@ -130,7 +130,12 @@ def test_stereo_skeleton_refinement_recovers_the_circle(p):
     n0 = n + rng.normal(size=3) * 0.05
     c1, n1, angles, misfit = stereo_skeleton_refine(c0, n0 / np.linalg.norm(n0), radius, uv_l, uv_r, K, 0.06)
     assert misfit < 0.6
-    assert np.linalg.norm(c1 - c) < 5e-4
+    # The stereo rig resolves depth to z^2 / (f B) per pixel of disparity (1 mm at 0.31 m,
+    # 2 mm at 0.44 m here) and the image plane to z / f per pixel: bound each by a fraction of
+    # a pixel (observed over 300 draws: up to 0.36 px in depth, 0.06 mm laterally).
+    f, B = K.fx, 0.06
+    assert abs(c1[2] - c[2]) < 0.5 * z**2 / (f * B)
+    assert np.linalg.norm(c1[:2] - c[:2]) < 1.0 * z / f
     # (facing the camera the normal is a second-order effect in the image: a few degrees)
     assert np.degrees(min(angle_between(n1, n), angle_between(-n1, n))) < 4.0
     assert angles.shape == (300,)
