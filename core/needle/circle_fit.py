@@ -342,11 +342,6 @@ def label_tip_and_swage(
     )
 
 
-def _project(K: Intrinsics, X: Array) -> Array:
-    """(N, 2) pixels of (N, 3) camera-frame points in front of the camera."""
-    return np.column_stack([K.fx * X[:, 0] / X[:, 2] + K.cx, K.fy * X[:, 1] / X[:, 2] + K.cy])
-
-
 def _subsample(uv: Array, k: int) -> Array:
     """At most ``k`` of the (N, 2) pixels, evenly spread over their order."""
     uv = np.asarray(uv, dtype=float)
@@ -399,9 +394,11 @@ def stereo_skeleton_refine(
     for _ in range(iterations):
         e1, e2 = plane_basis(n)
         P = c + radius * (np.outer(np.cos(t_dense), e1) + np.outer(np.sin(t_dense), e2))
+        if np.any(P[:, 2] <= 0.0):
+            break  # stepped behind the camera (projection NaN): diverged, checked below
         t = np.concatenate([
-            t_dense[cKDTree(_project(K, P)).query(uv_l)[1]],
-            t_dense[cKDTree(_project(K, P - [baseline_m, 0.0, 0.0])).query(uv_r)[1]],
+            t_dense[cKDTree(K.project(P)).query(uv_l)[1]],
+            t_dense[cKDTree(K.project(P - [baseline_m, 0.0, 0.0])).query(uv_r)[1]],
         ])
         cos_t, sin_t = np.cos(t)[None, :, None], np.sin(t)[None, :, None]
 
@@ -446,11 +443,12 @@ def stereo_skeleton_refine(
         c = c + step[:3]
         if np.linalg.norm(step[:3]) < 1e-7 and np.linalg.norm(step[3:]) < 1e-6:
             break
-    if np.linalg.norm(c - c0) > radius / 2 or abs(n @ n0) < np.cos(np.radians(25.0)):
+    if (np.linalg.norm(c - c0) > radius / 2 or abs(n @ n0) < np.cos(np.radians(25.0))
+            or c[2] <= radius):
         c, n = c0, n0  # diverged (nothing in the images matched): keep the pointcloud fit
     e1, e2 = plane_basis(n)
     P = c + radius * (np.outer(np.cos(t_dense), e1) + np.outer(np.sin(t_dense), e2))
-    misfit = [cKDTree(_project(K, P - [off, 0.0, 0.0])).query(uv_i)[0]
+    misfit = [cKDTree(K.project(P - [off, 0.0, 0.0])).query(uv_i)[0]
               for uv_i, off in ((uv_l, 0.0), (uv_r, baseline_m))]
-    left_angles = t_dense[cKDTree(_project(K, P)).query(np.asarray(uv_left, float))[1]]
+    left_angles = t_dense[cKDTree(K.project(P)).query(np.asarray(uv_left, float))[1]]
     return c, n, left_angles, float(np.median(np.concatenate(misfit)))
