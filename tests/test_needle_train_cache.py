@@ -7,7 +7,11 @@ import dataclasses
 import numpy as np
 
 from console.commands import train_needle_unet as tr
-from core.segmentation.needle_dataset import HELD_OUT_RANGES, TRAIN_RANGES, SegmentationSet
+from core.segmentation.needle_dataset import (
+    HELD_OUT_RANGES,
+    TRAIN_RANGES,
+    SegmentationSet,
+)
 
 
 def _args(tmp_path, **kw):
@@ -56,6 +60,6 @@ def test_damaged_cache_is_rendered_again_and_replaced(tmp_path, capsys):
     args = _args(tmp_path)
     args.data_cache.write_bytes(b"PK\x03\x04 not really a zip")
     render = _Renderer()
-    fine, _ = tr._training_set(args, render, TRAIN_RANGES, _no_bar)
+    tr._training_set(args, render, TRAIN_RANGES, _no_bar)
     assert render.calls == 1 and "unreadable data cache" in capsys.readouterr().err
     assert tr._read_cache(args.data_cache, tr._dataset_key(args, TRAIN_RANGES)) is not None

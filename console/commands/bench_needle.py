@@ -10,7 +10,6 @@ defined in 3D: both endpoints within 2 mm and the normal within 5 degrees of the
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -59,10 +58,16 @@ def _bin_of(value: float, edges: tuple[float, ...]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from console.files import load_scenario, write_json
     from core.geometry import angle_between
     from core.needle.pipeline import CONFIGS, estimate_needle, pipeline_config
-    from core.scenario import Scenario, ScenarioError, parse_scenario
-    from core.sim.needle_poses import POSE_KINDS, SceneRanges, random_scenario, sample_needle_scene
+    from core.scenario import Scenario
+    from core.sim.needle_poses import (
+        POSE_KINDS,
+        SceneRanges,
+        random_scenario,
+        sample_needle_scene,
+    )
     from core.sim.render import add_sensor_noise, render_clean
     from core.sim.world import make_scene, rig_from_camera
 
@@ -72,14 +77,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--configs: unknown {', '.join(unknown) or '(none)'}; known: {', '.join(CONFIGS)}")
     if args.scenarios < 1:
         raise UserError("--scenarios must be at least 1")
-    fixed: Scenario | None = None
-    if args.scenario is not None:
-        try:
-            fixed = parse_scenario(args.scenario.read_text())
-        except OSError as exc:
-            raise UserError(f"cannot read {args.scenario}: {exc}") from exc
-        except ScenarioError as exc:
-            raise UserError(f"{args.scenario}: {exc}") from exc
+    fixed: Scenario | None = None if args.scenario is None else load_scenario(args.scenario)
     segmenter = _load_segmenter(args.weights, args.threads)
     from tqdm import tqdm
 
@@ -126,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
               "configs": {name: _summary(r) for name, r in rows.items()}}
     _print_table(report)
     if args.json:
-        args.json.write_text(json.dumps(report, indent=2))
+        write_json(args.json, report)
         print(f"wrote {args.json}")
     return 0
 
@@ -180,7 +178,8 @@ def _summary(rows: list[dict]) -> dict:
             for b, g in sorted(groups.items(), key=lambda kv: float(kv[0].split("-")[0]))
         }
     out["scenes"] = [
-        {k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()
+        {k: ((round(v, 3) if np.isfinite(v) else None) if isinstance(v, float) else v)
+         for k, v in r.items()
          if k not in ("measurements_ms", "stages_ms", "timings_ms")}
         for r in rows
     ]

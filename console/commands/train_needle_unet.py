@@ -8,7 +8,6 @@ lighting outside the training ranges.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -46,6 +45,7 @@ def _dataset_key(args, ranges) -> str:
     modules that render and label it (an edited renderer must not reuse old images)."""
     import dataclasses
     import hashlib
+    import json
 
     import core.segmentation.needle_dataset as nd
     import core.sim.needle_poses
@@ -146,7 +146,11 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from core.segmentation.needle_dataset import HELD_OUT_RANGES, TRAIN_RANGES, render_dataset
+    from core.segmentation.needle_dataset import (
+        HELD_OUT_RANGES,
+        TRAIN_RANGES,
+        render_dataset,
+    )
     from core.segmentation.unet import (
         GRIPPER,
         NEEDLE,
@@ -200,5 +204,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"weights: {out} ({out.stat().st_size / 1e6:.2f} MB, {n_params} params, "
           f"{report['minutes']} min)")
     if args.json:
-        args.json.write_text(json.dumps(report, indent=2))
+        from console.files import write_json
+
+        write_json(args.json, report)
     return 0
