@@ -40,7 +40,7 @@ from core.control.machine import Command, MachineState, Phase
 from core.control.supervisor import Supervisor, correct
 from core.events import Event, event
 from core.geometry import Array, angle_between, invert_T
-from core.needle.pose import NeedleNotFound, NeedlePose, NeedleResult
+from core.needle.pose import NeedleNotFound, NeedlePose, NeedleResult, Quality
 from core.robot import Bimanual, MotionOutcome, MotionRejected, OperatingState, RobotError, RobotFault
 from core.scenario import Scenario
 from core.sim import physics as ph
@@ -57,7 +57,8 @@ PERCEPTION_S_PER_FRAME = 0.15
 PLANNING_S = 2.0
 # A person's correction in a take-over (the scripted supervisor), s.
 CORRECTION_S = 20.0
-# Estimates tried before a subtask fails for want of a needle.
+# Estimates tried before a subtask fails for want of a needle (or, with the EKF, settles for
+# a weak one).
 ESTIMATE_TRIES = 2
 # Where g1 holds the needle at the start relative to the scene's start pose (world, m): beside
 # the wound on g1's side, so the suture plan sees the wound whole.
@@ -518,11 +519,17 @@ class SutureRun:
             evs.append(event(self.t_s, "needle_estimate", config=self.config.needle_config,
                              subtask=subtask, suture=self.state.suture, success=result.found,
                              n_measurements=used, compute_s=compute_s,
+                             quality=result.quality.value if result.found else "",
+                             confidence=float(result.confidence) if result.found else 0.0,
                              truth=self._estimate_truth(result)))
             self.needle_found = result.found
             if result.found:
                 self.needle_est = result
-                break
+                # With the EKF the pipeline knows when its estimate is weak (updates gated
+                # out, swage end unclear): measure again, as the paper takes 10-15
+                # measurements depending on the EKF's confidence.
+                if not (self.config.needle_config == "stitch2" and result.quality is Quality.WEAK):
+                    break
         return result, evs
 
     def _estimate_truth(self, est: NeedleResult) -> dict[str, float]:
