@@ -159,3 +159,33 @@ def test_a_jaw_at_one_end_puts_that_end_one_half_circle_from_the_other():
     full = CircleFit(c, n, r, circle_at(c, n, r, 0.0), circle_at(c, n, r, np.pi + 0.1), 100, 100, 0.0)
     centred = complete_arc(full, np.pi, jaw, K, 8)
     assert np.isclose(angle_on(c, n, centred.end_a), 0.05)
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.floats(0.0, 2 * np.pi), st.floats(np.radians(25.0), np.radians(50.0)),
+       st.floats(0.008, 0.018), st.integers(0, 2**31 - 1))
+def test_a_start_with_the_mirrored_normal_is_recovered_by_the_other_starts(phi, tilt, radius, seed):
+    """Started with the normal mirrored about the line of sight (the ellipse's other circle),
+    the refinement alone keeps it; the best of ``refinement_starts`` finds the needle."""
+    from core.needle.circle_fit import plane_basis, refinement_starts, stereo_skeleton_refine
+
+    rng = np.random.default_rng(seed)
+    c = np.array([0.004, -0.003, 0.33])
+    d = c / np.linalg.norm(c)
+    a, b = plane_basis(-d)
+    n = np.cos(tilt) * -d + np.sin(tilt) * (np.cos(phi) * a + np.sin(phi) * b)
+    n_mirror = 2.0 * (n @ d) * d - n
+    K = Intrinsics(1600.0, 1600.0, 639.5, 479.5, 1280, 960)
+    e1, e2 = plane_basis(n)
+    t = np.linspace(0.0, np.pi, 300)
+    P = c + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
+    uv_l = K.project(P) + rng.normal(size=(300, 2)) * 0.3
+    uv_r = K.project(P - [0.05, 0, 0]) + rng.normal(size=(300, 2)) * 0.3
+    starts = refinement_starts(c, n_mirror, radius)
+    assert all(abs(np.linalg.norm(m) - 1.0) < 1e-9 for _, m in starts)
+    fits = [stereo_skeleton_refine(c0, n0, radius, uv_l, uv_r, K, 0.05)
+            for c0, n0 in [(c, n_mirror), *starts]]
+    assert np.degrees(angle_between(fits[0][1], n)) > 20.0  # alone: the wrong circle
+    best = min(fits, key=lambda f: f[3])
+    assert np.degrees(angle_between(best[1], n)) < 4.0
+    assert best[3] < fits[0][3]

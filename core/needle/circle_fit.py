@@ -355,6 +355,25 @@ def _huber_cost(r: Array, scale: float) -> float:
     return float(np.sum(np.where(a <= 1.0, a * a, 2.0 * a - 1.0)))
 
 
+def refinement_starts(c: Array, n: Array, radius: float, tilt_rad: float = np.radians(20.0)) -> list[tuple[Array, Array]]:
+    """Other starting circles for :func:`stereo_skeleton_refine` when the pointcloud's is poor.
+
+    A circle's image is an ellipse that two circles explain, their normals mirrored about
+    the line of sight (the classic ambiguity; stereo tells them apart only weakly at a short
+    baseline): that one first, then the normal tilted both ways about both in-plane axes,
+    then the centre half a radius nearer and farther along the line of sight (a small
+    needle close up has little depth texture on its wire).
+    """
+    d = normalize(c)
+    starts = [(c, normalize(2.0 * (n @ d) * d - n))]
+    e1, e2 = plane_basis(n)
+    for axis in (e1, e2):
+        for sign in (1.0, -1.0):
+            starts.append((c, normalize(np.cos(tilt_rad) * n + sign * np.sin(tilt_rad) * axis)))
+    starts += [(c - 0.5 * radius * d, n), (c + 0.5 * radius * d, n)]
+    return starts
+
+
 def stereo_skeleton_refine(
     c: Array,
     n: Array,

@@ -45,6 +45,7 @@ from core.needle.circle_fit import (
     complete_arc,
     fit_needle_circle,
     label_tip_and_swage,
+    refinement_starts,
     stereo_skeleton_refine,
 )
 from core.needle.ekf import EkfConfig, ekf_needle_estimate
@@ -105,6 +106,7 @@ class PipelineConfig:
     ransac_iterations: int = 200
     gate_sigma: float = 3.0
     max_misfit_px: float = 1.5  # a circle farther from the skeletons is not the needle
+    restart_misfit_px: float = 0.8  # farther than this: refine from other starts too
     tip_fusion: bool = True  # the refined tip updates the EKF tip (False: replaces it)
     tip_pixel_sigma_px: float = 1.5  # 1-sigma image error of the refined tip pixel
 
@@ -434,9 +436,17 @@ def measure_needle(
         inliers = P[circle_distance(P, fit.center, fit.normal, fit.radius_m) <= cfg.plane_threshold_m]
         # Image and depth residuals in the same unit: half a pixel in the image against half
         # a pixel of disparity, which is z^2 / (f b) / 2 metres of depth.
-        c, n, angles, misfit = stereo_skeleton_refine(
-            fit.center, fit.normal, fit.radius_m, uv_l, uv_r, K, rig.baseline_m, inliers,
-            K.fx * rig.baseline_m / z**2)
+        best = stereo_skeleton_refine(fit.center, fit.normal, fit.radius_m, uv_l, uv_r, K,
+                                      rig.baseline_m, inliers, K.fx * rig.baseline_m / z**2)
+        # Poor but plausible: try other starts and keep the circle closest to the skeletons.
+        # One beyond max_misfit_px is not the needle's: restarts must not revive it.
+        if cfg.restart_misfit_px < best[3] <= cfg.max_misfit_px:
+            for c0, n0 in refinement_starts(fit.center, fit.normal, fit.radius_m):
+                cand = stereo_skeleton_refine(c0, n0, fit.radius_m, uv_l, uv_r, K,
+                                              rig.baseline_m, inliers, K.fx * rig.baseline_m / z**2)
+                if cand[3] < best[3]:
+                    best = cand
+        c, n, angles, misfit = best
         sw.lap("stereo_refine")
         if misfit > cfg.max_misfit_px:
             reason = f"the fitted circle misses the needle's skeletons by {misfit:.1f} px"
