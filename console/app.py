@@ -127,6 +127,7 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
     import dataclasses as dc
 
     from console.realtime import RealTimeDriver
+    from console.weights import shipped_corrections
     from core.control.runner import SutureRun, trial_config
     from core.scenario import scenario_from_dict
 
@@ -134,7 +135,8 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
     driver = RealTimeDriver(speed=config.speed)
     run = SutureRun(
         scenario, trial_config(config.extra.get("trial_config", "stitch2")), scenario.seed,
-        _perception(scenario), model_perception_time=False, sim_guard=driver.lock,
+        _perception(scenario), corrections=shipped_corrections(), model_perception_time=False,
+        sim_guard=driver.lock,
     )
     run.sim.driver = driver
     run.robot = dc.replace(run.robot, driver=driver)
@@ -239,10 +241,11 @@ class SimView:
 
 def _perception(scenario: Any) -> Any:
     """The paper's perception pipeline (stereo alignment + needle EKF) behind the run's port."""
+    from console.weights import load_needle_segmenter
     from core.control.runner import PipelinePerception
     from core.sim.world import rig_from_camera
 
-    return PipelinePerception.default(rig_from_camera(scenario.camera), scenario)
+    return PipelinePerception.default(rig_from_camera(scenario.camera), scenario, load_needle_segmenter())
 
 
 def create_app(config: ConsoleConfig) -> FastAPI:

@@ -52,3 +52,10 @@ def load_needle_segmenter(path: Path | None = None):
         return load_unet(data)
     except ValueError as exc:
         raise UserError(f"{name}: {exc}") from None
+
+
+def shipped_corrections() -> dict:
+    """The shipped kinematic corrections of g1 and g2 (``core.calibration_model``)."""
+    from core.calibration_model import load_corrections
+
+    return load_corrections(read_shipped_kinematics())

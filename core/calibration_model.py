@@ -31,7 +31,6 @@ import math
 import pickle
 import re
 from dataclasses import dataclass
-from importlib import resources
 from typing import Callable, ContextManager, Iterable, Iterator
 
 import numpy as np
@@ -524,18 +523,14 @@ def save_corrections(corrections: dict[str, KinematicCorrection], meta: dict) ->
     return buf.getvalue()
 
 
-def load_corrections(data: bytes | None = None) -> dict[str, KinematicCorrection]:
+def load_corrections(data: bytes) -> dict[str, KinematicCorrection]:
     """Corrections (one per arm) from the bytes of a ``.pt`` weights file.
 
-    Pass the bytes: ``console.weights.read_shipped_kinematics()`` for the shipped weights,
-    or a file's contents. Called without ``data`` it still reads the shipped file itself
-    (file I/O in ``core``), only until the remaining callers pass bytes; do not add more.
-    A damaged or foreign file raises ValueError with a one-line reason.
+    ``console.weights.read_shipped_kinematics()`` gives the shipped weights' bytes (core
+    reads no files). A damaged or foreign file raises ValueError with a one-line reason.
     """
     import torch
 
-    if data is None:
-        data = resources.files("core").joinpath(SHIPPED_WEIGHTS).read_bytes()
     try:
         blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several kinds for a damaged or foreign file

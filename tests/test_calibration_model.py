@@ -96,10 +96,9 @@ def test_console_reads_the_shipped_weights_core_only_parses_bytes():
     data = read_shipped_kinematics()
     assert isinstance(data, bytes) and len(data) > 1000
     from_bytes = cm.load_corrections(data)
-    legacy = cm.load_corrections()  # the no-argument path kept for callers not yet switched
-    assert set(from_bytes) == {"g1", "g2"} == set(legacy)
-    for name in from_bytes:
-        np.testing.assert_array_equal(from_bytes[name].W_hh, legacy[name].W_hh)
+    assert set(from_bytes) == {"g1", "g2"}
+    with pytest.raises(TypeError):
+        cm.load_corrections()  # core reads no files: the caller passes the bytes
 
 
 def test_corrected_measured_cp_estimates_the_true_pose():

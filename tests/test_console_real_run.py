@@ -86,11 +86,13 @@ def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
 @pytest.mark.slow
 def test_3d_view_scene_cloud_is_voxel_downsampled_work_site():
     from console.app import SimView, _perception
+    from console.weights import shipped_corrections
     from core.control.runner import SutureRun, trial_config
     from core.scenario import scenario_from_dict
 
     sc = scenario_from_dict(None)
-    run = SutureRun(sc, trial_config("stitch2"), sc.seed, _perception(sc), model_perception_time=False)
+    run = SutureRun(sc, trial_config("stitch2"), sc.seed, _perception(sc), corrections=shipped_corrections(),
+                    model_perception_time=False)
     P, rgb = SimView(run)._scene_cloud()
     assert P.dtype == np.float32 and rgb.dtype == np.uint8 and P.shape == rgb.shape
     assert 2000 < len(P) < 20000 and np.all(np.isfinite(P))

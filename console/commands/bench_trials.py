@@ -45,22 +45,10 @@ def register(add) -> None:
 _WORKER: dict = {}
 
 
-def load_needle_segmenter(path: Path | None):
-    """The needle U-Net from ``path`` (default: the weights shipped with ``core``)."""
-    import torch
-
-    from core.segmentation.unet import WEIGHTS_PATH, UNetSegmenter
-
-    path = WEIGHTS_PATH if path is None else path
-    if not path.is_file():
-        raise UserError(f"no needle U-Net weights at {path}; run `stitch train needle-unet` first")
-    return UNetSegmenter.from_state(torch.load(path, map_location="cpu", weights_only=False))
-
-
 def _init_worker(scenario_dict: dict, weights: str | None) -> None:
     import cv2
 
-    from core.calibration_model import load_corrections
+    from console.weights import load_needle_segmenter, shipped_corrections
     from core.control.runner import PipelinePerception
     from core.scenario import scenario_from_dict
     from core.sim.world import rig_from_camera
@@ -76,7 +64,7 @@ def _init_worker(scenario_dict: dict, weights: str | None) -> None:
     rig = rig_from_camera(scenario.camera)
     segmenter = load_needle_segmenter(None if weights is None else Path(weights))
     _WORKER.update(scenario=scenario, perception=PipelinePerception.default(rig, scenario, segmenter),
-                   corrections=load_corrections())
+                   corrections=shipped_corrections())
 
 
 def _run_family(job: tuple[tuple[str, ...], int]) -> tuple[int, dict[str, list[dict]], float]:

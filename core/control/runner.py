@@ -99,23 +99,13 @@ class PipelinePerception:
         self.timings_ms: list[dict[str, float]] = []
 
     @classmethod
-    def default(cls, rig: StereoRig, scenario: Scenario, needle_segmenter: Any = None,
+    def default(cls, rig: StereoRig, scenario: Scenario, needle_segmenter: Any,
                 clock: Callable[[], float] | None = None) -> "PipelinePerception":
         """The default alignment (SGBM over 0.7-1.4 x the scenario's camera distance, the
-        geometric wound segmenter) with the given needle U-Net (default: the shipped weights,
-        a read-only package asset)."""
+        geometric wound segmenter) with the given needle U-Net (the console passes
+        ``console.weights.load_needle_segmenter()``: core reads no files)."""
         from core.alignment import SuturePlanner
 
-        if needle_segmenter is None:
-            import torch
-
-            from core.segmentation.unet import WEIGHTS_PATH, UNetSegmenter
-
-            if not WEIGHTS_PATH.is_file():
-                raise FileNotFoundError(f"no needle U-Net weights at {WEIGHTS_PATH}; "
-                                        "run `stitch train needle-unet` first")
-            needle_segmenter = UNetSegmenter.from_state(
-                torch.load(WEIGHTS_PATH, map_location="cpu", weights_only=False))
         d = scenario.camera.distance_m
         planner = SuturePlanner.default(rig, 0.7 * d, 1.4 * d)
         return cls(rig, planner, needle_segmenter, scenario.needle.radius_m, clock)
@@ -254,8 +244,9 @@ class _Interrupted(Exception):
 class SutureRun:
     """Owns one trial: machine, simulated world and dVRK, camera and perception.
 
-    ``corrections``: the learned kinematic calibration of each arm ('shipped' = the weights
-    shipped with ``core``, a dict of ``KinematicCorrection``, or None for raw arms);
+    ``corrections``: the learned kinematic calibration of each arm (a dict of
+    ``KinematicCorrection``, e.g. ``console.weights.shipped_corrections()``: the paper's
+    assumption 6, the arms are RNN-calibrated), or None for raw arms;
     ``arm_errors``: the simulated arms' error constants (default: the simulator's units).
     """
 
@@ -266,7 +257,7 @@ class SutureRun:
         seed: int,
         perception: Perception,
         *,
-        corrections: dict | str | None = "shipped",
+        corrections: dict | None,
         auto_approve: bool = False,
         operator: str = "auto",
         model_perception_time: bool = True,
@@ -286,10 +277,6 @@ class SutureRun:
         self.sim = SimDVRK(r_robot, config=TRIAL_ARM_CONFIG, guard=sim_guard, error_params=arm_errors)
         self.sim.ready()
         raw = self.sim.robot(self.rig.T_left_world)
-        if corrections == "shipped":  # the paper's assumption 6: the arms are RNN-calibrated
-            from core.calibration_model import load_corrections
-
-            corrections = load_corrections()
         if corrections is not None:
             from core.calibration_model import CorrectedPSM
 

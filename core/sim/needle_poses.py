@@ -25,7 +25,7 @@ import numpy as np
 from core.camera import StereoRig
 from core.geometry import Array, axis_angle_to_R, make_T, normalize
 from core.scenario import Scenario
-from core.sim.scene import Gripper, Needle, Scene, Thread
+from core.sim.scene import Gripper, Scene, Thread
 from core.sim.world import grasp_needle, parked_gripper, thread_from_swage
 
 POSE_KINDS = ("held", "handover", "facing", "turned_away")
