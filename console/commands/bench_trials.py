@@ -161,7 +161,9 @@ def run(args: argparse.Namespace) -> int:
     from core.control.runner import CONFIGS
     from core.events import Event
     from core.metrics import PAPER_TABLE, table_row
-    from core.scenario import ScenarioError, parse_scenario, scenario_to_dict, Scenario
+    from console.files import load_scenario, write_json
+    from console.weights import load_needle_segmenter
+    from core.scenario import scenario_to_dict
 
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
     unknown = [c for c in configs if c not in CONFIGS]
@@ -169,18 +171,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--configs: unknown {', '.join(unknown) or '(none given)'} (known: {', '.join(CONFIGS)})")
     if args.trials < 1 or args.workers < 1:
         raise UserError("--trials and --workers must be >= 1")
-    scenario = Scenario()
-    if args.scenario is not None:
-        if not args.scenario.is_file():
-            raise UserError(f"--scenario: no such file: {args.scenario}")
-        try:
-            scenario = parse_scenario(args.scenario.read_text())
-        except ScenarioError as exc:
-            raise UserError(f"{args.scenario}: {exc}") from None
+    scenario = load_scenario(args.scenario)
     sdict = json.loads(json.dumps(scenario_to_dict(scenario)))  # plain data for the workers
+    load_needle_segmenter(args.weights)  # a bad --weights file is a UserError here, not in a worker
     weights = None if args.weights is None else str(args.weights)
-    if args.weights is not None and not args.weights.is_file():
-        raise UserError(f"--weights: no such file: {args.weights}")
     families: dict[tuple, list[str]] = {}
     for c in configs:
         cfg = CONFIGS[c]
@@ -218,14 +212,16 @@ def run(args: argparse.Namespace) -> int:
           f"variants fork from one run); wall time per run: median {walls[len(walls) // 2]:.1f} s, "
           f"max {walls[-1]:.1f} s ({args.workers} worker{'s' if args.workers > 1 else ''})")
     png = args.png or (args.json.with_suffix(".png") if args.json else Path("trials_histogram.png"))
-    cv2.imwrite(str(png), draw_histogram(rows, scenario.wound.sutures))
+    png.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(png), draw_histogram(rows, scenario.wound.sutures)):
+        raise UserError(f"cannot write {png}")
     print(f"histogram: {png}")
     if args.json is not None:
         out: dict = {c: {k: rows[c][k] for k in JSON_KEYS} for c in configs}
         out["_meta"] = {"seed": args.seed, "trials": args.trials, "scenario": sdict,
                         "sutures_histogram": {c: rows[c]["sutures_histogram"] for c in configs},
                         "wall_s_median": walls[len(walls) // 2], "wall_s_max": walls[-1]}
-        args.json.write_text(json.dumps(out, indent=1))
+        write_json(args.json, out)
         print(f"json: {args.json}")
     if args.events is not None:
         with args.events.open("w") as f:
