@@ -107,12 +107,12 @@ def test_phantom_pixels_moved_by_their_true_disparity_land_on_the_same_colour(de
     same_surface = t.labels_right[v, np.clip(np.round(ur).astype(int), 0, rig.intrinsics.width - 1)] == t.labels_left[v, u]
     keep = (ur > 2) & (ur < rig.intrinsics.width - 3) & same_surface
     err = np.abs(sample(right, ur[keep], v[keep].astype(float)) - left[v[keep], u[keep]])
-    wrong = np.abs(sample(right, ur[keep] + 3.0, v[keep].astype(float)) - left[v[keep], u[keep]])
+    wrong = np.abs(sample(right, ur[keep] + 2.0, v[keep].astype(float)) - left[v[keep], u[keep]])
     sigma = SCENARIO.noise.sensor_sigma
     assert keep.sum() > 200_000
     # Two independent noisy samples differ by sigma * sqrt(2): median |diff| ~ 0.67 of that.
     assert np.median(err) < 1.2 * sigma
-    assert np.median(wrong) > 2.0 * np.median(err)
+    assert np.median(wrong) > 2.0 * np.median(err), (np.median(wrong), np.median(err))
 
 
 def test_stereo_sgbm_recovers_the_phantom_depth_within_a_millimetre(default):
