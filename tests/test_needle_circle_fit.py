@@ -193,3 +193,173 @@ def test_a_start_with_the_mirrored_normal_is_recovered_by_the_other_starts(phi, 
     best = min(fits, key=lambda f: f[3])
     assert np.degrees(angle_between(best[1], n)) < 4.0
     assert best[3] < fits[0][3]
+
+
+def _tilted_needle(phi: float, tilt: float, radius: float, c: np.ndarray, rng, baseline=0.05, n_px=300):
+    """Skeleton pixels (0.3 px noise) of a half circle tilted ``tilt`` from the line of sight."""
+    from core.needle.circle_fit import plane_basis
+
+    d = c / np.linalg.norm(c)
+    a, b = plane_basis(-d)
+    n = np.cos(tilt) * -d + np.sin(tilt) * (np.cos(phi) * a + np.sin(phi) * b)
+    K = Intrinsics(1600.0, 1600.0, 639.5, 479.5, 1280, 960)
+    e1, e2 = plane_basis(n)
+    t = np.linspace(0.0, np.pi, n_px)
+    P = c + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
+    uv_l = K.project(P) + rng.normal(size=(n_px, 2)) * 0.3
+    uv_r = K.project(P - [baseline, 0, 0]) + rng.normal(size=(n_px, 2)) * 0.3
+    return K, n, uv_l, uv_r
+
+
+def _axis_error_deg(a, b):
+    return float(np.degrees(min(angle_between(a, b), angle_between(-a, b))))
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.floats(0.0, 2 * np.pi), st.floats(np.radians(10.0), np.radians(65.0)),
+       st.floats(0.008, 0.018), st.floats(0.25, 0.45), st.integers(0, 2**31 - 1))
+def test_the_ellipse_starts_hold_a_circle_near_the_needle(phi, tilt, radius, z, seed):
+    """Read off the images alone, one start lies within the refinement's reach of the needle."""
+    from core.needle.circle_fit import ellipse_starts
+
+    c = np.array([0.004, -0.003, z])
+    K, n, uv_l, uv_r = _tilted_needle(phi, tilt, radius, c, np.random.default_rng(seed))
+    starts = ellipse_starts(uv_l, uv_r, K, 0.05, radius)
+    assert len(starts) == 4 and all(abs(np.linalg.norm(m) - 1) < 1e-9 for _, m in starts)
+    # A half arc's ellipse is fitted loosely: a start, not an answer (over 200 random draws
+    # the best start was at most 3.3 deg and 0.32 radii off).
+    assert any(_axis_error_deg(m, n) < 10.0 and np.linalg.norm(s - c) < 0.5 * radius for s, m in starts)
+
+
+def test_the_ellipse_starts_need_enough_pixels():
+    from core.needle.circle_fit import ellipse_starts
+
+    K = Intrinsics(1600.0, 1600.0, 639.5, 479.5, 1280, 960)
+    assert ellipse_starts(np.zeros((3, 2)), np.zeros((3, 2)), K, 0.05, 0.01) == []
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.floats(0.0, 2 * np.pi), st.floats(np.radians(15.0), np.radians(60.0)),
+       st.floats(0.008, 0.018), st.integers(0, 2**31 - 1))
+def test_a_wrong_pointcloud_circle_and_a_stray_blob_do_not_mislead_the_refinement(phi, tilt, radius, seed):
+    """The pointcloud's circle 40 mm off (bad disparities) and a blob of false needle pixels
+    (another jaw's glint) beside the arc: the ellipse starts find the needle, the blob is
+    trimmed and the angles cover the arc only."""
+    from core.needle.circle_fit import refine_on_skeletons
+
+    rng = np.random.default_rng(seed)
+    c = np.array([0.004, -0.003, 0.33])
+    K, n, uv_l, uv_r = _tilted_needle(phi, tilt, radius, c, rng)
+    blob = K.project(c[None])[0] + [2.5 * radius * K.fx / c[2], 0] + rng.normal(size=(40, 2)) * 2
+    wrong_c, wrong_n = c + [0.04, 0.0, 0.0], np.array([1.0, 0.0, 0.0])
+    fit = refine_on_skeletons(wrong_c, wrong_n, radius, np.vstack([uv_l, blob]), uv_r, K, 0.05)
+    assert fit.misfit_px < 0.8
+    assert _axis_error_deg(fit.normal, n) < 4.0
+    assert np.linalg.norm(fit.center - c) < 0.001
+    assert len(fit.angles) == len(uv_l)  # the blob's pixels are not on the circle
+    assert 0.85 < fit.inlier_share < 0.95
+
+
+def test_within_arc_keeps_the_needle_arc_and_drops_pixels_beyond_it():
+    from core.needle.circle_fit import within_arc
+
+    rng = np.random.default_rng(3)
+    for start in (0.2, 5.5):  # also across the 2 pi wrap
+        arc = start + np.linspace(0.0, np.pi, 200)
+        stray = start + np.pi + 0.9 + rng.normal(size=15) * 0.02  # thread taken for wire
+        kept = within_arc(rng.permutation(np.concatenate([arc, stray])), np.pi + 0.15)
+        assert len(kept) == 200
+        assert np.isclose(np.ptp(kept), np.pi)
+    assert len(within_arc(np.array([]), np.pi)) == 0
+
+
+def test_a_hidden_thread_start_is_read_from_farther_and_counts_half():
+    K = Intrinsics(1600, 1600, 640, 480, 1280, 960)
+    r, c = 0.01, np.array([0.0, 0.0, 0.3])
+    fit = CircleFit(c, np.array([0, 0, 1.0]), r, c + [r, 0, 0], c + [-r, 0, 0], 100, 100, 0.0)
+    uv_b = K.project(fit.end_b[None])[0]
+    thread = np.zeros((960, 1280), bool)
+    thread[int(uv_b[1]) + 20 : int(uv_b[1]) + 23, int(uv_b[0]) - 5 : int(uv_b[0]) + 5] = True  # 20 px off
+    near = label_tip_and_swage(fit, thread, K, radius_px=15)
+    assert near.swage_evidence == 0.0  # no thread within 15 px of either end: a guess
+    far = label_tip_and_swage(fit, thread, K, radius_px=15, far_radius_px=53)
+    assert np.allclose(far.swage, fit.end_b)
+    assert 0.0 < far.swage_evidence <= 0.5
+
+
+def test_arc_coverage_counts_the_occupied_share_of_the_arc():
+    from core.needle.circle_fit import arc_coverage
+
+    assert arc_coverage(np.linspace(0.0, np.pi, 500, endpoint=False), np.pi) == 1.0
+    half = np.concatenate([np.linspace(0.0, 0.5, 50), np.linspace(2.0, 2.5, 50)])  # jaw between
+    assert abs(arc_coverage(half, np.pi) - 1.0 / 3.0) < 0.1
+    assert arc_coverage(np.array([]), np.pi) == 0.0
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.floats(0.0, 2 * np.pi), st.floats(np.radians(30.0), np.radians(55.0)), st.integers(0, 2**31 - 1))
+def test_a_short_arc_started_on_its_mirror_circle_is_refined_from_every_start(phi, tilt, seed):
+    """Seen over a third of its arc, a needle started on the mirrored circle is found."""
+    from core.needle.circle_fit import plane_basis, refine_on_skeletons
+
+    rng = np.random.default_rng(seed)
+    radius, c = 0.012, np.array([0.004, -0.003, 0.33])
+    d = c / np.linalg.norm(c)
+    a, b = plane_basis(-d)
+    n = np.cos(tilt) * -d + np.sin(tilt) * (np.cos(phi) * a + np.sin(phi) * b)
+    K = Intrinsics(1600.0, 1600.0, 639.5, 479.5, 1280, 960)
+    e1, e2 = plane_basis(n)
+    t = np.linspace(0.3, 0.3 + np.pi / 3, 120)
+    P = c + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
+    uv_l = K.project(P) + rng.normal(size=(120, 2)) * 0.2
+    uv_r = K.project(P - [0.05, 0, 0]) + rng.normal(size=(120, 2)) * 0.2
+    mirror = 2.0 * (n @ d) * d - n
+    fit = refine_on_skeletons(c, mirror, radius, uv_l, uv_r, K, 0.05, arc_rad=np.pi)
+    assert _axis_error_deg(fit.normal, n) < 5.0
+
+
+def test_jaws_at_both_ends_centre_the_arc_and_a_hidden_end_marks_the_swage():
+    from core.needle.circle_fit import angle_on, circle_at, complete_arc
+
+    K = Intrinsics(1600, 1600, 640, 480, 1280, 960)
+    c, n, r = np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.0, -1.0]), 0.01
+    a, b = 0.3, 0.3 + 2.6  # 0.54 rad of the half circle hidden
+    fit = CircleFit(c, n, r, circle_at(c, n, r, a), circle_at(c, n, r, b), 100, 100, 0.0)
+    jaws = np.zeros((960, 1280), bool)
+    for t in (a - 0.15, b + 0.15):  # the wire would go on under a jaw at each end
+        uv = K.project(circle_at(c, n, r, t)[None])[0].astype(int)
+        jaws[uv[1] - 4 : uv[1] + 5, uv[0] - 4 : uv[0] + 5] = True
+    done = complete_arc(fit, np.pi, jaws, K, radius_px=8)
+    assert np.isclose(np.mod(angle_on(c, n, done.end_a), 2 * np.pi), a - (np.pi - 2.6) / 2)
+    assert np.isclose(np.mod(angle_on(c, n, done.end_b) - angle_on(c, n, done.end_a), 2 * np.pi), np.pi)
+    assert done.hidden_a and done.hidden_b
+    # one jaw, at end b; no thread near either end: the hidden end is taken for the swage
+    uv_b = K.project(circle_at(c, n, r, b + 0.15)[None])[0].astype(int)
+    one = np.zeros_like(jaws)
+    one[uv_b[1] - 4 : uv_b[1] + 5, uv_b[0] - 4 : uv_b[0] + 5] = True
+    done = complete_arc(fit, np.pi, one, K, radius_px=8)
+    assert done.hidden_b and not done.hidden_a
+    m = label_tip_and_swage(done, np.zeros_like(jaws), K, radius_px=15, far_radius_px=50)
+    assert np.allclose(m.swage, done.end_b) and 0 < m.swage_evidence < 0.5
+
+
+def test_a_thread_passing_by_an_end_is_no_evidence_and_a_touching_jaw_is_weak_evidence():
+    from core.needle.circle_fit import thread_passes_by
+
+    K = Intrinsics(1600, 1600, 640, 480, 1280, 960)
+    r, c = 0.01, np.array([0.0, 0.0, 0.3])
+    fit = CircleFit(c, np.array([0, 0, 1.0]), r, c + [r, 0, 0], c + [-r, 0, 0], 100, 100, 0.0)
+    uv_a, uv_b = K.project(np.stack([fit.end_a, fit.end_b])).astype(int)
+    thread = np.zeros((960, 1280), bool)
+    thread[uv_a[1] - 40 : uv_a[1] + 40, uv_a[0] - 1 : uv_a[0] + 2] = True  # across end a
+    assert thread_passes_by(thread, uv_a, 15)
+    starts = np.zeros_like(thread)
+    starts[uv_b[1] : uv_b[1] + 40, uv_b[0] - 1 : uv_b[0] + 2] = True  # from end b outwards
+    assert not thread_passes_by(starts, uv_b, 15)
+    # passing over end a only: no thread evidence; an instrument touching end b decides
+    jaw = np.zeros_like(thread)
+    jaw[uv_b[1] - 6 : uv_b[1] + 7, uv_b[0] - 6 : uv_b[0] + 7] = True
+    m = label_tip_and_swage(fit, thread, K, radius_px=15, gripper_mask=jaw)
+    assert np.allclose(m.swage, fit.end_b) and np.isclose(m.swage_evidence, 0.3)
+    m = label_tip_and_swage(fit, thread | starts, K, radius_px=15, gripper_mask=jaw)
+    assert np.allclose(m.swage, fit.end_b) and m.swage_evidence == 1.0

@@ -61,3 +61,26 @@ def test_a_pose_is_never_nan_and_not_found_is_a_result():
             _pose(**bad)
     nf = NeedleNotFound("no needle in view")
     assert not nf.found and "view" in nf.reason
+
+
+@pytest.mark.parametrize("width_px", [3.0, 4.0, 5.75])
+@pytest.mark.parametrize("centre_y", [1203, 1204])
+def test_the_centre_line_is_sub_pixel_on_the_wire_axis(width_px, centre_y):
+    """A wire 3-6 px wide (the needle at 450-250 mm) drawn at 8x and shrunk, its axis between
+    pixels: the skeleton is a quarter pixel off the axis (median), the centre line under
+    0.12 px (measured 0.07-0.09)."""
+    from core.needle.skeleton import centreline
+
+    big = np.zeros((1600, 2400), np.uint8)
+    cv2.ellipse(big, (1200, centre_y), (803, 803), 0, 185, 355, 255, int(8 * width_px))
+    mask = cv2.resize(big, (300, 200), interpolation=cv2.INTER_AREA) >= 128
+    sk = skeletonize_mask(mask)
+    c, r = (np.array([1200.0, centre_y]) - 3.5) / 8, 803.0 / 8  # 1x pixel centres
+    vs, us = np.nonzero(sk)
+    err_skel = np.abs(np.hypot(us - c[0], vs - c[1]) - r)
+    uv = centreline(sk, mask)
+    err_line = np.abs(np.hypot(uv[:, 0] - c[0], uv[:, 1] - c[1]) - r)
+    assert uv.shape == (len(vs), 2)
+    assert np.median(err_skel) > 0.2
+    assert np.median(err_line) < 0.12
+    assert centreline(np.zeros((5, 5), bool), np.zeros((5, 5), bool)).shape == (0, 2)

@@ -157,3 +157,37 @@ def test_shipped_unet_end_to_end():
     assert pose.found, pose
     assert np.linalg.norm(pose.tip - truth.tip) < 1.0e-3
     assert np.degrees(angle_between(pose.normal, truth.normal)) < 5.0
+
+
+def test_mask_pieces_beyond_the_needle_diameter_are_dropped():
+    """A jaw splits the wire in two pieces (kept); a false needle on the other instrument
+    lies farther than the needle's diameter from the largest piece (dropped)."""
+    import cv2
+
+    m = np.zeros((300, 400), np.uint8)
+    cv2.ellipse(m, (150, 150), (60, 60), 0, 180, 250, 1, 4)  # the larger piece
+    cv2.ellipse(m, (150, 150), (60, 60), 0, 280, 360, 1, 4)  # beyond the jaw
+    cv2.line(m, (330, 250), (360, 270), 1, 4)  # the other jaw's glint
+    mask = m.astype(bool)
+    kept = pl.near_pieces(mask, reach_px=2 * 60 + 8)
+    assert kept[:, :250].sum() == mask[:, :250].sum()
+    assert not kept[:, 300:].any()
+    assert not pl.near_pieces(np.zeros_like(mask), 100.0).any()
+
+
+def test_a_needle_hidden_in_one_image_is_not_measured(monkeypatch):
+    """An instrument in front of the right camera only: one image cannot fix the depth, so
+    the measurement says so instead of returning a circle of any depth."""
+    rng = np.random.default_rng(6)
+    sc = Scenario()
+    rig = rig_from_camera(sc.camera)
+    clean = render_clean(rig, sample_needle_scene(make_scene(sc, rng), rig, "facing", rng))
+    labels_right = clean.truth.labels_right.copy()
+    vs, us = np.nonzero(labels_right == Label.NEEDLE)
+    hidden = np.argsort(us)[len(us) // 5 :]  # a fifth of the wire left in the right view
+    labels_right[vs[hidden], us[hidden]] = Label.GRIPPER
+    pair = add_sensor_noise(clean, 2.0, rng)
+    _oracle(monkeypatch, {id(pair.left): clean.truth.labels_left, id(pair.right): labels_right})
+    cfg = pl.pipeline_config("stitch2", radius_m=sc.needle.radius_m)
+    m = pl.measure_needle(pair.left, pair.right, rig, _no_segmenter, cfg, np.random.default_rng(0))
+    assert m.circle is None and "mostly hidden in the right image" in m.reason

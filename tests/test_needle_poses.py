@@ -1,5 +1,7 @@
 """The suturing needle-pose samplers used by the needle benchmark and the U-Net's data."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -43,3 +45,24 @@ def test_random_scenarios_stay_in_their_ranges():
         assert r.lighting[0] <= s.lighting.intensity <= r.lighting[1]
     with pytest.raises(ValueError, match="unknown needle pose"):
         sample_needle_scene(make_scene(Scenario(), rng), rig_from_camera(Scenario().camera), "x", rng)
+
+
+def test_visible_share_counts_the_arc_an_instrument_hides():
+    from core.sim.needle_poses import visible_share
+    from core.sim.render import render_clean
+    from core.sim.scene import Label
+
+    rng = np.random.default_rng(4)
+    sc = Scenario()
+    rig = rig_from_camera(sc.camera)
+    scene = sample_needle_scene(make_scene(sc, rng), rig, "facing", rng)
+    t = render_clean(rig, scene).truth
+    share = visible_share(rig, scene, t.labels_left, t.labels_right)
+    assert 0.5 < share < 1.0  # the jaw covers a little of it
+    # paint an instrument over the first half of the arc in the left labels only
+    hidden = t.labels_left.copy()
+    uv = np.rint(rig.project_left(scene.needle.points_world(64)[:40])).astype(int)
+    for u, v in uv:
+        hidden[v - 4 : v + 5, u - 4 : u + 5] = Label.GRIPPER
+    assert visible_share(rig, scene, hidden, t.labels_right) <= 24 / 64
+    assert visible_share(rig, dataclasses.replace(scene, needle=None), hidden, hidden) == 0.0

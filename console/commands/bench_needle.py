@@ -2,7 +2,8 @@
 
 Each scene draws a scenario (or uses ``--scenario FILE``'s values) and a suturing needle
 pose (held and partly hidden by a jaw, hovering at handover, facing the camera, turned
-away), renders it once and draws 10 noisy stereo pairs of the stationary needle. Every
+away), renders it once and draws 10 noisy stereo pairs of the stationary needle. A pose whose
+needle is more than half hidden by an instrument in either image is drawn again. Every
 configuration estimates the needle from those pairs with the shipped U-Net. Success is
 defined in 3D: both endpoints within 2 mm and the normal within 5 degrees of the truth.
 """
@@ -20,6 +21,10 @@ from console.errors import UserError
 
 SUCCESS_ENDPOINT_MM = 2.0
 SUCCESS_NORMAL_DEG = 5.0
+# A pose whose needle an instrument hides over half its arc in either image is drawn again
+# (a person would move the camera or the arm first); each scene's share is in the JSON.
+MIN_VISIBLE_SHARE = 0.5
+_MAX_REDRAWS = 10
 _BINS = {  # scenario value -> bin edges, for the "same accuracy across ranges" table
     "radius_mm": (8.0, 11.5, 14.5, 18.0),
     "distance_mm": (250.0, 317.0, 383.0, 450.0),
@@ -67,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
         SceneRanges,
         random_scenario,
         sample_needle_scene,
+        visible_share,
     )
     from core.sim.render import add_sensor_noise, render_clean
     from core.sim.world import make_scene, rig_from_camera
@@ -84,16 +90,23 @@ def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     n_frames = max(pipeline_config(c).n_measurements for c in names)
     rows: dict[str, list[dict]] = {c: [] for c in names}
+    redrawn = 0
     for i in tqdm(range(args.scenarios), desc="needle scenes", file=sys.stderr):
         sc = fixed if fixed is not None else random_scenario(Scenario(), SceneRanges(), rng)
         rig = rig_from_camera(sc.camera)
         kind = POSE_KINDS[i % len(POSE_KINDS)]
-        scene = sample_needle_scene(make_scene(sc, rng), rig, kind, rng)
-        clean = render_clean(rig, scene)
+        base = make_scene(sc, rng)
+        for _ in range(_MAX_REDRAWS):
+            scene = sample_needle_scene(base, rig, kind, rng)
+            clean = render_clean(rig, scene)
+            share = visible_share(rig, scene, clean.truth.labels_left, clean.truth.labels_right)
+            if share >= MIN_VISIBLE_SHARE:
+                break
+            redrawn += 1
         frames = [(p.left, p.right) for p in
                   (add_sensor_noise(clean, clean.sensor_sigma, rng) for _ in range(n_frames))]
         truth = clean.truth.needle
-        values = {"radius_mm": sc.needle.radius_mm, "distance_mm": sc.camera.distance_mm,
+        values = {"visible_share": round(share, 3), "radius_mm": sc.needle.radius_mm, "distance_mm": sc.camera.distance_mm,
                   "baseline_mm": sc.camera.baseline_mm, "lighting": sc.lighting.intensity,
                   "specularity": sc.needle.specularity}
         for name in names:
@@ -121,6 +134,8 @@ def run(args: argparse.Namespace) -> int:
               "scenario": str(args.scenario) if args.scenario else "random per scene",
               "success_definition": f"both endpoints within {SUCCESS_ENDPOINT_MM} mm and the normal "
                                     f"within {SUCCESS_NORMAL_DEG} degrees of the truth",
+              "min_visible_share": MIN_VISIBLE_SHARE,
+              "poses_redrawn_as_hidden": redrawn,
               "configs": {name: _summary(r) for name, r in rows.items()}}
     _print_table(report)
     if args.json:
@@ -195,6 +210,8 @@ def _print_table(report: dict) -> None:
 
     print(f"needle estimate on {report['scenes']} scenes ({report['scenario']}); success: "
           f"{report['success_definition']}")
+    print(f"({report['poses_redrawn_as_hidden']} poses drawn again: an instrument hid over "
+          f"{100 * (1 - report['min_visible_share']):.0f} % of the needle in an image)")
     head = (f"{'config':9s} {'success':>8s} {'tip mm med/p95':>15s} {'centre mm':>10s} "
             f"{'normal deg':>11s} {'meas ms':>8s} {'estimate s':>11s}")
     print(head)

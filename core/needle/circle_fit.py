@@ -7,13 +7,16 @@ make it sub-millimetre:
 
 * the needle radius is known (the paper's assumption), so the in-plane fit has only the
   centre to find, and a RANSAC over circles of that radius picks the inliers first;
-* the circle is then refined against the skeletons of *both* images (sub-pixel curves,
-  unlike the matcher's disparity where the wire runs along the epipolar lines);
+* the circle is then refined against the centre lines of *both* images (sub-pixel curves,
+  unlike the matcher's disparity where the wire runs along the epipolar lines), from more
+  starts where the pointcloud's circle is poor (circles read off the images' ellipses), with
+  stray mask pixels trimmed;
 * where a jaw hides one end, the known half-circle arc puts that end back.
 
 Tip versus swage: the thread is attached at the swage end, so the endpoint whose image
 projection is nearer to the thread (the segmentation's thread channel) is the swage end:
-the thread starts there and touches it, while elsewhere it can only pass by. The normal's sign then follows the needle model's convention (``core.needle.pose``).
+the thread starts there and touches it, while elsewhere it can only pass by. The normal's
+sign then follows the needle model's convention (``core.needle.pose``).
 """
 
 from __future__ import annotations
@@ -23,6 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+import cv2
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from core.camera import Intrinsics
@@ -33,6 +39,11 @@ from core.needle.pose import state_vector
 _GN_ITERATIONS = 8
 _HUBER_K = 2.0  # residuals beyond 2 sigma get linearly (not quadratically) growing cost
 _MAX_PIXELS = 160  # skeleton pixels per image used by the stereo refinement
+_MIN_ELLIPSE_PIXELS = 6
+ARC_TOLERANCE_RAD = 0.15  # a visible arc this close to the needle's is the whole needle
+_JAW_SHARE = 0.1  # gripper pixels on this share of the disc past an arc's end hide the rest
+_WEAK_EVIDENCE = 0.3  # how sure "the thread went in where an instrument hides an end" is
+_SHORT_ARC = 0.75  # seen over less of its arc, a needle's circle is refined from every start
 
 
 @dataclass(frozen=True)
@@ -74,6 +85,8 @@ class CircleFit:
     n_points: int
     n_inliers: int
     rms_m: float
+    hidden_a: bool = False  # the end was put back behind a jaw (:func:`complete_arc`)
+    hidden_b: bool = False
 
 
 def _cross(a: Array, b: Array) -> Array:
@@ -133,6 +146,21 @@ def arc_ends(angles: Array) -> tuple[float, float]:
     if end < start:
         end += 2 * np.pi
     return float(start), float(end)
+
+
+def within_arc(angles: Array, arc_rad: float) -> Array:
+    """The angles inside the ``arc_rad`` window that holds most of them.
+
+    A needle shows at most its own arc; pixels beyond it (thread taken for wire next to the
+    swage, a glint) would stretch the farthest-points rule past the needle's ends.
+    """
+    a = np.sort(np.mod(np.asarray(angles, dtype=float), 2 * np.pi))
+    if len(a) == 0:
+        return a
+    ext = np.concatenate([a, a + 2 * np.pi])
+    counts = np.searchsorted(ext, a + arc_rad, side="right") - np.arange(len(a))
+    i = int(np.argmax(counts))
+    return ext[i : i + int(counts[i])]
 
 
 def circle_ransac_inliers(
@@ -244,16 +272,18 @@ def complete_arc(
     intrinsics: Intrinsics,
     radius_px: float,
     origin_uv: tuple[int, int] = (0, 0),
-    tolerance_rad: float = 0.15,
+    tolerance_rad: float = ARC_TOLERANCE_RAD,
     beyond_m: float = 0.0015,
 ) -> CircleFit:
     """The ends of a needle of known arc (a half circle in the paper), seen partly hidden.
 
     A visible arc as long as the needle's is centred on the needle: its ends move to the
-    middle -/+ half the arc, which cancels equal errors at both ends. A shorter one ends at a
-    jaw on one side (the segmentation's gripper pixels where the wire would continue,
-    ``beyond_m`` past that end): that end is put one arc length from the other. Otherwise (no jaw at either end, or a longer arc) the
-    fit is returned as it is.
+    middle -/+ half the arc, which cancels equal errors at both ends. A shorter one is
+    hidden where a jaw lies on (at least :data:`_JAW_SHARE` of) the disc of ``radius_px``
+    around the point ``beyond_m`` past an end (the segmentation's gripper pixels where the
+    wire would continue): hidden at one end, that end is put one arc length from the other;
+    at both ends, the arc is centred (each end gets half of what is missing). Otherwise (no
+    jaw at either end, or a longer arc) the fit is returned as it is.
     """
     c, n, r = fit.center, fit.normal, fit.radius_m
     ta = angle_on(c, n, fit.end_a)
@@ -267,15 +297,19 @@ def complete_arc(
         beyond = np.stack([circle_at(c, n, r, ta - beyond_rad),
                            circle_at(c, n, r, ta + extent + beyond_rad)])
         uv = intrinsics.project(beyond)
-        ga = mask_pixels_near(gripper_mask, uv[0], radius_px, origin_uv)
-        gb = mask_pixels_near(gripper_mask, uv[1], radius_px, origin_uv)
-        if ga == gb:
+        disc = np.pi * radius_px**2
+        ha, hb = (mask_pixels_near(gripper_mask, p, radius_px, origin_uv) >= _JAW_SHARE * disc for p in uv)
+        if not (ha or hb):
             return fit
         tb = ta + extent
-        if ga > gb:
+        if ha and hb:
+            ta, tb = ta - (arc_rad - extent) / 2.0, tb + (arc_rad - extent) / 2.0
+        elif ha:
             ta = tb - arc_rad
         else:
             tb = ta + arc_rad
+        return dataclasses.replace(fit, end_a=circle_at(c, n, r, ta), end_b=circle_at(c, n, r, tb),
+                                   hidden_a=ha, hidden_b=hb)
     else:
         return fit
     return dataclasses.replace(fit, end_a=circle_at(c, n, r, ta), end_b=circle_at(c, n, r, tb))
@@ -321,25 +355,70 @@ def label_tip_and_swage(
     intrinsics: Intrinsics,
     radius_px: float,
     origin_uv: tuple[int, int] = (0, 0),
+    far_radius_px: float | None = None,
+    gripper_mask: NDArray[np.bool_] | None = None,
 ) -> CircleMeasurement:
     """Tell the tip from the swage end by the thread in the left image.
 
     The thread *starts* at the swage end, touching it, while elsewhere it may only pass
     by: the end nearer to a thread pixel (distances capped at ``radius_px``) is the swage
-    end. The normal is then signed so that the arc runs counter-clockwise about it from
-    the tip to the swage. ``swage_evidence`` is (d_tip - d_swage) / (d_tip + d_swage).
+    end; ``swage_evidence`` is then (d_tip - d_swage) / (d_tip + d_swage). A thread that
+    crosses the ring of ``radius_px`` around an end twice passes by that end and is no
+    evidence there.
+
+    An instrument can hide the swage end and the thread's first millimetres with it: the
+    thread then comes out from under the instrument. When no thread starts near either
+    end, weaker cues decide, in this order, each with evidence :data:`_WEAK_EVIDENCE`: the
+    one end :func:`complete_arc` found hidden behind a jaw; the one end an instrument
+    touches (``gripper_mask`` pixels on :data:`_JAW_SHARE` of the disc of ``radius_px``);
+    else the thread distances capped at ``far_radius_px`` (e.g. the needle's radius),
+    counting half. The normal is signed so that the arc runs counter-clockwise about it
+    from the tip to the swage.
     """
     uv = intrinsics.project(np.stack([fit.end_a, fit.end_b]))
-    da = distance_to_mask(thread_mask, uv[0], origin_uv, radius_px)
-    db = distance_to_mask(thread_mask, uv[1], origin_uv, radius_px)
-    evidence = (da - db) / (da + db) if da + db > 0 else 0.0
-    if db <= da:  # end_b is the swage: tip -> swage is counter-clockwise about +normal
+    d = [distance_to_mask(thread_mask, p, origin_uv, radius_px) for p in uv]
+    d = [radius_px if di < radius_px and thread_passes_by(thread_mask, p, radius_px, origin_uv) else di
+         for di, p in zip(d, uv)]
+    disc = np.pi * radius_px**2
+    touching = [gripper_mask is not None and mask_pixels_near(gripper_mask, p, radius_px, origin_uv) >= _JAW_SHARE * disc
+                for p in uv]
+    if min(d) < radius_px:
+        evidence = (d[0] - d[1]) / (d[0] + d[1])
+    elif fit.hidden_a != fit.hidden_b:
+        evidence = _WEAK_EVIDENCE if fit.hidden_b else -_WEAK_EVIDENCE
+    elif touching[0] != touching[1]:
+        evidence = _WEAK_EVIDENCE if touching[1] else -_WEAK_EVIDENCE
+    elif far_radius_px is not None and far_radius_px > radius_px:
+        fa, fb = (distance_to_mask(thread_mask, p, origin_uv, far_radius_px) for p in uv)
+        evidence = 0.5 * (fa - fb) / (fa + fb) if fa + fb > 0 else 0.0
+    else:
+        evidence = 0.0
+    if evidence >= 0:  # end_b is the swage: tip -> swage is counter-clockwise about +normal
         tip, swage, n, ev = fit.end_a, fit.end_b, fit.normal, evidence
     else:
         tip, swage, n, ev = fit.end_b, fit.end_a, -fit.normal, -evidence
     return CircleMeasurement(
         fit.center, n, fit.radius_m, tip, swage, float(ev), fit.n_points, fit.n_inliers, fit.rms_m
     )
+
+
+def thread_passes_by(
+    thread_mask: NDArray[np.bool_], uv: Array, ring_px: float, origin_uv: tuple[int, int] = (0, 0)
+) -> bool:
+    """Whether the thread crosses the ring of ``ring_px`` around pixel ``uv`` twice or more.
+
+    A thread that starts at a point leaves its ring once; one that passes by enters and
+    leaves it.
+    """
+    t = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)
+    u = np.rint(uv[0] - origin_uv[0] + ring_px * np.cos(t)).astype(int)
+    v = np.rint(uv[1] - origin_uv[1] + ring_px * np.sin(t)).astype(int)
+    h, w = thread_mask.shape
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    on = np.zeros(len(t), bool)
+    on[inside] = thread_mask[v[inside], u[inside]]
+    runs = int(np.count_nonzero(on & ~np.roll(on, 1)))
+    return runs >= 2
 
 
 def _subsample(uv: Array, k: int) -> Array:
@@ -374,6 +453,88 @@ def refinement_starts(c: Array, n: Array, radius: float, tilt_rad: float = np.ra
     return starts
 
 
+def ellipse_starts(
+    uv_left: Array, uv_right: Array, intrinsics: Intrinsics, baseline_m: float, radius: float
+) -> list[tuple[Array, Array]]:
+    """Starting circles read off the images alone, for when the pointcloud's circle is wrong.
+
+    A small needle close up, or one whose wire runs along the epipolar lines, can leave the
+    matcher too few right disparities for any pointcloud fit; the skeletons still trace the
+    needle's ellipse. An ellipse fitted to the left skeleton gives the circle (weak
+    perspective): its depth from the disparity between the left and right ellipses' centres
+    (or from the known radius over the major semi-axis), its centre on the left ellipse
+    centre's ray, and its normal tilted from the line of sight by ``arccos(minor / major)``
+    towards either end of the minor axis (the two mirrored circles of one ellipse). Where
+    the pixels fall apart into pieces, the largest piece's ellipse gives more starts.
+    """
+    K = intrinsics
+    starts = []
+    pieces = (_largest_cluster(uv_left), _largest_cluster(uv_right))
+    views = [(uv_left, uv_right)]
+    if len(pieces[0]) < len(uv_left) or len(pieces[1]) < len(uv_right):
+        views.append(pieces)
+    for uv_l, uv_r in views:
+        left = _fit_ellipse(uv_l)
+        if left is None:
+            continue
+        (cu, cv), semi_major, semi_minor, minor_dir = left
+        depths = [K.fx * radius / semi_major]
+        right = _fit_ellipse(uv_r)
+        if right is not None and cu - right[0][0] > 0:
+            depths.insert(0, K.fx * baseline_m / (cu - right[0][0]))
+        cos_t = float(np.clip(semi_minor / semi_major, 0.0, 1.0))
+        sin_t = float(np.sqrt(1.0 - cos_t**2))
+        for z in depths:
+            c = K.deproject(np.array([[cu, cv]]), np.array([z]))[0]
+            view = normalize(c)
+            m = np.array([minor_dir[0], minor_dir[1], 0.0])
+            m = normalize(m - (m @ view) * view)
+            starts += [(c, normalize(-cos_t * view + s * sin_t * m)) for s in (1.0, -1.0)]
+    return starts
+
+
+def _largest_cluster(uv: Array, link_px: float = 3.0) -> Array:
+    """The (M, 2) pixels of the largest group linked by gaps under ``link_px``.
+
+    A blob of false needle pixels apart from the wire can pass for the far side of its
+    ellipse; the wire's own pixels alone give a second, independent ellipse.
+    """
+    uv = np.asarray(uv, dtype=float)
+    if len(uv) < 2:
+        return uv
+    pairs = cKDTree(uv).query_pairs(link_px, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(uv), len(uv)))
+    _, labels = connected_components(graph, directed=False)
+    return uv[labels == np.argmax(np.bincount(labels))]
+
+
+def _fit_ellipse(uv: Array, rounds: int = 3) -> tuple[tuple[float, float], float, float, Array] | None:
+    """(centre, semi-major, semi-minor, unit minor-axis direction) of (N, 2) pixels, or None.
+
+    Refitted ``rounds`` times on the pixels near the last ellipse (Sampson distance within
+    2.5 medians, at least 2 px): a false mask component must not bend the needle's ellipse.
+    """
+    uv = np.asarray(uv, dtype=np.float32)
+    for _ in range(rounds):
+        if len(uv) < _MIN_ELLIPSE_PIXELS:
+            return None
+        (cu, cv), (w, h), angle = cv2.fitEllipseDirect(uv)
+        if not (np.isfinite([cu, cv, w, h, angle]).all() and min(w, h) > 0):
+            return None
+        t = np.radians(angle)
+        along_w = np.array([np.cos(t), np.sin(t)])
+        across = np.array([-along_w[1], along_w[0]])
+        x, y = (uv - [cu, cv]) @ along_w, (uv - [cu, cv]) @ across
+        a2, b2 = (w / 2.0) ** 2, (h / 2.0) ** 2
+        dist = np.abs(x * x / a2 + y * y / b2 - 1.0) / np.maximum(np.hypot(2 * x / a2, 2 * y / b2), 1e-12)
+        near = dist <= max(2.5 * float(np.median(dist)), 2.0)
+        if near.all():
+            break
+        uv = uv[near]
+    minor = along_w if w < h else across
+    return (float(cu), float(cv)), max(w, h) / 2.0, min(w, h) / 2.0, minor
+
+
 def stereo_skeleton_refine(
     c: Array,
     n: Array,
@@ -382,8 +543,6 @@ def stereo_skeleton_refine(
     uv_right: Array,
     intrinsics: Intrinsics,
     baseline_m: float,
-    points: Array | None = None,
-    px_per_m: float = 0.0,
     iterations: int = 12,
 ) -> tuple[Array, Array, Array, float]:
     """Centre and normal whose projections best follow both images' skeleton pixels.
@@ -394,10 +553,9 @@ def stereo_skeleton_refine(
     the residual is its distance to the circle's projected tangent there (point-to-tangent,
     as in ICP), Huber-weighted; Gauss-Newton on centre and normal, radius known.
 
-    A needle facing the camera tilts its image only to second order, so the pointcloud's
-    depth is kept in the cost too: ``points`` (the fit's inliers) add their 3D distance to
-    the circle, times ``px_per_m`` (image noise over depth noise), as residuals in pixels.
-    Returns (centre, normal, the left pixels' angles about the centre in ``plane_basis``,
+    The pointcloud does not enter the cost: on sub-pixel centre lines the images alone gave
+    better normals and tips than with the matcher's depths added (which carry its bias
+    along the wire), on 200 benchmark scenes. Returns (centre, normal, the left pixels' angles about the centre in ``plane_basis``,
     the median distance in px of the skeleton pixels from the projected circles: a check
     that the circle is the needle's).
     """
@@ -409,7 +567,6 @@ def stereo_skeleton_refine(
     offset[len(uv_l):, 0] = baseline_m
     t_dense = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
     h = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
-    Q = None if points is None or px_per_m <= 0 else _subsample(points, _MAX_PIXELS)
     for _ in range(iterations):
         e1, e2 = plane_basis(n)
         P = c + radius * (np.outer(np.cos(t_dense), e1) + np.outer(np.sin(t_dense), e2))
@@ -436,13 +593,7 @@ def stereo_skeleton_refine(
             du = K.fx * (T[..., 0] * Z - X[..., 0] * T[..., 2])
             dv = K.fy * (T[..., 1] * Z - X[..., 1] * T[..., 2])
             norm = np.maximum(np.hypot(du, dv), 1e-18)
-            img = ((uv[:, 0] - u) * -dv + (uv[:, 1] - v) * du) / norm
-            if Q is None:
-                return img
-            d = Q[None] - (c + deltas[:, :3])[:, None, :]
-            hh = np.einsum("dkj,dj->dk", d, nn)
-            radial = np.linalg.norm(d - hh[..., None] * nn[:, None, :], axis=2) - radius
-            return np.concatenate([img, px_per_m * np.sqrt(hh * hh + radial * radial)], axis=1)
+            return ((uv[:, 0] - u) * -dv + (uv[:, 1] - v) * du) / norm
 
         R = residuals(np.vstack([np.zeros(5), np.diag(h)]))
         r0 = R[0]
@@ -465,9 +616,114 @@ def stereo_skeleton_refine(
     if (np.linalg.norm(c - c0) > radius / 2 or abs(n @ n0) < np.cos(np.radians(25.0))
             or c[2] <= radius):
         c, n = c0, n0  # diverged (nothing in the images matched): keep the pointcloud fit
+    misfit = np.concatenate([skeleton_distances(c, n, radius, uv_l, K)[0],
+                             skeleton_distances(c, n, radius, uv_r, K, baseline_m)[0]])
+    left_angles = skeleton_distances(c, n, radius, np.asarray(uv_left, float), K)[1]
+    return c, n, left_angles, float(np.median(misfit))
+
+
+def skeleton_distances(
+    c: Array, n: Array, radius: float, uv: Array, intrinsics: Intrinsics, shift_m: float = 0.0
+) -> tuple[Array, Array]:
+    """(N,) px distances of skeleton pixels to the projected circle, and their (N,) angles.
+
+    ``shift_m`` is the camera's x offset from the left camera (the baseline for the right
+    image); the angles are the nearest circle points' in ``plane_basis(n)``.
+    """
+    t = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
     e1, e2 = plane_basis(n)
-    P = c + radius * (np.outer(np.cos(t_dense), e1) + np.outer(np.sin(t_dense), e2))
-    misfit = [cKDTree(K.project(P - [off, 0.0, 0.0])).query(uv_i)[0]
-              for uv_i, off in ((uv_l, 0.0), (uv_r, baseline_m))]
-    left_angles = t_dense[cKDTree(K.project(P)).query(np.asarray(uv_left, float))[1]]
-    return c, n, left_angles, float(np.median(np.concatenate(misfit)))
+    P = c + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2)) - [shift_m, 0.0, 0.0]
+    if len(uv) == 0 or np.any(P[:, 2] <= 0.0):
+        return np.full(len(uv), np.inf), np.zeros(len(uv))
+    dist, idx = cKDTree(intrinsics.project(P)).query(np.asarray(uv, float))
+    return dist, t[idx]
+
+
+def arc_coverage(angles: Array, arc_rad: float, bin_rad: float = np.radians(6.0)) -> float:
+    """Share of an arc of ``arc_rad`` that the angles (radians) occupy, in bins of ``bin_rad``."""
+    if len(angles) == 0:
+        return 0.0
+    bins = np.unique(np.floor(np.mod(angles, 2 * np.pi) / bin_rad))
+    return float(min(len(bins) * bin_rad / arc_rad, 1.0))
+
+
+@dataclass(frozen=True)
+class SkeletonFit:
+    """A circle fitted to both images' skeletons (:func:`refine_on_skeletons`).
+
+    ``angles``: the left skeleton pixels on the circle (its inliers), in ``plane_basis``;
+    ``misfit_px``: the median distance of *all* skeleton pixels of both images from the
+    projected circles (a check that the circle is the needle's); ``inlier_share``: the share
+    of skeleton pixels within the trimming distance.
+    """
+
+    center: Array
+    normal: Array
+    angles: Array
+    misfit_px: float
+    inlier_share: float
+
+
+def refine_on_skeletons(
+    c: Array,
+    n: Array,
+    radius: float,
+    uv_left: Array,
+    uv_right: Array,
+    intrinsics: Intrinsics,
+    baseline_m: float,
+    restart_px: float = 0.8,
+    trim_px: float = 3.0,
+    arc_rad: float | None = None,
+) -> SkeletonFit:
+    """:func:`stereo_skeleton_refine` made robust: other starts, then stray pixels trimmed.
+
+    1. refine from the pointcloud's circle; if the skeletons stay farther than
+       ``restart_px`` (median), or they cover less than :data:`_SHORT_ARC` of the needle's
+       ``arc_rad`` (a short arc fits two circles, mirrored about the line of sight, almost
+       equally well), also from the images' ellipse circles
+       (:func:`ellipse_starts`) and the perturbed starts (:func:`refinement_starts`), and
+       keep the circle closest to all pixels (mean distance, each capped at ``trim_px``);
+    2. a mask component that is not the needle (a glint on another jaw, a blob on the
+       thread) pulls the Huber fit by its whole distance: pixels farther than ``trim_px``
+       from the chosen circle are dropped and the circle refined again on the rest.
+    """
+    K = intrinsics
+    uv_left, uv_right = np.asarray(uv_left, float), np.asarray(uv_right, float)
+
+    def distances(cc: Array, nn: Array) -> tuple[Array, Array, Array]:
+        dl, angles = skeleton_distances(cc, nn, radius, uv_left, K)
+        dr = skeleton_distances(cc, nn, radius, uv_right, K, baseline_m)[0]
+        return dl, dr, angles
+
+    def refine(c0: Array, n0: Array, uv_l: Array, uv_r: Array) -> tuple[Array, Array, float]:
+        """(centre, normal, score): the mean distance of all pixels, each capped at trim_px
+        (a circle that leaves a short piece of wire unexplained scores worse, while a
+        stray blob costs every circle alike)."""
+        c1, n1, _, _ = stereo_skeleton_refine(c0, n0, radius, uv_l, uv_r, K, baseline_m)
+        dl, dr, _ = distances(c1, n1)
+        return c1, n1, float(np.mean(np.minimum(np.concatenate([dl, dr]), trim_px)))
+
+    def median_misfit(cc: Array, nn: Array) -> float:
+        dl, dr, _ = distances(cc, nn)
+        return float(np.median(np.concatenate([dl, dr])))
+
+    best = refine(c, n, uv_left, uv_right)
+    dl, _, angles = distances(best[0], best[1])
+    short = arc_rad is not None and arc_coverage(angles[dl <= trim_px], arc_rad) < _SHORT_ARC
+    if median_misfit(best[0], best[1]) > restart_px or short:
+        for c0, n0 in ellipse_starts(uv_left, uv_right, K, baseline_m, radius) + refinement_starts(c, n, radius):
+            cand = refine(c0, n0, uv_left, uv_right)
+            if cand[2] < best[2]:
+                best = cand
+    dl, dr, _ = distances(best[0], best[1])
+    keep_l, keep_r = dl <= trim_px, dr <= trim_px
+    if (not keep_l.all() or not keep_r.all()) and keep_l.sum() >= _MIN_ELLIPSE_PIXELS \
+            and keep_r.sum() >= _MIN_ELLIPSE_PIXELS:
+        best = refine(best[0], best[1], uv_left[keep_l], uv_right[keep_r])
+    c, n, _ = best
+    dl, dr, angles = distances(c, n)
+    inl = dl <= trim_px
+    share = float(np.mean(np.concatenate([inl, dr <= trim_px])))
+    med = float(np.median(np.concatenate([dl, dr])))
+    return SkeletonFit(c, n, angles[inl] if inl.any() else angles, med, share)

@@ -4,13 +4,15 @@ One **measurement** (a rectified stereo pair in, a labelled circle out):
 
 1. find the needle: the U-Net on both images downscaled 4x (skipped when the previous
    measurement's regions of interest are passed in: the needle is stationary while it is
-   measured), then the U-Net on full-resolution crops around it in both images;
+   measured), then the U-Net on full-resolution crops around it in both images; mask
+   pieces farther from the largest than the needle's diameter are dropped;
 2. flood-fill the needle region in both crops with its mean colour (specular spots out);
 3. disparity of the flood-filled pair (semi-global matching, ``core.stereo``) on the
    needle's region only, searching only the disparities the two masks allow;
 4. the Zhang-Suen skeleton of the left mask, applied to the depth: the needle pointcloud;
 5. RANSAC plane + 3D circle of known radius from the pointcloud, then (an addition to the
-   paper) the circle refined against both images' skeletons; endpoints along the arc,
+   paper) the circle refined against both images' sub-pixel centre lines; endpoints along
+   the arc,
    completed to the known half circle where a jaw hides one end; tip and swage told apart
    by the thread (``core.needle.circle_fit``).
 
@@ -35,23 +37,24 @@ from typing import Callable, Protocol, Sequence
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from core.camera import StereoRig
 from core.geometry import Array
 from core.needle.circle_fit import (
+    ARC_TOLERANCE_RAD,
     CircleMeasurement,
-    circle_distance,
     circle_from_angles,
     complete_arc,
     fit_needle_circle,
     label_tip_and_swage,
-    refinement_starts,
-    stereo_skeleton_refine,
+    refine_on_skeletons,
+    within_arc,
 )
 from core.needle.ekf import EkfConfig, ekf_needle_estimate
 from core.needle.flood_fill import flood_fill_mean
 from core.needle.pose import L, N, R, RADIUS, NeedleNotFound, NeedlePose, NeedleResult, Quality
-from core.needle.skeleton import skeletonize_mask
+from core.needle.skeleton import centreline, largest_component, skeletonize_mask
 from core.needle.tip import CROP_PX, refine_tip, tip_crop_window
 from core.stereo import SgbmBackend, SgbmParams, to_gray
 
@@ -61,6 +64,12 @@ Image = NDArray[np.uint8]
 COARSE_SCALE = 4
 _COARSE_SHARE, _FINE_SHARE = 0.2, 0.02  # smaller mask components (share of the largest) are noise
 _MIN_POINTS = 15
+# Mask pieces farther apart than the needle's diameter (2.5 radii allows for a depth read
+# off the wrong piece) are not the needle's.
+_PIECE_REACH, _PIECE_SLACK_PX = 2.5, 8.0
+# The two images of one needle have centre lines of about one length; one under this share
+# of the other means an instrument blocks that view.
+_MIN_SEEN_SHARE = 0.3
 _GROW_PX, _MAX_GROW = 48, 3  # how a crop that cuts the needle is grown
 _THREAD_RADIUS_M = 0.003  # look for thread this close to an endpoint (its projection)
 _JAW_RADIUS_M = 0.0015  # a jaw this close to where the visible arc stops hides the rest
@@ -106,7 +115,7 @@ class PipelineConfig:
     ransac_iterations: int = 200
     gate_sigma: float = 3.0
     max_misfit_px: float = 1.5  # a circle farther from the skeletons is not the needle
-    restart_misfit_px: float = 0.8  # farther than this: refine from other starts too
+    restart_misfit_px: float = 0.8  # farther than this: refine from the other starts too
     tip_fusion: bool = True  # the refined tip updates the EKF tip (False: replaces it)
     tip_pixel_sigma_px: float = 1.5  # 1-sigma image error of the refined tip pixel
 
@@ -305,6 +314,29 @@ def segment_whole_needle(image: Image, box: Box, segmenter: Segmenter, cfg: Pipe
     return box, segment_crop(image, box, segmenter, cfg)
 
 
+def centroid_u(mask: NDArray[np.bool_], box: Box) -> float:
+    """Mean full-image column of the largest component of a crop mask."""
+    return float(np.mean(np.nonzero(largest_component(mask))[1])) + box[0]
+
+
+def near_pieces(mask: NDArray[np.bool_], reach_px: float) -> NDArray[np.bool_]:
+    """The largest mask component and the others within ``reach_px`` of it.
+
+    Every piece of a needle of radius r lies within its diameter 2r of every other (a jaw
+    cuts it into pieces); the U-Net's false needle on the other instrument's metal lies
+    farther away and would bend the circle fit.
+    """
+    anchor = largest_component(mask)
+    if not anchor.any():
+        return anchor
+    dist = cv2.distanceTransform((~anchor).astype(np.uint8), cv2.DIST_L2, 3)
+    n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    gap = np.asarray(ndimage.minimum(dist, lab, index=np.arange(n)))
+    keep = gap <= reach_px
+    keep[0] = False  # the background
+    return keep[lab]
+
+
 # ----------------------------------------------------------------------------- step 3
 def disparity_search(left_mask: NDArray, left_box: Box, right_mask: NDArray, right_box: Box) -> tuple[int, int] | None:
     """(min_disparity, num_disparities) that the two needle masks allow, row by row."""
@@ -408,6 +440,11 @@ def measure_needle(
     sw.lap("segment")
     if not lmask.any() or not rmask.any():
         return Measurement(None, "the segmentation found no needle", None, sw.ms)
+    if cfg.radius_m is not None:
+        d = centroid_u(lmask, rois.left) - centroid_u(rmask, rois.right)
+        if d > 0:  # the needle's diameter in pixels is 2 r d / b
+            reach = _PIECE_REACH * cfg.radius_m * d / rig.baseline_m + _PIECE_SLACK_PX
+            lmask, rmask = near_pieces(lmask, reach), near_pieces(rmask, reach)
     shape = left.shape[:2]
     lfull, rfull = _paste(lmask, rois.left, shape), _paste(rmask, rois.right, shape)
     next_rois = NeedleRois(bounding_box(lfull, cfg.roi_margin_px, shape),
@@ -431,39 +468,30 @@ def measure_needle(
         return Measurement(None, f"circle fit failed: {exc}", next_rois, sw.ms)
     sw.lap("circle_fit")
     if cfg.stereo_refine and cfg.radius_m is not None:
-        uv_l = _pixels(sample if cfg.skeleton else skeletonize_mask(lmask), rois.left)
-        uv_r = _pixels(skeletonize_mask(rmask), rois.right)
-        inliers = P[circle_distance(P, fit.center, fit.normal, fit.radius_m) <= cfg.plane_threshold_m]
-        # Image and depth residuals in the same unit: half a pixel in the image against half
-        # a pixel of disparity, which is z^2 / (f b) / 2 metres of depth.
-        best = stereo_skeleton_refine(fit.center, fit.normal, fit.radius_m, uv_l, uv_r, K,
-                                      rig.baseline_m, inliers, K.fx * rig.baseline_m / z**2)
-        # Poor but plausible: try other starts and keep the circle closest to the skeletons.
-        # One beyond max_misfit_px is not the needle's: restarts must not revive it.
-        if cfg.restart_misfit_px < best[3] <= cfg.max_misfit_px:
-            for c0, n0 in refinement_starts(fit.center, fit.normal, fit.radius_m):
-                cand = stereo_skeleton_refine(c0, n0, fit.radius_m, uv_l, uv_r, K,
-                                              rig.baseline_m, inliers, K.fx * rig.baseline_m / z**2)
-                if cand[3] < best[3]:
-                    best = cand
-        c, n, angles, misfit = best
-        sw.lap("stereo_refine")
-        if misfit > cfg.max_misfit_px:
-            reason = f"the fitted circle misses the needle's skeletons by {misfit:.1f} px"
+        uv_l = centreline(sample if cfg.skeleton else skeletonize_mask(lmask), lmask) + rois.left[:2]
+        uv_r = centreline(skeletonize_mask(rmask), rmask) + rois.right[:2]
+        if min(len(uv_l), len(uv_r)) < _MIN_SEEN_SHARE * max(len(uv_l), len(uv_r)):
+            # The other image's view is blocked: one image alone does not fix the depth.
+            seen = "left" if len(uv_l) < len(uv_r) else "right"
+            reason = f"the needle is mostly hidden in the {seen} image"
             return Measurement(None, reason, next_rois, sw.ms)
+        sk = refine_on_skeletons(fit.center, fit.normal, fit.radius_m, uv_l, uv_r, K, rig.baseline_m,
+                                 cfg.restart_misfit_px, arc_rad=cfg.arc_rad)
+        sw.lap("stereo_refine")
+        if sk.misfit_px > cfg.max_misfit_px:
+            reason = f"the fitted circle misses the needle's skeletons by {sk.misfit_px:.1f} px"
+            return Measurement(None, reason, next_rois, sw.ms)
+        c, n, angles = sk.center, sk.normal, sk.angles
+        if cfg.complete_arc:
+            angles = within_arc(angles, cfg.arc_rad + ARC_TOLERANCE_RAD)
         fit = circle_from_angles(c, n, fit.radius_m, angles, fit.n_points, fit.n_inliers, fit.rms_m)
     origin = rois.left[:2]
     if cfg.complete_arc:
         fit = complete_arc(fit, cfg.arc_rad, lgripper, K, _JAW_RADIUS_M * K.fx / z, origin)
-    circle = label_tip_and_swage(fit, lthread, K, _THREAD_RADIUS_M * K.fx / z, origin)
+    far = None if cfg.radius_m is None else cfg.radius_m * K.fx / z
+    circle = label_tip_and_swage(fit, lthread, K, _THREAD_RADIUS_M * K.fx / z, origin, far, lgripper)
     sw.lap("endpoints")
     return Measurement(circle, "", next_rois, sw.ms, lfull, rfull)
-
-
-def _pixels(mask: NDArray[np.bool_], box: Box) -> Array:
-    """(N, 2) full-image (u, v) of a crop mask's pixels."""
-    vs, us = np.nonzero(mask)
-    return np.column_stack([us + box[0], vs + box[1]]).astype(float)
 
 
 def _paste(mask: NDArray[np.bool_], box: Box, shape: tuple[int, int]) -> NDArray[np.bool_]:

@@ -13,7 +13,9 @@ grasped and its thread re-laid from the swage end:
   the paper names as its hard case.
 
 The arc opens downwards, give or take a random roll, as it does when held over the wound.
-Poses are redrawn until the whole needle lies inside both images with a margin.
+Poses are redrawn until the whole needle lies inside both images with a margin;
+:func:`visible_share` tells how much of it an instrument hides (the benchmark redraws a pose
+that hides more than half: nothing can measure a needle it cannot see).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import numpy as np
 from core.camera import StereoRig
 from core.geometry import Array, axis_angle_to_R, make_T, normalize
 from core.scenario import Scenario
-from core.sim.scene import Gripper, Scene, Thread
+from core.sim.scene import Gripper, Label, Scene, Thread
 from core.sim.world import grasp_needle, parked_gripper, thread_from_swage
 
 POSE_KINDS = ("held", "handover", "facing", "turned_away")
@@ -106,6 +108,28 @@ def sample_needle_scene(
     thread = Thread(thread_from_swage(needle.swage, base.wound, rng))
     return dataclasses.replace(base, needle=needle, thread=thread, grippers=(g1, g2))
 
+
+
+def visible_share(rig: StereoRig, scene: Scene, labels_left: Array, labels_right: Array) -> float:
+    """Share of the needle's arc seen in the worse of the two images (0 without a needle).
+
+    A point of the wire's centre line is seen where the rendered label at its pixel is the
+    needle's: not hidden by an instrument, the thread or the edge of the image.
+    """
+    if scene.needle is None:
+        return 0.0
+    P = scene.needle.points_world(64)
+    shares = []
+    for labels, uv in ((labels_left, rig.project_left(P)), (labels_right, rig.project_right(P))):
+        h, w = labels.shape
+        ok = np.all(np.isfinite(uv), axis=1)
+        u = np.rint(np.where(ok, uv[:, 0], -1)).astype(int)
+        v = np.rint(np.where(ok, uv[:, 1], -1)).astype(int)
+        inside = ok & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        seen = np.zeros(len(P), bool)
+        seen[inside] = labels[v[inside], u[inside]] == Label.NEEDLE
+        shares.append(float(seen.mean()))
+    return min(shares)
 
 
 @dataclass(frozen=True)
