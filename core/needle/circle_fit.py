@@ -611,7 +611,7 @@ def stereo_skeleton_refine(
             break
         n = normalize(n + step[3] * e1 + step[4] * e2)
         c = c + step[:3]
-        if np.linalg.norm(step[:3]) < 1e-7 and np.linalg.norm(step[3:]) < 1e-6:
+        if np.linalg.norm(step[:3]) < 2e-6 and np.linalg.norm(step[3:]) < 2e-5:  # 2 um, 0.001 deg
             break
     if (np.linalg.norm(c - c0) > radius / 2 or abs(n @ n0) < np.cos(np.radians(25.0))
             or c[2] <= radius):
@@ -676,7 +676,7 @@ def refine_on_skeletons(
     trim_px: float = 3.0,
     arc_rad: float | None = None,
 ) -> SkeletonFit:
-    """:func:`stereo_skeleton_refine` made robust: other starts, then stray pixels trimmed.
+    """:func:`stereo_skeleton_refine` made robust: stray pixels trimmed, other starts tried.
 
     1. refine from the pointcloud's circle; if the skeletons stay farther than
        ``restart_px`` (median), or they cover less than :data:`_SHORT_ARC` of the needle's
@@ -685,8 +685,9 @@ def refine_on_skeletons(
        (:func:`ellipse_starts`) and the perturbed starts (:func:`refinement_starts`), and
        keep the circle closest to all pixels (mean distance, each capped at ``trim_px``);
     2. a mask component that is not the needle (a glint on another jaw, a blob on the
-       thread) pulls the Huber fit by its whole distance: pixels farther than ``trim_px``
-       from the chosen circle are dropped and the circle refined again on the rest.
+       thread) pulls the Huber fit by its whole distance: after each refinement kept,
+       pixels farther than ``trim_px`` from its circle are dropped and the circle refined
+       again on the rest.
     """
     K = intrinsics
     uv_left, uv_right = np.asarray(uv_left, float), np.asarray(uv_right, float)
@@ -708,19 +709,28 @@ def refine_on_skeletons(
         dl, dr, _ = distances(cc, nn)
         return float(np.median(np.concatenate([dl, dr])))
 
-    best = refine(c, n, uv_left, uv_right)
+    def trimmed(fit: tuple[Array, Array, float]) -> tuple[Array, Array, float]:
+        dl, dr, _ = distances(fit[0], fit[1])
+        keep_l, keep_r = dl <= trim_px, dr <= trim_px
+        if (keep_l.all() and keep_r.all()) or min(keep_l.sum(), keep_r.sum()) < _MIN_ELLIPSE_PIXELS:
+            return fit
+        return refine(fit[0], fit[1], uv_left[keep_l], uv_right[keep_r])
+
+    best = trimmed(refine(c, n, uv_left, uv_right))
     dl, _, angles = distances(best[0], best[1])
     short = arc_rad is not None and arc_coverage(angles[dl <= trim_px], arc_rad) < _SHORT_ARC
     if median_misfit(best[0], best[1]) > restart_px or short:
-        for c0, n0 in ellipse_starts(uv_left, uv_right, K, baseline_m, radius) + refinement_starts(c, n, radius):
-            cand = refine(c0, n0, uv_left, uv_right)
-            if cand[2] < best[2]:
-                best = cand
-    dl, dr, _ = distances(best[0], best[1])
-    keep_l, keep_r = dl <= trim_px, dr <= trim_px
-    if (not keep_l.all() or not keep_r.all()) and keep_l.sum() >= _MIN_ELLIPSE_PIXELS \
-            and keep_r.sum() >= _MIN_ELLIPSE_PIXELS:
-        best = refine(best[0], best[1], uv_left[keep_l], uv_right[keep_r])
+        # the images' own circles and the mirrored one first; the perturbed starts only if
+        # none of those comes close (each refinement costs ~10-25 ms)
+        perturbed = refinement_starts(c, n, radius)
+        for i, starts in enumerate((ellipse_starts(uv_left, uv_right, K, baseline_m, radius) + perturbed[:1],
+                                    perturbed[1:])):
+            if i == 1 and median_misfit(best[0], best[1]) <= restart_px:
+                break
+            for c0, n0 in starts:
+                cand = refine(c0, n0, uv_left, uv_right)
+                if cand[2] < best[2]:
+                    best = trimmed(cand)
     c, n, _ = best
     dl, dr, angles = distances(c, n)
     inl = dl <= trim_px
