@@ -363,3 +363,27 @@ def test_a_thread_passing_by_an_end_is_no_evidence_and_a_touching_jaw_is_weak_ev
     assert np.allclose(m.swage, fit.end_b) and np.isclose(m.swage_evidence, 0.3)
     m = label_tip_and_swage(fit, thread | starts, K, radius_px=15, gripper_mask=jaw)
     assert np.allclose(m.swage, fit.end_b) and m.swage_evidence == 1.0
+
+
+def test_the_thread_is_read_where_the_visible_arc_ended_and_a_jaw_two_steps_on_hides_an_end():
+    """Held at its swage, the wire runs on between the jaw's fingers before the jaw shows:
+    the jaw is found two steps past the visible end, that end is put back, and the thread
+    coming out there still marks it."""
+    from core.needle.circle_fit import angle_on, circle_at, complete_arc
+
+    K = Intrinsics(1600, 1600, 640, 480, 1280, 960)
+    c, n, r = np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.0, -1.0]), 0.01
+    a, b = 0.3, 0.3 + 2.6
+    fit = CircleFit(c, n, r, circle_at(c, n, r, a), circle_at(c, n, r, b), 100, 100, 0.0)
+    jaw = np.zeros((960, 1280), bool)
+    uv = K.project(circle_at(c, n, r, b + 0.3)[None])[0].astype(int)  # 3 mm on, not 1.5
+    jaw[uv[1] - 4 : uv[1] + 5, uv[0] - 4 : uv[0] + 5] = True
+    done = complete_arc(fit, np.pi, jaw, K, radius_px=8)
+    assert done.hidden_b and np.isclose(np.mod(angle_on(c, n, done.end_b) - a, 2 * np.pi), np.pi)
+    thread = np.zeros_like(jaw)
+    uv_b = K.project(fit.end_b[None])[0].astype(int)
+    thread[uv_b[1] : uv_b[1] + 40, uv_b[0] - 1 : uv_b[0] + 2] = True  # out from the visible end
+    m = label_tip_and_swage(done, thread, K, radius_px=15, seen_ends=(fit.end_a, fit.end_b))
+    assert np.allclose(m.swage, done.end_b) and m.swage_evidence == 1.0
+    far = label_tip_and_swage(done, thread, K, radius_px=15)  # read at the put-back end
+    assert far.swage_evidence < 1.0

@@ -280,8 +280,8 @@ def complete_arc(
     A visible arc as long as the needle's is centred on the needle: its ends move to the
     middle -/+ half the arc, which cancels equal errors at both ends. A shorter one is
     hidden where a jaw lies on (at least :data:`_JAW_SHARE` of) the disc of ``radius_px``
-    around the point ``beyond_m`` past an end (the segmentation's gripper pixels where the
-    wire would continue): hidden at one end, that end is put one arc length from the other;
+    around the points one to three times ``beyond_m`` past an end (the segmentation's gripper
+    pixels where the wire would continue): hidden at one end, that end is put one arc length from the other;
     at both ends, the arc is centred (each end gets half of what is missing). Otherwise (no
     jaw at either end, or a longer arc) the fit is returned as it is.
     """
@@ -292,13 +292,17 @@ def complete_arc(
         mid = ta + extent / 2.0
         ta, tb = mid - arc_rad / 2.0, mid + arc_rad / 2.0
     elif extent < arc_rad:
-        # Where the wire would go on past each end: a jaw there hides it.
-        beyond_rad = beyond_m / r
-        beyond = np.stack([circle_at(c, n, r, ta - beyond_rad),
-                           circle_at(c, n, r, ta + extent + beyond_rad)])
-        uv = intrinsics.project(beyond)
+        # Where the wire would go on past each end, one to three times beyond_m (a wire
+        # held at its end runs on between the jaw's fingers, or dark in their shadow,
+        # before the jaw shows): a jaw there hides it.
         disc = np.pi * radius_px**2
-        ha, hb = (mask_pixels_near(gripper_mask, p, radius_px, origin_uv) >= _JAW_SHARE * disc for p in uv)
+
+        def jaw_past(t0: float, sign: float) -> bool:
+            pts = np.stack([circle_at(c, n, r, t0 + sign * k * beyond_m / r) for k in (1, 2, 3)])
+            return any(mask_pixels_near(gripper_mask, p, radius_px, origin_uv) >= _JAW_SHARE * disc
+                       for p in intrinsics.project(pts))
+
+        ha, hb = jaw_past(ta, -1.0), jaw_past(ta + extent, 1.0)
         if not (ha or hb):
             return fit
         tb = ta + extent
@@ -357,6 +361,7 @@ def label_tip_and_swage(
     origin_uv: tuple[int, int] = (0, 0),
     far_radius_px: float | None = None,
     gripper_mask: NDArray[np.bool_] | None = None,
+    seen_ends: tuple[Array, Array] | None = None,
 ) -> CircleMeasurement:
     """Tell the tip from the swage end by the thread in the left image.
 
@@ -374,8 +379,12 @@ def label_tip_and_swage(
     else the thread distances capped at ``far_radius_px`` (e.g. the needle's radius),
     counting half. The normal is signed so that the arc runs counter-clockwise about it
     from the tip to the swage.
+
+    ``seen_ends`` are where the visible arc ended (``end_a``'s first) before
+    :func:`complete_arc` put a hidden end back: a thread comes out from under the jaw
+    there, so the cues are read at those points.
     """
-    uv = intrinsics.project(np.stack([fit.end_a, fit.end_b]))
+    uv = intrinsics.project(np.stack(seen_ends if seen_ends is not None else (fit.end_a, fit.end_b)))
     d = [distance_to_mask(thread_mask, p, origin_uv, radius_px) for p in uv]
     d = [radius_px if di < radius_px and thread_passes_by(thread_mask, p, radius_px, origin_uv) else di
          for di, p in zip(d, uv)]

@@ -487,9 +487,12 @@ def measure_needle(
         fit = circle_from_angles(c, n, fit.radius_m, angles, fit.n_points, fit.n_inliers, fit.rms_m)
     origin = rois.left[:2]
     if cfg.complete_arc:
+        seen = (fit.end_a, fit.end_b)
         fit = complete_arc(fit, cfg.arc_rad, lgripper, K, _JAW_RADIUS_M * K.fx / z, origin)
+    else:
+        seen = None
     far = None if cfg.radius_m is None else cfg.radius_m * K.fx / z
-    circle = label_tip_and_swage(fit, lthread, K, _THREAD_RADIUS_M * K.fx / z, origin, far, lgripper)
+    circle = label_tip_and_swage(fit, lthread, K, _THREAD_RADIUS_M * K.fx / z, origin, far, lgripper, seen)
     sw.lap("endpoints")
     return Measurement(circle, "", next_rois, sw.ms, lfull, rfull)
 
