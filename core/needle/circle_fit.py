@@ -280,10 +280,11 @@ def complete_arc(
     A visible arc as long as the needle's is centred on the needle: its ends move to the
     middle -/+ half the arc, which cancels equal errors at both ends. A shorter one is
     hidden where a jaw lies on (at least :data:`_JAW_SHARE` of) the disc of ``radius_px``
-    around the points one to three times ``beyond_m`` past an end (the segmentation's gripper
-    pixels where the wire would continue): hidden at one end, that end is put one arc length from the other;
-    at both ends, the arc is centred (each end gets half of what is missing). Otherwise (no
-    jaw at either end, or a longer arc) the fit is returned as it is.
+    around the points one to three times ``beyond_m`` past an end (the segmentation's
+    gripper pixels where the wire would continue): hidden at one end, that end is put one
+    arc length from the other; at both ends, the arc is centred (each end gets half of what
+    is missing). Otherwise (no jaw at either end, or a longer arc) the fit is returned as
+    it is.
     """
     c, n, r = fit.center, fit.normal, fit.radius_m
     ta = angle_on(c, n, fit.end_a)
@@ -389,7 +390,8 @@ def label_tip_and_swage(
     d = [radius_px if di < radius_px and thread_passes_by(thread_mask, p, radius_px, origin_uv) else di
          for di, p in zip(d, uv)]
     disc = np.pi * radius_px**2
-    touching = [gripper_mask is not None and mask_pixels_near(gripper_mask, p, radius_px, origin_uv) >= _JAW_SHARE * disc
+    touching = [gripper_mask is not None
+                and mask_pixels_near(gripper_mask, p, radius_px, origin_uv) >= _JAW_SHARE * disc
                 for p in uv]
     if min(d) < radius_px:
         evidence = (d[0] - d[1]) / (d[0] + d[1])
@@ -564,7 +566,9 @@ def stereo_skeleton_refine(
 
     The pointcloud does not enter the cost: on sub-pixel centre lines the images alone gave
     better normals and tips than with the matcher's depths added (which carry its bias
-    along the wire), on 200 benchmark scenes. Returns (centre, normal, the left pixels' angles about the centre in ``plane_basis``,
+    along the wire), on 200 benchmark scenes.
+
+    Returns (centre, normal, the left pixels' angles about the centre in ``plane_basis``,
     the median distance in px of the skeleton pixels from the projected circles: a check
     that the circle is the needle's).
     """

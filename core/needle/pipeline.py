@@ -11,10 +11,10 @@ One **measurement** (a rectified stereo pair in, a labelled circle out):
    needle's region only, searching only the disparities the two masks allow;
 4. the Zhang-Suen skeleton of the left mask, applied to the depth: the needle pointcloud;
 5. RANSAC plane + 3D circle of known radius from the pointcloud, then (an addition to the
-   paper) the circle refined against both images' sub-pixel centre lines; endpoints along
-   the arc,
-   completed to the known half circle where a jaw hides one end; tip and swage told apart
-   by the thread (``core.needle.circle_fit``).
+   paper) the circle refined against both images' sub-pixel centre lines (a measurement
+   whose needle one image barely sees is refused); endpoints along the arc, completed to
+   the known half circle where a jaw hides one end; tip and swage told apart by the
+   thread (``core.needle.circle_fit``).
 
 A full **estimate**: ``n_init + n_update`` measurements -> the EKF (``core.needle.ekf``) ->
 tip refinement on the last pair's disparity (``core.needle.tip``) -> a :class:`NeedlePose`.
@@ -471,9 +471,9 @@ def measure_needle(
         uv_l = centreline(sample if cfg.skeleton else skeletonize_mask(lmask), lmask) + rois.left[:2]
         uv_r = centreline(skeletonize_mask(rmask), rmask) + rois.right[:2]
         if min(len(uv_l), len(uv_r)) < _MIN_SEEN_SHARE * max(len(uv_l), len(uv_r)):
-            # The other image's view is blocked: one image alone does not fix the depth.
-            seen = "left" if len(uv_l) < len(uv_r) else "right"
-            reason = f"the needle is mostly hidden in the {seen} image"
+            # One view is blocked: the other image alone does not fix the depth.
+            blocked = "left" if len(uv_l) < len(uv_r) else "right"
+            reason = f"the needle is mostly hidden in the {blocked} image"
             return Measurement(None, reason, next_rois, sw.ms)
         sk = refine_on_skeletons(fit.center, fit.normal, fit.radius_m, uv_l, uv_r, K, rig.baseline_m,
                                  cfg.restart_misfit_px, arc_rad=cfg.arc_rad)
@@ -492,7 +492,8 @@ def measure_needle(
     else:
         seen = None
     far = None if cfg.radius_m is None else cfg.radius_m * K.fx / z
-    circle = label_tip_and_swage(fit, lthread, K, _THREAD_RADIUS_M * K.fx / z, origin, far, lgripper, seen)
+    circle = label_tip_and_swage(fit, lthread, K, _THREAD_RADIUS_M * K.fx / z, origin, far,
+                                 lgripper, seen)
     sw.lap("endpoints")
     return Measurement(circle, "", next_rois, sw.ms, lfull, rfull)
 
