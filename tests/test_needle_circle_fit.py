@@ -113,7 +113,7 @@ def test_thread_near_one_end_marks_the_swage_and_signs_the_normal():
 @settings(max_examples=20, deadline=None)
 @given(poses)
 def test_stereo_skeleton_refinement_recovers_the_circle(p):
-    from core.needle.circle_fit import plane_basis, stereo_skeleton_refine
+    from core.needle.circle_fit import plane_basis, skeleton_distances, stereo_skeleton_refine
 
     ax, ay, az, angle, radius, z, seed = p
     rng = np.random.default_rng(seed)
@@ -128,7 +128,9 @@ def test_stereo_skeleton_refinement_recovers_the_circle(p):
     uv_r = K.project(P - [0.06, 0, 0]) + rng.normal(size=(300, 2)) * 0.3
     c0 = c + rng.normal(size=3) * 0.001  # a pointcloud fit about a millimetre off
     n0 = n + rng.normal(size=3) * 0.05
-    c1, n1, angles, misfit = stereo_skeleton_refine(c0, n0 / np.linalg.norm(n0), radius, uv_l, uv_r, K, 0.06)
+    c1, n1 = stereo_skeleton_refine(c0, n0 / np.linalg.norm(n0), radius, uv_l, uv_r, K, 0.06)
+    dl, angles = skeleton_distances(c1, n1, radius, uv_l, K)
+    misfit = np.median(np.concatenate([dl, skeleton_distances(c1, n1, radius, uv_r, K, 0.06)[0]]))
     assert misfit < 0.6
     # The stereo rig resolves depth to z^2 / (f B) per pixel of disparity (1 mm at 0.31 m,
     # 2 mm at 0.44 m here) and the image plane to z / f per pixel: bound each by a fraction of
@@ -171,7 +173,12 @@ def test_a_jaw_at_one_end_puts_that_end_one_half_circle_from_the_other():
 def test_a_start_with_the_mirrored_normal_is_recovered_by_the_other_starts(phi, tilt, radius, seed):
     """Started with the normal mirrored about the line of sight (the ellipse's other circle),
     the refinement alone keeps it; the best of ``refinement_starts`` finds the needle."""
-    from core.needle.circle_fit import plane_basis, refinement_starts, stereo_skeleton_refine
+    from core.needle.circle_fit import (
+        plane_basis,
+        refinement_starts,
+        skeleton_distances,
+        stereo_skeleton_refine,
+    )
 
     rng = np.random.default_rng(seed)
     c = np.array([0.004, -0.003, 0.33])
@@ -187,12 +194,16 @@ def test_a_start_with_the_mirrored_normal_is_recovered_by_the_other_starts(phi, 
     uv_r = K.project(P - [0.05, 0, 0]) + rng.normal(size=(300, 2)) * 0.3
     starts = refinement_starts(c, n_mirror, radius)
     assert all(abs(np.linalg.norm(m) - 1.0) < 1e-9 for _, m in starts)
-    fits = [stereo_skeleton_refine(c0, n0, radius, uv_l, uv_r, K, 0.05)
-            for c0, n0 in [(c, n_mirror), *starts]]
+
+    def misfit(c1, n1):
+        return np.median(np.concatenate([skeleton_distances(c1, n1, radius, uv_l, K)[0],
+                                         skeleton_distances(c1, n1, radius, uv_r, K, 0.05)[0]]))
+
+    fits = [stereo_skeleton_refine(c0, n0, radius, uv_l, uv_r, K, 0.05) for c0, n0 in [(c, n_mirror), *starts]]
     assert np.degrees(angle_between(fits[0][1], n)) > 20.0  # alone: the wrong circle
-    best = min(fits, key=lambda f: f[3])
+    best = min(fits, key=lambda f: misfit(*f))
     assert np.degrees(angle_between(best[1], n)) < 4.0
-    assert best[3] < fits[0][3]
+    assert misfit(*best) < misfit(*fits[0])
 
 
 def _tilted_needle(phi: float, tilt: float, radius: float, c: np.ndarray, rng, baseline=0.05, n_px=300):

@@ -555,7 +555,7 @@ def stereo_skeleton_refine(
     intrinsics: Intrinsics,
     baseline_m: float,
     iterations: int = 12,
-) -> tuple[Array, Array, Array, float]:
+) -> tuple[Array, Array]:
     """Centre and normal whose projections best follow both images' skeleton pixels.
 
     The pointcloud circle fit inherits the matcher's errors where the wire runs along the
@@ -568,9 +568,8 @@ def stereo_skeleton_refine(
     better normals and tips than with the matcher's depths added (which carry its bias
     along the wire), on 200 benchmark scenes.
 
-    Returns (centre, normal, the left pixels' angles about the centre in ``plane_basis``,
-    the median distance in px of the skeleton pixels from the projected circles: a check
-    that the circle is the needle's).
+    Returns (centre, normal); the start where the refinement diverges.
+    :func:`skeleton_distances` then tells how well the circle follows the pixels.
     """
     K = intrinsics
     c0, n0 = c, n
@@ -629,10 +628,7 @@ def stereo_skeleton_refine(
     if (np.linalg.norm(c - c0) > radius / 2 or abs(n @ n0) < np.cos(np.radians(25.0))
             or c[2] <= radius):
         c, n = c0, n0  # diverged (nothing in the images matched): keep the pointcloud fit
-    misfit = np.concatenate([skeleton_distances(c, n, radius, uv_l, K)[0],
-                             skeleton_distances(c, n, radius, uv_r, K, baseline_m)[0]])
-    left_angles = skeleton_distances(c, n, radius, np.asarray(uv_left, float), K)[1]
-    return c, n, left_angles, float(np.median(misfit))
+    return c, n
 
 
 def skeleton_distances(
@@ -714,7 +710,7 @@ def refine_on_skeletons(
         """(centre, normal, score): the mean distance of all pixels, each capped at trim_px
         (a circle that leaves a short piece of wire unexplained scores worse, while a
         stray blob costs every circle alike)."""
-        c1, n1, _, _ = stereo_skeleton_refine(c0, n0, radius, uv_l, uv_r, K, baseline_m)
+        c1, n1 = stereo_skeleton_refine(c0, n0, radius, uv_l, uv_r, K, baseline_m)
         dl, dr, _ = distances(c1, n1)
         return c1, n1, float(np.mean(np.minimum(np.concatenate([dl, dr]), trim_px)))
 
