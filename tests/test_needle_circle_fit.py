@@ -167,31 +167,41 @@ def test_a_jaw_at_one_end_puts_that_end_one_half_circle_from_the_other():
     assert np.isclose(angle_on(c, n, centred.end_a), 0.05)
 
 
+def _tilted_needle(phi: float, tilt: float, radius: float, c: np.ndarray, rng, baseline=0.05, n_px=300,
+                   arc=(0.0, np.pi), noise_px=0.3):
+    """Skeleton pixels of an arc (a half circle by default, ``noise_px`` noise) of a needle
+    tilted ``tilt`` from the line of sight: (K, normal, left (N, 2), right (N, 2))."""
+    from core.needle.circle_fit import plane_basis
+
+    d = c / np.linalg.norm(c)
+    a, b = plane_basis(-d)
+    n = np.cos(tilt) * -d + np.sin(tilt) * (np.cos(phi) * a + np.sin(phi) * b)
+    K = Intrinsics(1600.0, 1600.0, 639.5, 479.5, 1280, 960)
+    e1, e2 = plane_basis(n)
+    t = np.linspace(*arc, n_px)
+    P = c + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
+    uv_l = K.project(P) + rng.normal(size=(n_px, 2)) * noise_px
+    uv_r = K.project(P - [baseline, 0, 0]) + rng.normal(size=(n_px, 2)) * noise_px
+    return K, n, uv_l, uv_r
+
+
+def _mirrored(n: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The normal mirrored about the line of sight to c: the ellipse's other circle."""
+    d = c / np.linalg.norm(c)
+    return 2.0 * (n @ d) * d - n
+
+
 @settings(max_examples=10, deadline=None)
 @given(st.floats(0.0, 2 * np.pi), st.floats(np.radians(25.0), np.radians(50.0)),
        st.floats(0.008, 0.018), st.integers(0, 2**31 - 1))
 def test_a_start_with_the_mirrored_normal_is_recovered_by_the_other_starts(phi, tilt, radius, seed):
     """Started with the normal mirrored about the line of sight (the ellipse's other circle),
     the refinement alone keeps it; the best of ``refinement_starts`` finds the needle."""
-    from core.needle.circle_fit import (
-        plane_basis,
-        refinement_starts,
-        skeleton_distances,
-        stereo_skeleton_refine,
-    )
+    from core.needle.circle_fit import refinement_starts, skeleton_distances, stereo_skeleton_refine
 
-    rng = np.random.default_rng(seed)
     c = np.array([0.004, -0.003, 0.33])
-    d = c / np.linalg.norm(c)
-    a, b = plane_basis(-d)
-    n = np.cos(tilt) * -d + np.sin(tilt) * (np.cos(phi) * a + np.sin(phi) * b)
-    n_mirror = 2.0 * (n @ d) * d - n
-    K = Intrinsics(1600.0, 1600.0, 639.5, 479.5, 1280, 960)
-    e1, e2 = plane_basis(n)
-    t = np.linspace(0.0, np.pi, 300)
-    P = c + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
-    uv_l = K.project(P) + rng.normal(size=(300, 2)) * 0.3
-    uv_r = K.project(P - [0.05, 0, 0]) + rng.normal(size=(300, 2)) * 0.3
+    K, n, uv_l, uv_r = _tilted_needle(phi, tilt, radius, c, np.random.default_rng(seed))
+    n_mirror = _mirrored(n, c)
     starts = refinement_starts(c, n_mirror, radius)
     assert all(abs(np.linalg.norm(m) - 1.0) < 1e-9 for _, m in starts)
 
@@ -204,22 +214,6 @@ def test_a_start_with_the_mirrored_normal_is_recovered_by_the_other_starts(phi, 
     best = min(fits, key=lambda f: misfit(*f))
     assert np.degrees(angle_between(best[1], n)) < 4.0
     assert misfit(*best) < misfit(*fits[0])
-
-
-def _tilted_needle(phi: float, tilt: float, radius: float, c: np.ndarray, rng, baseline=0.05, n_px=300):
-    """Skeleton pixels (0.3 px noise) of a half circle tilted ``tilt`` from the line of sight."""
-    from core.needle.circle_fit import plane_basis
-
-    d = c / np.linalg.norm(c)
-    a, b = plane_basis(-d)
-    n = np.cos(tilt) * -d + np.sin(tilt) * (np.cos(phi) * a + np.sin(phi) * b)
-    K = Intrinsics(1600.0, 1600.0, 639.5, 479.5, 1280, 960)
-    e1, e2 = plane_basis(n)
-    t = np.linspace(0.0, np.pi, n_px)
-    P = c + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
-    uv_l = K.project(P) + rng.normal(size=(n_px, 2)) * 0.3
-    uv_r = K.project(P - [baseline, 0, 0]) + rng.normal(size=(n_px, 2)) * 0.3
-    return K, n, uv_l, uv_r
 
 
 def _axis_error_deg(a, b):
@@ -311,21 +305,12 @@ def test_arc_coverage_counts_the_occupied_share_of_the_arc():
 @given(st.floats(0.0, 2 * np.pi), st.floats(np.radians(30.0), np.radians(55.0)), st.integers(0, 2**31 - 1))
 def test_a_short_arc_started_on_its_mirror_circle_is_refined_from_every_start(phi, tilt, seed):
     """Seen over a third of its arc, a needle started on the mirrored circle is found."""
-    from core.needle.circle_fit import plane_basis, refine_on_skeletons
+    from core.needle.circle_fit import refine_on_skeletons
 
-    rng = np.random.default_rng(seed)
     radius, c = 0.012, np.array([0.004, -0.003, 0.33])
-    d = c / np.linalg.norm(c)
-    a, b = plane_basis(-d)
-    n = np.cos(tilt) * -d + np.sin(tilt) * (np.cos(phi) * a + np.sin(phi) * b)
-    K = Intrinsics(1600.0, 1600.0, 639.5, 479.5, 1280, 960)
-    e1, e2 = plane_basis(n)
-    t = np.linspace(0.3, 0.3 + np.pi / 3, 120)
-    P = c + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
-    uv_l = K.project(P) + rng.normal(size=(120, 2)) * 0.2
-    uv_r = K.project(P - [0.05, 0, 0]) + rng.normal(size=(120, 2)) * 0.2
-    mirror = 2.0 * (n @ d) * d - n
-    fit = refine_on_skeletons(c, mirror, radius, uv_l, uv_r, K, 0.05, arc_rad=np.pi)
+    K, n, uv_l, uv_r = _tilted_needle(phi, tilt, radius, c, np.random.default_rng(seed), n_px=120,
+                                      arc=(0.3, 0.3 + np.pi / 3), noise_px=0.2)
+    fit = refine_on_skeletons(c, _mirrored(n, c), radius, uv_l, uv_r, K, 0.05, arc_rad=np.pi)
     assert _axis_error_deg(fit.normal, n) < 5.0
 
 

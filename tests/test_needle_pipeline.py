@@ -169,10 +169,13 @@ def test_mask_pieces_beyond_the_needle_diameter_are_dropped():
     cv2.ellipse(m, (150, 150), (60, 60), 0, 280, 360, 1, 4)  # beyond the jaw
     cv2.line(m, (330, 250), (360, 270), 1, 4)  # the other jaw's glint
     mask = m.astype(bool)
-    kept = pl.near_pieces(mask, reach_px=2 * 60 + 8)
+    from core.needle.skeleton import largest_component
+
+    kept = pl.near_pieces(mask, largest_component(mask), reach_px=2 * 60 + 8)
     assert kept[:, :250].sum() == mask[:, :250].sum()
     assert not kept[:, 300:].any()
-    assert not pl.near_pieces(np.zeros_like(mask), 100.0).any()
+    empty = np.zeros_like(mask)
+    assert not pl.near_pieces(empty, empty, 100.0).any()
 
 
 def test_a_needle_hidden_in_one_image_is_not_measured(monkeypatch):

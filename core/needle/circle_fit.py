@@ -24,9 +24,9 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
-import cv2
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -39,7 +39,7 @@ from core.needle.pose import state_vector
 _GN_ITERATIONS = 8
 _HUBER_K = 2.0  # residuals beyond 2 sigma get linearly (not quadratically) growing cost
 _MAX_PIXELS = 160  # skeleton pixels per image used by the stereo refinement
-_MIN_ELLIPSE_PIXELS = 6
+_MIN_FIT_PIXELS = 6  # fewer pixels in an image fit no ellipse and refine no circle
 ARC_TOLERANCE_RAD = 0.15  # a visible arc this close to the needle's is the whole needle
 _JAW_SHARE = 0.1  # gripper pixels on this share of the disc past an arc's end hide the rest
 _WEAK_EVIDENCE = 0.3  # how sure "the thread went in where an instrument hides an end" is
@@ -244,9 +244,11 @@ def circle_distance(points: Array, c: Array, n: Array, r: float) -> Array:
     return np.sqrt(h * h + radial * radial)
 
 
-def circle_at(c: Array, n: Array, r: float, t: float) -> Array:
-    """The point at angle ``t`` (radians, in ``plane_basis(n)``) of a 3D circle."""
+def circle_at(c: Array, n: Array, r: float, t: float | Array) -> Array:
+    """The point at angle ``t`` (radians, in ``plane_basis(n)``) of a 3D circle: (3,) for
+    one angle, (N, 3) for (N,) angles."""
     e1, e2 = plane_basis(n)
+    t = np.asarray(t, dtype=float)[..., None]
     return c + r * (np.cos(t) * e1 + np.sin(t) * e2)
 
 
@@ -527,7 +529,7 @@ def _fit_ellipse(uv: Array, rounds: int = 3) -> tuple[tuple[float, float], float
     """
     uv = np.asarray(uv, dtype=np.float32)
     for _ in range(rounds):
-        if len(uv) < _MIN_ELLIPSE_PIXELS:
+        if len(uv) < _MIN_FIT_PIXELS:
             return None
         (cu, cv), (w, h), angle = cv2.fitEllipseDirect(uv)
         if not (np.isfinite([cu, cv, w, h, angle]).all() and min(w, h) > 0):
@@ -581,7 +583,7 @@ def stereo_skeleton_refine(
     h = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
     for _ in range(iterations):
         e1, e2 = plane_basis(n)
-        P = c + radius * (np.outer(np.cos(t_dense), e1) + np.outer(np.sin(t_dense), e2))
+        P = circle_at(c, n, radius, t_dense)
         if np.any(P[:, 2] <= 0.0):
             break  # stepped behind the camera (projection NaN): diverged, checked below
         t = np.concatenate([
@@ -640,8 +642,7 @@ def skeleton_distances(
     image); the angles are the nearest circle points' in ``plane_basis(n)``.
     """
     t = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
-    e1, e2 = plane_basis(n)
-    P = c + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2)) - [shift_m, 0.0, 0.0]
+    P = circle_at(c, n, radius, t) - [shift_m, 0.0, 0.0]
     if len(uv) == 0 or np.any(P[:, 2] <= 0.0):
         return np.full(len(uv), np.inf), np.zeros(len(uv))
     dist, idx = cKDTree(intrinsics.project(P)).query(np.asarray(uv, float))
@@ -701,48 +702,53 @@ def refine_on_skeletons(
     K = intrinsics
     uv_left, uv_right = np.asarray(uv_left, float), np.asarray(uv_right, float)
 
-    def distances(cc: Array, nn: Array) -> tuple[Array, Array, Array]:
-        dl, angles = skeleton_distances(cc, nn, radius, uv_left, K)
-        dr = skeleton_distances(cc, nn, radius, uv_right, K, baseline_m)[0]
-        return dl, dr, angles
-
-    def refine(c0: Array, n0: Array, uv_l: Array, uv_r: Array) -> tuple[Array, Array, float]:
-        """(centre, normal, score): the mean distance of all pixels, each capped at trim_px
-        (a circle that leaves a short piece of wire unexplained scores worse, while a
-        stray blob costs every circle alike)."""
+    def refine(c0: Array, n0: Array, keep_l: Array | None = None, keep_r: Array | None = None) -> _Candidate:
+        """Refined on the kept pixels (all by default), measured against all of them."""
+        uv_l = uv_left if keep_l is None else uv_left[keep_l]
+        uv_r = uv_right if keep_r is None else uv_right[keep_r]
         c1, n1 = stereo_skeleton_refine(c0, n0, radius, uv_l, uv_r, K, baseline_m)
-        dl, dr, _ = distances(c1, n1)
-        return c1, n1, float(np.mean(np.minimum(np.concatenate([dl, dr]), trim_px)))
+        dl, angles = skeleton_distances(c1, n1, radius, uv_left, K)
+        dr = skeleton_distances(c1, n1, radius, uv_right, K, baseline_m)[0]
+        d = np.concatenate([dl, dr])
+        # the mean distance, each capped: a circle that leaves a short piece of wire
+        # unexplained scores worse, while a stray blob costs every circle alike
+        return _Candidate(c1, n1, dl, dr, angles, float(np.mean(np.minimum(d, trim_px))), float(np.median(d)))
 
-    def median_misfit(cc: Array, nn: Array) -> float:
-        dl, dr, _ = distances(cc, nn)
-        return float(np.median(np.concatenate([dl, dr])))
-
-    def trimmed(fit: tuple[Array, Array, float]) -> tuple[Array, Array, float]:
-        dl, dr, _ = distances(fit[0], fit[1])
-        keep_l, keep_r = dl <= trim_px, dr <= trim_px
-        if (keep_l.all() and keep_r.all()) or min(keep_l.sum(), keep_r.sum()) < _MIN_ELLIPSE_PIXELS:
+    def trimmed(fit: _Candidate) -> _Candidate:
+        keep_l, keep_r = fit.dl <= trim_px, fit.dr <= trim_px
+        if (keep_l.all() and keep_r.all()) or min(keep_l.sum(), keep_r.sum()) < _MIN_FIT_PIXELS:
             return fit
-        return refine(fit[0], fit[1], uv_left[keep_l], uv_right[keep_r])
+        return refine(fit.center, fit.normal, keep_l, keep_r)
 
-    best = trimmed(refine(c, n, uv_left, uv_right))
-    dl, _, angles = distances(best[0], best[1])
-    short = arc_rad is not None and arc_coverage(angles[dl <= trim_px], arc_rad) < _SHORT_ARC
-    if median_misfit(best[0], best[1]) > restart_px or short:
+    best = trimmed(refine(c, n))
+    short = arc_rad is not None and arc_coverage(best.angles[best.dl <= trim_px], arc_rad) < _SHORT_ARC
+    if best.median > restart_px or short:
         # the images' own circles and the mirrored one first; the perturbed starts only if
         # none of those comes close (each refinement costs ~10-25 ms)
         perturbed = refinement_starts(c, n, radius)
         for i, starts in enumerate((ellipse_starts(uv_left, uv_right, K, baseline_m, radius) + perturbed[:1],
                                     perturbed[1:])):
-            if i == 1 and median_misfit(best[0], best[1]) <= restart_px:
+            if i == 1 and best.median <= restart_px:
                 break
             for c0, n0 in starts:
-                cand = refine(c0, n0, uv_left, uv_right)
-                if cand[2] < best[2]:
+                cand = refine(c0, n0)
+                if cand.score < best.score:
                     best = trimmed(cand)
-    c, n, _ = best
-    dl, dr, angles = distances(c, n)
-    inl = dl <= trim_px
-    share = float(np.mean(np.concatenate([inl, dr <= trim_px])))
-    med = float(np.median(np.concatenate([dl, dr])))
-    return SkeletonFit(c, n, angles[inl] if inl.any() else angles, med, share)
+    inl = best.dl <= trim_px
+    share = float(np.mean(np.concatenate([inl, best.dr <= trim_px])))
+    return SkeletonFit(best.center, best.normal, best.angles[inl] if inl.any() else best.angles,
+                       best.median, share)
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    """A refined circle with its pixels' distances (left ``dl``, right ``dr``, px) and the
+    left pixels' angles; ``score`` ranks candidates, ``median`` is the needle check."""
+
+    center: Array
+    normal: Array
+    dl: Array
+    dr: Array
+    angles: Array
+    score: float
+    median: float

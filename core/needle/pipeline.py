@@ -314,19 +314,13 @@ def segment_whole_needle(image: Image, box: Box, segmenter: Segmenter, cfg: Pipe
     return box, segment_crop(image, box, segmenter, cfg)
 
 
-def centroid_u(mask: NDArray[np.bool_], box: Box) -> float:
-    """Mean full-image column of the largest component of a crop mask."""
-    return float(np.mean(np.nonzero(largest_component(mask))[1])) + box[0]
-
-
-def near_pieces(mask: NDArray[np.bool_], reach_px: float) -> NDArray[np.bool_]:
-    """The largest mask component and the others within ``reach_px`` of it.
+def near_pieces(mask: NDArray[np.bool_], anchor: NDArray[np.bool_], reach_px: float) -> NDArray[np.bool_]:
+    """The mask's components within ``reach_px`` of ``anchor`` (its largest component).
 
     Every piece of a needle of radius r lies within its diameter 2r of every other (a jaw
     cuts it into pieces); the U-Net's false needle on the other instrument's metal lies
     farther away and would bend the circle fit.
     """
-    anchor = largest_component(mask)
     if not anchor.any():
         return anchor
     dist = cv2.distanceTransform((~anchor).astype(np.uint8), cv2.DIST_L2, 3)
@@ -441,10 +435,12 @@ def measure_needle(
     if not lmask.any() or not rmask.any():
         return Measurement(None, "the segmentation found no needle", None, sw.ms)
     if cfg.radius_m is not None:
-        d = centroid_u(lmask, rois.left) - centroid_u(rmask, rois.right)
-        if d > 0:  # the needle's diameter in pixels is 2 r d / b
+        anchor_l, anchor_r = largest_component(lmask), largest_component(rmask)
+        # the disparity of the largest pieces; the needle's diameter in pixels is 2 r d / b
+        d = (np.nonzero(anchor_l)[1].mean() + rois.left[0]) - (np.nonzero(anchor_r)[1].mean() + rois.right[0])
+        if d > 0:
             reach = _PIECE_REACH * cfg.radius_m * d / rig.baseline_m + _PIECE_SLACK_PX
-            lmask, rmask = near_pieces(lmask, reach), near_pieces(rmask, reach)
+            lmask, rmask = near_pieces(lmask, anchor_l, reach), near_pieces(rmask, anchor_r, reach)
     shape = left.shape[:2]
     lfull, rfull = _paste(lmask, rois.left, shape), _paste(rmask, rois.right, shape)
     next_rois = NeedleRois(bounding_box(lfull, cfg.roi_margin_px, shape),

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from core.camera import Intrinsics
 from core.geometry import Array
-from core.needle.circle_fit import plane_basis
+from core.needle.circle_fit import circle_at, plane_basis
 from core.needle.skeleton import skeleton_endpoints, skeletonize_mask
 
 CROP_PX = 200
@@ -90,12 +90,12 @@ def ray_circle_point(
     t0 = float(np.arctan2(q @ e2, q @ e1))
     t = t0 + np.linspace(-span_rad, span_rad, 241)
     for _ in range(3):
-        P = center + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
+        P = circle_at(center, normal, radius, t)
         dist = np.linalg.norm(P - np.outer(P @ ray, ray), axis=1)
         k = int(np.argmin(dist))
         step = t[1] - t[0]
         t = t[k] + np.linspace(-step, step, 21)
-    return center + radius * (np.cos(t[10]) * e1 + np.sin(t[10]) * e2)
+    return circle_at(center, normal, radius, t[10])
 
 
 def refine_tip(
@@ -148,9 +148,7 @@ def circle_band(
     What stands out of the disparity next to the needle (a jaw holding it, the thread) is
     not the needle; the EKF circle says where the wire runs, so only a band around it counts.
     """
-    e1, e2 = plane_basis(normal)
-    t = np.linspace(0.0, 2 * np.pi, 361)
-    P = center + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
+    P = circle_at(center, normal, radius, np.linspace(0.0, 2 * np.pi, 361))
     uv = intrinsics.project(P) - origin_uv
     band = np.zeros(shape, np.uint8)
     ok = np.all(np.isfinite(uv), axis=1)
