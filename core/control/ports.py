@@ -1,0 +1,165 @@
+"""The controller's ports: everything it needs from the world, as typed Protocols.
+
+The controller (:mod:`core.control.controller`) knows only these; what stands behind them
+decides whether it sutures in the simulator or on a real dVRK:
+
+=================  ===========================================  ================================
+port               simulator (``core.sim``)                      real dVRK (``console.backends``)
+=================  ===========================================  ================================
+``Bimanual``       ``SimDVRK.robot`` (+ ``CorrectedPSM``)        CRTK PSMs over ROS 2 / DDS
+``FrameSource``    renders the scene at the arms' true poses     endoscope topics, a bag, a folder
+``Perception``     :class:`core.perception.PipelinePerception`   the same
+``TaskWorld``      task physics, a person's correction, truth    :class:`NullWorld` (does nothing)
+=================  ===========================================  ================================
+
+``core.robot.Bimanual`` is the arm port (see :mod:`core.robot` for its contracts). A task
+world is what only a simulator has: it answers a step's physical event (a jaw closing on
+the wire, the bite), says what it measured when a subtask ends, applies the correction a
+person makes in a take-over, and scores estimates against its ground truth for benchmarks.
+On a real robot the tissue answers by itself, the surgeon reports what failed, and nothing
+is scored against truth: :class:`NullWorld`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Literal, Mapping, Protocol, Sequence
+
+import numpy as np
+
+from core.alignment import SuturePlan
+from core.camera import StereoRig
+from core.control.subtasks import Step, SubtaskPlan
+from core.geometry import Array
+from core.needle.pose import NeedleResult
+
+HandBackChoice = Literal["retry", "skip", "end"]
+ErrorType = Literal["A", "T", "I", "M"]
+
+
+class StaleFrames(Exception):
+    """The camera stopped delivering: no frame is newer than the source allows."""
+
+
+@dataclass(frozen=True)
+class StereoFrame:
+    """One rectified stereo pair: ``left`` / ``right`` (H, W, 3) uint8 RGB, taken at ``t_s``
+    (the source's clock, seconds); ``seq`` counts the source's frames."""
+
+    left: Array
+    right: Array
+    t_s: float = 0.0
+    seq: int = 0
+
+
+class FrameSource(Protocol):
+    """Rectified stereo pairs of the work site and the rig that took them."""
+
+    @property
+    def rig(self) -> StereoRig:
+        """The (rectified) stereo rig: intrinsics, baseline, ``T_left_world`` where known."""
+        ...
+
+    def grab(self, k: int) -> list[StereoFrame]:
+        """``k`` fresh pairs of the site as it is now (the arms hold while they are taken);
+        raises :class:`StaleFrames` if the camera stopped delivering."""
+        ...
+
+    def latest(self) -> StereoFrame | None:
+        """The newest pair taken (for views); never blocks."""
+        ...
+
+
+@dataclass(frozen=True)
+class NeedleReading:
+    """A needle estimate and what it cost: ``n_frames`` pairs used, ``compute_s`` seconds."""
+
+    result: NeedleResult
+    n_frames: int
+    compute_s: float
+    timings_ms: Mapping[str, float] = field(default_factory=dict)
+
+
+class EstimateCancelled(Exception):
+    """Perception stopped early because the controller was asked to hold."""
+
+
+class Perception(Protocol):
+    """Images in, plan and needle pose out (perception never sees a simulator's state)."""
+
+    def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator) -> SuturePlan:
+        """The suture plan; raises ``core.alignment.AlignmentError`` if the images allow none."""
+        ...
+
+    def n_frames(self, config: str) -> int:
+        """How many stereo pairs a needle estimate under ``config`` takes."""
+        ...
+
+    def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
+               cancelled: Callable[[], bool] = lambda: False) -> NeedleReading:
+        """A needle estimate from pairs of the static scene; raises :class:`EstimateCancelled`
+        (between measurements) once ``cancelled()`` is true."""
+        ...
+
+
+@dataclass(frozen=True)
+class SubtaskReport:
+    """What the world measured when a subtask's motions ended.
+
+    ``failure`` is (error type, detail) when the subtask failed, decided by what happened
+    (never by the method); ``measured`` holds the measured values for the log (mm, degrees);
+    ``stitch_closed`` is known after an extraction where the world can tell (else None)."""
+
+    failure: tuple[ErrorType, str] | None = None
+    measured: Mapping[str, float] = field(default_factory=dict)
+    stitch_closed: bool | None = None
+
+
+class TaskWorld(Protocol):
+    """What only a simulated world has (a real one: :class:`NullWorld`)."""
+
+    def begin(self, phase: str, suture: int, sub: SubtaskPlan) -> None:
+        """A subtask's motions are about to start."""
+        ...
+
+    def after_step(self, step: Step) -> None:
+        """The step's moves completed: answer its physical event (``step.event``)."""
+        ...
+
+    def finish(self) -> SubtaskReport:
+        """The subtask's motions all completed: what happened."""
+        ...
+
+    def correct(self, phase: str, suture: int, choice: HandBackChoice) -> None:
+        """A person's correction during a take-over of ``phase`` of suture ``suture``."""
+        ...
+
+    def estimate_truth(self, est: NeedleResult) -> dict[str, float]:
+        """Errors of an estimate against ground truth (benchmarks only; {} when unknown)."""
+        ...
+
+    def view(self) -> Any:
+        """What the world can show beyond the arms (thread, stitches...), or None."""
+        ...
+
+
+class NullWorld:
+    """The task world of a real robot: the tissue answers by itself, nothing is scored."""
+
+    def begin(self, phase: str, suture: int, sub: SubtaskPlan) -> None:
+        return None
+
+    def after_step(self, step: Step) -> None:
+        return None
+
+    def finish(self) -> SubtaskReport:
+        return SubtaskReport()
+
+    def correct(self, phase: str, suture: int, choice: HandBackChoice) -> None:
+        return None
+
+    def estimate_truth(self, est: NeedleResult) -> dict[str, float]:
+        return {}
+
+    def view(self) -> Any:
+        return None
