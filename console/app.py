@@ -117,135 +117,48 @@ def _default_build_run(config: ConsoleConfig) -> RunBundle:
 
 
 def build_simulated_run(config: ConsoleConfig) -> RunBundle:
-    """The controller on the simulated dVRK, with time passing in real time (x ``speed``).
+    """The controller on the simulated dVRK, camera and world, time passing in real time
+    (x ``speed``).
 
-    The run builds its simulator with the driver's lock as the simulator's guard, so the
-    100 Hz stepping thread, the controller's worker thread and a pause from any thread
-    never interleave inside the simulator; then the run's time driver is swapped for the
-    real-time one (headless trials fast-forward instead).
+    The simulator is built with the driver's lock as its guard, so the 100 Hz stepping
+    thread, the controller's worker thread and a pause from any thread never interleave
+    inside it; then the arms' time driver is swapped for the real-time one (headless trials
+    fast-forward instead). Perception's compute time passes for real (measured per estimate).
     """
     import dataclasses as dc
+    import time
 
     from console.realtime import RealTimeDriver
-    from console.weights import shipped_corrections
-    from core.control.runner import SutureRun, trial_config
+    from console.scene_view import SceneView
+    from console.weights import load_needle_segmenter, shipped_corrections
+    from core.control.controller import Controller
+    from core.perception import PipelinePerception
     from core.scenario import scenario_from_dict
+    from core.sim.bench import trial_config
+    from core.sim.trial import build_sim
 
     scenario = config.scenario or scenario_from_dict(None)
+    method = trial_config(config.extra.get("trial_config", "stitch2"))
     driver = RealTimeDriver(speed=config.speed)
-    run = SutureRun(
-        scenario, trial_config(config.extra.get("trial_config", "stitch2")), scenario.seed,
-        _perception(scenario), corrections=shipped_corrections(), model_perception_time=False,
-        sim_guard=driver.lock,
-    )
-    run.sim.driver = driver
-    run.robot = dc.replace(run.robot, driver=driver)
-    driver.attach(run.sim.step, clock=lambda: run.sim.time_s)
+    sim = build_sim(scenario, scenario.seed, corrections=shipped_corrections(), sim_guard=driver.lock)
+    sim.dvrk.driver = driver
+    robot = dc.replace(sim.robot, driver=driver)
+    driver.attach(sim.dvrk.step, clock=lambda: sim.dvrk.time_s)
+    rig = sim.camera.rig
+    perception = PipelinePerception.default(rig, scenario.camera.distance_m, load_needle_segmenter(),
+                                            scenario.needle.radius_m, clock=time.perf_counter)
+    run = Controller(robot, sim.camera, perception, sim.world, n_sutures=scenario.wound.sutures,
+                     rng=sim.perception_rng, config=method.controller,
+                     trial={"config": method.name, "seed": scenario.seed})
 
     def set_speed(factor: float) -> None:
         driver.speed = factor
 
+    view = SceneView(run.status, sim.camera, rig.T_world_left, scenario.camera.distance_m)
     return RunBundle(
-        run=run, hold=lambda: run.robot.hold(), sim_time=lambda: run.t_s, driver=driver,
-        view=SimView(run).frame, set_speed=set_speed, T_world_left=run.rig.T_world_left,
+        run=run, hold=robot.hold, sim_time=lambda: sim.dvrk.time_s, driver=driver,
+        view=view.frame, set_speed=set_speed, T_world_left=rig.T_world_left,
     )
-
-
-class SimView:
-    """Builds the 3D view's frames from the run's snapshots (world frame), off the loop.
-
-    The scene pointcloud is what the stereo camera measures (SGBM on a half-size pair of
-    the current scene, voxel-downsampled), recomputed only when the scene changed: a new
-    plan or a finished stitch. Plan and needle estimate come in the left camera frame.
-    """
-
-    SCENE_VOXEL_M = 0.0015  # ~15k points over the 18 cm work site: light for the browser
-
-    def __init__(self, run: Any) -> None:
-        self.run = run
-        self.T_world_left = run.rig.T_world_left
-        self._scene_key: tuple | None = None
-        self._scene: tuple[Any, Any] | None = None
-        self._scene_version = 0
-        self._image_id: int | None = None
-        self._image_version = 0
-
-    def _scene_cloud(self) -> tuple[Any, Any]:
-        import numpy as np
-
-        from core.sim import physics as ph
-        from core.sim.render import render_stereo
-        from core.stereo import SgbmBackend, pointcloud, resize_image, scaled_rig, voxel_downsample
-
-        run = self.run
-        world = ph.with_rendered_thread(run.world)
-        pair = render_stereo(run.rig, world.scene, np.random.default_rng(0), world.n_sutures)
-        rig2 = scaled_rig(run.rig, 0.5)
-        L, R = resize_image(pair.left, rig2), resize_image(pair.right, rig2)
-        d = run.scenario.camera.distance_m
-        disp = SgbmBackend.for_rig(rig2, 0.6 * d, 1.5 * d).compute(L, R)
-        cloud = pointcloud(disp, rig2, L)  # left camera frame
-        Pw = cloud.points @ self.T_world_left[:3, :3].T + self.T_world_left[:3, 3]
-        keep = (np.abs(Pw[:, 0]) < 0.09) & (np.abs(Pw[:, 1]) < 0.09) & (Pw[:, 2] > -0.01) & (Pw[:, 2] < 0.08)
-        # the work site, not stereo outliers far off; one point per voxel: even density
-        down = voxel_downsample(cloud.select(keep), self.SCENE_VOXEL_M)
-        Pw = down.points @ self.T_world_left[:3, :3].T + self.T_world_left[:3, 3]
-        return Pw.astype(np.float32), np.asarray(down.colours, dtype=np.uint8)
-
-    def frame(self) -> Any:
-        import numpy as np
-
-        from console.session import needle_world, plan_world
-        from console.viewer import NeedleCircle, ViewFrame
-
-        s = self.run.status()
-        plan = plan_world(s, self.T_world_left)
-        key = (s.plan_hash, len(s.stitches_world))
-        if plan is not None and key != self._scene_key:
-            self._scene_key = key
-            self._scene = self._scene_cloud()
-            self._scene_version += 1
-        if s.left_image is not None and id(s.left_image) != self._image_id:
-            self._image_id = id(s.left_image)
-            self._image_version += 1
-        n = needle_world(s, self.T_world_left)
-        needle = None
-        if n is not None and n.get("found"):
-            needle = NeedleCircle(np.array(n["center_world"]), np.array(n["normal_world"]), n["radius_m"],
-                                  np.array(n["tip_world"]), np.array(n["swage_world"]), n["sigma_m"],
-                                  str(n["quality"]))
-        K = self.run.rig.intrinsics
-        img = s.left_image
-        return ViewFrame(
-            grippers=tuple((g, T, float(s.robot.get(g, {}).get("jaw_rad", 0.0)))
-                           for g, T in s.gripper_poses_world.items()),
-            thread=s.thread_points_world,
-            stitches=tuple(s.stitches_world),
-            needle_points=s.needle_points_world,
-            needle=needle,
-            plan_hash="" if plan is None else plan["hash"],
-            insertion=None if plan is None else plan["insertion"],
-            extraction=None if plan is None else plan["extraction"],
-            next_index=s.suture - 1,
-            centreline=None if plan is None else plan["centreline"],
-            scene_points=None if self._scene is None else self._scene[0],
-            scene_colors=None if self._scene is None else self._scene[1],
-            scene_version=self._scene_version,
-            image=None if img is None else img[::4, ::4].copy(),
-            image_version=self._image_version,
-            T_world_left=self.T_world_left,
-            fov_y_rad=float(2 * np.arctan(K.height / (2 * K.fy))),
-            aspect=K.width / K.height,
-        )
-
-
-def _perception(scenario: Any) -> Any:
-    """The paper's perception pipeline (stereo alignment + needle EKF) behind the run's port."""
-    from console.weights import load_needle_segmenter
-    from core.control.runner import PipelinePerception
-    from core.sim.world import rig_from_camera
-
-    return PipelinePerception.default(rig_from_camera(scenario.camera), scenario, load_needle_segmenter())
 
 
 def create_app(config: ConsoleConfig) -> FastAPI:

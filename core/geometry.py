@@ -94,3 +94,16 @@ def angle_between(u: Array, v: Array) -> float:
     """Angle in radians between two (3,) vectors."""
     c = np.dot(normalize(u), normalize(v))
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def circle_points(center: Array, normal: Array, radius: float, n: int = 64) -> Array:
+    """(n + 1, 3) a closed circle of ``radius`` about ``center`` in the plane normal to ``normal``."""
+    nz = normalize(normal)
+    a = np.cross(nz, [1.0, 0.0, 0.0])
+    if np.linalg.norm(a) < 1e-6:
+        a = np.cross(nz, [0.0, 1.0, 0.0])
+    a = normalize(a)
+    b = np.cross(nz, a)
+    t = np.linspace(0.0, 2 * np.pi, n + 1)
+    return np.asarray(center, float) + radius * (np.outer(np.cos(t), a) + np.outer(np.sin(t), b))
+

@@ -1,6 +1,6 @@
 """Test doubles for the console tests: a fast run driven by the real state machine.
 
-``FakeRun`` stands in for ``core.control.runner.SutureRun`` where a test needs the console's
+``FakeRun`` stands in for ``core.control.controller.Controller`` where a test needs the console's
 behaviour (API, auth, gates, watchdog) without perception and the simulator: the phases,
 commands and events all come from ``core.control.machine`` (the real transition table); only
 the subtasks are replaced by a counter and the robot by one coordinate that moves while a

@@ -7,6 +7,7 @@ from console.weights import read_shipped_kinematics
 from core import calibration_model as cm
 from core.geometry import axis_angle_to_R, make_T
 from core.robot import PSM
+from core.sim.calibration_data import simulated_calibration_data
 from core.sim.dvrk import SimDVRK
 
 
@@ -116,7 +117,7 @@ def test_corrected_measured_cp_estimates_the_true_pose():
 
 
 def test_a_few_training_steps_on_tiny_data_reduce_the_loss_and_round_trip():
-    data, centre = cm.simulated_calibration_data("g1", 120, seed=3)
+    data, centre = simulated_calibration_data("g1", 120, seed=3)
     assert data.windows.shape == (120, cm.K_HIST + 1, 3) and data.errors.shape == (120, 6)
     losses = []
     model = cm.train_correction(

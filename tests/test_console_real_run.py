@@ -1,4 +1,4 @@
-"""The console on the real controller (``SutureRun``, perception, simulated dVRK), not FakeRun.
+"""The console on the real controller (``Controller``, perception, simulated dVRK), not FakeRun.
 
 One slow test: approve the first suture through the API, let it move, pause and check that
 the simulator's TRUE gripper poses stay put, then resume, take over and hand back.
@@ -19,7 +19,7 @@ MOVING = ("HANDOVER", "PRE_INSERTION", "INSERTION", "THREAD_SWEEP", "EXTRACTION"
 
 
 def _true_poses(run) -> np.ndarray:
-    return np.stack([run.sim.true_cp(a).T for a in ("g1", "g2")])
+    return np.stack([run.world.sim.true_cp(a).T for a in ("g1", "g2")])
 
 
 @pytest.mark.slow
@@ -29,7 +29,7 @@ def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
     t0 = time.monotonic()
     with TestClient(create_app(cfg)) as c:
         run = c.app.state.session.run
-        assert type(run).__name__ == "SutureRun"
+        assert type(run).__name__ == "Controller"
         s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL", timeout=60)
         assert s["plan"]["n"] >= 1 and s["suture"] == 1
         before = _true_poses(run)
@@ -50,9 +50,9 @@ def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
         held = _true_poses(run)
         s = wait_for(c, lambda s: s["paused"], timeout=10)
         assert all(s["robot"][a]["operating_state"] == "PAUSED" for a in ("g1", "g2"))
-        t_sim = run.sim.time_s
+        t_sim = run.world.sim.time_s
         time.sleep(1.0)  # 4 simulated seconds at x4
-        assert run.sim.time_s > t_sim + 1.0  # time passes ...
+        assert run.world.sim.time_s > t_sim + 1.0  # time passes ...
         assert np.array_equal(_true_poses(run), held)  # ... and nothing moves
         assert c.post("/api/approve", json={"plan_hash": s["plan"]["hash"]},
                       headers=AUTH).status_code == 409
@@ -85,21 +85,21 @@ def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
 
 @pytest.mark.slow
 def test_3d_view_scene_cloud_is_voxel_downsampled_work_site():
-    from console.app import SimView, _perception
+    from console.scene_view import SCENE_VOXEL_M, SceneView
     from console.weights import shipped_corrections
-    from core.control.runner import SutureRun, trial_config
     from core.scenario import scenario_from_dict
+    from core.sim.trial import build_sim
 
     sc = scenario_from_dict(None)
-    run = SutureRun(sc, trial_config("stitch2"), sc.seed, _perception(sc), corrections=shipped_corrections(),
-                    model_perception_time=False)
-    P, rgb = SimView(run)._scene_cloud()
+    sim = build_sim(sc, sc.seed, corrections=shipped_corrections())
+    frame = sim.camera.grab(1)[0]  # the frame perception would use
+    T = sim.camera.rig.T_world_left
+    P, rgb = SceneView(lambda: None, sim.camera, T, sc.camera.distance_m)._scene_cloud(frame.left, frame.right)
     assert P.dtype == np.float32 and rgb.dtype == np.uint8 and P.shape == rgb.shape
     assert 2000 < len(P) < 20000 and np.all(np.isfinite(P))
     assert np.all(np.abs(P[:, :2]) < 0.09) and np.all((P[:, 2] > -0.01) & (P[:, 2] < 0.08))
     # one point per voxel of Open3D's grid (left camera frame): any voxel-sized cube meets
     # at most 8 of its voxels, so it holds at most 8 points
-    T = run.rig.T_world_left
     P_left = (P.astype(float) - T[:3, 3]) @ T[:3, :3]
-    cells = np.floor(P_left / SimView.SCENE_VOXEL_M).astype(int)
+    cells = np.floor(P_left / SCENE_VOXEL_M).astype(int)
     assert np.unique(cells, axis=0, return_counts=True)[1].max() <= 8

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 
 from console.commands import train_needle_unet as tr
-from core.segmentation.needle_dataset import (
+from core.sim.needle_dataset import (
     HELD_OUT_RANGES,
     TRAIN_RANGES,
     SegmentationSet,

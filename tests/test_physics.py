@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as hs
 
-from core.control.supervisor import ideal_inserted_needle
+from core.sim.supervisor import ideal_inserted_needle
 from core.geometry import axis_angle_to_R, make_T, normalize
 from core.scenario import Scenario
 from core.sim import physics as ph

@@ -133,7 +133,7 @@ def test_insertion_twist_has_the_papers_parameters():
     # Then 2 mm more and release.
     T3 = poses[2 + st.SubtaskParams().twist_waypoints]
     assert np.allclose(T3[:3, 3] - T_tw[:3, 3], [0.002, 0, 0], atol=1e-12)
-    assert sub.steps[-2].moves[0].jaw_rad == st.JAW_OPEN_RAD and sub.steps[-2].event == "release"
+    assert sub.steps[-2].moves[0].jaw_rad == st.SubtaskParams().jaw_open_rad and sub.steps[-2].event == "release"
 
 
 def test_extraction_grasps_2mm_from_the_tip_and_pulls_D_i():

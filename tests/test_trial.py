@@ -6,12 +6,14 @@ import numpy as np
 import pytest
 
 from core.control import machine as m
-from core.control.runner import SutureRun, trial_config
+from core.control.ports import NeedleReading
 from core.metrics import table_row
 from core.needle.pose import NeedlePose, Quality
 from core.robot import OperatingState
 from core.scenario import Scenario, WoundConfig
 from core.sim import kinematic_error as ke
+from core.sim.bench import trial_config
+from core.sim.trial import SimTrial
 from core.sim.truth import needle_truth
 from test_subtasks import make_plan
 
@@ -22,26 +24,28 @@ class TruthPerception:
     """Plan and needle from the simulator's truth plus noise: a stand-in for the pipeline."""
 
     def __init__(self, sigma_m: float = 0.0002, normal_bias_m: dict | None = None):
-        self.run: SutureRun | None = None
+        self.run: SimTrial | None = None
         self.sigma = sigma_m
         self.bias = normal_bias_m or {}
         self.calls = 0
 
-    def plan(self, left, right, n, rng):
-        assert left.dtype == np.uint8 and left.ndim == 3  # it was handed an image
-        return make_plan(self.run.rig.T_left_world, n)
+    def plan(self, frame, n, rng):
+        assert frame.left.dtype == np.uint8 and frame.left.ndim == 3  # it was handed an image
+        return make_plan(self.run.sim.camera.rig.T_left_world, n)
 
-    def needle(self, frames, config, rng):
+    def n_frames(self, config):
+        return 1
+
+    def needle(self, frames, config, rng, cancelled=lambda: False):
         self.calls += 1
-        left, _ = frames(1)[0]
-        assert left.dtype == np.uint8
-        t = needle_truth(self.run.world.needle, self.run.rig.T_left_world)
+        assert frames[0].left.dtype == np.uint8
+        t = needle_truth(self.run.sim.world.state.needle, self.run.sim.camera.rig.T_left_world)
         e = lambda: rng.normal(0, self.sigma, 3)  # noqa: E731
         b = self.bias.get(self.run.state.phase.value, 0.0) * t.normal  # the whole circle shifted
         pose = NeedlePose(center=t.center + e() + b, normal=t.normal, radius_m=t.radius,
                           tip=t.tip + e() + b, swage=t.swage + e() + b, covariance=np.eye(13) * 1e-8,
                           n_measurements=10, confidence=1.0, quality=Quality.GOOD)
-        return pose, 10
+        return NeedleReading(pose, 10, 0.0)
 
 
 def ideal_arms() -> dict:
@@ -51,10 +55,9 @@ def ideal_arms() -> dict:
     return {"g1": p, "g2": p}
 
 
-def new_run(config="stitch2", seed=0, perception=None, auto=True, scenario=SCENARIO) -> SutureRun:
+def new_run(config="stitch2", seed=0, perception=None, scenario=SCENARIO) -> SimTrial:
     perc = perception or TruthPerception()
-    run = SutureRun(scenario, trial_config(config), seed, perc, auto_approve=auto, arm_errors=ideal_arms(),
-                    corrections=None)
+    run = SimTrial(scenario, trial_config(config), seed, perc, arm_errors=ideal_arms(), corrections=None)
     perc.run = run
     return run
 
@@ -78,15 +81,16 @@ def test_short_trial_end_to_end_and_same_seed_same_events():
 
 
 def test_no_motion_without_approval():
-    run = new_run(auto=False)
+    trial = new_run()
+    run, sim = trial.controller, trial.sim.dvrk  # the controller alone: nobody approves
     run.step(), run.step(), run.step()  # start, plan
     assert run.state.phase is m.Phase.AWAITING_APPROVAL
-    before = {n: run.sim.true_T_world_tool(n) for n in ("g1", "g2")}
+    before = {n: sim.true_T_world_tool(n) for n in ("g1", "g2")}
     t0 = run.t_s
     for _ in range(5):
         assert run.step() == []
     assert run.t_s == t0
-    assert all(np.array_equal(before[n], run.sim.true_T_world_tool(n)) for n in before)
+    assert all(np.array_equal(before[n], sim.true_T_world_tool(n)) for n in before)
     with pytest.raises(m.InvalidCommand):
         run.submit(m.Approve("not-the-plan", "ann"))
     assert run.state.phase is m.Phase.AWAITING_APPROVAL
@@ -95,9 +99,10 @@ def test_no_motion_without_approval():
 
 
 def test_pause_during_motion_holds_and_resume_finishes_the_subtask():
-    run = new_run()
-    while run.state.phase is not m.Phase.INSERTION:
-        run.step()
+    trial = new_run()
+    while trial.state.phase is not m.Phase.INSERTION:
+        trial.step()
+    run, sim, world = trial.controller, trial.sim.dvrk, trial.sim.world
     driver = run.robot.driver
     real_wait = driver.wait_until
     calls = {"n": 0}
@@ -109,23 +114,23 @@ def test_pause_during_motion_holds_and_resume_finishes_the_subtask():
         return real_wait(done, timeout_s)
 
     driver.wait_until = wait_until
-    holder_before = run.world.holder
+    holder_before = world.state.holder
     evs = run.step()
     driver.wait_until = real_wait
     assert run.state.phase is m.Phase.PAUSED and run.state.interrupted is m.Phase.INSERTION
     assert [e.kind for e in evs][-2:] == ["pause", "transition"]
     assert all(run.robot.arm(n).operating_state() is OperatingState.PAUSED for n in ("g1", "g2"))
-    assert run.world.holder == holder_before and run.world.bite is None  # nothing half-applied
-    still = {n: run.sim.true_T_world_tool(n) for n in ("g1", "g2")}
-    run.sim.step(0.5)
-    assert all(np.allclose(still[n], run.sim.true_T_world_tool(n)) for n in still)
+    assert world.state.holder == holder_before and world.state.bite is None  # nothing half-applied
+    still = {n: sim.true_T_world_tool(n) for n in ("g1", "g2")}
+    sim.step(0.5)
+    assert all(np.allclose(still[n], sim.true_T_world_tool(n)) for n in still)
     assert run.step() == []  # waiting for a person
     with pytest.raises(m.InvalidCommand):
         run.submit(m.Pause("console"))
     run.submit(m.Resume("ann"))
     assert run.state.phase is m.Phase.INSERTION
     run.step()
-    assert run.state.phase is m.Phase.THREAD_SWEEP and run.world.holder == "tissue"
+    assert run.state.phase is m.Phase.THREAD_SWEEP and world.state.holder == "tissue"
 
 
 def test_missed_grasp_ends_the_trial_or_is_corrected_by_the_supervisor():
@@ -142,26 +147,26 @@ def test_missed_grasp_ends_the_trial_or_is_corrected_by_the_supervisor():
 
 
 def test_status_snapshot_is_frozen_and_complete():
-    run = new_run()
+    run = new_run().controller
     run.step(), run.step()
     s = run.status()
     assert s.phase is m.Phase.AWAITING_APPROVAL and s.plan_hash == run.plan.plan_hash
-    assert s.needle_points_world.shape == (64, 3) and s.robot["g1"]["operating_state"] == "ENABLED"
+    assert s.world.needle_points_world.shape == (64, 3) and s.robot["g1"].operating_state == "ENABLED"
+    assert s.left_image is not None and s.left_image.dtype == np.uint8  # the frame the plan used
     with pytest.raises(dataclasses.FrozenInstanceError):
         s.phase = m.Phase.DONE
 
 
 @pytest.mark.slow
 def test_family_run_with_forks_equals_separate_runs():
-    from core.control.runner import run_family
+    from core.sim.bench import run_family
 
     bias = {"EXTRACTION": 0.005}
 
     def make(cfg):
         perc = TruthPerception(normal_bias_m=bias)
         perc.copy_with_run = True
-        run = SutureRun(SCENARIO, cfg, 7, perc, auto_approve=True, arm_errors=ideal_arms(),
-                        corrections=None)
+        run = SimTrial(SCENARIO, cfg, 7, perc, arm_errors=ideal_arms(), corrections=None)
         perc.run = run
         return run
 

@@ -9,7 +9,7 @@ import torch
 
 from console.errors import UserError
 from console.weights import load_needle_segmenter, read_shipped_unet
-from core.segmentation.needle_dataset import SegmentationSet
+from core.sim.needle_dataset import SegmentationSet
 from core.segmentation.unet import (
     NEEDLE,
     WEIGHTS_PATH,

@@ -2,13 +2,15 @@
 
 The whole console runs in this process (uvicorn in a thread, the controller on the
 simulated dVRK with the real-time driver). The bench approves each suture over the API and,
-at random moments while an arm is moving, sends ``POST /api/pause`` (no token, as a
-bystander would). It measures:
+at random moments of a subtask (an arm moving, or the controller estimating the needle with
+the arms still), sends ``POST /api/pause`` (no token, as a bystander would). It measures:
 
 * **request -> hold**: from just before the request is sent to the moment both arms have
-  been held (``SutureRun.request_pause`` returned: the arms are PAUSED under the simulator's
-  lock, so no later simulator tick can move them);
+  been held (``Controller.request_pause`` returned: the arms are PAUSED under the
+  simulator's lock, so no later simulator tick can move them);
 * **request -> acknowledged**: until the HTTP reply (the pause is in the durable log);
+* **request -> PAUSED in status**: until ``GET /api/status`` first shows the phase PAUSED
+  (polled every few ms), for pauses during motion and during perception;
 * **motion after hold**: the largest change of either arm's measured and true tool pose
   and jaw angle between the hold and 0.3 s later; it must be exactly 0.
 
@@ -25,6 +27,10 @@ from pathlib import Path
 
 from console.errors import UserError
 from console.files import write_json
+from core.control.machine import ACTIVE
+
+
+ACTIVE_PHASES = frozenset(p.value for p in ACTIVE)
 
 
 def register(add) -> None:
@@ -71,8 +77,8 @@ def run(args: argparse.Namespace) -> int:
         for name in ("g1", "g2"):
             out[name] = (
                 run.robot.arm(name).measured_cp().T.copy(),
-                run.sim.true_T_world_tool(name),
-                float(run.sim.jaw_angle(name)),
+                run.world.sim.true_T_world_tool(name),
+                float(run.world.sim.jaw_angle(name)),
             )
         return out
 
@@ -110,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
     ack_ms: list[float] = []
     motion_m: list[float] = []
     motion_jaw: list[float] = []
+    paused_motion_ms: list[float] = []
+    paused_perception_ms: list[float] = []
     t_start = time.monotonic()
     print(f"bench console: starting the console on the simulator (x{args.speed:g})...", file=sys.stderr)
     try:
@@ -143,12 +151,13 @@ def run(args: argparse.Namespace) -> int:
                 if phase in ("DONE", "ABORTED"):
                     print(f"bench console: the trial ended ({phase})", file=sys.stderr)
                     break
-                if not any(run_.robot.arm(n).is_busy() for n in ("g1", "g2")):
+                if phase not in ACTIVE_PHASES:
                     time.sleep(0.01)
                     continue
-                time.sleep(float(rng.uniform(0.0, 0.4)))  # a random moment of the motion
-                if not any(run_.robot.arm(n).is_busy() for n in ("g1", "g2")):
+                time.sleep(float(rng.uniform(0.0, 0.4)))  # a random moment of the subtask
+                if http.get("/api/status").json()["phase"] not in ACTIVE_PHASES:
                     continue
+                moving = any(run_.robot.arm(n).is_busy() for n in ("g1", "g2"))
                 n_before = len(holds)
                 t0 = time.perf_counter()
                 r = http.post("/api/pause", json={"source": "bench"})
@@ -156,6 +165,11 @@ def run(args: argparse.Namespace) -> int:
                 if r.status_code != 200 or len(holds) <= n_before:
                     raise UserError(f"pause not acknowledged: {r.status_code} {r.text}")
                 t_hold, at_hold = holds[n_before]
+                while http.get("/api/status").json()["phase"] != "PAUSED":
+                    if time.perf_counter() - t0 > 10.0:
+                        raise UserError("the status never showed PAUSED after an acknowledged pause")
+                    time.sleep(0.002)
+                (paused_motion_ms if moving else paused_perception_ms).append((time.perf_counter() - t0) * 1000.0)
                 time.sleep(0.3)
                 with bundle_box["bundle"].driver.lock:
                     now = poses(run_)
@@ -180,6 +194,15 @@ def run(args: argparse.Namespace) -> int:
                                "max": max(hold_ms, default=math.nan)},
         "request_to_ack_ms": {"p50": _percentile(ack_ms, 50), "p99": _percentile(ack_ms, 99),
                               "max": max(ack_ms, default=math.nan)},
+        "request_to_paused_status_ms": {
+            "all": {"p50": _percentile(paused_motion_ms + paused_perception_ms, 50),
+                    "p99": _percentile(paused_motion_ms + paused_perception_ms, 99)},
+            "motion": {"n": len(paused_motion_ms), "p50": _percentile(paused_motion_ms, 50),
+                       "p99": _percentile(paused_motion_ms, 99)},
+            "perception": {"n": len(paused_perception_ms), "p50": _percentile(paused_perception_ms, 50),
+                           "p99": _percentile(paused_perception_ms, 99)},
+        },
+        "target_paused_status_p99_ms": 50.0,
         "motion_after_hold_m": max(motion_m, default=math.nan),
         "jaw_motion_after_hold_rad": max(motion_jaw, default=math.nan),
         "target_p99_ms": 20.0,
@@ -189,6 +212,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'metric':<28}{'p50':>10}{'p99':>10}{'max':>10}")
     print(f"{'request -> hold (ms)':<28}{h['p50']:>10.2f}{h['p99']:>10.2f}{h['max']:>10.2f}")
     print(f"{'request -> ack (ms)':<28}{a['p50']:>10.2f}{a['p99']:>10.2f}{a['max']:>10.2f}")
+    for what, xs in (("motion", paused_motion_ms), ("perception", paused_perception_ms)):
+        print(f"{'request -> PAUSED, ' + what:<28}{_percentile(xs, 50):>10.2f}{_percentile(xs, 99):>10.2f}"
+              f"{max(xs, default=math.nan):>10.2f}  ({len(xs)} pauses)")
     print(f"motion after hold: {result['motion_after_hold_m']:.3g} m, jaw "
           f"{result['jaw_motion_after_hold_rad']:.3g} rad over {result['pauses']} pauses (must be 0)")
     if args.json_out:

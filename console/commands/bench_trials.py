@@ -49,7 +49,7 @@ def _init_worker(scenario_dict: dict, weights: str | None) -> None:
     import cv2
 
     from console.weights import load_needle_segmenter, shipped_corrections
-    from core.control.runner import PipelinePerception
+    from core.perception import PipelinePerception
     from core.scenario import scenario_from_dict
     from core.sim.world import rig_from_camera
 
@@ -63,21 +63,21 @@ def _init_worker(scenario_dict: dict, weights: str | None) -> None:
     scenario = scenario_from_dict(scenario_dict)
     rig = rig_from_camera(scenario.camera)
     segmenter = load_needle_segmenter(None if weights is None else Path(weights))
-    _WORKER.update(scenario=scenario, perception=PipelinePerception.default(rig, scenario, segmenter),
-                   corrections=shipped_corrections())
+    perception = PipelinePerception.default(rig, scenario.camera.distance_m, segmenter, scenario.needle.radius_m)
+    _WORKER.update(scenario=scenario, perception=perception, corrections=shipped_corrections())
 
 
 def _run_family(job: tuple[tuple[str, ...], int]) -> tuple[int, dict[str, list[dict]], float]:
     """One seed's trials of one method under every requested number of corrections; the
     run forks where a correction is first needed (identical events, a fraction of the work)."""
-    from core.control.runner import SutureRun, run_family, trial_config
+    from core.sim.bench import run_family, trial_config
+    from core.sim.trial import SimTrial
 
     names, seed = job
     t0 = time.perf_counter()
 
     def make(cfg):
-        return SutureRun(_WORKER["scenario"], cfg, seed, _WORKER["perception"],
-                         corrections=_WORKER["corrections"], auto_approve=True)
+        return SimTrial(_WORKER["scenario"], cfg, seed, _WORKER["perception"], corrections=_WORKER["corrections"])
 
     fam = run_family([trial_config(n) for n in names], make)
     return seed, {n: [e.to_dict() for e in evs] for n, evs in fam.items()}, time.perf_counter() - t0
@@ -158,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
     import cv2
     from tqdm import tqdm
 
-    from core.control.runner import CONFIGS
+    from core.sim.bench import CONFIGS
     from core.events import Event
     from core.metrics import PAPER_TABLE, table_row
     from console.files import load_scenario, write_json
@@ -178,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
     families: dict[tuple, list[str]] = {}
     for c in configs:
         cfg = CONFIGS[c]
-        families.setdefault((cfg.needle_config, cfg.thread, cfg.align), []).append(c)
+        families.setdefault(cfg.controller, []).append(c)
     jobs = [(tuple(names), args.seed + k) for k in range(args.trials) for names in families.values()]
     results: dict[tuple[str, int], list[dict]] = {}
     walls: list[float] = []  # per job: a method's trials of one seed (forks included)

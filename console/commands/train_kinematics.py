@@ -34,7 +34,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from core.calibration_model import save_corrections, simulated_calibration_data, train_correction
+    from core.calibration_model import save_corrections, train_correction
+    from core.sim.calibration_data import simulated_calibration_data
     from core.robot import ARM_NAMES
     from core.sim.dvrk import ARM_UNIT_SEEDS
 

@@ -47,7 +47,7 @@ def _dataset_key(args, ranges) -> str:
     import hashlib
     import json
 
-    import core.segmentation.needle_dataset as nd
+    import core.sim.needle_dataset as nd
     import core.sim.needle_poses
     import core.sim.render
     import core.sim.scene
@@ -70,7 +70,7 @@ def _read_cache(cache: Path, key: str):
 
     import numpy as np
 
-    from core.segmentation.needle_dataset import SegmentationSet
+    from core.sim.needle_dataset import SegmentationSet
 
     try:
         with np.load(cache, allow_pickle=False) as z:
@@ -146,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from core.segmentation.needle_dataset import (
+    from core.sim.needle_dataset import (
         HELD_OUT_RANGES,
         TRAIN_RANGES,
         render_dataset,

@@ -1,1 +1,1 @@
-"""The augmented-dexterity controller: state machine, subtasks, trial runner, supervisor."""
+"""The augmented-dexterity controller: the state machine, the five subtasks and the ports it drives."""

@@ -4,7 +4,7 @@ The controller (:mod:`core.control.controller`) knows only these; what stands be
 decides whether it sutures in the simulator or on a real dVRK:
 
 =================  ===========================================  ================================
-port               simulator (``core.sim``)                      real dVRK (``console.backends``)
+port               simulator                                     real dVRK (``console.backends``)
 =================  ===========================================  ================================
 ``Bimanual``       ``SimDVRK.robot`` (+ ``CorrectedPSM``)        CRTK PSMs over ROS 2 / DDS
 ``FrameSource``    renders the scene at the arms' true poses     endoscope topics, a bag, a folder
@@ -30,26 +30,15 @@ import numpy as np
 from core.alignment import SuturePlan
 from core.camera import StereoRig
 from core.control.subtasks import Step, SubtaskPlan
-from core.geometry import Array
+from core.frames import StaleFrames, StereoFrame
 from core.needle.pose import NeedleResult
+from core.perception import EstimateCancelled, NeedleReading
 
 HandBackChoice = Literal["retry", "skip", "end"]
 ErrorType = Literal["A", "T", "I", "M"]
 
-
-class StaleFrames(Exception):
-    """The camera stopped delivering: no frame is newer than the source allows."""
-
-
-@dataclass(frozen=True)
-class StereoFrame:
-    """One rectified stereo pair: ``left`` / ``right`` (H, W, 3) uint8 RGB, taken at ``t_s``
-    (the source's clock, seconds); ``seq`` counts the source's frames."""
-
-    left: Array
-    right: Array
-    t_s: float = 0.0
-    seq: int = 0
+__all__ = ["EstimateCancelled", "FrameSource", "NeedleReading", "NullWorld", "Perception", "StaleFrames",
+           "StereoFrame", "SubtaskReport", "TaskWorld"]
 
 
 class FrameSource(Protocol):
@@ -68,20 +57,6 @@ class FrameSource(Protocol):
     def latest(self) -> StereoFrame | None:
         """The newest pair taken (for views); never blocks."""
         ...
-
-
-@dataclass(frozen=True)
-class NeedleReading:
-    """A needle estimate and what it cost: ``n_frames`` pairs used, ``compute_s`` seconds."""
-
-    result: NeedleResult
-    n_frames: int
-    compute_s: float
-    timings_ms: Mapping[str, float] = field(default_factory=dict)
-
-
-class EstimateCancelled(Exception):
-    """Perception stopped early because the controller was asked to hold."""
 
 
 class Perception(Protocol):

@@ -4,7 +4,7 @@ Each ``plan_*`` function turns the suture plan (``core.alignment.SuturePlan``), 
 needle estimate (``core.needle.pose.NeedlePose``) and the grippers' measured poses into a
 :class:`SubtaskPlan`: an ordered tuple of :class:`Step` s, each a set of simultaneous
 gripper moves followed by one named physical event (a jaw closing, the insertion, a thread
-sweep ...). The runner executes the moves on the robot and lets the simulated world answer
+sweep ...). The controller executes the moves on the robot and lets the task world answer
 the events; on a real dVRK the same plans run and the world answers by itself.
 
 Everything is in the LEFT camera frame (metres, radians), through the site frame of suture
@@ -27,13 +27,14 @@ The paper's parameters are the defaults of :class:`SubtaskParams`:
 The needle estimate is assumed rigid in its jaw, so a needle target becomes a tool target by
 ``T_tool_goal = T_needle_goal @ inv(T_needle_est) @ T_tool_now``; for the same reason the
 insertion may use the pre-insertion estimate carried along the jaw's measured motion
-(:func:`carried_estimate`), which is what the runner does.
+(:func:`carried_estimate`), which is what the controller does.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -41,10 +42,15 @@ from core.alignment import SuturePlan
 from core.geometry import Array, axis_angle_to_R, invert_T, make_T, normalize
 from core.needle.pose import NeedlePose
 
-ARMS = ("g1", "g2")
+Arm = Literal["g1", "g2"]
+ARMS: tuple[Arm, ...] = get_args(Arm)
+# The physical event a step ends with, which the task world answers ("" = none).
+StepEvent = Literal["", "grasp", "release", "insert_start", "insert_end", "sweep", "sweep_hold",
+                    "let_go_thread", "extract", "cinch"]
+EVENTS: tuple[StepEvent, ...] = get_args(StepEvent)
+# Thread management: STITCH 2.0's (g1 then g2 sweep, g1 holds), STITCH 1.0's push (g2 alone), none.
+ThreadMode = Literal["stitch2", "push", "none"]
 TRANSLATE_STEP = "translate one wound width"  # the insertion step the twist pivot belongs to
-JAW_OPEN_RAD = 0.5  # about 4.5 mm between the fingers at the grasp point
-JAW_CLOSED_RAD = 0.0
 
 
 @dataclass(frozen=True)
@@ -68,6 +74,8 @@ class SubtaskParams:
     twist_waypoints: int = 2
     cinch_direction_site: tuple[float, float, float] = (-0.2, 0.7, 0.7)  # along the wound, up
     jaw_tip_m: float = 0.0012  # finger tips beyond the grasp point (gripper geometry)
+    jaw_open_rad: float = 0.5  # about 4.5 mm between the fingers at the grasp point
+    jaw_closed_rad: float = 0.0
 
     def translate_m(self, plan: SuturePlan) -> float:
         return plan.width_m if self.insert_translate_m is None else self.insert_translate_m
@@ -80,7 +88,7 @@ class Move:
     ``path`` (servo) streams a straight Cartesian line; otherwise ``move_cp`` is used.
     """
 
-    arm: str
+    arm: Arm
     T_left_tool: Array | None = None
     jaw_rad: float | None = None
     path: bool = False
@@ -98,18 +106,14 @@ class Step:
 
     name: str
     moves: tuple[Move, ...] = ()
-    event: str = ""
-    arm: str = ""  # the arm the event concerns
+    event: StepEvent = ""
+    arm: Arm | Literal[""] = ""  # the arm the event concerns
 
     def __post_init__(self) -> None:
         if self.event not in EVENTS:
             raise ValueError(f"unknown step event {self.event!r}")
         if self.event and self.arm not in ARMS:
             raise ValueError(f"step event {self.event!r} needs an arm")
-
-
-EVENTS = ("", "grasp", "release", "insert_start", "insert_end", "sweep", "sweep_hold",
-          "let_go_thread", "extract", "cinch")
 
 
 @dataclass(frozen=True)
@@ -231,7 +235,7 @@ def plan_pre_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[st
     hold_point = plan.insertion[i - 1] - 0.030 * x - 0.008 * y + 0.003 * z
     T_g2 = grasp_pose(hold_point, x, -z, near=tools["g2"])
     steps = (
-        Step("align needle, hold thread", (Move("g1", T_g1), Move("g2", T_g2, JAW_CLOSED_RAD))),
+        Step("align needle, hold thread", (Move("g1", T_g1), Move("g2", T_g2, p.jaw_closed_rad))),
     )
     return SubtaskPlan("PRE_INSERTION", i, steps)
 
@@ -260,7 +264,7 @@ def plan_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, A
     steps += [Step(f"twist {k + 1}", (Move("g1", T, path=True),)) for k, T in enumerate(twist)]
     steps += [
         Step("translate 2 mm", (Move("g1", T3, path=True),), "insert_end", "g1"),
-        Step("release", (Move("g1", jaw_rad=JAW_OPEN_RAD),), "release", "g1"),
+        Step("release", (Move("g1", jaw_rad=p.jaw_open_rad),), "release", "g1"),
         Step("retreat", (Move("g1", T_out),)),
     ]
     return SubtaskPlan("INSERTION", i, tuple(steps), pivot_left=pivot,
@@ -283,7 +287,7 @@ def _sweep(plan: SuturePlan, i: int, arm: str, p: SubtaskParams, side: float, ho
     T_lift = make_T(R, end + p.sweep_height_m * z + side * p.sweep_side_m * x)
     ev = "sweep_hold" if hold else "sweep"
     return [
-        Step(f"{arm} above the wound centre", (Move(arm, T_above, JAW_CLOSED_RAD),)),
+        Step(f"{arm} above the wound centre", (Move(arm, T_above, p.jaw_closed_rad),)),
         Step(f"{arm} down to the thread", (Move(arm, T_down, path=True),)),
         Step(f"{arm} down the wound centre", (Move(arm, T_along, path=True),), ev, arm),
         Step(f"{arm} lift the thread", (Move(arm, T_lift, path=True),)),
@@ -291,9 +295,9 @@ def _sweep(plan: SuturePlan, i: int, arm: str, p: SubtaskParams, side: float, ho
 
 
 def plan_thread_sweep(plan: SuturePlan, i: int, tools: dict[str, Array], p: SubtaskParams,
-                      mode: str) -> SubtaskPlan:
+                      mode: ThreadMode) -> SubtaskPlan:
     """``mode``: 'stitch2' (g1 then g2, g1 holds), 'push' (STITCH 1.0: g2 alone), 'none'."""
-    if mode not in ("stitch2", "push", "none"):
+    if mode not in get_args(ThreadMode):
         raise ValueError(f"unknown thread management {mode!r}")
     S = site_frame(plan, i)
     z = S[:3, 2]
@@ -342,14 +346,14 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
     # g1 lets go and clears the view of the handover over the next suture.
     g1_away = make_T(tools["g1"][:3, :3], plan.positions[i - 1] - 0.035 * x + 0.030 * z)
     steps = [
-        Step("g2 approach", (Move("g2", T_pre, JAW_OPEN_RAD),)),
+        Step("g2 approach", (Move("g2", T_pre, p.jaw_open_rad),)),
         Step("g2 to 2 mm from the tip", (Move("g2", T_grasp, path=True),)),
-        Step("g2 grasp", (Move("g2", jaw_rad=JAW_CLOSED_RAD),), "grasp", "g2"),
+        Step("g2 grasp", (Move("g2", jaw_rad=p.jaw_closed_rad),), "grasp", "g2"),
     ]
     steps += [Step(f"twist out {k + 1}", (Move("g2", T, path=True),)) for k, T in enumerate(twist)]
     steps += [
         Step("pull the needle out; g1 lets go of the thread",
-             (Move("g2", T_out, path=True), Move("g1", g1_away, JAW_OPEN_RAD)), "extract", "g2"),
+             (Move("g2", T_out, path=True), Move("g1", g1_away, p.jaw_open_rad)), "extract", "g2"),
         Step("thread free of g1", (), "let_go_thread", "g1"),
     ]
     steps += cinch_moves
@@ -400,10 +404,10 @@ def plan_handover(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Ar
     T_g1 = grasp_pose(point, tan, approach, near=tools["g1"])
     T_g1_pre = translate(T_g1, -p.approach_m * T_g1[:3, 2])
     steps = (
-        Step("g2 aligns the needle; g1 approaches", (Move("g2", T_g2), Move("g1", T_g1_pre, JAW_OPEN_RAD))),
+        Step("g2 aligns the needle; g1 approaches", (Move("g2", T_g2), Move("g1", T_g1_pre, p.jaw_open_rad))),
         Step("g1 to 2 mm below the swage end", (Move("g1", T_g1, path=True),)),
-        Step("g1 grasp", (Move("g1", jaw_rad=JAW_CLOSED_RAD),), "grasp", "g1"),
-        Step("g2 release", (Move("g2", jaw_rad=JAW_OPEN_RAD),), "release", "g2"),
+        Step("g1 grasp", (Move("g1", jaw_rad=p.jaw_closed_rad),), "grasp", "g1"),
+        Step("g2 release", (Move("g2", jaw_rad=p.jaw_open_rad),), "release", "g2"),
         Step("g2 home", (Move("g2", tools["g2_home"]),)),
     )
     return SubtaskPlan("HANDOVER", i, steps)

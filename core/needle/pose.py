@@ -2,7 +2,7 @@
 
 The pose is a circle in the **left camera frame** (metres): centre ``c``, unit normal ``n``,
 radius, and the two endpoints, the tip and the swage end (where the thread attaches). The
-normal's sign follows the simulator's needle model (``core.sim.scene.Needle``): seen from
+normal's sign follows the needle frame of :attr:`NeedlePose.T_left_needle`: seen from
 ``+n`` the arc runs counter-clockwise from the tip to the swage end.
 
 The paper's 13-D EKF state is ``x = [c, l, r, n, radius]``; here the "left" endpoint ``l``
@@ -103,7 +103,7 @@ class NeedlePose:
 
     @property
     def T_left_needle(self) -> Array:
-        """4x4 pose of the needle frame (``core.sim.scene.Needle``) in the left camera frame.
+        """4x4 pose of the needle frame in the left camera frame (the simulator models the same frame).
 
         x points from the centre to the tip, z along the normal, so the arc is at angles
         [0, arc] about z; ``T_world_needle = T_world_left @ T_left_needle``.

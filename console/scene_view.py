@@ -1,0 +1,107 @@
+"""From the controller's status to the 3D view's frame (world frame, metres): the one place
+where view data is built.
+
+The scene pointcloud is what the camera measured: SGBM on a half-size copy of the newest
+stereo pair the camera delivered (the frames perception used), voxel-downsampled, recomputed
+when that pair changed and at most once per subtask, plan or stitch. Plan and needle come in
+the left camera frame and are mapped with ``T_world_left``; a simulator's world adds the
+true grippers, thread, stitches and needle; on a real robot the grippers are the arms'
+measured poses.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from console.viewer import NeedleCircle, ViewFrame
+from core.control.controller import RunStatus
+from core.control.ports import FrameSource
+from core.geometry import Array, transform_points
+
+SCENE_VOXEL_M = 0.0015  # ~15k points over the 18 cm work site: light for the browser
+WORK_SITE_HALF_M = 0.09  # the cloud kept: the work site, not stereo outliers far off
+IMAGE_STEP = 4  # the camera image in the 3D view, every 4th pixel
+
+
+class SceneView:
+    """Builds :class:`console.viewer.ViewFrame` s from a run's snapshots (called off the loop).
+
+    ``status`` returns the run's :class:`RunStatus`; ``camera`` is the run's frame source;
+    ``distance_m`` the working distance the stereo search is centred on.
+    """
+
+    def __init__(self, status: Any, camera: FrameSource, T_world_left: Array, distance_m: float) -> None:
+        self._status, self._camera = status, camera
+        self.T_world_left = np.asarray(T_world_left, float)
+        self._distance_m = distance_m
+        self._scene_key: tuple | None = None
+        self._scene: tuple[Array, Array] | None = None
+        self._scene_version = 0
+        self._image_seq: int | None = None
+        self._image_version = 0
+
+    def _scene_cloud(self, left: Array, right: Array) -> tuple[Array, Array]:
+        from core.stereo import SgbmBackend, pointcloud, resize_image, scaled_rig, voxel_downsample
+
+        rig2 = scaled_rig(self._camera.rig, 0.5)
+        L, R = resize_image(left, rig2), resize_image(right, rig2)
+        d = self._distance_m
+        disp = SgbmBackend.for_rig(rig2, 0.6 * d, 1.5 * d).compute(L, R)
+        cloud = pointcloud(disp, rig2, L)  # left camera frame
+        Pw = transform_points(self.T_world_left, cloud.points)
+        h = WORK_SITE_HALF_M
+        keep = (np.abs(Pw[:, 0]) < h) & (np.abs(Pw[:, 1]) < h) & (Pw[:, 2] > -0.01) & (Pw[:, 2] < 0.08)
+        down = voxel_downsample(cloud.select(keep), SCENE_VOXEL_M)  # one point per voxel
+        return (transform_points(self.T_world_left, down.points).astype(np.float32),
+                np.asarray(down.colours, dtype=np.uint8))
+
+    def frame(self) -> ViewFrame:
+        s: RunStatus = self._status()
+        T = self.T_world_left
+        latest = self._camera.latest()
+        key = (s.plan_hash, s.phase, s.suture, 0 if s.world is None else len(s.world.stitches_world))
+        if latest is not None and s.plan is not None and key != self._scene_key:
+            self._scene_key = key
+            self._scene = self._scene_cloud(latest.left, latest.right)
+            self._scene_version += 1
+        if latest is not None and latest.seq != self._image_seq:
+            self._image_seq = latest.seq
+            self._image_version += 1
+        K = self._camera.rig.intrinsics
+        plan = None if s.plan is None else s.plan.in_frame(T)
+        return ViewFrame(
+            grippers=self._grippers(s),
+            thread=None if s.world is None else s.world.thread_points_world,
+            stitches=() if s.world is None else tuple(s.world.stitches_world),
+            needle_points=None if s.world is None else s.world.needle_points_world,
+            needle=self._needle(s),
+            plan_hash=s.plan_hash if plan is not None else "",
+            insertion=None if plan is None else plan.insertion,
+            extraction=None if plan is None else plan.extraction,
+            next_index=s.suture - 1,
+            centreline=None if plan is None else plan.centreline,
+            scene_points=None if self._scene is None else self._scene[0],
+            scene_colors=None if self._scene is None else self._scene[1],
+            scene_version=self._scene_version,
+            image=None if latest is None else latest.left[::IMAGE_STEP, ::IMAGE_STEP].copy(),
+            image_version=self._image_version,
+            T_world_left=T,
+            fov_y_rad=float(2 * np.arctan(K.height / (2 * K.fy))),
+            aspect=K.width / K.height,
+        )
+
+    def _grippers(self, s: RunStatus) -> tuple[tuple[str, Array, float], ...]:
+        if s.world is not None:  # the simulator knows where the tools truly are
+            return tuple((g, T, float(s.world.jaw_rad.get(g, 0.0))) for g, T in s.world.gripper_poses_world.items())
+        return tuple((g, self.T_world_left @ a.T_left_tool, float(a.jaw_rad or 0.0))
+                     for g, a in s.robot.items() if a.T_left_tool is not None)
+
+    def _needle(self, s: RunStatus) -> NeedleCircle | None:
+        if s.needle is None:
+            return None
+        n = s.needle.in_frame(self.T_world_left)
+        cov = np.asarray(n.covariance, dtype=float)
+        sigma = float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0) / 3.0))
+        return NeedleCircle(n.center, n.normal, n.radius_m, n.tip, n.swage, sigma, n.quality.value)

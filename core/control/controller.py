@@ -1,0 +1,484 @@
+"""The augmented-dexterity controller: the state machine driving the five subtasks through ports.
+
+A :class:`Controller` knows the arms (``core.robot.Bimanual``), a camera
+(:class:`~core.control.ports.FrameSource`), perception and a task world
+(:mod:`core.control.ports`); it never knows whether they are simulated. Its caller advances it:
+
+* ``step() -> list[Event]``: plan the sutures, or run the current subtask (a fresh needle
+  estimate first, except that the insertion carries the pre-insertion estimate along g1's
+  measured motion; then the subtask's steps, the world answering each step's event), or close
+  the trial. Waiting states (approval, pause, failure, take-over) do nothing: a person, or
+  the simulator's scripted supervisor (its trial harness), answers them with commands.
+* ``submit(cmd) -> list[Event]``: an operator command (``core.control.machine``);
+  ``InvalidCommand`` changes nothing.
+* ``request_pause(source)``: thread-safe; holds and pauses both arms at once. A subtask under
+  way unwinds at its next motion (the paused arms refuse it, a cut-short wait reports
+  STOPPED) or, in perception, before its next measurement; the machine goes to PAUSED and
+  ``Resume`` re-runs the interrupted step from its start: every step's moves are absolute
+  goals and the world answers a step only after all its moves completed, so nothing is
+  half-applied.
+* ``status() -> RunStatus``: a frozen snapshot for views.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from core.alignment import AlignmentError, SuturePlan
+from core.camera import StereoRig
+from core.control import machine as m
+from core.control import subtasks as st
+from core.control.subtasks import ThreadMode
+from core.control.machine import Command, MachineState, Phase
+from core.control.ports import EstimateCancelled, FrameSource, Perception, TaskWorld
+from core.events import Event, event
+from core.geometry import Array, invert_T
+from core.needle.pose import NeedleNotFound, NeedlePose, NeedleResult, Quality
+from core.robot import Bimanual, GoalRejected, MotionOutcome, MotionRejected, OperatingState, RobotError, RobotFault
+
+NeedleConfig = Literal["stitch1", "no-ekf", "stitch2"]
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The method: needle perception, thread management and handover alignment.
+
+    ``estimate_tries``: estimates before a subtask fails for want of a needle (or settles for a
+    weak one); ``remeasure_weak``: a weak estimate is measured again (the paper takes 10-15
+    measurements depending on the EKF's confidence); ``servo_step_m``: straight paths are
+    streamed as waypoints this far apart (a dVRK faults on setpoint jumps over 10 mm)."""
+
+    needle_config: NeedleConfig = "stitch2"
+    thread: ThreadMode = "stitch2"
+    align: bool = True
+    estimate_tries: int = 2
+    remeasure_weak: bool = True
+    servo_step_m: float = 0.004
+
+
+@dataclass(frozen=True)
+class ArmStatus:
+    """One arm as the controller reads it: CRTK state, tool pose and position (left camera
+    frame, m; None while its feed is stale) and jaw angle (rad)."""
+
+    operating_state: str
+    position_left_m: tuple[float, float, float] | None
+    jaw_rad: float | None
+    T_left_tool: Array | None = None
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """A snapshot for views; plan and needle in the left camera frame."""
+
+    phase: Phase
+    suture: int
+    n_sutures: int
+    plan: SuturePlan | None
+    plan_hash: str
+    needle: NeedlePose | None  # the last estimate
+    needle_found: bool | None
+    pause_source: str
+    robot: dict[str, ArmStatus]
+    world: Any  # the task world's view (the simulator's grippers, thread, stitches), or None
+    left_image: Array | None  # the newest left camera image (uint8 RGB)
+    t_s: float
+
+
+@dataclass
+class _Progress:
+    """A subtask under way: its plan, the next step to run, when it started."""
+
+    sub: st.SubtaskPlan
+    next_step: int = 0
+    t0_s: float = 0.0
+
+
+class _Interrupted(Exception):
+    """A motion was refused or cut short: the robot holds, the subtask unwinds."""
+
+
+class Controller:
+    """One suturing run over ``n_sutures`` planned sutures, driven through its ports.
+
+    ``rng`` seeds perception (RANSAC, restarts), so a run is reproducible from its seeds;
+    ``trial`` is copied into the ``trial_start`` event (e.g. the method's name and seed).
+    """
+
+    def __init__(
+        self,
+        robot: Bimanual,
+        camera: FrameSource,
+        perception: Perception,
+        world: TaskWorld,
+        *,
+        n_sutures: int,
+        rng: np.random.Generator,
+        config: ControllerConfig = ControllerConfig(),
+        params: st.SubtaskParams = st.SubtaskParams(),
+        trial: dict[str, Any] | None = None,
+    ) -> None:
+        self.robot, self.camera, self.perception, self.world = robot, camera, perception, world
+        self.config, self.params = config, params
+        self._rng = rng
+        self._trial = dict(trial or {})
+        self.state = MachineState(n_sutures=n_sutures, suture=1, resume_phase=m.first_phase(1))
+        self.plan: SuturePlan | None = None
+        self.needle_est: NeedlePose | None = None
+        self.needle_found: bool | None = None
+        self.events: list[Event] = []
+        self.open_stitch = False  # an extraction left its stitch open: a person may re-tension it
+        self._progress: _Progress | None = None
+        self._carried: tuple[NeedlePose, Array] | None = None  # pre-insertion estimate, g1 then
+        self._pause_request: str | None = None
+        self._g2_home_left = self._tool_left("g2")
+        self._suture_t0: float | None = None
+        self._ended = False
+
+    @property
+    def rig(self) -> StereoRig:
+        return self.camera.rig
+
+    @property
+    def t_s(self) -> float:
+        return self.robot.driver.now_s()
+
+    @property
+    def finished(self) -> bool:
+        return self._ended
+
+    @property
+    def pause_pending(self) -> str | None:
+        """The source of a hold requested but not yet reached by the machine (the arms hold)."""
+        return self._pause_request
+
+    # ----------------------------------------------------------------- commands
+    def request_pause(self, source: str) -> None:
+        """Hold both arms now and refuse further motion until resumed (any thread)."""
+        self._pause_request = source or "console"
+        for arm in (self.robot.g1, self.robot.g2):
+            try:
+                arm.hold()
+            finally:
+                arm.state_command("pause")
+
+    def submit(self, cmd: Command) -> list[Event]:
+        """Apply an operator command; ``InvalidCommand`` leaves everything unchanged."""
+        prev = self.state
+        new, evs = m.apply(self.state, cmd, self.t_s)
+        if isinstance(cmd, m.Pause):
+            self.request_pause(cmd.source)
+        self.state = new
+        if isinstance(cmd, (m.Pause, m.TakeOver, m.Abort)):
+            # the machine now holds by itself: a hold requested just before is served
+            # (the console holds at once before it queues a take-over or an abort)
+            self._pause_request = None
+        if isinstance(cmd, (m.Resume, m.Approve)) and new.phase in m.ACTIVE:
+            self._resume_arms()
+        if isinstance(cmd, m.TakeOver):
+            self._progress = None  # the person changes the world: the subtask starts afresh
+            self._carried = None
+            self.open_stitch = False
+            self._resume_arms()  # the person drives the arms (teleoperation)
+        if isinstance(cmd, m.HandBack):
+            self._progress = None
+            evs = self._after_handback(prev, cmd, evs)
+        return self._emit(evs)
+
+    def end(self, reason: str) -> list[Event]:
+        """End the run early (an unrecoverable failure, no plan): the machine aborts."""
+        s, evs = m.end(self.state, self.t_s, reason)
+        self.state = s
+        return self._emit(evs) + self._end_trial()
+
+    def step(self) -> list[Event]:
+        """Do the next unit of work; returns the events it produced (maybe none)."""
+        if self._ended:
+            return []
+        out: list[Event] = []
+        if not self.events:
+            out += self._emit([event(self.t_s, "trial_start", **self._trial, n_sutures=self.state.n_sutures)])
+        if self._pause_request is not None and not self.state.terminal and self.state.phase is not Phase.PAUSED:
+            return out + self._pause_now()
+        phase = self.state.phase
+        if phase is Phase.IDLE:
+            s, evs = m.start(self.state, self.t_s)
+            self.state = s
+            return out + self._emit(evs)
+        if phase is Phase.PLANNING:
+            return out + self._do_planning()
+        if phase in m.ACTIVE:
+            return out + self._do_subtask()
+        if phase in m.TERMINAL:
+            return out + self._end_trial()
+        return out  # AWAITING_APPROVAL, PAUSED, FAILED, TAKEN_OVER: waiting for a person
+
+    def status(self) -> RunStatus:
+        robot = {}
+        for name in ("g1", "g2"):
+            psm = self.robot.arm(name)
+            try:
+                T: Array | None = self._tool_left(name)
+                jaw: float | None = float(psm.jaw.measured_js().position[0])
+            except RobotError:
+                T, jaw = None, None
+            p = None if T is None else (float(T[0, 3]), float(T[1, 3]), float(T[2, 3]))
+            robot[name] = ArmStatus(psm.operating_state().value, p, jaw, T)
+        latest = self.camera.latest()
+        return RunStatus(
+            phase=self.state.phase, suture=self.state.suture, n_sutures=self.state.n_sutures,
+            plan=self.plan, plan_hash=self.state.plan_hash, needle=self.needle_est,
+            needle_found=self.needle_found, pause_source=self.state.pause_source or (self._pause_request or ""),
+            robot=robot, world=self.world.view(), left_image=None if latest is None else latest.left,
+            t_s=self.t_s,
+        )
+
+    # ----------------------------------------------------------------- plumbing
+    def _emit(self, evs: list[Event]) -> list[Event]:
+        self.events.extend(evs)
+        return evs
+
+    def _resume_arms(self) -> None:
+        for arm in (self.robot.g1, self.robot.g2):
+            if arm.operating_state() is OperatingState.PAUSED:
+                arm.state_command("resume")
+
+    def _pause_now(self) -> list[Event]:
+        src = self._pause_request or "console"
+        self._pause_request = None
+        s, evs = m.apply(self.state, m.Pause(src), self.t_s)
+        self.state = s
+        return self._emit(evs)
+
+    def _tool_left(self, name: str) -> Array:
+        return self.robot.T_left_base(name) @ self.robot.arm(name).measured_cp().T
+
+    def _tools(self) -> dict[str, Array]:
+        return {"g1": self._tool_left("g1"), "g2": self._tool_left("g2"), "g2_home": self._g2_home_left}
+
+    # ----------------------------------------------------------------- perception
+    def _do_planning(self) -> list[Event]:
+        frame = self.camera.grab(1)[0]
+        try:
+            plan = self.perception.plan(frame, self.state.n_sutures, self._rng)
+        except AlignmentError as exc:
+            return self.end(f"no suture plan: {exc}")
+        self.plan = plan
+        s, evs = m.plan_ready(self.state, plan.plan_hash, self.t_s)
+        self.state = s
+        return self._emit(evs)
+
+    def _estimate(self, subtask: str) -> tuple[NeedleResult, list[Event]]:
+        """A needle estimate (measured again if weak, up to ``estimate_tries``); raises
+        ``EstimateCancelled`` if a hold is requested meanwhile."""
+        cfg = self.config
+        evs = []
+        result: NeedleResult = NeedleNotFound("not measured")
+        for _ in range(cfg.estimate_tries):
+            frames = self.camera.grab(self.perception.n_frames(cfg.needle_config))
+            reading = self.perception.needle(frames, cfg.needle_config, self._rng,
+                                             cancelled=lambda: self._pause_request is not None)
+            result = reading.result
+            evs.append(event(self.t_s, "needle_estimate", config=cfg.needle_config,
+                             subtask=subtask, suture=self.state.suture, success=result.found,
+                             n_measurements=reading.n_frames, compute_s=reading.compute_s,
+                             quality=result.quality.value if result.found else "",
+                             confidence=float(result.confidence) if result.found else 0.0,
+                             truth=self.world.estimate_truth(result)))
+            self.needle_found = result.found
+            if result.found:
+                self.needle_est = result
+                if not (cfg.remeasure_weak and result.quality is Quality.WEAK):
+                    break
+        return result, evs
+
+    # ----------------------------------------------------------------- subtasks
+    def _new_subtask(self, phase: Phase) -> tuple[st.SubtaskPlan | None, list[Event], str]:
+        i, plan, p, cfg = self.state.suture, self.plan, self.params, self.config
+        assert plan is not None
+        if phase is Phase.THREAD_SWEEP:
+            return st.plan_thread_sweep(plan, i, self._tools(), p, cfg.thread), [], ""
+        carried, self._carried = self._carried, None
+        if phase is Phase.INSERTION and carried is not None:
+            # The needle has not left g1's jaw since the pre-insertion estimate: that estimate
+            # carried along g1's measured motion is used. Measured in simulation, a fresh one
+            # with the tip at the wall is worse (the thread of the last stitch runs past the
+            # tip and swaps tip and swage; the wire against the tissue biases the depth).
+            est0, T_then = carried
+            est = st.carried_estimate(est0, T_then, self._tool_left("g1"))
+            self.needle_est = est
+            return st.plan_insertion(plan, i, est, self._tools(), p), [], ""
+        est, evs = self._estimate(phase.value)
+        if not est.found:
+            return None, evs, f"no needle estimate ({est.reason})"
+        tools = self._tools()
+        if phase is Phase.PRE_INSERTION:
+            sub = st.plan_pre_insertion(plan, i, est, tools, p)
+            self._carried = (est, tools["g1"])
+        elif phase is Phase.INSERTION:
+            sub = st.plan_insertion(plan, i, est, tools, p)
+        elif phase is Phase.EXTRACTION:
+            sub = st.plan_extraction(plan, i, est, tools, p)
+        else:
+            sub = st.plan_handover(plan, i, est, tools, p, align=cfg.align)
+        return sub, evs, ""
+
+    def _do_subtask(self) -> list[Event]:
+        if not m.may_move(self.state):  # the gate: never move without this suture's approval
+            raise m.InvalidCommand(f"{self.state.phase.value} without an approval of the current plan")
+        if self.open_stitch:
+            return self._close_suture(closed=False)
+        phase = self.state.phase
+        out: list[Event] = []
+        if self._suture_t0 is None:
+            self._suture_t0 = self.t_s
+        if self._progress is None or self._progress.sub.phase != phase.value:
+            try:
+                sub, evs, why = self._new_subtask(phase)
+            except EstimateCancelled:
+                return self._pause_now()
+            out += self._emit(evs)
+            if sub is None:
+                kind = "M" if phase in (Phase.EXTRACTION, Phase.HANDOVER) else "A"
+                return out + self._fail(kind, why)
+            self._progress = _Progress(sub, t0_s=self.t_s)
+            self.world.begin(phase.value, self.state.suture, sub)
+        prog = self._progress
+        try:
+            while prog.next_step < len(prog.sub.steps):
+                if self._pause_request is not None:
+                    raise _Interrupted()
+                stp = prog.sub.steps[prog.next_step]
+                self._execute(stp)
+                self.world.after_step(stp)
+                prog.next_step += 1
+        except _Interrupted:
+            return out + self._pause_now()
+        except RobotFault as exc:
+            self.request_pause(f"fault: {exc}")
+            return out + self._pause_now()
+        return out + self._finish_subtask(prog)
+
+    def _execute(self, stp: st.Step) -> None:
+        """Run a step's moves together; raise _Interrupted if any is refused or cut short."""
+        try:
+            handles = []
+            streams = []
+            for mv in stp.moves:
+                psm = self.robot.arm(mv.arm)
+                if mv.jaw_rad is not None:
+                    handles.append(psm.jaw.move_jp(mv.jaw_rad))
+                if mv.T_left_tool is None:
+                    continue
+                if mv.path:
+                    streams.append((mv.arm, self._waypoints(self._tool_left(mv.arm), mv.T_left_tool)))
+                else:
+                    handles.append(psm.move_cp(invert_T(self.robot.T_left_base(mv.arm)) @ mv.T_left_tool))
+            for name, wps in streams:
+                self._stream(name, wps)
+            for h in handles:
+                if not h.wait() and h.outcome() is not MotionOutcome.REACHED:
+                    raise _Interrupted()
+        except GoalRejected as exc:
+            # The arm refused the goal itself (outside its workspace...): hold, and say why.
+            if self._pause_request is None:
+                self.request_pause(f"robot refused a motion of {stp.name!r}: {exc}")
+            raise _Interrupted() from exc
+        except MotionRejected as exc:
+            raise _Interrupted() from exc
+
+    def _waypoints(self, T_from: Array, T_to: Array) -> list[Array]:
+        d = float(np.linalg.norm(T_to[:3, 3] - T_from[:3, 3]))
+        step_m = self.config.servo_step_m
+        k = max(1, int(math.ceil(d / step_m)))
+        out = []
+        for j in range(1, k + 1):
+            T = T_to.copy()
+            T[:3, 3] = T_from[:3, 3] + (T_to[:3, 3] - T_from[:3, 3]) * j / k
+            out.append(T)
+        return out
+
+    def _stream(self, name: str, wps: list[Array]) -> None:
+        psm = self.robot.arm(name)
+        base = invert_T(self.robot.T_left_base(name))
+        half_step = 0.5 * self.config.servo_step_m
+        for k, T in enumerate(wps):
+            psm.servo_cp(base @ T)
+            last = k == len(wps) - 1
+            target = T[:3, 3]
+
+            def near(target=target, last=last) -> bool:
+                if psm.operating_state() is not OperatingState.ENABLED:
+                    return True
+                if last:
+                    return not psm.is_busy()
+                p = (self.robot.T_left_base(name) @ psm.setpoint_cp().T)[:3, 3]
+                return float(np.linalg.norm(p - target)) < half_step
+
+            self.robot.driver.wait_until(near, timeout_s=60.0)
+            if psm.operating_state() is not OperatingState.ENABLED:
+                raise _Interrupted()
+
+    def _finish_subtask(self, prog: _Progress) -> list[Event]:
+        phase = self.state.phase
+        report = self.world.finish()
+        out = self._emit([event(self.t_s, "subtask", name=phase.value, suture=self.state.suture,
+                                outcome=report.failure[1] if report.failure else "ok",
+                                duration_s=self.t_s - prog.t0_s, measured=dict(report.measured))])
+        self._progress = None
+        if report.failure:
+            return out + self._fail(*report.failure)
+        if phase is Phase.EXTRACTION:
+            if report.stitch_closed is False:
+                # The stitch formed but leaves the gap open: one tick for a person (or the
+                # scripted supervisor) to re-tension it before the suture closes as it is.
+                self.open_stitch = True
+                return out
+            return out + self._close_suture(bool(report.stitch_closed))
+        s, evs = m.subtask_done(self.state, self.t_s)
+        self.state = s
+        return out + self._emit(evs)
+
+    def _close_suture(self, closed: bool) -> list[Event]:
+        self.open_stitch = False
+        out = self._emit(self._suture_done(self.state.suture, closed))
+        s, evs = m.subtask_done(self.state, self.t_s)
+        self.state = s
+        return out + self._emit(evs)
+
+    def _suture_done(self, index: int, closed: bool) -> list[Event]:
+        t0 = self._suture_t0 if self._suture_t0 is not None else self.t_s
+        self._suture_t0 = None
+        return [event(self.t_s, "suture_done", index=index, success=True, closed=closed,
+                      duration_s=self.t_s - t0)]
+
+    def _fail(self, kind: str, detail: str) -> list[Event]:
+        self.robot.hold()
+        evs = [event(self.t_s, "failure", error_type=kind, detail=detail, suture=self.state.suture,
+                     subtask=self.state.phase.value)]
+        s, tev = m.fail(self.state, self.t_s, kind, detail)
+        self.state = s
+        return self._emit(evs + tev)
+
+    def _after_handback(self, prev: MachineState, cmd: m.HandBack, evs: list[Event]) -> list[Event]:
+        """The person's correction (in a simulator, applied to its world) and its record."""
+        if cmd.choice == "end":
+            return evs
+        failed = prev.failed_phase
+        assert failed is not None
+        self.world.correct(failed.value, prev.suture, cmd.choice)
+        if cmd.choice == "skip" and failed is Phase.EXTRACTION:
+            evs = evs[:1] + self._suture_done(prev.suture, closed=True) + evs[1:]
+        return evs
+
+    def _end_trial(self) -> list[Event]:
+        if self._ended:
+            return []
+        self._ended = True
+        done = sum(1 for e in self.events if e.kind == "suture_done" and e.data["success"])
+        reason = "all sutures done" if self.state.phase is Phase.DONE else "ended early"
+        return self._emit([event(self.t_s, "trial_end", sutures=done, reason=reason)])

@@ -1,0 +1,91 @@
+"""The paper's perception behind the controller's ``Perception`` port: images in, plan and
+needle pose out. It never sees a simulator's state, so the same object runs on rendered
+frames, a recorded bag or a live endoscope.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from core.alignment import SuturePlan, SuturePlanner
+from core.camera import StereoRig
+from core.frames import StereoFrame
+from core.needle.pose import NeedleResult
+
+
+class EstimateCancelled(Exception):
+    """Perception stopped early because the controller was asked to hold."""
+
+
+@dataclass(frozen=True)
+class NeedleReading:
+    """A needle estimate and what it cost: ``n_frames`` pairs used, ``compute_s`` seconds."""
+
+    result: NeedleResult
+    n_frames: int
+    compute_s: float
+    timings_ms: Mapping[str, float] = field(default_factory=dict)
+
+
+class PipelinePerception:
+    """3D suture alignment (Phase A) and the 6D needle pose estimator (Phase B).
+
+    ``needle_segmenter`` is the needle U-Net (``core.segmentation.unet.UNetSegmenter``,
+    loaded by the console: core reads no files); ``needle_radius_m`` the needle's nominal
+    specification (the paper's assumption 1); ``clock`` (seconds) times each estimate, so a
+    reading's ``compute_s`` is measured where a clock is given and 0 otherwise.
+    """
+
+    def __init__(self, rig: StereoRig, planner: SuturePlanner, needle_segmenter: Any,
+                 needle_radius_m: float, clock: Callable[[], float] | None = None) -> None:
+        self.rig, self.planner, self.segmenter = rig, planner, needle_segmenter
+        self.radius_m = needle_radius_m
+        self.clock = clock
+
+    @classmethod
+    def default(cls, rig: StereoRig, distance_m: float, needle_segmenter: Any, needle_radius_m: float,
+                clock: Callable[[], float] | None = None) -> "PipelinePerception":
+        """SGBM over 0.7-1.4 x the camera's working distance and the geometric wound segmenter."""
+        planner = SuturePlanner.default(rig, 0.7 * distance_m, 1.4 * distance_m)
+        return cls(rig, planner, needle_segmenter, needle_radius_m, clock)
+
+    def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator) -> SuturePlan:
+        return self.planner.plan(frame.left, frame.right, self.rig, n, rng)
+
+    def n_frames(self, config: str) -> int:
+        from core.needle.pipeline import pipeline_config
+
+        return pipeline_config(config, radius_m=self.radius_m).n_measurements
+
+    def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
+               cancelled: Callable[[], bool] = lambda: False) -> NeedleReading:
+        from core.needle.pipeline import estimate_needle, pipeline_config
+
+        cfg = pipeline_config(config, radius_m=self.radius_m)
+        t0 = self.clock() if self.clock is not None else 0.0
+        pairs = _CancellablePairs(frames, cancelled)
+        est = estimate_needle(pairs, self.rig, self.segmenter, cfg, rng, self.clock)
+        dt = (self.clock() - t0) if self.clock is not None else 0.0
+        return NeedleReading(est.result, cfg.n_measurements, dt, dict(est.timings_ms))
+
+
+class _CancellablePairs(Sequence):
+    """The frames as (left, right) pairs; reading the next one checks ``cancelled`` first,
+    so an estimate stops between measurements once the controller is asked to hold."""
+
+    def __init__(self, frames: Sequence[StereoFrame], cancelled: Callable[[], bool]) -> None:
+        self._frames, self._cancelled = list(frames), cancelled
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return _CancellablePairs(self._frames[i], self._cancelled)
+        if self._cancelled():
+            raise EstimateCancelled("hold requested during the needle estimate")
+        f = self._frames[i]
+        return f.left, f.right

@@ -1,0 +1,211 @@
+"""One suturing trial in simulation: the controller on the simulated dVRK, camera and world.
+
+:func:`build_sim` wires the simulator behind the controller's ports (a seeded scene, the
+simulated dVRK with its kinematic error and, optionally, the learned correction; the task
+world; the rendered camera). :class:`SimTrial` is the headless harness around that
+controller: it approves each plan as the surgeon would, lets the scripted supervisor
+(``core.sim.supervisor``) take over and correct a failure while it has corrections left (else
+the trial ends), and forks for the "+ k corrections" rows. The console builds the same
+controller with :func:`build_sim` and lets a person answer instead.
+
+Modelled time: headless trials stay deterministic by letting modelled compute time pass with
+the arms holding (:class:`ModelledPerception`); the console lets real compute time pass.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from core.alignment import SuturePlan
+from core.control import machine as m
+from core.control.controller import Controller
+from core.control.machine import Phase
+from core.control.ports import NeedleReading, Perception, StereoFrame
+from core.control.subtasks import SubtaskParams
+from core.events import Event
+from core.geometry import invert_T
+from core.robot import Bimanual, TimeDriver
+from core.scenario import Scenario
+from core.sim.bench import TrialConfig
+from core.sim.dvrk import SimArmConfig, SimDVRK
+from core.sim.supervisor import Supervisor
+from core.sim.task_world import SimCamera, SimWorld
+from core.sim.world import make_scene, rig_from_camera
+from core.sim.world_state import initial_world
+
+# Modelled compute time of one stereo measurement of the needle (s): the stitch2 pipeline
+# measured 0.10-0.12 s per stereo pair on this 2-core CPU (one thread), rounded up.
+PERCEPTION_S_PER_FRAME = 0.15
+# Modelled compute time of the suture plan (stereo + segmentation + RANSAC), s.
+PLANNING_S = 2.0
+# A person's correction in a take-over (the scripted supervisor), s.
+CORRECTION_S = 20.0
+# Where g1 holds the needle at the start relative to the scene's start pose (world, m): beside
+# the wound on g1's side, so the suture plan sees the wound whole.
+START_ASIDE_WORLD = np.array([-0.025, 0.0, 0.0])
+
+# The simulated arms in headless trials. Reach: the dVRK PSM's insertion stage travels 24 cm
+# and its RCM yaw/pitch sweep about +-15 cm at the wound, which the D_i pull (up to n d, 20 cm
+# here) needs. Speed: chosen so that our subtasks take about the paper's robot time per
+# suture (35.8 s: 98.74 s less the 63.76 % spent estimating the needle); they are not derived
+# from the dVRK's limits (the console's simulated arms use them too).
+TRIAL_ARM_CONFIG = SimArmConfig(v_max=0.05, a_max=0.2, w_max=1.2, alpha_max=4.0,
+                                workspace_min=(-0.16, -0.16, -0.26), workspace_max=(0.16, 0.16, -0.03))
+
+
+class ModelledPerception:
+    """Perception whose compute time is modelled: the arms hold for ``PLANNING_S`` per plan
+    and ``PERCEPTION_S_PER_FRAME`` per stereo pair of a needle estimate, in simulated time."""
+
+    def __init__(self, inner: Perception, driver: TimeDriver) -> None:
+        self.inner, self.driver = inner, driver
+
+    def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator) -> SuturePlan:
+        self.driver.sleep(PLANNING_S)
+        return self.inner.plan(frame, n, rng)
+
+    def n_frames(self, config: str) -> int:
+        return self.inner.n_frames(config)
+
+    def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
+               cancelled: Callable[[], bool] = lambda: False) -> NeedleReading:
+        reading = self.inner.needle(frames, config, rng, cancelled)
+        compute_s = reading.n_frames * PERCEPTION_S_PER_FRAME
+        self.driver.sleep(compute_s)
+        return dataclasses.replace(reading, compute_s=compute_s)
+
+
+@dataclass
+class Sim:
+    """The simulator behind the ports: the dVRK, the arms as the controller sees them
+    (corrected where a calibration is given), the task world and the camera."""
+
+    dvrk: SimDVRK
+    robot: Bimanual
+    world: SimWorld
+    camera: SimCamera
+    perception_rng: np.random.Generator
+
+
+def build_sim(scenario: Scenario, seed: int, *, corrections: dict | None, arm_config: SimArmConfig | None = None,
+              arm_errors: dict | None = None, sim_guard: Any = None) -> Sim:
+    """The seeded simulated world of one trial, g1 holding the needle beside the wound.
+
+    ``corrections``: the learned kinematic calibration of each arm (``KinematicCorrection``
+    per arm: the paper's assumption 6, the arms are RNN-calibrated) or None for raw arms;
+    ``arm_errors``: the simulated arms' error constants (default: the simulator's units)."""
+    ss = np.random.SeedSequence(seed)
+    r_scene, r_robot, r_noise, r_phys, r_perc = (np.random.default_rng(s) for s in ss.spawn(5))
+    rig = rig_from_camera(scenario.camera)
+    scene = make_scene(scenario, r_scene)
+    dvrk = SimDVRK(r_robot, config=arm_config or TRIAL_ARM_CONFIG, guard=sim_guard, error_params=arm_errors)
+    dvrk.ready()
+    robot = dvrk.robot(rig.T_left_world)
+    if corrections is not None:
+        from core.calibration_model import CorrectedPSM
+
+        robot = dataclasses.replace(robot, g1=CorrectedPSM(robot.g1, corrections["g1"]),
+                                    g2=CorrectedPSM(robot.g2, corrections["g2"]))
+    g1_start = next(g.T_world_tool for g in scene.grippers if g.name == "g1").copy()
+    g1_start[:3, 3] += START_ASIDE_WORLD
+    robot.g1.move_cp(invert_T(robot.T_left_base("g1")) @ rig.T_left_world @ g1_start).wait()
+    n = scenario.wound.sutures
+    state = initial_world(scene, n, initial_gap_m=scene.wound.slit_width_m,
+                          thread_seed=int(r_scene.integers(2**31 - 1)))
+    world = SimWorld(dvrk, state, rig, r_phys)
+    return Sim(dvrk, robot, world, SimCamera(world, r_noise), r_perc)
+
+
+class SimTrial:
+    """A headless trial: the controller, the simulator and the scripted surgeon."""
+
+    def __init__(self, scenario: Scenario, config: TrialConfig, seed: int, perception: Perception, *,
+                 corrections: dict | None, params: SubtaskParams = SubtaskParams(),
+                 arm_errors: dict | None = None, operator: str = "auto") -> None:
+        self.scenario, self.config, self.seed, self.operator = scenario, config, seed, operator
+        self.sim = build_sim(scenario, seed, corrections=corrections, arm_errors=arm_errors)
+        self.perception = perception
+        self.controller = Controller(
+            self.sim.robot, self.sim.camera, ModelledPerception(perception, self.sim.robot.driver), self.sim.world,
+            n_sutures=scenario.wound.sutures, rng=self.sim.perception_rng, config=config.controller,
+            params=params, trial={"config": config.name, "seed": seed},
+        )
+        self.supervisor = Supervisor(config.corrections)
+
+    @property
+    def events(self) -> list[Event]:
+        return self.controller.events
+
+    @property
+    def finished(self) -> bool:
+        return self.controller.finished
+
+    @property
+    def state(self) -> m.MachineState:
+        return self.controller.state
+
+    def needs_correction(self) -> bool:
+        """A failure to correct, or a stitch left open that a person would re-tension."""
+        return self.state.phase is Phase.FAILED or self.controller.open_stitch
+
+    def step(self) -> list[Event]:
+        """One unit of work: the surgeon's approval, the supervisor's correction or the
+        controller's next step."""
+        c = self.controller
+        if c.finished:
+            return []
+        if c.state.phase is Phase.AWAITING_APPROVAL and c.state.plan_hash:
+            return c.submit(m.Approve(c.state.plan_hash, self.operator))
+        if c.state.phase is Phase.FAILED:
+            return self._after_failure()
+        if c.open_stitch and self.supervisor.may_correct():
+            # The stitch formed but does not close the gap: re-tensioned by hand (with two
+            # corrections the paper closes every gap).
+            return self._correct("", "stitch re-tensioned to close the gap")
+        return c.step()
+
+    def run_to_end(self, max_steps: int = 1000) -> list[Event]:
+        """Step until the trial ends; returns all events."""
+        for _ in range(max_steps):
+            if self.finished:
+                break
+            self.step()
+        return list(self.events)
+
+    def fork(self, config: TrialConfig) -> "SimTrial":
+        """An independent copy of this trial that goes on under ``config`` (perception shared).
+
+        The fork's events are exactly those of a trial started under ``config`` (its
+        ``trial_start`` names ``config``)."""
+        if config.controller != self.config.controller:
+            raise ValueError(f"cannot fork {self.config.name} into {config.name}: not the same method")
+        # A perception that belongs to its trial (a test double reading the simulator sets
+        # ``copy_with_run``) is copied with it; the real one only looks at images: shared.
+        shared = not getattr(self.perception, "copy_with_run", False)
+        new = copy.deepcopy(self, memo={id(self.perception): self.perception} if shared else {})
+        new.config = config
+        new.supervisor.k = config.corrections
+        new.controller._trial["config"] = config.name
+        new.controller.events[:] = [dataclasses.replace(e, data={**e.data, "config": config.name})
+                                    if e.kind == "trial_start" else e for e in new.controller.events]
+        return new
+
+    def _after_failure(self) -> list[Event]:
+        last = next(e for e in reversed(self.events) if e.kind == "failure")
+        kind, detail = last.data["error_type"], last.data["detail"]
+        if not self.supervisor.may_correct():
+            return self.controller.end(f"unrecoverable {kind} failure: {detail}")
+        return self._correct(kind, f"corrected: {detail}")
+
+    def _correct(self, error_type: str, note: str) -> list[Event]:
+        """The scripted supervisor's take-over: hold, correct by hand, hand back (skip)."""
+        c = self.controller
+        out = c.submit(m.TakeOver("supervisor"))
+        self.supervisor.used += 1
+        c.robot.driver.sleep(CORRECTION_S)
+        return out + c.submit(m.HandBack("supervisor", error_type, note, "skip"))
