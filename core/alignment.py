@@ -34,10 +34,8 @@ segmented pointclouds (what the tests drive with synthetic clouds).
 
 from __future__ import annotations
 
-import hashlib
-import json
-from dataclasses import asdict, dataclass
-from typing import Any, Callable
+from dataclasses import dataclass
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -57,18 +55,13 @@ from core.stereo import (
     scaled_rig,
     to_gray,
 )
+from core.suture_plan import PlanDiagnostics, PlaneEstimate, SuturePlan
 from core.suture_rule import (
     cinch_distance,
     suture_offsets,
     suture_spacing,
     thread_length_per_suture,
 )
-
-PLAN_VERSION = 1
-_PLAN_ARRAYS = (
-    "positions", "insertion", "extraction", "centreline", "direction", "width_direction", "cinch_m"
-)
-
 
 # Visibility of (N, 3) left-frame points: what the camera sees along the ray to each point.
 NEARER, AT, BEYOND, UNKNOWN = 1, 2, -1, 0  # something in front / a surface at it / past it / no depth
@@ -107,139 +100,6 @@ class AlignmentConfig:
     min_points: int = 50  # per segmented cloud
     min_spacing_m: float = 0.003  # closer sutures than this cannot be placed distinctly
     max_plane_angle_rad: float = float(np.deg2rad(15.0))  # top vs pad: the wound is flat
-
-
-@dataclass(frozen=True)
-class PlaneEstimate:
-    """A fitted plane in the left camera frame: unit ``normal`` towards the camera."""
-
-    point: tuple[float, float, float]
-    normal: tuple[float, float, float]
-    inliers: int
-    rms_m: float
-
-
-@dataclass(frozen=True)
-class PlanDiagnostics:
-    """How well the data supported the plan (counts of points, RANSAC residuals)."""
-
-    surface_points: int
-    phantom_points: int
-    centre_points: int
-    top_inliers: int
-    pad_inliers: int
-    centre_inliers: int
-    top_rms_m: float
-    pad_rms_m: float
-    centre_rms_m: float
-    plane_angle_deg: float  # between the top and pad normals (0 for a flat raised wound)
-    valid_depth_frac: float  # of the image's pixels with a valid disparity (1.0 from clouds)
-
-
-@dataclass(frozen=True, eq=False)
-class SuturePlan:
-    """Where to put n sutures, in the left camera frame (metres), and why.
-
-    ``positions`` (n, 3) lie on the centre line on the wound top; ``insertion`` and
-    ``extraction`` (n, 3) at mid-height on the -x (image-left) and +x walls. ``centreline``
-    (2, 3) is the measured start (near the camera) and end. ``thread_length_m`` is the paper's
-    d and ``cinch_m`` (n,) its D_i = n d - (i - 1) d.
-    """
-
-    n: int
-    positions: Array
-    insertion: Array
-    extraction: Array
-    centreline: Array
-    direction: Array  # (3,) unit, along the wound from start to end
-    width_direction: Array  # (3,) unit, across the wound towards the extraction side
-    top_plane: PlaneEstimate
-    pad_plane: PlaneEstimate
-    width_m: float
-    height_m: float
-    length_m: float
-    spacing_m: float
-    thread_length_m: float
-    cinch_m: Array
-    diagnostics: PlanDiagnostics
-    frame: str = "left_camera"
-    version: int = PLAN_VERSION
-
-    def __post_init__(self) -> None:
-        for name in _PLAN_ARRAYS:
-            a = np.array(getattr(self, name), dtype=float)
-            a.setflags(write=False)
-            object.__setattr__(self, name, a)
-        n = self.n
-        shapes = {"positions": (n, 3), "insertion": (n, 3), "extraction": (n, 3),
-                  "centreline": (2, 3), "direction": (3,), "width_direction": (3,), "cinch_m": (n,)}
-        for name, shape in shapes.items():
-            if getattr(self, name).shape != shape:
-                raise ValueError(f"plan field {name} must have shape {shape}")
-        scalars = (self.width_m, self.height_m, self.length_m, self.spacing_m, self.thread_length_m)
-        if not all(np.all(np.isfinite(getattr(self, k))) for k in _PLAN_ARRAYS) or not np.all(
-            np.isfinite(scalars)
-        ):
-            raise ValueError("a suture plan must be finite (it holds NaN or infinite values)")
-
-    def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for k in ("version", "frame", "n", "width_m", "height_m", "length_m", "spacing_m",
-                  "thread_length_m"):
-            out[k] = getattr(self, k)
-        for k in _PLAN_ARRAYS:
-            out[k] = getattr(self, k).tolist()
-        out["top_plane"] = asdict(self.top_plane)
-        out["pad_plane"] = asdict(self.pad_plane)
-        out["diagnostics"] = asdict(self.diagnostics)
-        return out
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True, indent=1)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "SuturePlan":
-        if d.get("version") != PLAN_VERSION:
-            raise ValueError(f"unsupported suture plan version {d.get('version')!r}")
-        plane = lambda p: PlaneEstimate(tuple(p["point"]), tuple(p["normal"]), int(p["inliers"]),  # noqa: E731
-                                        float(p["rms_m"]))
-        return cls(
-            n=int(d["n"]),
-            positions=np.array(d["positions"]),
-            insertion=np.array(d["insertion"]),
-            extraction=np.array(d["extraction"]),
-            centreline=np.array(d["centreline"]),
-            direction=np.array(d["direction"]),
-            width_direction=np.array(d["width_direction"]),
-            top_plane=plane(d["top_plane"]),
-            pad_plane=plane(d["pad_plane"]),
-            width_m=float(d["width_m"]),
-            height_m=float(d["height_m"]),
-            length_m=float(d["length_m"]),
-            spacing_m=float(d["spacing_m"]),
-            thread_length_m=float(d["thread_length_m"]),
-            cinch_m=np.array(d["cinch_m"]),
-            diagnostics=PlanDiagnostics(**d["diagnostics"]),
-            frame=str(d["frame"]),
-            version=int(d["version"]),
-        )
-
-    @classmethod
-    def from_json(cls, text: str) -> "SuturePlan":
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"suture plan is not valid JSON: {exc}") from exc
-        try:
-            return cls.from_dict(data)
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"suture plan JSON is missing or mistypes a field: {exc}") from exc
-
-    @property
-    def plan_hash(self) -> str:
-        """SHA-256 of the canonical JSON: what an approval refers to (stable across round trips)."""
-        canon = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(canon.encode()).hexdigest()
 
 
 @dataclass(frozen=True, eq=False)

@@ -31,6 +31,22 @@ def invert_T(T: Array) -> Array:
     return make_T(R.T, -R.T @ t)
 
 
+def check_rigid(T: Array, name: str = "transform") -> Array:
+    """``T`` as a float (4, 4) rigid transform; raises ValueError naming what is wrong.
+
+    A frame change applied to a plan or a pose must not scale, shear or mirror it.
+    """
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"{name} must be a finite 4x4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or not np.allclose(
+        T[3], [0.0, 0.0, 0.0, 1.0]
+    ):
+        raise ValueError(f"{name} is not a rigid transform (rotation + translation)")
+    return T
+
+
 def transform_points(T_a_b: Array, P_b: Array) -> Array:
     """Map (N, 3) (or (3,)) points from frame b to frame a."""
     P_b = np.asarray(P_b, dtype=float)

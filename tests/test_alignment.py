@@ -16,7 +16,6 @@ from core.alignment import (
     NEARER,
     AlignmentConfig,
     AlignmentError,
-    SuturePlan,
     SuturePlanner,
     align,
     check_stereo_pair,
@@ -28,6 +27,7 @@ from core.alignment import (
     wound_width,
 )
 from core.camera import Intrinsics, StereoRig
+from core.suture_plan import SuturePlan
 from core.geometry import axis_angle_to_R, look_at_R, make_T, transform_points
 from core.segmentation import GeometricWoundSegmenter
 from core.sim.scene import Wound

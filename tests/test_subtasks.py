@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as hs
 
-from core.alignment import PlanDiagnostics, PlaneEstimate, SuturePlan
+from core.suture_plan import PlanDiagnostics, PlaneEstimate, SuturePlan
 from core.control import subtasks as st
 from core.geometry import R_to_axis_angle, angle_between, axis_angle_to_R, make_T, normalize
 from core.needle.pose import NeedlePose, Quality

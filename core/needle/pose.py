@@ -12,12 +12,12 @@ the same way before they are averaged.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 
 import numpy as np
 
-from core.geometry import Array, make_T, normalize
+from core.geometry import Array, check_rigid, make_T, normalize, rotate_vectors, transform_points
 
 STATE_DIM = 13
 C = slice(0, 3)  # circle centre c
@@ -49,7 +49,8 @@ class Quality(str, Enum):
 
 @dataclass(frozen=True)
 class NeedlePose:
-    """A needle estimate in the left camera frame; every field is finite by construction.
+    """A needle estimate in the left camera frame (another after :meth:`in_frame`); every
+    field is finite by construction.
 
     ``covariance`` is the ``(13, 13)`` covariance of the state ``[c, l, r, n, radius]``
     (m^2; the normal's block is dimensionless). ``confidence`` in [0, 1] combines the
@@ -100,6 +101,28 @@ class NeedlePose:
         """Largest 1-sigma position uncertainty of either endpoint, metres."""
         d = np.diag(self.covariance)
         return float(np.sqrt(max(d[L].max(), d[R].max())))
+
+    def in_frame(self, T_new_old: Array) -> "NeedlePose":
+        """The same estimate in another frame, ``T_new_old`` mapping this pose's frame into it.
+
+        Centre, tip and swage are transformed, the normal rotated, and the covariance follows
+        the same linear map: ``J P J^T`` with ``J = diag(R, R, R, R, 1)`` (a translation adds
+        no uncertainty; the radius is frame-free).
+        """
+        T = check_rigid(T_new_old, "T_new_old")
+        Rot = T[:3, :3]
+        J = np.eye(STATE_DIM)
+        for block in (C, L, R, N):
+            J[block, block] = Rot
+        cov = J @ self.covariance @ J.T
+        return replace(
+            self,
+            center=transform_points(T, self.center),
+            normal=rotate_vectors(T, self.normal),
+            tip=transform_points(T, self.tip),
+            swage=transform_points(T, self.swage),
+            covariance=0.5 * (cov + cov.T),
+        )
 
     @property
     def T_left_needle(self) -> Array:
