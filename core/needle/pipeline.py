@@ -14,7 +14,7 @@ One **measurement** (a rectified stereo pair in, a labelled circle out):
    paper) the circle refined against both images' sub-pixel centre lines (a measurement
    whose needle one image barely sees is refused); endpoints along the arc, completed to
    the known half circle where a jaw hides one end; tip and swage told apart by the
-   thread (``core.needle.circle_fit``).
+   thread (``core.needle.circle_3d``, ``image_refine``, ``endpoints``).
 
 A full **estimate**: ``n_init + n_update`` measurements -> the EKF (``core.needle.ekf``) ->
 tip refinement on the last pair's disparity (``core.needle.tip``) -> a :class:`NeedlePose`.
@@ -41,18 +41,12 @@ from scipy import ndimage
 
 from core.camera import StereoRig
 from core.geometry import Array
-from core.needle.circle_fit import (
-    ARC_TOLERANCE_RAD,
-    CircleMeasurement,
-    circle_from_angles,
-    complete_arc,
-    fit_needle_circle,
-    label_tip_and_swage,
-    refine_on_skeletons,
-    within_arc,
-)
+from core.needle.circle import circle_from_angles, within_arc
+from core.needle.circle_3d import fit_needle_circle
 from core.needle.ekf import EkfConfig, ekf_needle_estimate
+from core.needle.endpoints import ARC_TOLERANCE_RAD, CircleMeasurement, complete_arc, label_tip_and_swage
 from core.needle.flood_fill import flood_fill_mean
+from core.needle.image_refine import refine_on_skeletons
 from core.needle.pose import L, N, R, RADIUS, NeedleNotFound, NeedlePose, NeedleResult, Quality
 from core.needle.skeleton import centreline, largest_component, skeletonize_mask
 from core.needle.tip import CROP_PX, refine_tip, tip_crop_window

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from core.camera import Intrinsics
 from core.geometry import Array
-from core.needle.circle_fit import circle_at, plane_basis
+from core.needle.circle import circle_at, plane_basis
 from core.needle.skeleton import skeleton_endpoints, skeletonize_mask
 
 CROP_PX = 200

@@ -2,7 +2,7 @@
 
 Three output channels, per-pixel logits: the needle; the suture thread, which marks the
 swage end; and the grippers, which tell where the needle is hidden rather than ended (see
-``core.needle.circle_fit``). The same fully convolutional network runs at
+``core.needle.endpoints``). The same fully convolutional network runs at
 two scales: on the whole image downscaled 4x to find the needle, and on full-resolution crops
 around it for the mask the pose is measured from (the wire is only ~4 px wide at 1280x960).
 
