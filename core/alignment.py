@@ -46,6 +46,7 @@ from core.geometry import Array, normalize
 from core.segmentation import GeometricWoundSegmenter, WoundMasks, WoundNotElongatedError, WoundSegmenter
 from core.stereo import (
     DisparityBackend,
+    DisparityFactory,
     Roi,
     SgbmBackend,
     cropped_rig,
@@ -471,8 +472,7 @@ def plan_from_images(
     roi_l, roi_r, (d_lo, d_hi) = locate_wound(
         left_rgb, right_rgb, rig, coarse_backend, segmenter, rng, n=n, cfg=cfg
     )
-    if isinstance(backend, SgbmBackend):
-        backend = backend.narrowed(d_lo, d_hi)
+    backend = backend.narrowed(d_lo, d_hi)
     # Work on the crop holding both regions: the same rectified pair, with the principal
     # point moved, so every later step touches only the pixels around the wound.
     x0, y0 = min(roi_l[0], roi_r[0]), min(roi_l[1], roi_r[1])
@@ -636,12 +636,17 @@ class SuturePlanner:
     cfg: AlignmentConfig = AlignmentConfig()
 
     @classmethod
-    def default(cls, rig: StereoRig, z_min_m: float, z_max_m: float) -> "SuturePlanner":
-        """SGBM (full and half size) searching depths z_min..z_max, the geometric segmenter."""
+    def default(
+        cls, rig: StereoRig, z_min_m: float, z_max_m: float,
+        backend_factory: DisparityFactory | None = None,
+    ) -> "SuturePlanner":
+        """Backends from ``backend_factory`` (default ``SgbmBackend.for_rig``) at full and half
+        size searching depths z_min..z_max, the geometric segmenter."""
+        backend_factory = backend_factory or SgbmBackend.for_rig
         return cls(
-            backend=SgbmBackend.for_rig(rig, z_min_m, z_max_m),
+            backend=backend_factory(rig, z_min_m, z_max_m),
             segmenter=GeometricWoundSegmenter(),
-            coarse_backend=SgbmBackend.for_rig(scaled_rig(rig, 0.5), z_min_m, z_max_m),
+            coarse_backend=backend_factory(scaled_rig(rig, 0.5), z_min_m, z_max_m),
         )
 
     def plan(

@@ -3,8 +3,11 @@
 The paper computes disparity with RAFT-Stereo on a GPU. Here any object satisfying
 :class:`DisparityBackend` can produce it; the CPU default is OpenCV semi-global matching
 (:class:`SgbmBackend`, 3-way mode) with its disparity search range derived from the rig and
-the depth range the scene can occupy, so no effort is spent on impossible matches. A learned
-backend (RAFT-Stereo, ...) plugs in by implementing the same ``compute``.
+the depth range the scene can occupy, so no effort is spent on impossible matches. Both
+phases build their backends through a :data:`DisparityFactory` (``(rig, z_min_m, z_max_m)
+-> backend``; the default is ``SgbmBackend.for_rig``), so a learned backend (RAFT-Stereo,
+...) plugs in once, for the suture plan and the needle alike, by implementing ``compute``
+and ``narrowed`` (which may return the backend itself when it has no search range).
 
 Open3D is used for one thing only, :func:`voxel_downsample` (a display-sized scene cloud),
 and imported inside it: the planes and lines are fitted by the seeded numpy RANSAC of
@@ -21,7 +24,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Protocol, runtime_checkable
+from functools import partial
+from typing import Callable, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -49,6 +53,16 @@ class DisparityBackend(Protocol):
         which is what makes per-frame stereo on a needle crop cheap.
         """
         ...
+
+    def narrowed(self, d_lo: float, d_hi: float) -> "DisparityBackend":
+        """The same matcher searching only disparities d_lo..d_hi (px), e.g. those a coarse
+        pass found around the region of interest; never wider than this backend's range.
+        A backend without a search range to narrow returns itself."""
+        ...
+
+
+# Builds a backend for a rig and the depths (metres, left camera) the scene can occupy.
+DisparityFactory = Callable[[StereoRig, float, float], DisparityBackend]
 
 
 def to_gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
@@ -126,6 +140,12 @@ class SgbmBackend:
         """SGBM searching exactly the disparities that depths z_min..z_max produce."""
         d_min, num = disparity_range(rig, z_min_m, z_max_m)
         return cls(SgbmParams(min_disparity=d_min, num_disparities=num, **overrides))
+
+    @classmethod
+    def factory(cls, **overrides) -> DisparityFactory:
+        """A :data:`DisparityFactory` of SGBM backends with these :class:`SgbmParams` set
+        (e.g. tuned for flood-filled needle crops); ``SgbmBackend.for_rig`` is the plain one."""
+        return partial(cls.for_rig, **overrides)
 
     def _matcher(self) -> cv2.StereoSGBM:
         p = self.params

@@ -49,6 +49,7 @@ from core.sim.render import add_sensor_noise, render_clean
 from core.sim.truth import needle_truth
 from core.sim.world import JAW_TIP_M, make_scene, rig_from_camera
 from core.sim.world_state import WorldState, initial_world, with_grippers
+from core.stereo import DisparityFactory
 
 # Modelled compute time of one stereo measurement of the needle (s): the stitch2 pipeline
 # measured 0.10-0.12 s per stereo pair on this 2-core CPU (one thread), rounded up.
@@ -92,23 +93,28 @@ class PipelinePerception:
     """
 
     def __init__(self, rig: StereoRig, planner: Any, needle_segmenter: Any, needle_radius_m: float,
-                 clock: Callable[[], float] | None = None) -> None:
+                 clock: Callable[[], float] | None = None,
+                 backend_factory: DisparityFactory | None = None) -> None:
         self.rig, self.planner, self.segmenter = rig, planner, needle_segmenter
         self.radius_m = needle_radius_m
         self.clock = clock
+        self.backend_factory = backend_factory  # None: each phase's tuned SGBM
         self.timings_ms: list[dict[str, float]] = []
 
     @classmethod
     def default(cls, rig: StereoRig, scenario: Scenario, needle_segmenter: Any,
-                clock: Callable[[], float] | None = None) -> "PipelinePerception":
-        """The default alignment (SGBM over 0.7-1.4 x the scenario's camera distance, the
+                clock: Callable[[], float] | None = None,
+                backend_factory: DisparityFactory | None = None) -> "PipelinePerception":
+        """The default alignment (disparity over 0.7-1.4 x the scenario's camera distance, the
         geometric wound segmenter) with the given needle U-Net (the console passes
-        ``console.weights.load_needle_segmenter()``: core reads no files)."""
+        ``console.weights.load_needle_segmenter()``: core reads no files). One
+        ``backend_factory`` (``core.stereo.DisparityFactory``) serves both phases; None: each
+        phase's tuned SGBM."""
         from core.alignment import SuturePlanner
 
         d = scenario.camera.distance_m
-        planner = SuturePlanner.default(rig, 0.7 * d, 1.4 * d)
-        return cls(rig, planner, needle_segmenter, scenario.needle.radius_m, clock)
+        planner = SuturePlanner.default(rig, 0.7 * d, 1.4 * d, backend_factory)
+        return cls(rig, planner, needle_segmenter, scenario.needle.radius_m, clock, backend_factory)
 
     def plan(self, left: Array, right: Array, n: int, rng: np.random.Generator) -> SuturePlan:
         return self.planner.plan(left, right, self.rig, n, rng)
@@ -119,7 +125,7 @@ class PipelinePerception:
 
         cfg = pipeline_config(config, radius_m=self.radius_m)
         k = cfg.n_measurements
-        est = estimate_needle(frames(k), self.rig, self.segmenter, cfg, rng, self.clock)
+        est = estimate_needle(frames(k), self.rig, self.segmenter, cfg, rng, self.clock, self.backend_factory)
         if self.clock is not None:
             self.timings_ms.append(dict(est.timings_ms))
         return est.result, k

@@ -7,8 +7,9 @@ One **measurement** (a rectified stereo pair in, a labelled circle out):
    measured), then the U-Net on full-resolution crops around it in both images; mask
    pieces farther from the largest than the needle's diameter are dropped;
 2. flood-fill the needle region in both crops with its mean colour (specular spots out);
-3. disparity of the flood-filled pair (semi-global matching, ``core.stereo``) on the
-   needle's region only, searching only the disparities the two masks allow;
+3. disparity of the flood-filled pair on the needle's region only, searching only the
+   disparities the two masks allow (any ``core.stereo.DisparityBackend``, built by a
+   ``DisparityFactory``; the default is semi-global matching tuned for filled crops);
 4. the Zhang-Suen skeleton of the left mask, applied to the depth: the needle pointcloud;
 5. RANSAC plane + 3D circle of known radius from the pointcloud, then (an addition to the
    paper) the circle refined against both images' sub-pixel centre lines (a measurement
@@ -50,7 +51,7 @@ from core.needle.image_refine import refine_on_skeletons
 from core.needle.pose import L, N, R, RADIUS, NeedleNotFound, NeedlePose, NeedleResult, Quality
 from core.needle.skeleton import centreline, largest_component, skeletonize_mask
 from core.needle.tip import CROP_PX, refine_tip, tip_crop_window
-from core.stereo import SgbmBackend, SgbmParams, to_gray
+from core.stereo import DisparityBackend, DisparityFactory, SgbmBackend, to_gray
 
 Box = tuple[int, int, int, int]  # (u0, v0, u1, v1) half-open pixels
 Image = NDArray[np.uint8]
@@ -104,7 +105,8 @@ class PipelineConfig:
     mask_threshold: float = 0.5
     roi_margin_px: int = 16
     max_roi_px: int = 640  # a needle region larger than this is a segmentation failure
-    sgbm_block: int = 3
+    sgbm_block: int = 3  # the default matcher's block on the needle crop
+    tip_sgbm_block: int = 5  # ... and on the tip window
     plane_threshold_m: float = 0.0015
     ransac_iterations: int = 200
     gate_sigma: float = 3.0
@@ -357,33 +359,50 @@ def _fill_into(window: Image, origin: tuple[int, int], mask: NDArray[np.bool_], 
     region[:] = flood_fill_mean(region, sub)
 
 
+def needle_sgbm_factory(block: int) -> DisparityFactory:
+    """The default matcher for needle crops: SGBM without the texture gate (the flood-filled
+    needle is uniform on purpose) and without uniqueness or speckle filtering."""
+    return SgbmBackend.factory(block_size=block, min_texture=0.0, speckle_window=0, uniqueness_ratio=0)
+
+
+def search_backend(factory: DisparityFactory, rig: StereoRig, search: tuple[int, int]) -> DisparityBackend:
+    """A backend from ``factory`` searching exactly ``search`` = (min, num) disparities, px.
+
+    The factory takes depths; they are chosen a little wider than the disparities and the
+    backend then narrowed to them, so a depth <-> disparity rounding never shifts the search.
+    """
+    d_lo, num = search
+    d_hi = d_lo + num - 1
+    fb = rig.intrinsics.fx * rig.baseline_m
+    return factory(rig, fb / (d_hi + 1), fb / max(d_lo - 1, 0.5)).narrowed(d_lo, d_hi)
+
+
 def roi_disparity(
     left: Image,
     right: Image,
     roi: Box,
     search: tuple[int, int],
-    block: int,
+    backend: DisparityBackend,
     fill: tuple[tuple[NDArray, Box], tuple[NDArray, Box]] | None = None,
+    context_px: int = 5,
 ) -> NDArray[np.float32]:
     """Disparity (px, NaN = unmatched) of the left image's ``roi``, shaped like the roi.
 
-    Only the window the matcher needs is cut from the pair (the roi, plus the search range
-    to its left), flood-filled if ``fill`` gives the (mask, box) of each image's needle, and
-    matched with semi-global matching (``core.stereo``). The texture gate is off: the
-    flood-filled needle is uniform on purpose.
+    Only the window the matcher needs is cut from the pair (the roi, plus the ``search`` =
+    (min, num) range to its left and ``context_px`` around it), flood-filled if ``fill`` gives
+    the (mask, box) of each image's needle, and matched by ``backend`` (which searches that
+    range, see :func:`search_backend`).
     """
     h, w = left.shape[:2]
     x0, y0, x1, y1 = roi
-    xs, ys = max(0, x0 - search[0] - search[1] - block), max(0, y0 - block)
-    xe, ye = min(w, x1 + block), min(h, y1 + block)
+    xs, ys = max(0, x0 - search[0] - search[1] - context_px), max(0, y0 - context_px)
+    xe, ye = min(w, x1 + context_px), min(h, y1 + context_px)
     L = left[ys:ye, xs:xe].copy()
     R = right[ys:ye, xs:xe].copy()
     if fill is not None:
         _fill_into(L, (xs, ys), *fill[0])
         _fill_into(R, (xs, ys), *fill[1])
-    params = SgbmParams(min_disparity=search[0], num_disparities=search[1], block_size=block,
-                        min_texture=0.0, speckle_window=0, uniqueness_ratio=0)
-    disp = SgbmBackend(params).compute(to_gray(L), to_gray(R), roi=(x0 - xs, y0 - ys, x1 - xs, y1 - ys))
+    disp = backend.compute(to_gray(L), to_gray(R), roi=(x0 - xs, y0 - ys, x1 - xs, y1 - ys))
     return disp[y0 - ys : y1 - ys, x0 - xs : x1 - xs]
 
 
@@ -410,8 +429,12 @@ def measure_needle(
     rng: np.random.Generator,
     rois: NeedleRois | None = None,
     clock: Clock | None = None,
+    backend_factory: DisparityFactory | None = None,
 ) -> Measurement:
-    """One measurement: stereo pair in, labelled circle (or the reason for none) out."""
+    """One measurement: stereo pair in, labelled circle (or the reason for none) out.
+
+    ``backend_factory`` builds the disparity backend (default :func:`needle_sgbm_factory`).
+    """
     K = rig.intrinsics
     for name, img in (("left", left), ("right", right)):
         if img.shape != (K.height, K.width, 3) or img.dtype != np.uint8:
@@ -443,7 +466,8 @@ def measure_needle(
     if search is None:
         return Measurement(None, "the needle masks of the two images do not overlap", next_rois, sw.ms)
     fill = ((lmask, rois.left), (rmask, rois.right)) if cfg.flood_fill else None
-    disp = roi_disparity(left, right, rois.left, search, cfg.sgbm_block, fill)
+    backend = search_backend(backend_factory or needle_sgbm_factory(cfg.sgbm_block), rig, search)
+    disp = roi_disparity(left, right, rois.left, search, backend, fill, cfg.sgbm_block)
     sw.lap("stereo")
     sample = skeletonize_mask(lmask) if cfg.skeleton else lmask
     P = needle_points(disp, sample, rois.left, rig)
@@ -512,7 +536,8 @@ def single_measurement_pose(circle: CircleMeasurement) -> NeedlePose:
 
 
 def refine_pose_tip(
-    pose: NeedlePose, left: Image, right: Image, m: Measurement, rig: StereoRig, cfg: PipelineConfig
+    pose: NeedlePose, left: Image, right: Image, m: Measurement, rig: StereoRig, cfg: PipelineConfig,
+    backend_factory: DisparityFactory | None = None,
 ) -> tuple[NeedlePose, bool]:
     """The paper's tip refinement on the last pair: 200x200 disparity crop, ray vs circle.
 
@@ -533,7 +558,9 @@ def refine_pose_tip(
     d_hi = int(np.ceil(fb / max(z + _TIP_DEPTH_RANGE_M[0], 1e-3)))
     search = (max(d_lo, 0), max(16, int(np.ceil((d_hi - d_lo) / 16.0)) * 16))
     full = (0, 0, K.width, K.height)
-    crop = roi_disparity(left, right, win, search, 5, ((m.left_mask, full), (m.right_mask, full)))
+    backend = search_backend(backend_factory or needle_sgbm_factory(cfg.tip_sgbm_block), rig, search)
+    crop = roi_disparity(left, right, win, search, backend, ((m.left_mask, full), (m.right_mask, full)),
+                         cfg.tip_sgbm_block)
     tip = refine_tip(crop, win[:2], K, pose.center, pose.normal, pose.radius_m, pose.tip)
     if tip is None:
         return pose, False
@@ -557,8 +584,13 @@ def estimate_needle(
     cfg: PipelineConfig,
     rng: np.random.Generator,
     clock: Clock | None = None,
+    backend_factory: DisparityFactory | None = None,
 ) -> Estimate:
     """A full estimate from stereo pairs of a stationary needle (``cfg.n_measurements`` used).
+
+    ``backend_factory`` builds every disparity backend of the estimate (the measurements'
+    and the tip refinement's); by default SGBM tuned for needle crops
+    (:func:`needle_sgbm_factory`).
 
     Never returns a NaN pose: no usable measurement gives :class:`NeedleNotFound` with the
     commonest reason; all EKF updates gated out gives the initial average, marked weak.
@@ -570,7 +602,7 @@ def estimate_needle(
     measurements: list[Measurement] = []
     rois = None
     for left, right in frames[:need]:
-        m = measure_needle(left, right, rig, segmenter, cfg, rng, rois, clock)
+        m = measure_needle(left, right, rig, segmenter, cfg, rng, rois, clock, backend_factory)
         measurements.append(m)
         rois = m.rois if m.circle is not None else None
     sw.lap("measurements")
@@ -599,7 +631,7 @@ def estimate_needle(
         pose = _pose_from_state(est.x, est.P, used, confidence, quality, "; ".join(notes))
     if cfg.refine_tip:
         last = good[-1][0]
-        pose, refined = refine_pose_tip(pose, *frames[last], measurements[last], rig, cfg)
+        pose, refined = refine_pose_tip(pose, *frames[last], measurements[last], rig, cfg, backend_factory)
         sw.lap("tip_refinement")
         if not refined:
             note = "; ".join(filter(None, [pose.note, "tip refinement found no tip; EKF tip kept"]))
