@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from functools import partial
-from typing import Callable, Protocol, runtime_checkable
+from typing import Callable, Literal, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -36,6 +36,8 @@ from core.geometry import Array
 
 # A region of interest in the left image, pixels, half-open: (x0, y0, x1, y1).
 Roi = tuple[int, int, int, int]
+# Which camera a disparity map, image and mask belong to.
+View = Literal["left", "right"]
 
 
 @runtime_checkable
@@ -344,7 +346,7 @@ def pointcloud(
     rig: StereoRig,
     image_rgb: NDArray[np.uint8],
     mask: NDArray[np.bool_] | None = None,
-    view: str = "left",
+    view: View = "left",
 ) -> PointCloud:
     """Deproject every valid disparity pixel (optionally only inside ``mask``).
 
@@ -364,14 +366,14 @@ def pointcloud(
 
 
 def points_from_disparity(
-    disparity: Array, rig: StereoRig, mask: NDArray[np.bool_] | None = None, view: str = "left"
+    disparity: Array, rig: StereoRig, mask: NDArray[np.bool_] | None = None, view: View = "left"
 ) -> NDArray[np.float64]:
     """(N, 3) left-frame points of the valid pixels (as :func:`pointcloud`, without colours)."""
     return _deproject(np.asarray(disparity), rig, mask, view)[0]
 
 
 def _deproject(
-    d: NDArray, rig: StereoRig, mask: NDArray[np.bool_] | None, view: str
+    d: NDArray, rig: StereoRig, mask: NDArray[np.bool_] | None, view: View
 ) -> tuple[NDArray[np.float64], tuple[NDArray[np.intp], NDArray[np.intp]]]:
     if view not in ("left", "right"):
         raise ValueError(f"view must be 'left' or 'right', got {view!r}")

@@ -33,7 +33,8 @@ from __future__ import annotations
 import dataclasses
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Callable, Protocol, Sequence
+from enum import StrEnum
+from typing import Callable, Literal, Protocol, Sequence
 
 import cv2
 import numpy as np
@@ -85,13 +86,25 @@ class NeedleMasks(Protocol):
 
 Segmenter = Callable[[Image], NeedleMasks]
 Clock = Callable[[], float]
+# The timed stages of a measurement and of an estimate (the keys of ``timings_ms``).
+Stage = Literal["locate", "segment", "stereo", "skeleton", "circle_fit", "stereo_refine", "endpoints",
+                "measurements", "ekf", "tip_refinement"]
+
+
+class ConfigName(StrEnum):
+    """The paper's ablation configurations (their values are the names in JSON and on the CLI)."""
+
+    STITCH1 = "stitch1"
+    NO_EKF = "no-ekf"
+    STITCH2 = "stitch2"
+    STITCH2_REPLACE_TIP = "stitch2-replace-tip"
 
 
 @dataclass(frozen=True)
 class PipelineConfig:
     """Which of the paper's steps run, and their parameters."""
 
-    name: str
+    name: ConfigName
     flood_fill: bool = True
     skeleton: bool = True
     ekf: bool = True
@@ -124,21 +137,23 @@ class PipelineConfig:
         return EkfConfig(n_init=self.n_init, n_update=self.n_update, gate_sigma=self.gate_sigma)
 
 
-CONFIGS = {
-    "stitch1": PipelineConfig("stitch1", flood_fill=False, skeleton=False, ekf=False, refine_tip=False,
-                              stereo_refine=False, complete_arc=False),
-    "no-ekf": PipelineConfig("no-ekf", ekf=False, refine_tip=False),
-    "stitch2": PipelineConfig("stitch2"),
+CONFIGS: dict[ConfigName, PipelineConfig] = {
+    ConfigName.STITCH1: PipelineConfig(ConfigName.STITCH1, flood_fill=False, skeleton=False, ekf=False,
+                                       refine_tip=False, stereo_refine=False, complete_arc=False),
+    ConfigName.NO_EKF: PipelineConfig(ConfigName.NO_EKF, ekf=False, refine_tip=False),
+    ConfigName.STITCH2: PipelineConfig(ConfigName.STITCH2),
     # The paper's tip step verbatim: the refined tip replaces the EKF's (for the ablation).
-    "stitch2-replace-tip": PipelineConfig("stitch2-replace-tip", tip_fusion=False),
+    ConfigName.STITCH2_REPLACE_TIP: PipelineConfig(ConfigName.STITCH2_REPLACE_TIP, tip_fusion=False),
 }
 
 
-def pipeline_config(name: str, radius_m: float | None = None, **overrides) -> PipelineConfig:
-    """A named configuration (``stitch1``, ``no-ekf``, ``stitch2``) with the known radius."""
-    if name not in CONFIGS:
-        raise ValueError(f"unknown needle pipeline configuration {name!r} (known: {', '.join(CONFIGS)})")
-    return dataclasses.replace(CONFIGS[name], radius_m=radius_m, **overrides)
+def pipeline_config(name: ConfigName | str, radius_m: float | None = None, **overrides) -> PipelineConfig:
+    """A named configuration (``stitch1``, ``no-ekf``, ``stitch2``, ...) with the known radius."""
+    try:
+        key = ConfigName(name)
+    except ValueError:
+        raise ValueError(f"unknown needle pipeline configuration {name!r} (known: {', '.join(CONFIGS)})") from None
+    return dataclasses.replace(CONFIGS[key], radius_m=radius_m, **overrides)
 
 
 @dataclass(frozen=True)
@@ -156,7 +171,7 @@ class Measurement:
     circle: CircleMeasurement | None
     reason: str
     rois: NeedleRois | None
-    timings_ms: dict[str, float] = field(default_factory=dict)
+    timings_ms: dict[Stage, float] = field(default_factory=dict)
     # Kept for the tip refinement of the last pair: full-resolution needle masks in the ROIs.
     left_mask: NDArray[np.bool_] | None = None
     right_mask: NDArray[np.bool_] | None = None
@@ -168,16 +183,16 @@ class Estimate:
 
     result: NeedleResult
     measurements: tuple[Measurement, ...]
-    timings_ms: dict[str, float]
+    timings_ms: dict[Stage, float]
 
 
 class _Stopwatch:
     def __init__(self, clock: Clock | None) -> None:
         self.clock = clock
-        self.ms: dict[str, float] = {}
+        self.ms: dict[Stage, float] = {}
         self._t = clock() if clock else 0.0
 
-    def lap(self, stage: str) -> None:
+    def lap(self, stage: Stage) -> None:
         if self.clock is None:
             return
         t = self.clock()
