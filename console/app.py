@@ -154,7 +154,8 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
     def set_speed(factor: float) -> None:
         driver.speed = factor
 
-    view = SceneView(run.status, sim.camera, rig.T_world_left, scenario.camera.distance_m)
+    view = SceneView(run.status, sim.camera, rig.T_world_left, scenario.camera.distance_m,
+                     perception.backend_factory)
     return RunBundle(
         run=run, hold=robot.hold, sim_time=lambda: sim.dvrk.time_s, driver=driver,
         view=view.frame, set_speed=set_speed, T_world_left=rig.T_world_left,

@@ -19,6 +19,7 @@ from console.viewer import NeedleCircle, ViewFrame
 from core.control.controller import RunStatus
 from core.control.ports import FrameSource
 from core.geometry import Array, transform_points
+from core.stereo import DisparityFactory
 
 SCENE_VOXEL_M = 0.0015  # ~15k points over the 18 cm work site: light for the browser
 WORK_SITE_HALF_M = 0.09  # the cloud kept: the work site, not stereo outliers far off
@@ -29,11 +30,16 @@ class SceneView:
     """Builds :class:`console.viewer.ViewFrame` s from a run's snapshots (called off the loop).
 
     ``status`` returns the run's :class:`RunStatus`; ``camera`` is the run's frame source;
-    ``distance_m`` the working distance the stereo search is centred on.
+    ``distance_m`` the working distance the stereo search is centred on; ``backend_factory``
+    the disparity backends perception uses (``core.stereo.DisparityFactory``; default SGBM).
     """
 
-    def __init__(self, status: Any, camera: FrameSource, T_world_left: Array, distance_m: float) -> None:
+    def __init__(self, status: Any, camera: FrameSource, T_world_left: Array, distance_m: float,
+                 backend_factory: DisparityFactory | None = None) -> None:
+        from core.stereo import SgbmBackend
+
         self._status, self._camera = status, camera
+        self._backend_factory = backend_factory or SgbmBackend.for_rig
         self.T_world_left = np.asarray(T_world_left, float)
         self._distance_m = distance_m
         self._scene_key: tuple | None = None
@@ -43,12 +49,12 @@ class SceneView:
         self._image_version = 0
 
     def _scene_cloud(self, left: Array, right: Array) -> tuple[Array, Array]:
-        from core.stereo import SgbmBackend, pointcloud, resize_image, scaled_rig, voxel_downsample
+        from core.stereo import pointcloud, resize_image, scaled_rig, voxel_downsample
 
         rig2 = scaled_rig(self._camera.rig, 0.5)
         L, R = resize_image(left, rig2), resize_image(right, rig2)
         d = self._distance_m
-        disp = SgbmBackend.for_rig(rig2, 0.6 * d, 1.5 * d).compute(L, R)
+        disp = self._backend_factory(rig2, 0.6 * d, 1.5 * d).compute(L, R)
         cloud = pointcloud(disp, rig2, L)  # left camera frame
         Pw = transform_points(self.T_world_left, cloud.points)
         h = WORK_SITE_HALF_M

@@ -10,10 +10,12 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from core.alignment import SuturePlan, SuturePlanner
+from core.alignment import SuturePlanner
+from core.suture_plan import SuturePlan
 from core.camera import StereoRig
 from core.frames import StereoFrame
 from core.needle.pose import NeedleResult
+from core.stereo import DisparityFactory
 
 
 class EstimateCancelled(Exception):
@@ -40,17 +42,22 @@ class PipelinePerception:
     """
 
     def __init__(self, rig: StereoRig, planner: SuturePlanner, needle_segmenter: Any,
-                 needle_radius_m: float, clock: Callable[[], float] | None = None) -> None:
+                 needle_radius_m: float, clock: Callable[[], float] | None = None,
+                 backend_factory: DisparityFactory | None = None) -> None:
         self.rig, self.planner, self.segmenter = rig, planner, needle_segmenter
         self.radius_m = needle_radius_m
         self.clock = clock
+        self.backend_factory = backend_factory  # None: each phase's tuned SGBM
 
     @classmethod
     def default(cls, rig: StereoRig, distance_m: float, needle_segmenter: Any, needle_radius_m: float,
-                clock: Callable[[], float] | None = None) -> "PipelinePerception":
-        """SGBM over 0.7-1.4 x the camera's working distance and the geometric wound segmenter."""
-        planner = SuturePlanner.default(rig, 0.7 * distance_m, 1.4 * distance_m)
-        return cls(rig, planner, needle_segmenter, needle_radius_m, clock)
+                clock: Callable[[], float] | None = None,
+                backend_factory: DisparityFactory | None = None) -> "PipelinePerception":
+        """Disparity over 0.7-1.4 x the camera's working distance and the geometric wound
+        segmenter; one ``backend_factory`` (``core.stereo.DisparityFactory``) serves both
+        phases (None: each phase's tuned SGBM)."""
+        planner = SuturePlanner.default(rig, 0.7 * distance_m, 1.4 * distance_m, backend_factory)
+        return cls(rig, planner, needle_segmenter, needle_radius_m, clock, backend_factory)
 
     def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator) -> SuturePlan:
         return self.planner.plan(frame.left, frame.right, self.rig, n, rng)
@@ -67,7 +74,7 @@ class PipelinePerception:
         cfg = pipeline_config(config, radius_m=self.radius_m)
         t0 = self.clock() if self.clock is not None else 0.0
         pairs = _CancellablePairs(frames, cancelled)
-        est = estimate_needle(pairs, self.rig, self.segmenter, cfg, rng, self.clock)
+        est = estimate_needle(pairs, self.rig, self.segmenter, cfg, rng, self.clock, self.backend_factory)
         dt = (self.clock() - t0) if self.clock is not None else 0.0
         return NeedleReading(est.result, cfg.n_measurements, dt, dict(est.timings_ms))
 

@@ -28,7 +28,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from core.alignment import AlignmentError, SuturePlan
+from core.alignment import AlignmentError
+from core.suture_plan import SuturePlan
 from core.camera import StereoRig
 from core.control import machine as m
 from core.control import subtasks as st

@@ -27,7 +27,7 @@ from typing import Any, Callable, Literal, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from core.alignment import SuturePlan
+from core.suture_plan import SuturePlan
 from core.camera import StereoRig
 from core.control.subtasks import Step, SubtaskPlan
 from core.frames import StaleFrames, StereoFrame

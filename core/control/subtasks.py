@@ -38,7 +38,7 @@ from typing import Literal, get_args
 
 import numpy as np
 
-from core.alignment import SuturePlan
+from core.suture_plan import SuturePlan
 from core.geometry import Array, axis_angle_to_R, invert_T, make_T, normalize
 from core.needle.pose import NeedlePose
 

@@ -21,7 +21,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from core.alignment import SuturePlan
+from core.suture_plan import SuturePlan
 from core.control import machine as m
 from core.control.controller import Controller
 from core.control.machine import Phase
