@@ -15,9 +15,11 @@ from __future__ import annotations
 import asyncio
 import csv
 import hmac
+import inspect
 import io
 import json
-from typing import Annotated, Any, Literal
+from dataclasses import dataclass
+from typing import Annotated, Any, Callable, Literal
 
 from fastapi.exceptions import RequestValidationError
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, WebSocket
@@ -26,7 +28,8 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.websockets import WebSocketDisconnect
 
-from console.session import COMMANDS, CommandRejected, Session
+from console.session import CommandRejected, Request as SessionRequest, Session, SetSpeed
+from core.control import machine as m
 
 _bearer = HTTPBearer(auto_error=False, description="the operator token printed by `stitch demo`")
 
@@ -115,13 +118,6 @@ async def status(session: SessionDep) -> dict[str, Any]:
     return session.status()
 
 
-@router.post("/approve", dependencies=[OperatorAuth], summary="approve the displayed plan")
-async def approve(body: ApproveRequest, session: SessionDep) -> dict[str, Any]:
-    """Only in the approval state; ``plan_hash`` must be that of the plan shown (409 if the
-    plan changed). The approval is committed to the log before any motion it allows."""
-    return await _do(session.approve(body.plan_hash, body.operator))
-
-
 @router.post("/pause", summary="hold the robot now (no token needed; logged)")
 async def pause(
     request: Request,
@@ -133,29 +129,65 @@ async def pause(
     return await _do(session.pause(source, authenticated=_token_ok(request, creds)))
 
 
-@router.post("/resume", dependencies=[OperatorAuth], summary="resume after a pause")
-async def resume(session: SessionDep, body: OperatorRequest | None = None) -> dict[str, Any]:
-    return await _do(session.resume((body or OperatorRequest()).operator))
+@dataclass(frozen=True)
+class CommandRoute:
+    """One control call, ``POST /api/<command name>``: its body and the command it builds.
+
+    The whole table is :data:`COMMAND_ROUTES`; a new command needs a line here, its class in
+    ``core.control.machine`` (where ``allowed`` says when it is accepted) and a button."""
+
+    command: type[SessionRequest]
+    body: type[_Body]
+    build: Callable[[Any], SessionRequest]
+    summary: str
+    description: str = ""
+    body_required: bool = True
 
 
-@router.post("/takeover", dependencies=[OperatorAuth], summary="hold; autonomy stops commanding")
-async def takeover(session: SessionDep, body: OperatorRequest | None = None) -> dict[str, Any]:
-    return await _do(session.takeover((body or OperatorRequest()).operator))
+COMMAND_ROUTES: tuple[CommandRoute, ...] = (
+    CommandRoute(m.Approve, ApproveRequest, lambda b: m.Approve(b.plan_hash, b.operator),
+                 "approve the displayed plan",
+                 "Only in the approval state; ``plan_hash`` must be that of the plan shown (409 "
+                 "if the plan changed). The approval is committed to the log before any motion "
+                 "it allows."),
+    CommandRoute(m.Resume, OperatorRequest, lambda b: m.Resume(b.operator),
+                 "resume after a pause", body_required=False),
+    CommandRoute(m.TakeOver, OperatorRequest, lambda b: m.TakeOver(b.operator),
+                 "hold; autonomy stops commanding", body_required=False),
+    CommandRoute(m.HandBack, HandBackRequest,
+                 lambda b: m.HandBack(b.operator, b.error_type, b.note, b.choice),
+                 "record the error, hand back"),
+    CommandRoute(m.Abort, OperatorRequest, lambda b: m.Abort(b.operator),
+                 "end the trial; the robot holds", body_required=False),
+    CommandRoute(SetSpeed, SpeedRequest, lambda b: SetSpeed(b.factor),
+                 "simulation pacing (sim s per s)"),
+)
 
 
-@router.post("/handback", dependencies=[OperatorAuth], summary="record the error, hand back")
-async def handback(body: HandBackRequest, session: SessionDep) -> dict[str, Any]:
-    return await _do(session.handback(body.operator, body.error_type, body.note, body.choice))
+def _command_endpoint(route: CommandRoute) -> Callable[..., Any]:
+    """``POST /api/<name>``: validate the body, build the command, submit it to the session."""
+
+    async def endpoint(session: Session, body: Any = None) -> dict[str, Any]:
+        if body is None:
+            body = route.body()
+        return await _do(session.submit(route.build(body)))
+
+    body = inspect.Parameter(
+        "body", inspect.Parameter.KEYWORD_ONLY,
+        annotation=route.body if route.body_required else route.body | None,
+        default=inspect.Parameter.empty if route.body_required else None,
+    )
+    session = inspect.Parameter("session", inspect.Parameter.KEYWORD_ONLY, annotation=SessionDep)
+    endpoint.__signature__ = inspect.Signature([session, body])  # type: ignore[attr-defined]
+    endpoint.__name__ = route.command.name
+    return endpoint
 
 
-@router.post("/abort", dependencies=[OperatorAuth], summary="end the trial; the robot holds")
-async def abort(session: SessionDep, body: OperatorRequest | None = None) -> dict[str, Any]:
-    return await _do(session.abort((body or OperatorRequest()).operator))
-
-
-@router.post("/speed", dependencies=[OperatorAuth], summary="simulation pacing (sim s per s)")
-async def speed(body: SpeedRequest, session: SessionDep) -> dict[str, Any]:
-    return await _do(session.set_speed(body.factor))
+for _route in COMMAND_ROUTES:
+    router.add_api_route(
+        f"/{_route.command.name}", _command_endpoint(_route), methods=["POST"],
+        dependencies=[OperatorAuth], summary=_route.summary, description=_route.description,
+    )
 
 
 @router.get("/events", summary="the event log (hash-chained records)")
@@ -221,10 +253,11 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 @router.post("/{name}", include_in_schema=False)
 async def unknown_command(name: str) -> None:
+    known = [*(r.command.name for r in COMMAND_ROUTES), "pause"]
     raise HTTPException(
         status_code=404,
         detail={"error": "unknown_command",
-                "message": f"unknown command {name!r}; known: {', '.join(COMMANDS)}"},
+                "message": f"unknown command {name!r}; known: {', '.join(known)}"},
     )
 
 

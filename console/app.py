@@ -76,8 +76,8 @@ class _ViewerHooks:
     def pause_now(self, source: str, authenticated: bool) -> None:
         self.session.pause_from_thread(source, authenticated)
 
-    def command(self, name: str, args: dict[str, Any]):
-        return self.session.command_threadsafe(name, args)
+    def submit(self, cmd: Any) -> concurrent.futures.Future:
+        return self.session.submit_threadsafe(cmd)
 
     def open_presence(self) -> Any:
         return self.session.presence.open_client("viser", sticky=True)

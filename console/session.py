@@ -9,6 +9,10 @@ Safety rules enforced here, on top of the state machine's own gates:
 
 * an approval is committed to the durable log *before* it is submitted to the run, and it
   must carry the hash of the plan currently shown; a changed plan needs a new approval;
+* every operator command goes through :meth:`Session.submit` (a typed
+  ``core.control.machine.Command``): it is refused (409) *before any effect* unless
+  ``machine.allowed`` accepts it on the run's current state, so a refused take-over neither
+  holds the arms nor leaves a pause request behind;
 * pause does not queue: ``request_pause`` (thread-safe, holds both arms at once) is called
   directly from the caller's thread, then the pause is logged and acknowledged;
 * if no operator client has been seen for ``presence_timeout_s`` during autonomous motion
@@ -33,16 +37,33 @@ import math
 import threading
 import time
 import uuid
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, ClassVar, Protocol
 
 import numpy as np
 
 from console.store import EventStore, Record
+from core.control import machine as m
+from core.control.machine import Phase
 from core.robot import StaleData
 
 log = logging.getLogger("stitch.session")
 
-COMMANDS = ("approve", "pause", "resume", "takeover", "handback", "abort", "speed")
+# Phases in which the owner ticks the run (a subtask, or start-up and planning); in the
+# others it waits for a person, or (DONE, ABORTED) only closes the trial.
+_TICKING = m.ACTIVE | frozenset({Phase.IDLE, Phase.PLANNING})
+# The arms may be moving autonomously: a take-over or an abort holds them before queueing.
+_HOLD_FIRST = (m.TakeOver, m.Abort)
+
+
+@dataclasses.dataclass(frozen=True)
+class SetSpeed:
+    """Console-only: the simulation's pace (simulated seconds per wall second)."""
+
+    name: ClassVar[str] = "speed"
+    factor: float
+
+
+Request = m.Command | SetSpeed
 
 
 class CommandRejected(Exception):
@@ -159,10 +180,13 @@ class Presence:
 
 
 class RunPort(Protocol):
-    """What the session needs of ``core.control.runner.SutureRun``."""
+    """What the session needs of ``core.control.runner.SutureRun``: ``status().phase`` is a
+    ``Phase``; ``state`` is the machine's state, which ``machine.allowed`` reads."""
+
+    state: m.MachineState
 
     def step(self) -> list[Any]: ...
-    def submit(self, cmd: Any) -> list[Any]: ...
+    def submit(self, cmd: m.Command) -> list[Any]: ...
     def request_pause(self, source: str) -> None: ...
     def status(self) -> Any: ...
 
@@ -173,9 +197,8 @@ def new_run_id() -> str:
 
 @dataclasses.dataclass
 class _Pending:
-    name: str
-    args: dict[str, Any]
-    future: asyncio.Future
+    cmd: Request
+    future: asyncio.Future | None  # None: the machine's side of a hold (nobody waits)
 
 
 class Session:
@@ -216,7 +239,9 @@ class Session:
         self._subscribers: set[asyncio.Queue] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._snapshot: Any = None  # taken by the owner after each step/submit: decisions
+        self._machine = m.MachineState()  # the run's machine state with that snapshot
         self._live: Any = None  # refreshed during steps too: display
+        self._live_machine = m.MachineState()
         self._version = 0
         self._accepting = True
         self.recovered_from: str | None = None
@@ -276,7 +301,7 @@ class Session:
         self.pause_now("error")
         self.error = f"{type(exc).__name__}: {exc}"
         try:
-            await self._log("console.error", {"error": self.error, "phase": self.phase})
+            await self._log("console.error", {"error": self.error, "phase": self.phase.value})
         except Exception:
             log.exception("cannot log the failure")
 
@@ -316,6 +341,7 @@ class Session:
         with self._run_lock:
             out = fn(*args)
             self._snapshot = self._live = self.run.status()
+            self._machine = self._live_machine = self.run.state
             self._version += 1
             return out
 
@@ -328,17 +354,17 @@ class Session:
         while True:
             await asyncio.sleep(period_s)
             v = self._version
-            snap = await asyncio.to_thread(self.run.status)
+            snap, state = await asyncio.to_thread(lambda: (self.run.status(), self.run.state))
             if v == self._version:  # not older than what the owner took meanwhile
-                self._live = snap
+                self._live, self._live_machine = snap, state
 
     @property
-    def phase(self) -> str:
-        return _phase_name(self._snapshot)
+    def phase(self) -> Phase:
+        return self._machine.phase
 
     @property
     def terminal(self) -> bool:
-        return self.phase in ("DONE", "ABORTED")
+        return self._machine.terminal
 
     def _may_step(self) -> bool:
         """Tick the run unless it waits for a person (approval, pause, failure, take-over);
@@ -347,10 +373,10 @@ class Session:
             return False
         if self.terminal:
             return not getattr(self.run, "finished", True)
-        return self.phase not in _WAITING
+        return self.phase in _TICKING
 
     def _moving(self) -> bool:
-        return self.phase in _MOTION
+        return self.phase in m.ACTIVE
 
     async def _after(self, events: list[Any]) -> list[Record]:
         recs = []
@@ -410,12 +436,12 @@ class Session:
         authenticated: bool | None = None,
     ) -> tuple[Record, float]:
         hold_ms = self.pause_now(source)
-        data: dict[str, Any] = {"source": source, "hold_ms": round(hold_ms, 3), "phase": self.phase}
+        data: dict[str, Any] = {"source": source, "hold_ms": round(hold_ms, 3), "phase": self.phase.value}
         if authenticated is not None:
             data["authenticated"] = authenticated
         rec = await self._log(log_kind, {**data, **(extra or {})})
         if self._accepting:
-            self._queue.put_nowait(_Pending("pause", {"source": source}, self._loop.create_future()))
+            self._queue.put_nowait(_Pending(m.Pause(source), None))
         return rec, hold_ms
 
     async def pause(self, source: str, authenticated: bool) -> dict[str, Any]:
@@ -432,145 +458,124 @@ class Session:
 
     # -- operator commands (through the owner task) ----------------------------------------
 
-    async def _command(self, name: str, **args: Any) -> dict[str, Any]:
-        if not self._accepting:
-            raise CommandRejected("shutting_down", "the console is stopping", 503)
+    async def submit(self, cmd: Request) -> dict[str, Any]:
+        """The one path for operator commands (REST, dashboard, 3D panel).
+
+        Refused with the reason (409) before any effect unless the machine accepts ``cmd`` on
+        the run's current state; a take-over or an abort while the arms may be moving holds
+        them here, before the owner reaches the queue. A pause goes to :meth:`pause`.
+        """
+        if isinstance(cmd, m.Pause):
+            return await self.pause(cmd.source, authenticated=True)
+        self._refuse_unless_accepted(cmd, self._machine)
+        if isinstance(cmd, _HOLD_FIRST) and self._machine.phase in m.ACTIVE:
+            self.pause_now(f"{cmd.name}:{cmd.operator}")
         assert self._loop is not None
         fut = self._loop.create_future()
-        self._queue.put_nowait(_Pending(name, args, fut))
+        self._queue.put_nowait(_Pending(cmd, fut))
         return await fut
 
-    async def approve(self, plan_hash: str, operator: str) -> dict[str, Any]:
-        return await self._command("approve", plan_hash=plan_hash, operator=operator)
-
-    async def resume(self, operator: str) -> dict[str, Any]:
-        return await self._command("resume", operator=operator)
-
-    async def takeover(self, operator: str) -> dict[str, Any]:
-        self.pause_now(f"takeover:{operator}")  # the robot holds before the queue is reached
-        return await self._command("takeover", operator=operator)
-
-    async def handback(self, operator: str, error_type: str, note: str, choice: str) -> dict[str, Any]:
-        return await self._command(
-            "handback", operator=operator, error_type=error_type, note=note, choice=choice
-        )
-
-    async def abort(self, operator: str) -> dict[str, Any]:
-        self.pause_now(f"abort:{operator}")
-        return await self._command("abort", operator=operator)
-
-    async def set_speed(self, factor: float) -> dict[str, Any]:
-        return await self._command("speed", factor=factor)
-
-    def command_threadsafe(self, name: str, args: dict[str, Any]) -> concurrent.futures.Future:
-        """For viser's threads: run one command on the session's loop."""
-        coro = {
-            "approve": lambda: self.approve(args["plan_hash"], args["operator"]),
-            "resume": lambda: self.resume(args["operator"]),
-            "takeover": lambda: self.takeover(args["operator"]),
-            "handback": lambda: self.handback(
-                args["operator"], args["error_type"], args["note"], args["choice"]
-            ),
-            "abort": lambda: self.abort(args["operator"]),
-        }[name]()
+    def submit_threadsafe(self, cmd: Request) -> concurrent.futures.Future:
+        """:meth:`submit` from another thread (viser's callbacks)."""
         assert self._loop is not None
-        return asyncio.run_coroutine_threadsafe(coro, self._loop)
+        return asyncio.run_coroutine_threadsafe(self.submit(cmd), self._loop)
+
+    def _refuse_unless_accepted(self, cmd: Request, state: m.MachineState) -> None:
+        """Raise :class:`CommandRejected` unless ``cmd`` may be applied to ``state`` now."""
+        if not self._accepting:
+            raise CommandRejected("shutting_down", "the console is stopping", 503)
+        if self.error:
+            raise CommandRejected("controller_failed", f"the controller failed ({self.error}); "
+                                  "the robot holds: restart the console", 409)
+        if isinstance(cmd, SetSpeed):
+            if self._set_speed is None:
+                raise CommandRejected("unsupported", "this run has no adjustable pace", 409)
+            return
+        if isinstance(cmd, m.Approve) and state.phase is Phase.AWAITING_APPROVAL \
+                and cmd.plan_hash != state.plan_hash:
+            raise CommandRejected(
+                "plan_changed", "the plan changed since it was shown: review the new plan "
+                "and approve that one", 409, current_plan_hash=state.plan_hash)
+        try:
+            m.apply(state, cmd, 0.0)  # pure: would the machine take it? (nothing changes)
+        except m.InvalidCommand as exc:
+            raise CommandRejected("wrong_state", str(exc), 409, phase=state.phase.value,
+                                  allowed=list(m.allowed_names(state))) from exc
 
     async def _handle(self, p: _Pending) -> None:
+        name = p.cmd.name
         try:
-            result = await self._dispatch(p.name, p.args)
+            result = await self._dispatch(p.cmd)
         except CommandRejected as exc:
             result = exc
         except StaleData as exc:  # the command met a lost feed: hold, as in a step
             await self._stale(exc)
-            result = CommandRejected("stale_data", f"{p.name} refused: {self.hold_reason}; "
+            result = CommandRejected("stale_data", f"{name} refused: {self.hold_reason}; "
                                      "the robot holds", 409)
-        except Exception as exc:  # an InvalidCommand from the machine, or a bug: hold
-            if type(exc).__name__ == "InvalidCommand":
-                result = CommandRejected("wrong_state", str(exc), 409, phase=self.phase)
-            else:
-                log.exception("command %s failed", p.name)
-                self.pause_now("error")
-                await self._log("console.error", {"command": p.name, "error": repr(exc)})
-                result = CommandRejected("internal_error", f"{p.name} failed: {exc}; the robot holds", 500)
-        if p.future.done():
+        except m.InvalidCommand as exc:  # the run refused it (nothing changed)
+            result = CommandRejected("wrong_state", str(exc), 409, phase=self.phase.value)
+        except Exception as exc:  # a bug: hold
+            log.exception("command %s failed", name)
+            self.pause_now("error")
+            await self._log("console.error", {"command": name, "error": repr(exc)})
+            result = CommandRejected("internal_error", f"{name} failed: {exc}; the robot holds", 500)
+        if p.future is None or p.future.done():
             return
         if isinstance(result, BaseException):
             p.future.set_exception(result)
         else:
             p.future.set_result(result)
 
-    async def _dispatch(self, name: str, args: dict[str, Any]) -> dict[str, Any]:
-        from core.control import machine as m
+    async def _dispatch(self, cmd: Request) -> dict[str, Any]:
+        """In the owner task, on the run's state as it is now."""
+        if isinstance(cmd, m.Pause):  # the hold already happened; move the machine to PAUSED
+            if self.error or m.Pause not in m.allowed(self._machine):
+                return {"ok": True, "phase": self.phase.value}
+            return await self._submit(cmd)
+        self._refuse_unless_accepted(cmd, self._machine)
+        if isinstance(cmd, SetSpeed):
+            assert self._set_speed is not None
+            self._set_speed(cmd.factor)
+            self._speed = cmd.factor
+            await self._log("console.speed", {"factor": cmd.factor})
+            return {"ok": True, "speed": cmd.factor, "message": f"speed x{cmd.factor:g}"}
+        if isinstance(cmd, m.Approve):  # committed (fsync'd) before the run may act on it
+            await self._log("console.approval", {"operator": cmd.operator,
+                                                 "plan_hash": cmd.plan_hash, "suture": self.suture()})
+        return await self._submit(cmd)
 
-        phase = self.phase
-        if self.error and name not in ("pause",):
-            raise CommandRejected("controller_failed", f"the controller failed ({self.error}); "
-                                  "the robot holds: restart the console", 409)
-        if name == "pause":  # the hold already happened; move the machine to PAUSED
-            if phase in ("PAUSED", "DONE", "ABORTED"):
-                return {"ok": True, "phase": phase}
-            return await self._submit(m.Pause(args["source"]))
-        if name == "speed":
-            if self._set_speed is None:
-                raise CommandRejected("unsupported", "this run has no adjustable pace", 409)
-            self._set_speed(args["factor"])
-            self._speed = args["factor"]
-            await self._log("console.speed", {"factor": args["factor"]})
-            return {"ok": True, "speed": args["factor"], "message": f"speed x{args['factor']:g}"}
-        if name == "approve":
-            if phase != "AWAITING_APPROVAL":
-                raise CommandRejected("wrong_state", f"nothing awaits approval: the run is {phase}",
-                                      409, phase=phase)
-            await asyncio.to_thread(self._locked, lambda: None)  # a fresh snapshot to compare
-            current = self.plan_hash()
-            if args["plan_hash"] != current:
-                raise CommandRejected(
-                    "plan_changed", "the plan changed since it was shown: review the new plan "
-                    "and approve that one", 409, current_plan_hash=current)
-            # Committed (fsync'd) before the run may act on it.
-            await self._log("console.approval", {"operator": args["operator"],
-                                                 "plan_hash": current, "suture": self.suture()})
-            return await self._submit(m.Approve(args["plan_hash"], args["operator"]))
-        if name == "resume":
-            return await self._submit(m.Resume(args["operator"]))
-        if name == "takeover":
-            return await self._submit(m.TakeOver(args["operator"]))
-        if name == "handback":
-            return await self._submit(m.HandBack(args["operator"], args["error_type"],
-                                                 args["note"], args["choice"]))
-        if name == "abort":
-            return await self._submit(m.Abort(args["operator"]))
-        raise CommandRejected("unknown_command", f"unknown command {name!r}", 404)
-
-    async def _submit(self, cmd: Any) -> dict[str, Any]:
+    async def _submit(self, cmd: m.Command) -> dict[str, Any]:
         events = await asyncio.to_thread(self._locked, self.run.submit, cmd)
         recs = await self._after(events)
-        if self.phase not in ("PAUSED",):
+        if self.phase is not Phase.PAUSED:
             self.hold_reason = ""
-        return {"ok": True, "phase": self.phase, "seq": recs[-1].seq if recs else self.last_seq,
-                "message": f"{type(cmd).__name__.lower()}: now {self.phase}"}
+        return {"ok": True, "phase": self.phase.value, "seq": recs[-1].seq if recs else self.last_seq,
+                "message": f"{cmd.name}: now {self.phase.value}"}
 
     # -- what the API and the views show ---------------------------------------------------
 
     def plan_hash(self) -> str | None:
-        return _get(self._snapshot, "plan_hash") or None
+        return self._machine.plan_hash or None
 
     def suture(self) -> int:
-        return int(_get(self._snapshot, "suture", 0) or 0)
+        return self._machine.suture
 
     def status(self) -> dict[str, Any]:
         """A JSON snapshot (cheap: built from the snapshot the owner keeps)."""
         s = self._live if self._live is not None else self._snapshot
-        phase = _phase_name(s)
+        state = self._live_machine
+        phase = state.phase.value
+        allowed = [] if self.error else list(m.allowed_names(state))
+        if "pause" not in allowed:
+            allowed.append("pause")  # the console holds at any time (not a machine command then)
         return {
             "run_id": self.run_id,
             "phase": phase,
-            "suture": int(_get(s, "suture", 0) or 0),
-            "n_sutures": int(_get(s, "n_sutures", 0) or 0),
-            "paused": phase == "PAUSED",
-            "awaiting_approval": phase == "AWAITING_APPROVAL",
-            "finished": phase in ("DONE", "ABORTED"),
+            "suture": state.suture,
+            "n_sutures": state.n_sutures,
+            "paused": state.phase is Phase.PAUSED,
+            "awaiting_approval": state.phase is Phase.AWAITING_APPROVAL,
+            "finished": state.terminal,
             "hold_reason": self.hold_reason or _get(s, "pause_source", "") or "",
             "reason": self.last_reason,
             "error": self.error,
@@ -581,7 +586,7 @@ class Session:
             "seconds_without_operator": round(self.presence.seconds_without_operator(), 2),
             "speed": self._speed,
             "t_s": float(self._sim_time()),
-            "allowed": ["pause"] if self.error else list(_ALLOWED.get(phase, ("pause",))),
+            "allowed": allowed,
             "last_seq": self.last_seq,
             "recovered_from": self.recovered_from,
         }
@@ -609,32 +614,12 @@ def _events_of(records: list[Record]) -> list[Any]:
     return [Event(r.t_s, r.kind, r.data) for r in records if r.kind in KINDS]
 
 
-_MOTION = frozenset({"HANDOVER", "PRE_INSERTION", "INSERTION", "THREAD_SWEEP", "EXTRACTION"})
-_WAITING = frozenset({"AWAITING_APPROVAL", "PAUSED", "FAILED", "TAKEN_OVER", "DONE", "ABORTED"})
-_ALLOWED: dict[str, tuple[str, ...]] = {
-    "IDLE": ("pause", "abort"),
-    "PLANNING": ("pause", "abort"),
-    "AWAITING_APPROVAL": ("approve", "pause", "takeover", "abort"),
-    **{p: ("pause", "takeover", "abort") for p in _MOTION},
-    "PAUSED": ("resume", "takeover", "abort", "pause"),
-    "FAILED": ("takeover", "abort", "pause"),
-    "TAKEN_OVER": ("handback", "abort", "pause"),
-    "DONE": ("pause",),
-    "ABORTED": ("pause",),
-}
-
-
 def _get(obj: Any, name: str, default: Any = None) -> Any:
     if obj is None:
         return default
     if isinstance(obj, dict):
         return obj.get(name, default)
     return getattr(obj, name, default)
-
-
-def _phase_name(snapshot: Any) -> str:
-    p = _get(snapshot, "phase", "IDLE")
-    return p.value if isinstance(p, enum.Enum) else str(p)
 
 
 def _to_world(T_world_left: np.ndarray | None, p: Any) -> np.ndarray:

@@ -25,6 +25,9 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
+from core.control import machine as m
+from core.events import ERROR_TYPES
+
 # Colours (RGB 0-255).
 _SCENE_DEFAULT = (170, 140, 130)
 _NEEDLE = (230, 230, 240)
@@ -84,7 +87,7 @@ class ViewerHooks(Protocol):
 
     def check_token(self, token: str) -> bool: ...
     def pause_now(self, source: str, authenticated: bool) -> None: ...
-    def command(self, name: str, args: dict[str, Any]) -> concurrent.futures.Future: ...
+    def submit(self, cmd: m.Command) -> concurrent.futures.Future: ...
     def open_presence(self) -> Any: ...
     def status_text(self) -> str: ...
 
@@ -242,9 +245,9 @@ class Viewer:
             h["takeover"] = g.add_button("Take over", color="orange")
             h["abort"] = g.add_button("Abort trial", color="red")
         with g.add_folder("Hand back"):
-            h["error_type"] = g.add_dropdown("Error type", ("A", "T", "I", "M"), initial_value="A")
+            h["error_type"] = g.add_dropdown("Error type", ERROR_TYPES, initial_value=ERROR_TYPES[0])
             h["note"] = g.add_text("Note", "")
-            h["choice"] = g.add_dropdown("Then", ("retry", "skip", "end"), initial_value="retry")
+            h["choice"] = g.add_dropdown("Then", m.HANDBACK_CHOICES, initial_value=m.HANDBACK_CHOICES[0])
             h["handback"] = g.add_button("Hand back")
 
         @h["token"].on_update
@@ -262,39 +265,31 @@ class Viewer:
             self.hooks.pause_now(f"viser:{client.client_id}", panel.authorized)
             client.add_notification("Paused", "Robot holding (acknowledged).", color="red", auto_close_seconds=5.0)
 
-        def control(name: str, args: Callable[[], dict[str, Any]]) -> Callable[[Any], None]:
+        def control(build: Callable[[str], m.Command]) -> Callable[[Any], None]:
             def on_click(_event: Any) -> None:
                 if not panel.authorized:  # re-checked here: disabled buttons still fire
                     client.add_notification("Not allowed", "Type the operator token first.", color="yellow")
                     return
-                fut = self.hooks.command(name, args())
+                cmd = build(f"viser:{client.client_id}")
+                fut = self.hooks.submit(cmd)
 
                 def done(f: concurrent.futures.Future) -> None:
                     exc = f.exception()
                     if exc is None:
-                        client.add_notification(name.title(), "Done.", color="green", auto_close_seconds=3.0)
+                        client.add_notification(cmd.name.title(), "Done.", color="green", auto_close_seconds=3.0)
                     else:
-                        client.add_notification(f"{name.title()} refused", str(exc), color="yellow")
+                        client.add_notification(f"{cmd.name.title()} refused", str(exc), color="yellow")
 
                 fut.add_done_callback(done)
 
             return on_click
 
-        h["approve"].on_click(control("approve", lambda: {"plan_hash": self.shown_plan_hash, "operator": f"viser:{client.client_id}"}))
-        h["resume"].on_click(control("resume", lambda: {"operator": f"viser:{client.client_id}"}))
-        h["takeover"].on_click(control("takeover", lambda: {"operator": f"viser:{client.client_id}"}))
-        h["abort"].on_click(control("abort", lambda: {"operator": f"viser:{client.client_id}"}))
-        h["handback"].on_click(
-            control(
-                "handback",
-                lambda: {
-                    "operator": f"viser:{client.client_id}",
-                    "error_type": str(h["error_type"].value),
-                    "note": str(h["note"].value)[:500],
-                    "choice": str(h["choice"].value),
-                },
-            )
-        )
+        h["approve"].on_click(control(lambda who: m.Approve(self.shown_plan_hash, who)))
+        h["resume"].on_click(control(m.Resume))
+        h["takeover"].on_click(control(m.TakeOver))
+        h["abort"].on_click(control(m.Abort))
+        h["handback"].on_click(control(lambda who: m.HandBack(
+            who, str(h["error_type"].value), str(h["note"].value)[:500], str(h["choice"].value))))
 
     def _on_disconnect(self, client: Any) -> None:
         with self._lock:

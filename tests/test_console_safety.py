@@ -6,6 +6,7 @@ import time
 from contextlib import contextmanager
 
 from console.store import EventStore
+from core.control import machine as m
 from tests.console_fakes import FakeRun
 from tests.test_api import AUTH, TOKEN, make_client, wait_for
 
@@ -196,10 +197,10 @@ class _Hooks:
     def pause_now(self, source, authenticated):
         self.calls.append(("pause", authenticated))
 
-    def command(self, name, args):
+    def submit(self, cmd):
         import concurrent.futures
 
-        self.calls.append((name, args))
+        self.calls.append(cmd)
         f = concurrent.futures.Future()
         f.set_result({"ok": True})
         return f
@@ -240,7 +241,11 @@ def test_viser_clicks_without_the_token_only_pause():
     for f in token.updates:
         f(None)
     _click(client, "Approve plan")
-    assert hooks.calls[-1] == ("approve", {"plan_hash": "ab" * 32, "operator": "viser:7"})
+    assert hooks.calls[-1] == m.Approve("ab" * 32, "viser:7")
+    choice = client.gui.handles["Then"]
+    choice.value = "skip"
+    _click(client, "Hand back")
+    assert hooks.calls[-1] == m.HandBack("viser:7", "A", "", "skip")
     _click(client, "PAUSE (robot holds)")
     assert hooks.calls[-1] == ("pause", True)
     v._on_disconnect(client)

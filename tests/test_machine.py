@@ -160,3 +160,58 @@ def test_take_over_while_paused_and_hand_back():
     p2, _ = m.apply(t, Pause("console"), 3.0)
     back, _ = m.apply(p2, Resume("bob"), 4.0)
     assert back.phase is Phase.TAKEN_OVER
+
+
+def _states_of_every_phase() -> list[MachineState]:
+    """One state per phase, PAUSED once per phase it can interrupt, TAKEN_OVER and FAILED
+    with the subtask they interrupted."""
+    base = at(Phase.INSERTION)
+    out = []
+    for p in Phase:
+        if p is Phase.PAUSED:
+            out += [replace(base, phase=p, interrupted=q, pause_source="console")
+                    for q in Phase if q is not Phase.PAUSED and q not in m.TERMINAL]
+        elif p in (Phase.TAKEN_OVER, Phase.FAILED):
+            out.append(replace(base, phase=p, failed_phase=Phase.INSERTION))
+        else:
+            out.append(replace(base, phase=p))
+    return out
+
+
+def _valid(cls, s: MachineState) -> list:
+    """Well-formed commands of one class (every hand-back choice)."""
+    if cls is Approve:
+        return [Approve(s.plan_hash, "ann")]
+    if cls is Pause:
+        return [Pause("console")]
+    if cls is HandBack:
+        return [HandBack("ann", "I", "", c) for c in m.HANDBACK_CHOICES]
+    return [cls("ann")]
+
+
+@pytest.mark.parametrize("s", _states_of_every_phase(),
+                         ids=lambda s: f"{s.phase.value}-{s.interrupted.value if s.interrupted else ''}")
+def test_apply_refuses_exactly_the_commands_allowed_leaves_out(s):
+    ok = m.allowed(s)
+    assert m.allowed_names(s) == tuple(c.name for c in m.COMMANDS if c in ok)
+    for cls in m.COMMANDS:
+        for cmd in _valid(cls, s):
+            if cls in ok:
+                s2, evs = m.apply(s, cmd, 9.0)
+                assert evs and all(e.kind != "transition" or Phase(e.data["to"]) in m.TRANSITIONS[s.phase]
+                                   for e in evs)
+            else:
+                with pytest.raises(InvalidCommand):
+                    m.apply(s, cmd, 9.0)
+
+
+def test_allowed_by_phase():
+    names = {(s.phase, s.interrupted): set(m.allowed_names(s)) for s in _states_of_every_phase()}
+    assert names[(Phase.AWAITING_APPROVAL, None)] == {"approve", "pause", "takeover", "abort"}
+    assert names[(Phase.INSERTION, None)] == {"pause", "takeover", "abort"}
+    assert names[(Phase.TAKEN_OVER, None)] == {"handback", "pause", "abort"}
+    assert names[(Phase.PAUSED, Phase.INSERTION)] == {"resume", "takeover", "abort"}
+    assert names[(Phase.PAUSED, Phase.TAKEN_OVER)] == {"resume", "abort"}  # no second take-over
+    assert names[(Phase.DONE, None)] == names[(Phase.ABORTED, None)] == set()
+    with pytest.raises(InvalidCommand, match="unknown"):
+        m.apply(at(Phase.INSERTION), "pause", 1.0)

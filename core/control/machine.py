@@ -17,6 +17,8 @@ needle is handed back for suture i + 1). Around the cycle::
 
 The machine is pure: :func:`apply` maps (state, command, time) to (new state, events) and
 raises :class:`InvalidCommand` (changing nothing) for a command the state does not accept.
+:func:`allowed` is the one place that says which commands a state accepts: ``apply`` refuses
+exactly the others (and a command whose arguments are wrong), and the console shows it.
 No motion is allowed unless :func:`may_move` holds: an active phase whose suture was approved
 against the current plan hash.
 """
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from enum import Enum
+from typing import ClassVar
 
 from core.events import ERROR_TYPES, Event, event
 
@@ -98,27 +101,32 @@ class InvalidCommand(Exception):
 
 @dataclass(frozen=True)
 class Approve:
+    name: ClassVar[str] = "approve"
     plan_hash: str
     operator: str
 
 
 @dataclass(frozen=True)
 class Pause:
+    name: ClassVar[str] = "pause"
     source: str  # 'console', 'watchdog', an operator name ...
 
 
 @dataclass(frozen=True)
 class Resume:
+    name: ClassVar[str] = "resume"
     operator: str
 
 
 @dataclass(frozen=True)
 class TakeOver:
+    name: ClassVar[str] = "takeover"
     operator: str
 
 
 @dataclass(frozen=True)
 class HandBack:
+    name: ClassVar[str] = "handback"
     operator: str
     error_type: str  # 'A', 'T', 'I', 'M' or '' (none)
     note: str
@@ -127,10 +135,12 @@ class HandBack:
 
 @dataclass(frozen=True)
 class Abort:
+    name: ClassVar[str] = "abort"
     operator: str
 
 
 Command = Approve | Pause | Resume | TakeOver | HandBack | Abort
+COMMANDS: tuple[type[Command], ...] = (Approve, Pause, Resume, TakeOver, HandBack, Abort)
 
 
 @dataclass(frozen=True)
@@ -155,6 +165,46 @@ class MachineState:
 def may_move(s: MachineState) -> bool:
     """Motion is allowed only in a subtask of a suture approved against the current plan."""
     return s.phase in ACTIVE and s.approved == (s.plan_hash, s.suture) and bool(s.plan_hash)
+
+
+def allowed(s: MachineState) -> frozenset[type[Command]]:
+    """The commands ``s`` accepts (with valid arguments); :func:`apply` refuses all others."""
+    if s.terminal:
+        return frozenset()
+    here = s.interrupted if s.phase is Phase.PAUSED else s.phase
+    ok: set[type[Command]] = {Abort}
+    if s.phase is not Phase.PAUSED:
+        ok.add(Pause)
+    if s.phase is Phase.AWAITING_APPROVAL:
+        ok.add(Approve)
+    if s.phase is Phase.PAUSED and s.interrupted is not None:
+        ok.add(Resume)
+    if Phase.TAKEN_OVER in TRANSITIONS[s.phase] and here is not Phase.TAKEN_OVER:
+        ok.add(TakeOver)
+    if s.phase is Phase.TAKEN_OVER and s.failed_phase is not None:
+        ok.add(HandBack)
+    return frozenset(ok)
+
+
+def allowed_names(s: MachineState) -> tuple[str, ...]:
+    """:func:`allowed` as command names, in :data:`COMMANDS` order (for people and the API)."""
+    ok = allowed(s)
+    return tuple(c.name for c in COMMANDS if c in ok)
+
+
+def _refusal(s: MachineState, cmd: Command) -> str:
+    """Why ``s`` does not accept ``cmd`` (a command not in :func:`allowed`)."""
+    if s.terminal:
+        return f"the run has ended ({s.phase.value}); {cmd.name} refused"
+    if isinstance(cmd, Pause):
+        return f"already paused (by {s.pause_source})"
+    if isinstance(cmd, Approve):
+        return f"nothing awaits approval: the run is {s.phase.value}"
+    if isinstance(cmd, Resume):
+        return f"resume needs PAUSED, the run is {s.phase.value}"
+    if isinstance(cmd, HandBack):
+        return f"hand-back needs TAKEN_OVER, the run is {s.phase.value}"
+    return f"{cmd.name} is not possible from {s.phase.value}"
 
 
 def first_phase(suture: int) -> Phase:
@@ -225,8 +275,10 @@ def end(s: MachineState, t_s: float, reason: str) -> tuple[MachineState, list[Ev
 
 def apply(s: MachineState, cmd: Command, t_s: float) -> tuple[MachineState, list[Event]]:
     """Apply an operator command; raises :class:`InvalidCommand` and changes nothing if refused."""
-    if s.terminal:
-        raise InvalidCommand(f"the run has ended ({s.phase.value}); {type(cmd).__name__} refused")
+    if not isinstance(cmd, COMMANDS):
+        raise InvalidCommand(f"unknown command {cmd!r}")
+    if type(cmd) not in allowed(s):
+        raise InvalidCommand(_refusal(s, cmd))
     if isinstance(cmd, Pause):
         return _pause(s, cmd, t_s)
     if isinstance(cmd, Abort):
@@ -238,14 +290,10 @@ def apply(s: MachineState, cmd: Command, t_s: float) -> tuple[MachineState, list
         return _resume(s, cmd, t_s)
     if isinstance(cmd, TakeOver):
         return _take_over(s, cmd, t_s)
-    if isinstance(cmd, HandBack):
-        return _hand_back(s, cmd, t_s)
-    raise InvalidCommand(f"unknown command {cmd!r}")
+    return _hand_back(s, cmd, t_s)
 
 
 def _pause(s: MachineState, cmd: Pause, t_s: float) -> tuple[MachineState, list[Event]]:
-    if s.phase is Phase.PAUSED:
-        raise InvalidCommand(f"already paused (by {s.pause_source})")
     interrupted = s.phase
     s2, ev = transition(replace(s, interrupted=interrupted, pause_source=cmd.source),
                         Phase.PAUSED, t_s, f"pause by {cmd.source}")
@@ -253,8 +301,7 @@ def _pause(s: MachineState, cmd: Pause, t_s: float) -> tuple[MachineState, list[
 
 
 def _resume(s: MachineState, cmd: Resume, t_s: float) -> tuple[MachineState, list[Event]]:
-    if s.phase is not Phase.PAUSED or s.interrupted is None:
-        raise InvalidCommand(f"resume needs PAUSED, the run is {s.phase.value}")
+    assert s.interrupted is not None  # allowed() admits Resume only then
     to = s.interrupted
     if s.pause_source == "watchdog" and to in ACTIVE:
         # A watchdog hold means the operator lost sight of the robot: approve again.
@@ -266,8 +313,6 @@ def _resume(s: MachineState, cmd: Resume, t_s: float) -> tuple[MachineState, lis
 
 
 def _approve(s: MachineState, cmd: Approve, t_s: float) -> tuple[MachineState, list[Event]]:
-    if s.phase is not Phase.AWAITING_APPROVAL:
-        raise InvalidCommand(f"nothing awaits approval: the run is {s.phase.value}")
     if cmd.plan_hash != s.plan_hash:
         raise InvalidCommand(
             f"approval for plan {cmd.plan_hash!r} but the current plan is {s.plan_hash!r}"
@@ -282,8 +327,6 @@ def _approve(s: MachineState, cmd: Approve, t_s: float) -> tuple[MachineState, l
 
 def _take_over(s: MachineState, cmd: TakeOver, t_s: float) -> tuple[MachineState, list[Event]]:
     here = s.interrupted if s.phase is Phase.PAUSED else s.phase
-    if Phase.TAKEN_OVER not in TRANSITIONS[s.phase] or here is Phase.TAKEN_OVER:
-        raise InvalidCommand(f"take-over is not possible from {s.phase.value}")
     failed = s.failed_phase if here is Phase.FAILED else here
     if failed not in ACTIVE:  # taken over while waiting: hand back into the pending subtask
         failed = s.resume_phase
@@ -294,8 +337,6 @@ def _take_over(s: MachineState, cmd: TakeOver, t_s: float) -> tuple[MachineState
 
 
 def _hand_back(s: MachineState, cmd: HandBack, t_s: float) -> tuple[MachineState, list[Event]]:
-    if s.phase is not Phase.TAKEN_OVER or s.failed_phase is None:
-        raise InvalidCommand(f"hand-back needs TAKEN_OVER, the run is {s.phase.value}")
     if cmd.choice not in HANDBACK_CHOICES:
         raise InvalidCommand(f"choice must be one of {HANDBACK_CHOICES}, got {cmd.choice!r}")
     if cmd.error_type not in ERROR_TYPES + ("",):
@@ -306,6 +347,7 @@ def _hand_back(s: MachineState, cmd: HandBack, t_s: float) -> tuple[MachineState
         s2, ev = transition(s, Phase.ABORTED, t_s, f"ended by {cmd.operator} after take-over")
         return s2, [hb, ev]
     failed = s.failed_phase
+    assert failed is not None  # allowed() admits HandBack only then
     s1 = s
     if cmd.choice == "retry":
         resume_to = failed
