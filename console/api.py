@@ -217,7 +217,7 @@ async def events(
 async def log_verify(session: SessionDep) -> dict[str, Any]:
     v = await asyncio.to_thread(session.store.verify)
     return {"ok": v.ok, "records": v.records, "head_hash": v.head_hash,
-            "first_bad_seq": v.first_bad_seq, "reason": v.reason}
+            "first_bad_seq": v.first_bad_seq, "reason": v.reason, "checkpoints": v.checkpoints}
 
 
 @router.get("/metrics", summary="Table I metrics: this run and all runs in the log")

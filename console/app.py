@@ -51,6 +51,7 @@ class RunBundle:
 class ConsoleConfig:
     db_path: Path
     token: str
+    key_path: Path | None = None  # the event log's key file (None: console.store.default_key_path)
     scenario: Any = None  # core.scenario.Scenario; None = defaults
     viser_host: str = "127.0.0.1"
     viser_port: int | None = 8080  # None: no 3D view (API tests)
@@ -257,7 +258,7 @@ def create_app(config: ConsoleConfig) -> FastAPI:
         # the log writes that acknowledge a pause behind a long step.
         asyncio.get_running_loop().set_default_executor(
             concurrent.futures.ThreadPoolExecutor(16, thread_name_prefix="stitch-worker"))
-        store = EventStore(config.db_path)
+        store = EventStore(config.db_path, key_path=config.key_path)
         bundle = await asyncio.to_thread(config.build_run or _default_build_run, config)
         session = Session(
             store, bundle.run, presence_timeout_s=config.presence_timeout_s,

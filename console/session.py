@@ -41,7 +41,7 @@ from typing import Any, Callable, ClassVar, Protocol
 
 import numpy as np
 
-from console.store import EventStore, Record
+from console.store import EventStore, Record, StoreError
 from core.control import machine as m
 from core.control.machine import Phase
 from core.robot import StaleData
@@ -248,6 +248,7 @@ class Session:
         self.hold_reason = ""
         self.last_reason = ""  # why the run is where it is (the last transition's reason)
         self.error = ""  # set once the controller failed: the robot holds for good
+        self.log_problem = ""  # set at start if the event log does not verify: it holds
         self.last_seq = 0
 
     # -- life cycle ------------------------------------------------------------------------
@@ -256,7 +257,26 @@ class Session:
         """Bind to the running loop, recover an interrupted run, take the first snapshot."""
         self._loop = asyncio.get_running_loop()
         self._snapshot = await asyncio.to_thread(self._locked, self.run.status)
-        previous = await asyncio.to_thread(self._interrupted_run)
+        previous = None
+        try:
+            v = await asyncio.to_thread(self.store.verify)
+            if not v.ok:
+                self.log_problem = f"the event log does not verify: {v.describe()}"
+            else:
+                previous = await asyncio.to_thread(self._interrupted_run)
+        except StoreError as exc:
+            self.log_problem = f"the event log cannot be read: {exc}"
+        if self.log_problem:
+            # Nothing moves on a log that cannot be trusted: hold, say why, take only pauses.
+            log.error("%s; the robot holds", self.log_problem)
+            self.pause_now("log")
+            self.hold_reason = "event log does not verify"
+            self._queue.put_nowait(_Pending(m.Pause("log"), None))
+            try:
+                await self._log("console.run_start", {"recovered_from": None, "log_problem": self.log_problem})
+            except StoreError:
+                log.exception("cannot log the start")
+            return
         await self._log("console.run_start", {"recovered_from": previous})
         if previous is not None:
             # The server died mid-trial: come back holding; only a fresh approval moves.
@@ -265,12 +285,13 @@ class Session:
                              extra={"previous_run": previous})
 
     def _interrupted_run(self) -> str | None:
-        """The last run in the log if it had been approved to move and never ended."""
+        """The last run in the log if it never ended and had been approved to move, or was
+        itself a recovery (killed again before a new approval: it still holds)."""
         last = self.store.last()
         if last is None:
             return None
         kinds = {r.kind for r in self.store.records(run_id=last.run_id)}
-        if "trial_end" in kinds or "approval" not in kinds:
+        if "trial_end" in kinds or not kinds & {"approval", "console.recovered"}:
             return None
         return last.run_id
 
@@ -369,7 +390,7 @@ class Session:
     def _may_step(self) -> bool:
         """Tick the run unless it waits for a person (approval, pause, failure, take-over);
         an ended run is ticked until it has closed its trial (``trial_end``)."""
-        if self.error:
+        if self.error or self.log_problem:
             return False
         if self.terminal:
             return not getattr(self.run, "finished", True)
@@ -487,6 +508,9 @@ class Session:
         if self.error:
             raise CommandRejected("controller_failed", f"the controller failed ({self.error}); "
                                   "the robot holds: restart the console", 409)
+        if self.log_problem:
+            raise CommandRejected("log_unverified", f"{self.log_problem}; the robot holds: "
+                                  "start the console on a log that verifies", 409)
         if isinstance(cmd, SetSpeed):
             if self._set_speed is None:
                 raise CommandRejected("unsupported", "this run has no adjustable pace", 409)
@@ -565,7 +589,7 @@ class Session:
         s = self._live if self._live is not None else self._snapshot
         state = self._live_machine
         phase = state.phase.value
-        allowed = [] if self.error else list(m.allowed_names(state))
+        allowed = [] if self.error or self.log_problem else list(m.allowed_names(state))
         if "pause" not in allowed:
             allowed.append("pause")  # the console holds at any time (not a machine command then)
         return {
@@ -579,6 +603,7 @@ class Session:
             "hold_reason": self.hold_reason or _get(s, "pause_source", "") or "",
             "reason": self.last_reason,
             "error": self.error,
+            "log_problem": self.log_problem,
             "plan": jsonable(plan_world(s, self.T_world_left)),
             "needle": jsonable(needle_world(s, self.T_world_left)),
             "robot": jsonable(_get(s, "robot", {}) or {}),

@@ -7,3 +7,13 @@ from hypothesis import settings
 settings.register_profile("ci", derandomize=True, deadline=None)
 if os.environ.get("CI", "").lower() == "true":
     settings.load_profile("ci")
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _log_key(tmp_path_factory, monkeypatch):
+    """Each test's event logs use a key of its own (never the user's ~/.config/stitch one);
+    consoles started as processes inherit it through the environment."""
+    monkeypatch.setenv("STITCH_LOG_KEY", str(tmp_path_factory.mktemp("key") / "log.key"))

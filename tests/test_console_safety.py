@@ -470,3 +470,33 @@ def test_a_command_meeting_stale_data_holds_and_is_refused(tmp_path):
         s = wait_for(c, lambda s: s["paused"])
         assert "stale robot data" in s["hold_reason"] and not s["error"]
         assert run.held and run.motions == []
+
+
+def test_the_console_holds_on_a_log_that_does_not_verify(tmp_path):
+    """A tampered log (or a damaged row): the console starts, says why, holds, takes pauses
+    only; nothing moves and nothing plans."""
+    import sqlite3
+
+    for tamper in ("UPDATE events SET kind='forged' WHERE seq=1",
+                   "UPDATE events SET data='{broken' WHERE seq=2",
+                   "DELETE FROM events WHERE seq=(SELECT MAX(seq) FROM events)"):
+        db = tmp_path / "log.db"
+        for f in tmp_path.glob("log.db*"):
+            f.unlink()
+        s = EventStore(db)
+        for i in range(3):
+            s.append("old-run", "console.run_start", {"i": i}, 0.0)
+        s.close()
+        con = sqlite3.connect(db)
+        con.executescript("DROP TRIGGER events_no_update; DROP TRIGGER events_no_delete; " + tamper)
+        con.close()
+        with started(tmp_path) as (c, run):
+            s = wait_for(c, lambda s: s["phase"] == "PAUSED")
+            assert "does not verify" in s["log_problem"] and s["allowed"] == ["pause"], s
+            assert s["hold_reason"] == "event log does not verify" and run.held
+            r = c.post("/api/resume", headers=AUTH)
+            assert r.status_code == 409 and r.json()["detail"]["error"] == "log_unverified"
+            assert c.post("/api/pause").status_code == 200
+            time.sleep(0.3)
+            assert c.get("/api/status").json()["phase"] == "PAUSED" and run.motions == []
+            assert not c.get("/api/log/verify").json()["ok"]

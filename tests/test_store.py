@@ -50,35 +50,179 @@ def test_update_and_delete_are_refused(store):
 
 
 def _tamper(path, sql: str) -> None:
+    """What someone with write access to the database file can do: drop the triggers."""
     db = sqlite3.connect(path)
     db.executescript(
-        "DROP TRIGGER events_no_update; DROP TRIGGER events_no_delete;" + sql
+        "DROP TRIGGER events_no_update; DROP TRIGGER events_no_delete; "
+        "DROP TRIGGER events_append_only;" + sql
     )
     db.close()
 
 
-def test_edit_is_detected(store):
-    _fill(store)
-    _tamper(store.path, "UPDATE events SET data='{\"i\":99,\"phase\":\"insert\"}' WHERE seq=3;")
-    v = store.verify()
-    assert not v.ok and v.first_bad_seq == 3 and "content" in v.reason
+def _recompute(path, key: bytes | None) -> None:
+    """Rewrite every hash from the first record on, as a forger would (with a guessed key,
+    or plain sha256 as the chain was before it was keyed)."""
+    import hashlib
+    import hmac as hmac_
+
+    from console.store import _canonical
+
+    db = sqlite3.connect(path)
+    prev = GENESIS_HASH
+    for seq, run_id, t_wall, t_s, kind, data in db.execute(
+            "SELECT seq, run_id, t_wall, t_s, kind, data FROM events ORDER BY seq").fetchall():
+        body = _canonical({"seq": seq, "run_id": run_id, "t_wall": repr(float(t_wall)),
+                           "t_s": repr(float(t_s)), "kind": kind, "data": data, "prev_hash": prev}).encode()
+        h = (hmac_.new(key, body, hashlib.sha256) if key else hashlib.sha256(body)).hexdigest()
+        db.execute("UPDATE events SET prev_hash=?, hash=? WHERE seq=?", (prev, h, seq))
+        prev = h
+    db.commit()
+    db.close()
 
 
-def test_deletion_is_detected(store):
-    _fill(store)
-    _tamper(store.path, "DELETE FROM events WHERE seq=2;")
-    v = store.verify()
-    assert not v.ok and v.first_bad_seq == 3
+def test_insert_or_replace_is_refused_with_the_triggers_in_place(store):
+    _fill(store, 3)
+    db = sqlite3.connect(store.path)
+    row = db.execute("SELECT * FROM events WHERE seq=2").fetchone()
+    forged = (row[0], row[1], row[2], row[3], "forged", *row[5:])
+    for sql in ("INSERT OR REPLACE INTO events VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                "REPLACE INTO events VALUES (?, ?, ?, ?, ?, ?, ?, ?)"):
+        with pytest.raises(sqlite3.IntegrityError, match="append-only"):
+            db.execute(sql, forged)
+    with pytest.raises(sqlite3.IntegrityError, match="append-only"):  # not the next seq
+        db.execute("INSERT INTO events VALUES (?, ?, ?, ?, ?, ?, ?, ?)", (9, *forged[1:7], "x" * 64))
+    db.close()
+    assert [r.kind for r in store.records()] == ["phase"] * 3 and store.verify().ok
 
 
-def test_cut_tail_detected_only_against_exported_head(store):
-    recs = _fill(store)
-    head = store.head_hash()
-    _tamper(store.path, "DELETE FROM events WHERE seq=5;")
-    assert store.verify().ok  # a cut tail alone looks like a shorter log
-    v = store.verify(expected_head=head)
-    assert not v.ok and "cut tail" in v.reason
-    assert store.verify(expected_head=recs[2].hash).ok
+# Each way of rewriting history, done to a log of 5 records: the first bad seq it must name.
+TAMPER = {
+    "edit": (lambda p: _tamper(p, "UPDATE events SET data='{\"i\":99,\"phase\":\"insert\"}' WHERE seq=3;"), 3),
+    "edit_and_recompute_sha256": (lambda p: (_tamper(p, "UPDATE events SET kind='forged' WHERE seq=2;"),
+                                             _recompute(p, None)), 1),
+    "edit_and_recompute_guessed_key": (lambda p: (_tamper(p, "UPDATE events SET kind='forged' WHERE seq=2;"),
+                                                  _recompute(p, b"0" * 32)), 1),
+    "delete_last_row": (lambda p: _tamper(p, "DELETE FROM events WHERE seq=5;"), 5),
+    "delete_last_three": (lambda p: _tamper(p, "DELETE FROM events WHERE seq>=3;"), 3),
+    "delete_middle": (lambda p: _tamper(p, "DELETE FROM events WHERE seq=2;"), 2),
+    "delete_and_renumber": (lambda p: (_tamper(p, "DELETE FROM events WHERE seq=2; "
+                                                  "UPDATE events SET seq=seq-1 WHERE seq>2;"),
+                                       _recompute(p, None)), 1),
+    "insert_or_replace": (lambda p: _tamper(p, "INSERT OR REPLACE INTO events SELECT seq, run_id, t_wall, "
+                                               "t_s, 'forged', data, prev_hash, hash FROM events WHERE seq=4;"), 4),
+    "reorder": (lambda p: _tamper(p, "UPDATE events SET seq=100 WHERE seq=2; UPDATE events SET seq=2 "
+                                     "WHERE seq=3; UPDATE events SET seq=3 WHERE seq=100;"), 2),
+}
+
+
+@pytest.mark.parametrize("how", sorted(TAMPER))
+def test_plain_log_verify_detects_every_rewrite(tmp_path, capsys, how):
+    from console.cli import main
+
+    db = tmp_path / "log.db"
+    s = EventStore(db)
+    _fill(s)
+    s.close()
+    assert main(["log", "verify", "--db", str(db)]) == 0
+    capsys.readouterr()
+    tamper, first_bad = TAMPER[how]
+    tamper(db)
+    assert main(["log", "verify", "--db", str(db)]) == 1
+    out = capsys.readouterr().out
+    assert f"BROKEN at seq {first_bad}:" in out, out
+
+
+def test_a_damaged_row_is_a_clear_error_not_a_traceback(tmp_path, capsys):
+    from console.cli import main
+
+    db = tmp_path / "log.db"
+    s = EventStore(db)
+    _fill(s, 3)
+    s.close()
+    _tamper(db, "UPDATE events SET data='{not json' WHERE seq=2; UPDATE events SET t_wall='noon' WHERE seq=3;")
+    s = EventStore(db)
+    with pytest.raises(StoreError, match="record 2 is damaged"):
+        s.records()
+    v = s.verify()
+    assert not v.ok and v.first_bad_seq == 2
+    s.close()
+    assert main(["log", "verify", "--db", str(db)]) == 1
+    assert "BROKEN at seq 2" in capsys.readouterr().out
+
+
+def test_the_key_is_a_private_file_made_once(tmp_path):
+    import os
+
+    from console.store import default_key_path, load_key
+
+    key_file = default_key_path()  # the test's own (conftest): never the user's
+    a = EventStore(tmp_path / "a.db")
+    assert key_file.is_file() and (key_file.stat().st_mode & 0o777) == 0o600
+    k = key_file.read_text()
+    a.close()
+    EventStore(tmp_path / "b.db").close()
+    assert key_file.read_text() == k  # one key per installation, not per log
+    os.chmod(key_file, 0o644)
+    with pytest.raises(StoreError, match="chmod 600"):
+        load_key(key_file)
+    os.chmod(key_file, 0o600)
+
+
+def test_another_key_does_not_verify(tmp_path, capsys):
+    from console.cli import main
+
+    db = tmp_path / "log.db"
+    s = EventStore(db)
+    _fill(s, 2)
+    s.close()
+    other = tmp_path / "other.key"
+    EventStore(tmp_path / "x.db", key_path=other).close()
+    assert main(["log", "verify", "--db", str(db), "--key", str(other)]) == 1
+    assert "another key" in capsys.readouterr().out
+    assert main(["log", "verify", "--db", str(db), "--key", str(tmp_path / "none.key")]) == 2
+
+
+def test_a_torn_checkpoint_line_after_a_crash_is_ignored(store):
+    _fill(store, 2)
+    with open(store.heads_path, "a") as f:
+        f.write('{"seq": 3, "head": "ab')  # killed mid-write: record 3 was never acknowledged
+    assert store.verify().ok
+    store.close()
+    again = EventStore(store.path)
+    again.append("run-1", "phase", {}, 1.0)
+    v = again.verify()
+    assert v.ok and v.records == 3 and v.checkpoints == 3
+    again.close()
+
+
+def test_export_verifies_offline_and_detects_edits(tmp_path, capsys):
+    import json as json_
+
+    from console.cli import main
+
+    db, out = tmp_path / "log.db", tmp_path / "out" / "run.jsonl"
+    s = EventStore(db)
+    recs = _fill(s)
+    s.close()
+    assert main(["log", "export", "--db", str(db), "--out", str(out)]) == 0
+    capsys.readouterr()
+    db.unlink()  # offline: the database is gone
+    assert main(["log", "verify", "--export", str(out)]) == 0
+    assert "ok: 5 records" in capsys.readouterr().out
+    lines = out.read_text().splitlines()
+    head = json_.loads(lines[-1])
+    assert head["type"] == "head" and head["seq"] == 5 and head["head"] == recs[-1].hash
+    cases = {
+        "cut": lines[:-2] + lines[-1:],  # last record dropped, head kept
+        "no_head": lines[:-1],
+        "edit": lines[:2] + [lines[2].replace('"i\\":1', '"i\\":7')] + lines[3:],
+    }
+    assert cases["edit"] != lines
+    for name, body in cases.items():
+        bad = tmp_path / f"{name}.jsonl"
+        bad.write_text("\n".join(body) + "\n")
+        assert main(["log", "verify", "--export", str(bad)]) == 1, name
+        capsys.readouterr()
 
 
 def test_non_finite_values_are_rejected_and_nothing_written(store):
@@ -121,18 +265,3 @@ def test_log_verify_command(tmp_path, capsys):
     assert main(["log", "verify", "--db", str(db), "--json", str(out)]) == 1
     got = json.loads(out.read_text())
     assert got["ok"] is False and got["first_bad_seq"] == 4 and got["records"] == 3
-
-
-def test_log_verify_command_detects_a_cut_tail_with_the_head(tmp_path, capsys):
-    from console.cli import main
-
-    db = tmp_path / "log.db"
-    s = EventStore(db)
-    _fill(s)
-    head = s.head_hash()
-    s.close()
-    _tamper(db, "DELETE FROM events WHERE seq=5;")
-    assert main(["log", "verify", "--db", str(db)]) == 0
-    capsys.readouterr()
-    assert main(["log", "verify", "--db", str(db), "--head", head]) == 1
-    assert "cut tail" in capsys.readouterr().out
