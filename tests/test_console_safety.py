@@ -6,6 +6,7 @@ import time
 from contextlib import contextmanager
 
 from console.store import EventStore
+from core.control import machine as m
 from tests.console_fakes import FakeRun
 from tests.test_api import AUTH, TOKEN, make_client, wait_for
 
@@ -196,10 +197,10 @@ class _Hooks:
     def pause_now(self, source, authenticated):
         self.calls.append(("pause", authenticated))
 
-    def command(self, name, args):
+    def submit(self, cmd):
         import concurrent.futures
 
-        self.calls.append((name, args))
+        self.calls.append(cmd)
         f = concurrent.futures.Future()
         f.set_result({"ok": True})
         return f
@@ -240,7 +241,11 @@ def test_viser_clicks_without_the_token_only_pause():
     for f in token.updates:
         f(None)
     _click(client, "Approve plan")
-    assert hooks.calls[-1] == ("approve", {"plan_hash": "ab" * 32, "operator": "viser:7"})
+    assert hooks.calls[-1] == m.Approve("ab" * 32, "viser:7")
+    choice = client.gui.handles["Then"]
+    choice.value = "skip"
+    _click(client, "Hand back")
+    assert hooks.calls[-1] == m.HandBack("viser:7", "A", "", "skip")
     _click(client, "PAUSE (robot holds)")
     assert hooks.calls[-1] == ("pause", True)
     v._on_disconnect(client)
@@ -465,3 +470,33 @@ def test_a_command_meeting_stale_data_holds_and_is_refused(tmp_path):
         s = wait_for(c, lambda s: s["paused"])
         assert "stale robot data" in s["hold_reason"] and not s["error"]
         assert run.held and run.motions == []
+
+
+def test_the_console_holds_on_a_log_that_does_not_verify(tmp_path):
+    """A tampered log (or a damaged row): the console starts, says why, holds, takes pauses
+    only; nothing moves and nothing plans."""
+    import sqlite3
+
+    for tamper in ("UPDATE events SET kind='forged' WHERE seq=1",
+                   "UPDATE events SET data='{broken' WHERE seq=2",
+                   "DELETE FROM events WHERE seq=(SELECT MAX(seq) FROM events)"):
+        db = tmp_path / "log.db"
+        for f in tmp_path.glob("log.db*"):
+            f.unlink()
+        s = EventStore(db)
+        for i in range(3):
+            s.append("old-run", "console.run_start", {"i": i}, 0.0)
+        s.close()
+        con = sqlite3.connect(db)
+        con.executescript("DROP TRIGGER events_no_update; DROP TRIGGER events_no_delete; " + tamper)
+        con.close()
+        with started(tmp_path) as (c, run):
+            s = wait_for(c, lambda s: s["phase"] == "PAUSED")
+            assert "does not verify" in s["log_problem"] and s["allowed"] == ["pause"], s
+            assert s["hold_reason"] == "event log does not verify" and run.held
+            r = c.post("/api/resume", headers=AUTH)
+            assert r.status_code == 409 and r.json()["detail"]["error"] == "log_unverified"
+            assert c.post("/api/pause").status_code == 200
+            time.sleep(0.3)
+            assert c.get("/api/status").json()["phase"] == "PAUSED" and run.motions == []
+            assert not c.get("/api/log/verify").json()["ok"]
