@@ -28,7 +28,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.websockets import WebSocketDisconnect
 
-from console.session import CommandRejected, Request as SessionRequest, Session, SetSpeed
+from console.session import CommandRejected, Request as SessionRequest, SeenApproval, Session, SetSpeed
 from core.control import machine as m
 
 _bearer = HTTPBearer(auto_error=False, description="the operator token printed by `stitch demo`")
@@ -46,9 +46,12 @@ Operator = Annotated[
 
 
 class ApproveRequest(_Body):
-    plan_hash: str = Field(
-        pattern=r"^[0-9a-f]{8,128}$", description="hash of the plan shown to the operator"
+    run_id: str = Field(max_length=64, pattern=r"^[\w.-]+$", description="the run shown (status run_id)")
+    suture: int = Field(ge=1, le=1000, description="the suture shown, 1-based (status suture)")
+    suture_hash: str = Field(
+        pattern=r"^[0-9a-f]{8,128}$", description="that suture's own plan hash (status plan.suture_hash)"
     )
+    status_seq: int = Field(ge=0, le=2**62, description="last_seq of the status the surgeon reviewed")
     operator: Operator = "operator"
 
 
@@ -66,8 +69,9 @@ class HandBackRequest(_Body):
         description="(A)lignment, (T)hread, (I)nsertion or (M)issed grasp"
     )
     note: str = Field("", max_length=500)
-    choice: Literal["retry", "skip", "end"] = Field(
-        description="retry the current step, skip this suture, or end the trial"
+    choice: Literal["retry", "done", "skip", "end"] = Field(
+        description="retry the current step, it was done by hand (go on with the next step), "
+        "skip this suture (not placed), or end the trial"
     )
 
 
@@ -145,11 +149,12 @@ class CommandRoute:
 
 
 COMMAND_ROUTES: tuple[CommandRoute, ...] = (
-    CommandRoute(m.Approve, ApproveRequest, lambda b: m.Approve(b.plan_hash, b.operator),
-                 "approve the displayed plan",
-                 "Only in the approval state; ``plan_hash`` must be that of the plan shown (409 "
-                 "if the plan changed). The approval is committed to the log before any motion "
-                 "it allows."),
+    CommandRoute(SeenApproval, ApproveRequest,
+                 lambda b: SeenApproval(m.Approve(b.suture_hash, b.operator, b.suture), b.run_id, b.status_seq),
+                 "approve the displayed suture",
+                 "Only in the approval state; names the run, the suture, that suture's own plan hash and "
+                 "the status sequence number reviewed (409 if any is stale). The approval is committed "
+                 "to the log before any motion it allows."),
     CommandRoute(m.Resume, OperatorRequest, lambda b: m.Resume(b.operator),
                  "resume after a pause", body_required=False),
     CommandRoute(m.TakeOver, OperatorRequest, lambda b: m.TakeOver(b.operator),

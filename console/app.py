@@ -68,6 +68,15 @@ class _ViewerHooks:
 
     def __init__(self, session: Session, token: str) -> None:
         self.session, self.token = session, token
+        self._shown: tuple[str, int] = ("", -1)  # (run id, status seq) the panel last showed
+
+    def approval(self, operator: str, suture_hash: str, suture: int) -> Any:
+        """The approval of the suture the 3D view shows, naming the status the panel showed."""
+        from console.session import SeenApproval
+        from core.control import machine as m
+
+        run_id, seq = self._shown
+        return SeenApproval(m.Approve(suture_hash, operator, suture), run_id, seq)
 
     def check_token(self, token: str) -> bool:
         import hmac
@@ -85,6 +94,7 @@ class _ViewerHooks:
 
     def status_text(self) -> str:
         s = self.session.status()
+        self._shown = (s["run_id"], int(s["last_seq"]))
         hold = "**HOLDING**" if s["paused"] else ("waiting for approval" if s["awaiting_approval"] else "")
         lines = [
             f"**Suture {s['suture']} of {s['n_sutures']}** · phase `{s['phase']}` {hold}",

@@ -76,7 +76,7 @@ class SceneView:
             self._image_seq = latest.seq
             self._image_version += 1
         K = self._camera.rig.intrinsics
-        plan = None if s.plan is None else s.plan.in_frame(T)
+        plan = None if s.plan is None else s.plan.in_frame(T, "world")
         return ViewFrame(
             grippers=self._grippers(s),
             thread=None if s.world is None else s.world.thread_points_world,
@@ -84,6 +84,7 @@ class SceneView:
             needle_points=None if s.world is None else s.world.needle_points_world,
             needle=self._needle(s),
             plan_hash=s.plan_hash if plan is not None else "",
+            suture_hash=s.suture_hash if plan is not None else "",
             insertion=None if plan is None else plan.insertion,
             extraction=None if plan is None else plan.extraction,
             next_index=s.suture - 1,

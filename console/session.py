@@ -63,7 +63,19 @@ class SetSpeed:
     factor: float
 
 
-Request = m.Command | SetSpeed
+@dataclasses.dataclass(frozen=True)
+class SeenApproval:
+    """An approval with what the surgeon saw: the run, and the status sequence number
+    (``last_seq`` of the status shown). A view from another run, or taken before the
+    current approval wait began (the previous suture, before a take-over), is stale."""
+
+    name: ClassVar[str] = "approve"
+    approve: m.Approve
+    run_id: str
+    status_seq: int
+
+
+Request = m.Command | SetSpeed | SeenApproval
 
 
 class CommandRejected(Exception):
@@ -240,6 +252,7 @@ class Session:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._snapshot: Any = None  # taken by the owner after each step/submit: decisions
         self._machine = m.MachineState()  # the run's machine state with that snapshot
+        self._awaiting_seq = 0  # log seq of the transition into the current approval wait
         self._live: Any = None  # refreshed during steps too: display
         self._live_machine = m.MachineState()
         self._version = 0
@@ -401,6 +414,10 @@ class Session:
 
     async def _after(self, events: list[Any]) -> list[Record]:
         recs = []
+        if any(ev.kind == "transition" and ev.data.get("to") == Phase.AWAITING_APPROVAL.value for ev in events):
+            # an approval must come from a view of this wait: the status shows the new phase
+            # (the run's snapshot) from before these records are logged, so from this seq on
+            self._awaiting_seq = self.last_seq
         for ev in events:
             if ev.kind == "transition":
                 self.last_reason = str(ev.data.get("reason", ""))
@@ -488,6 +505,12 @@ class Session:
         """
         if isinstance(cmd, m.Pause):
             return await self.pause(cmd.source, authenticated=True)
+        if isinstance(cmd, SeenApproval):
+            self._refuse_stale_view(cmd)
+            cmd = cmd.approve
+        elif isinstance(cmd, m.Approve):
+            raise CommandRejected("stale_view", "an approval must name the run and the status "
+                                  "sequence number it approves", 409)
         self._refuse_unless_accepted(cmd, self._machine)
         if isinstance(cmd, _HOLD_FIRST) and self._machine.phase in m.ACTIVE:
             self.pause_now(f"{cmd.name}:{cmd.operator}")
@@ -500,6 +523,15 @@ class Session:
         """:meth:`submit` from another thread (viser's callbacks)."""
         assert self._loop is not None
         return asyncio.run_coroutine_threadsafe(self.submit(cmd), self._loop)
+
+    def _refuse_stale_view(self, seen: SeenApproval) -> None:
+        if seen.run_id != self.run_id:
+            raise CommandRejected("stale_view", f"that view is of run {seen.run_id}, this is run "
+                                  f"{self.run_id}: review the current plan", 409, run_id=self.run_id)
+        if not self._awaiting_seq <= seen.status_seq <= self.last_seq:
+            raise CommandRejected("stale_view", f"that view (#{seen.status_seq}) is older than this "
+                                  f"approval wait (#{self._awaiting_seq}): review the current plan", 409,
+                                  awaiting_since_seq=self._awaiting_seq)
 
     def _refuse_unless_accepted(self, cmd: Request, state: m.MachineState) -> None:
         """Raise :class:`CommandRejected` unless ``cmd`` may be applied to ``state`` now."""
@@ -516,10 +548,10 @@ class Session:
                 raise CommandRejected("unsupported", "this run has no adjustable pace", 409)
             return
         if isinstance(cmd, m.Approve) and state.phase is Phase.AWAITING_APPROVAL \
-                and cmd.plan_hash != state.plan_hash:
+                and (cmd.suture_hash, cmd.suture) != (state.suture_hash, state.suture):
             raise CommandRejected(
-                "plan_changed", "the plan changed since it was shown: review the new plan "
-                "and approve that one", 409, current_plan_hash=state.plan_hash)
+                "plan_changed", f"suture {state.suture}'s plan is not the one shown: review it and "
+                "approve that one", 409, suture=state.suture, suture_hash=state.suture_hash)
         try:
             m.apply(state, cmd, 0.0)  # pure: would the machine take it? (nothing changes)
         except m.InvalidCommand as exc:
@@ -564,8 +596,8 @@ class Session:
             await self._log("console.speed", {"factor": cmd.factor})
             return {"ok": True, "speed": cmd.factor, "message": f"speed x{cmd.factor:g}"}
         if isinstance(cmd, m.Approve):  # committed (fsync'd) before the run may act on it
-            await self._log("console.approval", {"operator": cmd.operator,
-                                                 "plan_hash": cmd.plan_hash, "suture": self.suture()})
+            await self._log("console.approval", {"operator": cmd.operator, "plan_hash": self._machine.plan_hash,
+                                                 "suture_hash": cmd.suture_hash, "suture": cmd.suture})
         return await self._submit(cmd)
 
     async def _submit(self, cmd: m.Command) -> dict[str, Any]:
@@ -661,6 +693,7 @@ def plan_world(snapshot: Any, T_world_left: np.ndarray | None) -> dict[str, Any]
         return None
     return {
         "hash": h,
+        "suture_hash": _get(snapshot, "suture_hash", "") or "",  # the current suture's (approvals name it)
         "n": int(_get(plan, "n", len(_get(plan, "insertion")))),
         "insertion": _to_world(T_world_left, _get(plan, "insertion")),
         "extraction": _to_world(T_world_left, _get(plan, "extraction")),

@@ -67,7 +67,8 @@ class ViewFrame:
     stitches: tuple[np.ndarray, ...] = ()  # finished stitches, (K, 3) polylines
     needle_points: np.ndarray | None = None  # (M, 3) the needle as simulated (to compare with the estimate)
     needle: NeedleCircle | None = None
-    plan_hash: str = ""  # the hash of the plan drawn (what an Approve click approves)
+    plan_hash: str = ""  # the hash of the plan drawn
+    suture_hash: str = ""  # the next suture's own plan hash (what an Approve click approves)
     insertion: np.ndarray | None = None  # (n, 3)
     extraction: np.ndarray | None = None  # (n, 3)
     next_index: int = 0  # 0-based suture to do next
@@ -87,7 +88,8 @@ class ViewerHooks(Protocol):
 
     def check_token(self, token: str) -> bool: ...
     def pause_now(self, source: str, authenticated: bool) -> None: ...
-    def submit(self, cmd: m.Command) -> concurrent.futures.Future: ...
+    def submit(self, cmd: Any) -> concurrent.futures.Future: ...
+    def approval(self, operator: str, suture_hash: str, suture: int) -> Any: ...
     def open_presence(self) -> Any: ...
     def status_text(self) -> str: ...
 
@@ -156,7 +158,7 @@ class Viewer:
         self._lock = threading.Lock()
         self._scene_version = -1
         self._image_version = -1
-        self.shown_plan_hash = ""  # the plan in the 3D view now: an Approve click approves it
+        self.shown_suture: tuple[str, int] = ("", 0)  # (suture hash, suture) in view: what Approve approves
 
     # -- life cycle ------------------------------------------------------------------------
 
@@ -284,7 +286,7 @@ class Viewer:
 
             return on_click
 
-        h["approve"].on_click(control(lambda who: m.Approve(self.shown_plan_hash, who)))
+        h["approve"].on_click(control(lambda who: self.hooks.approval(who, *self.shown_suture)))
         h["resume"].on_click(control(m.Resume))
         h["takeover"].on_click(control(m.TakeOver))
         h["abort"].on_click(control(m.Abort))
@@ -365,7 +367,7 @@ class Viewer:
 
     def _update_plan(self, frame: ViewFrame) -> None:
         h = self._h
-        self.shown_plan_hash = frame.plan_hash if frame.insertion is not None else ""
+        self.shown_suture = (frame.suture_hash, frame.next_index + 1) if frame.insertion is not None else ("", 0)
         if frame.insertion is None or frame.extraction is None:
             for key in ("plan_in", "plan_out", "plan_next"):
                 h[key].visible = False

@@ -8,11 +8,15 @@ Kinds and their ``data`` (all JSON-able):
 
 * ``trial_start``  config, seed, n_sutures
 * ``transition``   from, to, reason (phase names of :class:`core.control.machine.Phase`)
-* ``approval``     operator, plan_hash, suture (1-based)
+* ``approval``     operator, plan_hash (the whole plan's), suture_hash (the approved suture's
+  own, ``SuturePlan.suture_hash``), suture (1-based)
 * ``pause``        source, phase (the interrupted phase)
 * ``resume``       operator, phase (where the run goes on)
 * ``takeover``     operator, phase, suture
-* ``handback``     operator, error_type (A/T/I/M or ''), note, choice (retry|skip|end)
+* ``handback``     operator, error_type (A/T/I/M or ''), note, choice (retry|done|skip|end)
+* ``review``       subtask, suture, reason, quality, confidence, tip_3sigma_mm: a doubtful
+  needle estimate waits for the surgeon
+* ``review_decision``  operator, decision (remeasure|accept), subtask, suture
 * ``abort``        operator, reason
 * ``failure``      error_type (A/T/I/M), detail, suture, subtask (a later ``handback`` that
   does not end the run marks it corrected)
@@ -21,7 +25,8 @@ Kinds and their ``data`` (all JSON-able):
   against the simulator's ground truth, never read by the controller)
 * ``subtask``      name, suture, outcome (ok or the failure's detail), duration_s, measured
   (what the task physics measured: bite heights and angles, grasp offsets, pull; mm / deg)
-* ``suture_done``  index (1-based), success, closed, duration_s
+* ``suture_done``  index (1-based), success, closed, duration_s; ``skipped`` when a person
+  skipped the suture (not placed, not a success)
 * ``trial_end``    sutures (successful sutures), reason
 """
 
@@ -41,6 +46,8 @@ KINDS = frozenset(
         "resume",
         "takeover",
         "handback",
+        "review",
+        "review_decision",
         "abort",
         "failure",
         "needle_estimate",

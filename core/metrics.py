@@ -1,17 +1,30 @@
 """Table I of the paper from event streams: a pure function of the events of each trial.
 
-Definitions (the paper's, made exact for an event log):
+Interventions. A person intervenes where autonomy could not go on: after a detected
+``failure`` (typed by what failed: *automatic*), or by taking over on their own (a
+``takeover`` with no failure pending, typed by the error type the surgeon gives at the
+hand-back: *surgeon*; a hand-back with no type is an intervention without an error). Every
+take-over and hand-back in the log counts, whoever made it (the console's surgeon or the
+benchmark's scripted supervisor go through the same commands). An intervention is corrected
+when a ``handback`` that does not end the trial follows it.
 
-* sutures of a trial: its ``suture_done`` events with ``success``; average and sample
-  standard deviation over the trials.
-* single-suture success rate: successful sutures / suture attempts, where an attempt is a
-  successful suture or an uncorrected failure (a failure the supervisor corrected, i.e. one
-  followed by a ``handback`` whose choice is not 'end', is not a failed attempt: with 2
-  corrections the paper reports 100 % and 0 errors).
+Rows. The paper's "+ k corrections" row of a trial is the trial up to its (k + 1)-th
+intervention, its first k interventions counted as corrections: that (k + 1)-th
+intervention's error is an error of the row and nothing after it counts. The autonomous row
+is k = 0 (up to the first failure or take-over). ``corrections=None`` counts the whole trial,
+every corrected intervention a correction.
+
+Columns (the paper's, made exact for an event log):
+
+* sutures of a trial: its ``suture_done`` events with ``success`` inside the row; average
+  and sample standard deviation over the trials. A skipped suture (``skipped``) is not one.
+* single-suture success rate: successful sutures / suture attempts, an attempt being a
+  successful suture or an uncorrected error (with 2 corrections the paper reports 100 % and
+  0 errors).
 * wound-gap closure rate: sutures that closed the gap (``closed``) / planned sutures.
 * mean time per suture: mean ``duration_s`` of the successful sutures (simulated robot
   seconds, modelled perception time included).
-* errors A/T/I/M: uncorrected failures by type.
+* errors A/T/I/M: uncorrected errors by type, and by who typed them.
 * needle-estimate success rate: estimates that found the needle and, where the event carries
   the simulator's truth, put both endpoints within ``ESTIMATE_TOL_MM`` and the normal within
   ``ESTIMATE_TOL_DEG`` of it (the paper judged by eye that the overlaid endpoint circles
@@ -23,12 +36,26 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Iterable, Literal, Sequence
 
 from core.events import ERROR_TYPES, Event
 
 ESTIMATE_TOL_MM = 2.0
 ESTIMATE_TOL_DEG = 5.0
+
+TypedBy = Literal["automatic", "surgeon"]
+
+
+@dataclass(frozen=True)
+class Intervention:
+    """One failure or take-over: its error type ('' = none given), who typed it, the
+    subtask and suture, and whether a hand-back that went on corrected it."""
+
+    error_type: str
+    typed_by: TypedBy
+    subtask: str
+    suture: int
+    corrected: bool
 
 
 @dataclass(frozen=True)
@@ -36,11 +63,15 @@ class TrialSummary:
     sutures: int
     closed: int
     planned: int
-    failures: tuple[str, ...]  # uncorrected failure types
-    corrected: int
+    skipped: int
+    failures: tuple[str, ...]  # uncorrected error types (in the row)
+    failures_by: tuple[TypedBy, ...]  # who typed each of them
+    corrected: int  # interventions counted as corrections (in the row)
     durations_s: tuple[float, ...]
     estimates: int
     estimates_ok: int
+    reviews: int
+    interventions: tuple[Intervention, ...]  # every one in the trial
 
 
 def estimate_ok(e: Event, tol_mm: float = ESTIMATE_TOL_MM) -> bool:
@@ -51,33 +82,73 @@ def estimate_ok(e: Event, tol_mm: float = ESTIMATE_TOL_MM) -> bool:
     return all(v <= tol_mm for v in errs) and truth.get("normal_err_deg", 0.0) <= ESTIMATE_TOL_DEG
 
 
-def summarize_trial(events: Iterable[Event], tol_mm: float = ESTIMATE_TOL_MM) -> TrialSummary:
-    planned, sutures, closed, corrected = 0, 0, 0, 0
-    failures: list[str] = []
+def interventions(events: Sequence[Event]) -> list[tuple[int, Intervention]]:
+    """Each intervention with the index of the event that began it."""
+    out: list[tuple[int, Intervention]] = []
+    pending: tuple[int, str, str, int] | None = None  # failure: (index, type, subtask, suture)
+    opened: list[tuple[int, str, TypedBy, str, int]] = []  # awaiting their hand-back
+    for i, e in enumerate(events):
+        if e.kind == "failure":
+            if pending is not None:  # a failure nobody took over: the trial ended there
+                out.append((pending[0], Intervention(pending[1], "automatic", pending[2], pending[3], False)))
+            pending = (i, str(e.data["error_type"]), str(e.data.get("subtask", "")), int(e.data.get("suture", 0)))
+        elif e.kind == "takeover":
+            if pending is not None:
+                opened.append((pending[0], pending[1], "automatic", pending[2], pending[3]))
+                pending = None
+            else:
+                opened.append((i, "", "surgeon", str(e.data.get("phase", "")), int(e.data.get("suture", 0))))
+        elif e.kind == "handback" and opened:
+            j, kind, by, subtask, suture = opened.pop()
+            typed = str(e.data.get("error_type", ""))
+            if typed and typed != kind:
+                kind, by = typed, "surgeon"
+            out.append((j, Intervention(kind, by, subtask, suture, e.data.get("choice") != "end")))
+    if pending is not None:
+        out.append((pending[0], Intervention(pending[1], "automatic", pending[2], pending[3], False)))
+    for j, kind, by, subtask, suture in opened:  # taken over when the log ends
+        out.append((j, Intervention(kind, by, subtask, suture, False)))
+    return sorted(out, key=lambda x: x[0])
+
+
+def summarize_trial(events: Iterable[Event], tol_mm: float = ESTIMATE_TOL_MM,
+                    corrections: int | None = None) -> TrialSummary:
+    """One trial's row: the whole trial (``corrections=None``) or up to its
+    (``corrections`` + 1)-th intervention."""
+    evs = list(events)
+    ivs = interventions(evs)
+    cut = len(evs)
+    counted = [iv for _, iv in ivs]
+    errors = [iv for iv in counted if not iv.corrected and iv.error_type]
+    if corrections is not None and len(ivs) > corrections:
+        cut = ivs[corrections][0]
+        last = ivs[corrections][1]
+        counted = [iv for _, iv in ivs[:corrections]]
+        errors = [iv for iv in counted if not iv.corrected and iv.error_type]
+        if last.error_type:
+            errors.append(last)
+    planned, sutures, closed, skipped, reviews = 0, 0, 0, 0, 0
     durations: list[float] = []
-    pending: str | None = None
     n_est = n_ok = 0
-    for e in events:
+    for e in evs[:cut]:
         if e.kind == "trial_start":
             planned = int(e.data.get("n_sutures", 0))
         elif e.kind == "suture_done" and e.data.get("success"):
             sutures += 1
             closed += bool(e.data.get("closed"))
             durations.append(float(e.data.get("duration_s", 0.0)))
-        elif e.kind == "failure":
-            if pending is not None:
-                failures.append(pending)
-            pending = str(e.data["error_type"])
-        elif e.kind == "handback" and pending is not None and e.data.get("choice") != "end":
-            corrected += 1
-            pending = None
+        elif e.kind == "suture_done" and e.data.get("skipped"):
+            skipped += 1
         elif e.kind == "needle_estimate":
             n_est += 1
             n_ok += estimate_ok(e, tol_mm)
-    if pending is not None:
-        failures.append(pending)
-    return TrialSummary(sutures, closed, planned, tuple(failures), corrected, tuple(durations),
-                        n_est, n_ok)
+        elif e.kind == "review":
+            reviews += 1
+    if planned == 0:
+        planned = next((int(e.data.get("n_sutures", 0)) for e in evs if e.kind == "trial_start"), 0)
+    return TrialSummary(sutures, closed, planned, skipped, tuple(iv.error_type for iv in errors),
+                        tuple(iv.typed_by for iv in errors), sum(iv.corrected for iv in counted),
+                        tuple(durations), n_est, n_ok, reviews, tuple(iv for _, iv in ivs))
 
 
 def _mean(xs: Sequence[float]) -> float:
@@ -91,52 +162,42 @@ def _std(xs: Sequence[float]) -> float:
     return math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1))
 
 
-def table_row(trials: Sequence[Sequence[Event]], tol_mm: float = ESTIMATE_TOL_MM) -> dict:
-    """Table I's columns for one method from the event lists of its trials (percent as %)."""
-    s = [summarize_trial(t, tol_mm) for t in trials]
+def table_row(trials: Sequence[Sequence[Event]], tol_mm: float = ESTIMATE_TOL_MM,
+              corrections: int | None = None) -> dict:
+    """Table I's columns for one method from the event lists of its trials (percent as %),
+    as the paper's "+ ``corrections``" row (None: each trial as it ran)."""
+    s = [summarize_trial(t, tol_mm, corrections) for t in trials]
     counts = [float(x.sutures) for x in s]
     ok = sum(x.sutures for x in s)
     failed = sum(len(x.failures) for x in s)
     planned = sum(x.planned for x in s)
     errors = {k: sum(x.failures.count(k) for x in s) for k in ERROR_TYPES}
     errors["total"] = sum(errors[k] for k in ERROR_TYPES)
+    by = {who: {k: sum(1 for x in s for t, b in zip(x.failures, x.failures_by) if t == k and b == who)
+                for k in ERROR_TYPES} for who in ("automatic", "surgeon")}
     n_est = sum(x.estimates for x in s)
     durations = [d for x in s for d in x.durations_s]
     return {
         "trials": len(s),
+        "corrections_allowed": corrections,
         "avg_sutures": _mean(counts),
         "std_sutures": _std(counts),
         "single_suture_success_rate": 100.0 * ok / (ok + failed) if ok + failed else 0.0,
         "closure_rate": 100.0 * sum(x.closed for x in s) / planned if planned else 0.0,
         "mean_time_per_suture_s": _mean(durations),
         "errors": errors,
+        "errors_by": by,
         "needle_estimate_success_rate": 100.0 * sum(x.estimates_ok for x in s) / n_est if n_est else 0.0,
         "corrections": sum(x.corrected for x in s),
+        "skipped": sum(x.skipped for x in s),
+        "reviews": sum(x.reviews for x in s),
         "sutures_histogram": [counts.count(float(k)) for k in range(max([x.planned for x in s] + [0]) + 1)],
+        "per_trial": [{"sutures": x.sutures, "corrections": x.corrected, "skipped": x.skipped,
+                       "errors": list(x.failures), "errors_by": list(x.failures_by)} for x in s],
     }
 
 
-# Table I of the paper (15 trials x 6 sutures per method), for side-by-side printing.
-PAPER_TABLE: dict[str, dict] = {
-    "stitch1": {"avg_sutures": 2.93, "std_sutures": 0.70, "single_suture_success_rate": 69.4,
-                "closure_rate": 22.3, "mean_time_per_suture_s": 159.3,
-                "errors": {"A": 0, "T": 2, "I": 8, "M": 5, "total": 15}, "needle_estimate_success_rate": 42.0},
-    "stitch1+2": {"avg_sutures": 4.47, "std_sutures": 0.99, "single_suture_success_rate": 83.3,
-                  "closure_rate": 35.3, "mean_time_per_suture_s": 141.9,
-                  "errors": {"A": 0, "T": 0, "I": 8, "M": 5, "total": 13}, "needle_estimate_success_rate": 42.0},
-    "no-thread": {"avg_sutures": 2.87, "std_sutures": 0.83, "single_suture_success_rate": 74.1,
-                  "closure_rate": 39.4, "mean_time_per_suture_s": 81.02,
-                  "errors": {"A": 2, "T": 7, "I": 2, "M": 4, "total": 15}, "needle_estimate_success_rate": None},
-    "no-ekf": {"avg_sutures": 3.20, "std_sutures": 0.68, "single_suture_success_rate": 76.2,
-               "closure_rate": 44.5, "mean_time_per_suture_s": 61.60,
-               "errors": {"A": 2, "T": 4, "I": 3, "M": 6, "total": 15}, "needle_estimate_success_rate": 85.98},
-    "stitch2": {"avg_sutures": 4.87, "std_sutures": 0.83, "single_suture_success_rate": 86.9,
-                "closure_rate": 74.4, "mean_time_per_suture_s": 98.74,
-                "errors": {"A": 3, "T": 3, "I": 5, "M": 0, "total": 11}, "needle_estimate_success_rate": 97.56},
-    "stitch2+1": {"avg_sutures": 5.53, "std_sutures": 0.52, "single_suture_success_rate": 92.2,
-                  "closure_rate": 87.8, "mean_time_per_suture_s": 103.40,
-                  "errors": {"A": 2, "T": 2, "I": 1, "M": 0, "total": 5}, "needle_estimate_success_rate": 97.56},
-    "stitch2+2": {"avg_sutures": 6.00, "std_sutures": 0.00, "single_suture_success_rate": 100.0,
-                  "closure_rate": 100.0, "mean_time_per_suture_s": 101.60,
-                  "errors": {"A": 0, "T": 0, "I": 0, "M": 0, "total": 0}, "needle_estimate_success_rate": 97.56},
-}
+def paper_rows(trials: Sequence[Sequence[Event]], max_corrections: int = 2,
+               tol_mm: float = ESTIMATE_TOL_MM) -> dict[str, dict]:
+    """The autonomous row and the "+1 / +2 corrections" rows of the same trials."""
+    return {("autonomous" if k == 0 else f"+{k}"): table_row(trials, tol_mm, k) for k in range(max_corrections + 1)}

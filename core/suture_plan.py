@@ -175,6 +175,25 @@ class SuturePlan:
             frame=frame,
         )
 
+    def suture(self, i: int) -> dict[str, Any]:
+        """What an approval of suture ``i`` (1-based) covers: its insertion and extraction
+        points (m, this plan's frame), the width W and height H, the thread per suture d and
+        its cinch distance D_i, with the plan it belongs to."""
+        if not 1 <= i <= self.n:
+            raise ValueError(f"suture {i} is not in a plan of {self.n}")
+        return {
+            "suture": i, "n": self.n, "frame": self.frame, "plan_hash": self.plan_hash,
+            "insertion": [float(v) for v in self.insertion[i - 1]],
+            "extraction": [float(v) for v in self.extraction[i - 1]],
+            "width_m": float(self.width_m), "height_m": float(self.height_m),
+            "thread_length_m": float(self.thread_length_m), "cinch_m": float(self.cinch_m[i - 1]),
+        }
+
+    def suture_hash(self, i: int) -> str:
+        """SHA-256 of :meth:`suture` ``(i)``: what the surgeon's approval of suture i signs."""
+        canon = json.dumps(self.suture(i), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canon.encode()).hexdigest()
+
     @property
     def plan_hash(self) -> str:
         """SHA-256 of the canonical JSON: what an approval refers to (stable across round trips)."""

@@ -57,8 +57,8 @@ class FakeRun:
         return self.state.terminal
 
     def hash_for(self, suture: int) -> str:
-        """Each suture's plan has its own hash (the plan changes as the wound closes)."""
-        return self.plan_hash if suture == 1 else f"{suture:02x}" * 32
+        """Each suture's own plan hash (what an approval names)."""
+        return f"{suture:02x}" * 32
 
     # thread-safe, immediate
     def request_pause(self, source: str) -> None:
@@ -80,7 +80,8 @@ class FakeRun:
             self.state, ev = m.start(s, t)
             return [event(t, "trial_start", config="fake", seed=0, n_sutures=s.n_sutures), *ev]
         if s.phase is m.Phase.PLANNING:
-            self.state, ev = m.plan_ready(s, self.hash_for(s.suture), t)
+            hashes = tuple(self.hash_for(i) for i in range(1, s.n_sutures + 1))
+            self.state, ev = m.plan_ready(s, self.plan_hash, hashes, t)
             return ev
         if s.phase in m.ACTIVE:
             allowed = m.may_move(s)
@@ -123,6 +124,7 @@ class FakeRun:
             "suture": s.suture,
             "n_sutures": s.n_sutures,
             "plan_hash": s.plan_hash,
+            "suture_hash": s.suture_hash,
             "plan": self.plan if s.plan_hash else None,
             "pause_source": s.pause_source,
             "robot": {"g1": "PAUSED" if self.held else "ENABLED",

@@ -22,6 +22,14 @@ def make_client(tmp_path, run: FakeRun | None = None, **kw):
     return TestClient(create_app(cfg)), run
 
 
+def approval(status: dict, **override) -> dict:
+    """The approve body for what ``status`` shows: run, suture, its hash, the status seq."""
+    body = {"run_id": status["run_id"], "suture": status["suture"],
+            "suture_hash": status["plan"]["suture_hash"], "status_seq": status["last_seq"],
+            "operator": "operator"}
+    return {**body, **override}
+
+
 def wait_for(client, pred, timeout=10.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -60,7 +68,7 @@ def test_status_dashboard_and_openapi(client):
 
 
 @pytest.mark.parametrize("path,body", [
-    ("/api/approve", {"plan_hash": "ab" * 32}),
+    ("/api/approve", {"run_id": "r", "suture": 1, "suture_hash": "01" * 32, "status_seq": 1}),
     ("/api/resume", {}), ("/api/takeover", {}), ("/api/abort", {}),
     ("/api/handback", {"error_type": "A", "choice": "retry"}),
     ("/api/speed", {"factor": 2.0}),
@@ -99,8 +107,9 @@ def test_non_finite_or_out_of_range_numbers_are_422(client, raw):
 
 
 @pytest.mark.parametrize("path,body", [
-    ("/api/approve", {"plan_hash": "not-hex"}),
-    ("/api/approve", {"plan_hash": "ab" * 32, "operator": "x" * 100}),
+    ("/api/approve", {"run_id": "r", "suture": 1, "suture_hash": "not-hex", "status_seq": 1}),
+    ("/api/approve", {"run_id": "r", "suture": 1, "suture_hash": "01" * 32, "status_seq": 1, "operator": "x" * 100}),
+    ("/api/approve", {"plan_hash": "01" * 32}),  # the old body: names neither run, suture nor view
     ("/api/handback", {"error_type": "Q", "choice": "retry"}),
     ("/api/handback", {"error_type": "A", "choice": "later"}),
     ("/api/handback", {"error_type": "A", "choice": "retry", "note": "n" * 501}),
@@ -129,16 +138,23 @@ def test_unknown_and_wrong_state_commands(client):
     assert r.status_code == 409 and "PAUSED" in r.json()["detail"]["message"]
     r = client.post("/api/handback", json={"error_type": "T", "choice": "retry"}, headers=AUTH)
     assert r.status_code == 409
-    r = client.post("/api/approve", json={"plan_hash": "cd" * 32}, headers=AUTH)
+    s = client.get("/api/status").json()
+    r = client.post("/api/approve", json=approval(s, suture_hash="cd" * 32), headers=AUTH)
     assert r.status_code == 409 and r.json()["detail"]["error"] == "plan_changed"
+    r = client.post("/api/approve", json=approval(s, suture=2), headers=AUTH)  # another suture's view
+    assert r.status_code == 409
+    r = client.post("/api/approve", json=approval(s, run_id="20260101-000000-abcdef"), headers=AUTH)
+    assert r.status_code == 409 and r.json()["detail"]["error"] == "stale_view"
+    r = client.post("/api/approve", json=approval(s, status_seq=1), headers=AUTH)  # before this wait
+    assert r.status_code == 409 and r.json()["detail"]["error"] == "stale_view"
     assert client.get("/api/status").json()["phase"] == "AWAITING_APPROVAL"
     assert kinds(client) == before
 
 
 def test_whole_supervised_trial(client):
     run = client.run
-    wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
-    r = client.post("/api/approve", json={"plan_hash": "ab" * 32, "operator": "dr-a"}, headers=AUTH)
+    s = wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    r = client.post("/api/approve", json=approval(s, operator="dr-a"), headers=AUTH)
     assert r.status_code == 200, r.text
     wait_for(client, lambda s: s["phase"] in ("INSERTION", "THREAD_SWEEP", "EXTRACTION"))
     assert client.post("/api/pause").status_code == 200
@@ -152,7 +168,7 @@ def test_whole_supervised_trial(client):
         s = wait_for(client, lambda s: s["phase"] in ("AWAITING_APPROVAL", "DONE"))
         if s["phase"] == "DONE":
             break
-        client.post("/api/approve", json={"plan_hash": s["plan"]["hash"]}, headers=AUTH)
+        client.post("/api/approve", json=approval(s), headers=AUTH)
         time.sleep(0.05)
     s = wait_for(client, lambda s: s["phase"] == "DONE", timeout=10)
     assert s["finished"] and s["allowed"] == ["pause"]

@@ -13,7 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from console.app import ConsoleConfig, create_app
-from tests.test_api import AUTH, TOKEN, wait_for
+from tests.test_api import AUTH, TOKEN, approval, wait_for
 
 MOVING = ("HANDOVER", "PRE_INSERTION", "INSERTION", "THREAD_SWEEP", "EXTRACTION")
 
@@ -35,8 +35,7 @@ def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
         before = _true_poses(run)
         time.sleep(0.3)
         assert np.array_equal(_true_poses(run), before)  # no motion without an approval
-        r = c.post("/api/approve", json={"plan_hash": s["plan"]["hash"], "operator": "dr-a"},
-                   headers=AUTH)
+        r = c.post("/api/approve", json=approval(s, operator="dr-a"), headers=AUTH)
         assert r.status_code == 200, r.text
 
         end = time.monotonic() + 30
@@ -54,8 +53,7 @@ def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
         time.sleep(1.0)  # 4 simulated seconds at x4
         assert run.world.sim.time_s > t_sim + 1.0  # time passes ...
         assert np.array_equal(_true_poses(run), held)  # ... and nothing moves
-        assert c.post("/api/approve", json={"plan_hash": s["plan"]["hash"]},
-                      headers=AUTH).status_code == 409
+        assert c.post("/api/approve", json=approval(s), headers=AUTH).status_code == 409
 
         r = c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH)
         assert r.status_code == 200 and r.json()["phase"] in MOVING, r.text

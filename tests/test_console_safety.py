@@ -8,7 +8,7 @@ from contextlib import contextmanager
 from console.store import EventStore
 from core.control import machine as m
 from tests.console_fakes import FakeRun
-from tests.test_api import AUTH, TOKEN, make_client, wait_for
+from tests.test_api import AUTH, TOKEN, approval, make_client, wait_for
 
 MOVING = ("PRE_INSERTION", "INSERTION", "THREAD_SWEEP", "EXTRACTION", "HANDOVER")
 
@@ -23,7 +23,7 @@ def started(tmp_path, **kw):
 
 def approve(c):
     s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL")
-    r = c.post("/api/approve", json={"plan_hash": s["plan"]["hash"], "operator": "dr-a"}, headers=AUTH)
+    r = c.post("/api/approve", json=approval(s, operator="dr-a"), headers=AUTH)
     assert r.status_code == 200, r.text
     return r
 
@@ -33,7 +33,8 @@ def test_no_motion_without_an_approval_of_that_plan(tmp_path):
         wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL")
         time.sleep(0.3)
         assert run.motions == []
-        r = c.post("/api/approve", json={"plan_hash": "cd" * 32}, headers=AUTH)
+        s = c.get("/api/status").json()
+        r = c.post("/api/approve", json=approval(s, suture_hash="cd" * 32), headers=AUTH)
         assert r.status_code == 409 and r.json()["detail"]["error"] == "plan_changed"
         time.sleep(0.2)
         assert run.motions == []
@@ -44,9 +45,9 @@ def test_no_motion_without_an_approval_of_that_plan(tmp_path):
         assert n > 0 and all(ok for _, ok in run.motions)
         time.sleep(0.3)
         assert len(run.motions) == n
-        # the executed plan is the one shown: the approval carries the shown hash
+        # the executed plan is the one shown: the approval carries the shown suture's hash
         apps = [r for r in c.get("/api/events").json()["events"] if r["kind"] == "approval"]
-        assert [a["data"]["plan_hash"] for a in apps] == ["ab" * 32]
+        assert [(a["data"]["suture_hash"], a["data"]["suture"]) for a in apps] == [(run.hash_for(1), 1)]
 
 
 def test_approval_is_committed_before_the_motion_it_allows(tmp_path):
@@ -55,7 +56,7 @@ def test_approval_is_committed_before_the_motion_it_allows(tmp_path):
 
     def check(state):
         store = EventStore(tmp_path / "log.db")  # a separate reader: only committed rows
-        ok = any(r.kind == "console.approval" and r.data["plan_hash"] == state.plan_hash
+        ok = any(r.kind == "console.approval" and r.data["suture_hash"] == state.suture_hash
                  and r.data["suture"] == state.suture for r in store.records())
         store.close()
         seen.append(ok)
@@ -213,6 +214,11 @@ class _Hooks:
     def status_text(self):
         return "status"
 
+    def approval(self, operator, suture_hash, suture):
+        from console.session import SeenApproval
+
+        return SeenApproval(m.Approve(suture_hash, operator, suture), "run", 5)
+
 
 def _click(client, label):
     for f in client.gui.handles[label].clicks:
@@ -224,7 +230,7 @@ def test_viser_clicks_without_the_token_only_pause():
 
     hooks, client = _Hooks(), _Client()
     v = Viewer(hooks)
-    v.shown_plan_hash = "ab" * 32  # as if the 3D view had drawn that plan
+    v.shown_suture = ("ab" * 32, 1)  # as if the 3D view had drawn suture 1 of that plan
     v._on_connect(client)
     for label in ("Approve plan", "Resume", "Take over", "Abort trial", "Hand back"):
         _click(client, label)  # fires even if the button were shown disabled
@@ -241,7 +247,7 @@ def test_viser_clicks_without_the_token_only_pause():
     for f in token.updates:
         f(None)
     _click(client, "Approve plan")
-    assert hooks.calls[-1] == m.Approve("ab" * 32, "viser:7")
+    assert hooks.calls[-1].approve == m.Approve("ab" * 32, "viser:7", 1)
     choice = client.gui.handles["Then"]
     choice.value = "skip"
     _click(client, "Hand back")
@@ -262,7 +268,7 @@ def test_viser_presence_follows_the_role():
     hooks, client = _Hooks(), _Client()
     hooks.open_presence = lambda: presence.open_client("viser", sticky=True)
     v = Viewer(hooks)
-    v.shown_plan_hash = "ab" * 32
+    v.shown_suture = ("ab" * 32, 1)
     v._on_connect(client)
     token = client.gui.handles["Operator token"]
 
@@ -464,7 +470,7 @@ def test_a_command_meeting_stale_data_holds_and_is_refused(tmp_path):
 
     with started(tmp_path, run=StaleOnApprove(step_delay_s=0.01)) as (c, run):
         s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL")
-        r = c.post("/api/approve", json={"plan_hash": s["plan"]["hash"]}, headers=AUTH)
+        r = c.post("/api/approve", json=approval(s), headers=AUTH)
         assert r.status_code == 409 and r.json()["detail"]["error"] == "stale_data", r.text
         assert "no state update" in r.json()["detail"]["message"]
         s = wait_for(c, lambda s: s["paused"])

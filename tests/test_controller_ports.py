@@ -173,7 +173,7 @@ def test_one_whole_suture_through_the_ports_alone(recorded):
             break
     assert ctrl.state.phase is m.Phase.AWAITING_APPROVAL and ctrl.plan is not None
     assert not any(arm.commands for arm in arms.values())  # nothing moves before the approval
-    ctrl.submit(m.Approve(ctrl.state.plan_hash, "dr-a"))
+    ctrl.submit(m.Approve(ctrl.state.suture_hash, "dr-a", 1))
     for _ in range(50):
         ctrl.step()
         if ctrl.state.suture == 2 or ctrl.state.phase in (m.Phase.FAILED, m.Phase.PAUSED):

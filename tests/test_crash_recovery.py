@@ -64,6 +64,7 @@ import uvicorn
 from pathlib import Path
 from console.app import ConsoleConfig, create_app
 from tests.console_fakes import FakeRun, fake_bundle
+from tests.test_api import approval
 
 run = FakeRun(step_delay_s=0.01, ticks_per_subtask=100000)
 cfg = ConsoleConfig(db_path=Path(sys.argv[1]), token="crash-token", viser_port=None,
@@ -115,7 +116,7 @@ def test_console_killed_mid_trial_comes_back_paused(tmp_path):
     proc, base, _ = _start(db, port)
     try:
         s = _wait(base, lambda s: s["phase"] == "AWAITING_APPROVAL")
-        r = httpx.post(f"{base}/api/approve", json={"plan_hash": s["plan"]["hash"]}, headers=auth)
+        r = httpx.post(f"{base}/api/approve", json=approval(s), headers=auth)
         acked = {r.json()["seq"]}
         _wait(base, lambda s: s["phase"] == "PRE_INSERTION")
         for _ in range(3):  # acknowledged pauses and resumes, then killed while moving
@@ -220,7 +221,7 @@ def test_stitch_demo_killed_while_moving_comes_back_paused(tmp_path):
     op = _Operator(base, token)
     try:
         s = _wait(base, lambda s: s["phase"] == "AWAITING_APPROVAL", timeout=120)
-        acked = {httpx.post(f"{base}/api/approve", json={"plan_hash": s["plan"]["hash"]},
+        acked = {httpx.post(f"{base}/api/approve", json=approval(s),
                             headers=auth).json()["seq"]}
         p0 = _positions(s)
         _wait(base, lambda s: _positions(s) != p0, timeout=600)  # the arms are moving

@@ -7,39 +7,47 @@ import pytest
 from core.control import machine as m
 from core.control.machine import (
     Abort,
+    Accept,
     Approve,
     HandBack,
     InvalidCommand,
     MachineState,
     Pause,
     Phase,
+    Remeasure,
     Resume,
     TakeOver,
 )
 from core.events import Event
 
 H = "abc123"
+HS = ("s1-hash", "s2-hash", "s3-hash")  # each suture's own plan hash
+
+
+def ok(s: MachineState, operator: str = "ann") -> Approve:
+    """The approval of what ``s`` shows: its suture and that suture's hash."""
+    return Approve(s.suture_hash, operator, s.suture)
 
 
 def awaiting(suture: int = 1) -> MachineState:
     s, _ = m.start(MachineState(n_sutures=3), 0.0)
-    s, _ = m.plan_ready(s, H, 1.0)
+    s, _ = m.plan_ready(s, H, HS, 1.0)
     return replace(s, suture=suture, resume_phase=m.first_phase(suture))
 
 
 def at(phase: Phase, suture: int = 1) -> MachineState:
-    s, _ = m.apply(awaiting(suture), Approve(H, "ann"), 2.0)
+    s, _ = m.apply(awaiting(suture), ok(awaiting(suture)), 2.0)
     return replace(s, phase=phase)
 
 
 def test_happy_path_visits_every_subtask_and_ends_done():
     s, evs = m.start(MachineState(n_sutures=2), 0.0)
-    s, e = m.plan_ready(s, H, 1.0)
+    s, e = m.plan_ready(s, H, HS[:2], 1.0)
     evs += e
     seen = []
     for _ in range(2):
         assert s.phase is Phase.AWAITING_APPROVAL and not m.may_move(s)
-        s, e = m.apply(s, Approve(H, "ann"), 2.0)
+        s, e = m.apply(s, ok(s), 2.0)
         evs += e
         while s.phase in m.ACTIVE:
             assert m.may_move(s)
@@ -62,20 +70,29 @@ def test_happy_path_visits_every_subtask_and_ends_done():
 def test_approval_withheld_or_wrong_hash_means_no_motion():
     s = awaiting()
     assert not m.may_move(s)
-    with pytest.raises(InvalidCommand, match="current plan"):
-        m.apply(s, Approve("other", "ann"), 2.0)
+    with pytest.raises(InvalidCommand, match="suture plan"):
+        m.apply(s, Approve("other", "ann", 1), 2.0)
+    with pytest.raises(InvalidCommand, match="suture plan"):
+        m.apply(s, Approve(H, "ann", 1), 2.0)  # the whole plan's hash is not suture 1's
+    with pytest.raises(InvalidCommand, match="suture 2 but suture 1"):
+        m.apply(s, Approve(HS[1], "ann", 2), 2.0)  # a view of another suture
     with pytest.raises(InvalidCommand, match="operator"):
-        m.apply(s, Approve(H, ""), 2.0)
+        m.apply(s, Approve(HS[0], "", 1), 2.0)
     assert s.phase is Phase.AWAITING_APPROVAL and not m.may_move(s)
     # An approval of suture 1 does not carry over to suture 2.
-    s1, _ = m.apply(s, Approve(H, "ann"), 2.0)
+    s1, evs = m.apply(s, ok(s), 2.0)
+    assert evs[0].data["suture_hash"] == HS[0] and evs[0].data["plan_hash"] == H
     s2 = replace(s1, phase=Phase.EXTRACTION)
     s3, _ = m.subtask_done(s2, 3.0)
     assert s3.phase is Phase.AWAITING_APPROVAL and s3.suture == 2 and not m.may_move(s3)
-    # A new plan voids the approval.
+    with pytest.raises(InvalidCommand):
+        m.apply(s3, Approve(HS[0], "ann", 1), 3.5)  # suture 1's approval, replayed
+    # A new plan in which this suture changed voids the approval; an unchanged one keeps it.
     s4 = replace(s1, phase=Phase.PLANNING)
-    s5, _ = m.plan_ready(s4, "newhash", 4.0)
+    s5, _ = m.plan_ready(s4, "newhash", ("changed", *HS[1:]), 4.0)
     assert s5.approved is None
+    s6, _ = m.plan_ready(s4, "newhash", HS, 4.0)
+    assert s6.approved == (HS[0], 1)
 
 
 @pytest.mark.parametrize("phase", [p for p in Phase if p not in m.TERMINAL and p is not Phase.PAUSED])
@@ -96,13 +113,13 @@ def test_watchdog_pause_needs_a_new_approval():
     p, _ = m.apply(s, Pause("watchdog"), 5.0)
     r, _ = m.apply(p, Resume("ann"), 6.0)
     assert r.phase is Phase.AWAITING_APPROVAL and not m.may_move(r)
-    a, _ = m.apply(r, Approve(H, "ann"), 7.0)
+    a, _ = m.apply(r, ok(r), 7.0)
     assert a.phase is Phase.EXTRACTION and m.may_move(a)
 
 
 def test_terminal_states_refuse_everything():
     s = replace(at(Phase.INSERTION), phase=Phase.DONE)
-    for cmd in (Pause("console"), Resume("a"), Approve(H, "a"), Abort("a"), TakeOver("a")):
+    for cmd in (Pause("console"), Resume("a"), ok(s, "a"), Abort("a"), TakeOver("a")):
         with pytest.raises(InvalidCommand, match="ended"):
             m.apply(s, cmd, 1.0)
 
@@ -120,14 +137,18 @@ def test_failure_takeover_handback_retry_and_skip():
     retry, evs = m.apply(t, HandBack("bob", "I", "re-seated needle", "retry"), 6.0)
     assert retry.phase is Phase.AWAITING_APPROVAL and retry.resume_phase is Phase.INSERTION
     assert evs[0].kind == "handback" and not m.may_move(retry)
-    skip, _ = m.apply(t, HandBack("bob", "I", "inserted by hand", "skip"), 6.0)
-    assert skip.resume_phase is Phase.THREAD_SWEEP and skip.suture == 1
-    # Skipping the extraction of the last suture finishes the run.
+    done, _ = m.apply(t, HandBack("bob", "I", "inserted by hand", "done"), 6.0)
+    assert done.resume_phase is Phase.THREAD_SWEEP and done.suture == 1
+    # Skip means skip: this suture is not placed, the next begins with the needle back in g1.
+    skip, _ = m.apply(t, HandBack("bob", "I", "not this one", "skip"), 6.0)
+    assert skip.suture == 2 and skip.resume_phase is Phase.PRE_INSERTION and not m.may_move(skip)
+    # Doing by hand or skipping the extraction of the last suture finishes the run.
     last = replace(t, failed_phase=Phase.EXTRACTION, suture=3)
-    d, _ = m.apply(last, HandBack("bob", "", "", "skip"), 6.0)
-    assert d.phase is Phase.DONE
+    for choice in ("done", "skip"):
+        d, _ = m.apply(last, HandBack("bob", "", "", choice), 6.0)
+        assert d.phase is Phase.DONE
     mid = replace(t, failed_phase=Phase.EXTRACTION, suture=1)
-    n, _ = m.apply(mid, HandBack("bob", "", "", "skip"), 6.0)
+    n, _ = m.apply(mid, HandBack("bob", "", "", "done"), 6.0)
     assert n.suture == 2 and n.resume_phase is Phase.HANDOVER
     e, _ = m.apply(t, HandBack("bob", "T", "", "end"), 6.0)
     assert e.phase is Phase.ABORTED
@@ -135,13 +156,13 @@ def test_failure_takeover_handback_retry_and_skip():
 
 def test_wrong_state_commands_raise_and_change_nothing():
     s = at(Phase.THREAD_SWEEP)
-    for cmd in (Approve(H, "a"), Resume("a"), HandBack("a", "", "", "retry")):
+    for cmd in (ok(s, "a"), Resume("a"), HandBack("a", "", "", "retry"), Accept("a"), Remeasure("a")):
         with pytest.raises(InvalidCommand):
             m.apply(s, cmd, 1.0)
     with pytest.raises(InvalidCommand):
         m.transition(s, Phase.HANDOVER, 1.0, "skip ahead")
     with pytest.raises(InvalidCommand):
-        m.plan_ready(s, H, 1.0)
+        m.plan_ready(s, H, HS, 1.0)
     assert s.phase is Phase.THREAD_SWEEP
 
 
@@ -173,6 +194,8 @@ def _states_of_every_phase() -> list[MachineState]:
                     for q in Phase if q is not Phase.PAUSED and q not in m.TERMINAL]
         elif p in (Phase.TAKEN_OVER, Phase.FAILED):
             out.append(replace(base, phase=p, failed_phase=Phase.INSERTION))
+        elif p is Phase.REVIEW:
+            out.append(replace(base, phase=p, review_phase=Phase.INSERTION))
         else:
             out.append(replace(base, phase=p))
     return out
@@ -181,7 +204,7 @@ def _states_of_every_phase() -> list[MachineState]:
 def _valid(cls, s: MachineState) -> list:
     """Well-formed commands of one class (every hand-back choice)."""
     if cls is Approve:
-        return [Approve(s.plan_hash, "ann")]
+        return [ok(s)]
     if cls is Pause:
         return [Pause("console")]
     if cls is HandBack:
@@ -212,6 +235,23 @@ def test_allowed_by_phase():
     assert names[(Phase.TAKEN_OVER, None)] == {"handback", "pause", "abort"}
     assert names[(Phase.PAUSED, Phase.INSERTION)] == {"resume", "takeover", "abort"}
     assert names[(Phase.PAUSED, Phase.TAKEN_OVER)] == {"resume", "abort"}  # no second take-over
+    assert names[(Phase.REVIEW, None)] == {"remeasure", "accept", "takeover", "pause", "abort"}
     assert names[(Phase.DONE, None)] == names[(Phase.ABORTED, None)] == set()
     with pytest.raises(InvalidCommand, match="unknown"):
         m.apply(at(Phase.INSERTION), "pause", 1.0)
+
+
+def test_review_of_a_doubtful_estimate():
+    s = at(Phase.PRE_INSERTION)
+    r, evs = m.review(s, 3.0, "weak estimate")
+    assert r.phase is Phase.REVIEW and r.review_phase is Phase.PRE_INSERTION and not m.may_move(r)
+    for cmd in (Remeasure("ann"), Accept("ann")):
+        back, evs = m.apply(r, cmd, 4.0)
+        assert back.phase is Phase.PRE_INSERTION and m.may_move(back)  # the approval stands
+        assert evs[0].kind == "review_decision" and evs[0].data["decision"] == cmd.name
+    t, evs = m.apply(r, TakeOver("ann"), 4.0)
+    assert t.failed_phase is Phase.PRE_INSERTION and t.review_phase is None
+    p, _ = m.apply(r, Pause("console"), 4.0)
+    assert m.apply(p, Resume("ann"), 5.0)[0].phase is Phase.REVIEW
+    with pytest.raises(InvalidCommand):
+        m.review(r, 5.0, "again")

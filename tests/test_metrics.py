@@ -71,3 +71,48 @@ def test_event_round_trip_and_validation():
         event(float("nan"), "pause", source="x", phase="IDLE")
     with pytest.raises(ValueError):
         event(1.0, "failure", error_type="A", detail=float("inf"))
+
+
+def _takeover(t, suture, typed, choice="retry", subtask="INSERTION"):
+    return [event(t, "takeover", operator="dr-a", phase=subtask, suture=suture),
+            event(t, "handback", operator="dr-a", error_type=typed, note="", choice=choice)]
+
+
+def test_surgeon_take_overs_are_interventions_with_their_typed_errors():
+    """Three take-overs typed I, A and T and one automatic failure: all four count."""
+    evs = [event(0.0, "trial_start", config="x", seed=0, n_sutures=6)]
+    evs.append(event(1.0, "suture_done", index=1, success=True, closed=True, duration_s=30.0))
+    evs += _takeover(2.0, 2, "I")
+    evs.append(event(3.0, "suture_done", index=2, success=True, closed=True, duration_s=30.0))
+    evs += _takeover(4.0, 3, "A") + _takeover(5.0, 3, "T", subtask="THREAD_SWEEP")
+    evs.append(event(6.0, "failure", error_type="M", detail="", suture=3, subtask="EXTRACTION"))
+    evs += _takeover(7.0, 3, "M", choice="done", subtask="EXTRACTION")
+    evs.append(event(8.0, "suture_done", index=3, success=True, closed=True, duration_s=30.0))
+    evs.append(event(9.0, "trial_end", sutures=3, reason=""))
+    ivs = summarize_trial(evs).interventions
+    assert [(iv.error_type, iv.typed_by) for iv in ivs] == [("I", "surgeon"), ("A", "surgeon"),
+                                                              ("T", "surgeon"), ("M", "automatic")]
+    whole = table_row([evs])
+    assert whole["corrections"] == 4 and whole["errors"]["total"] == 0 and whole["avg_sutures"] == 3
+    auto = table_row([evs], corrections=0)  # the autonomous row ends at the first take-over
+    assert auto["avg_sutures"] == 1 and auto["errors"] == {"A": 0, "T": 0, "I": 1, "M": 0, "total": 1}
+    assert auto["errors_by"]["surgeon"]["I"] == 1 and auto["single_suture_success_rate"] == 50.0
+    plus1 = table_row([evs], corrections=1)
+    assert plus1["avg_sutures"] == 2 and plus1["errors"]["A"] == 1 and plus1["corrections"] == 1
+    plus3 = table_row([evs], corrections=3)
+    assert plus3["avg_sutures"] == 2 and plus3["errors"]["M"] == 1 and plus3["errors_by"]["automatic"]["M"] == 1
+    assert table_row([evs], corrections=4) ["avg_sutures"] == 3
+    from core.metrics import paper_rows
+
+    assert list(paper_rows([evs])) == ["autonomous", "+1", "+2"]
+
+
+def test_a_skipped_suture_is_not_a_success():
+    evs = [event(0.0, "trial_start", config="x", seed=0, n_sutures=2),
+           *_takeover(1.0, 1, "", choice="skip"),
+           event(1.0, "suture_done", index=1, success=False, closed=False, skipped=True, duration_s=0.0),
+           event(2.0, "suture_done", index=2, success=True, closed=True, duration_s=30.0),
+           event(2.0, "trial_end", sutures=1, reason="")]
+    row = table_row([evs])
+    assert row["avg_sutures"] == 1 and row["skipped"] == 1 and row["corrections"] == 1
+    assert row["errors"]["total"] == 0 and row["closure_rate"] == 50.0

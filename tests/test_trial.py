@@ -92,9 +92,9 @@ def test_no_motion_without_approval():
     assert run.t_s == t0
     assert all(np.array_equal(before[n], sim.true_T_world_tool(n)) for n in before)
     with pytest.raises(m.InvalidCommand):
-        run.submit(m.Approve("not-the-plan", "ann"))
+        run.submit(m.Approve("not-the-plan", "ann", 1))
     assert run.state.phase is m.Phase.AWAITING_APPROVAL
-    evs = run.submit(m.Approve(run.state.plan_hash, "ann"))
+    evs = run.submit(m.Approve(run.state.suture_hash, "ann", 1))
     assert evs[0].kind == "approval" and run.state.phase is m.Phase.PRE_INSERTION
 
 

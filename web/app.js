@@ -79,9 +79,11 @@ async function command(cmd) {
   try {
     let body = { operator: operator() };
     if (cmd === "approve") {
-      const plan = state.status && state.status.plan;
-      if (!plan || !plan.hash) throw new Error("no plan to approve");
-      body.plan_hash = plan.hash;
+      const st = state.status, plan = st && st.plan;
+      if (!plan || !plan.suture_hash) throw new Error("no plan to approve");
+      // what this page shows: the run, the suture, its own plan hash, the status reviewed
+      Object.assign(body, { run_id: st.run_id, suture: st.suture, suture_hash: plan.suture_hash,
+                            status_seq: st.last_seq });
     }
     if (cmd === "abort" && !confirm("Abort the trial? The robot holds and the trial ends.")) return;
     if (cmd === "handback") {

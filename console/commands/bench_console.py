@@ -135,8 +135,9 @@ def run(args: argparse.Namespace) -> int:
                 st = http.get("/api/status").json()
                 phase = st["phase"]
                 if phase == "AWAITING_APPROVAL":
-                    http.post("/api/approve", json={"plan_hash": st["plan"]["hash"], "operator": "bench"},
-                              headers=auth)
+                    http.post("/api/approve", headers=auth, json={
+                        "run_id": st["run_id"], "suture": st["suture"], "suture_hash": st["plan"]["suture_hash"],
+                        "status_seq": st["last_seq"], "operator": "bench"})
                     continue
                 if phase == "PAUSED":
                     http.post("/api/resume", json={"operator": "bench"}, headers=auth)
@@ -146,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
                     continue
                 if phase == "TAKEN_OVER":
                     http.post("/api/handback", headers=auth, json={
-                        "operator": "bench", "error_type": "A", "note": "bench", "choice": "skip"})
+                        "operator": "bench", "error_type": "A", "note": "bench", "choice": "done"})
                     continue
                 if phase in ("DONE", "ABORTED"):
                     print(f"bench console: the trial ended ({phase})", file=sys.stderr)

@@ -160,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
 
     from core.sim.bench import CONFIGS
     from core.events import Event
-    from core.metrics import PAPER_TABLE, table_row
+    from core.metrics import PAPER_TABLE, paper_rows, table_row
     from console.files import load_scenario, write_json
     from console.weights import load_needle_segmenter
     from core.scenario import scenario_to_dict
@@ -202,10 +202,11 @@ def run(args: argparse.Namespace) -> int:
             for out in pool.imap_unordered(_run_family, jobs):
                 collect(*out)
     bar.close()
-    rows = {}
+    rows, logs = {}, {}
     for c in configs:
         trials = [[Event.from_dict(d) for d in results[(c, args.seed + k)]] for k in range(args.trials)]
-        rows[c] = table_row(trials)
+        rows[c] = table_row(trials, corrections=CONFIGS[c].corrections)  # the row of its own runs
+        logs[c] = trials
     print(format_table(rows, PAPER_TABLE))
     walls.sort()
     print(f"\n{len(configs) * args.trials} trials in {len(jobs)} runs (a method's correction "
@@ -217,7 +218,11 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"cannot write {png}")
     print(f"histogram: {png}")
     if args.json is not None:
-        out: dict = {c: {k: rows[c][k] for k in JSON_KEYS} for c in configs}
+        out: dict = {c: {**{k: rows[c][k] for k in JSON_KEYS},
+                         # the paper's autonomous and "+k" rows from this method's own log records
+                         "paper_rows": {name: {k: r[k] for k in JSON_KEYS + ("corrections",)}
+                                        for name, r in paper_rows(logs[c], CONFIGS[c].corrections).items()}}
+                     for c in configs}
         out["_meta"] = {"seed": args.seed, "trials": args.trials, "scenario": sdict,
                         "sutures_histogram": {c: rows[c]["sutures_histogram"] for c in configs},
                         "wall_s_median": walls[len(walls) // 2], "wall_s_max": walls[-1]}

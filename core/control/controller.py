@@ -22,6 +22,7 @@ A :class:`Controller` knows the arms (``core.robot.Bimanual``), a camera
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -48,16 +49,19 @@ NeedleConfig = Literal["stitch1", "no-ekf", "stitch2"]
 class ControllerConfig:
     """The method: needle perception, thread management and handover alignment.
 
-    ``estimate_tries``: estimates before a subtask fails for want of a needle (or settles for a
-    weak one); ``remeasure_weak``: a weak estimate is measured again (the paper takes 10-15
-    measurements depending on the EKF's confidence); ``servo_step_m``: straight paths are
-    streamed as waypoints this far apart (a dVRK faults on setpoint jumps over 10 mm)."""
+    ``estimate_tries``: estimates before a subtask fails for want of a needle;
+    ``review_doubtful``: doubt asks the surgeon: an estimate that is weak, or whose 3-sigma tip
+    uncertainty exceeds ``grasp_tol_m`` (the jaw captures the wire within about 2 mm), stops
+    in REVIEW (re-measure, accept or take over) instead of driving a grasp;
+    ``servo_step_m``: straight paths are streamed as waypoints this far apart (a dVRK faults
+    on setpoint jumps over 10 mm)."""
 
     needle_config: NeedleConfig = "stitch2"
     thread: ThreadMode = "stitch2"
     align: bool = True
     estimate_tries: int = 2
-    remeasure_weak: bool = True
+    review_doubtful: bool = True
+    grasp_tol_m: float = 0.002
     servo_step_m: float = 0.004
 
 
@@ -81,6 +85,7 @@ class RunStatus:
     n_sutures: int
     plan: SuturePlan | None
     plan_hash: str
+    suture_hash: str  # the current suture's own plan hash (what an approval names)
     needle: NeedlePose | None  # the last estimate
     needle_found: bool | None
     pause_source: str
@@ -101,6 +106,13 @@ class _Progress:
 
 class _Interrupted(Exception):
     """A motion was refused or cut short: the robot holds, the subtask unwinds."""
+
+
+def tip_sigma_m(est: NeedlePose) -> float:
+    """1-sigma of the tip along its least certain direction (m), from the 13-D covariance
+    (state ``[c, l, r, n, radius]``: the tip is ``l``)."""
+    cov = np.asarray(est.covariance, dtype=float)[3:6, 3:6]
+    return float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (cov + cov.T)).max(), 0.0)))
 
 
 class Controller:
@@ -133,6 +145,8 @@ class Controller:
         self.needle_found: bool | None = None
         self.events: list[Event] = []
         self.open_stitch = False  # an extraction left its stitch open: a person may re-tension it
+        self.reviews = 0  # reviews of the current subtask's estimate so far
+        self._accepted: tuple[Phase, NeedlePose] | None = None  # an estimate the surgeon accepted
         self._progress: _Progress | None = None
         self._carried: tuple[NeedlePose, Array] | None = None  # pre-insertion estimate, g1 then
         self._pause_request: str | None = None
@@ -180,10 +194,15 @@ class Controller:
             self._pause_request = None
         if isinstance(cmd, (m.Resume, m.Approve)) and new.phase in m.ACTIVE:
             self._resume_arms()
+        if isinstance(cmd, m.Accept):
+            assert self.needle_est is not None and prev.review_phase is not None
+            self._accepted = (prev.review_phase, self.needle_est)
         if isinstance(cmd, m.TakeOver):
             self._progress = None  # the person changes the world: the subtask starts afresh
             self._carried = None
+            self._accepted = None
             self.open_stitch = False
+            self.reviews = 0
             self._resume_arms()  # the person drives the arms (teleoperation)
         if isinstance(cmd, m.HandBack):
             self._progress = None
@@ -232,7 +251,8 @@ class Controller:
         latest = self.camera.latest()
         return RunStatus(
             phase=self.state.phase, suture=self.state.suture, n_sutures=self.state.n_sutures,
-            plan=self.plan, plan_hash=self.state.plan_hash, needle=self.needle_est,
+            plan=self.plan, plan_hash=self.state.plan_hash, suture_hash=self.state.suture_hash,
+            needle=self.needle_est,
             needle_found=self.needle_found, pause_source=self.state.pause_source or (self._pause_request or ""),
             robot=robot, world=self.world.view(), left_image=None if latest is None else latest.left,
             t_s=self.t_s,
@@ -269,13 +289,14 @@ class Controller:
         except AlignmentError as exc:
             return self.end(f"no suture plan: {exc}")
         self.plan = plan
-        s, evs = m.plan_ready(self.state, plan.plan_hash, self.t_s)
+        hashes = tuple(plan.suture_hash(i) for i in range(1, plan.n + 1))
+        s, evs = m.plan_ready(self.state, plan.plan_hash, hashes, self.t_s)
         self.state = s
         return self._emit(evs)
 
     def _estimate(self, subtask: str) -> tuple[NeedleResult, list[Event]]:
-        """A needle estimate (measured again if weak, up to ``estimate_tries``); raises
-        ``EstimateCancelled`` if a hold is requested meanwhile."""
+        """A needle estimate (measured again if none is found, up to ``estimate_tries``);
+        raises ``EstimateCancelled`` if a hold is requested meanwhile."""
         cfg = self.config
         evs = []
         result: NeedleResult = NeedleNotFound("not measured")
@@ -293,16 +314,27 @@ class Controller:
             self.needle_found = result.found
             if result.found:
                 self.needle_est = result
-                if not (cfg.remeasure_weak and result.quality is Quality.WEAK):
-                    break
+                break
         return result, evs
 
+    def doubt(self, est: NeedlePose) -> str:
+        """Why an estimate should not drive a grasp unasked ('' when it may)."""
+        tip_3sigma = 3.0 * tip_sigma_m(est)
+        if est.quality is Quality.WEAK:
+            return f"weak estimate ({est.note or 'low confidence'})"
+        if tip_3sigma > self.config.grasp_tol_m:
+            return (f"tip uncertainty {1000 * tip_3sigma:.1f} mm (3 sigma) exceeds the grasp tolerance "
+                    f"{1000 * self.config.grasp_tol_m:.1f} mm")
+        return ""
+
     # ----------------------------------------------------------------- subtasks
-    def _new_subtask(self, phase: Phase) -> tuple[st.SubtaskPlan | None, list[Event], str]:
+    def _new_subtask(self, phase: Phase) -> tuple[st.SubtaskPlan | None, list[Event], str, str]:
+        """The subtask's plan, the events of its estimate, and either why it cannot be
+        planned (no needle) or why its estimate needs the surgeon's review ('' for neither)."""
         i, plan, p, cfg = self.state.suture, self.plan, self.params, self.config
         assert plan is not None
         if phase is Phase.THREAD_SWEEP:
-            return st.plan_thread_sweep(plan, i, self._tools(), p, cfg.thread), [], ""
+            return st.plan_thread_sweep(plan, i, self._tools(), p, cfg.thread), [], "", ""
         carried, self._carried = self._carried, None
         if phase is Phase.INSERTION and carried is not None:
             # The needle has not left g1's jaw since the pre-insertion estimate: that estimate
@@ -312,21 +344,35 @@ class Controller:
             est0, T_then = carried
             est = st.carried_estimate(est0, T_then, self._tool_left("g1"))
             self.needle_est = est
-            return st.plan_insertion(plan, i, est, self._tools(), p), [], ""
-        est, evs = self._estimate(phase.value)
-        if not est.found:
-            return None, evs, f"no needle estimate ({est.reason})"
+            return st.plan_insertion(plan, i, est, self._tools(), p), [], "", ""
+        accepted, self._accepted = self._accepted, None
+        if accepted is not None and accepted[0] is phase:
+            est, evs = accepted[1], []
+        else:
+            est, evs = self._estimate(phase.value)
+            if not est.found:
+                return None, evs, f"no needle estimate ({est.reason})", ""
+            why = self.doubt(est) if self.config.review_doubtful else ""
+            if why:
+                return None, evs, "", why
+        self.reviews = 0
         tools = self._tools()
         if phase is Phase.PRE_INSERTION:
             sub = st.plan_pre_insertion(plan, i, est, tools, p)
             self._carried = (est, tools["g1"])
         elif phase is Phase.INSERTION:
-            sub = st.plan_insertion(plan, i, est, tools, p)
+            # Not carried from the pre-insertion (a person moved the needle): align it again
+            # first, then insert with the estimate carried along the planned alignment.
+            align = st.plan_pre_insertion(plan, i, est, tools, p)
+            T_g1 = align.steps[0].moves[0].T_left_tool
+            assert T_g1 is not None
+            ins = st.plan_insertion(plan, i, st.carried_estimate(est, tools["g1"], T_g1), {**tools, "g1": T_g1}, p)
+            sub = dataclasses.replace(ins, steps=align.steps + ins.steps)
         elif phase is Phase.EXTRACTION:
             sub = st.plan_extraction(plan, i, est, tools, p)
         else:
             sub = st.plan_handover(plan, i, est, tools, p, align=cfg.align)
-        return sub, evs, ""
+        return sub, evs, "", ""
 
     def _do_subtask(self) -> list[Event]:
         if not m.may_move(self.state):  # the gate: never move without this suture's approval
@@ -339,13 +385,15 @@ class Controller:
             self._suture_t0 = self.t_s
         if self._progress is None or self._progress.sub.phase != phase.value:
             try:
-                sub, evs, why = self._new_subtask(phase)
+                sub, evs, why_not, doubt = self._new_subtask(phase)
             except EstimateCancelled:
                 return self._pause_now()
             out += self._emit(evs)
+            if doubt:
+                return out + self._review(doubt)
             if sub is None:
                 kind = "M" if phase in (Phase.EXTRACTION, Phase.HANDOVER) else "A"
-                return out + self._fail(kind, why)
+                return out + self._fail(kind, why_not)
             self._progress = _Progress(sub, t0_s=self.t_s)
             self.world.begin(phase.value, self.state.suture, sub)
         prog = self._progress
@@ -424,6 +472,19 @@ class Controller:
             if psm.operating_state() is not OperatingState.ENABLED:
                 raise _Interrupted()
 
+    def _review(self, why: str) -> list[Event]:
+        """Hold in REVIEW: the surgeon sees the estimate and re-measures, accepts or takes over."""
+        est = self.needle_est
+        assert est is not None
+        self.robot.hold()
+        self.reviews += 1
+        ev = event(self.t_s, "review", subtask=self.state.phase.value, suture=self.state.suture, reason=why,
+                   quality=est.quality.value, confidence=float(est.confidence),
+                   tip_3sigma_mm=3000.0 * tip_sigma_m(est))
+        s, evs = m.review(self.state, self.t_s, why)
+        self.state = s
+        return self._emit([ev, *evs])
+
     def _finish_subtask(self, prog: _Progress) -> list[Event]:
         phase = self.state.phase
         report = self.world.finish()
@@ -472,8 +533,12 @@ class Controller:
         failed = prev.failed_phase
         assert failed is not None
         self.world.correct(failed.value, prev.suture, cmd.choice)
-        if cmd.choice == "skip" and failed is Phase.EXTRACTION:
+        if cmd.choice == "done" and failed is Phase.EXTRACTION:
             evs = evs[:1] + self._suture_done(prev.suture, closed=True) + evs[1:]
+        elif cmd.choice == "skip":
+            self._suture_t0 = None
+            evs = evs[:1] + [event(self.t_s, "suture_done", index=prev.suture, success=False, closed=False,
+                                   skipped=True, duration_s=0.0)] + evs[1:]
         return evs
 
     def _end_trial(self) -> list[Event]:

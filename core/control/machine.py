@@ -7,12 +7,13 @@ One suture ``i`` of ``n`` is the paper's cycle of subtasks, each a phase::
 (suture 1 starts with the needle already in g1; after suture i's extraction and cinch the
 needle is handed back for suture i + 1). Around the cycle::
 
-    IDLE -> PLANNING -> AWAITING_APPROVAL --Approve(plan_hash)--> first phase of suture i
+    IDLE -> PLANNING -> AWAITING_APPROVAL --Approve(suture i's hash)--> first phase of suture i
     EXTRACTION -> AWAITING_APPROVAL (suture i + 1) | DONE (after suture n)
     any non-terminal --Pause--> PAUSED --Resume--> the interrupted phase (restarted from a
         safe point), or AWAITING_APPROVAL after a watchdog pause
     active phase --failure--> FAILED (robot holds) --TakeOver--> TAKEN_OVER
-    TAKEN_OVER --HandBack(retry|skip)--> AWAITING_APPROVAL (new approval needed) | end
+    active phase --doubtful needle estimate--> REVIEW --Remeasure | Accept--> that phase
+    TAKEN_OVER --HandBack(retry|done|skip)--> AWAITING_APPROVAL (new approval needed) | end
     any non-terminal --Abort--> ABORTED
 
 The machine is pure: :func:`apply` maps (state, command, time) to (new state, events) and
@@ -27,7 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from enum import Enum
-from typing import ClassVar
+from typing import ClassVar, Literal, get_args
 
 from core.events import ERROR_TYPES, Event, event
 
@@ -41,6 +42,7 @@ class Phase(Enum):
     INSERTION = "INSERTION"
     THREAD_SWEEP = "THREAD_SWEEP"
     EXTRACTION = "EXTRACTION"
+    REVIEW = "REVIEW"  # a doubtful needle estimate waits for the surgeon
     PAUSED = "PAUSED"
     FAILED = "FAILED"
     TAKEN_OVER = "TAKEN_OVER"
@@ -58,26 +60,31 @@ SUBTASKS: tuple[Phase, ...] = (
 )
 ACTIVE = frozenset(SUBTASKS)
 TERMINAL = frozenset({Phase.DONE, Phase.ABORTED})
+# Where the robot holds and waits for a person.
+WAITING = frozenset({Phase.AWAITING_APPROVAL, Phase.REVIEW, Phase.PAUSED, Phase.FAILED, Phase.TAKEN_OVER})
 _STOPS = frozenset({Phase.PAUSED, Phase.ABORTED})
+_TO_REVIEW = frozenset({Phase.REVIEW})
 
 TRANSITIONS: dict[Phase, frozenset[Phase]] = {
     Phase.IDLE: frozenset({Phase.PLANNING}) | _STOPS,
     Phase.PLANNING: frozenset({Phase.AWAITING_APPROVAL, Phase.PLANNING}) | _STOPS,
     Phase.AWAITING_APPROVAL: ACTIVE | frozenset({Phase.PLANNING, Phase.TAKEN_OVER}) | _STOPS,
-    Phase.HANDOVER: frozenset({Phase.PRE_INSERTION, Phase.FAILED, Phase.TAKEN_OVER}) | _STOPS,
-    Phase.PRE_INSERTION: frozenset({Phase.INSERTION, Phase.FAILED, Phase.TAKEN_OVER}) | _STOPS,
-    Phase.INSERTION: frozenset({Phase.THREAD_SWEEP, Phase.FAILED, Phase.TAKEN_OVER}) | _STOPS,
+    Phase.HANDOVER: frozenset({Phase.PRE_INSERTION, Phase.FAILED, Phase.TAKEN_OVER}) | _STOPS | _TO_REVIEW,
+    Phase.PRE_INSERTION: frozenset({Phase.INSERTION, Phase.FAILED, Phase.TAKEN_OVER}) | _STOPS | _TO_REVIEW,
+    Phase.INSERTION: frozenset({Phase.THREAD_SWEEP, Phase.FAILED, Phase.TAKEN_OVER}) | _STOPS | _TO_REVIEW,
     Phase.THREAD_SWEEP: frozenset({Phase.EXTRACTION, Phase.FAILED, Phase.TAKEN_OVER}) | _STOPS,
     Phase.EXTRACTION: frozenset(
         {Phase.AWAITING_APPROVAL, Phase.DONE, Phase.FAILED, Phase.TAKEN_OVER}
     )
-    | _STOPS,
+    | _STOPS | _TO_REVIEW,
+    Phase.REVIEW: ACTIVE | frozenset({Phase.TAKEN_OVER}) | _STOPS,
     Phase.PAUSED: ACTIVE
     | frozenset(
         {
             Phase.IDLE,
             Phase.PLANNING,
             Phase.AWAITING_APPROVAL,
+            Phase.REVIEW,
             Phase.FAILED,
             Phase.TAKEN_OVER,
             Phase.ABORTED,
@@ -89,7 +96,10 @@ TRANSITIONS: dict[Phase, frozenset[Phase]] = {
     Phase.ABORTED: frozenset(),
 }
 
-HANDBACK_CHOICES = ("retry", "skip", "end")
+# How a person hands back after a take-over: redo the subtask, it was done by hand (go on with
+# the next), skip this suture (not placed; the needle recovered for the next), end the trial.
+HandBackChoice = Literal["retry", "done", "skip", "end"]
+HANDBACK_CHOICES: tuple[HandBackChoice, ...] = get_args(HandBackChoice)
 
 
 class InvalidCommand(Exception):
@@ -101,9 +111,13 @@ class InvalidCommand(Exception):
 
 @dataclass(frozen=True)
 class Approve:
+    """The surgeon's approval of suture ``suture``, naming that suture's own plan hash
+    (``SuturePlan.suture_hash``): an approval of what was shown, nothing else."""
+
     name: ClassVar[str] = "approve"
-    plan_hash: str
+    suture_hash: str
     operator: str
+    suture: int
 
 
 @dataclass(frozen=True)
@@ -130,7 +144,7 @@ class HandBack:
     operator: str
     error_type: str  # 'A', 'T', 'I', 'M' or '' (none)
     note: str
-    choice: str  # 'retry' (redo the interrupted subtask), 'skip' (it was done by hand), 'end'
+    choice: HandBackChoice
 
 
 @dataclass(frozen=True)
@@ -139,8 +153,24 @@ class Abort:
     operator: str
 
 
-Command = Approve | Pause | Resume | TakeOver | HandBack | Abort
-COMMANDS: tuple[type[Command], ...] = (Approve, Pause, Resume, TakeOver, HandBack, Abort)
+@dataclass(frozen=True)
+class Remeasure:
+    """At a review: estimate the needle again."""
+
+    name: ClassVar[str] = "remeasure"
+    operator: str
+
+
+@dataclass(frozen=True)
+class Accept:
+    """At a review: go ahead with the estimate shown."""
+
+    name: ClassVar[str] = "accept"
+    operator: str
+
+
+Command = Approve | Pause | Resume | TakeOver | HandBack | Abort | Remeasure | Accept
+COMMANDS: tuple[type[Command], ...] = (Approve, Pause, Resume, TakeOver, HandBack, Abort, Remeasure, Accept)
 
 
 @dataclass(frozen=True)
@@ -150,21 +180,28 @@ class MachineState:
     phase: Phase = Phase.IDLE
     n_sutures: int = 6
     suture: int = 1  # 1-based index of the suture being worked on
-    plan_hash: str = ""
-    approved: tuple[str, int] | None = None  # (plan_hash, suture) of the last approval
+    plan_hash: str = ""  # the whole plan's
+    suture_hashes: tuple[str, ...] = ()  # each suture's own (what an approval names)
+    approved: tuple[str, int] | None = None  # (suture hash, suture) of the last approval
     resume_phase: Phase = Phase.PRE_INSERTION
     interrupted: Phase | None = None  # the phase a pause interrupted
     pause_source: str = ""
     failed_phase: Phase | None = None  # the subtask that failed or was taken over
+    review_phase: Phase | None = None  # the subtask whose estimate is under review
 
     @property
     def terminal(self) -> bool:
         return self.phase in TERMINAL
 
+    @property
+    def suture_hash(self) -> str:
+        """The current suture's own plan hash ('' before a plan)."""
+        return self.suture_hashes[self.suture - 1] if 1 <= self.suture <= len(self.suture_hashes) else ""
+
 
 def may_move(s: MachineState) -> bool:
-    """Motion is allowed only in a subtask of a suture approved against the current plan."""
-    return s.phase in ACTIVE and s.approved == (s.plan_hash, s.suture) and bool(s.plan_hash)
+    """Motion is allowed only in a subtask of a suture approved against its current plan."""
+    return s.phase in ACTIVE and bool(s.suture_hash) and s.approved == (s.suture_hash, s.suture)
 
 
 def allowed(s: MachineState) -> frozenset[type[Command]]:
@@ -183,6 +220,8 @@ def allowed(s: MachineState) -> frozenset[type[Command]]:
         ok.add(TakeOver)
     if s.phase is Phase.TAKEN_OVER and s.failed_phase is not None:
         ok.add(HandBack)
+    if s.phase is Phase.REVIEW and s.review_phase is not None:
+        ok |= {Remeasure, Accept}
     return frozenset(ok)
 
 
@@ -204,6 +243,8 @@ def _refusal(s: MachineState, cmd: Command) -> str:
         return f"resume needs PAUSED, the run is {s.phase.value}"
     if isinstance(cmd, HandBack):
         return f"hand-back needs TAKEN_OVER, the run is {s.phase.value}"
+    if isinstance(cmd, (Remeasure, Accept)):
+        return f"no needle estimate awaits review: the run is {s.phase.value}"
     return f"{cmd.name} is not possible from {s.phase.value}"
 
 
@@ -234,15 +275,26 @@ def start(s: MachineState, t_s: float) -> tuple[MachineState, list[Event]]:
     return s2, [ev]
 
 
-def plan_ready(s: MachineState, plan_hash: str, t_s: float) -> tuple[MachineState, list[Event]]:
-    """PLANNING -> AWAITING_APPROVAL with a new plan (a new hash voids earlier approvals)."""
+def plan_ready(s: MachineState, plan_hash: str, suture_hashes: tuple[str, ...],
+               t_s: float) -> tuple[MachineState, list[Event]]:
+    """PLANNING -> AWAITING_APPROVAL with a new plan (a changed suture voids its approval)."""
     if s.phase is not Phase.PLANNING:
         raise InvalidCommand(f"a plan can only arrive in PLANNING, not {s.phase.value}")
-    s2 = replace(s, plan_hash=plan_hash)
-    if plan_hash != s.plan_hash:
+    if len(suture_hashes) != s.n_sutures:
+        raise ValueError(f"a plan of {s.n_sutures} sutures needs as many hashes, got {len(suture_hashes)}")
+    s2 = replace(s, plan_hash=plan_hash, suture_hashes=tuple(suture_hashes))
+    if s2.suture_hash != s.suture_hash:
         s2 = replace(s2, approved=None)
     s3, ev = transition(s2, Phase.AWAITING_APPROVAL, t_s, f"plan {plan_hash}")
     return s3, [ev]
+
+
+def review(s: MachineState, t_s: float, reason: str) -> tuple[MachineState, list[Event]]:
+    """A subtask's needle estimate is doubtful: hold in REVIEW until the surgeon decides."""
+    if s.phase not in ACTIVE:
+        raise InvalidCommand(f"only a subtask's estimate can be reviewed, not in {s.phase.value}")
+    s2, ev = transition(replace(s, review_phase=s.phase), Phase.REVIEW, t_s, f"review: {reason}")
+    return s2, [ev]
 
 
 def subtask_done(s: MachineState, t_s: float) -> tuple[MachineState, list[Event]]:
@@ -290,6 +342,8 @@ def apply(s: MachineState, cmd: Command, t_s: float) -> tuple[MachineState, list
         return _resume(s, cmd, t_s)
     if isinstance(cmd, TakeOver):
         return _take_over(s, cmd, t_s)
+    if isinstance(cmd, (Remeasure, Accept)):
+        return _decide(s, cmd, t_s)
     return _hand_back(s, cmd, t_s)
 
 
@@ -313,24 +367,34 @@ def _resume(s: MachineState, cmd: Resume, t_s: float) -> tuple[MachineState, lis
 
 
 def _approve(s: MachineState, cmd: Approve, t_s: float) -> tuple[MachineState, list[Event]]:
-    if cmd.plan_hash != s.plan_hash:
-        raise InvalidCommand(
-            f"approval for plan {cmd.plan_hash!r} but the current plan is {s.plan_hash!r}"
-        )
+    if cmd.suture != s.suture:
+        raise InvalidCommand(f"approval for suture {cmd.suture} but suture {s.suture} awaits approval")
+    if not s.suture_hash or cmd.suture_hash != s.suture_hash:
+        raise InvalidCommand(f"approval for suture plan {cmd.suture_hash!r} but suture {s.suture}'s "
+                             f"plan is {s.suture_hash!r}")
     if not cmd.operator:
         raise InvalidCommand("an approval must name its operator")
-    s1 = replace(s, approved=(s.plan_hash, s.suture))
+    s1 = replace(s, approved=(s.suture_hash, s.suture))
     s2, ev = transition(s1, s.resume_phase, t_s, f"approved by {cmd.operator}")
-    ap = event(t_s, "approval", operator=cmd.operator, plan_hash=cmd.plan_hash, suture=s.suture)
+    ap = event(t_s, "approval", operator=cmd.operator, plan_hash=s.plan_hash, suture_hash=cmd.suture_hash,
+               suture=s.suture)
     return s2, [ap, ev]
+
+
+def _decide(s: MachineState, cmd: Remeasure | Accept, t_s: float) -> tuple[MachineState, list[Event]]:
+    to = s.review_phase
+    assert to is not None  # allowed() admits a decision only then
+    s2, ev = transition(replace(s, review_phase=None), to, t_s, f"{cmd.name} by {cmd.operator}")
+    return s2, [event(t_s, "review_decision", operator=cmd.operator, decision=cmd.name, subtask=to.value,
+                      suture=s.suture), ev]
 
 
 def _take_over(s: MachineState, cmd: TakeOver, t_s: float) -> tuple[MachineState, list[Event]]:
     here = s.interrupted if s.phase is Phase.PAUSED else s.phase
-    failed = s.failed_phase if here is Phase.FAILED else here
+    failed = {Phase.FAILED: s.failed_phase, Phase.REVIEW: s.review_phase}.get(here, here)
     if failed not in ACTIVE:  # taken over while waiting: hand back into the pending subtask
         failed = s.resume_phase
-    s1 = replace(s, failed_phase=failed, interrupted=None, pause_source="", approved=None)
+    s1 = replace(s, failed_phase=failed, interrupted=None, pause_source="", approved=None, review_phase=None)
     s2, ev = transition(s1, Phase.TAKEN_OVER, t_s, f"take-over by {cmd.operator}")
     return s2, [event(t_s, "takeover", operator=cmd.operator, phase=failed.value,
                       suture=s.suture), ev]
@@ -351,7 +415,13 @@ def _hand_back(s: MachineState, cmd: HandBack, t_s: float) -> tuple[MachineState
     s1 = s
     if cmd.choice == "retry":
         resume_to = failed
-    else:  # skip: the human completed the subtask by hand
+    elif cmd.choice == "skip":  # this suture is not placed: the next one, the needle back in g1
+        if s.suture >= s.n_sutures:
+            s2, ev = transition(s, Phase.DONE, t_s, f"last suture skipped by {cmd.operator}")
+            return s2, [hb, ev]
+        s1 = replace(s, suture=s.suture + 1)
+        resume_to = Phase.PRE_INSERTION
+    else:  # done: the person completed the subtask by hand
         done_state = replace(s, phase=failed)
         after = next_phase(done_state)
         if after is Phase.DONE:

@@ -29,15 +29,15 @@ import numpy as np
 
 from core.suture_plan import SuturePlan
 from core.camera import StereoRig
+from core.control.machine import HandBackChoice
 from core.control.subtasks import Step, SubtaskPlan
 from core.frames import StaleFrames, StereoFrame
 from core.needle.pose import NeedleResult
 from core.perception import EstimateCancelled, NeedleReading
 
-HandBackChoice = Literal["retry", "skip", "end"]
 ErrorType = Literal["A", "T", "I", "M"]
 
-__all__ = ["EstimateCancelled", "FrameSource", "NeedleReading", "NullWorld", "Perception", "StaleFrames",
+__all__ = ["EstimateCancelled", "ErrorType", "FrameSource", "HandBackChoice", "NeedleReading", "NullWorld", "Perception", "StaleFrames",
            "StereoFrame", "SubtaskReport", "TaskWorld"]
 
 

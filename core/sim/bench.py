@@ -29,10 +29,10 @@ class TrialConfig:
 
 
 def _method(needle: str, thread: str, align: bool) -> ControllerConfig:
-    # Weak EKF estimates are measured again (the paper's confidence-dependent 10-15
-    # measurements); single-measurement methods have no confidence to act on.
+    # Doubtful EKF estimates go to the surgeon's review (re-measured: the paper's confidence-
+    # dependent 10-15 measurements); single-measurement methods have no confidence to act on.
     return ControllerConfig(needle_config=needle, thread=thread, align=align,  # type: ignore[arg-type]
-                            remeasure_weak=needle == "stitch2")
+                            review_doubtful=needle == "stitch2")
 
 
 _STITCH1 = _method("stitch1", "push", False)  # STITCH 1.0: g2-only thread push, no alignment

@@ -5,11 +5,14 @@ realignment, thread untangling, removing the thread from a gripper, replacing a 
 needle. :func:`correct` is that person's effect on the simulated world; the headless trials'
 scripted supervisor and the console's take-over in simulation both apply it:
 
-* ``choice='skip'``: the person completes the failed subtask by hand (inserts the needle
+* ``choice='done'``: the person completes the failed subtask by hand (inserts the needle
   along the planned bite, extracts and cinches it, re-tensions a stitch that left the gap
   open, hands the needle over to g1), so the run goes on with the next subtask;
 * ``choice='retry'``: the person restores a state the failed subtask can be redone from
-  (needle back in the jaw that held it before, thread freed) and the controller redoes it.
+  (needle back in the jaw that held it before, thread freed) and the controller redoes it;
+* ``choice='skip'``: the suture is not placed: the person pulls a needle out of the tissue
+  if it is in, frees the thread and puts the needle back in g1 as after a handover, so the
+  run goes on with the next suture's pre-insertion.
 
 The person sees the real world, so this module uses the simulator's ground truth: it is part
 of the simulated world, not of the controller.
@@ -90,16 +93,21 @@ def _in_jaw(world: WorldState, arm: str, T_world_tool: Array, T_tool_needle: Arr
 
 
 def correct(world: WorldState, phase: str, suture: int, T_world_tool: dict[str, Array],
-            rng: np.random.Generator, choice: str = "skip") -> WorldState:
+            rng: np.random.Generator, choice: str = "done") -> WorldState:
     """The world after a person's correction of a failure in ``phase`` of suture ``suture``."""
     r = world.needle.radius_m
     near_swage = math.pi - 0.002 / r
     near_tip = 0.002 / r
     w = ph.untangle(world)
-    if phase in ("PRE_INSERTION", "INSERTION"):
-        if choice == "retry":  # the needle back in g1, seated as after a handover
-            T_tn = grasp_in_jaw(w, _u_pose(np.zeros(3)), near_swage, normalize(np.array([-0.5, 0, -1.0])))
-            return dataclasses.replace(_in_jaw(w, "g1", T_world_tool["g1"], T_tn), bite=None)
+    if choice == "skip":  # no stitch here: the needle back in g1, ready for the next suture
+        T_tn = grasp_in_jaw(w, _u_pose(np.zeros(3)), near_swage, normalize(np.array([-0.5, 0, -1.0])))
+        return dataclasses.replace(_in_jaw(w, "g1", T_world_tool["g1"], T_tn), bite=None)
+    if phase == "PRE_INSERTION" or (phase == "INSERTION" and choice == "retry"):
+        # the needle back in g1, seated as after a handover (for a pre-insertion done by hand,
+        # the insertion then measures it afresh)
+        T_tn = grasp_in_jaw(w, _u_pose(np.zeros(3)), near_swage, normalize(np.array([-0.5, 0, -1.0])))
+        return dataclasses.replace(_in_jaw(w, "g1", T_world_tool["g1"], T_tn), bite=None)
+    if phase == "INSERTION":
         T_needle, bite = ideal_inserted_needle(w, suture)
         w = dataclasses.replace(w, holder="tissue", T_tool_needle=None, second="", T_second_needle=None,
                                 bite=bite)

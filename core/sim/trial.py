@@ -45,6 +45,9 @@ PERCEPTION_S_PER_FRAME = 0.15
 PLANNING_S = 2.0
 # A person's correction in a take-over (the scripted supervisor), s.
 CORRECTION_S = 20.0
+# At a review of a doubtful estimate the scripted surgeon asks for this many new estimates
+# before it takes over (while it may correct) or goes ahead with the estimate.
+REVIEW_REMEASURES = 2
 # Where g1 holds the needle at the start relative to the scene's start pose (world, m): beside
 # the wound on g1's side, so the suture plan sees the wound whole.
 START_ASIDE_WORLD = np.array([-0.025, 0.0, 0.0])
@@ -150,23 +153,28 @@ class SimTrial:
         return self.controller.state
 
     def needs_correction(self) -> bool:
-        """A failure to correct, or a stitch left open that a person would re-tension."""
-        return self.state.phase is Phase.FAILED or self.controller.open_stitch
+        """Where the scripted surgeon would take over if it may: a failure, a stitch left
+        open, an estimate still doubtful after its re-measures."""
+        c = self.controller
+        return (c.state.phase is Phase.FAILED or c.open_stitch
+                or (c.state.phase is Phase.REVIEW and c.reviews > REVIEW_REMEASURES))
 
     def step(self) -> list[Event]:
-        """One unit of work: the surgeon's approval, the supervisor's correction or the
-        controller's next step."""
+        """One unit of work: the surgeon's approval or review decision, the supervisor's
+        correction, or the controller's next step."""
         c = self.controller
         if c.finished:
             return []
-        if c.state.phase is Phase.AWAITING_APPROVAL and c.state.plan_hash:
-            return c.submit(m.Approve(c.state.plan_hash, self.operator))
+        if c.state.phase is Phase.AWAITING_APPROVAL and c.state.suture_hash:
+            return c.submit(m.Approve(c.state.suture_hash, self.operator, c.state.suture))
         if c.state.phase is Phase.FAILED:
             return self._after_failure()
+        if c.state.phase is Phase.REVIEW:
+            return self._review()
         if c.open_stitch and self.supervisor.may_correct():
             # The stitch formed but does not close the gap: re-tensioned by hand (with two
             # corrections the paper closes every gap).
-            return self._correct("", "stitch re-tensioned to close the gap")
+            return self._correct("", "stitch re-tensioned to close the gap", "done")
         return c.step()
 
     def run_to_end(self, max_steps: int = 1000) -> list[Event]:
@@ -200,12 +208,22 @@ class SimTrial:
         kind, detail = last.data["error_type"], last.data["detail"]
         if not self.supervisor.may_correct():
             return self.controller.end(f"unrecoverable {kind} failure: {detail}")
-        return self._correct(kind, f"corrected: {detail}")
+        return self._correct(kind, f"corrected: {detail}", "done")
 
-    def _correct(self, error_type: str, note: str) -> list[Event]:
-        """The scripted supervisor's take-over: hold, correct by hand, hand back (skip)."""
+    def _review(self) -> list[Event]:
+        """A doubtful estimate: measure again, then take over (a correction) while corrections
+        are left, else go ahead with it as an unsupervised run would."""
+        c = self.controller
+        if c.reviews <= REVIEW_REMEASURES:
+            return c.submit(m.Remeasure(self.operator))
+        if self.supervisor.may_correct():
+            return self._correct("", "needle re-seated after a doubtful estimate", "retry")
+        return c.submit(m.Accept(self.operator))
+
+    def _correct(self, error_type: str, note: str, choice: m.HandBackChoice) -> list[Event]:
+        """The scripted supervisor's take-over: hold, correct by hand, hand back."""
         c = self.controller
         out = c.submit(m.TakeOver("supervisor"))
         self.supervisor.used += 1
         c.robot.driver.sleep(CORRECTION_S)
-        return out + c.submit(m.HandBack("supervisor", error_type, note, "skip"))
+        return out + c.submit(m.HandBack("supervisor", error_type, note, choice))
