@@ -1,0 +1,1 @@
+"""I/O adapters behind the core ports: the dVRK over DDS, camera sources, recordings."""
