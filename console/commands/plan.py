@@ -21,9 +21,15 @@ def register(add) -> None:
     p = add(None, "plan", "plan the sutures from a stereo pair: a rendered scenario's or your own images")
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = """\
-Two sources:
+Sources:
   stitch plan [--scenario S.yaml] [--seed N] [--clear-view]      render a scenario, plan it
   stitch plan --left L.png --right R.png --calib rig.yaml        your own stereo pair
+  stitch plan --bag RUN.mcap --left-topic /stereo/left/image_rect --right-topic /stereo/right/image_rect
+                                                                 a ROS 2 bag (.mcap, .db3 or its folder)
+  stitch plan --folder PAIRS/ --calib rig.yaml                   a folder of pairs (left/ + right/,
+                                                                 or left*.png + right*.png)
+A bag's camera info is read from the camera_info topics beside the image topics (or give
+--calib for raw images); `--frame N` picks the N-th stereo pair (default 1).
 With --calib alone it is an OpenCV FileStorage YAML (K1 D1 K2 D2 R T, image size; as
 `stitch calib --out` or `stitch render` write it); with --ros-right it is the LEFT camera's
 ROS camera_info YAML and --ros-right the right camera's. Raw images are rectified with the
@@ -40,6 +46,12 @@ calibration (already-rectified calibrations are used as they are). The plan is i
     own.add_argument("--calib", type=Path, help="stereo calibration YAML (see below)")
     own.add_argument("--ros-right", type=Path, metavar="RIGHT.yaml",
                      help="right camera's ROS camera_info YAML (then --calib is the left one's)")
+    rec = p.add_argument_group("recorded images")
+    rec.add_argument("--bag", type=Path, help="ROS 2 bag: its folder, .mcap or .db3 file")
+    rec.add_argument("--left-topic", default="/stereo/left/image_rect", help="left image topic in the bag")
+    rec.add_argument("--right-topic", default="/stereo/right/image_rect", help="right image topic in the bag")
+    rec.add_argument("--folder", type=Path, help="folder of stereo pairs (needs --calib)")
+    rec.add_argument("--frame", type=int, default=1, help="which stereo pair of the bag or folder (default 1)")
     own.add_argument("--sutures", type=int, help="number of sutures n (default: the scenario's, 6)")
     own.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN_MM", "MAX_MM"),
                      help=f"depths the stereo search covers, mm (default {IMAGE_DEPTH_MM[0]:g} "
@@ -124,7 +136,17 @@ def run(args: argparse.Namespace) -> int:
     from core.alignment import SuturePlanner
 
     own = [args.left, args.right, args.calib]
-    if any(v is not None for v in own) or args.ros_right is not None:
+    if args.bag is not None or args.folder is not None:
+        if args.scenario is not None or args.clear_view or args.left is not None or args.right is not None:
+            raise UserError("--bag/--folder plan recorded images: not with --scenario, --clear-view, --left or --right")
+        if args.bag is not None and args.folder is not None:
+            raise UserError("give one of --bag and --folder")
+        rig, left, right = load_recorded_pair(args)
+        z_min, z_max = _depth_range_m(args.depth_range)
+        n = _sutures(args.sutures, 6)
+        planner = SuturePlanner.default(rig, z_min, z_max)
+        seed = 0 if args.seed is None else args.seed
+    elif any(v is not None for v in own) or args.ros_right is not None:
         if args.scenario is not None or args.clear_view:
             raise UserError("--scenario and --clear-view are for rendered scenarios, not with --left/--right/--calib")
         if any(v is None for v in own):
@@ -184,6 +206,35 @@ def _depth_range_m(mm: list[float] | None) -> tuple[float, float]:
     if not (0 < lo < hi < 10_000):
         raise UserError(f"--depth-range: need 0 < MIN_MM < MAX_MM (< 10 m), got {lo:g} {hi:g}")
     return lo / 1000.0, hi / 1000.0
+
+
+def load_recorded_pair(args: argparse.Namespace):
+    """(rectified rig, left RGB, right RGB): the ``--frame``-th pair of ``--bag`` or ``--folder``."""
+    from console.backends.cameras import BagFrames, CameraError, FolderFrames
+    from core.control.ports import StaleFrames
+
+    from console.commands.calib import load_calibration
+
+    if args.frame < 1:
+        raise UserError(f"--frame: must be >= 1, got {args.frame}")
+    cal = None
+    if args.calib is not None:
+        ros = (str(args.calib), str(args.ros_right)) if args.ros_right is not None else None
+        cal = load_calibration(opencv=None if ros else str(args.calib), ros=ros)
+    try:
+        if args.bag is not None:
+            source = BagFrames(args.bag, args.left_topic, args.right_topic, calibration=cal)
+            frame = source.first() if args.frame == 1 else source.grab(args.frame - 1)[-1]
+        else:
+            if cal is None:
+                raise UserError("--folder needs --calib (the stereo calibration of the images)")
+            source = FolderFrames(args.folder, cal)
+            frame = source.grab(args.frame)[-1]
+    except CameraError as exc:
+        raise UserError(str(exc)) from None
+    except StaleFrames as exc:
+        raise UserError(f"--frame {args.frame}: {exc}") from None
+    return source.rig, frame.left, frame.right
 
 
 def read_image(path: Path, which: str):
