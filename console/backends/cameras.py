@@ -353,7 +353,7 @@ class DdsCamera:
                  rectified: bool | None = None, stale_after_s: float = 2.0,
                  tol_s: float = STAMP_TOLERANCE_S) -> None:
         from console.backends import ros_msgs as msg
-        from console.backends.dds import EVENT_READER_QOS, ros_topic
+        from console.backends.dds import EVENT_READER_QOS, IMAGE_READER_QOS, ros_topic
 
         self.topics = (left_topic, right_topic)
         self.stale_after_s = stale_after_s
@@ -368,7 +368,8 @@ class DdsCamera:
         self.error: CameraError | None = None
         typ = msg.CompressedImage if compressed else msg.Image
         for side, topic in (("left", left_topic), ("right", right_topic)):
-            link.reader(ros_topic(topic), typ, lambda s, t, side=side: self._on_image(side, s, t))
+            link.reader(ros_topic(topic), typ, lambda s, t, side=side: self._on_image(side, s, t),
+                        IMAGE_READER_QOS)
             link.reader(ros_topic(info_topic(topic)), msg.CameraInfo,
                         lambda s, t, side=side: self._on_info(side, s), EVENT_READER_QOS)
 
@@ -415,7 +416,8 @@ class DdsCamera:
         return self.wait_ready()
 
     def grab(self, k: int) -> list[StereoFrame]:
-        rect = self.wait_ready()
+        self.wait_ready()
+        rect = self._rect
         with self._cv:
             after = self._seq
         out: list[StereoFrame] = []

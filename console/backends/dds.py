@@ -5,7 +5,10 @@ ROS 2 topic ``/PSM1/measured_cp`` is DDS topic ``rt/PSM1/measured_cp`` (a ROS na
 ``dvrk_robot``) uses by default: writers are reliable, volatile, keep-last 10, which every
 ROS 2 subscriber matches; readers of event topics (``operating_state``) are reliable so no
 state change is lost; readers of streams (poses, joints, images) are best-effort keep-last
-1, which match reliable and best-effort writers alike and never queue old data.
+1, which match reliable and best-effort writers alike and never queue old data; image
+readers are reliable keep-last 2, since a best-effort reader loses a multi-megabyte
+sample whenever one of its UDP fragments is lost (the camera driver must then publish
+reliable, as ROS 2 image_transport does by default).
 
 Samples are taken on one dispatch thread per participant (a WaitSet over all readers), not
 in Cyclone listener callbacks, which run on DDS receive threads and must stay tiny. Each
@@ -36,6 +39,11 @@ EVENT_READER_QOS = Qos(
     Policy.Reliability.Reliable(duration(milliseconds=100)),
     Policy.Durability.Volatile,
     Policy.History.KeepLast(10),
+)
+IMAGE_READER_QOS = Qos(  # an image is thousands of UDP fragments: best-effort would lose most
+    Policy.Reliability.Reliable(duration(milliseconds=100)),
+    Policy.Durability.Volatile,
+    Policy.History.KeepLast(2),
 )
 STREAM_READER_QOS = Qos(
     Policy.Reliability.BestEffort,
