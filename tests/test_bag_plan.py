@@ -153,3 +153,18 @@ def test_bag_frame_past_the_end(rendered, tmp_path, capsys):
     write_bag(tmp_path / "b", rig, pair.left, pair.right, n=2)
     err = _fails(capsys, tmp_path, "--bag", str(tmp_path / "b"), "--frame", "3")
     assert "no more stereo pairs (2 read)" in err
+
+
+def test_a_console_recording_plans_again(rendered, png_plan, tmp_path):
+    """What the recorder writes (JPEG + camera info) is a bag `stitch plan --bag` reads."""
+    from console.recorder import RunRecorder
+
+    _, rig, pair = rendered
+    with RunRecorder(tmp_path, rig, name="run") as rec:
+        rec.record_frame(pair.left, pair.right, 1_766_000_000.0)
+    mcap = rec.close()
+    plan = _plan(tmp_path / "out", "--bag", str(mcap), "--left-topic", "/stereo/left/image_rect/compressed",
+                 "--right-topic", "/stereo/right/image_rect/compressed")
+    err = np.linalg.norm(np.vstack([np.subtract(plan["insertion"], png_plan["insertion"]),
+                                    np.subtract(plan["extraction"], png_plan["extraction"])]), axis=1)
+    assert np.median(err) < 0.0005 and err.max() < 0.001, err  # JPEG at quality 85 moves it little

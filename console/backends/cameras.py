@@ -39,14 +39,28 @@ class CameraError(ValueError):
     """Camera input that cannot be used; the message names the topic, file or field."""
 
 
+TRANSPORTS = ("compressed",)  # image_transport sub-topics: /image_rect/compressed
+
+
+def _base_image_topic(image_topic: str) -> str:
+    t = image_topic.rstrip("/")
+    head, _, last = t.rpartition("/")
+    return head if last in TRANSPORTS else t
+
+
 def info_topic(image_topic: str) -> str:
-    """``/stereo/left/image_rect`` -> ``/stereo/left/camera_info`` (the ROS convention)."""
-    head, _, _ = image_topic.rstrip("/").rpartition("/")
+    """``/stereo/left/image_rect`` (or ``.../image_rect/compressed``) -> ``/stereo/left/camera_info``
+    (the ROS convention: camera info beside the image, whatever its transport)."""
+    head, _, _ = _base_image_topic(image_topic).rpartition("/")
     return f"{head}/camera_info"
 
 
+def is_compressed(image_topic: str) -> bool:
+    return image_topic.rstrip("/").rsplit("/", 1)[-1] in TRANSPORTS
+
+
 def looks_rectified(image_topic: str) -> bool:
-    return bool(re.search(r"rect", image_topic.rsplit("/", 1)[-1]))
+    return bool(re.search(r"rect", _base_image_topic(image_topic).rsplit("/", 1)[-1]))
 
 
 # ----------------------------------------------------------------------------- decoding
@@ -341,6 +355,8 @@ class VideoFrames(_Recorded):
 class DdsCamera:
     """A live stereo camera on DDS/ROS 2 topics (``Image`` or ``CompressedImage`` + ``CameraInfo``).
 
+    A topic ending in ``/compressed`` (image_transport's) is read as ``CompressedImage``
+    unless ``compressed`` says otherwise.
     ``link`` is a :class:`console.backends.dds.DdsLink`; topics are ROS names
     (``/stereo/left/image_rect``). The rig is known once both camera infos arrived
     (:meth:`wait_ready`); a camera info that changes image size later is refused. Pairs
@@ -349,7 +365,7 @@ class DdsCamera:
     """
 
     def __init__(self, link, left_topic: str = "/stereo/left/image_rect",
-                 right_topic: str = "/stereo/right/image_rect", compressed: bool = False,
+                 right_topic: str = "/stereo/right/image_rect", compressed: bool | None = None,
                  rectified: bool | None = None, stale_after_s: float = 2.0,
                  tol_s: float = STAMP_TOLERANCE_S) -> None:
         from console.backends import ros_msgs as msg
@@ -366,6 +382,7 @@ class DdsCamera:
         self._seq = 0
         self._latest: StereoFrame | None = None
         self.error: CameraError | None = None
+        compressed = is_compressed(left_topic) if compressed is None else compressed
         typ = msg.CompressedImage if compressed else msg.Image
         for side, topic in (("left", left_topic), ("right", right_topic)):
             link.reader(ros_topic(topic), typ, lambda s, t, side=side: self._on_image(side, s, t),
