@@ -20,10 +20,10 @@ compressed
 
 Bounds: images are skipped (and one event says so) once the bag holds ``max_bytes``;
 images and arm states beyond their rates are dropped, so a long run stays a few hundred
-MB. The bag is written into ``<name>.partial/`` and renamed to ``<name>/`` by
-:meth:`RunRecorder.close`, so a folder without ``.partial`` is a complete recording.
-Log times are strictly increasing (the reader's monotonic-stamp check holds even when two
-records share a clock tick).
+MB. The bag is written into ``<name>.partial/<name>/`` and moved to ``<name>/`` by
+:meth:`RunRecorder.close`, so a ``<name>/`` folder is a complete recording. Log times are
+the records' times, kept strictly increasing (two records in one clock tick, or one fed
+late, get the next nanosecond), so players and the stamps agree.
 """
 
 from __future__ import annotations
@@ -97,12 +97,12 @@ class RunRecorder:
         folder = Path(folder)
         name = name or time.strftime("run-%Y%m%d-%H%M%S", time.gmtime(clock()))
         self.path = folder / name
-        self._partial = folder / f"{name}.partial"
+        self._partial = folder / f"{name}.partial"  # holds <name>/ (rosbags names the .mcap after it)
         if self.path.exists() or self._partial.exists():
             raise RecorderError(f"{self.path}: a recording of that name exists already")
         try:
-            folder.mkdir(parents=True, exist_ok=True)
-            self._writer = Writer(self._partial, version=9, storage_plugin=StoragePlugin.MCAP)
+            self._partial.mkdir(parents=True)
+            self._writer = Writer(self._partial / name, version=9, storage_plugin=StoragePlugin.MCAP)
             self._writer.open()
             self._conns = {t: self._writer.add_connection(t, typ, typestore=self._ts) for t, typ in TOPICS.items()}
         except Exception as exc:  # noqa: BLE001 - OSError and rosbags' WriterError
@@ -131,14 +131,15 @@ class RunRecorder:
             self._last[key] = t_s
             return True
 
-    def _write(self, items: list[tuple[str, Any]]) -> None:
-        """Serialise every message first, then write them: a bad one writes none."""
+    def _write(self, items: list[tuple[str, Any]], t_s: float) -> None:
+        """Serialise every message first, then write them at log time ``t_s`` (kept strictly
+        increasing): a bad message writes none."""
         data = [(t, self._ts.serialize_cdr(m, TOPICS[t])) for t, m in items]
         with self._lock:
             if self._closed:
                 raise RecorderError(f"{self.path}: the recording is closed")
             for topic, raw in data:
-                self._log_ns = max(self._log_ns + 1, time.time_ns())
+                self._log_ns = max(self._log_ns + 1, int(round(t_s * 1e9)))
                 self._writer.write(self._conns[topic], self._log_ns, raw)
                 self.bytes += len(raw)
                 self.counts[topic] += 1
@@ -188,7 +189,7 @@ class RunRecorder:
             items.append((f"/stereo/{side}/camera_info", self._camera_info(side, t)))
             items.append((f"/stereo/{side}/image_rect/compressed", Ty["sensor_msgs/msg/CompressedImage"](
                 header=self._header(t, frame), format="jpeg", data=np.frombuffer(jpg.tobytes(), np.uint8))))
-        self._write(items)
+        self._write(items, t)
         return True
 
     def _camera_info(self, side: str, t_s: float):
@@ -216,7 +217,7 @@ class RunRecorder:
                 transform=Ty["geometry_msgs/msg/Transform"](
                     translation=Ty["geometry_msgs/msg/Vector3"](x=p.position.x, y=p.position.y, z=p.position.z),
                     rotation=p.orientation)))
-        self._write([("/tf_static", Ty["tf2_msgs/msg/TFMessage"](transforms=tfs))])
+        self._write([("/tf_static", Ty["tf2_msgs/msg/TFMessage"](transforms=tfs))], t)
 
     def record_arms(self, poses: Mapping[str, PoseStamped], jaws: Mapping[str, JointState],
                     t_s: float | None = None) -> bool:
@@ -235,7 +236,7 @@ class RunRecorder:
             items.append((f"/{ros}/jaw/measured_js", Ty["sensor_msgs/msg/JointState"](
                 header=self._header(js.t_s, ""), name=["jaw"], position=np.asarray(js.position, float).reshape(-1),
                 velocity=np.asarray(js.velocity, float).reshape(-1), effort=np.zeros(0))))
-        self._write(items)
+        self._write(items, t)
         return True
 
     def _marker(self, t_s: float, ns: str, mid: int, kind: int, points: Array, rgb: tuple[float, float, float],
@@ -271,7 +272,7 @@ class RunRecorder:
             self._marker(t, "plan/bites", 2, M.LINE_LIST, bites, (1.0, 1.0, 1.0), 0.0005),
             self._marker(t, "plan/centreline", 3, M.LINE_STRIP, plan.centreline, (1.0, 1.0, 0.0), 0.0005),
         ]
-        self._write([("/stitch/plan", Ty["visualization_msgs/msg/MarkerArray"](markers=markers))])
+        self._write([("/stitch/plan", Ty["visualization_msgs/msg/MarkerArray"](markers=markers))], t)
 
     def record_needle(self, est: Any, t_s: float | None = None) -> None:
         """A ``core.needle.pose.NeedlePose`` (left camera frame): its arc as a line strip,
@@ -298,7 +299,7 @@ class RunRecorder:
             header=self._header(t, CAMERA_FRAME), pose=Ty["geometry_msgs/msg/PoseWithCovariance"](
                 pose=self._pose(T), covariance=pose_covariance(est).reshape(-1)))
         self._write([("/stitch/needle", Ty["visualization_msgs/msg/MarkerArray"](markers=markers)),
-                     ("/stitch/needle/pose", pose)])
+                     ("/stitch/needle/pose", pose)], t)
 
     def record_event(self, kind: str, data: Mapping[str, Any] | None = None, t_s: float | None = None) -> None:
         """One event as a JSON object ``{"t": seconds, "kind": ..., **data}``."""
@@ -307,7 +308,7 @@ class RunRecorder:
             text = json.dumps({"t": t, "kind": kind, **(data or {})}, allow_nan=False, default=str)
         except ValueError as exc:
             raise RecorderError(f"event {kind!r}: numbers must be finite ({exc})") from None
-        self._write([("/stitch/events", self._ts.types["std_msgs/msg/String"](data=text))])
+        self._write([("/stitch/events", self._ts.types["std_msgs/msg/String"](data=text))], t)
 
     def close(self) -> Path:
         """Finish the bag and move it to its final name; the path of its ``.mcap`` file."""
@@ -315,7 +316,8 @@ class RunRecorder:
             if not self._closed:
                 self._closed = True
                 self._writer.close()
-                os.replace(self._partial, self.path)
+                os.replace(self._partial / self.path.name, self.path)
+                self._partial.rmdir()
         return next(self.path.glob("*.mcap"))
 
     def __enter__(self) -> "RunRecorder":

@@ -84,7 +84,7 @@ def recording(tmp_path_factory):
 def test_every_topic_with_its_ros2_type_and_monotonic_stamps(recording):
     path, _, folder = recording
     assert path.suffix == ".mcap" and path.parent == folder / "run-test"
-    assert not (folder / "run-test.partial").exists()
+    assert not (folder / "run-test.partial").exists() and path.name == "run-test.mcap"
     topics = _read(path)
     assert set(topics) == set(TOPICS)
     all_log = []
@@ -157,3 +157,33 @@ def test_bad_records_write_nothing(tmp_path):
         RunRecorder(tmp_path, RIG, name="bad")
     with pytest.raises(RecorderError, match="closed"):
         rec.record_event("late", {}, T0)
+
+
+def test_replay_reads_the_recording_back(recording, capsys):
+    from console.cli import main
+    from console.replay import open_recording
+
+    path, n_frames, _ = recording
+    rec = open_recording(path)
+    try:
+        assert rec.n_images == n_frames and len(rec.plans) == 1 and len(rec.needles) == 1
+        assert rec.t0_s == pytest.approx(T0) and rec.t1_s == pytest.approx(T0 + 2.3, abs=1e-6)
+        assert rec.arm_pose("g1", T0 + 0.55)[0, 3] == pytest.approx(0.005)  # the 0.5 s record
+        assert rec.arm_pose("g1", T0 - 1.0) is None
+        np.testing.assert_allclose(rec.registration["g2"][:3, 3], [0.1, 0, 0.3])
+        left, right = rec.image_pair(T0 + 0.75)  # the pair recorded at 0.5 s
+        assert np.abs(left.astype(int) - _images(5)[0]).mean() < 3.0 and right.shape == left.shape
+        np.testing.assert_allclose(rec.plans[0][1]["plan/insertion"], _Plan.insertion)
+    finally:
+        rec.close()
+    assert main(["replay", str(path), "--summary"]) == 0
+    out = capsys.readouterr().out
+    assert "4 stereo pairs, 1 plans, 1 needle estimates, 3 events" in out and "pause" in out
+
+
+def test_replay_refuses_what_is_not_a_recording(tmp_path, capsys):
+    from console.cli import main
+
+    (tmp_path / "x.mcap").write_bytes(b"not a bag")
+    assert main(["replay", str(tmp_path / "x.mcap"), "--summary"]) == 2
+    assert "cannot read the recording" in capsys.readouterr().err
