@@ -16,10 +16,12 @@ import numpy as np
 import pytest
 
 from console.backends import ros_msgs as msg
+from console.backends.dds import LOOPBACK_CONFIG
 from console.backends.dds_robot import DdsRobotConfig, NoRobot, connect, load_registration
 from core.robot import GoalRejected, MotionOutcome, MotionRejected, OperatingState, RobotFault, StaleData
 
 ROOT = Path(__file__).resolve().parents[1]
+os.environ.setdefault("CYCLONEDDS_URI", LOOPBACK_CONFIG)  # this host only (the stand-in inherits it)
 
 
 def _domain() -> int:

@@ -51,7 +51,17 @@ STREAM_READER_QOS = Qos(
     Policy.History.KeepLast(1),
 )
 
-MAX_DOMAIN_ID = 232  # DDS: domain ids 0..232 map to valid RTPS ports
+MAX_DOMAIN_ID = 232
+
+# Cyclone DDS configuration keeping a process on this host: loopback only, unicast
+# discovery of 127.0.0.1 (no multicast on the lab network). Tests and benchmarks put it in
+# CYCLONEDDS_URI before their first participant; a real robot needs the real network.
+LOOPBACK_CONFIG = (
+    "<CycloneDDS><Domain><General><Interfaces><NetworkInterface name=\"lo\"/></Interfaces>"
+    "<AllowMulticast>false</AllowMulticast></General><Discovery><Peers><Peer address=\"127.0.0.1\"/>"
+    "</Peers><ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>30</MaxAutoParticipantIndex>"
+    "</Discovery></Domain></CycloneDDS>"
+)  # DDS: domain ids 0..232 map to valid RTPS ports
 
 
 def ros_topic(namespace: str, *parts: str) -> str:

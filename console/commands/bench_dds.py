@@ -50,6 +50,9 @@ def run(args: argparse.Namespace) -> int:
     domain = args.domain if args.domain is not None else int(np.random.default_rng().integers(100, 231))
     proc = None
     if not args.attach:
+        from console.backends.dds import LOOPBACK_CONFIG
+
+        os.environ.setdefault("CYCLONEDDS_URI", LOOPBACK_CONFIG)  # this host only, for us and the stand-in
         root = Path(__file__).resolve().parents[2]
         proc = subprocess.Popen([sys.executable, "-m", "console.cli", "sim-dvrk", "--dds", "--domain", str(domain),
                                  "--camera-hz", "0"], cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
