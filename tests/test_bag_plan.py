@@ -16,6 +16,7 @@ from console.cli import main
 from console.commands.plan import render_scenario
 from console.commands.render import rig_yaml
 from core.calibration import calibration_from_rig
+from core.camera import Intrinsics, StereoRig
 from core.scenario import Scenario
 
 TS = get_typestore(Stores.ROS2_HUMBLE)
@@ -168,3 +169,53 @@ def test_a_console_recording_plans_again(rendered, png_plan, tmp_path):
     err = np.linalg.norm(np.vstack([np.subtract(plan["insertion"], png_plan["insertion"]),
                                     np.subtract(plan["extraction"], png_plan["extraction"])]), axis=1)
     assert np.median(err) < 0.0005 and err.max() < 0.001, err  # JPEG at quality 85 moves it little
+
+
+@pytest.mark.parametrize("layout", ["two files", "side by side"])
+def test_stereo_video_gives_the_pairs(rendered, tmp_path, layout):
+    from console.backends.cameras import VideoFrames
+    from core.control.ports import StaleFrames
+
+    _, rig, pair = rendered
+    small = [cv2.resize(im, (320, 240), interpolation=cv2.INTER_AREA) for im in (pair.left, pair.right)]
+    K = rig.intrinsics
+    cal = calibration_from_rig(StereoRig(Intrinsics(K.fx / 4, K.fy / 4, K.cx / 4, K.cy / 4, 320, 240), rig.baseline_m))
+    fourcc = cv2.VideoWriter_fourcc(*"MJPG")
+    if layout == "two files":
+        paths = [tmp_path / "l.avi", tmp_path / "r.avi"]
+        for p, im in zip(paths, small):
+            w = cv2.VideoWriter(str(p), fourcc, 10.0, (320, 240))
+            for _ in range(3):
+                w.write(cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
+            w.release()
+    else:
+        paths = [tmp_path / "sbs.avi"]
+        w = cv2.VideoWriter(str(paths[0]), fourcc, 10.0, (640, 240))
+        for _ in range(3):
+            w.write(cv2.cvtColor(np.hstack(small), cv2.COLOR_RGB2BGR))
+        w.release()
+    src = VideoFrames(paths, cal)
+    frames = src.grab(3)
+    assert [f.seq for f in frames] == [1, 2, 3] and frames[0].left.shape == (240, 320, 3)
+    assert np.abs(frames[0].left.astype(int) - small[0]).mean() < 4.0  # MJPG is lossy
+    assert np.abs(frames[0].right.astype(int) - small[1]).mean() < 4.0
+    with pytest.raises(StaleFrames, match="no more stereo pairs \\(3 read\\)"):
+        src.grab(1)
+
+
+def test_folder_and_video_errors(rendered, tmp_path):
+    from console.backends.cameras import CameraError, FolderFrames, VideoFrames
+
+    _, rig, pair = rendered
+    cal = calibration_from_rig(rig)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(CameraError, match="no stereo pairs"):
+        FolderFrames(tmp_path / "empty", cal)
+    d = tmp_path / "small"
+    d.mkdir()
+    for side, im in (("left", pair.left), ("right", pair.right)):
+        cv2.imwrite(str(d / f"{side}_0001.png"), cv2.cvtColor(im[::2, ::2], cv2.COLOR_RGB2BGR))
+    with pytest.raises(CameraError, match="images are 640x480 but the calibration is for 1280x960"):
+        FolderFrames(d, cal).grab(1)
+    with pytest.raises(CameraError, match="cannot open the video"):
+        VideoFrames([tmp_path / "missing.avi"], cal)

@@ -116,7 +116,9 @@ def test_move_cp_moves_the_remote_arm_and_handle_follows_is_busy(remote):
     assert h.wait(5.0)
     assert abs(g1.jaw.measured_js().position[0] - 0.4) < 1e-9
     back = g1.move_cp(start)
-    assert back.wait(5.0)
+    jaw = g1.jaw.move_jp(0.2)  # a jaw motion alongside does not cut the arm's short
+    assert back.wait(5.0) and jaw.wait(5.0)
+    assert back.outcome() is jaw.outcome() is MotionOutcome.REACHED
 
 
 def test_pause_holds_the_remote_arm_within_the_watchdog_period(remote):

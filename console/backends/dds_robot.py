@@ -29,7 +29,9 @@ What the contracts of :mod:`core.robot` become over a network:
   reports STOPPED or FAULTED and :meth:`DdsPSM.last_error` says why.
 * A move handle follows ``is_busy``: it ends when the robot reported busy and then not
   busy, or reported not busy with a stamp ``settle_s`` after the command (a goal already
-  reached never goes busy); REACHED if the setpoint is at the goal, else STOPPED.
+  reached never goes busy); REACHED if the setpoint is at the goal, else STOPPED. CRTK's
+  ``is_busy`` is the arm's (arm and jaw together), so a jaw handle also waits for an arm
+  motion under way; a new arm motion stops only the arm's handle, a jaw motion the jaw's.
 * ``state_command`` publishes and waits (``confirm_timeout_s``) until ``operating_state``
   shows the result, so the next motion command sees it; an error from the robot or no
   confirmation raises :class:`CommandRejected`.
@@ -126,8 +128,9 @@ class WallClock:
 class DdsHandle:
     """A ``move_cp`` / ``jaw.move_jp`` under way on a remote arm (``core.robot.MotionHandle``)."""
 
-    def __init__(self, psm: "DdsPSM", reached: Callable[[], bool], sent_wall_s: float) -> None:
+    def __init__(self, psm: "DdsPSM", reached: Callable[[], bool], sent_wall_s: float, kind: str) -> None:
         self._psm = psm
+        self.kind = kind
         self._reached = reached
         self._sent_wall_s = sent_wall_s
         self._sent_mono = time.monotonic()
@@ -328,13 +331,15 @@ class DdsPSM:
     def _stamped(self, T: Array) -> msg.PoseStamped:
         return msg.PoseStamped(msg.header(time.time(), f"{self.ros_name}_base"), msg.pose_msg(T))
 
-    def _start(self, reached: Callable[[], bool], write: Callable[[float], None]) -> DdsHandle:
+    def _start(self, kind: str, reached: Callable[[], bool], write: Callable[[float], None]) -> DdsHandle:
+        """A new motion of ``kind`` ('arm' or 'jaw') replaces the one of that kind under way."""
         with self._lock:
-            for h in self._handles:  # a newer command replaces the motion under way
-                h._end(MotionOutcome.STOPPED)
+            for h in self._handles:
+                if h.kind == kind:
+                    h._end(MotionOutcome.STOPPED)
             sent = time.time()
-            handle = DdsHandle(self, reached, sent)
-            self._handles = [handle]
+            handle = DdsHandle(self, reached, sent, kind)
+            self._handles = [h for h in self._handles if h.is_busy()] + [handle]
             write(sent)
         return handle
 
@@ -349,7 +354,7 @@ class DdsPSM:
             return bool(np.linalg.norm(P[:3, 3] - T[:3, 3]) <= self.config.reach_tol_m
                         and angle <= self.config.reach_tol_rad)
 
-        return self._start(reached, lambda _: self._w_move.write(self._stamped(T)))
+        return self._start("arm", reached, lambda _: self._w_move.write(self._stamped(T)))
 
     def servo_cp(self, goal: Array) -> None:
         self._accepting("servo_cp")
@@ -377,7 +382,7 @@ class DdsPSM:
             return bool(s is not None and s.position and abs(s.position[0] - a) <= self.config.reach_tol_rad)
 
         js = lambda sent: msg.JointState(msg.header(sent), ["jaw"], [a], [], [])  # noqa: E731
-        return self._start(reached, lambda sent: self._w_jaw.write(js(sent)))
+        return self._start("jaw", reached, lambda sent: self._w_jaw.write(js(sent)))
 
     def state_command(self, cmd: str) -> None:
         if cmd not in STATE_COMMANDS:
