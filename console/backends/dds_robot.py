@@ -231,14 +231,20 @@ class DdsPSM:
             self._lock.notify_all()
 
     def wait_connected(self, timeout_s: float) -> bool:
-        """True once measured_cp and operating_state have both arrived."""
+        """True once measured_cp and operating_state have both arrived and the robot
+        subscribes to ``state_command`` and ``move_cp`` (so a first command is not lost)."""
         end = time.monotonic() + timeout_s
+
+        def ready() -> bool:
+            return (self._measured.value is not None and self._state.value is not None
+                    and all(w.get_matched_subscriptions() for w in (self._w_state, self._w_move)))
+
         with self._lock:
-            while self._measured.value is None or self._state.value is None:
+            while not ready():
                 left = end - time.monotonic()
                 if left <= 0:
                     return False
-                self._lock.wait(left)
+                self._lock.wait(min(left, 0.02))
         return True
 
     def check_fresh(self) -> None:
@@ -535,8 +541,8 @@ def connect(config: DdsRobotConfig = DdsRobotConfig(), link: DdsLink | None = No
             link.close()
         topics = ", ".join("/" + ros_topic(config.namespace, a.ros_name, "measured_cp")[3:] for a in missing)
         raise NoRobot(
-            f"no dVRK on DDS domain {config.domain_id}: nothing published {topics} (and operating_state) "
-            f"within {config.connect_timeout_s:.1f} s. Is the dVRK ROS 2 bridge (or `stitch sim-dvrk --dds`) "
+            f"no dVRK on DDS domain {config.domain_id}: nothing published {topics} and operating_state "
+            f"(or subscribed to state_command and move_cp) within {config.connect_timeout_s:.1f} s. Is the dVRK ROS 2 bridge (or `stitch sim-dvrk --dds`) "
             "running on this domain (ROS_DOMAIN_ID) and namespace, with multicast on this network?"
         )
     return DdsRobot(link, config, arms)
