@@ -217,3 +217,21 @@ def test_killed_stand_in_is_stale_within_one_second(tmp_path):
         robot.close()
     finally:
         _stop(proc)
+
+
+def test_namespace_and_arm_names_are_options():
+    domain = _domain()
+    proc = start_stand_in(domain, "--camera-hz", "0", "--namespace", "lab1")
+    try:
+        with pytest.raises(NoRobot, match="/PSM1/measured_cp"):
+            connect(DdsRobotConfig(domain_id=domain, connect_timeout_s=3.0))  # wrong namespace
+        cfg = DdsRobotConfig(domain_id=domain, namespace="/lab1", arms=(("g1", "PSM2"), ("g2", "PSM1")),
+                             connect_timeout_s=30.0)
+        robot = connect(cfg)
+        try:
+            assert robot.arms["g1"].ros_name == "PSM2"
+            assert robot.arms["g1"].operating_state() is OperatingState.ENABLED
+        finally:
+            robot.close()
+    finally:
+        _stop(proc)
