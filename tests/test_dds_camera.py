@@ -51,3 +51,35 @@ def test_no_camera_info_is_one_clear_error():
             cam.wait_ready(0.5)
     finally:
         link.close()
+
+
+def test_hand_back_applies_the_scripted_correction_in_the_stand_in():
+    """PRE_INSERTION 'skip': the 'surgeon' puts the needle into the tissue; the camera shows it."""
+    from console.backends.dds_robot import DdsRobotConfig, connect
+    from core.geometry import make_T
+
+    domain = _domain()
+    proc = start_stand_in(domain, "--camera-hz", "4")
+    cam_link = DdsLink(domain)
+    try:
+        robot = connect(DdsRobotConfig(domain_id=domain, connect_timeout_s=30.0))
+        cam = DdsCamera(cam_link)
+        cam.wait_ready(30.0)
+        a, b = cam.grab(2)
+        bim = robot.bimanual({"g1": make_T(np.eye(3), [0, 0, 0]), "g2": make_T(np.eye(3), [0, 0, 0])})
+        teleop = robot.teleop(bim)
+        assert teleop.take_over("PRE_INSERTION", 1)
+        teleop.hand_back("skip")
+        cam.grab(1)  # a pair rendered before the correction may still be on its way
+        c = cam.grab(1)[0]
+
+        def changed(f, g):
+            return float(np.mean(np.abs(f.left.astype(int) - g.left.astype(int)).max(axis=2) > 60))
+
+        print(f"changed pixels: noise {changed(a, b):.2e}, after the correction {changed(b, c):.2e}")
+        assert changed(a, b) < 1e-4  # sensor noise alone
+        assert changed(b, c) > 10 * max(changed(a, b), 1e-5)  # the needle moved
+        robot.close()
+    finally:
+        cam_link.close()
+        _stop(proc)

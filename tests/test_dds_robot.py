@@ -167,7 +167,9 @@ def test_teleop_take_over_and_hand_back(remote):
     robot, reg = remote
     bim = robot.bimanual(load_registration(reg))
     teleop = robot.teleop(bim, timeout_s=5.0)
+    bim.g1.state_command("pause")  # an operator's pause, then the take-over
     assert teleop.take_over("THREAD_SWEEP", 1) is True
+    assert bim.g1.operating_state() is OperatingState.ENABLED  # teleop needs it; it holds still
     assert teleop.enabled is True
     teleop.hand_back("retry")
     assert teleop.enabled is False

@@ -356,7 +356,9 @@ class DdsCamera:
     """A live stereo camera on DDS/ROS 2 topics (``Image`` or ``CompressedImage`` + ``CameraInfo``).
 
     A topic ending in ``/compressed`` (image_transport's) is read as ``CompressedImage``
-    unless ``compressed`` says otherwise.
+    unless ``compressed`` says otherwise. Give it a link of its own (not the robot's):
+    taking a megabyte image on the robot's dispatch thread would delay its state by
+    milliseconds.
     ``link`` is a :class:`console.backends.dds.DdsLink`; topics are ROS names
     (``/stereo/left/image_rect``). The rig is known once both camera infos arrived
     (:meth:`wait_ready`); a camera info that changes image size later is refused. Pairs

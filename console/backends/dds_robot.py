@@ -466,8 +466,14 @@ class DvrkTeleop:
         return self._enabled.value
 
     def take_over(self, phase: str, suture: int) -> bool:
-        """Hold the arms and hand them to the surgeon console; True once it confirms."""
+        """Hold the arms and hand them to the surgeon console; True once it confirms.
+
+        Teleoperation moves ENABLED arms only, so a PAUSED arm is resumed after the hold
+        (it has no motion left to resume: it stays where it is, now the surgeon's)."""
         self._robot.hold()
+        for arm in (self._robot.g1, self._robot.g2):
+            if arm.operating_state() is OperatingState.PAUSED:
+                arm.state_command("resume")
         self._context = {"phase": phase, "suture": int(suture)}
         return self._set(True)
 
