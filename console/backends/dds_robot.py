@@ -21,7 +21,9 @@ ROS 2 topic                 type                            direction
 What the contracts of :mod:`core.robot` become over a network:
 
 * Reads raise :class:`StaleData` once no ``measured_cp`` arrived for ``stale_after_s``
-  (0.5 s) on our own clock: a robot that died, a cable pulled, a stopped bridge.
+  (0.5 s) on our own clock: a robot that died, a cable pulled, a stopped bridge; so do
+  motion commands and waits on handles. ``hold()`` is still published, and state queries
+  answer with the last state the robot reported.
 * Motion is refused locally (:class:`MotionRejected`) unless the last ``operating_state``
   says ENABLED and homed; a FAULT raises :class:`RobotFault` with the robot's last error;
   a goal that is not a finite rigid transform raises :class:`GoalRejected` (and holds).
@@ -152,7 +154,11 @@ class DdsHandle:
         elif s.is_busy:
             self._seen_busy = True
         elif self._seen_busy or msg.time_s(s.header.stamp) >= self._sent_wall_s + self._psm.config.settle_s:
-            self._end(MotionOutcome.REACHED if self._reached() else MotionOutcome.STOPPED)
+            try:
+                reached = self._reached()
+            except ValueError:  # the robot's setpoint is not a valid pose: not reached
+                reached = False
+            self._end(MotionOutcome.REACHED if reached else MotionOutcome.STOPPED)
 
     def is_busy(self) -> bool:
         return self._outcome is MotionOutcome.RUNNING
