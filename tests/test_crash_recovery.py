@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from console.store import EventStore
+from tests.test_api import approval
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,7 +65,6 @@ import uvicorn
 from pathlib import Path
 from console.app import ConsoleConfig, create_app
 from tests.console_fakes import FakeRun, fake_bundle
-from tests.test_api import approval
 
 run = FakeRun(step_delay_s=0.01, ticks_per_subtask=100000)
 cfg = ConsoleConfig(db_path=Path(sys.argv[1]), token="crash-token", viser_port=None,

@@ -119,7 +119,9 @@ class Controller:
     """One suturing run over ``n_sutures`` planned sutures, driven through its ports.
 
     ``rng`` seeds perception (RANSAC, restarts), so a run is reproducible from its seeds;
-    ``trial`` is copied into the ``trial_start`` event (e.g. the method's name and seed).
+    ``trial`` is copied into the ``trial_start`` event (e.g. the method's name and seed); a
+    ``continued`` run goes on with an interrupted trial from ``start_suture`` (its earlier
+    sutures done, the needle in g1) and logs no second ``trial_start``: the trial counts once.
     """
 
     def __init__(
@@ -134,12 +136,19 @@ class Controller:
         config: ControllerConfig = ControllerConfig(),
         params: st.SubtaskParams = st.SubtaskParams(),
         trial: dict[str, Any] | None = None,
+        start_suture: int = 1,
+        continued: bool = False,
     ) -> None:
         self.robot, self.camera, self.perception, self.world = robot, camera, perception, world
         self.config, self.params = config, params
         self._rng = rng
+        if not 1 <= start_suture <= n_sutures:
+            raise ValueError(f"start_suture must be 1..{n_sutures}, got {start_suture}")
         self._trial = dict(trial or {})
-        self.state = MachineState(n_sutures=n_sutures, suture=1, resume_phase=m.first_phase(1))
+        self._continued = continued
+        # a continued trial starts its next suture with the needle in g1, as after a skip
+        first = m.first_phase(1) if start_suture == 1 else Phase.PRE_INSERTION
+        self.state = MachineState(n_sutures=n_sutures, suture=start_suture, resume_phase=first)
         self.plan: SuturePlan | None = None
         self.needle_est: NeedlePose | None = None
         self.needle_found: bool | None = None
@@ -220,7 +229,7 @@ class Controller:
         if self._ended:
             return []
         out: list[Event] = []
-        if not self.events:
+        if not self.events and not self._continued:
             out += self._emit([event(self.t_s, "trial_start", **self._trial, n_sutures=self.state.n_sutures)])
         if self._pause_request is not None and not self.state.terminal and self.state.phase is not Phase.PAUSED:
             return out + self._pause_now()
@@ -547,4 +556,6 @@ class Controller:
         self._ended = True
         done = sum(1 for e in self.events if e.kind == "suture_done" and e.data["success"])
         reason = "all sutures done" if self.state.phase is Phase.DONE else "ended early"
+        if self._continued:
+            reason += " (a continued trial: sutures counts this part)"
         return self._emit([event(self.t_s, "trial_end", sutures=done, reason=reason)])
