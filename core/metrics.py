@@ -201,3 +201,29 @@ def paper_rows(trials: Sequence[Sequence[Event]], max_corrections: int = 2,
                tol_mm: float = ESTIMATE_TOL_MM) -> dict[str, dict]:
     """The autonomous row and the "+1 / +2 corrections" rows of the same trials."""
     return {("autonomous" if k == 0 else f"+{k}"): table_row(trials, tol_mm, k) for k in range(max_corrections + 1)}
+
+
+# Table I of the paper (15 trials x 6 sutures per method), for side-by-side printing.
+PAPER_TABLE: dict[str, dict] = {
+    "stitch1": {"avg_sutures": 2.93, "std_sutures": 0.70, "single_suture_success_rate": 69.4,
+                "closure_rate": 22.3, "mean_time_per_suture_s": 159.3,
+                "errors": {"A": 0, "T": 2, "I": 8, "M": 5, "total": 15}, "needle_estimate_success_rate": 42.0},
+    "stitch1+2": {"avg_sutures": 4.47, "std_sutures": 0.99, "single_suture_success_rate": 83.3,
+                  "closure_rate": 35.3, "mean_time_per_suture_s": 141.9,
+                  "errors": {"A": 0, "T": 0, "I": 8, "M": 5, "total": 13}, "needle_estimate_success_rate": 42.0},
+    "no-thread": {"avg_sutures": 2.87, "std_sutures": 0.83, "single_suture_success_rate": 74.1,
+                  "closure_rate": 39.4, "mean_time_per_suture_s": 81.02,
+                  "errors": {"A": 2, "T": 7, "I": 2, "M": 4, "total": 15}, "needle_estimate_success_rate": None},
+    "no-ekf": {"avg_sutures": 3.20, "std_sutures": 0.68, "single_suture_success_rate": 76.2,
+               "closure_rate": 44.5, "mean_time_per_suture_s": 61.60,
+               "errors": {"A": 2, "T": 4, "I": 3, "M": 6, "total": 15}, "needle_estimate_success_rate": 85.98},
+    "stitch2": {"avg_sutures": 4.87, "std_sutures": 0.83, "single_suture_success_rate": 86.9,
+                "closure_rate": 74.4, "mean_time_per_suture_s": 98.74,
+                "errors": {"A": 3, "T": 3, "I": 5, "M": 0, "total": 11}, "needle_estimate_success_rate": 97.56},
+    "stitch2+1": {"avg_sutures": 5.53, "std_sutures": 0.52, "single_suture_success_rate": 92.2,
+                  "closure_rate": 87.8, "mean_time_per_suture_s": 103.40,
+                  "errors": {"A": 2, "T": 2, "I": 1, "M": 0, "total": 5}, "needle_estimate_success_rate": 97.56},
+    "stitch2+2": {"avg_sutures": 6.00, "std_sutures": 0.00, "single_suture_success_rate": 100.0,
+                  "closure_rate": 100.0, "mean_time_per_suture_s": 101.60,
+                  "errors": {"A": 0, "T": 0, "I": 0, "M": 0, "total": 0}, "needle_estimate_success_rate": 97.56},
+}
