@@ -26,6 +26,7 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from console import api
+from console.recording import RecordingFeed, record_loop
 from console.session import RunPort, Session
 from console.store import EventStore
 
@@ -45,6 +46,8 @@ class RunBundle:
     view: Callable[[], Any] | None = None  # -> console.viewer.ViewFrame, called off the loop
     set_speed: Callable[[float], None] | None = None
     T_world_left: Any = None  # (4, 4): plan and needle estimates are in the left camera frame
+    camera: Any = None  # the run's frame source (core.control.ports.FrameSource): recorded, shown live
+    close: Callable[[], None] | None = None  # release the backends (after the last hold)
 
 
 @dataclass(frozen=True)
@@ -58,6 +61,7 @@ class ConsoleConfig:
     speed: float = 1.0
     presence_timeout_s: float = 1.0
     view_hz: float = 5.0
+    record_dir: Path | None = None  # record every run as a ROS 2 bag (MCAP) here; None: no recording
     build_run: Callable[["ConsoleConfig"], RunBundle] | None = None
     announce: Callable[[dict[str, Any]], None] | None = None  # called once everything runs
     extra: dict[str, Any] = field(default_factory=dict)
@@ -169,7 +173,7 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
                      perception.backend_factory)
     return RunBundle(
         run=run, hold=robot.hold, sim_time=lambda: sim.dvrk.time_s, driver=driver,
-        view=view.frame, set_speed=set_speed, T_world_left=rig.T_world_left,
+        view=view.frame, set_speed=set_speed, T_world_left=rig.T_world_left, camera=sim.camera,
     )
 
 
@@ -191,7 +195,9 @@ def create_app(config: ConsoleConfig) -> FastAPI:
         )
         app.state.session, app.state.token, app.state.config = session, config.token, config
         app.state.viser_port = None
+        app.state.recording = None
         viewer = None
+        recorder = None
         tasks: list[asyncio.Task] = []
         try:
             await session.open()
@@ -211,8 +217,15 @@ def create_app(config: ConsoleConfig) -> FastAPI:
             ]
             if viewer is not None and bundle.view is not None:
                 tasks.append(asyncio.create_task(_view_loop(viewer, bundle.view, config.view_hz), name="view"))
+            if config.record_dir is not None and bundle.camera is not None:
+                recorder = await asyncio.to_thread(_start_recording, config.record_dir, bundle, session.run_id)
+                app.state.recording = str(recorder.path) + ".mcap"
+                tasks.append(asyncio.create_task(
+                    record_loop(session, RecordingFeed(recorder, bundle.run, bundle.camera), config.view_hz),
+                    name="record"))
             if config.announce is not None:
-                config.announce({"viser_port": app.state.viser_port, "run_id": session.run_id})
+                config.announce({"viser_port": app.state.viser_port, "run_id": session.run_id,
+                                 "recording": app.state.recording})
             yield
         finally:
             try:
@@ -229,6 +242,13 @@ def create_app(config: ConsoleConfig) -> FastAPI:
                 await asyncio.to_thread(viewer.stop)
             store.close()
             bundle.hold()  # the last word to the robot
+            if recorder is not None:
+                try:
+                    await asyncio.to_thread(recorder.close)
+                except Exception:
+                    log.exception("shutdown: recording")
+            if bundle.close is not None:
+                bundle.close()
 
     app = FastAPI(
         title="stitch console",
@@ -254,6 +274,16 @@ def create_app(config: ConsoleConfig) -> FastAPI:
 
     app.mount("/static", StaticFiles(directory=WEB_DIR), name="static")
     return app
+
+
+def _start_recording(folder: Path, bundle: RunBundle, run_id: str) -> Any:
+    from console.recorder import RunRecorder
+
+    rec = RunRecorder(folder, bundle.camera.rig, name=f"run-{run_id}")
+    robot = getattr(bundle.run, "robot", None)
+    if robot is not None:
+        rec.record_registration({n: robot.T_left_base(n) for n in ("g1", "g2")})
+    return rec
 
 
 async def _view_loop(viewer: Any, view: Callable[[], Any], hz: float) -> None:

@@ -19,6 +19,7 @@ from console.viewer import NeedleCircle, ViewFrame
 from core.control.controller import RunStatus
 from core.control.ports import FrameSource
 from core.geometry import Array, transform_points
+from core.sim.task_world import WorldView
 from core.stereo import DisparityFactory
 
 SCENE_VOXEL_M = 0.0015  # ~15k points over the 18 cm work site: light for the browser
@@ -66,8 +67,9 @@ class SceneView:
     def frame(self) -> ViewFrame:
         s: RunStatus = self._status()
         T = self.T_world_left
+        w = s.world if isinstance(s.world, WorldView) else None  # a simulator's world, else none
         latest = self._camera.latest()
-        key = (s.plan_hash, s.phase, s.suture, 0 if s.world is None else len(s.world.stitches_world))
+        key = (s.plan_hash, s.phase, s.suture, 0 if w is None else len(w.stitches_world))
         if latest is not None and s.plan is not None and key != self._scene_key:
             self._scene_key = key
             self._scene = self._scene_cloud(latest.left, latest.right)
@@ -78,10 +80,10 @@ class SceneView:
         K = self._camera.rig.intrinsics
         plan = None if s.plan is None else s.plan.in_frame(T, "world")
         return ViewFrame(
-            grippers=self._grippers(s),
-            thread=None if s.world is None else s.world.thread_points_world,
-            stitches=() if s.world is None else tuple(s.world.stitches_world),
-            needle_points=None if s.world is None else s.world.needle_points_world,
+            grippers=self._grippers(s, w),
+            thread=None if w is None else w.thread_points_world,
+            stitches=() if w is None else tuple(w.stitches_world),
+            needle_points=None if w is None else w.needle_points_world,
             needle=self._needle(s),
             plan_hash=s.plan_hash if plan is not None else "",
             suture_hash=s.suture_hash if plan is not None else "",
@@ -99,9 +101,9 @@ class SceneView:
             aspect=K.width / K.height,
         )
 
-    def _grippers(self, s: RunStatus) -> tuple[tuple[str, Array, float], ...]:
-        if s.world is not None:  # the simulator knows where the tools truly are
-            return tuple((g, T, float(s.world.jaw_rad.get(g, 0.0))) for g, T in s.world.gripper_poses_world.items())
+    def _grippers(self, s: RunStatus, w: WorldView | None) -> tuple[tuple[str, Array, float], ...]:
+        if w is not None:  # the simulator knows where the tools truly are
+            return tuple((g, T, float(w.jaw_rad.get(g, 0.0))) for g, T in w.gripper_poses_world.items())
         return tuple((g, self.T_world_left @ a.T_left_tool, float(a.jaw_rad or 0.0))
                      for g, a in s.robot.items() if a.T_left_tool is not None)
 

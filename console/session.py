@@ -645,6 +645,8 @@ class Session:
             "t_s": float(self._sim_time()),
             "allowed": allowed,
             "last_seq": self.last_seq,
+            # a real dVRK's take-over: whether the surgeon console teleoperates the PSMs now
+            "teleop": getattr(_get(s, "world"), "teleop_enabled", None),
             "recovered_from": self.recovered_from,
         }
 

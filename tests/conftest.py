@@ -1,12 +1,14 @@
-"""Hypothesis profiles: derandomised in CI (CI=true), so a run there is repeatable."""
+"""Hypothesis profiles: derandomised in CI (CI=true), so a run there is repeatable; no
+per-example deadline anywhere (a loaded 2-core machine makes timings meaningless here:
+speed lives in the benchmarks)."""
 
 import os
 
 from hypothesis import settings
 
+settings.register_profile("dev", deadline=None)
 settings.register_profile("ci", derandomize=True, deadline=None)
-if os.environ.get("CI", "").lower() == "true":
-    settings.load_profile("ci")
+settings.load_profile("ci" if os.environ.get("CI", "").lower() == "true" else "dev")
 
 
 import pytest  # noqa: E402

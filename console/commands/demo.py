@@ -14,6 +14,7 @@ from console.errors import UserError
 from console.files import load_scenario
 
 DEFAULT_DB = "runs/stitch.db"
+DEFAULT_RECORDINGS = "runs/recordings"
 
 
 def register(add) -> None:
@@ -27,6 +28,21 @@ def register(add) -> None:
                    help="simulated seconds per wall second, 0.1-20 (default 1 = real time)")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--no-3d", action="store_true", help="do not start the 3D view (viser)")
+    p.add_argument("--robot", choices=("sim", "dds"), default="sim",
+                   help="sim: the embedded simulator; dds: a dVRK (or `stitch sim-dvrk --dds`) on ROS 2 topics")
+    p.add_argument("--camera", choices=("sim", "dds"), default=None,
+                   help="stereo source (default: the robot's: sim, or dds image topics)")
+    p.add_argument("--domain", type=int, default=0, help="DDS domain id = ROS_DOMAIN_ID (--robot dds)")
+    p.add_argument("--namespace", default="", help="ROS namespace of the dVRK topics (--robot dds)")
+    p.add_argument("--registration", type=Path, default=None,
+                   help="JSON {g1, g2: 4x4 T_left_base}: each arm's base in the left camera frame (--robot dds)")
+    p.add_argument("--left-topic", default="/stereo/left/image_rect", help="left image topic (--camera dds)")
+    p.add_argument("--right-topic", default="/stereo/right/image_rect", help="right image topic (--camera dds)")
+    p.add_argument("--kinematic-correction", action="store_true",
+                   help="wrap DDS arms in the shipped learned correction (the stand-in's simulated arms)")
+    p.add_argument("--record", type=Path, default=Path(DEFAULT_RECORDINGS), metavar="DIR",
+                   help=f"record each run as a ROS 2 bag (MCAP) here (default {DEFAULT_RECORDINGS})")
+    p.add_argument("--no-record", action="store_true", help="do not record the run")
     p.set_defaults(func=run)
 
 
@@ -79,7 +95,8 @@ def run(args: argparse.Namespace) -> int:
     def announce(info: dict) -> None:
         lines = [
             "",
-            "stitch console is running on the simulated dVRK",
+            "stitch console is running on " + ("the dVRK over DDS (domain "
+                                                f"{args.domain})" if args.robot == "dds" else "the simulated dVRK"),
             f"  dashboard : http://{shown}:{args.port}/#token={quote(token, safe='')}",
             f"  3D view   : http://{shown}:{info['viser_port']}/" if info.get("viser_port")
             else "  3D view   : off (--no-3d)",
@@ -87,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
             f"  operator token: {token}"
             + ("  (from STITCH_OPERATOR_TOKEN)" if os.environ.get("STITCH_OPERATOR_TOKEN") else ""),
             f"  event log : {args.db}   (check it: stitch log verify --db {args.db})",
+            f"  recording : {info['recording']}" if info.get("recording") else "  recording : off",
             f"  pace      : x{args.speed:g} (change it in the dashboard)",
             "  The robot moves only after you approve each suture's plan; PAUSE (or Space) holds it.",
             "  Ctrl-C stops the console; the robot holds.",
@@ -106,12 +124,26 @@ def run(args: argparse.Namespace) -> int:
         viser_port=viser_port,
         speed=args.speed,
         announce=announce,
+        record_dir=None if args.no_record else args.record,
     )
-    print("stitch: starting the console (building the simulated scene)...", file=sys.stderr, flush=True)
-    try:  # build before serving, so a missing model or a bad scene is a clear error
-        bundle = build_simulated_run(config)
-    except (OSError, ValueError, RuntimeError) as exc:
-        raise UserError(f"cannot start the simulated robot: {exc}") from exc
+    camera = args.camera or args.robot
+    if camera != args.robot:
+        raise UserError(f"--camera {camera} with --robot {args.robot}: the camera must watch the robot's "
+                        "world (sim with sim, dds with dds)")
+    if args.robot == "dds":
+        from console.dds_run import DdsOptions, build_dds_run
+
+        opts = DdsOptions(domain_id=args.domain, namespace=args.namespace, registration=args.registration,
+                          left_topic=args.left_topic, right_topic=args.right_topic,
+                          corrections=args.kinematic_correction)
+        print(f"stitch: connecting to the dVRK on DDS domain {args.domain}...", file=sys.stderr, flush=True)
+        bundle = build_dds_run(config, opts)  # UserError naming what is missing
+    else:
+        print("stitch: starting the console (building the simulated scene)...", file=sys.stderr, flush=True)
+        try:  # build before serving, so a missing model or a bad scene is a clear error
+            bundle = build_simulated_run(config)
+        except (OSError, ValueError, RuntimeError) as exc:
+            raise UserError(f"cannot start the simulated robot: {exc}") from exc
     config = dataclasses.replace(config, build_run=lambda _c: bundle)
     app = create_app(config)
 

@@ -187,7 +187,7 @@ class StandIn:
 
     def _apply_correction(self) -> None:
         """The person's correction at the end of a take-over (the simulator's script)."""
-        from core.control.supervisor import correct  # the one place the script is imported
+        from core.sim.supervisor import correct  # the one place the script is imported
 
         ctx = self._context
         if "phase" not in ctx or "suture" not in ctx:
@@ -195,7 +195,7 @@ class StandIn:
         with self._world_lock:
             T = {g: self.sim.true_T_world_tool(g) for g in ("g1", "g2")}
             self._world = correct(self._world, str(ctx["phase"]), int(ctx["suture"]), T, self._fix_rng,
-                                  str(ctx.get("choice", "skip")))
+                                  str(ctx.get("choice", "done")))
 
     # ------------------------------------------------------------------ publishing
     def _publish_state(self, arm: str) -> None:

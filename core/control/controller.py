@@ -213,6 +213,8 @@ class Controller:
             self.open_stitch = False
             self.reviews = 0
             self._resume_arms()  # the person drives the arms (teleoperation)
+            assert new.failed_phase is not None
+            self.world.take_over(new.failed_phase.value, new.suture)
         if isinstance(cmd, m.HandBack):
             self._progress = None
             evs = self._after_handback(prev, cmd, evs)

@@ -105,8 +105,13 @@ class TaskWorld(Protocol):
         """The subtask's motions all completed: what happened."""
         ...
 
+    def take_over(self, phase: str, suture: int) -> None:
+        """A person takes the arms (the robot already holds): on a real dVRK, teleoperation."""
+        ...
+
     def correct(self, phase: str, suture: int, choice: HandBackChoice) -> None:
-        """A person's correction during a take-over of ``phase`` of suture ``suture``."""
+        """The person hands back after correcting ``phase`` of suture ``suture`` (on a real
+        dVRK: teleoperation ends and the arms are still and ENABLED when this returns)."""
         ...
 
     def estimate_truth(self, est: NeedleResult) -> dict[str, float]:
@@ -129,6 +134,9 @@ class NullWorld:
 
     def finish(self) -> SubtaskReport:
         return SubtaskReport()
+
+    def take_over(self, phase: str, suture: int) -> None:
+        return None
 
     def correct(self, phase: str, suture: int, choice: HandBackChoice) -> None:
         return None

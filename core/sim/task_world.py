@@ -140,6 +140,9 @@ class SimWorld:
         return SubtaskReport(failure=self._failure(rec), measured=self._measured(rec),
                              stitch_closed=rec.stitch_closed if rec.phase == "EXTRACTION" else None)
 
+    def take_over(self, phase: str, suture: int) -> None:
+        return None  # the simulated person needs nothing until the hand-back
+
     def correct(self, phase: str, suture: int, choice: HandBackChoice) -> None:
         T, _ = self.true_tools()
         self.state = correct(self.state, phase, suture, T, self._rng, choice)

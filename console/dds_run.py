@@ -1,0 +1,126 @@
+"""The controller on a dVRK over DDS (the ROS 2 wire protocol): ``stitch demo --robot dds``.
+
+The arms are the dVRK's CRTK topics (:mod:`console.backends.dds_robot`), the camera its
+stereo image topics (:class:`console.backends.cameras.DdsCamera`, on a DDS participant of
+its own so images never delay arm state), perception is the paper's pipeline and the task
+world is the real one: :class:`TeleopWorld` hands the arms to the surgeon console's
+teleoperation in a take-over and takes them back at the hand-back. The same code runs
+against ``stitch sim-dvrk --dds`` (the stand-in) and, untested here, a real dVRK.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from console.errors import UserError
+from core.control.ports import HandBackChoice, NullWorld
+
+
+@dataclass(frozen=True)
+class DdsOptions:
+    """Where the robot and the camera are on DDS."""
+
+    domain_id: int = 0
+    namespace: str = ""
+    registration: Path | None = None  # JSON {"g1": 4x4, "g2": 4x4}: T_left_base (hand-eye)
+    left_topic: str = "/stereo/left/image_rect"
+    right_topic: str = "/stereo/right/image_rect"
+    corrections: bool = False  # wrap the arms in the shipped kinematic correction (the stand-in's arms)
+    connect_timeout_s: float = 15.0
+    camera_timeout_s: float = 15.0
+
+
+@dataclass(frozen=True)
+class TeleopView:
+    """What the dashboard shows of the real world: whether the surgeon console teleoperates."""
+
+    teleop_enabled: bool | None
+
+
+class TeleopWorld(NullWorld):
+    """A real dVRK's task world: the tissue answers by itself; a take-over is teleoperation.
+
+    ``take_over`` enables the dVRK console's teleoperation of both PSMs (they hold first);
+    ``correct`` (the hand-back) disables it and returns once both PSMs are ENABLED and still,
+    so the controller re-reads their poses and re-estimates the needle before moving again.
+    """
+
+    def __init__(self, teleop: Any) -> None:
+        self.teleop = teleop
+
+    def take_over(self, phase: str, suture: int) -> None:
+        self.teleop.take_over(phase, suture)
+
+    def correct(self, phase: str, suture: int, choice: HandBackChoice) -> None:
+        self.teleop.hand_back(choice)
+
+    def view(self) -> TeleopView:
+        return TeleopView(self.teleop.enabled)
+
+
+def build_dds_run(config: Any, options: DdsOptions) -> Any:
+    """A :class:`console.app.RunBundle` of the controller on the dVRK's DDS topics; a robot
+    or camera that is not there is a :class:`UserError` naming what is missing."""
+    from console.app import RunBundle
+    from console.backends.cameras import CameraError, DdsCamera
+    from console.backends.dds import DdsLink
+    from console.backends.dds_robot import DdsRobotConfig, NoRobot, connect, load_registration
+    from console.scene_view import SceneView
+    from console.weights import load_needle_segmenter, shipped_corrections
+    from core.control.controller import Controller
+    from core.perception import PipelinePerception
+    from core.scenario import scenario_from_dict
+    from core.sim.bench import trial_config
+
+    import numpy as np
+
+    if options.registration is None:
+        raise UserError("--robot dds needs --registration FILE: each arm's base in the left camera frame "
+                        "(JSON {\"g1\": 4x4, \"g2\": 4x4}, metres; `stitch sim-dvrk --registration-out` writes "
+                        "the stand-in's)")
+    try:
+        T_left_base = load_registration(options.registration)
+    except ValueError as exc:
+        raise UserError(f"--registration: {exc}") from None
+    scenario = config.scenario or scenario_from_dict(None)
+    try:
+        dvrk = connect(DdsRobotConfig(domain_id=options.domain_id, namespace=options.namespace,
+                                      connect_timeout_s=options.connect_timeout_s))
+    except NoRobot as exc:
+        raise UserError(str(exc)) from None
+    cam_link = DdsLink(options.domain_id)
+    try:
+        camera = DdsCamera(cam_link, options.left_topic, options.right_topic)
+        rig = camera.wait_ready(options.camera_timeout_s)
+    except CameraError as exc:
+        cam_link.close()
+        dvrk.link.close()
+        raise UserError(f"--camera dds: {exc}") from None
+    robot = dvrk.bimanual(T_left_base)
+    if options.corrections:
+        from core.calibration_model import CorrectedPSM
+
+        cal = shipped_corrections()
+        robot = dataclasses.replace(robot, g1=CorrectedPSM(robot.g1, cal["g1"]), g2=CorrectedPSM(robot.g2, cal["g2"]))
+    method = trial_config(config.extra.get("trial_config", "stitch2"))
+    perception = PipelinePerception.default(rig, scenario.camera.distance_m, load_needle_segmenter(),
+                                            scenario.needle.radius_m, clock=time.perf_counter)
+    world = TeleopWorld(dvrk.teleop(robot))
+    run = Controller(robot, camera, perception, world, n_sutures=scenario.wound.sutures,
+                     rng=np.random.default_rng(scenario.seed), config=method.controller,
+                     trial={"config": method.name, "seed": scenario.seed, "robot": "dds"})
+    view = SceneView(run.status, camera, np.eye(4), scenario.camera.distance_m, perception.backend_factory)
+
+    def close() -> None:
+        try:
+            robot.hold()
+        finally:
+            cam_link.close()
+            dvrk.link.close()
+
+    return RunBundle(run=run, hold=robot.hold, sim_time=robot.driver.now_s, view=view.frame,
+                     T_world_left=np.eye(4), close=close, camera=camera)
