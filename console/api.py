@@ -1,13 +1,17 @@
-"""REST + WebSocket API of the console (documented at ``/docs``).
+"""REST + WebSocket API of the console (documented at ``/docs`` and ``/openapi.json``).
 
-Reads (status, events, metrics) are open to anyone who can reach the port; every control
-call needs ``Authorization: Bearer <operator token>`` except **pause**, which anyone may send
-(IEC 62443-3-3: logins must not hinder emergency actions); it is logged with whether the
-caller showed the token. Every request body is a pydantic model that forbids unknown keys
-and non-finite numbers, so bad input is a 422 that changes nothing. Commands the run cannot
-take in its current phase are a 409 with the reason; unknown commands a 404 naming the known
-ones. The bearer token is never sent automatically by a browser, so these routes are not
-open to cross-site request forgery.
+Reads (status, events, metrics) are open to anyone who can reach the port from an allowed
+host (:mod:`console.guard`: Host allow-list, same-origin checks). Every control call needs
+``Authorization: Bearer <operator token>``, checked before the body is read (401 before any
+422), except **pause**, which anyone may send (IEC 62443-3-3: logins must not hinder
+emergency actions): whatever its body, content type, Host or Origin, it holds the robot
+first and then reports what it could not read; it is logged with the server's own
+description of the caller and whether the token was shown. Request bodies are strict
+pydantic models (no unknown keys, no NaN/Infinity, no "5" for a number, no true for one), so
+bad input is a 422 that changes nothing. A command the run cannot take now is a 409 with
+the reason, before any effect; a wrong method is a 405; an unknown command a 404 naming the
+known ones. The bearer token is never sent automatically by a browser, so control calls are
+not open to cross-site request forgery.
 """
 
 from __future__ import annotations
@@ -21,23 +25,30 @@ import json
 from dataclasses import dataclass
 from typing import Annotated, Any, Callable, Literal
 
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, Security, WebSocket
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, WebSocket
 from fastapi.responses import JSONResponse, Response
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel, ConfigDict, Field
+from fastapi.routing import APIRoute
+from fastapi.security import HTTPBearer
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect
 
 from console.session import CommandRejected, Request as SessionRequest, Session, SetSpeed
+from console.store import StoreError
 from core.control import machine as m
+from core.events import ERROR_TYPES
 
 _bearer = HTTPBearer(auto_error=False, description="the operator token printed by `stitch demo`")
+MAX_PAUSE_BODY = 4096  # bytes of a pause body read at most (after the hold)
 
 
 class _Body(BaseModel):
-    """Strict request body: unknown keys and NaN/Infinity are rejected (422)."""
+    """Strict request body: unknown keys, NaN/Infinity and coerced types are rejected (422)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, str_strip_whitespace=True)
+    model_config = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False,
+                              str_strip_whitespace=True)
 
 
 Operator = Annotated[
@@ -53,7 +64,9 @@ class ApproveRequest(_Body):
 
 
 class PauseRequest(_Body):
-    source: str = Field("api", min_length=1, max_length=64, pattern=r"^[\w .:@-]+$")
+    source: str = Field("api", min_length=1, max_length=64, pattern=r"^[\w .:@-]+$",
+                        description="what the caller calls itself (logged beside the server's "
+                                    "own description of the caller)")
 
 
 class OperatorRequest(_Body):
@@ -62,17 +75,63 @@ class OperatorRequest(_Body):
 
 class HandBackRequest(_Body):
     operator: Operator = "operator"
-    error_type: Literal["A", "T", "I", "M"] = Field(
+    error_type: Literal[ERROR_TYPES] = Field(  # type: ignore[valid-type]
         description="(A)lignment, (T)hread, (I)nsertion or (M)issed grasp"
     )
     note: str = Field("", max_length=500)
-    choice: Literal["retry", "skip", "end"] = Field(
+    choice: Literal[m.HANDBACK_CHOICES] = Field(  # type: ignore[valid-type]
         description="retry the current step, skip this suture, or end the trial"
     )
 
 
 class SpeedRequest(_Body):
     factor: float = Field(ge=0.1, le=20.0, description="simulated seconds per wall second")
+
+
+class ErrorDetail(BaseModel):
+    error: str = Field(description="a stable code: unauthorized, wrong_state, plan_changed, ...")
+    message: str = Field(description="for people")
+    model_config = ConfigDict(extra="allow")
+
+
+class ErrorReply(BaseModel):
+    detail: ErrorDetail
+
+
+class CommandReply(BaseModel):
+    ok: bool
+    phase: str | None = None
+    seq: int | None = Field(None, description="the last log record the command wrote")
+    message: str
+    model_config = ConfigDict(extra="allow")
+
+
+class PauseReply(BaseModel):
+    ok: bool
+    held: bool = Field(description="both arms were told to hold before this reply")
+    hold_ms: float
+    seq: int = Field(description="the log record of this pause (or of the first of its burst)")
+    coalesced: int = Field(description="repeats of this caller's burst so far (not written)")
+    message: str
+    problems: list[str] = Field(default_factory=list,
+                                description="what could not be read in the request (it held anyway)")
+
+
+def _err(description: str) -> dict[str, Any]:
+    return {"model": ErrorReply, "description": description}
+
+
+_HOST = {400: _err("the Host header is not this console's (DNS rebinding guard)")}
+_READ = {**_HOST, 503: _err("the event log cannot be read (a damaged record)")}
+_CONTROL = {
+    **_HOST,
+    401: _err("the operator token is missing or wrong (checked before the body)"),
+    403: _err("a browser request from another origin"),
+    409: _err("the run cannot take this command now (nothing changed)"),
+    500: _err("the command failed inside the console; the robot holds"),
+    503: _err("the console is stopping"),
+}
+_CSV = {"text/csv": {"schema": {"type": "string"}}}
 
 
 def get_session(request: Request) -> Session:
@@ -82,25 +141,28 @@ def get_session(request: Request) -> Session:
 SessionDep = Annotated[Session, Depends(get_session)]
 
 
-def _token_ok(request: Request, creds: HTTPAuthorizationCredentials | None) -> bool:
+def _token_ok(request: Request) -> bool:
+    """``Authorization: Bearer <the operator token>`` (constant-time compare)."""
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
     want: str = request.app.state.token
-    return creds is not None and hmac.compare_digest(creds.credentials.encode(), want.encode())
+    return scheme.lower() == "bearer" and hmac.compare_digest(token.strip().encode(), want.encode())
 
 
-def require_operator(
-    request: Request,
-    creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-) -> None:
-    """Control calls: the operator token, or 401."""
-    if not _token_ok(request, creds):
-        raise HTTPException(
-            status_code=401,
-            detail={"error": "unauthorized", "message": "this call needs the operator token"},
-            headers={"WWW-Authenticate": "Bearer"},
-        )
+class _TokenFirst(APIRoute):
+    """A control route that answers 401 before it reads the body: an unauthenticated caller
+    learns nothing about what a valid body would be."""
 
+    def get_route_handler(self) -> Callable[[Request], Any]:
+        handler = super().get_route_handler()
 
-OperatorAuth = Depends(require_operator)
+        async def checked(request: Request) -> Response:
+            if not _token_ok(request):
+                return JSONResponse(
+                    {"detail": {"error": "unauthorized", "message": "this call needs the operator token"}},
+                    status_code=401, headers={"WWW-Authenticate": "Bearer"})
+            return await handler(request)
+
+        return checked
 
 
 async def _do(coro) -> dict[str, Any]:
@@ -111,22 +173,85 @@ async def _do(coro) -> dict[str, Any]:
 
 
 router = APIRouter(prefix="/api")
+control = APIRouter(prefix="/api", route_class=_TokenFirst)
 
 
-@router.get("/status", summary="live state: phase, suture i of n, robot, last estimate, plan")
+@router.get("/status", summary="live state: phase, suture i of n, robot, last estimate, plan",
+            responses=_HOST)
 async def status(session: SessionDep) -> dict[str, Any]:
     return session.status()
 
 
-@router.post("/pause", summary="hold the robot now (no token needed; logged)")
-async def pause(
-    request: Request,
-    session: SessionDep,
-    creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-    body: PauseRequest | None = None,
-) -> dict[str, Any]:
-    source = body.source if body is not None else "api"
-    return await _do(session.pause(source, authenticated=_token_ok(request, creds)))
+def _caller(request: Request) -> str:
+    """The server's own description of who sent a request (never what the caller claims)."""
+    host = request.client.host if request.client else "unknown"
+    return f"api:{host}"
+
+
+async def _read_capped(request: Request, limit: int) -> tuple[bytes, bool]:
+    """At most ``limit`` bytes of the body; True if there was more (not read)."""
+    buf = bytearray()
+    async for chunk in request.stream():
+        buf += chunk
+        if len(buf) > limit:
+            return bytes(buf[:limit]), True
+    return bytes(buf), False
+
+
+def _pause_source(raw: bytes, content_type: str, cut: bool) -> tuple[str | None, list[str]]:
+    """The body's ``source`` if it is a valid PauseRequest, and what was wrong otherwise."""
+    if cut:
+        return None, [f"body longer than {MAX_PAUSE_BODY} bytes: ignored"]
+    if not raw.strip():
+        return None, []
+    if content_type.split(";")[0].strip().lower() != "application/json":
+        return None, [f"body of type {content_type[:60]!r} ignored (send application/json)"]
+    try:
+        return PauseRequest.model_validate_json(raw).source, []
+    except ValidationError as exc:
+        return None, [f"{'.'.join(map(str, e['loc'])) or 'body'}: {e['msg']}" for e in exc.errors()][:5]
+
+
+@router.post(
+    "/pause", summary="hold the robot now (no token needed; any body; logged)",
+    response_model=PauseReply,
+    responses={503: _err("the hold itself failed: use the hardware e-stop")},
+    openapi_extra={
+        "security": [],
+        "requestBody": {"required": False, "content": {
+            "application/json": {"schema": PauseRequest.model_json_schema()}}},
+    },
+)
+async def pause(request: Request, session: SessionDep) -> Any:
+    """Needs **no token**. Both arms hold before anything else is looked at; then the body
+    (optional, ``{"source": ...}``) is read and whatever could not be used is reported in
+    ``problems``: a pause is never refused, whatever its body, content type, Host or Origin.
+    Repeats from one caller while the robot holds are coalesced into one log record."""
+    caller = _caller(request)
+    try:
+        hold_ms = session.pause_now(caller)
+    except Exception as exc:  # noqa: BLE001 - say so plainly: the software hold failed
+        return JSONResponse({"detail": {"error": "hold_failed", "message":
+                             f"the robot could not be held ({exc}): use the hardware e-stop"}},
+                            status_code=503)
+    authenticated = _token_ok(request)
+    try:
+        raw, cut = await _read_capped(request, MAX_PAUSE_BODY)
+    except Exception:  # noqa: BLE001 - the client went away mid-body: it held anyway
+        raw, cut = b"", False
+    claimed, problems = _pause_source(raw, request.headers.get("content-type", ""), cut)
+    guard = request.scope.get("state", {}).get("guard_problem", "")
+    if guard:
+        problems.append(guard)
+    source = claimed if authenticated and claimed else caller
+    extra: dict[str, Any] = {}
+    if claimed and not authenticated:
+        extra["claimed_source"] = claimed
+    if problems:
+        extra["problems"] = problems
+    reply = await _do(session.pause(source, authenticated, caller=caller, hold_ms=hold_ms,
+                                    extra=extra))
+    return {**reply, "problems": problems}
 
 
 @dataclass(frozen=True)
@@ -167,7 +292,7 @@ COMMAND_ROUTES: tuple[CommandRoute, ...] = (
 def _command_endpoint(route: CommandRoute) -> Callable[..., Any]:
     """``POST /api/<name>``: validate the body, build the command, submit it to the session."""
 
-    async def endpoint(session: Session, body: Any = None) -> dict[str, Any]:
+    async def endpoint(session: Session, body: Any = None) -> CommandReply:
         if body is None:
             body = route.body()
         return await _do(session.submit(route.build(body)))
@@ -184,13 +309,15 @@ def _command_endpoint(route: CommandRoute) -> Callable[..., Any]:
 
 
 for _route in COMMAND_ROUTES:
-    router.add_api_route(
+    control.add_api_route(
         f"/{_route.command.name}", _command_endpoint(_route), methods=["POST"],
-        dependencies=[OperatorAuth], summary=_route.summary, description=_route.description,
+        dependencies=[Security(_bearer)], summary=_route.summary, description=_route.description,
+        response_model=CommandReply, responses=_CONTROL,
     )
 
 
-@router.get("/events", summary="the event log (hash-chained records)")
+@router.get("/events", summary="the event log (hash-chained records)",
+            responses={**_READ, 200: {"content": _CSV, "description": "JSON, or CSV with format=csv"}})
 async def events(
     session: SessionDep,
     after: Annotated[int, Query(ge=0, le=2**62)] = 0,
@@ -213,14 +340,17 @@ async def events(
                     headers={"Content-Disposition": 'attachment; filename="stitch-events.csv"'})
 
 
-@router.get("/log/verify", summary="recompute the log's hash chain")
+@router.get("/log/verify", summary="check the log: keyed hash chain and signed head checkpoints",
+            responses=_READ)
 async def log_verify(session: SessionDep) -> dict[str, Any]:
     v = await asyncio.to_thread(session.store.verify)
     return {"ok": v.ok, "records": v.records, "head_hash": v.head_hash,
             "first_bad_seq": v.first_bad_seq, "reason": v.reason, "checkpoints": v.checkpoints}
 
 
-@router.get("/metrics", summary="Table I metrics: this run and all runs in the log")
+@router.get("/metrics", summary="Table I metrics: this run and all runs in the log",
+            responses={**_READ, 200: {"content": {"application/json": {"schema": {"type": "object"}}, **_CSV},
+                                      "description": "JSON, or CSV with format=csv"}})
 async def metrics(
     session: SessionDep, format: Literal["json", "csv"] = "json"
 ) -> Response:
@@ -251,14 +381,18 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-@router.post("/{name}", include_in_schema=False)
-async def unknown_command(name: str) -> None:
-    known = [*(r.command.name for r in COMMAND_ROUTES), "pause"]
-    raise HTTPException(
-        status_code=404,
-        detail={"error": "unknown_command",
-                "message": f"unknown command {name!r}; known: {', '.join(known)}"},
-    )
+async def _not_found(request: Request, exc: StarletteHTTPException) -> Response:
+    """A POST to an unknown /api/ path names the known commands; a wrong method stays 405."""
+    if exc.status_code == 404 and request.method == "POST" and request.url.path.startswith("/api/"):
+        known = [*(r.command.name for r in COMMAND_ROUTES), "pause"]
+        name = request.url.path.removeprefix("/api/")[:64]
+        return JSONResponse(status_code=404, content={"detail": {
+            "error": "unknown_command", "message": f"unknown command {name!r}; known: {', '.join(known)}"}})
+    return await http_exception_handler(request, exc)
+
+
+async def _store_error(_request: Request, exc: StoreError) -> JSONResponse:
+    return JSONResponse(status_code=503, content={"detail": {"error": "log_damaged", "message": str(exc)}})
 
 
 @router.websocket("/ws")
@@ -282,7 +416,7 @@ async def live(ws: WebSocket) -> None:
         while True:
             try:
                 msg = json.loads(await ws.receive_text())
-            except json.JSONDecodeError:
+            except (json.JSONDecodeError, KeyError):  # not JSON text (KeyError: a binary frame)
                 await ws.send_text(json.dumps({"type": "error", "message": "not JSON"}))
                 continue
             kind = msg.get("type") if isinstance(msg, dict) else None
@@ -319,10 +453,12 @@ def api_docs_html(spec: dict[str, Any]) -> str:
     """The OpenAPI document as one self-contained page (Swagger UI would need a CDN)."""
     from html import escape
 
-    def schema_rows(ref: str | None) -> str:
-        if not ref:
+    def schema_rows(body: dict[str, Any]) -> str:
+        ref = body.get("$ref") or next((a.get("$ref") for a in body.get("anyOf", []) if "$ref" in a), None)
+        sch = body if "properties" in body else \
+            spec.get("components", {}).get("schemas", {}).get((ref or "").rsplit("/", 1)[-1], {})
+        if not sch:
             return ""
-        sch = spec.get("components", {}).get("schemas", {}).get(ref.rsplit("/", 1)[-1], {})
         rows = []
         for name, f in sch.get("properties", {}).items():
             lim = ", ".join(f"{k} {f[k]}" for k in ("minimum", "maximum", "exclusiveMinimum",
@@ -337,15 +473,14 @@ def api_docs_html(spec: dict[str, Any]) -> str:
     for path, ops in spec["paths"].items():
         for method, op in ops.items():
             body = op.get("requestBody", {}).get("content", {}).get("application/json", {}).get("schema", {})
-            ref = body.get("$ref") or next((a.get("$ref") for a in body.get("anyOf", []) if "$ref" in a), None)
-            auth = ("no token needed (logged with who sent it)" if path.endswith("/pause")
-                    else "needs the operator token" if op.get("security") else "")
+            auth = ("needs the operator token" if op.get("security")
+                    else "no token needed (logged with who sent it)" if method == "post" else "")
             params = ", ".join(f"{p['name']}" for p in op.get("parameters", []))
             parts.append(
                 f"<h3><code>{method.upper()} {escape(path)}</code> {escape(op.get('summary', ''))}</h3>"
                 f"<p>{escape(op.get('description', '') or '')}</p>"
                 + (f"<p>query: <code>{escape(params)}</code></p>" if params else "")
-                + (f"<p><b>{auth}</b></p>" if auth else "") + schema_rows(ref))
+                + (f"<p><b>{auth}</b></p>" if auth else "") + schema_rows(body))
     style = ("body{font-family:sans-serif;max-width:60rem;margin:1rem auto;padding:0 1rem}"
              "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 6px;font-size:.85rem}")
     return f"<!doctype html><meta charset=utf-8><title>stitch API</title><style>{style}</style>" + "".join(parts)
@@ -353,9 +488,12 @@ def api_docs_html(spec: dict[str, Any]) -> str:
 
 def install(app: FastAPI) -> None:
     app.include_router(router)
+    app.include_router(control)
 
     @app.get("/docs", include_in_schema=False)
     async def docs() -> Response:
         return Response(api_docs_html(app.openapi()), media_type="text/html")
 
     app.add_exception_handler(RequestValidationError, _invalid)
+    app.add_exception_handler(StarletteHTTPException, _not_found)
+    app.add_exception_handler(StoreError, _store_error)

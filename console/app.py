@@ -26,6 +26,7 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from console import api
+from console.guard import SameOrigin
 from console.session import RunPort, Session
 from console.store import EventStore
 
@@ -52,6 +53,8 @@ class ConsoleConfig:
     db_path: Path
     token: str
     key_path: Path | None = None  # the event log's key file (None: console.store.default_key_path)
+    host: str = "127.0.0.1"  # where the API is bound: an allowed Host (console.guard)
+    allow_hosts: tuple[str, ...] = ()  # more host names the console may be reached by
     scenario: Any = None  # core.scenario.Scenario; None = defaults
     viser_host: str = "127.0.0.1"
     viser_port: int | None = 8080  # None: no 3D view (API tests)
@@ -319,6 +322,7 @@ def create_app(config: ConsoleConfig) -> FastAPI:
         redoc_url=None,
     )
     api.install(app)
+    app.add_middleware(SameOrigin, hosts=(config.host, *config.allow_hosts))
 
     @app.get("/api/config", summary="where the 3D view is")
     async def ui_config() -> dict[str, Any]:

@@ -195,6 +195,21 @@ def new_run_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + "-" + uuid.uuid4().hex[:6]
 
 
+# Pause requests from one caller closer than this while the robot holds are one burst
+# (one record, then its count); a burst is closed after PAUSE_BURST_MAX_S in any case.
+PAUSE_BURST_S = 1.0
+PAUSE_BURST_MAX_S = 10.0
+
+
+@dataclasses.dataclass
+class _Burst:
+    seq: int  # the record of its first request
+    first: float
+    last: float
+    count: int = 0  # repeats not written
+    timer: asyncio.TimerHandle | None = None
+
+
 @dataclasses.dataclass
 class _Pending:
     cmd: Request
@@ -249,6 +264,8 @@ class Session:
         self.last_reason = ""  # why the run is where it is (the last transition's reason)
         self.error = ""  # set once the controller failed: the robot holds for good
         self.log_problem = ""  # set at start if the event log does not verify: it holds
+        self._bursts: dict[tuple[str, bool], _Burst] = {}  # pause requests, per caller
+        self._pause_queued = False
         self.last_seq = 0
 
     # -- life cycle ------------------------------------------------------------------------
@@ -271,7 +288,7 @@ class Session:
             log.error("%s; the robot holds", self.log_problem)
             self.pause_now("log")
             self.hold_reason = "event log does not verify"
-            self._queue.put_nowait(_Pending(m.Pause("log"), None))
+            self._queue_pause("log")
             try:
                 await self._log("console.run_start", {"recovered_from": None, "log_problem": self.log_problem})
             except StoreError:
@@ -346,6 +363,11 @@ class Session:
     async def shutdown(self) -> None:
         """Stop taking commands and hold: the last thing the console does to the robot."""
         self._accepting = False
+        for key in list(self._bursts):
+            try:
+                await self._close_burst(key)
+            except Exception:  # noqa: BLE001 - the counts are a courtesy; the hold matters
+                log.exception("shutdown: could not log a pause burst")
         if not self.terminal:
             try:
                 await self._hold("shutdown", log_kind="console.shutdown")
@@ -454,28 +476,93 @@ class Session:
 
     async def _hold(
         self, source: str, log_kind: str, extra: dict[str, Any] | None = None,
-        authenticated: bool | None = None,
+        authenticated: bool | None = None, hold_ms: float | None = None,
     ) -> tuple[Record, float]:
-        hold_ms = self.pause_now(source)
+        if hold_ms is None:
+            hold_ms = self.pause_now(source)
         data: dict[str, Any] = {"source": source, "hold_ms": round(hold_ms, 3), "phase": self.phase.value}
         if authenticated is not None:
             data["authenticated"] = authenticated
         rec = await self._log(log_kind, {**data, **(extra or {})})
         if self._accepting:
-            self._queue.put_nowait(_Pending(m.Pause(source), None))
+            self._queue_pause(source)
         return rec, hold_ms
 
-    async def pause(self, source: str, authenticated: bool) -> dict[str, Any]:
-        """Anyone may pause; the reply comes once the arms hold and the request is logged."""
-        rec, hold_ms = await self._hold(source, "console.pause_request", authenticated=authenticated)
-        return {"ok": True, "held": True, "hold_ms": hold_ms, "seq": rec.seq,
+    def _queue_pause(self, source: str) -> None:
+        """The machine's side of a hold: the owner moves it to PAUSED."""
+        self._pause_queued = True
+        self._queue.put_nowait(_Pending(m.Pause(source), None))
+
+    async def pause(
+        self, source: str, authenticated: bool, *, caller: str = "", hold_ms: float | None = None,
+        extra: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Anyone may pause; the reply comes once the arms hold and the request is logged.
+
+        ``caller`` is the server's own description of who asked (its address); ``hold_ms``
+        is given when the caller already held (:meth:`pause_now`) before this call. Requests
+        are coalesced per caller: a repeat within :data:`PAUSE_BURST_S` of the last one while
+        the robot still holds from it holds again but writes nothing; the burst's count is
+        logged (``console.pause_burst``) once it ends, so a flood cannot fill the disk."""
+        if hold_ms is None:
+            hold_ms = self.pause_now(source)
+        key = (caller or source, authenticated)
+        now = time.monotonic()
+        burst = self._bursts.get(key)
+        if burst is not None and now - burst.last <= PAUSE_BURST_S \
+                and now - burst.first <= PAUSE_BURST_MAX_S and self._still_held():
+            burst.count += 1
+            burst.last = now
+            self._watch_burst(key)
+            return {"ok": True, "held": True, "hold_ms": hold_ms, "seq": burst.seq,
+                    "coalesced": burst.count,
+                    "message": f"robot holding (repeat {burst.count} of #{burst.seq}, counted)"}
+        await self._close_burst(key)
+        data = {"caller": caller, **(extra or {})} if caller else dict(extra or {})
+        rec, _ = await self._hold(source, "console.pause_request", extra=data,
+                                  authenticated=authenticated, hold_ms=hold_ms)
+        self._bursts[key] = _Burst(rec.seq, now, now)
+        return {"ok": True, "held": True, "hold_ms": hold_ms, "seq": rec.seq, "coalesced": 0,
                 "message": f"robot holding (logged #{rec.seq})"}
+
+    def _still_held(self) -> bool:
+        """The last logged pause still holds: the machine is PAUSED (or ended), or its Pause
+        is still queued for the owner."""
+        return self._pause_queued or self.terminal or self.phase is Phase.PAUSED
+
+    def _watch_burst(self, key: tuple[str, bool]) -> None:
+        """Log the burst's count once the caller has been quiet for PAUSE_BURST_S."""
+        burst = self._bursts[key]
+        if burst.timer is None and self._loop is not None:
+            burst.timer = self._loop.call_later(PAUSE_BURST_S, self._burst_timer, key)
+
+    def _burst_timer(self, key: tuple[str, bool]) -> None:
+        burst = self._bursts.get(key)
+        if burst is None:
+            return
+        burst.timer = None
+        quiet = time.monotonic() - burst.last
+        if quiet >= PAUSE_BURST_S or time.monotonic() - burst.first > PAUSE_BURST_MAX_S:
+            asyncio.ensure_future(self._close_burst(key))
+        else:
+            burst.timer = self._loop.call_later(PAUSE_BURST_S - quiet, self._burst_timer, key)
+
+    async def _close_burst(self, key: tuple[str, bool]) -> None:
+        burst = self._bursts.pop(key, None)
+        if burst is None:
+            return
+        if burst.timer is not None:
+            burst.timer.cancel()
+        if burst.count:
+            await self._log("console.pause_burst", {"caller": key[0], "authenticated": key[1],
+                                                    "first_seq": burst.seq, "repeats": burst.count})
 
     def pause_from_thread(self, source: str, authenticated: bool) -> None:
         """For viser's threads: hold at once here, then log and queue on the session's loop."""
-        self.pause_now(source)
+        hold_ms = self.pause_now(source)
         assert self._loop is not None
-        asyncio.run_coroutine_threadsafe(self.pause(source, authenticated), self._loop)
+        asyncio.run_coroutine_threadsafe(
+            self.pause(source, authenticated, caller=source, hold_ms=hold_ms), self._loop)
 
     # -- operator commands (through the owner task) ----------------------------------------
 
@@ -553,9 +640,12 @@ class Session:
     async def _dispatch(self, cmd: Request) -> dict[str, Any]:
         """In the owner task, on the run's state as it is now."""
         if isinstance(cmd, m.Pause):  # the hold already happened; move the machine to PAUSED
-            if self.error or m.Pause not in m.allowed(self._machine):
-                return {"ok": True, "phase": self.phase.value}
-            return await self._submit(cmd)
+            try:
+                if self.error or m.Pause not in m.allowed(self._machine):
+                    return {"ok": True, "phase": self.phase.value}
+                return await self._submit(cmd)
+            finally:
+                self._pause_queued = False
         self._refuse_unless_accepted(cmd, self._machine)
         if isinstance(cmd, SetSpeed):
             assert self._set_speed is not None

@@ -17,6 +17,7 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 def make_client(tmp_path, run: FakeRun | None = None, **kw):
     run = run or FakeRun(step_delay_s=0.01)
     kw.setdefault("presence_timeout_s", 60.0)  # the watchdog has its own tests
+    kw.setdefault("allow_hosts", ("testserver",))  # TestClient's Host
     cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None,
                         build_run=lambda _c: fake_bundle(run), **kw)
     return TestClient(create_app(cfg)), run
@@ -78,15 +79,18 @@ def test_control_needs_the_token_and_changes_nothing(client, path, body):
 
 def test_pause_needs_no_token_and_is_logged_as_such(client):
     wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
-    r = client.post("/api/pause")
+    r = client.post("/api/pause", json={"source": "dr-in-charge"})
     assert r.status_code == 200 and r.json()["held"] is True and r.json()["seq"] > 0
     s = wait_for(client, lambda s: s["phase"] == "PAUSED")
     assert s["paused"] and "resume" in s["allowed"]
     r2 = client.post("/api/pause", json={"source": "bedside"}, headers=AUTH)
     assert r2.status_code == 200
     recs = [r for r in client.get("/api/events").json()["events"] if r["kind"] == "console.pause_request"]
+    # Without the token the caller does not choose its logged name: the server describes it.
     assert [(r["data"]["source"], r["data"]["authenticated"]) for r in recs] == [
-        ("api", False), ("bedside", True)]
+        ("api:testclient", False), ("bedside", True)]
+    assert recs[0]["data"]["claimed_source"] == "dr-in-charge"
+    assert recs[0]["data"]["caller"] == recs[1]["data"]["caller"] == "api:testclient"
 
 
 @pytest.mark.parametrize("raw", [
@@ -104,14 +108,67 @@ def test_non_finite_or_out_of_range_numbers_are_422(client, raw):
     ("/api/handback", {"error_type": "Q", "choice": "retry"}),
     ("/api/handback", {"error_type": "A", "choice": "later"}),
     ("/api/handback", {"error_type": "A", "choice": "retry", "note": "n" * 501}),
-    ("/api/pause", {"source": "x" * 65}),
-    ("/api/pause", {"source": "ok", "speed": 1}),
 ])
 def test_bad_bodies_are_422_and_change_nothing(client, path, body):
     wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
     before = kinds(client)
     assert client.post(path, json=body, headers=AUTH).status_code == 422
     assert kinds(client) == before
+
+
+@pytest.mark.parametrize("content,ctype", [
+    (b'{"source": "' + b"x" * 65 + b'"}', "application/json"),
+    (b'{"source": "ok", "speed": 1}', "application/json"),
+    (b'{"source": 5}', "application/json"),
+    (b"{not json", "application/json"),
+    (b"source=pedal", "application/x-www-form-urlencoded"),
+    (b"PAUSE", "text/plain"),
+    (b"\xff\xfe\x00", "application/octet-stream"),
+    (b"[1, 2]", "application/json"),
+    (b"x" * 10000, "application/json"),
+    (b"", ""),
+])
+def test_any_pause_holds_then_reports_what_it_could_not_read(client, content, ctype):
+    """Issue 11: a pause is never refused for its body; the hold comes first."""
+    wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    calls = []
+    real = client.run.request_pause
+    client.run.request_pause = lambda src: (calls.append(src), real(src))
+    headers = {"Content-Type": ctype} if ctype else {}
+    r = client.post("/api/pause", content=content, headers=headers)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["held"] and calls and client.run.held
+    assert bool(body["problems"]) == bool(content), body
+    rec = [e for e in client.get("/api/events").json()["events"] if e["kind"] == "console.pause_request"][-1]
+    assert rec["data"]["source"] == "api:testclient" and rec["data"].get("problems", []) == body["problems"]
+    wait_for(client, lambda s: s["phase"] == "PAUSED")
+
+
+def test_pause_is_held_even_from_a_foreign_host_or_origin(client):
+    for headers in ({"Host": "evil.com"}, {"Origin": "http://evil.com"}):
+        r = client.post("/api/pause", headers=headers)
+        assert r.status_code == 200 and r.json()["held"], r.text
+        assert any("evil.com" in p for p in r.json()["problems"])
+
+
+def test_a_pause_flood_is_one_record_per_burst(client):
+    wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    replies = [client.post("/api/pause").json() for _ in range(60)]
+    assert all(r["held"] for r in replies)
+    assert len({r["seq"] for r in replies}) == 1 and replies[-1]["coalesced"] == 59
+    ks = kinds(client)
+    assert ks.count("console.pause_request") == 1
+    end = time.monotonic() + 5
+    while "console.pause_burst" not in (ks := kinds(client)) and time.monotonic() < end:
+        time.sleep(0.1)  # written once the caller has been quiet for a second
+    burst = [e for e in client.get("/api/events").json()["events"] if e["kind"] == "console.pause_burst"]
+    assert len(burst) == 1 and burst[0]["data"]["repeats"] == 59
+    # after a resume, the next pause is a new record (it holds a robot that was moving)
+    assert client.post("/api/resume", headers=AUTH).status_code == 200
+    wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    assert client.post("/api/pause").json()["coalesced"] == 0
+    assert kinds(client).count("console.pause_request") == 2
 
 
 def test_query_numbers_are_validated(client):
@@ -208,3 +265,75 @@ def test_api_docs_page_is_offline_and_lists_every_call(client):
     for p in ("/api/approve", "/api/pause", "/api/handback", "/api/metrics"):
         assert p in page.text
     assert "maximum 20.0" in page.text  # the speed limits are documented
+
+
+# --- the API against a hostile network and a careless client (issue 15) ----------------
+
+
+@pytest.mark.parametrize("path", ["/", "/api/status", "/api/events", "/api/metrics", "/openapi.json"])
+def test_a_foreign_host_is_refused(client, path):
+    """DNS rebinding: a page on evil.com that resolves to this machine reads nothing."""
+    r = client.get(path, headers={"Host": "evil.com"})
+    assert r.status_code == 400 and r.json()["detail"]["error"] == "bad_host"
+    assert client.get(path, headers={"Host": "localhost:8000"}).status_code == 200
+
+
+def test_allow_host_adds_a_name(tmp_path):
+    c, _ = make_client(tmp_path, allow_hosts=("testserver", "console.lab"))
+    with c:
+        assert c.get("/api/status", headers={"Host": "console.lab:8000"}).status_code == 200
+        assert c.get("/api/status", headers={"Host": "console.lab.evil.com"}).status_code == 400
+
+
+def test_cross_origin_websocket_and_commands_are_refused(client):
+    from starlette.websockets import WebSocketDisconnect
+
+    with pytest.raises(WebSocketDisconnect) as exc:
+        with client.websocket_connect("/api/ws", headers={"Origin": "http://evil.com"}):
+            pass
+    assert exc.value.code == 1008
+    with client.websocket_connect("/api/ws", headers={"Origin": "http://testserver"}) as ws:
+        assert ws.receive_json()["type"] == "status"  # the dashboard's own origin
+    wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    before = kinds(client)
+    r = client.post("/api/approve", json={"plan_hash": "ab" * 32}, headers={**AUTH, "Origin": "http://evil.com"})
+    assert r.status_code == 403 and r.json()["detail"]["error"] == "cross_origin"
+    assert kinds(client) == before
+
+
+@pytest.mark.parametrize("raw", ['{"factor": "5"}', '{"factor": true}', '{"factor": [5]}', '{"factor": null}'])
+def test_bodies_are_strict(client, raw):
+    r = client.post("/api/speed", content=raw, headers={**AUTH, "Content-Type": "application/json"})
+    assert r.status_code == 422, r.text
+    r = client.post("/api/approve", content='{"plan_hash": 12345678}',
+                    headers={**AUTH, "Content-Type": "application/json"})
+    assert r.status_code == 422
+
+
+def test_speed_takes_an_integer_factor(client):
+    r = client.post("/api/speed", json={"factor": 5}, headers=AUTH)
+    assert r.status_code == 409 and r.json()["detail"]["error"] == "unsupported"  # the fake has no pace
+
+
+@pytest.mark.parametrize("method,path", [("POST", "/api/status"), ("GET", "/api/approve"),
+                                         ("PUT", "/api/pause"), ("DELETE", "/api/events")])
+def test_wrong_methods_are_405(client, method, path):
+    assert client.request(method, path, headers=AUTH).status_code == 405
+
+
+def test_unauthenticated_malformed_bodies_are_401_not_422(client):
+    for raw in ("{not json", '{"plan_hash": 5}', ""):
+        r = client.post("/api/approve", content=raw, headers={"Content-Type": "application/json"})
+        assert r.status_code == 401, (raw, r.text)
+
+
+def test_openapi_documents_codes_media_types_and_a_tokenless_pause(client):
+    spec = client.get("/openapi.json").json()
+    paths = spec["paths"]
+    assert paths["/api/pause"]["post"].get("security") == []
+    for name in ("approve", "resume", "takeover", "handback", "abort", "speed"):
+        op = paths[f"/api/{name}"]["post"]
+        assert op["security"] == [{"HTTPBearer": []}]
+        assert {"200", "400", "401", "403", "409", "422", "503"} <= set(op["responses"]), name
+    for p in ("/api/events", "/api/metrics"):
+        assert "text/csv" in paths[p]["get"]["responses"]["200"]["content"]

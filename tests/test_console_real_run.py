@@ -24,7 +24,8 @@ def _true_poses(run) -> np.ndarray:
 
 @pytest.mark.slow
 def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
-    cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None, speed=4.0,
+    cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None,
+                        allow_hosts=("testserver",), speed=4.0,
                         presence_timeout_s=600.0)  # no operator client here: the watchdog has its own tests
     t0 = time.monotonic()
     with TestClient(create_app(cfg)) as c:

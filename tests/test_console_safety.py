@@ -392,6 +392,7 @@ def test_a_stalled_simulator_holds_and_needs_a_fresh_approval(tmp_path):
     bundle = RunBundle(run=run, hold=lambda: run.request_pause("shutdown"), sim_time=lambda: run.t,
                        driver=driver)
     cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None,
+                        allow_hosts=("testserver",),
                         presence_timeout_s=60.0, build_run=lambda _c: bundle)
     with TestClient(create_app(cfg)) as c:
         approve(c)

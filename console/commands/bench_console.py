@@ -94,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
     token = secrets.token_urlsafe(12)
     tmp = tempfile.TemporaryDirectory(prefix="stitch-bench-console-")
     scenario = dataclasses.replace(scenario_from_dict(None), seed=args.seed)
-    config = ConsoleConfig(db_path=Path(tmp.name) / "bench.db", token=token, scenario=scenario,
+    config = ConsoleConfig(db_path=Path(tmp.name) / "bench.db", key_path=Path(tmp.name) / "bench.key",
+                           token=token, scenario=scenario,
                            viser_port=None, speed=args.speed, presence_timeout_s=3600.0,
                            build_run=build)
     with socket.socket() as s:

@@ -27,6 +27,11 @@ def register(add) -> None:
                    help="simulated seconds per wall second, 0.1-20 (default 1 = real time)")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--no-3d", action="store_true", help="do not start the 3D view (viser)")
+    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="another host name the dashboard may be reached by (repeatable); "
+                        "the bound address, localhost and 127.0.0.1 always are")
+    p.add_argument("--log-key", default=None,
+                   help="the event log's key file (default $STITCH_LOG_KEY or ~/.config/stitch/log.key)")
     p.set_defaults(func=run)
 
 
@@ -98,9 +103,21 @@ def run(args: argparse.Namespace) -> int:
             )
         print("\n".join(lines) + "\n", flush=True)
 
+    from console.store import EventStore, StoreError
+
+    for name in args.allow_host:
+        if not name or any(c in name for c in "/ :@"):
+            raise UserError(f"--allow-host: a host name without port or scheme, got {name!r}")
+    try:  # a bad key file or a database that is not one: a clear error before anything starts
+        EventStore(Path(args.db), key_path=args.log_key).close()
+    except StoreError as exc:
+        raise UserError(str(exc)) from exc
     config = ConsoleConfig(
         db_path=Path(args.db),
         token=token,
+        key_path=None if args.log_key is None else Path(args.log_key),
+        host=args.host,
+        allow_hosts=tuple(args.allow_host),
         scenario=scenario,
         viser_host=args.host,
         viser_port=viser_port,
