@@ -218,8 +218,11 @@ def _pause_source(raw: bytes, content_type: str, cut: bool) -> tuple[str | None,
     responses={503: _err("the hold itself failed: use the hardware e-stop")},
     openapi_extra={
         "security": [],
-        "requestBody": {"required": False, "content": {
-            "application/json": {"schema": PauseRequest.model_json_schema()}}},
+        # Any body at all is accepted (and it holds): the schema promises nothing more.
+        "requestBody": {"required": False, "description": (
+            "optional: `{\"source\": <name, up to 64 of letters, digits, ' .:@-'>}` names the "
+            "caller in the log; any other body or content type is reported in `problems`"),
+            "content": {"application/json": {"schema": {}}}},
     },
 )
 async def pause(request: Request, session: SessionDep) -> Any:
@@ -388,6 +391,10 @@ async def _not_found(request: Request, exc: StarletteHTTPException) -> Response:
         name = request.url.path.removeprefix("/api/")[:64]
         return JSONResponse(status_code=404, content={"detail": {
             "error": "unknown_command", "message": f"unknown command {name!r}; known: {', '.join(known)}"}})
+    if isinstance(exc.detail, str):  # Starlette's own (400 unreadable body, 405): our shape
+        code = {400: "bad_request", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+        return JSONResponse(status_code=exc.status_code, headers=getattr(exc, "headers", None),
+                            content={"detail": {"error": code, "message": exc.detail}})
     return await http_exception_handler(request, exc)
 
 
