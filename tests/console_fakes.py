@@ -30,8 +30,12 @@ class FakePlan:
 
 class FakeRun:
     def __init__(self, n_sutures: int = 2, ticks_per_subtask: int = 3, tick_s: float = 0.1,
-                 plan_hash: str = "ab" * 32, step_delay_s: float = 0.0) -> None:
-        self.state = m.MachineState(n_sutures=n_sutures)
+                 plan_hash: str = "ab" * 32, step_delay_s: float = 0.0,
+                 frozen: m.MachineState | None = None) -> None:
+        """``frozen``: start in that state and never step out of it (a test puts the console
+        in any phase and looks only at what commands do)."""
+        self.state = frozen or m.MachineState(n_sutures=n_sutures)
+        self.frozen = frozen is not None
         self.t = 0.0
         self.tick_s = tick_s
         self.ticks_per_subtask = ticks_per_subtask
@@ -69,6 +73,8 @@ class FakeRun:
     def step(self):
         if self.step_delay_s:
             time.sleep(self.step_delay_s)
+        if self.frozen:
+            return []
         self.t += self.tick_s
         s, t = self.state, self.t
         with self._lock:

@@ -337,3 +337,54 @@ def test_openapi_documents_codes_media_types_and_a_tokenless_pause(client):
         assert {"200", "400", "401", "403", "409", "422", "503"} <= set(op["responses"]), name
     for p in ("/api/events", "/api/metrics"):
         assert "text/csv" in paths[p]["get"]["responses"]["200"]["content"]
+
+
+def _every_state():
+    from dataclasses import replace
+
+    from core.control import machine as m
+    from core.control.machine import Phase
+
+    base = m.MachineState(n_sutures=2, plan_hash="ab" * 32, approved=("ab" * 32, 1),
+                          phase=Phase.INSERTION)
+    for p in Phase:
+        if p is Phase.PAUSED:
+            for q in Phase:
+                if q is not Phase.PAUSED and q not in m.TERMINAL:
+                    yield replace(base, phase=p, interrupted=q, pause_source="console")
+        else:
+            yield replace(base, phase=p, failed_phase=Phase.INSERTION
+                          if p in (Phase.FAILED, Phase.TAKEN_OVER) else None)
+
+
+_BODIES = {"approve": {"plan_hash": "ab" * 32}, "resume": {}, "takeover": {}, "abort": {},
+           "handback": {"error_type": "A", "choice": "retry"}}
+
+
+def test_a_refused_command_changes_nothing_in_any_phase(tmp_path):
+    """Issue 11: for every phase (PAUSED from each phase it can interrupt) and every command
+    the machine does not accept there: 409 before any effect; status, log, arms and pending
+    pause requests all as before; and the status offers exactly what the machine accepts."""
+    from core.control import machine as m
+
+    volatile = ("t_s", "seconds_without_operator", "operators")
+    checked = 0
+    for i, state in enumerate(_every_state()):
+        run = FakeRun(frozen=state)
+        c, _ = make_client(tmp_path / str(i), run)
+        with c:
+            before = {k: v for k, v in c.get("/api/status").json().items() if k not in volatile}
+            assert before["phase"] == state.phase.value
+            assert set(before["allowed"]) == set(m.allowed_names(state)) | {"pause"}
+            log_before = kinds(c)
+            for cls in m.COMMANDS:
+                if cls is m.Pause or cls in m.allowed(state):
+                    continue
+                r = c.post(f"/api/{cls.name}", json=_BODIES[cls.name], headers=AUTH)
+                assert r.status_code == 409, (state.phase, state.interrupted, cls.name, r.text)
+                assert not run.held and run.pending_pause is None, (state.phase, cls.name)
+                checked += 1
+            time.sleep(0.05)
+            after = {k: v for k, v in c.get("/api/status").json().items() if k not in volatile}
+            assert after == before and kinds(c) == log_before and run.state == state
+    assert checked >= 40
