@@ -134,7 +134,8 @@ function render(s) {
     : s.phase === "FAILED" ? "failure detected: robot holding, take over"
     : s.phase === "TAKEN_OVER" ? "taken over: autonomy not commanding"
     : ["IDLE", "PLANNING"].includes(s.phase) ? "planning (no motion)" : "autonomous";
-  $("hold").textContent = s.error ? `CONTROLLER FAILED, robot holding: ${s.error}` : hold;
+  $("hold").textContent = s.error ? `CONTROLLER FAILED, robot holding: ${s.error}`
+    : s.log_problem ? `EVENT LOG DOES NOT VERIFY, robot holding: ${s.log_problem}` : hold;
   const n = s.needle;
   $("needle").textContent = !n ? "–" : n.found
     ? `centre (${mm(n.center_world)}) mm · ${n.quality} · conf ${n.confidence.toFixed(2)} · σ ${(n.sigma_m * 1000).toFixed(2)} mm`
@@ -208,7 +209,8 @@ async function loadMetrics() {
 async function verify() {
   try {
     const v = await (await fetch("/api/log/verify")).json();
-    $("verify").textContent = v.ok ? `chain ok · ${v.records} records` : `BROKEN at #${v.first_bad_seq}`;
+    $("verify").textContent = v.ok ? `chain ok · ${v.records} records · ${v.checkpoints} signed heads`
+      : `BROKEN at #${v.first_bad_seq}: ${v.reason}`;
     $("verify").className = "badge " + (v.ok ? "on" : "bad");
   } catch (e) { /* offline */ }
 }
