@@ -131,8 +131,8 @@ class FakeRun:
             "plan_hash": s.plan_hash,
             "plan": self.plan if s.plan_hash else None,
             "pause_source": s.pause_source,
-            "robot": {"g1": "PAUSED" if self.held else "ENABLED",
-                      "g2": "PAUSED" if self.held else "ENABLED"},
+            "robot": {g: {"operating_state": "PAUSED" if self.held else "ENABLED",
+                          "position_left_m": [self.position, 0.0, 0.0]} for g in ("g1", "g2")},
         }
 
     def moved_since(self, t_monotonic: float) -> int:

@@ -252,3 +252,80 @@ def test_stitch_demo_killed_while_moving_comes_back_paused(tmp_path):
         op.close()
         proc.terminate()
         proc.wait(20)
+
+
+@pytest.mark.slow
+def test_30_kill9_cycles_during_motion_lose_nothing_and_always_come_back_holding(tmp_path):
+    """30 times: the console moves (pauses and resumes acknowledged meanwhile) and is killed
+    at a random moment; every restart holds (also one killed again before a new approval),
+    every acknowledged record is in the log with its hash, and the chain verifies."""
+    import threading
+
+    import httpx
+
+    rng = np.random.default_rng(7)
+    db, auth = tmp_path / "cycles.db", {"Authorization": "Bearer crash-token"}
+    acked: dict[int, str] = {}  # seq -> hash, from replies and from events read back
+    interrupted: str | None = None
+    restarts_held = killed_holding = 0
+
+    def pos(s):
+        return s["robot"]["g1"]["position_left_m"][0]
+
+    for _cycle in range(30):
+        proc, base, s = _start(db, _free_port())
+        stop = threading.Event()
+        try:
+            if interrupted is None:
+                s = _wait(base, lambda s: s["phase"] == "AWAITING_APPROVAL")
+            else:  # every restart holds, never moving by itself
+                s = _wait(base, lambda s: s["phase"] == "PAUSED")
+                assert s["recovered_from"] == interrupted and s["hold_reason"] == "recovery", s
+                p = pos(s)
+                time.sleep(0.2)
+                s = httpx.get(f"{base}/api/status").json()
+                assert s["phase"] == "PAUSED" and pos(s) == p
+                restarts_held += 1
+                if rng.random() < 0.2:  # killed again before anyone approved
+                    interrupted = s["run_id"]
+                    killed_holding += 1
+                    continue
+                r = httpx.post(f"{base}/api/resume", headers=auth)
+                acked[r.json()["seq"]] = ""
+                s = _wait(base, lambda s: s["phase"] == "AWAITING_APPROVAL")
+            r = httpx.post(f"{base}/api/approve", json={"plan_hash": s["plan"]["hash"]}, headers=auth)
+            assert r.status_code == 200, r.text
+            acked[r.json()["seq"]] = ""
+            p0 = pos(s)
+            s = _wait(base, lambda s: pos(s) != p0)  # moving
+            interrupted = s["run_id"]
+
+            def pause_resume() -> None:  # acknowledged writes while it moves
+                with httpx.Client(base_url=base, timeout=2.0) as http:
+                    while not stop.is_set():
+                        for path, h in (("/api/pause", {}), ("/api/resume", auth)):
+                            try:
+                                r = http.post(path, headers=h)
+                            except httpx.HTTPError:
+                                return  # killed
+                            if r.status_code == 200:
+                                acked[r.json()["seq"]] = ""
+                            time.sleep(float(rng.uniform(0.0, 0.03)))
+
+            writer = threading.Thread(target=pause_resume, daemon=True)
+            writer.start()
+            time.sleep(float(rng.uniform(0.05, 0.4)))
+            for e in httpx.get(f"{base}/api/events", params={"all_runs": True, "limit": 10000}).json()["events"]:
+                acked[e["seq"]] = e["hash"]
+        finally:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+            stop.set()
+        store = EventStore(db, writer=False)
+        v = store.verify()
+        have = {r.seq: r.hash for r in store.records()}
+        store.close()
+        assert v.ok, v.describe()
+        lost = [q for q, h in acked.items() if q not in have or (h and have[q] != h)]
+        assert not lost, f"acknowledged records lost: {lost}"
+    assert restarts_held == 29 and killed_holding >= 1 and len(acked) > 100
