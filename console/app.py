@@ -26,7 +26,7 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from console import api
-from console.guard import SameOrigin
+from console.guard import SameOrigin, guard_viser
 from console.session import RunPort, Session
 from console.store import EventStore
 
@@ -280,7 +280,8 @@ def create_app(config: ConsoleConfig) -> FastAPI:
                 from console.viewer import Viewer
 
                 viewer = Viewer(_ViewerHooks(session, config.token), config.viser_host, config.viser_port)
-                await asyncio.to_thread(viewer.start)
+                with guard_viser((config.viser_host, *config.allow_hosts)):  # Host/Origin, as the API
+                    await asyncio.to_thread(viewer.start)
                 app.state.viser_port = viewer.port
             tasks = [
                 asyncio.create_task(session.owner(), name="owner"),

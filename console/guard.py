@@ -13,12 +13,18 @@ foreign ``Origin`` it could open the live WebSocket or post commands. So, as ASG
 ``POST /api/pause`` is the exception: a pause always holds (IEC 62443-3-3: nothing may
 hinder an emergency stop). A pause that fails these checks still goes through, with what
 was wrong in ``scope["state"]["guard_problem"]`` for the log.
+
+viser's own server (the 3D view) has no hook for this, so :func:`guard_viser` wraps the
+``process_request`` viser hands to ``websockets`` while it binds: the same checks, for its
+page and its WebSocket.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
-from typing import Any, Awaitable, Callable, Iterable
+import threading
+from typing import Any, Awaitable, Callable, Iterable, Iterator
 from urllib.parse import urlsplit
 
 Scope = dict[str, Any]
@@ -37,31 +43,39 @@ def _hostname(netloc: str) -> str | None:
         return None
 
 
+def allowed_hosts(hosts: Iterable[str]) -> frozenset[str]:
+    return frozenset(h.lower().strip("[]") for h in (*ALWAYS_ALLOWED, *hosts) if h)
+
+
+def check(allowed: frozenset[str], host: str, origin: str | None, changes: bool) -> str:
+    """What is wrong with a request's ``Host`` and ``Origin`` ('' if nothing); ``changes``:
+    a WebSocket or a state-changing request (the Origin is checked only for those)."""
+    name = _hostname(host)
+    if name is None or name not in allowed:
+        return f"host {host[:100]!r} is not this console (allowed: {', '.join(sorted(allowed))})"
+    if origin is not None and changes:
+        try:
+            o = urlsplit(origin)
+            same = o.scheme in ("http", "https", "ws", "wss") and o.netloc.lower() == host.lower()
+        except ValueError:
+            same = False
+        if not same:
+            return f"cross-origin request from {origin[:100]!r} refused"
+    return ""
+
+
 class SameOrigin:
     """The checks above, for one app; ``hosts`` are the allowed host names (no ports)."""
 
     def __init__(self, app: ASGIApp, hosts: Iterable[str]) -> None:
         self.app = app
-        self.hosts = frozenset(h.lower().strip("[]") for h in (*ALWAYS_ALLOWED, *hosts) if h)
+        self.hosts = allowed_hosts(hosts)
 
     def problem(self, scope: Scope) -> str:
         """What is wrong with this request's Host or Origin ('' if nothing)."""
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
-        host = headers.get("host", "")
-        name = _hostname(host)
-        if name is None or name not in self.hosts:
-            return f"host {host[:100]!r} is not this console (allowed: {', '.join(sorted(self.hosts))})"
-        origin = headers.get("origin")
         changes = scope["type"] == "websocket" or scope.get("method", "GET") not in _SAFE_METHODS
-        if origin is not None and changes:
-            try:
-                o = urlsplit(origin)
-                same = o.scheme in ("http", "https", "ws", "wss") and o.netloc.lower() == host.lower()
-            except ValueError:
-                same = False
-            if not same:
-                return f"cross-origin request from {origin[:100]!r} refused"
-        return ""
+        return check(self.hosts, headers.get("host", ""), headers.get("origin"), changes)
 
     async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
         if scope["type"] not in ("http", "websocket"):
@@ -83,3 +97,36 @@ class SameOrigin:
                     "headers": [(b"content-type", b"application/json"),
                                 (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
+
+
+_VISER_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def guard_viser(hosts: Iterable[str]) -> Iterator[None]:
+    """While viser binds its server inside this block, every HTTP request and WebSocket
+    handshake it gets is first checked as above (403 with the reason if it fails).
+
+    viser (1.1) builds its ``websockets.asyncio.server.serve`` in ``ViserServer()``, which
+    returns once the port is bound; the wrapper is in place only for that call."""
+    import websockets.asyncio.server as ws_server
+
+    allowed = allowed_hosts(hosts)
+    real = ws_server.serve
+
+    def serve(handler: Any, *args: Any, process_request: Any = None, **kw: Any) -> Any:
+        def checked(connection: Any, request: Any) -> Any:
+            upgrade = request.headers.get("Upgrade", "").lower() == "websocket"
+            problem = check(allowed, request.headers.get("Host", ""), request.headers.get("Origin"), upgrade)
+            if problem:
+                return connection.respond(403, problem + "\n")
+            return process_request(connection, request) if process_request is not None else None
+
+        return real(handler, *args, process_request=checked, **kw)
+
+    with _VISER_LOCK:
+        ws_server.serve = serve
+        try:
+            yield
+        finally:
+            ws_server.serve = real

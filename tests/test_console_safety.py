@@ -5,6 +5,8 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 
+import pytest
+
 from console.store import EventStore
 from core.control import machine as m
 from tests.console_fakes import FakeRun
@@ -501,3 +503,35 @@ def test_the_console_holds_on_a_log_that_does_not_verify(tmp_path):
             time.sleep(0.3)
             assert c.get("/api/status").json()["phase"] == "PAUSED" and run.motions == []
             assert not c.get("/api/log/verify").json()["ok"]
+
+
+def test_viser_checks_host_and_origin_like_the_api():
+    """The 3D view's own server: a foreign Host (DNS rebinding) or a foreign Origin on its
+    WebSocket is refused (403); its own page and same-origin WebSocket work."""
+    import httpx
+    import websockets.asyncio.server as ws_server
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from console.guard import guard_viser
+    from console.viewer import Viewer
+
+    real = ws_server.serve
+    v = Viewer(_Hooks(), port=0)
+    with guard_viser(("127.0.0.1",)):
+        v.start()
+    assert ws_server.serve is real  # the wrapper was only there while viser bound
+    try:
+        base = f"127.0.0.1:{v.port}"
+        assert httpx.get(f"http://{base}/").status_code == 200
+        r = httpx.get(f"http://{base}/", headers={"Host": "evil.com"})
+        assert r.status_code == 403 and "not this console" in r.text
+        for origin in ("http://evil.com", f"http://evil.com:{v.port}", "null"):
+            with pytest.raises(InvalidStatus) as exc:
+                connect(f"ws://{base}/", origin=origin, open_timeout=5).close()
+            assert exc.value.response.status_code == 403
+        ws = connect(f"ws://{base}/", origin=f"http://{base}", open_timeout=5,
+                     subprotocols=["viser-v1"])  # the page's own origin: the handshake passes
+        ws.close()
+    finally:
+        v.stop()
