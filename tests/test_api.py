@@ -388,3 +388,41 @@ def test_a_refused_command_changes_nothing_in_any_phase(tmp_path):
             after = {k: v for k, v in c.get("/api/status").json().items() if k not in volatile}
             assert after == before and kinds(c) == log_before and run.state == state
     assert checked >= 40
+
+
+def test_200_random_pause_bodies_all_hold(tmp_path):
+    """Issue 11's acceptance: random bytes under random content types, 200 of them: every
+    reply is 200 with the robot held, and the hold came before the body was looked at."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    c, run = make_client(tmp_path)
+    holds: list[str] = []
+    real = run.request_pause
+    run.request_pause = lambda src: (holds.append(src), real(src))
+    ctypes = st.sampled_from(["application/json", "text/plain", "application/x-www-form-urlencoded",
+                              "multipart/form-data; boundary=x", "application/json; charset=latin-1",
+                              "", "image/png", "application/json\x7f"])
+    json_ish = st.recursive(st.none() | st.booleans() | st.floats() | st.text(max_size=80),
+                            lambda k: st.lists(k, max_size=4) | st.dictionaries(st.text(max_size=10), k, max_size=4),
+                            max_leaves=8).map(lambda v: __import__("json").dumps(v).encode())
+
+    with c:
+        @settings(max_examples=200, deadline=None, database=None,
+                  suppress_health_check=list(HealthCheck))
+        @given(body=st.binary(max_size=300) | json_ish, ctype=ctypes)
+        def one(body, ctype):
+            n = len(holds)
+            headers = {"Content-Type": ctype} if ctype else {}
+            try:
+                r = c.post("/api/pause", content=body, headers=headers)
+            except UnicodeEncodeError:  # the client cannot even send that header: not a request
+                return
+            assert r.status_code == 200, r.text
+            assert r.json()["held"] and len(holds) > n
+
+        one()
+        assert run.held and wait_for(c, lambda s: s["phase"] == "PAUSED")
+        recs = [e for e in c.get("/api/events", params={"limit": 10000}).json()["events"]
+                if e["kind"] == "console.pause_request"]
+        assert 1 <= len(recs) <= 5  # one caller holding throughout: coalesced
