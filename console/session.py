@@ -526,9 +526,10 @@ class Session:
                 "message": f"robot holding (logged #{rec.seq})"}
 
     def _still_held(self) -> bool:
-        """The last logged pause still holds: the machine is PAUSED (or ended), or its Pause
-        is still queued for the owner."""
-        return self._pause_queued or self.terminal or self.phase is Phase.PAUSED
+        """The last logged pause still holds: the machine is PAUSED (or ended, or held for good
+        after a failure), or its Pause is still queued for the owner."""
+        return (self._pause_queued or self.terminal or self.phase is Phase.PAUSED
+                or bool(self.error or self.log_problem))
 
     def _watch_burst(self, key: tuple[str, bool]) -> None:
         """Log the burst's count once the caller has been quiet for PAUSE_BURST_S."""
@@ -572,6 +573,10 @@ class Session:
         Refused with the reason (409) before any effect unless the machine accepts ``cmd`` on
         the run's current state; a take-over or an abort while the arms may be moving holds
         them here, before the owner reaches the queue. A pause goes to :meth:`pause`.
+
+        The owner checks again on the state it then has: from a subtask (where both are
+        always accepted) only the trial's end can come in between, where a hold changes
+        nothing.
         """
         if isinstance(cmd, m.Pause):
             return await self.pause(cmd.source, authenticated=True)
