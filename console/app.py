@@ -27,6 +27,7 @@ from fastapi.staticfiles import StaticFiles
 
 from console import api
 from console.recording import RecordingFeed, record_loop
+from console.guard import SameOrigin, guard_viser
 from console.session import RunPort, Session
 from console.store import EventStore
 
@@ -55,6 +56,8 @@ class ConsoleConfig:
     db_path: Path
     token: str
     key_path: Path | None = None  # the event log's key file (None: console.store.default_key_path)
+    host: str = "127.0.0.1"  # where the API is bound: an allowed Host (console.guard)
+    allow_hosts: tuple[str, ...] = ()  # more host names the console may be reached by
     scenario: Any = None  # core.scenario.Scenario; None = defaults
     viser_host: str = "127.0.0.1"
     viser_port: int | None = 8080  # None: no 3D view (API tests)
@@ -207,7 +210,8 @@ def create_app(config: ConsoleConfig) -> FastAPI:
                 from console.viewer import Viewer
 
                 viewer = Viewer(_ViewerHooks(session, config.token), config.viser_host, config.viser_port)
-                await asyncio.to_thread(viewer.start)
+                with guard_viser((config.viser_host, *config.allow_hosts)):  # Host/Origin, as the API
+                    await asyncio.to_thread(viewer.start)
                 app.state.viser_port = viewer.port
             tasks = [
                 asyncio.create_task(session.owner(), name="owner"),
@@ -263,6 +267,7 @@ def create_app(config: ConsoleConfig) -> FastAPI:
         redoc_url=None,
     )
     api.install(app)
+    app.add_middleware(SameOrigin, hosts=(config.host, *config.allow_hosts))
 
     @app.get("/api/config", summary="where the 3D view is")
     async def ui_config() -> dict[str, Any]:
