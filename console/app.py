@@ -223,7 +223,7 @@ def create_app(config: ConsoleConfig) -> FastAPI:
                 tasks.append(asyncio.create_task(_view_loop(viewer, bundle.view, config.view_hz), name="view"))
             if config.record_dir is not None and bundle.camera is not None:
                 recorder = await asyncio.to_thread(_start_recording, config.record_dir, bundle, session.run_id)
-                app.state.recording = str(recorder.path) + ".mcap"
+                app.state.recording = str(recorder.path)  # a ROS 2 bag folder (MCAP inside)
                 tasks.append(asyncio.create_task(
                     record_loop(session, RecordingFeed(recorder, bundle.run, bundle.camera), config.view_hz),
                     name="record"))

@@ -34,6 +34,7 @@ def test_console_drives_the_stand_in_over_dds_pauses_it_and_holds_when_it_dies(t
         watch = connect(DdsRobotConfig(domain_id=domain, connect_timeout_s=60.0))  # the other process's arms
         opts = DdsOptions(domain_id=domain, registration=reg, corrections=True)
         cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None, presence_timeout_s=600.0,
+                            allow_hosts=("testserver",),
                             record_dir=tmp_path / "rec", build_run=lambda c: build_dds_run(c, opts))
         with TestClient(create_app(cfg)) as c:
             s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL", timeout=90)
@@ -42,6 +43,8 @@ def test_console_drives_the_stand_in_over_dds_pauses_it_and_holds_when_it_dies(t
             assert r.status_code == 200, r.text
             end = time.monotonic() + 60
             while np.abs(_poses(watch) - before).max() < 1e-3 and time.monotonic() < end:
+                if c.get("/api/status").json()["phase"] == "REVIEW":  # a doubtful estimate: go ahead
+                    c.post("/api/accept", json={"operator": "dr-a"}, headers=AUTH)
                 time.sleep(0.05)
             assert np.abs(_poses(watch) - before).max() >= 1e-3, "the stand-in's arms did not move"
 
@@ -72,8 +75,17 @@ def test_console_drives_the_stand_in_over_dds_pauses_it_and_holds_when_it_dies(t
             held_after = time.monotonic() - killed
             assert held_after < 1.5, f"held {held_after:.2f} s after the robot vanished"
             assert s["allowed"] and "approve" not in s["allowed"]
-        recs = sorted((tmp_path / "rec").glob("*.mcap"))
-        assert len(recs) == 1 and recs[0].stat().st_size > 0
+        recs = sorted((tmp_path / "rec").glob("*/*.mcap"))  # one finished ROS 2 bag of the run
+        assert len(recs) == 1
+        from mcap.reader import make_reader
+
+        with recs[0].open("rb") as f:
+            summary = make_reader(f).get_summary()
+        counts = {ch.topic: summary.statistics.channel_message_counts.get(cid, 0)
+                  for cid, ch in summary.channels.items()}
+        for topic in ("/PSM1/measured_cp", "/PSM2/jaw/measured_js", "/stereo/left/image_rect/compressed",
+                      "/stitch/plan", "/stitch/events"):
+            assert counts.get(topic, 0) > 0, (topic, counts)
     finally:
         if watch is not None:
             watch.close()

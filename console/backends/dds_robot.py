@@ -422,6 +422,7 @@ class DdsPSM:
                 self._handles = []
             sent_mono = time.monotonic()
             self._w_state.write(msg.StringStamped(msg.header(time.time()), cmd))
+            self.check_fresh()  # sent; but a robot that stopped publishing cannot confirm it
             end = sent_mono + self.config.confirm_timeout_s
             while True:
                 st = self._state

@@ -159,6 +159,7 @@ class Controller:
         self._progress: _Progress | None = None
         self._carried: tuple[NeedlePose, Array] | None = None  # pre-insertion estimate, g1 then
         self._pause_request: str | None = None
+        self.hold_problem = ""  # why the last pause could not be confirmed by an arm ('' = it was)
         self._g2_home_left = self._tool_left("g2")
         self._suture_t0: float | None = None
         self._ended = False
@@ -182,13 +183,21 @@ class Controller:
 
     # ----------------------------------------------------------------- commands
     def request_pause(self, source: str) -> None:
-        """Hold both arms now and refuse further motion until resumed (any thread)."""
+        """Hold both arms now and refuse further motion until resumed (any thread).
+
+        Both arms are held first, then paused (a paused arm refuses motion until resumed);
+        a pause an arm cannot confirm (its feed is stale, it refuses) is remembered in
+        ``hold_problem`` and the machine still goes to PAUSED; a hold that cannot be sent
+        raises (after the other arm was held)."""
         self._pause_request = source or "console"
+        self.robot.hold()
+        problems = []
         for arm in (self.robot.g1, self.robot.g2):
             try:
-                arm.hold()
-            finally:
                 arm.state_command("pause")
+            except RobotError as exc:
+                problems.append(f"{arm.name}: {exc}")
+        self.hold_problem = "; ".join(problems)
 
     def submit(self, cmd: Command) -> list[Event]:
         """Apply an operator command; ``InvalidCommand`` leaves everything unchanged."""
