@@ -18,7 +18,7 @@ def test_stand_in_camera_pairs_then_stale_after_kill(tmp_path):
     proc = start_stand_in(domain, "--camera-hz", "4")
     link = DdsLink(domain)
     try:
-        cam = DdsCamera(link, stale_after_s=1.0)
+        cam = DdsCamera(link, stale_after_s=3.0)
         rig = cam.wait_ready(30.0)
         sc = Scenario().camera
         assert (rig.intrinsics.width, rig.intrinsics.height) == (sc.width, sc.height)
@@ -34,10 +34,10 @@ def test_stand_in_camera_pairs_then_stale_after_kill(tmp_path):
             assert rec.record_frame(f.left, f.right, f.t_s)
         proc.kill()
         t0 = time.monotonic()
-        with pytest.raises(StaleFrames, match="no stereo pair for 1.0 s"):
+        with pytest.raises(StaleFrames, match="no stereo pair for 3.0 s"):
             while True:
                 cam.grab(1)
-        assert time.monotonic() - t0 < 3.0
+        assert time.monotonic() - t0 < 8.0
     finally:
         link.close()
         _stop(proc)

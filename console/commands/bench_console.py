@@ -20,6 +20,7 @@ Then it resumes and waits for the next random moment.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import time
@@ -40,7 +41,38 @@ def register(add) -> None:
     p.add_argument("--speed", type=float, default=2.0, help="simulation pace (default x2)")
     p.add_argument("--max-wall-s", type=float, default=600.0, help="give up after this long")
     p.add_argument("--json", dest="json_out", default=None, help="write the results as JSON")
+    p.add_argument("--robot", choices=("sim", "dds"), default="sim",
+                   help="sim: the embedded simulator; dds: `stitch sim-dvrk --dds` in another process, "
+                        "so a hold is the other process confirming PAUSED over DDS")
     p.set_defaults(func=run)
+
+
+def _dds_stand_in(folder: Path, seed: int):
+    """``stitch sim-dvrk --dds`` on a fresh loopback domain, and the console's run on it."""
+    import os
+    import subprocess
+
+    import numpy as np
+
+    from console.backends.dds import LOOPBACK_CONFIG
+    from console.dds_run import DdsOptions, build_dds_run
+
+    os.environ.setdefault("CYCLONEDDS_URI", LOOPBACK_CONFIG)  # this host only, for us and the stand-in
+    domain = int(np.random.default_rng().integers(100, 231))
+    reg = folder / "registration.json"
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, "-m", "console.cli", "sim-dvrk", "--dds", "--domain", str(domain),
+                             "--seed", str(seed), "--registration-out", str(reg)], cwd=root,
+                            env={**os.environ, "PYTHONPATH": str(root)},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    end = time.monotonic() + 60
+    while not reg.exists() and proc.poll() is None and time.monotonic() < end:
+        time.sleep(0.1)
+    if not reg.exists():
+        proc.kill()
+        raise UserError("the sim-dvrk stand-in did not start")
+    opts = DdsOptions(domain_id=domain, registration=reg, corrections=True, connect_timeout_s=60.0)
+    return proc, lambda config: build_dds_run(config, opts)
 
 
 def _percentile(xs: list[float], q: float) -> float:
@@ -75,22 +107,31 @@ def run(args: argparse.Namespace) -> int:
     def poses(run) -> dict:
         out = {}
         for name in ("g1", "g2"):
+            arm = run.robot.arm(name)
+            sim = getattr(run.world, "sim", None)  # the simulator's true poses, where there is one
             out[name] = (
-                run.robot.arm(name).measured_cp().T.copy(),
-                run.world.sim.true_T_world_tool(name),
-                float(run.world.sim.jaw_angle(name)),
+                arm.measured_cp().T.copy(),
+                sim.true_T_world_tool(name) if sim is not None else arm.measured_cp().T.copy(),
+                float(sim.jaw_angle(name) if sim is not None else arm.jaw.measured_js().position[0]),
             )
         return out
 
+    stand_in = None
+    tmp = tempfile.TemporaryDirectory(prefix="stitch-bench-console-")
+    if args.robot == "dds":
+        stand_in, build_robot = _dds_stand_in(Path(tmp.name), args.seed)
+    else:
+        build_robot = build_simulated_run
+
     def build(config):
-        bundle = build_simulated_run(config)
+        bundle = build_robot(config)
         run_, driver = bundle.run, bundle.driver
         original = run_.request_pause
 
         def timed(source: str) -> None:
-            original(source)
+            original(source)  # returns once both arms report PAUSED (over DDS: the other process)
             t = time.perf_counter()
-            with driver.lock:
+            with (driver.lock if driver is not None else contextlib.nullcontext()):
                 holds.append((t, poses(run_)))
 
         run_.request_pause = timed
@@ -98,7 +139,6 @@ def run(args: argparse.Namespace) -> int:
         return bundle
 
     token = secrets.token_urlsafe(12)
-    tmp = tempfile.TemporaryDirectory(prefix="stitch-bench-console-")
     scenario = dataclasses.replace(scenario_from_dict(None), seed=args.seed)
     config = ConsoleConfig(db_path=Path(tmp.name) / "bench.db", key_path=Path(tmp.name) / "bench.key",
                            token=token, scenario=scenario,
@@ -143,6 +183,9 @@ def run(args: argparse.Namespace) -> int:
                 if phase == "PAUSED":
                     http.post("/api/resume", json={"operator": "bench"}, headers=auth)
                     continue
+                if phase == "REVIEW":  # a doubtful estimate: the bench goes ahead with it
+                    http.post("/api/accept", json={"operator": "bench"}, headers=auth)
+                    continue
                 if phase in ("FAILED",):
                     http.post("/api/takeover", json={"operator": "bench"}, headers=auth)
                     continue
@@ -173,7 +216,8 @@ def run(args: argparse.Namespace) -> int:
                     time.sleep(0.002)
                 (paused_motion_ms if moving else paused_perception_ms).append((time.perf_counter() - t0) * 1000.0)
                 time.sleep(0.3)
-                with bundle_box["bundle"].driver.lock:
+                with (bundle_box["bundle"].driver.lock if bundle_box["bundle"].driver is not None
+                      else contextlib.nullcontext()):
                     now = poses(run_)
                 dm = max(float(np.abs(now[n][i] - at_hold[n][i]).max()) for n in now for i in (0, 1))
                 dj = max(abs(now[n][2] - at_hold[n][2]) for n in now)
@@ -186,6 +230,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         server.should_exit = True
         th.join(15)
+        if stand_in is not None:
+            stand_in.kill()
+            stand_in.wait(10)
         tmp.cleanup()
 
     result = {
@@ -207,7 +254,8 @@ def run(args: argparse.Namespace) -> int:
         "target_paused_status_p99_ms": 50.0,
         "motion_after_hold_m": max(motion_m, default=math.nan),
         "jaw_motion_after_hold_rad": max(motion_jaw, default=math.nan),
-        "target_p99_ms": 20.0,
+        "robot": args.robot,
+        "target_p99_ms": 20.0 if args.robot == "sim" else 30.0,
         "wall_s": round(time.monotonic() - t_start, 1),
     }
     h, a = result["request_to_hold_ms"], result["request_to_ack_ms"]
