@@ -14,6 +14,7 @@ hold of both arms:
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import concurrent.futures
 import contextlib
 import logging
@@ -156,18 +157,24 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
     from core.sim.trial import build_sim
 
     scenario = config.scenario or scenario_from_dict(None)
-    method = trial_config(config.extra.get("trial_config", "stitch2"))
+    resume = config.extra.get("resume")
+    continues = resume is not None and resume.next_suture is not None
+    method = trial_config(resume.config if continues and resume.config else config.extra.get("trial_config", "stitch2"))
     driver = RealTimeDriver(speed=config.speed)
     sim = build_sim(scenario, scenario.seed, corrections=shipped_corrections(), sim_guard=driver.lock)
+    if continues:  # the interrupted trial's world, rebuilt from its log
+        sim.world.continue_trial(resume.placed)
     sim.dvrk.driver = driver
     robot = dc.replace(sim.robot, driver=driver)
     driver.attach(sim.dvrk.step, clock=lambda: sim.dvrk.time_s)
     rig = sim.camera.rig
     perception = PipelinePerception.default(rig, scenario.camera.distance_m, load_needle_segmenter(),
                                             scenario.needle.radius_m, clock=time.perf_counter)
-    run = Controller(robot, sim.camera, perception, sim.world, n_sutures=scenario.wound.sutures,
+    n = resume.n_sutures if continues else scenario.wound.sutures
+    run = Controller(robot, sim.camera, perception, sim.world, n_sutures=n,
                      rng=sim.perception_rng, config=method.controller,
-                     trial={"config": method.name, "seed": scenario.seed})
+                     trial={"config": method.name, "seed": scenario.seed},
+                     start_suture=resume.next_suture if continues else 1, continued=continues)
 
     def set_speed(factor: float) -> None:
         driver.speed = factor
@@ -190,9 +197,11 @@ def create_app(config: ConsoleConfig) -> FastAPI:
         asyncio.get_running_loop().set_default_executor(
             concurrent.futures.ThreadPoolExecutor(16, thread_name_prefix="stitch-worker"))
         store = EventStore(config.db_path, key_path=config.key_path)
-        bundle = await asyncio.to_thread(config.build_run or _default_build_run, config)
+        resume = await asyncio.to_thread(_resume_point, store)  # a trial the last console left
+        run_config = dataclasses.replace(config, extra={**config.extra, "resume": resume})
+        bundle = await asyncio.to_thread(config.build_run or _default_build_run, run_config)
         session = Session(
-            store, bundle.run, presence_timeout_s=config.presence_timeout_s,
+            store, bundle.run, presence_timeout_s=config.presence_timeout_s, resume=resume,
             sim_time=bundle.sim_time, set_speed=bundle.set_speed, speed=config.speed,
             T_world_left=bundle.T_world_left, hold_fallback=bundle.hold,
         )
@@ -279,6 +288,20 @@ def create_app(config: ConsoleConfig) -> FastAPI:
 
     app.mount("/static", StaticFiles(directory=WEB_DIR), name="static")
     return app
+
+
+def _resume_point(store: EventStore) -> Any:
+    """Where the trial of an interrupted run goes on, if the log verifies and has one."""
+    from console.recovery import interrupted_run, resume_point
+    from console.store import StoreError
+
+    try:
+        if not store.verify().ok:
+            return None  # the session holds on this log and says why
+        prev = interrupted_run(store)
+        return None if prev is None else resume_point(store, prev)
+    except StoreError:
+        return None
 
 
 def _start_recording(folder: Path, bundle: RunBundle, run_id: str) -> Any:

@@ -251,9 +251,11 @@ class Session:
         speed: float = 1.0,
         T_world_left: np.ndarray | None = None,
         hold_fallback: Callable[[], None] | None = None,
+        resume: Any = None,
     ) -> None:
         self.store = store
         self.run = run
+        self.resume = resume  # console.recovery.ResumePoint: the interrupted trial this run continues
         self.run_id = run_id or new_run_id()
         self.presence = Presence(presence_timeout_s, clock)
         self._sim_time = sim_time
@@ -307,23 +309,21 @@ class Session:
             except StoreError:
                 log.exception("cannot log the start")
             return
-        await self._log("console.run_start", {"recovered_from": previous})
+        resume = self.resume
+        continues = resume.runs[-1] if resume is not None and resume.next_suture is not None else None
+        await self._log("console.run_start", {"recovered_from": previous, "continues": continues,
+                                              "resume": None if resume is None else resume.to_dict()})
         if previous is not None:
             # The server died mid-trial: come back holding; only a fresh approval moves.
             self.recovered_from = previous
             await self._hold("recovery", log_kind="console.recovered",
-                             extra={"previous_run": previous})
+                             extra={"previous_run": previous,
+                                    "resume": None if resume is None else resume.to_dict()})
 
     def _interrupted_run(self) -> str | None:
-        """The last run in the log if it never ended and had been approved to move, or was
-        itself a recovery (killed again before a new approval: it still holds)."""
-        last = self.store.last()
-        if last is None:
-            return None
-        kinds = {r.kind for r in self.store.records(run_id=last.run_id)}
-        if "trial_end" in kinds or not kinds & {"approval", "console.recovered"}:
-            return None
-        return last.run_id
+        from console.recovery import interrupted_run
+
+        return interrupted_run(self.store)
 
     async def owner(self) -> None:
         """The one task that drives the run: commands first, then a tick when motion is allowed."""
@@ -368,7 +368,9 @@ class Session:
         """Hold when no operator has been seen for the timeout during autonomous motion."""
         while True:
             await asyncio.sleep(period_s)
-            if self._moving() and self.presence.seconds_without_operator() > self.presence.timeout_s:
+            if (self._moving() and getattr(self.run, "pause_pending", None) is None
+                    and self.presence.seconds_without_operator() > self.presence.timeout_s):
+                # (a hold already requested is on its way to the machine: not logged again)
                 await self._hold("watchdog", log_kind="console.watchdog",
                                  extra={"reason": "no operator client connected for "
                                         f"{self.presence.timeout_s:g} s"})
@@ -743,6 +745,7 @@ class Session:
             # a real dVRK's take-over: whether the surgeon console teleoperates the PSMs now
             "teleop": getattr(_get(s, "world"), "teleop_enabled", None),
             "recovered_from": self.recovered_from,
+            "recovery": None if self.resume is None else jsonable(self.resume.to_dict()),
         }
 
     def metrics(self) -> dict[str, Any]:
@@ -753,13 +756,24 @@ class Session:
             return {"run_id": self.run_id, "this_run": {"trials": 0}, "all_runs": {"trials": 0},
                     "error": "core.metrics is not available"}
 
-        def of(run_ids: list[str]) -> dict[str, Any]:
-            trials = [_events_of(self.store.records(run_id=r)) for r in run_ids]
-            trials = [t for t in trials if any(e.kind == "trial_start" for e in t)]
-            return jsonable(core_metrics.table_row(trials)) if trials else {"trials": 0}
+        from console.recovery import trial_runs, trials
 
-        return {"run_id": self.run_id, "this_run": of([self.run_id]),
-                "all_runs": of(self.store.run_ids())}
+        def events(runs: list[str]) -> list[Any]:  # one trial: the runs it spans, in order
+            return _events_of([r for rid in runs for r in self.store.records(run_id=rid)])
+
+        def of(chains: list[list[str]]) -> dict[str, Any]:
+            evs = [events(c) for c in chains]
+            evs = [t for t in evs if any(e.kind == "trial_start" for e in t)]
+            if not evs:
+                return {"trials": 0}
+            return {**jsonable(core_metrics.table_row(evs)),
+                    "paper_rows": jsonable(core_metrics.paper_rows(evs))}
+
+        mine = trial_runs(self.store, self.run_id)
+        ended = [c for c in trials(self.store) if c != mine and c[-1] != self.run_id]
+        return {"run_id": self.run_id, "trial_runs": mine, "this_run": of([mine]),
+                # the trials that ended (or were interrupted), without the one in progress
+                "all_runs": of(ended)}
 
 
 def _events_of(records: list[Record]) -> list[Any]:

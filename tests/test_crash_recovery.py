@@ -172,10 +172,14 @@ class _Operator:
     def _run(self) -> None:
         from websockets.sync.client import connect
 
-        with connect(self.url) as ws:
-            ws.send('{"type": "auth", "token": "%s"}' % self.token)
-            while not self.stop:
-                ws.send('{"type": "heartbeat"}')
+        while not self.stop:  # reconnects, as the dashboard does, if the socket drops
+            try:
+                with connect(self.url) as ws:
+                    ws.send('{"type": "auth", "token": "%s"}' % self.token)
+                    while not self.stop:
+                        ws.send('{"type": "heartbeat"}')
+                        time.sleep(0.2)
+            except Exception:  # noqa: BLE001 - a dropped or refused socket: try again
                 time.sleep(0.2)
 
     def close(self) -> None:
@@ -183,8 +187,32 @@ class _Operator:
         self.thread.join(5)
 
 
+MOVING_PHASES = ("HANDOVER", "PRE_INSERTION", "INSERTION", "THREAD_SWEEP", "EXTRACTION")
+
+
 def _positions(s):
     return [s["robot"][a]["position_left_m"] for a in ("g1", "g2")]
+
+
+def _start_demo(db: Path, env: dict, speed: float = 5.0):
+    import httpx
+
+    port = _free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "console.cli", "demo", "--no-3d", "--no-record", "--speed", str(speed),
+         "--port", str(port), "--db", str(db)], cwd=ROOT, env=env,
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    base = f"http://127.0.0.1:{port}"
+    end = time.monotonic() + 120
+    while time.monotonic() < end:
+        try:
+            httpx.get(f"{base}/api/status", timeout=1.0)
+            return proc, base
+        except httpx.HTTPError:
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.2)
+    proc.kill()
+    raise AssertionError("stitch demo did not start")
 
 
 @pytest.mark.slow
@@ -200,22 +228,7 @@ def test_stitch_demo_killed_while_moving_comes_back_paused(tmp_path):
     auth = {"Authorization": f"Bearer {token}"}
 
     def start():
-        port = _free_port()
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "console.cli", "demo", "--no-3d", "--speed", "5",
-             "--port", str(port), "--db", str(db)], cwd=ROOT, env=env,
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        base = f"http://127.0.0.1:{port}"
-        end = time.monotonic() + 120
-        while time.monotonic() < end:
-            try:
-                httpx.get(f"{base}/api/status", timeout=1.0)
-                return proc, base
-            except httpx.HTTPError:
-                assert proc.poll() is None, proc.stderr.read().decode()
-                time.sleep(0.2)
-        proc.kill()
-        raise AssertionError("stitch demo did not start")
+        return _start_demo(db, env)
 
     proc, base = start()
     op = _Operator(base, token)
@@ -330,3 +343,63 @@ def test_30_kill9_cycles_during_motion_lose_nothing_and_always_come_back_holding
         lost = [q for q, h in acked.items() if q not in have or (h and have[q] != h)]
         assert not lost, f"acknowledged records lost: {lost}"
     assert restarts_held == 29 and killed_holding >= 1 and len(acked) > 100
+
+
+@pytest.mark.slow
+def test_a_crash_at_suture_3_resumes_there_and_the_trial_counts_once(tmp_path):
+    """Issue 11: killed during suture 3, the console comes back holding, shows what the trial
+    did, continues at suture 3 after a new approval (the simulated world rebuilt from the
+    log), and the metrics count one trial with the sutures of both parts."""
+    import httpx
+
+    db, token = tmp_path / "demo.db", "crash-resume-token"
+    env = {**os.environ, "STITCH_OPERATOR_TOKEN": token}
+    auth = {"Authorization": f"Bearer {token}"}
+
+    def supervise(base, until, timeout=400):
+        last = ""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            s = httpx.get(f"{base}/api/status", timeout=5.0).json()
+            if until(s):
+                return s
+            if s["phase"] == "AWAITING_APPROVAL" and s["plan"]:
+                last = httpx.post(f"{base}/api/approve", json=approval(s), headers=auth, timeout=10.0).text
+            elif s["phase"] == "REVIEW":
+                httpx.post(f"{base}/api/accept", headers=auth, timeout=10.0)
+            elif s["phase"] == "PAUSED" and "watchdog" in s["reason"]:  # a loaded machine's lag
+                httpx.post(f"{base}/api/resume", headers=auth, timeout=10.0)
+            elif s["phase"] == "FAILED":
+                raise AssertionError(f"the trial stopped: {s['reason']}")
+            time.sleep(0.1)
+        raise AssertionError(f"timed out; last status {s['phase']} suture {s['suture']}: {last}")
+
+    proc, base = _start_demo(db, env, speed=20.0)
+    op = _Operator(base, token)
+    try:
+        s = supervise(base, lambda s: s["suture"] == 3 and s["phase"] in MOVING_PHASES)
+        first_run = s["run_id"]
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        op.close()
+
+    proc, base = _start_demo(db, env, speed=20.0)
+    op = _Operator(base, token)
+    try:
+        s = _wait(base, lambda s: s["paused"] and s["recovery"], timeout=60)
+        rec = s["recovery"]
+        assert s["recovered_from"] == first_run and rec["previous_runs"][-1] == first_run
+        assert rec["sutures_finished"] == [1, 2] and rec["continues_at_suture"] == 3
+        assert rec["stopped_at"]["suture"] == 3
+        assert httpx.post(f"{base}/api/resume", headers=auth).status_code == 200
+        s = supervise(base, lambda s: s["phase"] == "AWAITING_APPROVAL" and s["plan"], timeout=120)
+        assert s["suture"] == 3  # goes on where it stopped, not at suture 1
+        s = supervise(base, lambda s: s["suture"] == 4 or s["finished"])
+        m = httpx.get(f"{base}/api/metrics").json()
+        assert m["trial_runs"][0] == first_run and len(m["trial_runs"]) == 2
+        assert m["this_run"]["trials"] == 1 and m["this_run"]["per_trial"][0]["sutures"] >= 3
+    finally:
+        op.close()
+        proc.terminate()
+        proc.wait(20)

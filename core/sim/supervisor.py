@@ -141,3 +141,21 @@ def correct(world: WorldState, phase: str, suture: int, T_world_tool: dict[str, 
         T_tn = grasp_in_jaw(w, _u_pose(np.zeros(3)), near_swage, normalize(np.array([-0.5, 0, -1.0])))
         return _in_jaw(w, "g1", T_world_tool["g1"], T_tn)
     raise ValueError(f"nothing to correct in phase {phase!r}")
+
+
+def continue_trial(world: WorldState, T_world_tool: dict[str, Array], placed: dict[int, bool]) -> WorldState:
+    """The world of an interrupted trial rebuilt from its log: the sutures it placed as
+    stitches along their planned bites (closing the gap where the log says they closed), the
+    needle back in g1 as after a handover, the thread free."""
+    w = ph.untangle(world)
+    gap = list(w.gap_m)
+    stitches = list(w.stitches)
+    for i, closed in sorted(placed.items()):
+        _, bite = ideal_inserted_needle(w, i)
+        stitches.append(Stitch(i, bite.entry, bite.exit, closed))
+        if closed:
+            gap[i - 1] = 0.0
+    r = w.needle.radius_m
+    T_tn = grasp_in_jaw(w, _u_pose(np.zeros(3)), math.pi - 0.002 / r, normalize(np.array([-0.5, 0, -1.0])))
+    w = dataclasses.replace(w, stitches=tuple(stitches), gap_m=tuple(gap), bite=None)
+    return _in_jaw(w, "g1", T_world_tool["g1"], T_tn)

@@ -24,7 +24,7 @@ from core.needle.pose import NeedleResult
 from core.sim import physics as ph
 from core.sim.dvrk import SimDVRK
 from core.sim.render import add_sensor_noise, render_clean
-from core.sim.supervisor import correct
+from core.sim.supervisor import continue_trial, correct
 from core.sim.truth import needle_truth
 from core.sim.world import JAW_TIP_M
 from core.sim.world_state import WorldState, with_grippers
@@ -146,6 +146,11 @@ class SimWorld:
     def correct(self, phase: str, suture: int, choice: HandBackChoice) -> None:
         T, _ = self.true_tools()
         self.state = correct(self.state, phase, suture, T, self._rng, choice)
+
+    def continue_trial(self, placed: dict[int, bool]) -> None:
+        """Rebuild an interrupted trial's world: its placed sutures (index -> closed)."""
+        T, _ = self.true_tools()
+        self.state = continue_trial(self.state, T, placed)
 
     def estimate_truth(self, est: NeedleResult) -> dict[str, float]:
         """Errors of an estimate against the simulator (for the bench; never for control)."""
