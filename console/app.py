@@ -25,7 +25,9 @@ from fastapi import FastAPI
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
-from console import api
+from console import api, frames_api, progress
+from console.live_camera import LiveCamera
+from console.progress import ProgressTracker
 from console.session import RunPort, Session
 from console.store import EventStore
 
@@ -45,6 +47,7 @@ class RunBundle:
     view: Callable[[], Any] | None = None  # -> console.viewer.ViewFrame, called off the loop
     set_speed: Callable[[float], None] | None = None
     T_world_left: Any = None  # (4, 4): plan and needle estimates are in the left camera frame
+    camera: Any = None  # the run's core.control.ports.FrameSource (thread-safe): the live view
 
 
 @dataclass(frozen=True)
@@ -159,7 +162,7 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
                      perception.backend_factory)
     return RunBundle(
         run=run, hold=robot.hold, sim_time=lambda: sim.dvrk.time_s, driver=driver,
-        view=view.frame, set_speed=set_speed, T_world_left=rig.T_world_left,
+        view=view.frame, set_speed=set_speed, T_world_left=rig.T_world_left, camera=sim.camera,
     )
 
 
@@ -181,6 +184,7 @@ def create_app(config: ConsoleConfig) -> FastAPI:
         )
         app.state.session, app.state.token, app.state.config = session, config.token, config
         app.state.viser_port = None
+        app.state.live_camera = None
         viewer = None
         tasks: list[asyncio.Task] = []
         try:
@@ -199,6 +203,12 @@ def create_app(config: ConsoleConfig) -> FastAPI:
                 asyncio.create_task(session.broadcast_status(), name="broadcast"),
                 asyncio.create_task(session.refresh(), name="refresh"),
             ]
+            app.state.progress = ProgressTracker()
+            tasks.append(asyncio.create_task(progress.watch(app.state.progress, bundle.run.status), name="progress"))
+            if bundle.camera is not None:
+                app.state.live_camera = LiveCamera(bundle.camera, bundle.run.status,
+                                                   lambda: getattr(bundle.run, "pause_pending", None))
+                tasks.append(asyncio.create_task(app.state.live_camera.run(), name="live-camera"))
             if viewer is not None and bundle.view is not None:
                 tasks.append(asyncio.create_task(_view_loop(viewer, bundle.view, config.view_hz), name="view"))
             if config.announce is not None:
@@ -233,6 +243,8 @@ def create_app(config: ConsoleConfig) -> FastAPI:
         redoc_url=None,
     )
     api.install(app)
+    app.include_router(frames_api.router)
+    app.include_router(progress.router)
 
     @app.get("/api/config", summary="where the 3D view is")
     async def ui_config() -> dict[str, Any]:

@@ -11,6 +11,7 @@ noise per pair.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -216,30 +217,35 @@ class SimWorld:
 
 
 class SimCamera:
-    """The simulated stereo camera (implements ``core.control.ports.FrameSource``)."""
+    """The simulated stereo camera (implements ``core.control.ports.FrameSource``).
+
+    ``grab`` may be called from several threads (the controller's worker, the console's live
+    view): a lock keeps the noise generator, the sequence numbers and ``latest`` consistent."""
 
     def __init__(self, world: SimWorld, rng: np.random.Generator) -> None:
         self._world, self._rng = world, rng
         self._latest: StereoFrame | None = None
         self._seq = 0
+        self._lock = threading.Lock()
 
     @property
     def rig(self) -> StereoRig:
         return self._world.rig
 
     def grab(self, k: int) -> list[StereoFrame]:
-        w = self._world
-        world = ph.with_rendered_thread(w.synced())
-        clean = render_clean(w.rig, world.scene, w.state.n_sutures)
-        t = w.sim.time_s
-        out = []
-        for _ in range(k):
-            pair = add_sensor_noise(clean, clean.sensor_sigma, self._rng)
-            self._seq += 1
-            out.append(StereoFrame(pair.left, pair.right, t, self._seq))
-        if out:
-            self._latest = out[-1]
-        return out
+        with self._lock:
+            w = self._world
+            world = ph.with_rendered_thread(w.synced())
+            clean = render_clean(w.rig, world.scene, w.state.n_sutures)
+            t = w.sim.time_s
+            out = []
+            for _ in range(k):
+                pair = add_sensor_noise(clean, clean.sensor_sigma, self._rng)
+                self._seq += 1
+                out.append(StereoFrame(pair.left, pair.right, t, self._seq))
+            if out:
+                self._latest = out[-1]
+            return out
 
     def latest(self) -> StereoFrame | None:
         return self._latest

@@ -1,0 +1,178 @@
+"""The live camera: overlays land where the geometry says, the JPEG route's ETag/304
+contract, and on the real run (simulated dVRK) the frame changes at >= 5 Hz while the arms
+move and not at all while paused."""
+
+from __future__ import annotations
+
+import threading
+import time
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+
+from console import frames_api
+from console.live_camera import LiveCamera, draw_overlays, may_be_moving
+from core.camera import Intrinsics, StereoRig
+from core.control.machine import Phase
+from core.frames import StereoFrame
+
+K = Intrinsics(400.0, 400.0, 159.5, 119.5, 320, 240)
+RIG = StereoRig(K, 0.005)
+
+
+class _Camera:
+    """A frame source that counts grabs (unit tests only)."""
+
+    def __init__(self) -> None:
+        self.rig, self.n, self._lock = RIG, 0, threading.Lock()
+        self._latest: StereoFrame | None = None
+
+    def grab(self, k: int) -> list[StereoFrame]:
+        with self._lock:
+            out = []
+            for _ in range(k):
+                self.n += 1
+                img = np.full((240, 320, 3), self.n % 250, np.uint8)
+                out.append(StereoFrame(img, img, float(self.n), self.n))
+            self._latest = out[-1]
+            return out
+
+    def latest(self) -> StereoFrame | None:
+        return self._latest
+
+
+def _plan():
+    ins = np.array([[-0.005, 0.0, 0.1], [-0.005, 0.01, 0.1]])
+    return SimpleNamespace(insertion=ins, extraction=ins + [0.01, 0, 0],
+                           centreline=np.array([[0.0, -0.02, 0.1], [0.0, 0.02, 0.1]]))
+
+
+def test_overlays_are_drawn_at_the_projected_points():
+    img = np.zeros((240, 320, 3), np.uint8)
+    status = SimpleNamespace(plan=_plan(), suture=2, needle=None, robot={})
+    out = draw_overlays(img, RIG, status, frozenset({"plan"}))
+    u, v = K.project(_plan().insertion[1:])[0]
+    ring = out[int(round(v)) - 13:int(round(v)) + 14, int(round(u)) - 13:int(round(u)) + 14]
+    assert (ring == (255, 255, 0)).all(axis=2).any()  # the next suture's ring, highlighted
+    u0, v0 = K.project(_plan().insertion[:1])[0]
+    assert out[int(round(v0)), int(round(u0))].tolist() == [0, 0, 0]  # a ring, hollow
+    centre = draw_overlays(img, RIG, status, frozenset({"centre"}))
+    uc, vc = K.project(np.array([[0.0, 0.0, 0.1]]))[0]
+    assert centre[int(round(vc)), int(round(uc)) - 2:int(round(uc)) + 3, 1].max() > 200  # the centre line
+    right = draw_overlays(img, RIG, status, frozenset({"centre"}), eye="right")
+    shift = K.fx * RIG.baseline_m / 0.1  # 20 px of disparity at 10 cm
+    assert right[int(round(vc)), int(round(uc - shift)) - 2:int(round(uc - shift)) + 3, 1].max() > 200
+    assert not img.any()  # the camera's image itself is never drawn on
+
+
+def test_grabs_only_while_the_arms_may_move():
+    cam = _Camera()
+    phase = {"p": Phase.INSERTION}
+    pending: dict[str, str | None] = {"s": None}
+    live = LiveCamera(cam, lambda: SimpleNamespace(phase=phase["p"]), lambda: pending["s"])
+    live.tick()
+    assert cam.n == 1
+    pending["s"] = "dashboard"  # a hold requested: no more frames, even before PAUSED
+    live.tick()
+    phase["p"], pending["s"] = Phase.PAUSED, None
+    live.tick()
+    phase["p"] = Phase.AWAITING_APPROVAL
+    live.tick()
+    assert cam.n == 1
+    assert may_be_moving({"phase": "TAKEN_OVER"}, None)  # a person may be moving the arms
+
+
+def test_jpeg_route_etag_304_and_layers():
+    cam = _Camera()
+    app = FastAPI()
+    app.include_router(frames_api.router)
+    status = SimpleNamespace(phase=Phase.INSERTION, plan=_plan(), plan_hash="ab", suture=1, needle=None, robot={})
+    app.state.live_camera = LiveCamera(cam, lambda: status)
+    with TestClient(app) as c:
+        assert c.get("/api/frames/left.jpg").status_code == 503  # no frame yet
+        app.state.live_camera.tick()
+        r = c.get("/api/frames/left.jpg?overlay=1")
+        assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
+        assert r.content[:2] == b"\xff\xd8" and r.headers["x-frame-seq"] == "1"
+        img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (240, 320, 3)
+        tag = r.headers["etag"]
+        assert c.get("/api/frames/left.jpg?overlay=1", headers={"If-None-Match": tag}).status_code == 304
+        plain = c.get("/api/frames/left.jpg")
+        assert plain.headers["etag"] != tag  # overlays are part of the picture's name
+        assert c.get("/api/frames/left.jpg?eye=right&layers=plan").status_code == 200
+        assert c.get("/api/frames/left.jpg?layers=plan,x-ray").status_code == 422
+        app.state.live_camera.tick()
+        r2 = c.get("/api/frames/left.jpg?overlay=1", headers={"If-None-Match": tag})
+        assert r2.status_code == 200 and r2.headers["etag"] != tag and r2.headers["x-frame-seq"] == "2"
+    app.state.live_camera = None
+    with TestClient(app) as c:
+        assert c.get("/api/frames/left.jpg").status_code == 404
+
+
+def _small(jpeg: bytes) -> np.ndarray:
+    """Downsampled grey frame: 16 x 16 px blocks average the sensor noise away."""
+    g = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE).astype(float)
+    h, w = g.shape[0] // 16, g.shape[1] // 16
+    return g[: h * 16, : w * 16].reshape(h, 16, w, 16).mean(axis=(1, 3))
+
+
+def _poll(c: TestClient, seconds: float) -> list[tuple[float, str, int, bytes]]:
+    out = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        r = c.get("/api/frames/left.jpg")
+        assert r.status_code == 200, r.text
+        out.append((time.monotonic(), r.headers["etag"], int(r.headers["x-frame-seq"]), r.content))
+        time.sleep(0.02)
+    return out
+
+
+@pytest.mark.slow
+def test_real_run_frame_is_live_while_moving_and_still_while_paused(tmp_path):
+    from console.app import ConsoleConfig, create_app
+    from tests.test_api import AUTH, TOKEN, wait_for
+
+    cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None, speed=2.0,
+                        presence_timeout_s=600.0)
+    with TestClient(create_app(cfg)) as c:
+        s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL", timeout=60)
+        r = c.post("/api/approve", json={"plan_hash": s["plan"]["hash"], "operator": "dr-a"}, headers=AUTH)
+        assert r.status_code == 200, r.text
+        run = c.app.state.session.run
+        before = np.stack([run.world.sim.true_cp(a).T for a in ("g1", "g2")])
+        end = time.monotonic() + 40  # the pre-insertion estimate first, then motion
+        while time.monotonic() < end:
+            now = np.stack([run.world.sim.true_cp(a).T for a in ("g1", "g2")])
+            if np.abs(now - before).max() > 1e-3:
+                break
+            time.sleep(0.05)
+        else:
+            pytest.fail("the arms did not move")
+        moving = _poll(c, 2.0)
+        assert c.get("/api/status").json()["phase"] in ("PRE_INSERTION", "INSERTION")
+        seqs = sorted({q for _, _, q, _ in moving})
+        rate = (len({e for _, e, _, _ in moving}) - 1) / (moving[-1][0] - moving[0][0])
+        print(f"frame ETag rate during motion: {rate:.1f} Hz over {len(moving)} requests")
+        assert rate >= 5.0, f"only {rate:.1f} new frames per second during motion"
+        assert len(seqs) >= 10
+        diffs = [np.abs(_small(a[3]) - _small(b[3])).max() for a, b in zip(moving[::5], moving[5::5])]
+        assert max(diffs) > 8.0, f"the picture does not change while the arms move ({diffs})"
+
+        assert c.post("/api/pause").status_code == 200
+        wait_for(c, lambda s: s["paused"], timeout=10)
+        time.sleep(0.3)
+        paused = _poll(c, 1.5)
+        assert len({e for _, e, _, _ in paused}) == 1, "the frame changed while paused"
+        base = _small(paused[0][3])
+        assert max(np.abs(_small(p[3]) - base).max() for p in paused) < 1.0
+        tag = paused[-1][1]
+        assert c.get("/api/frames/left.jpg", headers={"If-None-Match": tag}).status_code == 304
+        r = c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH)
+        assert r.status_code == 200, r.text
+        again = _poll(c, 1.5)
+        assert len({e for _, e, _, _ in again}) > 3, "no new frames after resume"
