@@ -141,6 +141,11 @@ def test_real_run_frame_is_live_while_moving_and_still_while_paused(tmp_path):
                         presence_timeout_s=600.0)
     with TestClient(create_app(cfg)) as c:
         s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL", timeout=60)
+        review = c.get("/api/progress").json()["review"]  # what the surgeon approves on
+        assert review["suture"] == 1 and review["plan_hash"] == s["plan"]["hash"]
+        for k in ("width_mm", "height_mm", "insertion_depth_mm", "thread_length_mm", "cinch_mm"):
+            assert review[k] is not None and review[k] > 0, (k, review)
+        assert set(review["arm_travel_mm"]) == {"g1", "g2"} and review["uncertainty"]["valid_depth_pct"] > 0
         r = c.post("/api/approve", json={"plan_hash": s["plan"]["hash"], "operator": "dr-a"}, headers=AUTH)
         assert r.status_code == 200, r.text
         run = c.app.state.session.run
