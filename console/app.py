@@ -80,6 +80,10 @@ class _ViewerHooks:
     def pause_now(self, source: str, authenticated: bool) -> None:
         self.session.pause_from_thread(source, authenticated)
 
+    def held(self) -> bool:
+        """The run is paused, or a hold was requested and not yet reached."""
+        return bool(self.session.status()["paused"] or getattr(self.session.run, "pause_pending", None))
+
     def submit(self, cmd: Any) -> concurrent.futures.Future:
         return self.session.submit_threadsafe(cmd)
 

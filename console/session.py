@@ -443,7 +443,12 @@ class Session:
         """Hold both arms at once (thread-safe, no queue); returns the hold time in ms."""
         t0 = time.perf_counter()
         try:
-            self.run.request_pause(source)
+            if self.run.state.phase is Phase.PAUSED and self._hold_fallback is not None:
+                # Already paused: hold again, but leave no pause request in the run, or it
+                # would pause again right after the next Resume.
+                self._hold_fallback()
+            else:
+                self.run.request_pause(source)
         except Exception:  # never let one arm's error keep the other moving
             log.exception("request_pause failed; holding each arm directly")
             if self._hold_fallback is None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
@@ -43,6 +44,7 @@ _STITCH = (20, 120, 40)
 _GRIPPER = {"g1": (230, 120, 30), "g2": (60, 160, 230)}
 
 MAX_SUTURE_LABELS = 20  # the scenario allows at most 20 sutures
+PAUSE_COALESCE_S = 1.0  # a press, its click and its repeats are one pause request
 
 
 @dataclass(frozen=True)
@@ -87,6 +89,7 @@ class ViewerHooks(Protocol):
 
     def check_token(self, token: str) -> bool: ...
     def pause_now(self, source: str, authenticated: bool) -> None: ...
+    def held(self) -> bool: ...
     def submit(self, cmd: m.Command) -> concurrent.futures.Future: ...
     def open_presence(self) -> Any: ...
     def status_text(self) -> str: ...
@@ -137,10 +140,20 @@ def _one_point() -> np.ndarray:
     return np.zeros((1, 3), dtype=np.float32)
 
 
+def _mask(gui: Any, text: Any) -> None:
+    """Show a text field's characters as discs (viser has no password field): a style rule
+    for the input labelled by the field, in an HTML element of the same panel."""
+    uuid = getattr(getattr(text, "_impl", None), "uuid", None)
+    if uuid and all(c.isalnum() or c == "-" for c in uuid):
+        gui.add_html(f'<style>div:has(> div label[for="{uuid}"]) input '
+                     "{-webkit-text-security: disc; text-security: disc;}</style>")
+
+
 @dataclass
 class _ClientPanel:
     presence: Any
     authorized: bool = False
+    last_pause: float = -1e9  # time.monotonic() of this client's last pause press
     handles: dict[str, Any] = field(default_factory=dict)
 
 
@@ -233,12 +246,13 @@ class Viewer:
         g = client.gui
         h = panel.handles
         h["status"] = g.add_markdown(self.hooks.status_text())
-        h["pause"] = g.add_button("PAUSE (robot holds)", color="red", icon=None, hint="anyone may pause")
+        h["pause"] = g.add_button("PAUSE (robot holds)", color="red", icon=None, hint="anyone may pause; holds on press")
         h["pause_note"] = g.add_markdown(
             "_Pause from the dashboard is acknowledged over REST; use it when in doubt._"
         )
         with g.add_folder("Operator"):
             h["token"] = g.add_text("Operator token", "", hint="shown by `stitch demo`")
+            _mask(g, h["token"])
             h["role"] = g.add_markdown("Role: **observer** (pause only)")
             h["approve"] = g.add_button("Approve plan", color="green")
             h["resume"] = g.add_button("Resume")
@@ -260,10 +274,22 @@ class Viewer:
                 panel.presence.revoke()  # presence follows the role
             h["role"].content = "Role: **operator**" if ok else "Role: **observer** (pause only; wrong token)"
 
-        @h["pause"].on_click
-        def _(_event: Any) -> None:
+        def pause(_event: Any) -> None:
+            # The press (pointer down) holds at once; the click that follows on release, or the
+            # hold message's repeats while the button stays down, are the same request: one
+            # hold per press. (A second request on an already paused run used to linger and
+            # pause again right after the next Resume.)
+            now = time.monotonic()
+            with self._lock:
+                repeat = now - panel.last_pause < PAUSE_COALESCE_S
+                panel.last_pause = now
+            if repeat and self.hooks.held():  # never drops a press once the run moves again
+                return
             self.hooks.pause_now(f"viser:{client.client_id}", panel.authorized)
             client.add_notification("Paused", "Robot holding (acknowledged).", color="red", auto_close_seconds=5.0)
+
+        h["pause"].on_hold(pause, callback_hz=2.0)
+        h["pause"].on_click(pause)
 
         def control(build: Callable[[str], m.Command]) -> Callable[[Any], None]:
             def on_click(_event: Any) -> None:

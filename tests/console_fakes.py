@@ -60,6 +60,11 @@ class FakeRun:
         """Each suture's plan has its own hash (the plan changes as the wound closes)."""
         return self.plan_hash if suture == 1 else f"{suture:02x}" * 32
 
+    def hold(self) -> None:
+        """The arms hold (``Bimanual.hold``); the machine is not asked to pause."""
+        with self._lock:
+            self.held = True
+
     # thread-safe, immediate
     def request_pause(self, source: str) -> None:
         with self._lock:
@@ -136,4 +141,4 @@ class FakeRun:
 def fake_bundle(run: FakeRun):
     from console.app import RunBundle
 
-    return RunBundle(run=run, hold=lambda: run.request_pause("shutdown"), sim_time=lambda: run.t)
+    return RunBundle(run=run, hold=run.hold, sim_time=lambda: run.t)

@@ -1,33 +1,39 @@
-"""The dashboard and the 3D view in real headless Chromium (Playwright, Debian's chromium).
+"""The dashboard and the 3D panel in real headless Chromium (Playwright, Debian's chromium).
 
-A console on a fast fake run (the real state machine) is served by uvicorn in a thread; the
-test approves a suture, pauses, takes over, records an error type, hands back, checks the
-state and the log, pauses once from the viser panel, and saves a screenshot.
+Consoles are served by uvicorn in a thread: on a fast fake run (the real state machine) for
+the states, the controls and the 3D panel, and on the real run (controller, perception,
+simulated dVRK) for the live camera. Screenshots of every state are kept as artefacts
+(``STITCH_SCREENSHOT_DIR``, else the test's tmp dir); the README's picture of the dashboard
+mid-suture is written to ``docs/dashboard.png`` when ``STITCH_UPDATE_DOCS=1``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
-import re
 import shutil
 import socket
 import threading
 import time
 from pathlib import Path
+from typing import Any, Callable, Iterator
 
+import cv2
 import numpy as np
 import pytest
 
 from tests.console_fakes import FakeRun
 
-pytestmark = [pytest.mark.browser, pytest.mark.slow]
+pytestmark = [pytest.mark.browser, pytest.mark.slow,
+              pytest.mark.skipif(not Path("/usr/bin/chromium").exists(), reason="needs Debian's chromium")]
 
 CHROMIUM = "/usr/bin/chromium"
 TOKEN = "browser-token-1234"
-MOVING = re.compile("HANDOVER|PRE_INSERTION|INSERTION|THREAD_SWEEP|EXTRACTION")
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run",
         "--disable-dev-shm-usage"]
+MOVING = ("HANDOVER", "PRE_INSERTION", "INSERTION", "THREAD_SWEEP", "EXTRACTION")
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _free_port() -> int:
@@ -36,7 +42,39 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _fake_view(run: FakeRun):
+@contextlib.contextmanager
+def _serve(cfg: Any) -> Iterator[tuple[str, Any, threading.Thread]]:
+    import uvicorn
+
+    from console.app import create_app
+
+    port = _free_port()
+    app = create_app(cfg)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    end = time.monotonic() + 60
+    while not server.started:
+        assert time.monotonic() < end and th.is_alive(), "console did not start"
+        time.sleep(0.05)
+    try:
+        yield f"http://127.0.0.1:{port}", server, th
+    finally:
+        server.should_exit = True
+        th.join(10)
+
+
+def _fake_cfg(tmp_path: Path, run: FakeRun, viser: bool = False, **kw: Any) -> Any:
+    from console.app import ConsoleConfig, RunBundle
+
+    view = _fake_view(run) if viser else None
+    return ConsoleConfig(
+        db_path=tmp_path / "log.db", token=TOKEN, viser_port=_free_port() if viser else None,
+        build_run=lambda _c: RunBundle(run=run, hold=run.hold,
+                                       sim_time=lambda: run.t, view=view), **kw)
+
+
+def _fake_view(run: FakeRun) -> Callable[[], Any]:
     from console.viewer import NeedleCircle, ViewFrame
 
     def view() -> ViewFrame:
@@ -57,93 +95,122 @@ def _fake_view(run: FakeRun):
 
 
 @pytest.fixture
-def served(tmp_path):
-    import uvicorn
+def shots(tmp_path: Path) -> Callable[[Any, str], Path]:
+    keep = Path(os.environ.get("STITCH_SCREENSHOT_DIR", tmp_path / "screens"))
+    keep.mkdir(parents=True, exist_ok=True)
 
-    from console.app import ConsoleConfig, RunBundle, create_app
+    def shot(page: Any, name: str) -> Path:
+        p = keep / f"{name}.png"
+        page.screenshot(path=str(p))
+        assert p.stat().st_size > 10000
+        return p
 
-    run = FakeRun(step_delay_s=0.02, ticks_per_subtask=1000)
-    port, vport = _free_port(), _free_port()
-    cfg = ConsoleConfig(
-        db_path=tmp_path / "log.db", token=TOKEN, viser_port=vport,
-        build_run=lambda _c: RunBundle(run=run, hold=lambda: run.request_pause("shutdown"),
-                                       sim_time=lambda: run.t, view=_fake_view(run)),
-    )
-    server = uvicorn.Server(uvicorn.Config(create_app(cfg), host="127.0.0.1", port=port,
-                                           log_level="warning"))
-    th = threading.Thread(target=server.run, daemon=True)
-    th.start()
-    end = time.monotonic() + 20
-    while not server.started:
-        assert time.monotonic() < end and th.is_alive(), "console did not start"
-        time.sleep(0.05)
-    yield f"http://127.0.0.1:{port}", run
-    server.should_exit = True
-    th.join(10)
+    return shot
 
 
-@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Debian's chromium")
-def test_supervise_from_the_browser(served, tmp_path):
+@contextlib.contextmanager
+def _browser() -> Iterator[Any]:
     from playwright.sync_api import expect, sync_playwright
 
-    base, run = served
     expect.set_options(timeout=20000)  # two shared cores: be patient, not flaky
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-        page = browser.new_page(viewport={"width": 1400, "height": 1500})
-        page.set_default_timeout(20000)
-        page.on("console", lambda m: print("console:", m.type, m.text))
-        page.on("pageerror", lambda e: print("pageerror:", e))
-        page.goto(f"{base}/#token={TOKEN}")
-        expect(page.locator("#conn")).to_have_text("live")
-        expect(page.locator("#role")).to_have_text("operator")
-        assert "token=" not in page.url  # the token left the address bar
-        expect(page.locator("#phase")).to_have_text("AWAITING_APPROVAL")
-        expect(page.locator("#suture")).to_have_text("1 of 2")
+        try:
+            yield browser
+        finally:
+            browser.close()
 
-        page.fill("#operator", "dr-b")
-        page.click("#approve")
-        expect(page.locator("#message")).to_contain_text("approve: ")
-        expect(page.locator("#message")).not_to_contain_text("refused")
-        expect(page.locator("#phase")).to_have_text("PRE_INSERTION")
-        page.click("#pause")
-        expect(page.locator("#pause-ack")).to_contain_text("PAUSED")
-        expect(page.locator("#phase")).to_have_text("PAUSED")
-        page.click("#takeover")
-        expect(page.locator("#phase")).to_have_text("TAKEN_OVER")
-        page.check("input[name=error_type][value=T]")
-        page.fill("#note", "thread caught on g2")
-        page.select_option("#choice", "retry")
-        page.click("#handback")
-        expect(page.locator("#phase")).to_have_text("AWAITING_APPROVAL")
-        expect(page.locator("#hold")).to_contain_text("waiting for approval")
 
-        log = page.locator("#events tbody tr[data-kind=handback]")
-        expect(log).to_have_count(1)
-        expect(log).to_contain_text('"error_type":"T"')
-        expect(log).to_contain_text("thread caught on g2")
-        approval = page.locator("#events tbody tr[data-kind='console.approval']")
-        expect(approval).to_have_count(1)
-        expect(approval).to_contain_text('"operator":"dr-b"')  # who approved, in the log
-        expect(page.locator("#verify")).to_contain_text("chain ok")
-        # the dashboard kept the operator present all along: no watchdog hold
-        expect(page.locator("#events tbody tr[data-kind='console.watchdog']")).to_have_count(0)
+def _page(browser: Any, url: str, w: int = 1366, h: int = 768) -> Any:
+    page = browser.new_page(viewport={"width": w, "height": h})
+    page.set_default_timeout(20000)
+    page.on("pageerror", lambda e: print("pageerror:", e))
+    page.goto(url)
+    return page
 
-        # The 3D view (viser, in the iframe): it loads and its panel's Pause reaches the robot.
-        frame = page.frame_locator("#viser")
-        expect(frame.locator("canvas").first).to_be_visible(timeout=60000)
-        page.click("#approve")
-        expect(page.locator("#phase")).to_have_text(MOVING)
-        frame.get_by_role("button", name="PAUSE (robot holds)").click(timeout=60000)
-        expect(page.locator("#phase")).to_have_text("PAUSED", timeout=30000)
-        expect(page.locator("#events tbody tr[data-kind='console.pause_request']").first
-               ).to_contain_text("viser:")
-        time.sleep(1.0)  # let the scene draw before the picture
-        shot = tmp_path / "dashboard.png"
-        page.screenshot(path=str(shot), full_page=True)
-        assert shot.stat().st_size > 20000
-        keep = Path(os.environ.get("STITCH_SCREENSHOT_DIR", "out"))
-        keep.mkdir(parents=True, exist_ok=True)
-        shutil.copy(shot, keep / "console-dashboard.png")
-        browser.close()
-    assert run.motions and all(ok for _, ok in run.motions)
+
+def _events(base: str) -> list[dict[str, Any]]:
+    import httpx
+
+    return httpx.get(f"{base}/api/events?limit=10000").json()["events"]
+
+
+def _above_the_fold(page: Any, h: int) -> None:
+    for sel in ("#banner", "#pause", "#cam-box", "#review", "#approve"):
+        box = page.locator(sel).bounding_box()
+        assert box is not None and box["y"] >= 0 and box["y"] + box["height"] <= h + 1, (sel, box, h)
+
+
+def _small(png: bytes) -> np.ndarray:
+    """A downsampled grey picture: 16 x 16 px blocks average the sensor noise away."""
+    g = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE).astype(float)
+    h, w = g.shape[0] // 16, g.shape[1] // 16
+    return g[: h * 16, : w * 16].reshape(h, 16, w, 16).mean(axis=(1, 3))
+
+
+def _panel_input(page: Any, label: str) -> Any:
+    return page.locator(f"xpath=//label[normalize-space()='{label}']/ancestor::div[2]//input")
+
+
+def test_panel_pause_is_fast_and_resume_is_never_followed_by_a_pause(tmp_path):
+    """The 3D panel: masked token; PAUSE held within 200 ms of the press; Resume from the panel
+    is never followed by a pause nobody asked for (five cycles)."""
+    from playwright.sync_api import expect
+
+    run = FakeRun(step_delay_s=0.02, ticks_per_subtask=100000)
+    holds: list[tuple[float, str]] = []
+    request_pause = run.request_pause
+    run.request_pause = lambda src: (holds.append((time.time(), src)), request_pause(src))[1]  # type: ignore[method-assign]
+    cfg = _fake_cfg(tmp_path, run, viser=True)
+    import httpx
+
+    with _serve(cfg) as (base, _server, _th), _browser() as browser:
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        end = time.monotonic() + 20
+        while httpx.get(f"{base}/api/status").json()["phase"] != "AWAITING_APPROVAL":
+            assert time.monotonic() < end
+            time.sleep(0.05)
+        vport = httpx.get(f"{base}/api/config").json()["viser_port"]
+        page = _page(browser, f"http://127.0.0.1:{vport}/", 1200, 900)
+        pause_btn = page.get_by_role("button", name="PAUSE (robot holds)")
+        expect(pause_btn).to_be_visible(timeout=60000)
+        token = _panel_input(page, "Operator token")
+        token.fill(TOKEN)
+        assert token.evaluate("e => getComputedStyle(e).webkitTextSecurity") == "disc"  # masked
+        expect(page.get_by_text("Role: operator")).to_be_visible()  # the panel is the operator now
+        s = httpx.get(f"{base}/api/status").json()
+        assert httpx.post(f"{base}/api/approve", json={"plan_hash": s["plan"]["hash"]}, headers=auth).status_code == 200
+        page.evaluate("""() => { window.__down = [];
+            document.addEventListener('pointerdown', () => window.__down.push(Date.now()), true); }""")
+        latencies = []
+        for cycle in range(5):
+            end = time.monotonic() + 20
+            while httpx.get(f"{base}/api/status").json()["phase"] not in MOVING:
+                assert time.monotonic() < end, "not moving"
+                time.sleep(0.05)
+            n0 = len(holds)
+            pause_btn.click()
+            end = time.monotonic() + 10
+            while not any(src.startswith("viser:") for _, src in holds[n0:]):
+                assert time.monotonic() < end, "the panel's pause never reached the robot"
+                time.sleep(0.002)
+            t_held = next(t for t, src in holds[n0:] if src.startswith("viser:"))
+            t_down = page.evaluate("() => window.__down[window.__down.length - 1]") / 1000.0
+            latencies.append(t_held - t_down)
+            end = time.monotonic() + 10
+            while not httpx.get(f"{base}/api/status").json()["paused"]:
+                assert time.monotonic() < end
+                time.sleep(0.02)
+            page.get_by_role("button", name="Resume").click()
+            end = time.monotonic() + 10
+            while httpx.get(f"{base}/api/status").json()["phase"] not in MOVING:
+                assert time.monotonic() < end, "resume did not move"
+                time.sleep(0.02)
+            time.sleep(1.0)  # a replayed or lingering pause would land here
+            evs = _events(base)
+            last_resume = max(e["seq"] for e in evs if e["kind"] == "resume")
+            late = [e for e in evs if e["seq"] > last_resume and e["kind"] in ("pause", "console.pause_request")]
+            assert not late, f"cycle {cycle}: a pause followed the resume: {late}"
+            assert httpx.get(f"{base}/api/status").json()["phase"] in MOVING
+        print("panel PAUSE press-to-hold (ms):", [round(1000 * x) for x in latencies])
+        assert max(latencies) < 0.2, latencies

@@ -150,6 +150,10 @@ class _Handle:
         self.updates.append(f)
         return f
 
+    def on_hold(self, f, callback_hz=10.0):
+        self.holds = [*getattr(self, "holds", []), f]
+        return f
+
 
 class _Gui:
     def __init__(self):
@@ -162,6 +166,9 @@ class _Gui:
 
     def add_markdown(self, content):
         return self._add(f"md{len(self.handles)}")
+
+    def add_html(self, content):
+        return self._add(f"html{len(self.handles)}")
 
     def add_button(self, label, **_):
         return self._add(label)
@@ -212,6 +219,9 @@ class _Hooks:
 
     def status_text(self):
         return "status"
+
+    def held(self):
+        return False
 
 
 def _click(client, label):

@@ -1,8 +1,17 @@
-// stitch dashboard: live state over a WebSocket, commands over REST (no external code).
+// stitch dashboard: live state over WebSockets, commands over REST, no external code.
+// The banner says what the robot is doing and nothing else: it is recomputed from the latest
+// status four times a second, and turns OFFLINE as soon as status stops arriving.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
-const state = { token: "", status: null, ws: null, lastSeq: 0, authed: false, wsRetry: 500 };
+const STALE_MS = 1500; // no status for this long: the page cannot know what the robot does
+const ACTIVE = ["HANDOVER", "PRE_INSERTION", "INSERTION", "THREAD_SWEEP", "EXTRACTION"];
+const state = {
+  token: "", authed: false, status: null, lastStatusAt: 0, wsOpen: false, ws: null, wsRetry: 500,
+  lastSeq: 0, progress: null, phaseNames: {}, frameSeq: -1, camBusy: false, camWanted: -1, camShown: "",
+  noCamera: false, lastPhase: "", pausing: false,
+};
+const wsURL = (path) => (location.protocol === "https:" ? "wss://" : "ws://") + location.host + path;
 
 // The token comes from the URL fragment (never sent to the server or its logs) or the form.
 (function takeToken() {
@@ -21,10 +30,14 @@ function headers() {
   return h;
 }
 
+// One message per result, replaced by the next; it says when, and fades after 20 s.
+let sayTimer = null;
 function say(text, ok) {
   const m = $("message");
-  m.textContent = text;
+  m.textContent = `${new Date().toTimeString().slice(0, 8)} ${text}`;
   m.className = ok ? "msg-ok" : "msg-bad";
+  clearTimeout(sayTimer);
+  sayTimer = setTimeout(() => { m.textContent = ""; }, 20000);
 }
 
 async function post(path, body) {
@@ -41,27 +54,33 @@ async function post(path, body) {
   return data;
 }
 
+const phaseName = (p) => state.phaseNames[p] || (p || "").replace(/_/g, " ").toLowerCase();
+const offline = () => !state.wsOpen || performance.now() - state.lastStatusAt > STALE_MS;
+
 // ---- pause: its own acknowledged path, retried until the server says the robot holds ----
 async function pause() {
   const ack = $("pause-ack");
+  if (state.pausing) return;
+  state.pausing = true;
   ack.textContent = "pausing…";
   ack.className = "";
-  for (let attempt = 1; attempt <= 5; attempt++) {
+  for (let attempt = 1; ; attempt++) {
     try {
       const r = await post("/api/pause", { source: "dashboard" });
-      ack.textContent = `PAUSED: robot holding (hold took ${r.hold_ms.toFixed(2)} ms, logged #${r.seq})`;
+      ack.textContent = `Robot holding: hold took ${r.hold_ms.toFixed(1)} ms, logged #${r.seq}`;
       ack.className = "ack-ok";
-      return;
+      break;
     } catch (e) {
-      ack.textContent = `pause not acknowledged (try ${attempt}): ${e.message}`;
+      ack.textContent = `PAUSE NOT ACKNOWLEDGED (try ${attempt}, retrying): USE THE HARDWARE E-STOP`;
       ack.className = "ack-bad";
+      await new Promise((res) => setTimeout(res, 400));
     }
   }
-  ack.textContent += " — USE THE HARDWARE E-STOP";
+  state.pausing = false;
 }
 $("pause").addEventListener("click", pause);
 document.addEventListener("keydown", (e) => {
-  if (e.code === "Space" && !["INPUT", "SELECT", "TEXTAREA"].includes(e.target.tagName)) {
+  if (e.code === "Space" && !["INPUT", "SELECT", "TEXTAREA", "BUTTON"].includes(e.target.tagName)) {
     e.preventDefault();
     pause();
   }
@@ -75,56 +94,125 @@ function operator() {
   const name = $("operator").value.trim().replace(/[^\w .@-]/g, "").slice(0, 64);
   return name || "surgeon";
 }
+const LABEL = { approve: "Approve", resume: "Resume", takeover: "Take over", abort: "Abort",
+  handback: "Hand back", speed: "Speed" };
 async function command(cmd) {
+  const s = state.status;
+  let body = { operator: operator() };
+  const what = cmd === "approve" && s ? `Approve suture ${s.suture} of ${s.n_sutures}` : LABEL[cmd];
   try {
-    let body = { operator: operator() };
-    if (cmd === "approve") {
-      const plan = state.status && state.status.plan;
-      if (!plan || !plan.hash) throw new Error("no plan to approve");
-      body.plan_hash = plan.hash;
-    }
+    if (reasonFor(cmd)) throw new Error(reasonFor(cmd));
+    if (cmd === "approve") body.plan_hash = s.plan.hash;
     if (cmd === "abort" && !confirm("Abort the trial? The robot holds and the trial ends.")) return;
     if (cmd === "handback") {
-      const f = $("handback-form");
-      body.error_type = f.querySelector("input[name=error_type]:checked").value;
+      body.error_type = document.querySelector("input[name=error_type]:checked").value;
       body.note = $("note").value;
       body.choice = $("choice").value;
     }
+    if (cmd === "speed") body = { factor: Number($("speed").value) };
     const r = await post("/api/" + cmd, body);
-    say(`${cmd}: ${r.message || "done"}`, true);
+    say(`${what}: done${r.phase ? ", now " + phaseName(r.phase) : r.speed ? ", ×" + r.speed : ""}`, true);
+    if (cmd === "handback") $("handback-form").reset(); // the next hand-back starts blank
   } catch (e) {
-    say(`${cmd} refused: ${e.message}`, false);
+    say(`${what} refused: ${e.message}`, false);
   }
+  updateControls();
 }
 for (const b of document.querySelectorAll("button[data-cmd]")) {
-  if (b.id === "handback") continue;
+  if (["handback", "speed"].includes(b.dataset.cmd)) continue;
   b.addEventListener("click", () => command(b.dataset.cmd));
 }
 $("handback-form").addEventListener("submit", (e) => { e.preventDefault(); command("handback"); });
-$("speed-form").addEventListener("submit", async (e) => {
-  e.preventDefault();
-  try {
-    await post("/api/speed", { factor: Number($("speed").value) });
-    say("speed set", true);
-  } catch (err) { say("speed refused: " + err.message, false); }
-});
+$("handback-form").addEventListener("change", () => updateControls());
+$("speed-form").addEventListener("submit", (e) => { e.preventDefault(); command("speed"); });
 $("token-form").addEventListener("submit", (e) => {
   e.preventDefault();
   state.token = $("token").value.trim();
+  state.authed = false;
   sessionStorage.setItem("stitch-token", state.token);
   if (state.ws) state.ws.close();
   startPresence();
+  updateControls();
 });
 
-// ---- rendering ----
+// Why a control cannot be used now ("" when it can): shown on hover, and it disables it.
+function reasonFor(cmd) {
+  const s = state.status;
+  if (offline()) return "offline: the console cannot be reached; use the hardware e-stop";
+  if (!state.token) return "observer: type the operator token first (anyone may pause)";
+  if (!state.authed) return "observer: this operator token was not accepted (anyone may pause)";
+  if (!s) return "no status yet";
+  if (cmd === "speed") return "";
+  if (!(s.allowed || []).includes(cmd)) return `${LABEL[cmd]} is not possible now: ${phaseName(s.phase)}`;
+  if (cmd === "approve" && !(s.plan && s.plan.hash)) return "no plan to approve yet";
+  if (cmd === "handback") {
+    if (!document.querySelector("input[name=error_type]:checked")) return "choose what failed (A, T, I or M)";
+    if (!$("choice").value) return "choose what happens next (retry, skip or end)";
+  }
+  return "";
+}
+
+function updateControls() {
+  for (const b of document.querySelectorAll("button[data-cmd]")) {
+    const why = reasonFor(b.dataset.cmd);
+    b.disabled = !!why;
+    b.title = why;
+    if (b.parentElement.classList.contains("why")) b.parentElement.title = why; // hover on disabled
+  }
+  const s = state.status;
+  $("approve").textContent = s && s.n_sutures ? `Approve suture ${s.suture} of ${s.n_sutures}` : "Approve";
+}
+
+// ---- the banner ----
+function bannerState() {
+  const s = state.status;
+  if (offline() || !s) {
+    return ["OFFLINE - USE THE HARDWARE E-STOP", "offline", state.wsOpen
+      ? "no status from the console for over 1.5 s: the robot's state is unknown"
+      : "the console cannot be reached: the robot's state is unknown; PAUSE keeps retrying"];
+  }
+  const where = `Suture ${s.suture} of ${s.n_sutures} · ${phaseName(s.phase)}`;
+  if (s.finished) return ["FINISHED", "finished", `${phaseName(s.phase)}: the robot holds. ${s.reason || ""}`];
+  if (s.error || s.log_problem) {
+    return ["PAUSED", "paused", `robot holding: ${s.error ? "the controller failed (" + s.error + ")" : s.log_problem}`];
+  }
+  if (s.paused) return ["PAUSED", "paused", `robot holding (${s.hold_reason || "paused"}) · ${where} · Resume when ready`];
+  const arms = Object.values(s.robot || {}).map((v) => (typeof v === "object" && v ? v.operating_state : v));
+  if (ACTIVE.includes(s.phase) && arms.length && arms.every((a) => a === "PAUSED")) {
+    return ["PAUSED", "paused", `robot holding (${s.hold_reason || "pause requested"}) · ${where}`];
+  }
+  if (s.phase === "TAKEN_OVER") return ["TAKEN OVER", "takenover", `${where}: autonomy is not commanding; hand back when done`];
+  if (s.phase === "AWAITING_APPROVAL") return ["WAITING FOR YOU", "waiting", `review and approve suture ${s.suture} of ${s.n_sutures} · the robot holds`];
+  if (s.phase === "FAILED") return ["WAITING FOR YOU", "waiting", `failure detected, the robot holds: take over · ${s.reason || where}`];
+  if (s.phase === "IDLE" || s.phase === "PLANNING") return ["AUTONOMOUS", "autonomous", `${phaseName(s.phase)} (no motion)`];
+  return ["AUTONOMOUS", "autonomous", `${where} · the robot moves by itself: PAUSE stops it`];
+}
+
+function renderBanner() {
+  const [text, cls, detail] = bannerState();
+  if ($("banner-state").textContent !== text) $("banner-state").textContent = text;
+  $("banner-detail").textContent = detail;
+  $("banner-detail").title = detail;
+  $("banner").className = "banner b-" + cls;
+  document.body.dataset.banner = text;
+  $("cam-box").classList.toggle("frozen", cls === "offline");
+  if (cls === "offline") $("cam-note").textContent = "OFFLINE: this image is not live";
+  else if (!state.noCamera && state.frameSeq >= 0) $("cam-note").textContent = "";
+  $("conn").textContent = offline() ? "offline" : "live";
+  $("conn").className = "badge " + (offline() ? "bad" : "on");
+  updateControls();
+}
+setInterval(renderBanner, 250);
+
+// ---- status ----
 const mm = (v) => (v == null ? "–" : v.map((x) => (x * 1000).toFixed(1)).join(", "));
 function render(s) {
   state.status = s;
+  state.lastStatusAt = performance.now();
   $("suture").textContent = s.n_sutures ? `${s.suture} of ${s.n_sutures}` : "–";
-  $("phase").textContent = s.phase;
-  const why = s.reason || "";
-  $("reason").textContent = why.length > 90 ? why.slice(0, 87) + "…" : why;
-  $("reason").title = why;
+  $("phase").textContent = phaseName(s.phase);
+  $("phase").dataset.phase = s.phase;
+  $("reason").textContent = s.reason || "";
   $("robot").textContent = Object.entries(s.robot || {}).map(([k, v]) => typeof v === "object" && v
     ? `${k}: ${v.operating_state}` + (v.jaw_rad != null ? ` (jaw ${(v.jaw_rad * 180 / Math.PI).toFixed(0)}°)` : "")
     : `${k}: ${v}`).join(" · ") || "–";
@@ -137,32 +225,162 @@ function render(s) {
   $("hold").textContent = s.error ? `CONTROLLER FAILED, robot holding: ${s.error}` : hold;
   const n = s.needle;
   $("needle").textContent = !n ? "–" : n.found
-    ? `centre (${mm(n.center_world)}) mm · ${n.quality} · conf ${n.confidence.toFixed(2)} · σ ${(n.sigma_m * 1000).toFixed(2)} mm`
+    ? `${n.quality} · conf ${n.confidence.toFixed(2)} · σ ${(n.sigma_m * 1000).toFixed(2)} mm · ${n.n_measurements} measurements`
     : "not found";
   $("operators").textContent = String(s.operators);
   $("run-id").textContent = s.run_id + (s.recovered_from ? ` (recovered from ${s.recovered_from})` : "");
+  $("plan-hash").textContent = s.plan ? s.plan.hash : "–";
   $("simtime").textContent = s.t_s.toFixed(1) + " s at ×" + s.speed;
   if (document.activeElement !== $("speed")) $("speed").value = s.speed;
-  const plan = s.plan;
-  $("plan-hash").textContent = plan ? plan.hash.slice(0, 16) : "–";
-  const tb = $("plan-table").querySelector("tbody");
-  tb.innerHTML = "";
-  if (plan) {
-    plan.insertion.forEach((p, i) => {
-      const tr = document.createElement("tr");
-      if (i === s.suture - 1) tr.className = "next";
-      tr.innerHTML = `<td>${i + 1}</td><td>${mm(p)}</td><td>${mm(plan.extraction[i])}</td>`;
-      tb.appendChild(tr);
-    });
+  if (s.phase !== state.lastPhase || s.suture !== state.lastSuture) {
+    state.lastPhase = s.phase;
+    state.lastSuture = s.suture;
+    loadProgress();
   }
-  const allowed = new Set(s.allowed || []);
-  for (const b of document.querySelectorAll("button[data-cmd]")) {
-    b.disabled = !state.token || !allowed.has(b.dataset.cmd);
-  }
-  document.body.dataset.phase = s.phase;
-  document.body.dataset.paused = String(!!s.paused);
+  renderBanner();
 }
 
+// ---- progress and plan review ----
+const num = (v, unit) => (v == null ? "–" : `${v} ${unit}`);
+let progressBusy = false;
+async function loadProgress() {
+  if (progressBusy) return;
+  progressBusy = true;
+  try {
+    const p = await (await fetch("/api/progress")).json();
+    state.progress = p;
+    state.phaseNames = p.phase_names || state.phaseNames;
+    renderProgress(p);
+  } catch (e) { /* offline: the banner says so */ }
+  progressBusy = false;
+}
+
+function el(tag, cls, text) {
+  const e = document.createElement(tag);
+  if (cls) e.className = cls;
+  if (text != null) e.textContent = text;
+  return e;
+}
+
+function renderProgress(p) {
+  const ol = $("subtasks");
+  ol.replaceChildren(...p.subtasks.map((t) => {
+    const li = el("li", "s-" + t.state.replace(/ /g, "-"), t.name);
+    li.dataset.state = t.state;
+    li.dataset.phase = t.phase;
+    const extra = t.state === "current" || t.state === "failed"
+      ? `${t.state} · ${t.elapsed_s != null ? t.elapsed_s.toFixed(0) + " s" : ""}${t.typical_s != null ? " of ~" + t.typical_s.toFixed(0) + " s" : ""}`
+      : t.state === "done" && t.duration_s != null ? `done · ${t.duration_s.toFixed(0)} s` : t.state;
+    li.append(el("small", "", extra));
+    return li;
+  }));
+  $("strip").replaceChildren(...p.sutures.map((r) => {
+    const sp = el("span", "t-" + r.state.split(" ")[0], `${r.index}: ${r.label}`);
+    sp.dataset.state = r.state;
+    sp.title = r.duration_s != null ? `${r.duration_s} s` : r.state;
+    return sp;
+  }));
+  const c = p.clock;
+  $("clock").textContent = c.elapsed_s == null ? "" : `trial clock ${fmtS(c.elapsed_s)} (sim) · ${fmtS(c.elapsed_wall_s)} wall`;
+  $("left").textContent = c.left_text ? `Time left: ${c.left_text}` : "";
+  renderReview(p);
+  renderFailures(p.failures);
+}
+const fmtS = (s) => (s == null ? "–" : `${Math.floor(s / 60)}:${String(Math.floor(s % 60)).padStart(2, "0")}`);
+
+function renderReview(p) {
+  const r = p.review;
+  const s = state.status;
+  $("review-title").textContent = r ? `Plan review: suture ${r.suture} of ${r.n_sutures}` : "Plan review";
+  const body = $("review-body");
+  if (!r) { body.textContent = "no plan yet"; body.className = "dim"; return; }
+  body.className = "";
+  const u = r.uncertainty || {};
+  const travel = Object.entries(r.arm_travel_mm || {}).map(([k, v]) => `${k} ${v} mm`).join(", ") || "–";
+  const rows = [
+    ["Wound width W / height H", `${num(r.width_mm, "mm")} / ${num(r.height_mm, "mm")}`],
+    ["Bite span (insertion to extraction)", num(r.bite_span_mm, "mm")],
+    ["Insertion depth below the top", num(r.insertion_depth_mm, "mm")],
+    ["Thread length d / cinch distance D" + r.suture, `${num(r.thread_length_mm, "mm")} / ${num(r.cinch_mm, "mm")}`],
+    ["Arm travel to the bite (g1 in, g2 out)", travel],
+    ["Plan fit (top / centre RMS, valid depth)", `${num(u.top_rms_mm, "mm")} / ${num(u.centre_rms_mm, "mm")}, ${u.valid_depth_pct != null ? u.valid_depth_pct + " %" : "–"}`],
+    ["Needle estimate (tip 3σ, confidence)", u.needle_tip_3sigma_mm != null ? `${u.needle_tip_3sigma_mm} mm, ${u.needle_confidence} (${u.needle_quality})` : "not measured yet"],
+  ];
+  const table = el("table");
+  for (const [k, v] of rows) {
+    const tr = el("tr");
+    tr.append(el("td", "", k), el("td", "", v));
+    table.append(tr);
+  }
+  const ch = el("div", "changes " + (r.changes && r.changes.known && !r.changes.same ? "msg-bad" : "dim"),
+    "Since the last approved plan: " + ((r.changes && r.changes.text) || "–"));
+  const awaiting = s && s.awaiting_approval;
+  const note = el("div", "dim", awaiting ? "The camera shows this suture's points (yellow)." : "Approved; shown for reference.");
+  body.replaceChildren(table, ch, note);
+}
+
+function renderFailures(fs) {
+  const box = $("failure-list");
+  if (!fs.length) { box.textContent = "none"; box.className = "dim"; return; }
+  box.className = "";
+  box.replaceChildren(...fs.slice().reverse().map((f) => {
+    const d = el("div", "failure");
+    d.append(el("div", "", `Suture ${f.suture}, ${f.subtask_name}: ${f.error_type} (${f.error_name}) — ${f.detail}`));
+    const meas = Object.entries(f.measured || {}).map(([k, v]) => `${k} = ${typeof v === "number" ? v.toFixed(2) : v}`).join(", ");
+    d.append(el("div", "dim", "Measured: " + (meas || "nothing recorded")));
+    d.append(el("div", "", "Check: " + f.check));
+    if (f.handback) d.append(el("div", "dim", `Handed back: ${f.handback.choice}${f.handback.note ? " · " + f.handback.note : ""}`));
+    return d;
+  }));
+}
+setInterval(loadProgress, 2000); // the clock and elapsed times
+
+// ---- the live camera: a push per new frame, then one fetch at a time ----
+function layers() {
+  return [...document.querySelectorAll(".toggles input[type=checkbox]:checked")].map((x) => x.value).join(",");
+}
+const eye = () => document.querySelector("input[name=eye]:checked").value;
+const wantedKey = () => `${state.camWanted}|${layers()}|${eye()}`;
+function loadFrame() {
+  if (state.camBusy || state.noCamera || state.camWanted < 0) return;
+  const key = wantedKey();
+  if (key === state.camShown) return;
+  const seq = state.camWanted;
+  state.camBusy = true;
+  const next = new Image();
+  next.onload = () => {
+    const img = $("cam");
+    img.src = next.src;
+    img.dataset.seq = String(seq);
+    state.frameSeq = seq;
+    state.camShown = key;
+    if (!offline()) $("cam-note").textContent = "";
+    $("cam-info").textContent = `frame #${seq} · ${eye()} camera`;
+    state.camBusy = false;
+    loadFrame(); // a newer frame (or other overlays) may have been asked for meanwhile
+  };
+  next.onerror = () => { state.camBusy = false; setTimeout(loadFrame, 500); };
+  next.src = `/api/frames/left.jpg?layers=${layers()}&eye=${eye()}&seq=${seq}`;
+}
+for (const t of document.querySelectorAll(".toggles input")) t.addEventListener("change", loadFrame);
+function connectFrames() {
+  const ws = new WebSocket(wsURL("/api/frames/ws"));
+  ws.onmessage = (m) => {
+    const msg = JSON.parse(m.data);
+    if (msg.type === "no_camera") {
+      state.noCamera = true;
+      $("cam-note").textContent = "this run has no camera";
+      return;
+    }
+    if (msg.type === "frame" && msg.seq >= 0 && msg.seq !== state.camWanted) {
+      state.camWanted = msg.seq;
+      loadFrame();
+    }
+  };
+  ws.onclose = () => { if (!state.noCamera) setTimeout(connectFrames, 1000); };
+}
+
+// ---- event log, metrics, chain ----
 function addEvent(r) {
   if (r.seq <= state.lastSeq) return;
   state.lastSeq = r.seq;
@@ -176,6 +394,7 @@ function addEvent(r) {
   tb.prepend(tr);
   while (tb.rows.length > 1000) tb.deleteRow(-1);
   if (["suture_done", "trial_end", "failure", "handback"].includes(r.kind)) loadMetrics();
+  if (["subtask", "suture_done", "failure", "handback", "approval", "trial_start"].includes(r.kind)) loadProgress();
 }
 
 async function loadEvents() {
@@ -186,7 +405,8 @@ async function loadEvents() {
 const METRIC_ROWS = [
   ["trials", "trials"], ["avg_sutures", "avg sutures"], ["std_sutures", "std sutures"],
   ["single_suture_success_rate", "single-suture success"], ["closure_rate", "closure rate"],
-  ["mean_time_per_suture_s", "mean time / suture (s)"], ["errors.A", "errors A"], ["errors.T", "errors T"],
+  ["mean_time_per_suture_s", "mean time / suture (s)"], ["corrections", "corrections"],
+  ["errors.A", "errors A"], ["errors.T", "errors T"],
   ["errors.I", "errors I"], ["errors.M", "errors M"], ["errors.total", "errors total"],
   ["needle_estimate_success_rate", "needle estimate success"],
 ];
@@ -196,12 +416,11 @@ async function loadMetrics() {
   try {
     const m = await (await fetch("/api/metrics")).json();
     const tb = $("metrics-table").querySelector("tbody");
-    tb.innerHTML = "";
-    for (const [key, label] of METRIC_ROWS) {
-      const tr = document.createElement("tr");
-      tr.innerHTML = `<td>${label}</td><td>${fmt(pick(m.this_run, key))}</td><td>${fmt(pick(m.all_runs, key))}</td>`;
-      tb.appendChild(tr);
-    }
+    tb.replaceChildren(...METRIC_ROWS.map(([key, label]) => {
+      const tr = el("tr");
+      tr.append(el("td", "", label), el("td", "", fmt(pick(m.this_run, key))), el("td", "", fmt(pick(m.all_runs, key))));
+      return tr;
+    }));
   } catch (e) { /* shown next time */ }
 }
 
@@ -237,20 +456,19 @@ function startPresence() {
     presence = new Worker(URL.createObjectURL(new Blob([PRESENCE], { type: "text/javascript" })));
     presence.onmessage = (e) => { document.body.dataset.presence = String(e.data); };
   }
-  const url = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/api/ws";
-  presence.postMessage({ url, token: state.token });
+  presence.postMessage({ url: wsURL("/api/ws"), token: state.token });
 }
 
 // ---- live connection ----
 function connect() {
-  const ws = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/api/ws");
+  const ws = new WebSocket(wsURL("/api/ws"));
   state.ws = ws;
   ws.onopen = () => {
     state.wsRetry = 500;
-    $("conn").textContent = "live";
-    $("conn").className = "badge on";
+    state.wsOpen = true;
     if (state.token) ws.send(JSON.stringify({ type: "auth", token: state.token }));
     loadEvents();
+    loadProgress();
   };
   ws.onmessage = (m) => {
     const msg = JSON.parse(m.data);
@@ -260,19 +478,22 @@ function connect() {
       state.authed = msg.ok;
       $("role").textContent = msg.ok ? "operator" : "observer (wrong token)";
       $("role").className = "badge " + (msg.ok ? "on" : "bad");
+      updateControls();
     }
   };
   ws.onclose = () => {
-    $("conn").textContent = "offline";
-    $("conn").className = "badge off";
+    state.wsOpen = false;
+    state.authed = false;
     $("role").textContent = "observer";
     $("role").className = "badge off";
+    renderBanner();
     setTimeout(connect, state.wsRetry);
-    state.wsRetry = Math.min(state.wsRetry * 2, 5000);
+    state.wsRetry = Math.min(state.wsRetry * 2, 2000);
   };
 }
 
 (async function start() {
+  renderBanner();
   try {
     const cfg = await (await fetch("/api/config")).json();
     if (cfg.viser_port) {
@@ -284,6 +505,7 @@ function connect() {
     }
   } catch (e) { /* the page still works without the 3D view */ }
   connect();
+  connectFrames();
   startPresence();
   loadMetrics();
   verify();

@@ -1,0 +1,66 @@
+"""A pause while already paused must not linger: Resume is never followed by a pause nobody
+asked for (the panel's press + click, a second dashboard press, the viser thread's early hold)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from tests.test_api import AUTH, make_client, wait_for
+
+MOVING = ("HANDOVER", "PRE_INSERTION", "INSERTION", "THREAD_SWEEP", "EXTRACTION")
+
+
+def _pauses_after_last_resume(c) -> list[dict]:
+    evs = c.get("/api/events?limit=10000").json()["events"]
+    last = max(e["seq"] for e in evs if e["kind"] == "resume")
+    return [e for e in evs if e["seq"] > last and e["kind"] == "pause"]
+
+
+def _moving(c) -> None:
+    from tests.console_fakes import FakeRun  # noqa: F401 - the run is the fake's
+
+    s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    assert c.post("/api/approve", json={"plan_hash": s["plan"]["hash"]}, headers=AUTH).status_code == 200
+    wait_for(c, lambda s: s["phase"] in MOVING)
+
+
+def test_second_pause_while_paused_does_not_fire_after_resume(tmp_path):
+    from tests.console_fakes import FakeRun
+
+    c, run = make_client(tmp_path, FakeRun(step_delay_s=0.01, ticks_per_subtask=100000))
+    with c:
+        _moving(c)
+        for _ in range(3):
+            assert c.post("/api/pause").status_code == 200
+            wait_for(c, lambda s: s["paused"])
+            assert c.post("/api/pause").status_code == 200  # again: the robot holds, logged
+            assert c.get("/api/status").json()["paused"]
+            r = c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH)
+            assert r.status_code == 200, r.text
+            time.sleep(0.5)
+            assert not _pauses_after_last_resume(c)
+            assert c.get("/api/status").json()["phase"] in MOVING
+
+
+def test_viser_thread_pause_on_a_paused_run_does_not_fire_after_resume(tmp_path):
+    from tests.console_fakes import FakeRun
+
+    c, run = make_client(tmp_path, FakeRun(step_delay_s=0.01, ticks_per_subtask=100000))
+    with c:
+        _moving(c)
+        session = c.app.state.session
+        assert c.post("/api/pause").status_code == 200
+        wait_for(c, lambda s: s["paused"])
+        held = run.held
+        # the panel's press and its click, on viser's threads, while the run is paused
+        ts = [threading.Thread(target=session.pause_from_thread, args=("viser:1", True)) for _ in range(2)]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+        time.sleep(0.2)
+        assert held and run.held  # the arms hold throughout
+        assert c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH).status_code == 200
+        time.sleep(0.5)
+        assert not _pauses_after_last_resume(c)
