@@ -16,6 +16,7 @@ import asyncio
 import hashlib
 import logging
 import math
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Callable, Literal
@@ -35,6 +36,8 @@ Eye = Literal["left", "right"]
 Layer = Literal["plan", "centre", "needle", "tools"]
 LAYERS: tuple[Layer, ...] = ("plan", "centre", "needle", "tools")
 LIVE_HZ = 8.0  # above the 5 Hz the surgeon needs, with room for a slow render
+STILL_PERIOD_S = 1.0  # while the arms stand still in a live phase, one grab a second
+MOTION_HOLDOVER_S = 0.6  # full rate this long after the last motion (the short stops between steps)
 # Phases in which the arms may move (autonomy, or a person teleoperating after a take-over).
 LIVE_PHASES = m.ACTIVE | frozenset({Phase.TAKEN_OVER})
 
@@ -71,6 +74,21 @@ def _phase(status: Any) -> Phase | None:
         return None
 
 
+def arms_key(status: Any) -> tuple:
+    """The arms' measured tool poses (0.05 mm, 1 mrad) and jaw angles (5 mrad): equal while
+    they stand still."""
+    out = []
+    for name, a in sorted((_get(status, "robot", {}) or {}).items()):
+        T, p, jaw = _get(a, "T_left_tool"), _get(a, "position_left_m"), _get(a, "jaw_rad")
+        if T is not None:
+            T = np.asarray(T, float)
+            pose: Any = (tuple(np.round(T[:3, 3] / 5e-5).astype(int)), tuple(np.round(T[:3, :3] / 1e-3).astype(int).ravel()))
+        else:
+            pose = None if p is None else tuple(np.round(np.asarray(p, float) / 5e-5).astype(int))
+        out.append((name, pose, None if jaw is None else int(round(float(jaw) / 5e-3))))
+    return tuple(out)
+
+
 def may_be_moving(status: Any, pause_pending: str | None) -> bool:
     """True while the arms may move: a live phase and no hold requested."""
     return pause_pending is None and _phase(status) in LIVE_PHASES
@@ -85,12 +103,16 @@ class LiveCamera:
     grabs from its own worker)."""
 
     def __init__(self, camera: FrameSource, status: Callable[[], Any],
-                 pause_pending: Callable[[], str | None] = lambda: None, hz: float = LIVE_HZ) -> None:
+                 pause_pending: Callable[[], str | None] = lambda: None, hz: float = LIVE_HZ,
+                 still_period_s: float = STILL_PERIOD_S, clock: Callable[[], float] = time.monotonic) -> None:
         if not (math.isfinite(hz) and hz > 0):
             raise ValueError(f"hz must be positive, got {hz!r}")
         self.camera, self._status_fn, self._pause_pending, self.hz = camera, status, pause_pending, hz
+        self.still_period_s, self._clock = still_period_s, clock
         self.status: Any = None  # the snapshot of the last tick (for the overlays)
         self.grabs = 0
+        self._last_arms: Any = object()  # the arms' poses when they last moved
+        self._moved_at = self._last_grab = -math.inf
         self._seq = -1
         self._changed: asyncio.Event | None = None
         self._cache: OrderedDict[str, Encoded] = OrderedDict()
@@ -106,11 +128,20 @@ class LiveCamera:
         return -1 if f is None else f.seq
 
     def tick(self) -> None:
-        """One refresh (blocking; a worker thread): read the run, grab a pair if it may move."""
+        """One refresh (blocking; a worker thread): read the run; grab a pair if it may move
+        and the arms moved in the last ``MOTION_HOLDOVER_S`` (else every ``still_period_s``).
+        While the arms stand still (a needle estimate under way) a grab would only take CPU
+        from perception; the short stops between a subtask's steps keep the full rate."""
         self.status = self._status_fn()
-        if may_be_moving(self.status, self._pause_pending()):
+        if not may_be_moving(self.status, self._pause_pending()):
+            return
+        arms, now = arms_key(self.status), self._clock()
+        if arms != self._last_arms:
+            self._last_arms, self._moved_at = arms, now
+        if now - self._moved_at < MOTION_HOLDOVER_S or now - self._last_grab >= self.still_period_s:
             self.camera.grab(1)
             self.grabs += 1
+            self._last_grab = now
 
     async def run(self) -> None:
         """The loop (started by the app's lifespan): tick at ``hz`` and wake frame waiters."""

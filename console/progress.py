@@ -195,7 +195,7 @@ def subtasks_of(records: list[_Rec], machine: m.MachineState, now_s: float) -> l
             entered[str(r.data["to"])] = r.t_s
     order = [p for p in m.SUBTASKS]
     pivot = cur or nxt
-    k = order.index(pivot) if pivot in order else (len(order) if machine.terminal or done_here else 0)
+    k = order.index(pivot) if pivot in order else len(order)
     out = []
     for j, p in enumerate(order):
         typical = statistics.median(durations[p.value]) if durations.get(p.value) else None
@@ -203,6 +203,10 @@ def subtasks_of(records: list[_Rec], machine: m.MachineState, now_s: float) -> l
                                "typical_s": None if typical is None else round(typical, 1)}
         if p is Phase.HANDOVER and i == 1:
             row["state"] = "not needed"  # the first suture starts with the needle in g1
+        elif pivot is None:  # between sutures or after the trial: only what the log shows done
+            row["state"] = "done" if p.value in done_here else "not reached"
+            if p.value in done_here:
+                row["duration_s"] = round(done_here[p.value], 1)
         elif j < k:
             row["state"] = "done"
             if p.value in done_here:

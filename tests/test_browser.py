@@ -214,3 +214,177 @@ def test_panel_pause_is_fast_and_resume_is_never_followed_by_a_pause(tmp_path):
             assert httpx.get(f"{base}/api/status").json()["phase"] in MOVING
         print("panel PAUSE press-to-hold (ms):", [round(1000 * x) for x in latencies])
         assert max(latencies) < 0.2, latencies
+
+
+def test_dashboard_states_controls_and_offline(tmp_path, shots):
+    """The banner in every state (WAITING FOR YOU, AUTONOMOUS, PAUSED and clear again on
+    resume, TAKEN OVER, FINISHED, OFFLINE after the server dies); approve from the plan review;
+    a wrong-token tab never has Approve enabled; hand-back clears its form; one message per
+    result; banner, camera, plan review and PAUSE above the fold at 1366x768 and 1920x1080."""
+    from playwright.sync_api import expect
+
+    run = FakeRun(step_delay_s=0.02, ticks_per_subtask=1000)
+    with _serve(_fake_cfg(tmp_path, run)) as (base, server, th), _browser() as browser:
+        page = _page(browser, f"{base}/#token={TOKEN}")
+        banner = page.locator("#banner-state")
+        expect(page.locator("#role")).to_have_text("operator")
+        assert "token=" not in page.url  # the token left the address bar
+        expect(banner).to_have_text("WAITING FOR YOU")
+        expect(page.locator("#approve")).to_have_text("Approve suture 1 of 2")
+        expect(page.locator("#approve")).to_be_enabled()
+        expect(page.locator("#review-title")).to_have_text("Plan review: suture 1 of 2")
+        expect(page.locator("#subtasks li[data-phase=PRE_INSERTION]")).to_have_attribute("data-state", "next")
+        _above_the_fold(page, 768)
+        shots(page, "waiting-1366x768")
+        page.set_viewport_size({"width": 1920, "height": 1080})
+        _above_the_fold(page, 1080)
+        shots(page, "waiting-1920x1080")
+        page.set_viewport_size({"width": 1366, "height": 768})
+
+        # Other tabs: no token, and a wrong one. Neither ever shows Approve enabled.
+        observer = _page(browser, f"{base}/")
+        wrong = _page(browser, f"{base}/#token=not-the-token")
+        expect(wrong.locator("#role")).to_have_text("observer (wrong token)")
+        for tab, why in ((observer, "type the operator token"), (wrong, "not accepted")):
+            expect(tab.locator("#banner-state")).to_have_text("WAITING FOR YOU")
+            expect(tab.locator("#approve")).to_be_disabled()
+            assert why in tab.locator("#approve").get_attribute("title")
+            expect(tab.locator("#pause")).to_be_enabled()
+        shots(wrong, "wrong-token")
+
+        page.fill("#operator", "dr-b")
+        page.click("#approve")
+        expect(banner).to_have_text("AUTONOMOUS")
+        expect(page.locator("#message")).to_contain_text("Approve suture 1 of 2: done, now Pre-insertion alignment")
+        expect(page.locator("#phase")).to_have_text("Pre-insertion alignment")
+        expect(page.locator("#subtasks li[data-phase=PRE_INSERTION]")).to_have_attribute("data-state", "current")
+        expect(wrong.locator("#banner-state")).to_have_text("AUTONOMOUS")  # every tab tells the truth
+        shots(page, "autonomous")
+        page.click("#pause")
+        expect(banner).to_have_text("PAUSED")
+        expect(page.locator("#pause-ack")).to_contain_text("Robot holding")
+        expect(page.locator("#resume")).to_be_enabled()
+        shots(page, "paused")
+        page.click("#resume")
+        expect(banner).to_have_text("AUTONOMOUS")  # the red banner clears on resume
+        expect(page.locator("#banner")).not_to_have_class("banner b-paused")
+        page.click("#takeover")
+        expect(banner).to_have_text("TAKEN OVER")
+        expect(page.locator("#handback")).to_be_disabled()  # what failed? then what?
+        assert "choose what failed" in page.locator("#handback").get_attribute("title")
+        page.check("input[name=error_type][value=T]")
+        page.fill("#note", "thread caught on g2")
+        page.select_option("#choice", "retry")
+        expect(page.locator("#handback")).to_be_enabled()
+        shots(page, "taken-over")
+        page.click("#handback")
+        expect(banner).to_have_text("WAITING FOR YOU")
+        expect(page.locator("#message")).to_have_text(
+            __import__("re").compile(r"^\d\d:\d\d:\d\d Hand back: done, now Waiting for your approval$"))
+        assert page.locator("input[name=error_type]:checked").count() == 0  # the form is blank again
+        assert page.input_value("#note") == "" and page.input_value("#choice") in ("", None)
+        expect(page.locator("#strip span").first).to_contain_text("corrected")
+        log = page.locator("#events tbody tr[data-kind=handback]")
+        expect(log).to_have_count(1)
+        expect(log).to_contain_text('"error_type":"T"')
+        expect(page.locator("#events tbody tr[data-kind='console.approval']")).to_contain_text('"operator":"dr-b"')
+        expect(page.locator("#verify")).to_contain_text("chain ok")
+        expect(page.locator("#events tbody tr[data-kind='console.watchdog']")).to_have_count(0)
+
+        page.once("dialog", lambda d: d.accept())
+        page.click("#abort")
+        expect(banner).to_have_text("FINISHED")
+        shots(page, "finished")
+
+        server.should_exit = True  # the console dies
+        th.join(10)
+        expect(banner).to_have_text("OFFLINE - USE THE HARDWARE E-STOP", timeout=5000)
+        for b in page.locator("button[data-cmd]").all():
+            expect(b).to_be_disabled()
+        expect(page.locator("#pause")).to_be_enabled()
+        page.click("#pause")
+        expect(page.locator("#pause-ack")).to_contain_text("NOT ACKNOWLEDGED")
+        expect(page.locator("#pause-ack")).to_contain_text("retrying")
+        expect(page.locator("#pause-ack")).to_contain_text("HARDWARE E-STOP")
+        shots(page, "offline")
+        for tab in (observer, wrong):
+            expect(tab.locator("#banner-state")).to_have_text("OFFLINE - USE THE HARDWARE E-STOP")
+    assert run.motions and all(ok for _, ok in run.motions)
+
+
+def _cam(page: Any) -> tuple[int, np.ndarray]:
+    seq = int(page.locator("#cam").get_attribute("data-seq"))
+    return seq, _small(page.locator("#cam").screenshot())
+
+
+def _wait_seq_change(page: Any, seq: int, timeout_s: float) -> int:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        now = int(page.locator("#cam").get_attribute("data-seq"))
+        if now != seq:
+            return now
+        time.sleep(0.05)
+    raise AssertionError(f"the camera stayed at frame {seq}")
+
+
+def test_live_camera_on_the_real_run(tmp_path, shots):
+    """On the real run: the plan review's numbers, approval from it, the live frame changing
+    while the arms move and frozen while paused, the banner clearing on resume; the README's
+    picture of the dashboard mid-suture."""
+    from playwright.sync_api import expect
+
+    from console.app import ConsoleConfig
+
+    cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None, speed=2.0)
+    with _serve(cfg) as (base, _server, _th), _browser() as browser:
+        page = _page(browser, f"{base}/#token={TOKEN}")
+        banner = page.locator("#banner-state")
+        expect(banner).to_have_text("WAITING FOR YOU", timeout=60000)
+        expect(page.locator("#review-body")).to_contain_text("Thread length d")
+        for row in ("Wound width W", "Insertion depth", "Arm travel", "Plan fit"):
+            cell = page.locator("#review-body tr", has_text=row).locator("td").nth(1)
+            expect(cell).to_contain_text("mm")
+        expect(page.locator("#cam")).not_to_have_attribute("data-seq", "-1")  # the planning frame
+        shots(page, "real-waiting")
+        import httpx
+
+        def arms() -> np.ndarray:
+            robot = httpx.get(f"{base}/api/status").json()["robot"]
+            return np.array([robot[a]["position_left_m"] for a in ("g1", "g2")], float)
+
+        before = arms()
+        page.click("#approve")  # from the plan review
+        expect(banner).to_have_text("AUTONOMOUS")
+        end = time.monotonic() + 60  # the needle estimate first, then the arms move
+        while np.abs(arms() - before).max() < 1e-3:
+            assert time.monotonic() < end, "the arms did not move"
+            time.sleep(0.1)
+        _, first = _cam(page)
+        seqs, t0 = [], time.monotonic()
+        while time.monotonic() - t0 < 3.0:
+            seqs.append(int(page.locator("#cam").get_attribute("data-seq")))
+            time.sleep(0.1)
+        _, last = _cam(page)
+        rate = (len(set(seqs)) - 1) / 3.0
+        print(f"dashboard frames during motion: {rate:.1f} per second, seqs {seqs}")
+        assert rate >= 3.0, seqs  # the page shows a new picture every few hundred ms
+        diff = np.abs(last - first).max()
+        assert diff > 8.0, f"the picture does not change while the arms move (max {diff:.1f})"
+        expect(banner).to_have_text("AUTONOMOUS")
+        pic = shots(page, "real-mid-suture")
+        if os.environ.get("STITCH_UPDATE_DOCS") == "1":
+            (REPO / "docs").mkdir(exist_ok=True)
+            shutil.copy(pic, REPO / "docs" / "dashboard.png")
+
+        page.click("#pause")
+        expect(banner).to_have_text("PAUSED")
+        time.sleep(0.6)  # a frame already on its way may still land
+        seq_p, pic_p = _cam(page)
+        time.sleep(1.5)
+        seq_q, pic_q = _cam(page)
+        assert seq_q == seq_p, "new frames while paused"
+        assert np.abs(pic_q - pic_p).max() < 2.0
+        shots(page, "real-paused")
+        page.click("#resume")
+        expect(banner).to_have_text("AUTONOMOUS")
+        _wait_seq_change(page, seq_q, 10)

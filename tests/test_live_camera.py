@@ -86,12 +86,28 @@ def test_grabs_only_while_the_arms_may_move():
     assert may_be_moving({"phase": "TAKEN_OVER"}, None)  # a person may be moving the arms
 
 
+def test_grabs_follow_the_arms_and_idle_slowly_when_they_stand_still():
+    cam, now = _Camera(), [0.0]
+    pos = [0.0]
+    status = lambda: SimpleNamespace(phase=Phase.INSERTION,  # noqa: E731
+                                     robot={"g1": SimpleNamespace(position_left_m=(pos[0], 0.0, 0.1), jaw_rad=0.0)})
+    live = LiveCamera(cam, status, clock=lambda: now[0], still_period_s=1.0)
+    for k in range(5):  # moving 1 mm per tick: a frame per tick
+        pos[0], now[0] = 0.001 * k, 0.125 * k
+        live.tick()
+    assert cam.n == 5
+    for k in range(5, 30):  # standing still (a needle estimate): after the hold-over, one a second
+        now[0] = 0.125 * k
+        live.tick()
+    assert cam.n == 5 + 4 + 2  # 0.5-1.0 s at the full rate, then at 2.0 s and 3.0 s
+
+
 def test_jpeg_route_etag_304_and_layers():
     cam = _Camera()
     app = FastAPI()
     app.include_router(frames_api.router)
     status = SimpleNamespace(phase=Phase.INSERTION, plan=_plan(), plan_hash="ab", suture=1, needle=None, robot={})
-    app.state.live_camera = LiveCamera(cam, lambda: status)
+    app.state.live_camera = LiveCamera(cam, lambda: status, still_period_s=0.0)
     with TestClient(app) as c:
         assert c.get("/api/frames/left.jpg").status_code == 503  # no frame yet
         app.state.live_camera.tick()
