@@ -174,7 +174,7 @@ def test_panel_pause_is_fast_and_resume_is_never_followed_by_a_pause(tmp_path):
         page = _page(browser, f"http://127.0.0.1:{vport}/", 1200, 900)
         pause_btn = page.get_by_role("button", name="PAUSE (robot holds)")
         expect(pause_btn).to_be_visible(timeout=60000)
-        token = _panel_input(page, "Operator token")
+        token = _panel_input(page, "Operator token").element_handle(timeout=60000)
         token.fill(TOKEN)
         assert token.evaluate("e => getComputedStyle(e).webkitTextSecurity") == "disc"  # masked
         expect(page.get_by_text("Role: operator")).to_be_visible()  # the panel is the operator now
@@ -350,13 +350,14 @@ def test_live_camera_on_the_real_run(tmp_path, shots):
 
         def arms() -> np.ndarray:
             robot = httpx.get(f"{base}/api/status").json()["robot"]
-            return np.array([robot[a]["position_left_m"] for a in ("g1", "g2")], float)
+            p = [robot[a]["position_left_m"] for a in ("g1", "g2")]
+            return np.full((2, 3), np.nan) if None in p else np.array(p, float)
 
         before = arms()
         page.click("#approve")  # from the plan review
         expect(banner).to_have_text("AUTONOMOUS")
         end = time.monotonic() + 60  # the needle estimate first, then the arms move
-        while np.abs(arms() - before).max() < 1e-3:
+        while not np.nanmax(np.abs(arms() - before), initial=0.0) >= 1e-3:
             assert time.monotonic() < end, "the arms did not move"
             time.sleep(0.1)
         _, first = _cam(page)
