@@ -171,7 +171,14 @@ def test_panel_pause_is_fast_and_resume_is_never_followed_by_a_pause(tmp_path):
             assert time.monotonic() < end
             time.sleep(0.05)
         vport = httpx.get(f"{base}/api/config").json()["viser_port"]
-        page = _page(browser, f"http://127.0.0.1:{vport}/", 1200, 900)
+        # The panel as a surgeon meets it: in the dashboard's iframe, the dashboard live beside it.
+        dash = _page(browser, f"{base}/#token={TOKEN}", 1366, 768)
+        dash.locator("#viser").scroll_into_view_if_needed()
+        end = time.monotonic() + 20
+        while not any(f.url.startswith(f"http://127.0.0.1:{vport}") for f in dash.frames):
+            assert time.monotonic() < end, "the 3D view's iframe did not load"
+            time.sleep(0.1)
+        page = next(f for f in dash.frames if f.url.startswith(f"http://127.0.0.1:{vport}"))
         pause_btn = page.get_by_role("button", name="PAUSE (robot holds)")
         expect(pause_btn).to_be_visible(timeout=60000)
         token = _panel_input(page, "Operator token").element_handle(timeout=60000)
