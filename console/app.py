@@ -94,7 +94,7 @@ class _ViewerHooks:
         s = self.session.status()
         hold = "**HOLDING**" if s["paused"] else ("waiting for approval" if s["awaiting_approval"] else "")
         lines = [
-            f"**Suture {s['suture']} of {s['n_sutures']}** · phase `{s['phase']}` {hold}",
+            f"**Suture {s['suture']} of {s['n_sutures']}** · {progress.phase_name(s['phase'])} {hold}",
             f"Robot: {robot_text(s['robot'])}",
         ]
         n = s.get("needle")
