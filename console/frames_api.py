@@ -2,7 +2,8 @@
 
 ``GET /api/frames/left.jpg`` serves the newest pair's left image (``?eye=right`` the right
 one) as JPEG, with the overlays on ``?overlay=1`` (all layers) or the ones named in
-``?layers=plan,centre,needle,tools``. ``ETag`` and ``X-Frame-Seq`` name the picture, so a
+``?layers=plan,centre,needle,tools``; ``?zoom=1`` crops it to the work site around the plan.
+``ETag`` and ``X-Frame-Seq`` name the picture, so a
 browser asks with ``If-None-Match`` and gets 304 when nothing changed. The WebSocket
 ``/api/frames/ws`` sends ``{"type": "frame", "seq": n}`` as soon as a new frame exists, so
 the dashboard fetches it without a polling delay. Reads are open, as ``/api/status`` is.
@@ -50,10 +51,11 @@ async def left_jpg(
     overlay: bool = False,
     eye: Literal["left", "right"] = "left",
     layers: Annotated[str | None, Query(max_length=64, pattern=r"^[a-z,]*$")] = None,
+    zoom: bool = False,
 ) -> Response:
     cam = _camera(request.app.state)
     chosen = _layers(overlay, layers)
-    enc = await asyncio.to_thread(cam.encode, eye, chosen)
+    enc = await asyncio.to_thread(cam.encode, eye, chosen, 80, zoom)
     if enc is None:
         raise HTTPException(status_code=503, detail={"error": "no_frame", "message": "no camera frame yet"},
                             headers={"Retry-After": "1"})

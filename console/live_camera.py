@@ -176,23 +176,29 @@ class LiveCamera:
             pass
         return self.seq
 
-    def encode(self, eye: Eye = "left", layers: frozenset[str] = frozenset(), quality: int = 80) -> Encoded | None:
-        """The newest frame as JPEG with ``layers`` drawn (None before the first frame).
+    def encode(self, eye: Eye = "left", layers: frozenset[str] = frozenset(), quality: int = 80,
+               zoom: bool = False) -> Encoded | None:
+        """The newest frame as JPEG with ``layers`` drawn (None before the first frame);
+        ``zoom`` crops it to the work site around the plan (the whole image without a plan).
 
-        The ``ETag`` names the frame, the eye and everything the overlays were drawn from, so
-        it changes exactly when the picture does; recent encodings are cached by it."""
+        The ``ETag`` names the frame, the eye, the crop and everything the overlays were drawn
+        from, so it changes exactly when the picture does; recent encodings are cached by it."""
         frame = self.camera.latest()
         if frame is None:
             return None
         status = self.status if self.status is not None else self._status_fn()
         key = overlay_key(status, layers) if layers else ""
-        etag = '"' + hashlib.sha1(f"{frame.seq}|{frame.t_s}|{eye}|{key}".encode()).hexdigest()[:20] + '"'
+        box = site_box(self.rig, status, eye) if zoom else None
+        etag = '"' + hashlib.sha1(f"{frame.seq}|{frame.t_s}|{eye}|{key}|{box}".encode()).hexdigest()[:20] + '"'
         hit = self._cache.get(etag)
         if hit is not None:
             return hit
         rgb = frame.right if eye == "right" else frame.left
         if layers:
             rgb = draw_overlays(rgb, self.rig, status, layers, eye)
+        if box is not None:
+            x0, y0, x1, y1 = box
+            rgb = rgb[y0:y1, x0:x1]
         out = Encoded(encode_jpeg(rgb, quality), etag, frame.seq)
         self._cache[etag] = out
         while len(self._cache) > 16:
@@ -221,6 +227,30 @@ def overlay_key(status: Any, layers: frozenset[str]) -> str:
             p = _get(a, "position_left_m")
             parts.append(f"{name}:{None if p is None else tuple(round(float(v), 5) for v in p)}")
     return hashlib.sha1("|".join(parts).encode()).hexdigest()[:16]
+
+
+def site_box(rig: StereoRig, status: Any, eye: Eye = "left", margin: float = 1.8,
+             min_w: int = 320) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1) pixels of a 4:3 crop around the plan's points, ``margin`` times their
+    extent (room for the grippers and the needle); None without a plan."""
+    plan = _get(status, "plan")
+    if plan is None:
+        return None
+    pts = np.concatenate([np.asarray(_get(plan, k), float).reshape(-1, 3)
+                          for k in ("insertion", "extraction", "centreline")])
+    uv = _Projector(rig, eye)(pts)
+    uv = uv[np.all(np.isfinite(uv), axis=1)]
+    if not len(uv):
+        return None
+    K = rig.intrinsics
+    (u0, v0), (u1, v1) = uv.min(axis=0), uv.max(axis=0)
+    w = max(min_w, margin * max(u1 - u0, (v1 - v0) * 4 / 3))
+    w = min(w, K.width, K.height * 4 / 3)
+    h = w * 3 / 4
+    cu = float(np.clip((u0 + u1) / 2, w / 2, K.width - w / 2))
+    cv_ = float(np.clip((v0 + v1) / 2, h / 2, K.height - h / 2))
+    x0, y0 = int(round(cu - w / 2)), int(round(cv_ - h / 2))
+    return x0, y0, x0 + int(round(w)), y0 + int(round(h))
 
 
 class _Projector:

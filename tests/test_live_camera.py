@@ -197,3 +197,16 @@ def test_real_run_frame_is_live_while_moving_and_still_while_paused(tmp_path):
         assert r.status_code == 200, r.text
         again = _poll(c, 1.5)
         assert len({e for _, e, _, _ in again}) > 3, "no new frames after resume"
+
+
+def test_zoom_crops_a_4_3_box_around_the_plan():
+    from console.live_camera import site_box
+
+    status = SimpleNamespace(plan=_plan())
+    x0, y0, x1, y1 = site_box(RIG, status, min_w=64)
+    assert abs((x1 - x0) / (y1 - y0) - 4 / 3) < 0.03
+    uv = K.project(np.concatenate([_plan().insertion, _plan().extraction, _plan().centreline]))
+    assert (uv[:, 0] >= x0).all() and (uv[:, 0] <= x1).all() and (uv[:, 1] >= y0).all() and (uv[:, 1] <= y1).all()
+    assert 0 <= x0 and x1 <= K.width and 0 <= y0 and y1 <= K.height
+    assert site_box(RIG, SimpleNamespace(plan=None)) is None
+    assert site_box(RIG, status) == (0, 0, 320, 240)  # never smaller than 320 px: here the whole image

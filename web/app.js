@@ -337,10 +337,11 @@ setInterval(loadProgress, 2000); // the clock and elapsed times
 
 // ---- the live camera: a push per new frame, then one fetch at a time ----
 function layers() {
-  return [...document.querySelectorAll(".toggles input[type=checkbox]:checked")].map((x) => x.value).join(",");
+  return [...document.querySelectorAll(".toggles input[type=checkbox][value]:checked")].map((x) => x.value).join(",");
 }
 const eye = () => document.querySelector("input[name=eye]:checked").value;
-const wantedKey = () => `${state.camWanted}|${layers()}|${eye()}`;
+const zoom = () => ($("zoom").checked ? 1 : 0);
+const wantedKey = () => `${state.camWanted}|${layers()}|${eye()}|${zoom()}`;
 function loadFrame() {
   if (state.camBusy || state.noCamera || state.camWanted < 0) return;
   const key = wantedKey();
@@ -360,7 +361,7 @@ function loadFrame() {
     loadFrame(); // a newer frame (or other overlays) may have been asked for meanwhile
   };
   next.onerror = () => { state.camBusy = false; setTimeout(loadFrame, 500); };
-  next.src = `/api/frames/left.jpg?layers=${layers()}&eye=${eye()}&seq=${seq}`;
+  next.src = `/api/frames/left.jpg?layers=${layers()}&eye=${eye()}&zoom=${zoom()}&seq=${seq}`;
 }
 for (const t of document.querySelectorAll(".toggles input")) t.addEventListener("change", loadFrame);
 function connectFrames() {
