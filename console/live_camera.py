@@ -16,6 +16,7 @@ import asyncio
 import hashlib
 import logging
 import math
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -116,6 +117,7 @@ class LiveCamera:
         self._seq = -1
         self._changed: asyncio.Event | None = None
         self._cache: OrderedDict[str, Encoded] = OrderedDict()
+        self._cache_lock = threading.Lock()  # requests encode on several worker threads
 
     @property
     def rig(self) -> StereoRig:
@@ -190,7 +192,8 @@ class LiveCamera:
         key = overlay_key(status, layers) if layers else ""
         box = site_box(self.rig, status, eye) if zoom else None
         etag = '"' + hashlib.sha1(f"{frame.seq}|{frame.t_s}|{eye}|{key}|{box}".encode()).hexdigest()[:20] + '"'
-        hit = self._cache.get(etag)
+        with self._cache_lock:
+            hit = self._cache.get(etag)
         if hit is not None:
             return hit
         rgb = frame.right if eye == "right" else frame.left
@@ -200,9 +203,10 @@ class LiveCamera:
             x0, y0, x1, y1 = box
             rgb = rgb[y0:y1, x0:x1]
         out = Encoded(encode_jpeg(rgb, quality), etag, frame.seq)
-        self._cache[etag] = out
-        while len(self._cache) > 16:
-            self._cache.popitem(last=False)
+        with self._cache_lock:
+            self._cache[etag] = out
+            while len(self._cache) > 16:
+                self._cache.popitem(last=False)
         return out
 
 

@@ -55,8 +55,6 @@ CHECKS = {
     "M": "Check that the needle tip (or swage at a handover) is between the jaws that should grasp "
          "it; regrasp it by hand.",
 }
-ROUTE_PREFIX = "/api"
-DEFAULT_SUTURE_S = None  # no guess before the first suture: the estimate says so
 
 
 def phase_name(phase: str) -> str:
@@ -294,7 +292,7 @@ def clock_of(records: list[_Rec], machine: m.MachineState, now_s: float, now_wal
         return {**out, "left_s": 0.0, "left_text": "finished"}
     remaining = machine.n_sutures - len(done)
     if not done:
-        return {**out, "left_s": DEFAULT_SUTURE_S,
+        return {**out, "left_s": None,  # no guess before the first suture: the text says so
                 "left_text": f"{remaining} sutures to go; an estimate after the first suture"}
     per = statistics.mean(done)
     approvals = [r for r in records if r.kind == "approval" and r.data.get("suture") == machine.suture]
@@ -345,7 +343,7 @@ class ProgressTracker:
         }
 
 
-router = APIRouter(prefix=ROUTE_PREFIX, tags=["progress"])
+router = APIRouter(prefix="/api", tags=["progress"])
 
 
 @router.get("/progress", summary="subtasks, per-suture results, clock, failures and the plan review")
