@@ -396,3 +396,57 @@ def test_live_camera_on_the_real_run(tmp_path, shots):
         page.click("#resume")
         expect(banner).to_have_text("AUTONOMOUS")
         _wait_seq_change(page, seq_q, 10)
+
+
+class _FailingRun(FakeRun):
+    """The fake run whose first insertion fails as the task world would report it."""
+
+    failed = False
+
+    def step(self):
+        s = self.state
+        if s.phase.value == "INSERTION" and not self.failed and not self.held:
+            from core.control import machine as m
+            from core.events import event
+
+            self.failed = True
+            self.t += self.tick_s
+            measured = {"bite_depth_mm": 0.8, "entry_offset_mm": 2.4}
+            self.state, ev = m.fail(s, self.t, "I", "bite too shallow (0.8 mm < 2.0 mm)")
+            return [event(self.t, "subtask", name="INSERTION", suture=s.suture, outcome="bite too shallow",
+                          duration_s=1.0, measured=measured),
+                    event(self.t, "failure", error_type="I", detail="bite too shallow (0.8 mm < 2.0 mm)",
+                          suture=s.suture, subtask="INSERTION"), *ev]
+        return super().step()
+
+
+def test_a_detected_failure_asks_for_you_with_what_was_measured(tmp_path, shots):
+    """A failure: WAITING FOR YOU with the reason, the failure card names the measured values
+    and what to check; take over, hand back "skip": the strip shows suture 1 skipped."""
+    from playwright.sync_api import expect
+
+    run = _FailingRun(step_delay_s=0.02, ticks_per_subtask=5)
+    with _serve(_fake_cfg(tmp_path, run)) as (base, _server, _th), _browser() as browser:
+        page = _page(browser, f"{base}/#token={TOKEN}")
+        banner = page.locator("#banner-state")
+        expect(banner).to_have_text("WAITING FOR YOU")
+        page.click("#approve")
+        expect(page.locator("#banner-detail")).to_contain_text("failure detected", timeout=30000)
+        expect(banner).to_have_text("WAITING FOR YOU")
+        expect(page.locator("#resume")).to_be_disabled()
+        card = page.locator("#failure-list")
+        expect(card).to_contain_text("Suture 1, Needle insertion: I (insertion)")
+        expect(card).to_contain_text("bite_depth_mm = 0.80")
+        expect(card).to_contain_text("depth below the wound top")
+        expect(page.locator("#subtasks li[data-phase=INSERTION]")).to_have_attribute("data-state", "failed")
+        expect(page.locator("#strip span").first).to_contain_text("failed I")
+        page.locator("#failures").scroll_into_view_if_needed()
+        shots(page, "failure")
+        page.click("#takeover")
+        expect(banner).to_have_text("TAKEN OVER")
+        page.check("input[name=error_type][value=I]")
+        page.select_option("#choice", "skip")
+        page.click("#handback")
+        expect(banner).to_have_text("WAITING FOR YOU")
+        expect(page.locator("#strip span").first).to_contain_text("skipped")
+        expect(card).to_contain_text("Handed back: skip")
