@@ -212,7 +212,9 @@ function render(s) {
   $("suture").textContent = s.n_sutures ? `${s.suture} of ${s.n_sutures}` : "–";
   $("phase").textContent = phaseName(s.phase);
   $("phase").dataset.phase = s.phase;
-  $("reason").textContent = s.reason || "";
+  const why = s.reason || "";
+  $("reason").textContent = why.length > 80 ? why.slice(0, 77) + "…" : why;
+  $("reason").title = why;
   $("robot").textContent = Object.entries(s.robot || {}).map(([k, v]) => typeof v === "object" && v
     ? `${k}: ${v.operating_state}` + (v.jaw_rad != null ? ` (jaw ${(v.jaw_rad * 180 / Math.PI).toFixed(0)}°)` : "")
     : `${k}: ${v}`).join(" · ") || "–";
