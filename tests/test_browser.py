@@ -274,6 +274,7 @@ def test_dashboard_states_controls_and_offline(tmp_path, shots):
         shots(page, "paused")
         page.click("#resume")
         expect(banner).to_have_text("AUTONOMOUS")  # the red banner clears on resume
+        expect(page.locator("#pause-ack")).to_have_text("")  # and so does the acknowledgement
         expect(page.locator("#banner")).not_to_have_class("banner b-paused")
         page.click("#takeover")
         expect(banner).to_have_text("TAKEN OVER")

@@ -9,7 +9,7 @@ const ACTIVE = ["HANDOVER", "PRE_INSERTION", "INSERTION", "THREAD_SWEEP", "EXTRA
 const state = {
   token: "", authed: false, status: null, lastStatusAt: 0, wsOpen: false, ws: null, wsRetry: 500,
   lastSeq: 0, progress: null, phaseNames: {}, frameSeq: -1, camBusy: false, camWanted: -1, camShown: "",
-  noCamera: false, lastPhase: "", pausing: false,
+  noCamera: false, lastPhase: "", pausing: false, ackAt: 0,
 };
 const wsURL = (path) => (location.protocol === "https:" ? "wss://" : "ws://") + location.host + path;
 
@@ -69,6 +69,7 @@ async function pause() {
       const r = await post("/api/pause", { source: "dashboard" });
       ack.textContent = `Robot holding: hold took ${r.hold_ms.toFixed(1)} ms, logged #${r.seq}`;
       ack.className = "ack-ok";
+      state.ackAt = performance.now();
       break;
     } catch (e) {
       ack.textContent = `PAUSE NOT ACKNOWLEDGED (try ${attempt}, retrying): USE THE HARDWARE E-STOP`;
@@ -198,6 +199,11 @@ function renderBanner() {
   $("cam-box").classList.toggle("frozen", cls === "offline");
   if (cls === "offline") $("cam-note").textContent = "OFFLINE: this image is not live";
   else if (!state.noCamera && state.frameSeq >= 0) $("cam-note").textContent = "";
+  // The acknowledgement belongs to the pause: gone once the run moves on (it never outlives it).
+  if ($("pause-ack").className === "ack-ok" && cls !== "paused" && performance.now() - state.ackAt > 1500) {
+    $("pause-ack").textContent = "";
+    $("pause-ack").className = "";
+  }
   $("conn").textContent = offline() ? "offline" : "live";
   $("conn").className = "badge " + (offline() ? "bad" : "on");
   updateControls();
