@@ -170,7 +170,10 @@ class LiveCamera:
 
     async def wait_newer(self, seq: int, timeout_s: float) -> int:
         """The newest seq once it differs from ``seq`` (or after ``timeout_s``)."""
-        if self.seq != seq or self._changed is None:
+        if self.seq != seq:
+            return self.seq
+        if self._changed is None:  # the loop has not started: nothing will wake us
+            await asyncio.sleep(timeout_s)
             return self.seq
         try:
             await asyncio.wait_for(self._changed.wait(), timeout_s)

@@ -210,3 +210,24 @@ def test_zoom_crops_a_4_3_box_around_the_plan():
     assert 0 <= x0 and x1 <= K.width and 0 <= y0 and y1 <= K.height
     assert site_box(RIG, SimpleNamespace(plan=None)) is None
     assert site_box(RIG, status) == (0, 0, 320, 240)  # never smaller than 320 px: here the whole image
+
+
+def test_frame_push_websocket_sends_each_new_seq():
+    import asyncio
+
+    import contextlib
+
+    live = LiveCamera(_Camera(), lambda: SimpleNamespace(phase=Phase.INSERTION), hz=50.0, still_period_s=0.0)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_app: FastAPI):
+        task = asyncio.create_task(live.run())
+        yield
+        task.cancel()
+
+    app = FastAPI(lifespan=lifespan)
+    app.include_router(frames_api.router)
+    app.state.live_camera = live
+    with TestClient(app) as c, c.websocket_connect("/api/frames/ws") as ws:
+        seqs = [ws.receive_json()["seq"] for _ in range(6)]
+        assert seqs == sorted(seqs) and len(set(seqs)) == 6 and seqs[-1] >= 1  # one message per new frame
