@@ -247,6 +247,12 @@ def test_dashboard_states_controls_and_offline(tmp_path, shots):
         _above_the_fold(page, 1080)
         shots(page, "waiting-1920x1080")
         page.set_viewport_size({"width": 1366, "height": 768})
+        page.focus("#approve")  # Space pauses, even with the focus on Approve, and never approves
+        page.keyboard.press("Space")
+        expect(banner).to_have_text("PAUSED")
+        assert not any(e["kind"] == "approval" for e in _events(base))
+        page.click("#resume")
+        expect(banner).to_have_text("WAITING FOR YOU")
 
         # Other tabs: no token, and a wrong one. Neither ever shows Approve enabled.
         observer = _page(browser, f"{base}/")

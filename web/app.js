@@ -80,12 +80,15 @@ async function pause() {
   state.pausing = false;
 }
 $("pause").addEventListener("click", pause);
+// Space pauses wherever the focus is, except while typing; it never presses a focused button.
+const typing = (t) => ["INPUT", "SELECT", "TEXTAREA"].includes(t.tagName) && t.type !== "checkbox" && t.type !== "radio";
 document.addEventListener("keydown", (e) => {
-  if (e.code === "Space" && !["INPUT", "SELECT", "TEXTAREA", "BUTTON"].includes(e.target.tagName)) {
+  if (e.code === "Space" && !typing(e.target)) {
     e.preventDefault();
     pause();
   }
-});
+}, true);
+document.addEventListener("keyup", (e) => { if (e.code === "Space" && !typing(e.target)) e.preventDefault(); }, true);
 
 // ---- commands ----
 // Who acts: recorded with every approval and hand-back (21 CFR Part 11: who, when, what).
