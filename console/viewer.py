@@ -9,11 +9,12 @@ clouds (FIELD-NOTES). Needle and insertion geometry use ``float32`` (viser's def
 viser has no authentication and any client can fire any callback, including those of
 disabled buttons. So the panel is built per client, every click is re-checked here against
 that client's role and then again by the session against the run's phase, and only **Pause**
-works for a client that has not typed the operator token into its panel. Pause does not go
-through the queue: it calls the session's thread-safe hold at once, then the client gets an
-acknowledgement notification. The browser's 50 ms panel throttle can drop a click that is
-followed quickly by another panel message, so the dashboard's Pause (REST, acknowledged) is
-the primary path; the panel says so.
+works for a client that has not typed the operator token into its panel (the token field is
+masked). Pause does not go through the queue: it calls the session's thread-safe hold at
+once, on the press (viser's hold message, sent on pointer down) with the click on release as
+a fallback, one hold per press; then the client gets an acknowledgement notification. The
+browser's 50 ms panel throttle can drop a message that is followed quickly by another panel
+message, so the dashboard's Pause (REST, acknowledged) is the primary path; the panel says so.
 """
 
 from __future__ import annotations
@@ -283,7 +284,11 @@ class Viewer:
             with self._lock:
                 repeat = now - panel.last_pause < PAUSE_COALESCE_S
                 panel.last_pause = now
-            if repeat and self.hooks.held():  # never drops a press once the run moves again
+            try:  # never drops a press once the run moves again, nor when in doubt
+                skip = repeat and self.hooks.held()
+            except Exception:  # noqa: BLE001 - a pause must not fail on a status read
+                skip = False
+            if skip:
                 return
             self.hooks.pause_now(f"viser:{client.client_id}", panel.authorized)
             client.add_notification("Paused", "Robot holding (acknowledged).", color="red", auto_close_seconds=5.0)

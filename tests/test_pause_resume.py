@@ -64,3 +64,27 @@ def test_viser_thread_pause_on_a_paused_run_does_not_fire_after_resume(tmp_path)
         assert c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH).status_code == 200
         time.sleep(0.5)
         assert not _pauses_after_last_resume(c)
+
+
+def test_panel_press_and_click_are_one_pause_but_a_new_press_after_resume_is_not_dropped():
+    from console.viewer import Viewer
+    from tests.test_console_safety import _Client, _Hooks
+
+    class Hooks(_Hooks):
+        is_held = False
+
+        def held(self):
+            return self.is_held
+
+    hooks, client = Hooks(), _Client()
+    v = Viewer(hooks)
+    v._on_connect(client)
+    button = client.gui.handles["PAUSE (robot holds)"]
+    button.holds[0](None)  # pointer down
+    hooks.is_held = True
+    button.clicks[0](None)  # its click on release
+    button.holds[0](None)  # a repeat while still held down
+    assert hooks.calls == [("pause", False)]
+    hooks.is_held = False  # resumed: the next press, however soon, pauses again
+    button.holds[0](None)
+    assert hooks.calls == [("pause", False), ("pause", False)]
