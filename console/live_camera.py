@@ -170,15 +170,16 @@ class LiveCamera:
 
     async def wait_newer(self, seq: int, timeout_s: float) -> int:
         """The newest seq once it differs from ``seq`` (or after ``timeout_s``)."""
-        if self.seq != seq:
-            return self.seq
-        if self._changed is None:  # the loop has not started: nothing will wake us
-            await asyncio.sleep(timeout_s)
-            return self.seq
-        try:
-            await asyncio.wait_for(self._changed.wait(), timeout_s)
-        except asyncio.TimeoutError:
-            pass
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while self.seq == seq and (left := deadline - loop.time()) > 0:
+            if self._changed is None:  # the loop has not started: nothing will wake us
+                await asyncio.sleep(left)
+                break
+            try:  # woken by the loop's publication (maybe of the seq we already have: look again)
+                await asyncio.wait_for(self._changed.wait(), left)
+            except asyncio.TimeoutError:
+                break
         return self.seq
 
     def encode(self, eye: Eye = "left", layers: frozenset[str] = frozenset(), quality: int = 80,

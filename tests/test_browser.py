@@ -213,7 +213,7 @@ def test_panel_pause_is_fast_and_resume_is_never_followed_by_a_pause(tmp_path):
             while httpx.get(f"{base}/api/status").json()["phase"] not in MOVING:
                 assert time.monotonic() < end, "resume did not move"
                 time.sleep(0.02)
-            time.sleep(1.0)  # a replayed or lingering pause would land here
+            time.sleep(0.5)  # a replayed or lingering pause lands at the first step after resume
             evs = _events(base)
             last_resume = max(e["seq"] for e in evs if e["kind"] == "resume")
             late = [e for e in evs if e["seq"] > last_resume and e["kind"] in ("pause", "console.pause_request")]
