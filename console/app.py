@@ -26,9 +26,11 @@ from fastapi import FastAPI
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
-from console import api
-from console.recording import RecordingFeed, record_loop
+from console import api, frames_api, progress
 from console.guard import SameOrigin, guard_viser
+from console.live_camera import LiveCamera
+from console.progress import ProgressTracker
+from console.recording import RecordingFeed, record_loop
 from console.session import RunPort, Session
 from console.store import EventStore
 
@@ -48,7 +50,7 @@ class RunBundle:
     view: Callable[[], Any] | None = None  # -> console.viewer.ViewFrame, called off the loop
     set_speed: Callable[[float], None] | None = None
     T_world_left: Any = None  # (4, 4): plan and needle estimates are in the left camera frame
-    camera: Any = None  # the run's frame source (core.control.ports.FrameSource): recorded, shown live
+    camera: Any = None  # the run's frame source (core.control.ports.FrameSource, thread-safe): live, recorded
     close: Callable[[], None] | None = None  # release the backends (after the last hold)
 
 
@@ -94,6 +96,10 @@ class _ViewerHooks:
     def pause_now(self, source: str, authenticated: bool) -> None:
         self.session.pause_from_thread(source, authenticated)
 
+    def held(self) -> bool:
+        """The run is paused, or a hold was requested and not yet reached."""
+        return bool(self.session.status()["paused"] or getattr(self.session.run, "pause_pending", None))
+
     def submit(self, cmd: Any) -> concurrent.futures.Future:
         return self.session.submit_threadsafe(cmd)
 
@@ -105,7 +111,7 @@ class _ViewerHooks:
         self._shown = (s["run_id"], int(s["last_seq"]))
         hold = "**HOLDING**" if s["paused"] else ("waiting for approval" if s["awaiting_approval"] else "")
         lines = [
-            f"**Suture {s['suture']} of {s['n_sutures']}** · phase `{s['phase']}` {hold}",
+            f"**Suture {s['suture']} of {s['n_sutures']}** · {progress.phase_name(s['phase'])} {hold}",
             f"Robot: {robot_text(s['robot'])}",
         ]
         n = s.get("needle")
@@ -208,6 +214,7 @@ def create_app(config: ConsoleConfig) -> FastAPI:
         app.state.session, app.state.token, app.state.config = session, config.token, config
         app.state.viser_port = None
         app.state.recording = None
+        app.state.live_camera = None
         viewer = None
         recorder = None
         tasks: list[asyncio.Task] = []
@@ -228,6 +235,12 @@ def create_app(config: ConsoleConfig) -> FastAPI:
                 asyncio.create_task(session.broadcast_status(), name="broadcast"),
                 asyncio.create_task(session.refresh(), name="refresh"),
             ]
+            app.state.progress = ProgressTracker()
+            tasks.append(asyncio.create_task(progress.watch(app.state.progress, bundle.run.status), name="progress"))
+            if bundle.camera is not None:
+                app.state.live_camera = LiveCamera(bundle.camera, bundle.run.status,
+                                                   lambda: getattr(bundle.run, "pause_pending", None))
+                tasks.append(asyncio.create_task(app.state.live_camera.run(), name="live-camera"))
             if viewer is not None and bundle.view is not None:
                 tasks.append(asyncio.create_task(_view_loop(viewer, bundle.view, config.view_hz), name="view"))
             if config.record_dir is not None and bundle.camera is not None:
@@ -277,6 +290,8 @@ def create_app(config: ConsoleConfig) -> FastAPI:
     )
     api.install(app)
     app.add_middleware(SameOrigin, hosts=(config.host, *config.allow_hosts))
+    app.include_router(frames_api.router)
+    app.include_router(progress.router)
 
     @app.get("/api/config", summary="where the 3D view is")
     async def ui_config() -> dict[str, Any]:

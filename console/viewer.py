@@ -9,17 +9,19 @@ clouds (FIELD-NOTES). Needle and insertion geometry use ``float32`` (viser's def
 viser has no authentication and any client can fire any callback, including those of
 disabled buttons. So the panel is built per client, every click is re-checked here against
 that client's role and then again by the session against the run's phase, and only **Pause**
-works for a client that has not typed the operator token into its panel. Pause does not go
-through the queue: it calls the session's thread-safe hold at once, then the client gets an
-acknowledgement notification. The browser's 50 ms panel throttle can drop a click that is
-followed quickly by another panel message, so the dashboard's Pause (REST, acknowledged) is
-the primary path; the panel says so.
+works for a client that has not typed the operator token into its panel (the token field is
+masked). Pause does not go through the queue: it calls the session's thread-safe hold at
+once, on the press (viser's hold message, sent on pointer down) with the click on release as
+a fallback, one hold per press; then the client gets an acknowledgement notification. The
+browser's 50 ms panel throttle can drop a message that is followed quickly by another panel
+message, so the dashboard's Pause (REST, acknowledged) is the primary path; the panel says so.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
@@ -43,6 +45,7 @@ _STITCH = (20, 120, 40)
 _GRIPPER = {"g1": (230, 120, 30), "g2": (60, 160, 230)}
 
 MAX_SUTURE_LABELS = 20  # the scenario allows at most 20 sutures
+PAUSE_COALESCE_S = 1.0  # a press, its click and its repeats are one pause request
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,7 @@ class ViewerHooks(Protocol):
 
     def check_token(self, token: str) -> bool: ...
     def pause_now(self, source: str, authenticated: bool) -> None: ...
+    def held(self) -> bool: ...
     def submit(self, cmd: Any) -> concurrent.futures.Future: ...
     def approval(self, operator: str, suture_hash: str, suture: int) -> Any: ...
     def open_presence(self) -> Any: ...
@@ -139,10 +143,20 @@ def _one_point() -> np.ndarray:
     return np.zeros((1, 3), dtype=np.float32)
 
 
+def _mask(gui: Any, text: Any) -> None:
+    """Show a text field's characters as discs (viser has no password field): a style rule
+    for the input labelled by the field, in an HTML element of the same panel."""
+    uuid = getattr(getattr(text, "_impl", None), "uuid", None)
+    if uuid and all(c.isalnum() or c == "-" for c in uuid):
+        gui.add_html(f'<style>div:has(> div label[for="{uuid}"]) input '
+                     "{-webkit-text-security: disc; text-security: disc;}</style>")
+
+
 @dataclass
 class _ClientPanel:
     presence: Any
     authorized: bool = False
+    last_pause: float = -1e9  # time.monotonic() of this client's last pause press
     handles: dict[str, Any] = field(default_factory=dict)
 
 
@@ -235,12 +249,13 @@ class Viewer:
         g = client.gui
         h = panel.handles
         h["status"] = g.add_markdown(self.hooks.status_text())
-        h["pause"] = g.add_button("PAUSE (robot holds)", color="red", icon=None, hint="anyone may pause")
+        h["pause"] = g.add_button("PAUSE (robot holds)", color="red", icon=None, hint="anyone may pause; holds on press")
         h["pause_note"] = g.add_markdown(
             "_Pause from the dashboard is acknowledged over REST; use it when in doubt._"
         )
         with g.add_folder("Operator"):
             h["token"] = g.add_text("Operator token", "", hint="shown by `stitch demo`")
+            _mask(g, h["token"])
             h["role"] = g.add_markdown("Role: **observer** (pause only)")
             h["approve"] = g.add_button("Approve plan", color="green")
             h["resume"] = g.add_button("Resume")
@@ -262,10 +277,26 @@ class Viewer:
                 panel.presence.revoke()  # presence follows the role
             h["role"].content = "Role: **operator**" if ok else "Role: **observer** (pause only; wrong token)"
 
-        @h["pause"].on_click
-        def _(_event: Any) -> None:
+        def pause(_event: Any) -> None:
+            # The press (pointer down) holds at once; the click that follows on release, or the
+            # hold message's repeats while the button stays down, are the same request: one
+            # hold per press. (A second request on an already paused run used to linger and
+            # pause again right after the next Resume.)
+            now = time.monotonic()
+            with self._lock:
+                repeat = now - panel.last_pause < PAUSE_COALESCE_S
+                panel.last_pause = now
+            try:  # never drops a press once the run moves again, nor when in doubt
+                skip = repeat and self.hooks.held()
+            except Exception:  # noqa: BLE001 - a pause must not fail on a status read
+                skip = False
+            if skip:
+                return
             self.hooks.pause_now(f"viser:{client.client_id}", panel.authorized)
             client.add_notification("Paused", "Robot holding (acknowledged).", color="red", auto_close_seconds=5.0)
+
+        h["pause"].on_hold(pause, callback_hz=2.0)
+        h["pause"].on_click(pause)
 
         def control(build: Callable[[str], m.Command]) -> Callable[[Any], None]:
             def on_click(_event: Any) -> None:

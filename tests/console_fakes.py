@@ -64,6 +64,11 @@ class FakeRun:
         """Each suture's own plan hash (what an approval names)."""
         return f"{suture:02x}" * 32
 
+    def hold(self) -> None:
+        """The arms hold (``Bimanual.hold``); the machine is not asked to pause."""
+        with self._lock:
+            self.held = True
+
     # thread-safe, immediate
     def request_pause(self, source: str) -> None:
         with self._lock:
@@ -144,4 +149,4 @@ class FakeRun:
 def fake_bundle(run: FakeRun):
     from console.app import RunBundle
 
-    return RunBundle(run=run, hold=lambda: run.request_pause("shutdown"), sim_time=lambda: run.t)
+    return RunBundle(run=run, hold=run.hold, sim_time=lambda: run.t)
