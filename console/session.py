@@ -722,16 +722,22 @@ class Session:
         """A JSON snapshot (cheap: built from the snapshot the owner keeps)."""
         s = self._live if self._live is not None else self._snapshot
         state = self._live_machine
-        phase = state.phase.value
+        # The arms hold as soon as a pause is requested; the machine reaches PAUSED at its
+        # next safe point (a motion's end, the next measurement). The robot is held now:
+        # the status says PAUSED now (``machine_phase`` is where the machine still is).
+        pending = getattr(self.run, "pause_pending", None) is not None and not state.terminal
+        held = state.phase is Phase.PAUSED or pending
+        phase = Phase.PAUSED.value if pending else state.phase.value
         allowed = [] if self.error or self.log_problem else list(m.allowed_names(state))
         if "pause" not in allowed:
             allowed.append("pause")  # the console holds at any time (not a machine command then)
         return {
             "run_id": self.run_id,
             "phase": phase,
+            "machine_phase": state.phase.value,
             "suture": state.suture,
             "n_sutures": state.n_sutures,
-            "paused": state.phase is Phase.PAUSED,
+            "paused": held,
             "awaiting_approval": state.phase is Phase.AWAITING_APPROVAL,
             "finished": state.terminal,
             "hold_reason": self.hold_reason or _get(s, "pause_source", "") or "",

@@ -20,6 +20,7 @@ Then it resumes and waits for the next random moment.
 from __future__ import annotations
 
 import argparse
+import json
 import contextlib
 import math
 import sys
@@ -267,7 +268,7 @@ def run(args: argparse.Namespace) -> int:
               f"{max(xs, default=math.nan):>10.2f}  ({len(xs)} pauses)")
     print(f"motion after hold: {result['motion_after_hold_m']:.3g} m, jaw "
           f"{result['jaw_motion_after_hold_rad']:.3g} rad over {result['pauses']} pauses (must be 0)")
-    if args.json_out:
-        write_json(args.json_out, result)
+    if args.json_out:  # no pauses of a kind: null, not NaN
+        write_json(args.json_out, json.loads(json.dumps(result).replace("NaN", "null")))
     ok = result["pauses"] > 0 and result["motion_after_hold_m"] == 0.0 and result["jaw_motion_after_hold_rad"] == 0.0
     return 0 if ok else 1
