@@ -56,6 +56,7 @@ from core.stereo import DisparityBackend, DisparityFactory, SgbmBackend, to_gray
 
 Box = tuple[int, int, int, int]  # (u0, v0, u1, v1) half-open pixels
 Image = NDArray[np.uint8]
+CropMask = tuple[NDArray[np.bool_], Box]  # a (v1 - v0, u1 - u0) mask and the box it fills
 
 COARSE_SCALE = 4
 _COARSE_SHARE, _FINE_SHARE = 0.2, 0.02  # smaller mask components (share of the largest) are noise
@@ -172,9 +173,9 @@ class Measurement:
     reason: str
     rois: NeedleRois | None
     timings_ms: dict[Stage, float] = field(default_factory=dict)
-    # Kept for the tip refinement of the last pair: full-resolution needle masks in the ROIs.
-    left_mask: NDArray[np.bool_] | None = None
-    right_mask: NDArray[np.bool_] | None = None
+    # Kept for the tip refinement of the last pair: each image's needle mask and its box.
+    left_mask: CropMask | None = None
+    right_mask: CropMask | None = None
 
 
 @dataclass(frozen=True)
@@ -345,20 +346,24 @@ def near_pieces(mask: NDArray[np.bool_], anchor: NDArray[np.bool_], reach_px: fl
 # ----------------------------------------------------------------------------- step 3
 def disparity_search(left_mask: NDArray, left_box: Box, right_mask: NDArray, right_box: Box) -> tuple[int, int] | None:
     """(min_disparity, num_disparities) that the two needle masks allow, row by row."""
-    lo, hi = [], []
-    rows_l = {v + left_box[1]: np.flatnonzero(r) + left_box[0] for v, r in enumerate(left_mask) if r.any()}
-    for v, r in enumerate(right_mask):
-        vv = v + right_box[1]
-        if vv not in rows_l or not r.any():
-            continue
-        ul, ur = rows_l[vv], np.flatnonzero(r) + right_box[0]
-        lo.append(min(ul.min() - ur.min(), ul.max() - ur.max()))
-        hi.append(max(ul.min() - ur.min(), ul.max() - ur.max()))
-    if len(lo) < 3:
+    vl, l0, l1 = _row_extents(left_mask, left_box)
+    vr, r0, r1 = _row_extents(right_mask, right_box)
+    _, il, ir = np.intersect1d(vl, vr, assume_unique=True, return_indices=True)
+    if len(il) < 3:
         return None
-    d_lo = max(int(np.floor(np.percentile(lo, 2))) - 12, 0)
-    d_hi = int(np.ceil(np.percentile(hi, 98))) + 12
+    a, b = l0[il] - r0[ir], l1[il] - r1[ir]
+    d_lo = max(int(np.floor(np.percentile(np.minimum(a, b), 2))) - 12, 0)
+    d_hi = int(np.ceil(np.percentile(np.maximum(a, b), 98))) + 12
     return d_lo, max(16, int(np.ceil((d_hi - d_lo) / 16.0)) * 16)
+
+
+def _row_extents(mask: NDArray, box: Box) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
+    """Image rows holding mask pixels, and each row's first and last mask column (image px)."""
+    m = np.asarray(mask, dtype=bool)
+    rows = np.flatnonzero(m.any(axis=1))
+    first = m[rows].argmax(axis=1)
+    last = m.shape[1] - 1 - m[rows, ::-1].argmax(axis=1)
+    return rows + box[1], first + box[0], last + box[0]
 
 
 def _fill_into(window: Image, origin: tuple[int, int], mask: NDArray[np.bool_], box: Box) -> None:
@@ -474,9 +479,8 @@ def measure_needle(
             reach = _PIECE_REACH * cfg.radius_m * d / rig.baseline_m + _PIECE_SLACK_PX
             lmask, rmask = near_pieces(lmask, anchor_l, reach), near_pieces(rmask, anchor_r, reach)
     shape = left.shape[:2]
-    lfull, rfull = _paste(lmask, rois.left, shape), _paste(rmask, rois.right, shape)
-    next_rois = NeedleRois(bounding_box(lfull, cfg.roi_margin_px, shape),
-                           bounding_box(rfull, cfg.roi_margin_px, shape))
+    next_rois = NeedleRois(_box_in_image(lmask, rois.left, cfg.roi_margin_px, shape),
+                           _box_in_image(rmask, rois.right, cfg.roi_margin_px, shape))
     search = disparity_search(lmask, rois.left, rmask, rois.right)
     if search is None:
         return Measurement(None, "the needle masks of the two images do not overlap", next_rois, sw.ms)
@@ -524,7 +528,17 @@ def measure_needle(
     circle = label_tip_and_swage(fit, lthread, K, _THREAD_RADIUS_M * K.fx / z, origin, far,
                                  lgripper, seen)
     sw.lap("endpoints")
-    return Measurement(circle, "", next_rois, sw.ms, lfull, rfull)
+    return Measurement(circle, "", next_rois, sw.ms, (lmask, rois.left), (rmask, rois.right))
+
+
+def _box_in_image(mask: NDArray[np.bool_], box: Box, margin: int, shape: tuple[int, int]) -> Box | None:
+    """:func:`bounding_box` (in the image) of a mask that fills ``box``, found on the box."""
+    b = bounding_box(mask, 0, mask.shape)
+    if b is None:
+        return None
+    h, w = shape
+    return (max(b[0] + box[0] - margin, 0), max(b[1] + box[1] - margin, 0),
+            min(b[2] + box[0] + margin, w), min(b[3] + box[1] + margin, h))
 
 
 def _paste(mask: NDArray[np.bool_], box: Box, shape: tuple[int, int]) -> NDArray[np.bool_]:
@@ -574,7 +588,9 @@ def refine_pose_tip(
     search = (max(d_lo, 0), max(16, int(np.ceil((d_hi - d_lo) / 16.0)) * 16))
     full = (0, 0, K.width, K.height)
     backend = search_backend(backend_factory or needle_sgbm_factory(cfg.tip_sgbm_block), rig, search)
-    crop = roi_disparity(left, right, win, search, backend, ((m.left_mask, full), (m.right_mask, full)),
+    shape = (K.height, K.width)
+    fill = ((_paste(*m.left_mask, shape), full), (_paste(*m.right_mask, shape), full))
+    crop = roi_disparity(left, right, win, search, backend, fill,
                          cfg.tip_sgbm_block)
     tip = refine_tip(crop, win[:2], K, pose.center, pose.normal, pose.radius_m, pose.tip)
     if tip is None:
