@@ -34,7 +34,7 @@ import dataclasses
 from collections import Counter
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Callable, Literal, Protocol, Sequence
+from typing import Any, Callable, Iterable, Literal, Protocol, Sequence
 
 import cv2
 import numpy as np
@@ -87,6 +87,9 @@ class NeedleMasks(Protocol):
 
 Segmenter = Callable[[Image], NeedleMasks]
 Clock = Callable[[], float]
+# Applies a function to each item, like the builtin ``map`` (a thread pool's ``map`` runs
+# them side by side; OpenCV and torch release the GIL).
+Mapper = Callable[[Callable[[Any], Any], Iterable[Any]], Iterable[Any]]
 # The timed stages of a measurement and of an estimate (the keys of ``timings_ms``).
 Stage = Literal["locate", "segment", "stereo", "skeleton", "circle_fit", "stereo_refine", "endpoints",
                 "measurements", "ekf", "tip_refinement"]
@@ -450,10 +453,12 @@ def measure_needle(
     rois: NeedleRois | None = None,
     clock: Clock | None = None,
     backend_factory: DisparityFactory | None = None,
+    mapper: Mapper = map,
 ) -> Measurement:
     """One measurement: stereo pair in, labelled circle (or the reason for none) out.
 
-    ``backend_factory`` builds the disparity backend (default :func:`needle_sgbm_factory`).
+    ``backend_factory`` builds the disparity backend (default :func:`needle_sgbm_factory`);
+    ``mapper`` (like ``map``) segments the two images, side by side if it runs in parallel.
     """
     K = rig.intrinsics
     for name, img in (("left", left), ("right", right)):
@@ -465,8 +470,9 @@ def measure_needle(
         sw.lap("locate")
         if rois is None:
             return Measurement(None, "no needle in view", None, sw.ms)
-    box_l, (lmask, lthread, lgripper) = segment_whole_needle(left, rois.left, segmenter, cfg)
-    box_r, (rmask, _, _) = segment_whole_needle(right, rois.right, segmenter, cfg)
+    (box_l, (lmask, lthread, lgripper)), (box_r, (rmask, _, _)) = mapper(
+        lambda image_box: segment_whole_needle(*image_box, segmenter, cfg), ((left, rois.left), (right, rois.right))
+    )
     rois = NeedleRois(box_l, box_r)
     sw.lap("segment")
     if not lmask.any() or not rmask.any():
@@ -608,6 +614,103 @@ def refine_pose_tip(
     return dataclasses.replace(pose, tip=fused, covariance=0.5 * (P + P.T)), True
 
 
+class EstimateCancelled(Exception):
+    """An estimate stopped before its next measurement because ``cancelled()`` said so."""
+
+
+class NeedleEstimator:
+    """One estimate fed a stereo pair at a time, so each measurement runs as its frame arrives.
+
+    ``add`` measures a pair (the regions of interest carried over from the last measurement
+    that found the needle), ``finish`` runs the EKF and the tip refinement: fed at camera rate,
+    the estimate is ready about one measurement after the last frame. :func:`estimate_needle`
+    is the same on a list of pairs. ``mapper`` (like the builtin ``map``, e.g. a thread pool's
+    ``map`` given by the caller) segments the two images of a pair side by side; core starts
+    no threads itself.
+    """
+
+    def __init__(
+        self,
+        rig: StereoRig,
+        segmenter: Segmenter,
+        cfg: PipelineConfig,
+        rng: np.random.Generator,
+        clock: Clock | None = None,
+        backend_factory: DisparityFactory | None = None,
+        mapper: Mapper = map,
+    ) -> None:
+        self.rig, self.segmenter, self.cfg, self.rng = rig, segmenter, cfg, rng
+        self.clock, self.backend_factory, self.mapper = clock, backend_factory, mapper
+        self.measurements: list[Measurement] = []
+        self._rois: NeedleRois | None = None
+        self._last_good: tuple[Image, Image, Measurement] | None = None
+        self._measuring_ms = 0.0
+
+    @property
+    def remaining(self) -> int:
+        """Pairs still to add before :meth:`finish`."""
+        return self.cfg.n_measurements - len(self.measurements)
+
+    def add(self, left: Image, right: Image) -> Measurement:
+        """Measure the next pair; raises ValueError once every pair is in."""
+        if self.remaining <= 0:
+            raise ValueError(f"configuration {self.cfg.name} takes {self.cfg.n_measurements} stereo pairs")
+        sw = _Stopwatch(self.clock)
+        m = measure_needle(left, right, self.rig, self.segmenter, self.cfg, self.rng, self._rois, self.clock,
+                           self.backend_factory, self.mapper)
+        sw.lap("measurements")
+        self._measuring_ms += sw.ms.get("measurements", 0.0)
+        self.measurements.append(m)
+        self._rois = m.rois if m.circle is not None else None
+        if m.circle is not None:
+            self._last_good = (left, right, m)
+        return m
+
+    def finish(self) -> Estimate:
+        """The estimate from the pairs added (all of them: raises ValueError if any is missing).
+
+        Never returns a NaN pose: no usable measurement gives :class:`NeedleNotFound` with the
+        commonest reason; all EKF updates gated out gives the initial average, marked weak.
+        """
+        cfg, need = self.cfg, self.cfg.n_measurements
+        if self.remaining > 0:
+            raise ValueError(f"configuration {cfg.name} needs {need} stereo pairs, got {len(self.measurements)}")
+        measurements = self.measurements
+        sw = _Stopwatch(self.clock)
+        if self.clock is not None:
+            sw.ms["measurements"] = self._measuring_ms
+        good = [m for m in measurements if m.circle is not None]
+        if not good:
+            reason = Counter(m.reason for m in measurements).most_common(1)[0][0]
+            return Estimate(NeedleNotFound(reason, need), tuple(measurements), sw.ms)
+        if not cfg.ekf:
+            pose = single_measurement_pose(good[0].circle)
+        else:
+            Z = np.stack([m.circle.state for m in good])
+            ev = np.array([m.circle.swage_evidence for m in good])
+            est = ekf_needle_estimate(Z, ev, cfg.ekf_config)
+            sw.lap("ekf")
+            attempted = min(len(Z), cfg.n_init) + est.n_updates + est.n_gated_out
+            used = est.n_init_used + est.n_updates
+            confidence = (used / max(attempted, 1)) * max(est.tip_agreement, 0.0)
+            notes = []
+            if est.n_updates == 0 and est.n_gated_out > 0:
+                notes.append("every update measurement was gated out; the initial average is used")
+            if len(good) < need:
+                notes.append(f"{need - len(good)} of {need} measurements found no needle")
+            if est.tip_agreement < 0.3:
+                notes.append("the thread did not clearly mark the swage end")
+            quality = Quality.WEAK if notes or est.n_updates == 0 else Quality.GOOD
+            pose = _pose_from_state(est.x, est.P, used, confidence, quality, "; ".join(notes))
+        if cfg.refine_tip and self._last_good is not None:
+            pose, refined = refine_pose_tip(pose, *self._last_good, self.rig, cfg, self.backend_factory)
+            sw.lap("tip_refinement")
+            if not refined:
+                note = "; ".join(filter(None, [pose.note, "tip refinement found no tip; EKF tip kept"]))
+                pose = dataclasses.replace(pose, note=note)
+        return Estimate(pose, tuple(measurements), sw.ms)
+
+
 def estimate_needle(
     frames: Sequence[tuple[Image, Image]],
     rig: StereoRig,
@@ -616,12 +719,16 @@ def estimate_needle(
     rng: np.random.Generator,
     clock: Clock | None = None,
     backend_factory: DisparityFactory | None = None,
+    cancelled: Callable[[], bool] | None = None,
+    mapper: Mapper = map,
 ) -> Estimate:
     """A full estimate from stereo pairs of a stationary needle (``cfg.n_measurements`` used).
 
     ``backend_factory`` builds every disparity backend of the estimate (the measurements'
     and the tip refinement's); by default SGBM tuned for needle crops
-    (:func:`needle_sgbm_factory`).
+    (:func:`needle_sgbm_factory`). ``cancelled`` is asked before each measurement; when it
+    returns True the estimate stops with :class:`EstimateCancelled` (a pause need not wait
+    for the whole estimate). ``mapper``: see :class:`NeedleEstimator`.
 
     Never returns a NaN pose: no usable measurement gives :class:`NeedleNotFound` with the
     commonest reason; all EKF updates gated out gives the initial average, marked weak.
@@ -629,42 +736,9 @@ def estimate_needle(
     need = cfg.n_measurements
     if len(frames) < need:
         raise ValueError(f"configuration {cfg.name} needs {need} stereo pairs, got {len(frames)}")
-    sw = _Stopwatch(clock)
-    measurements: list[Measurement] = []
-    rois = None
-    for left, right in frames[:need]:
-        m = measure_needle(left, right, rig, segmenter, cfg, rng, rois, clock, backend_factory)
-        measurements.append(m)
-        rois = m.rois if m.circle is not None else None
-    sw.lap("measurements")
-    good = [(i, m) for i, m in enumerate(measurements) if m.circle is not None]
-    if not good:
-        reason = Counter(m.reason for m in measurements).most_common(1)[0][0]
-        return Estimate(NeedleNotFound(reason, need), tuple(measurements), sw.ms)
-    if not cfg.ekf:
-        pose = single_measurement_pose(good[0][1].circle)
-    else:
-        Z = np.stack([m.circle.state for _, m in good])
-        ev = np.array([m.circle.swage_evidence for _, m in good])
-        est = ekf_needle_estimate(Z, ev, cfg.ekf_config)
-        sw.lap("ekf")
-        attempted = min(len(Z), cfg.n_init) + est.n_updates + est.n_gated_out
-        used = est.n_init_used + est.n_updates
-        confidence = (used / max(attempted, 1)) * max(est.tip_agreement, 0.0)
-        notes = []
-        if est.n_updates == 0 and est.n_gated_out > 0:
-            notes.append("every update measurement was gated out; the initial average is used")
-        if len(good) < need:
-            notes.append(f"{need - len(good)} of {need} measurements found no needle")
-        if est.tip_agreement < 0.3:
-            notes.append("the thread did not clearly mark the swage end")
-        quality = Quality.WEAK if notes or est.n_updates == 0 else Quality.GOOD
-        pose = _pose_from_state(est.x, est.P, used, confidence, quality, "; ".join(notes))
-    if cfg.refine_tip:
-        last = good[-1][0]
-        pose, refined = refine_pose_tip(pose, *frames[last], measurements[last], rig, cfg, backend_factory)
-        sw.lap("tip_refinement")
-        if not refined:
-            note = "; ".join(filter(None, [pose.note, "tip refinement found no tip; EKF tip kept"]))
-            pose = dataclasses.replace(pose, note=note)
-    return Estimate(pose, tuple(measurements), sw.ms)
+    est = NeedleEstimator(rig, segmenter, cfg, rng, clock, backend_factory, mapper)
+    for k, (left, right) in enumerate(frames[:need]):
+        if cancelled is not None and cancelled():
+            raise EstimateCancelled(f"needle estimate cancelled after {k} of {need} measurements")
+        est.add(left, right)
+    return est.finish()
