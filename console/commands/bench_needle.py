@@ -6,6 +6,11 @@ away), renders it once and draws 10 noisy stereo pairs of the stationary needle.
 needle is more than half hidden by an instrument in either image is drawn again. Every
 configuration estimates the needle from those pairs with the shipped U-Net. Success is
 defined in 3D: both endpoints within 2 mm and the normal within 5 degrees of the truth.
+
+Timing: ``estimate_s`` is the whole estimate with every pair at hand (10 measurements, EKF,
+tip refinement); ``latency_after_last_frame_s`` feeds the same pairs at ``--camera-fps``,
+measuring each as it arrives, and times the estimate from the last pair's arrival; per-stage
+medians in ``stage_ms_median``.
 """
 
 from __future__ import annotations
@@ -46,6 +51,12 @@ def register(add) -> None:
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: on a shared 2-core machine two threads "
                         "spin against the other processes and run ~10x slower)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="threads that segment a pair's two images side by side (default 2: "
+                        "both cores; 1: one after the other)")
+    p.add_argument("--camera-fps", type=float, default=33.0,
+                   help="also feed each scene's pairs at this frame rate, measuring as they arrive, "
+                        "and report the latency from the last frame to the estimate (0: skip)")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     p.set_defaults(func=run)
 
@@ -65,7 +76,9 @@ def _bin_of(value: float, edges: tuple[float, ...]) -> str:
 def run(args: argparse.Namespace) -> int:
     from console.files import load_scenario, write_json
     from core.geometry import angle_between
-    from core.needle.pipeline import CONFIGS, estimate_needle, pipeline_config
+    from concurrent.futures import ThreadPoolExecutor
+
+    from core.needle.pipeline import CONFIGS, NeedleEstimator, estimate_needle, pipeline_config
     from core.scenario import Scenario
     from core.sim.needle_poses import (
         POSE_KINDS,
@@ -83,10 +96,16 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--configs: unknown {', '.join(unknown) or '(none)'}; known: {', '.join(CONFIGS)}")
     if args.scenarios < 1:
         raise UserError("--scenarios must be at least 1")
+    if args.workers < 1:
+        raise UserError("--workers must be at least 1")
+    if not (args.camera_fps >= 0 and np.isfinite(args.camera_fps)):
+        raise UserError("--camera-fps must be 0 (off) or a positive frame rate")
     fixed: Scenario | None = None if args.scenario is None else load_scenario(args.scenario)
     segmenter = _load_segmenter(args.weights, args.threads)
     from tqdm import tqdm
 
+    pool = ThreadPoolExecutor(args.workers) if args.workers > 1 else None
+    mapper = pool.map if pool is not None else map
     rng = np.random.default_rng(args.seed)
     n_frames = max(pipeline_config(c).n_measurements for c in names)
     rows: dict[str, list[dict]] = {c: [] for c in names}
@@ -113,8 +132,14 @@ def run(args: argparse.Namespace) -> int:
             cfg = pipeline_config(name, radius_m=sc.needle.radius_m)
             t0 = time.perf_counter()
             est = estimate_needle(frames, rig, segmenter, cfg, np.random.default_rng(args.seed + i),
-                                  clock=time.perf_counter)
-            row = {"kind": kind, "estimate_s": time.perf_counter() - t0, **values,
+                                  clock=time.perf_counter, mapper=mapper)
+            estimate_s = time.perf_counter() - t0
+            latency_s = np.nan
+            if args.camera_fps > 0:
+                paced = NeedleEstimator(rig, segmenter, cfg, np.random.default_rng(args.seed + i),
+                                        mapper=mapper)
+                latency_s = _camera_paced_latency(paced, frames, args.camera_fps)
+            row = {"kind": kind, "estimate_s": estimate_s, "latency_s": latency_s, **values,
                    "measurements_ms": [sum(m.timings_ms.values()) for m in est.measurements],
                    "stages_ms": [m.timings_ms for m in est.measurements], "timings_ms": est.timings_ms}
             pose = est.result
@@ -137,11 +162,27 @@ def run(args: argparse.Namespace) -> int:
               "min_visible_share": MIN_VISIBLE_SHARE,
               "poses_redrawn_as_hidden": redrawn,
               "configs": {name: _summary(r) for name, r in rows.items()}}
+    if pool is not None:
+        pool.shutdown()
     _print_table(report)
     if args.json:
         write_json(args.json, report)
         print(f"wrote {args.json}")
     return 0
+
+
+def _camera_paced_latency(estimator, frames: list, fps: float) -> float:
+    """Seconds from the arrival of the last pair to the estimate, pairs arriving at ``fps``
+    and each measured as it arrives (a camera feeding the estimator)."""
+    n = estimator.remaining
+    t0 = time.perf_counter()
+    for k, (left, right) in enumerate(frames[:n]):
+        wait = t0 + k / fps - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        estimator.add(left, right)
+    estimator.finish()
+    return time.perf_counter() - (t0 + (n - 1) / fps)
 
 
 def _load_segmenter(path: Path | None, threads: int):
@@ -175,6 +216,7 @@ def _summary(rows: list[dict]) -> dict:
         "normal_error_deg": _stats([r["normal"] for r in rows]),
         "measurement_ms": {**_stats(meas), "first_with_locate_median": _stats(first)["median"]},
         "estimate_s": _stats([r["estimate_s"] for r in rows]),
+        "latency_after_last_frame_s": _stats([r["latency_s"] for r in rows]),
         "stage_ms_median": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
         "by_pose": {},
         "by_range": {},
@@ -213,13 +255,14 @@ def _print_table(report: dict) -> None:
     print(f"({report['poses_redrawn_as_hidden']} poses drawn again: an instrument hid over "
           f"{100 * (1 - report['min_visible_share']):.0f} % of the needle in an image)")
     head = (f"{'config':9s} {'success':>8s} {'tip mm med/p95':>15s} {'centre mm':>10s} "
-            f"{'normal deg':>11s} {'meas ms':>8s} {'estimate s':>11s}")
+            f"{'normal deg':>11s} {'meas ms':>8s} {'first ms':>9s} {'estimate s':>11s} {'latency s':>10s}")
     print(head)
     for name, s in report["configs"].items():
         print(f"{name:9s} {100 * s['success_rate']:7.1f}% {f(s['tip_error_mm']['median']):>7s}/"
               f"{f(s['tip_error_mm']['p95']):<7s} {f(s['center_error_mm']['median']):>10s} "
               f"{f(s['normal_error_deg']['median']):>11s} {f(s['measurement_ms']['median']):>8s} "
-              f"{f(s['estimate_s']['median']):>11s}")
+              f"{f(s['measurement_ms']['first_with_locate_median']):>9s} {f(s['estimate_s']['median']):>11s} "
+              f"{f(s['latency_after_last_frame_s']['median']):>10s}")
     for name, s in report["configs"].items():
         stages = ", ".join(f"{k} {v:.1f}" for k, v in s["stage_ms_median"].items())
         print(f"  {name} stage medians (ms): {stages}")
