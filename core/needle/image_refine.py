@@ -154,39 +154,43 @@ def stereo_skeleton_refine(
     c0, n0 = c, n
     uv_l, uv_r = _subsample(uv_left, _MAX_PIXELS), _subsample(uv_right, _MAX_PIXELS)
     uv = np.vstack([uv_l, uv_r])
+    uv_u, uv_v = uv[:, 0], uv[:, 1]
     offset = np.zeros((len(uv), 3))
     offset[len(uv_l):, 0] = baseline_m
     t_dense = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
+    cos_dense, sin_dense = np.cos(t_dense)[:, None], np.sin(t_dense)[:, None]
+    shift = np.array([baseline_m, 0.0, 0.0])
     h = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
+    probes = np.vstack([np.zeros(5), np.diag(h)])
     for _ in range(iterations):
         e1, e2 = plane_basis(n)
-        P = circle_at(c, n, radius, t_dense)
+        P = c + radius * (cos_dense * e1 + sin_dense * e2)  # circle_at(c, n, radius, t_dense)
         if np.any(P[:, 2] <= 0.0):
             break  # stepped behind the camera (projection NaN): diverged, checked below
         t = np.concatenate([
             t_dense[cKDTree(K.project(P)).query(uv_l)[1]],
-            t_dense[cKDTree(K.project(P - [baseline_m, 0.0, 0.0])).query(uv_r)[1]],
+            t_dense[cKDTree(K.project(P - shift)).query(uv_r)[1]],
         ])
         cos_t, sin_t = np.cos(t)[None, :, None], np.sin(t)[None, :, None]
 
         def residuals(deltas: Array) -> Array:
             """(D, M) point-to-tangent residuals, px, for D parameter changes (D, 5)."""
             nn = n + deltas[:, 3:4] * e1 + deltas[:, 4:5] * e2
-            nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+            nn /= np.sqrt(np.add.reduce(nn * nn, axis=1, keepdims=True))
             a1 = e1 - (nn @ e1)[:, None] * nn
-            a1 /= np.linalg.norm(a1, axis=1, keepdims=True)
-            a2 = np.cross(nn, a1)
+            a1 /= np.sqrt(np.add.reduce(a1 * a1, axis=1, keepdims=True))
+            a2 = _cross_rows(nn, a1)
             X = (c + deltas[:, :3])[:, None, :] + radius * (cos_t * a1[:, None] + sin_t * a2[:, None]) - offset
             T = -sin_t * a1[:, None] + cos_t * a2[:, None]
-            Z = X[..., 2]
-            u = K.fx * X[..., 0] / Z + K.cx
-            v = K.fy * X[..., 1] / Z + K.cy
-            du = K.fx * (T[..., 0] * Z - X[..., 0] * T[..., 2])
-            dv = K.fy * (T[..., 1] * Z - X[..., 1] * T[..., 2])
+            X0, X1, Z = X[..., 0], X[..., 1], X[..., 2]
+            u = K.fx * X0 / Z + K.cx
+            v = K.fy * X1 / Z + K.cy
+            du = K.fx * (T[..., 0] * Z - X0 * T[..., 2])
+            dv = K.fy * (T[..., 1] * Z - X1 * T[..., 2])
             norm = np.maximum(np.hypot(du, dv), 1e-18)
-            return ((uv[:, 0] - u) * -dv + (uv[:, 1] - v) * du) / norm
+            return ((uv_u - u) * -dv + (uv_v - v) * du) / norm
 
-        R = residuals(np.vstack([np.zeros(5), np.diag(h)]))
+        R = residuals(probes)
         r0 = R[0]
         scale = max(1.4826 * np.median(np.abs(r0)), 0.3)
         a = np.abs(r0) / (_HUBER_K * scale)
@@ -333,6 +337,12 @@ def _subsample(uv: Array, k: int) -> Array:
     if len(uv) <= k:
         return uv
     return uv[np.linspace(0, len(uv) - 1, k).astype(int)]
+
+
+def _cross_rows(a: Array, b: Array) -> Array:
+    """Row-wise cross products of two (D, 3) arrays (np.cross's formula, without its overhead)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
 def _huber_cost(r: Array, scale: float) -> float:
