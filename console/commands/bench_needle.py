@@ -130,16 +130,17 @@ def run(args: argparse.Namespace) -> int:
                   "specularity": sc.needle.specularity}
         for name in names:
             cfg = pipeline_config(name, radius_m=sc.needle.radius_m)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             est = estimate_needle(frames, rig, segmenter, cfg, np.random.default_rng(args.seed + i),
                                   clock=time.perf_counter, mapper=mapper)
-            estimate_s = time.perf_counter() - t0
+            estimate_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
             latency_s = np.nan
             if args.camera_fps > 0:
                 paced = NeedleEstimator(rig, segmenter, cfg, np.random.default_rng(args.seed + i),
                                         mapper=mapper)
                 latency_s = _camera_paced_latency(paced, frames, args.camera_fps)
-            row = {"kind": kind, "estimate_s": estimate_s, "latency_s": latency_s, **values,
+            row = {"kind": kind, "estimate_s": estimate_s, "estimate_cpu_s": cpu_s, "latency_s": latency_s,
+                   **values,
                    "measurements_ms": [sum(m.timings_ms.values()) for m in est.measurements],
                    "stages_ms": [m.timings_ms for m in est.measurements], "timings_ms": est.timings_ms}
             pose = est.result
@@ -217,6 +218,9 @@ def _summary(rows: list[dict]) -> dict:
         "measurement_ms": {**_stats(meas), "first_with_locate_median": _stats(first)["median"]},
         "estimate_s": _stats([r["estimate_s"] for r in rows]),
         "latency_after_last_frame_s": _stats([r["latency_s"] for r in rows]),
+        # CPU seconds of this process (all its threads) per estimate: less sensitive than the
+        # wall time to other processes sharing the machine
+        "estimate_cpu_s": _stats([r["estimate_cpu_s"] for r in rows]),
         "stage_ms_median": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
         "by_pose": {},
         "by_range": {},
@@ -255,14 +259,15 @@ def _print_table(report: dict) -> None:
     print(f"({report['poses_redrawn_as_hidden']} poses drawn again: an instrument hid over "
           f"{100 * (1 - report['min_visible_share']):.0f} % of the needle in an image)")
     head = (f"{'config':9s} {'success':>8s} {'tip mm med/p95':>15s} {'centre mm':>10s} "
-            f"{'normal deg':>11s} {'meas ms':>8s} {'first ms':>9s} {'estimate s':>11s} {'latency s':>10s}")
+            f"{'normal deg':>11s} {'meas ms':>8s} {'first ms':>9s} {'estimate s':>11s} {'latency s':>10s} "
+            f"{'cpu s':>6s}")
     print(head)
     for name, s in report["configs"].items():
         print(f"{name:9s} {100 * s['success_rate']:7.1f}% {f(s['tip_error_mm']['median']):>7s}/"
               f"{f(s['tip_error_mm']['p95']):<7s} {f(s['center_error_mm']['median']):>10s} "
               f"{f(s['normal_error_deg']['median']):>11s} {f(s['measurement_ms']['median']):>8s} "
               f"{f(s['measurement_ms']['first_with_locate_median']):>9s} {f(s['estimate_s']['median']):>11s} "
-              f"{f(s['latency_after_last_frame_s']['median']):>10s}")
+              f"{f(s['latency_after_last_frame_s']['median']):>10s} {f(s['estimate_cpu_s']['median']):>6s}")
     for name, s in report["configs"].items():
         stages = ", ".join(f"{k} {v:.1f}" for k, v in s["stage_ms_median"].items())
         print(f"  {name} stage medians (ms): {stages}")
