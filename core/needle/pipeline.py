@@ -453,6 +453,65 @@ def needle_points(
 
 
 # ----------------------------------------------------------------------------- one measurement
+@dataclass(frozen=True)
+class SegmentedPair:
+    """A measurement's first step on one pair: the needle in both images, or why not.
+
+    ``rois`` are the boxes the masks fill (``left``: needle, thread and gripper masks;
+    ``right_needle``), ``next_rois`` the needle's own boxes for the next measurement.
+    """
+
+    reason: str
+    timings_ms: dict[Stage, float]
+    rois: NeedleRois | None = None
+    next_rois: NeedleRois | None = None
+    left: tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]] | None = None
+    right_needle: NDArray[np.bool_] | None = None
+
+
+def segment_pair(
+    left: Image,
+    right: Image,
+    rig: StereoRig,
+    segmenter: Segmenter,
+    cfg: PipelineConfig,
+    rois: NeedleRois | None = None,
+    clock: Clock | None = None,
+    mapper: Mapper = map,
+) -> SegmentedPair:
+    """Step 1 of :func:`measure_needle`: locate (without ``rois``) and segment the needle in
+    both images (side by side if ``mapper`` runs in parallel), stray pieces dropped."""
+    K = rig.intrinsics
+    for name, img in (("left", left), ("right", right)):
+        if img.shape != (K.height, K.width, 3) or img.dtype != np.uint8:
+            raise ValueError(f"{name} image must be ({K.height}, {K.width}, 3) uint8, got {img.shape} {img.dtype}")
+    sw = _Stopwatch(clock)
+    if rois is None:
+        rois = locate_needle(left, right, segmenter, cfg, rig.baseline_m)
+        sw.lap("locate")
+        if rois is None:
+            return SegmentedPair("no needle in view", sw.ms)
+    (box_l, (lmask, lthread, lgripper)), (box_r, (rmask, _, _)) = mapper(
+        lambda image_box: segment_whole_needle(*image_box, segmenter, cfg), ((left, rois.left), (right, rois.right))
+    )
+    rois = NeedleRois(box_l, box_r)
+    if not lmask.any() or not rmask.any():
+        sw.lap("segment")
+        return SegmentedPair("the segmentation found no needle", sw.ms)
+    if cfg.radius_m is not None:
+        anchor_l, anchor_r = largest_component(lmask), largest_component(rmask)
+        # the disparity of the largest pieces; the needle's diameter in pixels is 2 r d / b
+        d = (np.nonzero(anchor_l)[1].mean() + rois.left[0]) - (np.nonzero(anchor_r)[1].mean() + rois.right[0])
+        if d > 0:
+            reach = _PIECE_REACH * cfg.radius_m * d / rig.baseline_m + _PIECE_SLACK_PX
+            lmask, rmask = near_pieces(lmask, anchor_l, reach), near_pieces(rmask, anchor_r, reach)
+    shape = left.shape[:2]
+    next_rois = NeedleRois(_box_in_image(lmask, rois.left, cfg.roi_margin_px, shape),
+                           _box_in_image(rmask, rois.right, cfg.roi_margin_px, shape))
+    sw.lap("segment")
+    return SegmentedPair("", sw.ms, rois, next_rois, (lmask, lthread, lgripper), rmask)
+
+
 def measure_needle(
     left: Image,
     right: Image,
@@ -464,39 +523,23 @@ def measure_needle(
     clock: Clock | None = None,
     backend_factory: DisparityFactory | None = None,
     mapper: Mapper = map,
+    segmented: SegmentedPair | None = None,
 ) -> Measurement:
     """One measurement: stereo pair in, labelled circle (or the reason for none) out.
 
     ``backend_factory`` builds the disparity backend (default :func:`needle_sgbm_factory`);
     ``mapper`` (like ``map``) segments the two images, side by side if it runs in parallel.
+    ``segmented``: this pair's :func:`segment_pair` with these ``rois``, if already done.
     """
     K = rig.intrinsics
-    for name, img in (("left", left), ("right", right)):
-        if img.shape != (K.height, K.width, 3) or img.dtype != np.uint8:
-            raise ValueError(f"{name} image must be ({K.height}, {K.width}, 3) uint8, got {img.shape} {img.dtype}")
+    if segmented is None:
+        segmented = segment_pair(left, right, rig, segmenter, cfg, rois, clock, mapper)
+    if segmented.reason:
+        return Measurement(None, segmented.reason, segmented.next_rois, dict(segmented.timings_ms))
     sw = _Stopwatch(clock)
-    if rois is None:
-        rois = locate_needle(left, right, segmenter, cfg, rig.baseline_m)
-        sw.lap("locate")
-        if rois is None:
-            return Measurement(None, "no needle in view", None, sw.ms)
-    (box_l, (lmask, lthread, lgripper)), (box_r, (rmask, _, _)) = mapper(
-        lambda image_box: segment_whole_needle(*image_box, segmenter, cfg), ((left, rois.left), (right, rois.right))
-    )
-    rois = NeedleRois(box_l, box_r)
-    sw.lap("segment")
-    if not lmask.any() or not rmask.any():
-        return Measurement(None, "the segmentation found no needle", None, sw.ms)
-    if cfg.radius_m is not None:
-        anchor_l, anchor_r = largest_component(lmask), largest_component(rmask)
-        # the disparity of the largest pieces; the needle's diameter in pixels is 2 r d / b
-        d = (np.nonzero(anchor_l)[1].mean() + rois.left[0]) - (np.nonzero(anchor_r)[1].mean() + rois.right[0])
-        if d > 0:
-            reach = _PIECE_REACH * cfg.radius_m * d / rig.baseline_m + _PIECE_SLACK_PX
-            lmask, rmask = near_pieces(lmask, anchor_l, reach), near_pieces(rmask, anchor_r, reach)
-    shape = left.shape[:2]
-    next_rois = NeedleRois(_box_in_image(lmask, rois.left, cfg.roi_margin_px, shape),
-                           _box_in_image(rmask, rois.right, cfg.roi_margin_px, shape))
+    sw.ms.update(segmented.timings_ms)
+    rois, next_rois, rmask = segmented.rois, segmented.next_rois, segmented.right_needle
+    lmask, lthread, lgripper = segmented.left
     search = disparity_search(lmask, rois.left, rmask, rois.right)
     if search is None:
         return Measurement(None, "the needle masks of the two images do not overlap", next_rois, sw.ms)
@@ -679,13 +722,19 @@ class NeedleEstimator:
         """Pairs still to add before :meth:`finish`."""
         return self.cfg.n_measurements - len(self.measurements)
 
-    def add(self, left: Image, right: Image) -> Measurement:
-        """Measure the next pair; raises ValueError once every pair is in."""
+    @property
+    def rois(self) -> NeedleRois | None:
+        """Where the next pair is segmented (None: the needle is located first)."""
+        return self._rois
+
+    def add(self, left: Image, right: Image, segmented: SegmentedPair | None = None) -> Measurement:
+        """Measure the next pair; raises ValueError once every pair is in. ``segmented``: the
+        pair's :func:`segment_pair` at :attr:`rois`, if already done (e.g. ahead, in parallel)."""
         if self.remaining <= 0:
             raise ValueError(f"configuration {self.cfg.name} takes {self.cfg.n_measurements} stereo pairs")
         sw = _Stopwatch(self.clock)
         m = measure_needle(left, right, self.rig, self.segmenter, self.cfg, self.rng, self._rois, self.clock,
-                           self.backend_factory, self.mapper)
+                           self.backend_factory, self.mapper, segmented)
         sw.lap("measurements")
         self._measuring_ms += sw.ms.get("measurements", 0.0)
         self.measurements.append(m)
@@ -756,7 +805,8 @@ def estimate_needle(
     and the tip refinement's); by default SGBM tuned for needle crops
     (:func:`needle_sgbm_factory`). ``cancelled`` is asked before each measurement; when it
     returns True the estimate stops with :class:`EstimateCancelled` (a pause need not wait
-    for the whole estimate). ``mapper``: see :class:`NeedleEstimator`.
+    for the whole estimate). A parallel ``mapper`` (see :class:`NeedleEstimator`) also
+    segments the next pair while the current one is measured: the same estimate, sooner.
 
     Never returns a NaN pose: no usable measurement gives :class:`NeedleNotFound` with the
     commonest reason; all EKF updates gated out gives the initial average, marked weak.
@@ -765,8 +815,29 @@ def estimate_needle(
     if len(frames) < need:
         raise ValueError(f"configuration {cfg.name} needs {need} stereo pairs, got {len(frames)}")
     est = NeedleEstimator(rig, segmenter, cfg, rng, clock, backend_factory, mapper)
+    ahead: tuple[NeedleRois, SegmentedPair] | None = None
     for k, (left, right) in enumerate(frames[:need]):
         if cancelled is not None and cancelled():
             raise EstimateCancelled(f"needle estimate cancelled after {k} of {need} measurements")
-        est.add(left, right)
+        if mapper is map:
+            est.add(left, right)
+            continue
+        # In parallel: this measurement's geometry beside the next pair's segmentation, at
+        # the regions this one found (the next measurement's, unless this one then finds no
+        # needle: that pair is then segmented again where it is located).
+        here = ahead[1] if ahead is not None and est.rois is not None and ahead[0] == est.rois else None
+        here = here or segment_pair(left, right, rig, segmenter, cfg, est.rois, clock, mapper)
+        nxt = here.next_rois if k + 1 < need and not here.reason else None
+        if nxt is None or nxt.left is None or nxt.right is None:
+            est.add(left, right, here)
+            ahead = None
+            continue
+        jobs = (lambda: est.add(left, right, here),
+                lambda: segment_pair(*frames[k + 1], rig, segmenter, cfg, nxt, clock))
+        _, seg_next = mapper(_run, jobs)
+        ahead = (nxt, seg_next)
     return est.finish()
+
+
+def _run(job: Callable[[], Any]) -> Any:
+    return job()
