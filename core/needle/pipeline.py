@@ -19,6 +19,10 @@ One **measurement** (a rectified stereo pair in, a labelled circle out):
 
 A full **estimate**: ``n_init + n_update`` measurements -> the EKF (``core.needle.ekf``) ->
 tip refinement on the last pair's disparity (``core.needle.tip``) -> a :class:`NeedlePose`.
+:class:`NeedleEstimator` takes the pairs one at a time (measured as the camera delivers them,
+so the estimate is ready about one measurement after the last frame); :func:`estimate_needle`
+takes them all, can be cancelled between measurements, and with a parallel ``mapper`` from
+the caller segments the two images, and the next pair, beside the current measurement.
 
 Configurations reproduce the paper's ablation: ``stitch1`` (full mask, no flood-fill, no
 skeleton, no EKF, no tip refinement), ``no-ekf`` (one measurement, no tip refinement),
