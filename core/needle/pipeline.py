@@ -420,7 +420,7 @@ def roi_disparity(
     roi: Box,
     search: tuple[int, int],
     backend: DisparityBackend,
-    fill: tuple[tuple[NDArray, Box], tuple[NDArray, Box]] | None = None,
+    fill: tuple[CropMask, CropMask] | None = None,
     context_px: int = 5,
 ) -> NDArray[np.float32]:
     """Disparity (px, NaN = unmatched) of the left image's ``roi``, shaped like the roi.
@@ -596,7 +596,7 @@ def measure_needle(
 
 def _disparity_near_mask(
     left: Image, right: Image, box: Box, near: Box | None, search: tuple[int, int],
-    backend: DisparityBackend, fill, context_px: int,
+    backend: DisparityBackend, fill: tuple[CropMask, CropMask] | None, context_px: int,
 ) -> NDArray[np.float32]:
     """:func:`roi_disparity` of ``box``, matched only on its part inside ``near`` (the
     needle's own box, NaN elsewhere): a crop grown to find the whole needle is mostly
