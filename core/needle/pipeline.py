@@ -508,7 +508,11 @@ def segment_pair(
         d = (np.nonzero(anchor_l)[1].mean() + rois.left[0]) - (np.nonzero(anchor_r)[1].mean() + rois.right[0])
         if d > 0:
             reach = _PIECE_REACH * cfg.radius_m * d / rig.baseline_m + _PIECE_SLACK_PX
-            lmask, rmask = near_pieces(lmask, anchor_l, reach), near_pieces(rmask, anchor_r, reach)
+            # (a mask in one piece is its own largest piece: nothing to drop)
+            if np.count_nonzero(anchor_l) < np.count_nonzero(lmask):
+                lmask = near_pieces(lmask, anchor_l, reach)
+            if np.count_nonzero(anchor_r) < np.count_nonzero(rmask):
+                rmask = near_pieces(rmask, anchor_r, reach)
     shape = left.shape[:2]
     next_rois = NeedleRois(_box_in_image(lmask, rois.left, cfg.roi_margin_px, shape),
                            _box_in_image(rmask, rois.right, cfg.roi_margin_px, shape))
