@@ -72,9 +72,6 @@ _PIECE_REACH, _PIECE_SLACK_PX = 2.5, 8.0
 # of the other means an instrument blocks that view.
 _MIN_SEEN_SHARE = 0.3
 _GROW_PX, _MAX_GROW = 48, 3  # how a crop that cuts the needle is grown
-# A half-circle needle's image spans at most its diameter, 2 radii in pixels; 20 % more for
-# perspective (its near side is larger) and the coarse boxes' disparity.
-_SPAN_RADII = 2.4
 _THREAD_RADIUS_M = 0.003  # look for thread this close to an endpoint (its projection)
 _JAW_RADIUS_M = 0.0015  # a jaw this close to where the visible arc stops hides the rest
 # Depths the tip window's matcher searches, relative to the EKF tip: the needle itself and
@@ -270,7 +267,7 @@ def locate_needle(
 
     The right image is searched only where the left box allows: the same rows (rectified)
     and columns left of its right edge (disparity is positive). With a known radius both
-    boxes grow by up to one needle radius (see :func:`_grown_to_span`).
+    boxes grow by one needle radius.
     """
     h, w = left.shape[:2]
     lbox = coarse_box(left, (0, 0, w, h), segmenter, cfg)
@@ -284,24 +281,19 @@ def locate_needle(
         return None
     if cfg.radius_m is not None:
         # A jaw or a dim stretch can hide part of the wire from the coarse search; the rest
-        # of the needle lies within one radius of what was seen, and the whole needle spans
-        # at most its diameter: a box whose seen part spans most of that grows only by the
-        # rest. The radius in pixels is r * d / baseline, with d the disparity between the
-        # two boxes.
+        # of the needle lies within one radius of what was seen. The radius in pixels is
+        # r * d / baseline, with d the disparity between the two boxes. (Growing a box less
+        # where its seen part already spans the needle's diameter lost the needle in 1 of
+        # 100 bench scenes: a stray coarse piece can make a box look wide.)
         d = 0.5 * (lbox[0] + lbox[2] - rbox[0] - rbox[2])
-        r_px = float(np.clip(cfg.radius_m * d / baseline_m, 0, cfg.max_roi_px / 4)) if d > 0 else 0.0
-        margins = 2 * (cfg.roi_margin_px + COARSE_SCALE)
-        lbox, rbox = (_grown_to_span(b, r_px, _SPAN_RADII * r_px, margins, (h, w)) for b in (lbox, rbox))
+        grow = int(np.clip(cfg.radius_m * d / baseline_m, 0, cfg.max_roi_px / 4)) if d > 0 else 0
+        lbox, rbox = (_grown(b, grow, (h, w)) for b in (lbox, rbox))
     return NeedleRois(lbox, rbox)
 
 
-def _grown_to_span(box: Box, reach_px: float, span_px: float, margins_px: int, shape: tuple[int, int]) -> Box:
-    """``box`` grown on each side by ``reach_px``, or less: only as far as a needle spanning
-    ``span_px`` can reach past what was seen (the box less its ``margins_px``)."""
+def _grown(box: Box, px: int, shape: tuple[int, int]) -> Box:
     h, w = shape
-    gx = int(min(reach_px, max(0.0, span_px - (box[2] - box[0] - margins_px))))
-    gy = int(min(reach_px, max(0.0, span_px - (box[3] - box[1] - margins_px))))
-    return (max(box[0] - gx, 0), max(box[1] - gy, 0), min(box[2] + gx, w), min(box[3] + gy, h))
+    return (max(box[0] - px, 0), max(box[1] - px, 0), min(box[2] + px, w), min(box[3] + px, h))
 
 
 def segment_crop(image: Image, box: Box, segmenter: Segmenter, cfg: PipelineConfig):
