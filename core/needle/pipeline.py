@@ -94,7 +94,9 @@ Clock = Callable[[], float]
 # Applies a function to each item, like the builtin ``map`` (a thread pool's ``map`` runs
 # them side by side; OpenCV and torch release the GIL).
 Mapper = Callable[[Callable[[Any], Any], Iterable[Any]], Iterable[Any]]
-# The timed stages of a measurement and of an estimate (the keys of ``timings_ms``).
+# The timed stages of a measurement and of an estimate (the keys of ``timings_ms``);
+# "segment" holds both images' U-Net crops and the stray-piece filter, "stereo" the
+# disparity search and matching.
 Stage = Literal["locate", "segment", "stereo", "skeleton", "circle_fit", "stereo_refine", "endpoints",
                 "measurements", "ekf", "tip_refinement"]
 
