@@ -19,6 +19,10 @@ One **measurement** (a rectified stereo pair in, a labelled circle out):
 
 A full **estimate**: ``n_init + n_update`` measurements -> the EKF (``core.needle.ekf``) ->
 tip refinement on the last pair's disparity (``core.needle.tip``) -> a :class:`NeedlePose`.
+:class:`NeedleEstimator` takes the pairs one at a time (measured as the camera delivers them,
+so the estimate is ready about one measurement after the last frame); :func:`estimate_needle`
+takes them all, can be cancelled between measurements, and with a parallel ``mapper`` from
+the caller segments the two images, and the next pair, beside the current measurement.
 
 Configurations reproduce the paper's ablation: ``stitch1`` (full mask, no flood-fill, no
 skeleton, no EKF, no tip refinement), ``no-ekf`` (one measurement, no tip refinement),
@@ -34,7 +38,7 @@ import dataclasses
 from collections import Counter
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Callable, Literal, Protocol, Sequence
+from typing import Any, Callable, Iterable, Literal, Protocol, Sequence
 
 import cv2
 import numpy as np
@@ -56,6 +60,7 @@ from core.stereo import DisparityBackend, DisparityFactory, SgbmBackend, to_gray
 
 Box = tuple[int, int, int, int]  # (u0, v0, u1, v1) half-open pixels
 Image = NDArray[np.uint8]
+CropMask = tuple[NDArray[np.bool_], Box]  # a (v1 - v0, u1 - u0) mask and the box it fills
 
 COARSE_SCALE = 4
 _COARSE_SHARE, _FINE_SHARE = 0.2, 0.02  # smaller mask components (share of the largest) are noise
@@ -86,7 +91,12 @@ class NeedleMasks(Protocol):
 
 Segmenter = Callable[[Image], NeedleMasks]
 Clock = Callable[[], float]
-# The timed stages of a measurement and of an estimate (the keys of ``timings_ms``).
+# Applies a function to each item, like the builtin ``map`` (a thread pool's ``map`` runs
+# them side by side; OpenCV and torch release the GIL).
+Mapper = Callable[[Callable[[Any], Any], Iterable[Any]], Iterable[Any]]
+# The timed stages of a measurement and of an estimate (the keys of ``timings_ms``);
+# "segment" holds both images' U-Net crops and the stray-piece filter, "stereo" the
+# disparity search and matching.
 Stage = Literal["locate", "segment", "stereo", "skeleton", "circle_fit", "stereo_refine", "endpoints",
                 "measurements", "ekf", "tip_refinement"]
 
@@ -172,9 +182,9 @@ class Measurement:
     reason: str
     rois: NeedleRois | None
     timings_ms: dict[Stage, float] = field(default_factory=dict)
-    # Kept for the tip refinement of the last pair: full-resolution needle masks in the ROIs.
-    left_mask: NDArray[np.bool_] | None = None
-    right_mask: NDArray[np.bool_] | None = None
+    # Kept for the tip refinement of the last pair: each image's needle mask and its box.
+    left_mask: CropMask | None = None
+    right_mask: CropMask | None = None
 
 
 @dataclass(frozen=True)
@@ -274,7 +284,9 @@ def locate_needle(
     if cfg.radius_m is not None:
         # A jaw or a dim stretch can hide part of the wire from the coarse search; the rest
         # of the needle lies within one radius of what was seen. The radius in pixels is
-        # r * d / baseline, with d the disparity between the two boxes.
+        # r * d / baseline, with d the disparity between the two boxes. (Growing a box less
+        # where its seen part already spans the needle's diameter lost the needle in 1 of
+        # 100 bench scenes: a stray coarse piece can make a box look wide.)
         d = 0.5 * (lbox[0] + lbox[2] - rbox[0] - rbox[2])
         grow = int(np.clip(cfg.radius_m * d / baseline_m, 0, cfg.max_roi_px / 4)) if d > 0 else 0
         lbox, rbox = (_grown(b, grow, (h, w)) for b in (lbox, rbox))
@@ -345,20 +357,24 @@ def near_pieces(mask: NDArray[np.bool_], anchor: NDArray[np.bool_], reach_px: fl
 # ----------------------------------------------------------------------------- step 3
 def disparity_search(left_mask: NDArray, left_box: Box, right_mask: NDArray, right_box: Box) -> tuple[int, int] | None:
     """(min_disparity, num_disparities) that the two needle masks allow, row by row."""
-    lo, hi = [], []
-    rows_l = {v + left_box[1]: np.flatnonzero(r) + left_box[0] for v, r in enumerate(left_mask) if r.any()}
-    for v, r in enumerate(right_mask):
-        vv = v + right_box[1]
-        if vv not in rows_l or not r.any():
-            continue
-        ul, ur = rows_l[vv], np.flatnonzero(r) + right_box[0]
-        lo.append(min(ul.min() - ur.min(), ul.max() - ur.max()))
-        hi.append(max(ul.min() - ur.min(), ul.max() - ur.max()))
-    if len(lo) < 3:
+    vl, l0, l1 = _row_extents(left_mask, left_box)
+    vr, r0, r1 = _row_extents(right_mask, right_box)
+    _, il, ir = np.intersect1d(vl, vr, assume_unique=True, return_indices=True)
+    if len(il) < 3:
         return None
-    d_lo = max(int(np.floor(np.percentile(lo, 2))) - 12, 0)
-    d_hi = int(np.ceil(np.percentile(hi, 98))) + 12
+    a, b = l0[il] - r0[ir], l1[il] - r1[ir]
+    d_lo = max(int(np.floor(np.percentile(np.minimum(a, b), 2))) - 12, 0)
+    d_hi = int(np.ceil(np.percentile(np.maximum(a, b), 98))) + 12
     return d_lo, max(16, int(np.ceil((d_hi - d_lo) / 16.0)) * 16)
+
+
+def _row_extents(mask: NDArray, box: Box) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
+    """Image rows holding mask pixels, and each row's first and last mask column (image px)."""
+    m = np.asarray(mask, dtype=bool)
+    rows = np.flatnonzero(m.any(axis=1))
+    first = m[rows].argmax(axis=1)
+    last = m.shape[1] - 1 - m[rows, ::-1].argmax(axis=1)
+    return rows + box[1], first + box[0], last + box[0]
 
 
 def _fill_into(window: Image, origin: tuple[int, int], mask: NDArray[np.bool_], box: Box) -> None:
@@ -398,7 +414,7 @@ def roi_disparity(
     roi: Box,
     search: tuple[int, int],
     backend: DisparityBackend,
-    fill: tuple[tuple[NDArray, Box], tuple[NDArray, Box]] | None = None,
+    fill: tuple[CropMask, CropMask] | None = None,
     context_px: int = 5,
 ) -> NDArray[np.float32]:
     """Disparity (px, NaN = unmatched) of the left image's ``roi``, shaped like the roi.
@@ -435,6 +451,69 @@ def needle_points(
 
 
 # ----------------------------------------------------------------------------- one measurement
+@dataclass(frozen=True)
+class SegmentedPair:
+    """A measurement's first step on one pair: the needle in both images, or why not.
+
+    ``rois`` are the boxes the masks fill (``left``: needle, thread and gripper masks;
+    ``right_needle``), ``next_rois`` the needle's own boxes for the next measurement.
+    """
+
+    reason: str
+    timings_ms: dict[Stage, float]
+    rois: NeedleRois | None = None
+    next_rois: NeedleRois | None = None
+    left: tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]] | None = None
+    right_needle: NDArray[np.bool_] | None = None
+
+
+def segment_pair(
+    left: Image,
+    right: Image,
+    rig: StereoRig,
+    segmenter: Segmenter,
+    cfg: PipelineConfig,
+    rois: NeedleRois | None = None,
+    clock: Clock | None = None,
+    mapper: Mapper = map,
+) -> SegmentedPair:
+    """Step 1 of :func:`measure_needle`: locate (without ``rois``) and segment the needle in
+    both images (side by side if ``mapper`` runs in parallel), stray pieces dropped."""
+    K = rig.intrinsics
+    for name, img in (("left", left), ("right", right)):
+        if img.shape != (K.height, K.width, 3) or img.dtype != np.uint8:
+            raise ValueError(f"{name} image must be ({K.height}, {K.width}, 3) uint8, got {img.shape} {img.dtype}")
+    sw = _Stopwatch(clock)
+    if rois is None:
+        rois = locate_needle(left, right, segmenter, cfg, rig.baseline_m)
+        sw.lap("locate")
+        if rois is None:
+            return SegmentedPair("no needle in view", sw.ms)
+    (box_l, (lmask, lthread, lgripper)), (box_r, (rmask, _, _)) = mapper(
+        lambda image_box: segment_whole_needle(*image_box, segmenter, cfg), ((left, rois.left), (right, rois.right))
+    )
+    rois = NeedleRois(box_l, box_r)
+    if not lmask.any() or not rmask.any():
+        sw.lap("segment")
+        return SegmentedPair("the segmentation found no needle", sw.ms)
+    if cfg.radius_m is not None:
+        anchor_l, anchor_r = largest_component(lmask), largest_component(rmask)
+        # the disparity of the largest pieces; the needle's diameter in pixels is 2 r d / b
+        d = (np.nonzero(anchor_l)[1].mean() + rois.left[0]) - (np.nonzero(anchor_r)[1].mean() + rois.right[0])
+        if d > 0:
+            reach = _PIECE_REACH * cfg.radius_m * d / rig.baseline_m + _PIECE_SLACK_PX
+            # (a mask in one piece is its own largest piece: nothing to drop)
+            if np.count_nonzero(anchor_l) < np.count_nonzero(lmask):
+                lmask = near_pieces(lmask, anchor_l, reach)
+            if np.count_nonzero(anchor_r) < np.count_nonzero(rmask):
+                rmask = near_pieces(rmask, anchor_r, reach)
+    shape = left.shape[:2]
+    next_rois = NeedleRois(_box_in_image(lmask, rois.left, cfg.roi_margin_px, shape),
+                           _box_in_image(rmask, rois.right, cfg.roi_margin_px, shape))
+    sw.lap("segment")
+    return SegmentedPair("", sw.ms, rois, next_rois, (lmask, lthread, lgripper), rmask)
+
+
 def measure_needle(
     left: Image,
     right: Image,
@@ -445,44 +524,30 @@ def measure_needle(
     rois: NeedleRois | None = None,
     clock: Clock | None = None,
     backend_factory: DisparityFactory | None = None,
+    mapper: Mapper = map,
+    segmented: SegmentedPair | None = None,
 ) -> Measurement:
     """One measurement: stereo pair in, labelled circle (or the reason for none) out.
 
-    ``backend_factory`` builds the disparity backend (default :func:`needle_sgbm_factory`).
+    ``backend_factory`` builds the disparity backend (default :func:`needle_sgbm_factory`);
+    ``mapper`` (like ``map``) segments the two images, side by side if it runs in parallel.
+    ``segmented``: this pair's :func:`segment_pair` with these ``rois``, if already done.
     """
     K = rig.intrinsics
-    for name, img in (("left", left), ("right", right)):
-        if img.shape != (K.height, K.width, 3) or img.dtype != np.uint8:
-            raise ValueError(f"{name} image must be ({K.height}, {K.width}, 3) uint8, got {img.shape} {img.dtype}")
+    if segmented is None:
+        segmented = segment_pair(left, right, rig, segmenter, cfg, rois, clock, mapper)
+    if segmented.reason:
+        return Measurement(None, segmented.reason, segmented.next_rois, dict(segmented.timings_ms))
     sw = _Stopwatch(clock)
-    if rois is None:
-        rois = locate_needle(left, right, segmenter, cfg, rig.baseline_m)
-        sw.lap("locate")
-        if rois is None:
-            return Measurement(None, "no needle in view", None, sw.ms)
-    box_l, (lmask, lthread, lgripper) = segment_whole_needle(left, rois.left, segmenter, cfg)
-    box_r, (rmask, _, _) = segment_whole_needle(right, rois.right, segmenter, cfg)
-    rois = NeedleRois(box_l, box_r)
-    sw.lap("segment")
-    if not lmask.any() or not rmask.any():
-        return Measurement(None, "the segmentation found no needle", None, sw.ms)
-    if cfg.radius_m is not None:
-        anchor_l, anchor_r = largest_component(lmask), largest_component(rmask)
-        # the disparity of the largest pieces; the needle's diameter in pixels is 2 r d / b
-        d = (np.nonzero(anchor_l)[1].mean() + rois.left[0]) - (np.nonzero(anchor_r)[1].mean() + rois.right[0])
-        if d > 0:
-            reach = _PIECE_REACH * cfg.radius_m * d / rig.baseline_m + _PIECE_SLACK_PX
-            lmask, rmask = near_pieces(lmask, anchor_l, reach), near_pieces(rmask, anchor_r, reach)
-    shape = left.shape[:2]
-    lfull, rfull = _paste(lmask, rois.left, shape), _paste(rmask, rois.right, shape)
-    next_rois = NeedleRois(bounding_box(lfull, cfg.roi_margin_px, shape),
-                           bounding_box(rfull, cfg.roi_margin_px, shape))
+    sw.ms.update(segmented.timings_ms)
+    rois, next_rois, rmask = segmented.rois, segmented.next_rois, segmented.right_needle
+    lmask, lthread, lgripper = segmented.left
     search = disparity_search(lmask, rois.left, rmask, rois.right)
     if search is None:
         return Measurement(None, "the needle masks of the two images do not overlap", next_rois, sw.ms)
     fill = ((lmask, rois.left), (rmask, rois.right)) if cfg.flood_fill else None
     backend = search_backend(backend_factory or needle_sgbm_factory(cfg.sgbm_block), rig, search)
-    disp = roi_disparity(left, right, rois.left, search, backend, fill, cfg.sgbm_block)
+    disp = _disparity_near_mask(left, right, rois.left, next_rois.left, search, backend, fill, cfg.sgbm_block)
     sw.lap("stereo")
     sample = skeletonize_mask(lmask) if cfg.skeleton else lmask
     P = needle_points(disp, sample, rois.left, rig)
@@ -524,7 +589,35 @@ def measure_needle(
     circle = label_tip_and_swage(fit, lthread, K, _THREAD_RADIUS_M * K.fx / z, origin, far,
                                  lgripper, seen)
     sw.lap("endpoints")
-    return Measurement(circle, "", next_rois, sw.ms, lfull, rfull)
+    return Measurement(circle, "", next_rois, sw.ms, (lmask, rois.left), (rmask, rois.right))
+
+
+def _disparity_near_mask(
+    left: Image, right: Image, box: Box, near: Box | None, search: tuple[int, int],
+    backend: DisparityBackend, fill: tuple[CropMask, CropMask] | None, context_px: int,
+) -> NDArray[np.float32]:
+    """:func:`roi_disparity` of ``box``, matched only on its part inside ``near`` (the
+    needle's own box, NaN elsewhere): a crop grown to find the whole needle is mostly
+    background, which the matcher need not see."""
+    if near is None:
+        return roi_disparity(left, right, box, search, backend, fill, context_px)
+    inner = (max(box[0], near[0]), max(box[1], near[1]), min(box[2], near[2]), min(box[3], near[3]))
+    if inner == box:
+        return roi_disparity(left, right, box, search, backend, fill, context_px)
+    out = np.full((box[3] - box[1], box[2] - box[0]), np.nan, np.float32)
+    out[inner[1] - box[1] : inner[3] - box[1], inner[0] - box[0] : inner[2] - box[0]] = roi_disparity(
+        left, right, inner, search, backend, fill, context_px)
+    return out
+
+
+def _box_in_image(mask: NDArray[np.bool_], box: Box, margin: int, shape: tuple[int, int]) -> Box | None:
+    """:func:`bounding_box` (in the image) of a mask that fills ``box``, found on the box."""
+    b = bounding_box(mask, 0, mask.shape)
+    if b is None:
+        return None
+    h, w = shape
+    return (max(b[0] + box[0] - margin, 0), max(b[1] + box[1] - margin, 0),
+            min(b[2] + box[0] + margin, w), min(b[3] + box[1] + margin, h))
 
 
 def _paste(mask: NDArray[np.bool_], box: Box, shape: tuple[int, int]) -> NDArray[np.bool_]:
@@ -574,7 +667,9 @@ def refine_pose_tip(
     search = (max(d_lo, 0), max(16, int(np.ceil((d_hi - d_lo) / 16.0)) * 16))
     full = (0, 0, K.width, K.height)
     backend = search_backend(backend_factory or needle_sgbm_factory(cfg.tip_sgbm_block), rig, search)
-    crop = roi_disparity(left, right, win, search, backend, ((m.left_mask, full), (m.right_mask, full)),
+    shape = (K.height, K.width)
+    fill = ((_paste(*m.left_mask, shape), full), (_paste(*m.right_mask, shape), full))
+    crop = roi_disparity(left, right, win, search, backend, fill,
                          cfg.tip_sgbm_block)
     tip = refine_tip(crop, win[:2], K, pose.center, pose.normal, pose.radius_m, pose.tip)
     if tip is None:
@@ -592,6 +687,109 @@ def refine_pose_tip(
     return dataclasses.replace(pose, tip=fused, covariance=0.5 * (P + P.T)), True
 
 
+class EstimateCancelled(Exception):
+    """An estimate stopped before its next measurement because ``cancelled()`` said so."""
+
+
+class NeedleEstimator:
+    """One estimate fed a stereo pair at a time, so each measurement runs as its frame arrives.
+
+    ``add`` measures a pair (the regions of interest carried over from the last measurement
+    that found the needle), ``finish`` runs the EKF and the tip refinement: fed at camera rate,
+    the estimate is ready about one measurement after the last frame. :func:`estimate_needle`
+    is the same on a list of pairs. ``mapper`` (like the builtin ``map``, e.g. a thread pool's
+    ``map`` given by the caller) segments the two images of a pair side by side; core starts
+    no threads itself.
+    """
+
+    def __init__(
+        self,
+        rig: StereoRig,
+        segmenter: Segmenter,
+        cfg: PipelineConfig,
+        rng: np.random.Generator,
+        clock: Clock | None = None,
+        backend_factory: DisparityFactory | None = None,
+        mapper: Mapper = map,
+    ) -> None:
+        self.rig, self.segmenter, self.cfg, self.rng = rig, segmenter, cfg, rng
+        self.clock, self.backend_factory, self.mapper = clock, backend_factory, mapper
+        self.measurements: list[Measurement] = []
+        self._rois: NeedleRois | None = None
+        self._last_good: tuple[Image, Image, Measurement] | None = None
+        self._measuring_ms = 0.0
+
+    @property
+    def remaining(self) -> int:
+        """Pairs still to add before :meth:`finish`."""
+        return self.cfg.n_measurements - len(self.measurements)
+
+    @property
+    def rois(self) -> NeedleRois | None:
+        """Where the next pair is segmented (None: the needle is located first)."""
+        return self._rois
+
+    def add(self, left: Image, right: Image, segmented: SegmentedPair | None = None) -> Measurement:
+        """Measure the next pair; raises ValueError once every pair is in. ``segmented``: the
+        pair's :func:`segment_pair` at :attr:`rois`, if already done (e.g. ahead, in parallel)."""
+        if self.remaining <= 0:
+            raise ValueError(f"configuration {self.cfg.name} takes {self.cfg.n_measurements} stereo pairs")
+        sw = _Stopwatch(self.clock)
+        m = measure_needle(left, right, self.rig, self.segmenter, self.cfg, self.rng, self._rois, self.clock,
+                           self.backend_factory, self.mapper, segmented)
+        sw.lap("measurements")
+        self._measuring_ms += sw.ms.get("measurements", 0.0)
+        self.measurements.append(m)
+        self._rois = m.rois if m.circle is not None else None
+        if m.circle is not None:
+            self._last_good = (left, right, m)
+        return m
+
+    def finish(self) -> Estimate:
+        """The estimate from the pairs added (all of them: raises ValueError if any is missing).
+
+        Never returns a NaN pose: no usable measurement gives :class:`NeedleNotFound` with the
+        commonest reason; all EKF updates gated out gives the initial average, marked weak.
+        """
+        cfg, need = self.cfg, self.cfg.n_measurements
+        if self.remaining > 0:
+            raise ValueError(f"configuration {cfg.name} needs {need} stereo pairs, got {len(self.measurements)}")
+        measurements = self.measurements
+        sw = _Stopwatch(self.clock)
+        if self.clock is not None:
+            sw.ms["measurements"] = self._measuring_ms
+        good = [m for m in measurements if m.circle is not None]
+        if not good:
+            reason = Counter(m.reason for m in measurements).most_common(1)[0][0]
+            return Estimate(NeedleNotFound(reason, need), tuple(measurements), sw.ms)
+        if not cfg.ekf:
+            pose = single_measurement_pose(good[0].circle)
+        else:
+            Z = np.stack([m.circle.state for m in good])
+            ev = np.array([m.circle.swage_evidence for m in good])
+            est = ekf_needle_estimate(Z, ev, cfg.ekf_config)
+            sw.lap("ekf")
+            attempted = min(len(Z), cfg.n_init) + est.n_updates + est.n_gated_out
+            used = est.n_init_used + est.n_updates
+            confidence = (used / max(attempted, 1)) * max(est.tip_agreement, 0.0)
+            notes = []
+            if est.n_updates == 0 and est.n_gated_out > 0:
+                notes.append("every update measurement was gated out; the initial average is used")
+            if len(good) < need:
+                notes.append(f"{need - len(good)} of {need} measurements found no needle")
+            if est.tip_agreement < 0.3:
+                notes.append("the thread did not clearly mark the swage end")
+            quality = Quality.WEAK if notes or est.n_updates == 0 else Quality.GOOD
+            pose = _pose_from_state(est.x, est.P, used, confidence, quality, "; ".join(notes))
+        if cfg.refine_tip and self._last_good is not None:
+            pose, refined = refine_pose_tip(pose, *self._last_good, self.rig, cfg, self.backend_factory)
+            sw.lap("tip_refinement")
+            if not refined:
+                note = "; ".join(filter(None, [pose.note, "tip refinement found no tip; EKF tip kept"]))
+                pose = dataclasses.replace(pose, note=note)
+        return Estimate(pose, tuple(measurements), sw.ms)
+
+
 def estimate_needle(
     frames: Sequence[tuple[Image, Image]],
     rig: StereoRig,
@@ -600,12 +798,17 @@ def estimate_needle(
     rng: np.random.Generator,
     clock: Clock | None = None,
     backend_factory: DisparityFactory | None = None,
+    cancelled: Callable[[], bool] | None = None,
+    mapper: Mapper = map,
 ) -> Estimate:
     """A full estimate from stereo pairs of a stationary needle (``cfg.n_measurements`` used).
 
     ``backend_factory`` builds every disparity backend of the estimate (the measurements'
     and the tip refinement's); by default SGBM tuned for needle crops
-    (:func:`needle_sgbm_factory`).
+    (:func:`needle_sgbm_factory`). ``cancelled`` is asked before each measurement; when it
+    returns True the estimate stops with :class:`EstimateCancelled` (a pause need not wait
+    for the whole estimate). A parallel ``mapper`` (see :class:`NeedleEstimator`) also
+    segments the next pair while the current one is measured: the same estimate, sooner.
 
     Never returns a NaN pose: no usable measurement gives :class:`NeedleNotFound` with the
     commonest reason; all EKF updates gated out gives the initial average, marked weak.
@@ -613,42 +816,30 @@ def estimate_needle(
     need = cfg.n_measurements
     if len(frames) < need:
         raise ValueError(f"configuration {cfg.name} needs {need} stereo pairs, got {len(frames)}")
-    sw = _Stopwatch(clock)
-    measurements: list[Measurement] = []
-    rois = None
-    for left, right in frames[:need]:
-        m = measure_needle(left, right, rig, segmenter, cfg, rng, rois, clock, backend_factory)
-        measurements.append(m)
-        rois = m.rois if m.circle is not None else None
-    sw.lap("measurements")
-    good = [(i, m) for i, m in enumerate(measurements) if m.circle is not None]
-    if not good:
-        reason = Counter(m.reason for m in measurements).most_common(1)[0][0]
-        return Estimate(NeedleNotFound(reason, need), tuple(measurements), sw.ms)
-    if not cfg.ekf:
-        pose = single_measurement_pose(good[0][1].circle)
-    else:
-        Z = np.stack([m.circle.state for _, m in good])
-        ev = np.array([m.circle.swage_evidence for _, m in good])
-        est = ekf_needle_estimate(Z, ev, cfg.ekf_config)
-        sw.lap("ekf")
-        attempted = min(len(Z), cfg.n_init) + est.n_updates + est.n_gated_out
-        used = est.n_init_used + est.n_updates
-        confidence = (used / max(attempted, 1)) * max(est.tip_agreement, 0.0)
-        notes = []
-        if est.n_updates == 0 and est.n_gated_out > 0:
-            notes.append("every update measurement was gated out; the initial average is used")
-        if len(good) < need:
-            notes.append(f"{need - len(good)} of {need} measurements found no needle")
-        if est.tip_agreement < 0.3:
-            notes.append("the thread did not clearly mark the swage end")
-        quality = Quality.WEAK if notes or est.n_updates == 0 else Quality.GOOD
-        pose = _pose_from_state(est.x, est.P, used, confidence, quality, "; ".join(notes))
-    if cfg.refine_tip:
-        last = good[-1][0]
-        pose, refined = refine_pose_tip(pose, *frames[last], measurements[last], rig, cfg, backend_factory)
-        sw.lap("tip_refinement")
-        if not refined:
-            note = "; ".join(filter(None, [pose.note, "tip refinement found no tip; EKF tip kept"]))
-            pose = dataclasses.replace(pose, note=note)
-    return Estimate(pose, tuple(measurements), sw.ms)
+    est = NeedleEstimator(rig, segmenter, cfg, rng, clock, backend_factory, mapper)
+    ahead: tuple[NeedleRois, SegmentedPair] | None = None
+    for k, (left, right) in enumerate(frames[:need]):
+        if cancelled is not None and cancelled():
+            raise EstimateCancelled(f"needle estimate cancelled after {k} of {need} measurements")
+        if mapper is map:
+            est.add(left, right)
+            continue
+        # In parallel: this measurement's geometry beside the next pair's segmentation, at
+        # the regions this one found (the next measurement's, unless this one then finds no
+        # needle: that pair is then segmented again where it is located).
+        here = ahead[1] if ahead is not None and est.rois is not None and ahead[0] == est.rois else None
+        here = here or segment_pair(left, right, rig, segmenter, cfg, est.rois, clock, mapper)
+        nxt = here.next_rois if k + 1 < need and not here.reason else None
+        if nxt is None or nxt.left is None or nxt.right is None:
+            est.add(left, right, here)
+            ahead = None
+            continue
+        jobs = (lambda: est.add(left, right, here),
+                lambda: segment_pair(*frames[k + 1], rig, segmenter, cfg, nxt, clock))
+        _, seg_next = mapper(_run, jobs)
+        ahead = (nxt, seg_next)
+    return est.finish()
+
+
+def _run(job: Callable[[], Any]) -> Any:
+    return job()
