@@ -45,7 +45,10 @@ def _layers(overlay: bool, layers: str | None) -> frozenset[str]:
 
 
 @router.get("/left.jpg", summary="the newest camera frame (JPEG), overlays on request",
-            responses={200: {"content": {"image/jpeg": {}}}, 304: {"description": "unchanged"}})
+            responses={200: {"content": {"image/jpeg": {}}}, 304: {"description": "unchanged"},
+                       400: {"description": "the Host header is not this console's"},
+                       404: {"description": "this run has no camera"},
+                       503: {"description": "no camera frame yet (Retry-After)"}})
 async def left_jpg(
     request: Request,
     overlay: bool = False,

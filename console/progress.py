@@ -36,6 +36,7 @@ PHASE_NAMES: dict[str, str] = {
     "INSERTION": "Needle insertion",
     "THREAD_SWEEP": "Thread sweep",
     "EXTRACTION": "Needle extraction and cinch",
+    "REVIEW": "Review the needle estimate",
     "PAUSED": "Paused: robot holding",
     "FAILED": "Failure: robot holding",
     "TAKEN_OVER": "Taken over by a person",

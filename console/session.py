@@ -781,7 +781,7 @@ class Session:
                     "paper_rows": jsonable(core_metrics.paper_rows(evs))}
 
         mine = trial_runs(self.store, self.run_id)
-        ended = [c for c in trials(self.store) if c != mine and c[-1] != self.run_id]
+        ended = [c for c in trials(self.store) if c != mine or self.terminal]
         return {"run_id": self.run_id, "trial_runs": mine, "this_run": of([mine]),
                 # the trials that ended (or were interrupted), without the one in progress
                 "all_runs": of(ended)}

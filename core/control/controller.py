@@ -159,6 +159,7 @@ class Controller:
         self._progress: _Progress | None = None
         self._carried: tuple[NeedlePose, Array] | None = None  # pre-insertion estimate, g1 then
         self._pause_request: str | None = None
+        self._pauses = 0  # pause requests so far (a resume tells old ones from new ones)
         self.hold_problem = ""  # why the last pause could not be confirmed by an arm ('' = it was)
         self._g2_home_left = self._tool_left("g2")
         self._suture_t0: float | None = None
@@ -190,6 +191,7 @@ class Controller:
         ``hold_problem`` and the machine still goes to PAUSED; a hold that cannot be sent
         raises (after the other arm was held)."""
         self._pause_request = source or "console"
+        self._pauses += 1
         self.robot.hold()
         problems = []
         for arm in (self.robot.g1, self.robot.g2):
@@ -201,7 +203,7 @@ class Controller:
 
     def submit(self, cmd: Command) -> list[Event]:
         """Apply an operator command; ``InvalidCommand`` leaves everything unchanged."""
-        prev = self.state
+        prev, pauses = self.state, self._pauses
         new, evs = m.apply(self.state, cmd, self.t_s)
         if isinstance(cmd, m.Pause):
             self.request_pause(cmd.source)
@@ -211,7 +213,11 @@ class Controller:
             # (the console holds at once before it queues a take-over or an abort)
             self._pause_request = None
         if isinstance(cmd, (m.Resume, m.Approve)) and new.phase in m.ACTIVE:
+            if self._pauses == pauses:
+                self._pause_request = None  # asked for while the machine held: served by that hold
             self._resume_arms()
+            if self._pauses != pauses:  # a pause came while resuming: it holds, whatever came first
+                self.request_pause(self._pause_request or "console")
         if isinstance(cmd, m.Accept):
             assert self.needle_est is not None and prev.review_phase is not None
             self._accepted = (prev.review_phase, self.needle_est)

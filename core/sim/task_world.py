@@ -236,6 +236,13 @@ class SimCamera:
         self._seq = 0
         self._lock = threading.Lock()
 
+    def __getstate__(self) -> dict:  # a forked trial (deepcopy) gets a lock of its own
+        return {k: v for k, v in self.__dict__.items() if k != "_lock"}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
     @property
     def rig(self) -> StereoRig:
         return self._world.rig
