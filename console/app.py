@@ -175,7 +175,8 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
     driver.attach(sim.dvrk.step, clock=lambda: sim.dvrk.time_s)
     rig = sim.camera.rig
     perception = PipelinePerception.default(rig, scenario.camera.distance_m, load_needle_segmenter(),
-                                            scenario.needle.radius_m, clock=time.perf_counter)
+                                            scenario.needle.radius_m, clock=time.perf_counter,
+                                            mapper=_perception_pool().map)
     n = resume.n_sutures if continues else scenario.wound.sutures
     run = Controller(robot, sim.camera, perception, sim.world, n_sutures=n,
                      rng=sim.perception_rng, config=method.controller,
@@ -303,6 +304,12 @@ def create_app(config: ConsoleConfig) -> FastAPI:
 
     app.mount("/static", StaticFiles(directory=WEB_DIR), name="static")
     return app
+
+
+def _perception_pool() -> concurrent.futures.ThreadPoolExecutor:
+    """Two threads for perception: both images of a pair are segmented side by side (OpenCV
+    and torch release the GIL)."""
+    return concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="stitch-perception")
 
 
 def _resume_point(store: EventStore) -> Any:

@@ -107,8 +107,11 @@ def build_dds_run(config: Any, options: DdsOptions) -> Any:
         cal = shipped_corrections()
         robot = dataclasses.replace(robot, g1=CorrectedPSM(robot.g1, cal["g1"]), g2=CorrectedPSM(robot.g2, cal["g2"]))
     method = trial_config(config.extra.get("trial_config", "stitch2"))
+    from console.app import _perception_pool
+
     perception = PipelinePerception.default(rig, scenario.camera.distance_m, load_needle_segmenter(),
-                                            scenario.needle.radius_m, clock=time.perf_counter)
+                                            scenario.needle.radius_m, clock=time.perf_counter,
+                                            mapper=_perception_pool().map)
     world = TeleopWorld(dvrk.teleop(robot))
     run = Controller(robot, camera, perception, world, n_sutures=scenario.wound.sutures,
                      rng=np.random.default_rng(scenario.seed), config=method.controller,

@@ -8,18 +8,17 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
+__all__ = ["EstimateCancelled", "NeedleReading", "PipelinePerception"]
+
 import numpy as np
 
 from core.alignment import SuturePlanner
 from core.suture_plan import SuturePlan
 from core.camera import StereoRig
 from core.frames import StereoFrame
+from core.needle.pipeline import EstimateCancelled, Mapper
 from core.needle.pose import NeedleResult
 from core.stereo import DisparityFactory
-
-
-class EstimateCancelled(Exception):
-    """Perception stopped early because the controller was asked to hold."""
 
 
 @dataclass(frozen=True)
@@ -38,26 +37,29 @@ class PipelinePerception:
     ``needle_segmenter`` is the needle U-Net (``core.segmentation.unet.UNetSegmenter``,
     loaded by the console: core reads no files); ``needle_radius_m`` the needle's nominal
     specification (the paper's assumption 1); ``clock`` (seconds) times each estimate, so a
-    reading's ``compute_s`` is measured where a clock is given and 0 otherwise.
+    reading's ``compute_s`` is measured where a clock is given and 0 otherwise; ``mapper``
+    (a ``map``: the console passes a thread pool's) segments both images of a pair side by
+    side.
     """
 
     def __init__(self, rig: StereoRig, planner: SuturePlanner, needle_segmenter: Any,
                  needle_radius_m: float, clock: Callable[[], float] | None = None,
-                 backend_factory: DisparityFactory | None = None) -> None:
+                 backend_factory: DisparityFactory | None = None, mapper: Mapper = map) -> None:
         self.rig, self.planner, self.segmenter = rig, planner, needle_segmenter
         self.radius_m = needle_radius_m
         self.clock = clock
         self.backend_factory = backend_factory  # None: each phase's tuned SGBM
+        self.mapper = mapper
 
     @classmethod
     def default(cls, rig: StereoRig, distance_m: float, needle_segmenter: Any, needle_radius_m: float,
                 clock: Callable[[], float] | None = None,
-                backend_factory: DisparityFactory | None = None) -> "PipelinePerception":
+                backend_factory: DisparityFactory | None = None, mapper: Mapper = map) -> "PipelinePerception":
         """Disparity over 0.7-1.4 x the camera's working distance and the geometric wound
         segmenter; one ``backend_factory`` (``core.stereo.DisparityFactory``) serves both
         phases (None: each phase's tuned SGBM)."""
         planner = SuturePlanner.default(rig, 0.7 * distance_m, 1.4 * distance_m, backend_factory)
-        return cls(rig, planner, needle_segmenter, needle_radius_m, clock, backend_factory)
+        return cls(rig, planner, needle_segmenter, needle_radius_m, clock, backend_factory, mapper)
 
     def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator) -> SuturePlan:
         return self.planner.plan(frame.left, frame.right, self.rig, n, rng)
@@ -69,30 +71,13 @@ class PipelinePerception:
 
     def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
                cancelled: Callable[[], bool] = lambda: False) -> NeedleReading:
+        """The estimate; ``EstimateCancelled`` before a measurement once ``cancelled()``."""
         from core.needle.pipeline import estimate_needle, pipeline_config
 
         cfg = pipeline_config(config, radius_m=self.radius_m)
         t0 = self.clock() if self.clock is not None else 0.0
-        pairs = _CancellablePairs(frames, cancelled)
-        est = estimate_needle(pairs, self.rig, self.segmenter, cfg, rng, self.clock, self.backend_factory)
+        pairs = [(f.left, f.right) for f in frames]
+        est = estimate_needle(pairs, self.rig, self.segmenter, cfg, rng, self.clock, self.backend_factory,
+                              cancelled=cancelled, mapper=self.mapper)
         dt = (self.clock() - t0) if self.clock is not None else 0.0
         return NeedleReading(est.result, cfg.n_measurements, dt, dict(est.timings_ms))
-
-
-class _CancellablePairs(Sequence):
-    """The frames as (left, right) pairs; reading the next one checks ``cancelled`` first,
-    so an estimate stops between measurements once the controller is asked to hold."""
-
-    def __init__(self, frames: Sequence[StereoFrame], cancelled: Callable[[], bool]) -> None:
-        self._frames, self._cancelled = list(frames), cancelled
-
-    def __len__(self) -> int:
-        return len(self._frames)
-
-    def __getitem__(self, i):  # type: ignore[override]
-        if isinstance(i, slice):
-            return _CancellablePairs(self._frames[i], self._cancelled)
-        if self._cancelled():
-            raise EstimateCancelled("hold requested during the needle estimate")
-        f = self._frames[i]
-        return f.left, f.right

@@ -190,3 +190,33 @@ def test_one_whole_suture_through_the_ports_alone(recorded):
     ctrl.request_pause("test")
     assert all(arm.state is OperatingState.PAUSED for arm in arms.values())
     assert all(arm.commands[-1][0] == "hold" for arm in arms.values())
+
+
+def test_a_hold_during_a_needle_estimate_stops_it_before_the_next_measurement(recorded):
+    """The pause arrives as perception starts: the controller reaches PAUSED at once, without
+    finishing the estimate (no needle_estimate event), and nothing moved."""
+    from console.weights import load_needle_segmenter
+    from core.perception import PipelinePerception
+
+    sc, rig, pairs, poses, bases = recorded
+    clock = Clock()
+    arms = {a: KinematicPSM(a, poses[a], clock) for a in ARM_NAMES}
+    robot = Bimanual(arms["g1"], arms["g2"], bases["g1"], bases["g2"], clock)
+    perception = PipelinePerception.default(rig, sc.camera.distance_m, load_needle_segmenter(), sc.needle.radius_m)
+    camera = ListCamera(rig, pairs)
+    ctrl = Controller(robot, camera, perception, NullWorld(), n_sutures=2, rng=np.random.default_rng(0))
+    while ctrl.state.phase is not m.Phase.AWAITING_APPROVAL:
+        ctrl.step()
+    ctrl.submit(m.Approve(ctrl.state.suture_hash, "dr-a", 1))
+    grab = camera.grab
+
+    def grab_then_pause(k):
+        out = grab(k)
+        ctrl.request_pause("console")  # from another thread, as the console's pause would
+        return out
+
+    camera.grab = grab_then_pause
+    evs = ctrl.step()
+    assert ctrl.state.phase is m.Phase.PAUSED and ctrl.state.interrupted is m.Phase.PRE_INSERTION
+    assert [e.kind for e in evs] == ["pause", "transition"]
+    assert not any(c == "move_cp" or c == "servo_cp" for arm in arms.values() for c, _ in arm.commands)
