@@ -200,10 +200,18 @@ def run(args: argparse.Namespace) -> int:
                 if phase not in ACTIVE_PHASES:
                     time.sleep(0.01)
                     continue
-                time.sleep(float(rng.uniform(0.0, 0.4)))  # a random moment of the subtask
+                # Alternate: a moment of motion, then one of perception (arms still), so a
+                # pause that cancels an estimate does not starve the motions of pauses.
+                want_motion = len(hold_ms) % 2 == 0
+                if any(run_.robot.arm(n).is_busy() for n in ("g1", "g2")) != want_motion:
+                    time.sleep(0.005)
+                    continue
+                time.sleep(float(rng.uniform(0.0, 0.2)))  # a random moment of it
                 if http.get("/api/status").json()["phase"] not in ACTIVE_PHASES:
                     continue
                 moving = any(run_.robot.arm(n).is_busy() for n in ("g1", "g2"))
+                if moving != want_motion:
+                    continue
                 n_before = len(holds)
                 t0 = time.perf_counter()
                 r = http.post("/api/pause", json={"source": "bench"})
