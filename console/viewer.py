@@ -23,12 +23,16 @@ import concurrent.futures
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import numpy as np
 
 from core.control import machine as m
 from core.events import ERROR_TYPES
+from core.geometry import R_to_wxyz, circle_points
+
+if TYPE_CHECKING:
+    import viser
 
 # Colours (RGB 0-255).
 _SCENE_DEFAULT = (170, 140, 130)
@@ -98,41 +102,9 @@ class ViewerHooks(Protocol):
     def status_text(self) -> str: ...
 
 
-def _wxyz(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix -> unit quaternion (w, x, y, z), robust for every rotation."""
-    m = R
-    t = np.trace(m)
-    if t > 0:
-        s = 2.0 * np.sqrt(t + 1.0)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.asarray(q, dtype=float)
-    return q / np.linalg.norm(q)
-
-
 def _polyline_segments(p: np.ndarray) -> np.ndarray:
     """(K, 3) polyline -> (K-1, 2, 3) segments."""
     return np.stack([p[:-1], p[1:]], axis=1)
-
-
-def circle_points(center: np.ndarray, normal: np.ndarray, radius: float, n: int = 64) -> np.ndarray:
-    """(n+1, 3) closed circle of ``radius`` about ``center`` in the plane normal to ``normal``."""
-    nz = normal / np.linalg.norm(normal)
-    a = np.cross(nz, [1.0, 0.0, 0.0])
-    if np.linalg.norm(a) < 1e-6:
-        a = np.cross(nz, [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(nz, a)
-    t = np.linspace(0.0, 2 * np.pi, n + 1)
-    return center + radius * (np.outer(np.cos(t), a) + np.outer(np.sin(t), b))
 
 
 def _empty_segments() -> np.ndarray:
@@ -153,6 +125,35 @@ def _mask(gui: Any, text: Any) -> None:
 
 
 @dataclass
+class _Gripper:
+    frame: "viser.FrameHandle"
+    jaw: "viser.LineSegmentsHandle"
+    label: "viser.LabelHandle"
+
+
+@dataclass
+class _Scene:
+    """The 3D view's nodes, created once in :meth:`Viewer.start`, updated through these."""
+
+    scene: "viser.PointCloudHandle"
+    needle_cloud: "viser.PointCloudHandle"
+    needle_circle: "viser.LineSegmentsHandle"
+    needle_tip: "viser.IcosphereHandle"
+    needle_swage: "viser.IcosphereHandle"
+    needle_sigma: "viser.IcosphereHandle"
+    plan_in: "viser.PointCloudHandle"
+    plan_out: "viser.PointCloudHandle"
+    plan_next: "viser.IcosphereHandle"
+    labels: list["viser.LabelHandle"]
+    centreline: "viser.LineSegmentsHandle"
+    thread: "viser.LineSegmentsHandle"
+    stitches: "viser.LineSegmentsHandle"
+    grippers: dict[str, _Gripper]
+    camera: "viser.CameraFrustumHandle"
+    image_panel: "viser.GuiImageHandle"
+
+
+@dataclass
 class _ClientPanel:
     presence: Any
     authorized: bool = False
@@ -166,8 +167,7 @@ class Viewer:
     def __init__(self, hooks: ViewerHooks, host: str = "127.0.0.1", port: int = 8080) -> None:
         self.hooks, self.host, self.port = hooks, host, port
         self._server: Any = None
-        self._h: dict[str, Any] = {}
-        self._labels: list[Any] = []
+        self._h: _Scene | None = None  # the scene's nodes, created once in start()
         self._panels: dict[int, _ClientPanel] = {}
         self._lock = threading.Lock()
         self._scene_version = -1
@@ -194,39 +194,36 @@ class Viewer:
         cam = self._server.initial_camera  # the wound is ~7 cm long: look at it from the camera side
         cam.position, cam.look_at = (0.0, -0.10, 0.085), (0.0, 0.0, 0.005)
         cam.near, cam.far = 0.005, 5.0
-        h = self._h
-        h["scene"] = sc.add_point_cloud("/scene/cloud", _one_point(), _SCENE_DEFAULT, point_size=0.0005, visible=False)
-        h["needle_cloud"] = sc.add_point_cloud(
-            "/needle/simulated", _one_point(), _NEEDLE, point_size=0.0005, precision="float32", visible=False
-        )
-        h["needle_circle"] = sc.add_line_segments("/needle/ekf_circle", _empty_segments(), _EKF, thickness=0.0004, visible=False)
-        h["needle_tip"] = sc.add_icosphere("/needle/tip", radius=0.0009, color=_TIP, visible=False)
-        h["needle_swage"] = sc.add_icosphere("/needle/swage", radius=0.0009, color=_SWAGE, visible=False)
-        h["needle_sigma"] = sc.add_icosphere(
-            "/needle/uncertainty", radius=1.0, color=_EKF, opacity=0.25, visible=False
-        )
-        h["plan_in"] = sc.add_point_cloud(
-            "/plan/insertion", _one_point(), _PLAN_IN, point_size=0.0016, precision="float32", point_shape="circle", visible=False
-        )
-        h["plan_out"] = sc.add_point_cloud(
-            "/plan/extraction", _one_point(), _PLAN_OUT, point_size=0.0016, precision="float32", point_shape="circle", visible=False
-        )
-        h["plan_next"] = sc.add_icosphere("/plan/next", radius=0.0015, color=_PLAN_NEXT, opacity=0.7, visible=False)
-        self._labels = [
-            sc.add_label(f"/plan/label/{i + 1}", f"{i + 1}", visible=False, font_screen_scale=0.8)
-            for i in range(MAX_SUTURE_LABELS)
-        ]
-        h["centreline"] = sc.add_line_segments("/wound/centreline", _empty_segments(), _CENTRE, thickness=0.0005, visible=False)
-        h["thread"] = sc.add_line_segments("/thread", _empty_segments(), _THREAD, thickness=0.0005, visible=False)
-        h["stitches"] = sc.add_line_segments("/stitches", _empty_segments(), _STITCH, thickness=0.0006, visible=False)
-        for name, colour in _GRIPPER.items():
-            h[f"{name}_frame"] = sc.add_frame(f"/grippers/{name}", axes_length=0.006, axes_radius=0.0004, visible=False)
-            h[f"{name}_jaw"] = sc.add_line_segments(f"/grippers/{name}/jaw", _empty_segments(), colour, thickness=0.0012)
-            h[f"{name}_label"] = sc.add_label(f"/grippers/{name}/label", name, position=(0.0, 0.0, -0.012))
-        h["camera"] = sc.add_camera_frustum("/camera/left", fov=0.6, aspect=4 / 3, scale=0.03, thickness=0.0006, visible=False)
-        # Shared and read-only: the left camera image, also drawn in its frustum.
-        h["image_panel"] = self._server.gui.add_image(
-            np.zeros((60, 80, 3), np.uint8), label="Left camera", format="jpeg", order=1000.0, visible=False
+        self._h = _Scene(
+            scene=sc.add_point_cloud("/scene/cloud", _one_point(), _SCENE_DEFAULT, point_size=0.0005, visible=False),
+            needle_cloud=sc.add_point_cloud("/needle/simulated", _one_point(), _NEEDLE, point_size=0.0005,
+                                            precision="float32", visible=False),
+            needle_circle=sc.add_line_segments("/needle/ekf_circle", _empty_segments(), _EKF, thickness=0.0004,
+                                               visible=False),
+            needle_tip=sc.add_icosphere("/needle/tip", radius=0.0009, color=_TIP, visible=False),
+            needle_swage=sc.add_icosphere("/needle/swage", radius=0.0009, color=_SWAGE, visible=False),
+            needle_sigma=sc.add_icosphere("/needle/uncertainty", radius=1.0, color=_EKF, opacity=0.25, visible=False),
+            plan_in=sc.add_point_cloud("/plan/insertion", _one_point(), _PLAN_IN, point_size=0.0016,
+                                       precision="float32", point_shape="circle", visible=False),
+            plan_out=sc.add_point_cloud("/plan/extraction", _one_point(), _PLAN_OUT, point_size=0.0016,
+                                        precision="float32", point_shape="circle", visible=False),
+            plan_next=sc.add_icosphere("/plan/next", radius=0.0015, color=_PLAN_NEXT, opacity=0.7, visible=False),
+            labels=[sc.add_label(f"/plan/label/{i + 1}", f"{i + 1}", visible=False, font_screen_scale=0.8)
+                    for i in range(MAX_SUTURE_LABELS)],
+            centreline=sc.add_line_segments("/wound/centreline", _empty_segments(), _CENTRE, thickness=0.0005,
+                                            visible=False),
+            thread=sc.add_line_segments("/thread", _empty_segments(), _THREAD, thickness=0.0005, visible=False),
+            stitches=sc.add_line_segments("/stitches", _empty_segments(), _STITCH, thickness=0.0006, visible=False),
+            grippers={name: _Gripper(
+                frame=sc.add_frame(f"/grippers/{name}", axes_length=0.006, axes_radius=0.0004, visible=False),
+                jaw=sc.add_line_segments(f"/grippers/{name}/jaw", _empty_segments(), colour, thickness=0.0012),
+                label=sc.add_label(f"/grippers/{name}/label", name, position=(0.0, 0.0, -0.012)),
+            ) for name, colour in _GRIPPER.items()},
+            camera=sc.add_camera_frustum("/camera/left", fov=0.6, aspect=4 / 3, scale=0.03, thickness=0.0006,
+                                         visible=False),
+            # Shared and read-only: the left camera image, also drawn in its frustum.
+            image_panel=self._server.gui.add_image(np.zeros((60, 80, 3), np.uint8), label="Left camera",
+                                                   format="jpeg", order=1000.0, visible=False),
         )
         self._server.on_client_connect(self._on_connect)
         self._server.on_client_disconnect(self._on_disconnect)
@@ -334,67 +331,67 @@ class Viewer:
 
     def update(self, frame: ViewFrame) -> None:
         """Push one frame; cheap nodes every call, big arrays only when their version moved."""
-        if self._server is None:
+        if self._server is None or self._h is None:
             return
         h = self._h
         with self._server.atomic():
             if frame.scene_points is not None and frame.scene_version != self._scene_version:
                 self._scene_version = frame.scene_version
-                h["scene"].points = np.asarray(frame.scene_points, dtype=np.float32)
-                h["scene"].colors = (
+                h.scene.points = np.asarray(frame.scene_points, dtype=np.float32)
+                h.scene.colors = (
                     frame.scene_colors if frame.scene_colors is not None else np.array(_SCENE_DEFAULT, np.uint8)
                 )
-                h["scene"].visible = True
+                h.scene.visible = True
             if frame.image is not None and frame.image_version != self._image_version and frame.T_world_left is not None:
                 self._image_version = frame.image_version
-                cam = h["camera"]
+                cam = h.camera
                 cam.image = frame.image
                 cam.fov, cam.aspect = frame.fov_y_rad, frame.aspect
-                cam.wxyz = _wxyz(frame.T_world_left[:3, :3])
+                cam.wxyz = R_to_wxyz(frame.T_world_left[:3, :3])
                 cam.position = frame.T_world_left[:3, 3]
                 cam.visible = True
-                h["image_panel"].image = frame.image
-                h["image_panel"].visible = True
+                h.image_panel.image = frame.image
+                h.image_panel.visible = True
             self._update_needle(frame)
             self._update_plan(frame)
             if frame.centreline is not None:
-                h["centreline"].points = _polyline_segments(np.asarray(frame.centreline, np.float32))
-                h["centreline"].visible = True
+                h.centreline.points = _polyline_segments(np.asarray(frame.centreline, np.float32))
+                h.centreline.visible = True
             if frame.thread is not None and len(frame.thread) >= 2:
-                h["thread"].points = _polyline_segments(np.asarray(frame.thread, np.float32))
-                h["thread"].visible = True
+                h.thread.points = _polyline_segments(np.asarray(frame.thread, np.float32))
+                h.thread.visible = True
             else:
-                h["thread"].visible = False
+                h.thread.visible = False
             segs = [_polyline_segments(np.asarray(p, np.float32)) for p in frame.stitches if len(p) >= 2]
             if segs:
-                h["stitches"].points = np.concatenate(segs)
-            h["stitches"].visible = bool(segs)
+                h.stitches.points = np.concatenate(segs)
+            h.stitches.visible = bool(segs)
             for name, T, jaw in frame.grippers:
                 if name not in _GRIPPER:
                     continue
-                h[f"{name}_frame"].wxyz = _wxyz(T[:3, :3])
-                h[f"{name}_frame"].position = T[:3, 3]
-                h[f"{name}_frame"].visible = True
+                h.grippers[name].frame.wxyz = R_to_wxyz(T[:3, :3])
+                h.grippers[name].frame.position = T[:3, 3]
+                h.grippers[name].frame.visible = True
                 # two jaw fingers from the pivot (-z) to the tips, opened about the tool y axis
                 L, s = 0.009, np.sin(jaw / 2.0) * 0.009
                 jaws = np.array([[[0, 0, -L], [s, 0, 0.0012]], [[0, 0, -L], [-s, 0, 0.0012]], [[0, 0, -L], [0, 0, -L - 0.006]]], np.float32)
-                h[f"{name}_jaw"].points = jaws
+                h.grippers[name].jaw.points = jaws
 
     def _update_needle(self, frame: ViewFrame) -> None:
         h = self._h
         if frame.needle_points is not None and len(frame.needle_points):
-            h["needle_cloud"].points = np.asarray(frame.needle_points, np.float32)
-            h["needle_cloud"].visible = True
+            h.needle_cloud.points = np.asarray(frame.needle_points, np.float32)
+            h.needle_cloud.visible = True
         n = frame.needle
         for key in ("needle_circle", "needle_tip", "needle_swage", "needle_sigma"):
             h[key].visible = n is not None
         if n is None:
             return
-        h["needle_circle"].points = _polyline_segments(circle_points(n.center, n.normal, n.radius_m).astype(np.float32))
-        h["needle_tip"].position = n.tip
-        h["needle_swage"].position = n.swage
-        h["needle_sigma"].position = n.center
-        h["needle_sigma"].scale = max(3.0 * n.sigma_center_m, 1e-4)
+        h.needle_circle.points = _polyline_segments(circle_points(n.center, n.normal, n.radius_m).astype(np.float32))
+        h.needle_tip.position = n.tip
+        h.needle_swage.position = n.swage
+        h.needle_sigma.position = n.center
+        h.needle_sigma.scale = max(3.0 * n.sigma_center_m, 1e-4)
 
     def _update_plan(self, frame: ViewFrame) -> None:
         h = self._h
@@ -402,20 +399,20 @@ class Viewer:
         if frame.insertion is None or frame.extraction is None:
             for key in ("plan_in", "plan_out", "plan_next"):
                 h[key].visible = False
-            for lab in self._labels:
+            for lab in h.labels:
                 lab.visible = False
             return
         ins = np.asarray(frame.insertion, np.float32)
-        h["plan_in"].points, h["plan_in"].visible = ins, True
-        h["plan_out"].points, h["plan_out"].visible = np.asarray(frame.extraction, np.float32), True
-        for i, lab in enumerate(self._labels):
+        h.plan_in.points, h.plan_in.visible = ins, True
+        h.plan_out.points, h.plan_out.visible = np.asarray(frame.extraction, np.float32), True
+        for i, lab in enumerate(h.labels):
             lab.visible = i < len(ins)
             if i < len(ins):
                 lab.position = ins[i] + np.array([-0.002, 0.0, 0.002], np.float32)
         nxt = frame.next_index
-        h["plan_next"].visible = 0 <= nxt < len(ins)
+        h.plan_next.visible = 0 <= nxt < len(ins)
         if 0 <= nxt < len(ins):
-            h["plan_next"].position = ins[nxt]
+            h.plan_next.position = ins[nxt]
 
     def refresh_panels(self) -> None:
         """Update each client's status text (a few Hz is plenty)."""
