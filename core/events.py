@@ -54,6 +54,8 @@ KINDS = frozenset(
         "subtask",
         "suture_done",
         "trial_end",
+        "replan",  # a plan made again before a suture, and what moved
+        "plan_check",  # sutures the arms cannot carry out, refused at planning with the reason
     }
 )
 

@@ -30,6 +30,14 @@ Columns (the paper's, made exact for an event log):
   ``ESTIMATE_TOL_DEG`` of it (the paper judged by eye that the overlaid endpoint circles
   contain the endpoints and the circle follows the wire; ``stitch bench needle`` uses the
   same numbers).
+* needle-estimate success by grasp (the paper's definition): an estimate succeeds if the
+  grasp it drove succeeded. The estimates that drive a grasp are the extraction's (g2 takes
+  the tip) and the handover's (g1 takes the swage end): the last estimate before its subtask
+  ran; it failed if that subtask failed with a missed grasp (M). Estimates superseded by a
+  re-measure, and subtasks cut short by a robot refusal, drove no grasp and do not count.
+* refused: failures because the robot refused a motion or the plan check refused a suture
+  (``cause`` in the failure event), counted within the error types too.
+* intervals: :func:`bootstrap_intervals` resamples the trials (seeded) for 95 % intervals.
 """
 
 from __future__ import annotations
@@ -37,6 +45,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import Iterable, Literal, Sequence
+
+import numpy as np
 
 from core.events import ERROR_TYPES, Event
 
@@ -72,6 +82,9 @@ class TrialSummary:
     estimates_ok: int
     reviews: int
     interventions: tuple[Intervention, ...]  # every one in the trial
+    grasp_estimates: int = 0  # estimates that drove a grasp (the paper's definition)
+    grasp_estimates_ok: int = 0  # ... whose grasp succeeded
+    refused: int = 0  # failures the robot or the plan check refused (in the row)
 
 
 def estimate_ok(e: Event, tol_mm: float = ESTIMATE_TOL_MM) -> bool:
@@ -80,6 +93,31 @@ def estimate_ok(e: Event, tol_mm: float = ESTIMATE_TOL_MM) -> bool:
     truth = e.data.get("truth") or {}
     errs = [truth[k] for k in ("tip_err_mm", "swage_err_mm") if k in truth]
     return all(v <= tol_mm for v in errs) and truth.get("normal_err_deg", 0.0) <= ESTIMATE_TOL_DEG
+
+
+GRASP_SUBTASKS = ("EXTRACTION", "HANDOVER")
+
+
+def grasp_estimates(events: Sequence[Event]) -> tuple[int, int]:
+    """(estimates that drove a grasp, those whose grasp succeeded): see the module docstring."""
+    last: dict[tuple[str, int], bool] = {}  # (subtask, suture) -> its latest estimate found
+    n = ok = 0
+    for j, e in enumerate(events):
+        if e.kind == "needle_estimate" and e.data.get("subtask") in GRASP_SUBTASKS:
+            last[(str(e.data["subtask"]), int(e.data.get("suture", 0)))] = bool(e.data.get("success"))
+        elif e.kind == "subtask" and e.data.get("name") in GRASP_SUBTASKS:
+            key = (str(e.data["name"]), int(e.data.get("suture", 0)))
+            if key not in last:
+                continue
+            found = last.pop(key)
+            nxt = events[j + 1] if j + 1 < len(events) else None
+            missed = (e.data.get("outcome") != "ok" and nxt is not None and nxt.kind == "failure"
+                      and nxt.data.get("error_type") == "M")
+            n += 1
+            ok += found and not missed
+        elif e.kind == "failure" and e.data.get("cause"):
+            last.pop((str(e.data.get("subtask", "")), int(e.data.get("suture", 0))), None)
+    return n, ok
 
 
 def interventions(events: Sequence[Event]) -> list[tuple[int, Intervention]]:
@@ -130,6 +168,9 @@ def summarize_trial(events: Iterable[Event], tol_mm: float = ESTIMATE_TOL_MM,
     planned, sutures, closed, skipped, reviews = 0, 0, 0, 0, 0
     durations: list[float] = []
     n_est = n_ok = 0
+    n_grasp, n_grasp_ok = grasp_estimates(evs[:cut])
+    failure_at = {i for i, e in enumerate(evs) if e.kind == "failure" and e.data.get("cause")}
+    refused = sum(1 for j, iv in ivs if j in failure_at and iv in errors)
     for e in evs[:cut]:
         if e.kind == "trial_start":
             planned = int(e.data.get("n_sutures", 0))
@@ -148,7 +189,8 @@ def summarize_trial(events: Iterable[Event], tol_mm: float = ESTIMATE_TOL_MM,
         planned = next((int(e.data.get("n_sutures", 0)) for e in evs if e.kind == "trial_start"), 0)
     return TrialSummary(sutures, closed, planned, skipped, tuple(iv.error_type for iv in errors),
                         tuple(iv.typed_by for iv in errors), sum(iv.corrected for iv in counted),
-                        tuple(durations), n_est, n_ok, reviews, tuple(iv for _, iv in ivs))
+                        tuple(durations), n_est, n_ok, reviews, tuple(iv for _, iv in ivs),
+                        n_grasp, n_grasp_ok, refused)
 
 
 def _mean(xs: Sequence[float]) -> float:
@@ -188,6 +230,9 @@ def table_row(trials: Sequence[Sequence[Event]], tol_mm: float = ESTIMATE_TOL_MM
         "errors": errors,
         "errors_by": by,
         "needle_estimate_success_rate": 100.0 * sum(x.estimates_ok for x in s) / n_est if n_est else 0.0,
+        "needle_estimate_success_rate_by_grasp": (100.0 * sum(x.grasp_estimates_ok for x in s) / n_grasp
+                                                  if (n_grasp := sum(x.grasp_estimates for x in s)) else None),
+        "refused": sum(x.refused for x in s),
         "corrections": sum(x.corrected for x in s),
         "skipped": sum(x.skipped for x in s),
         "reviews": sum(x.reviews for x in s),
@@ -195,6 +240,49 @@ def table_row(trials: Sequence[Sequence[Event]], tol_mm: float = ESTIMATE_TOL_MM
         "per_trial": [{"sutures": x.sutures, "corrections": x.corrected, "skipped": x.skipped,
                        "errors": list(x.failures), "errors_by": list(x.failures_by)} for x in s],
     }
+
+
+INTERVAL_KEYS = ("avg_sutures", "single_suture_success_rate", "closure_rate", "mean_time_per_suture_s",
+                 "needle_estimate_success_rate", "needle_estimate_success_rate_by_grasp")
+
+
+def bootstrap_intervals(trials: Sequence[Sequence[Event]], corrections: int | None = None, *, seed: int = 0,
+                        n_boot: int = 2000, level: float = 0.95,
+                        tol_mm: float = ESTIMATE_TOL_MM) -> dict[str, list[float] | None]:
+    """Percentile-bootstrap intervals of :func:`table_row`'s figures: the trials are resampled
+    with replacement ``n_boot`` times (``seed``); each figure is recomputed as ``table_row``
+    does (pooled rates). None where a figure is undefined in the data."""
+    s = [summarize_trial(t, tol_mm, corrections) for t in trials]
+    if not s:
+        return {k: None for k in INTERVAL_KEYS}
+    cols = {
+        "sut": [x.sutures for x in s], "fail": [len(x.failures) for x in s], "closed": [x.closed for x in s],
+        "planned": [x.planned for x in s], "dur": [sum(x.durations_s) for x in s],
+        "dur_n": [len(x.durations_s) for x in s], "est": [x.estimates for x in s],
+        "est_ok": [x.estimates_ok for x in s], "g": [x.grasp_estimates for x in s],
+        "g_ok": [x.grasp_estimates_ok for x in s],
+    }
+    idx = np.random.default_rng(seed).integers(0, len(s), size=(n_boot, len(s)))
+    tot = {k: np.asarray(v, float)[idx].sum(axis=1) for k, v in cols.items()}
+
+    def ratio(a: np.ndarray, b: np.ndarray, scale: float) -> np.ndarray:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(b > 0, scale * a / np.maximum(b, 1e-12), np.nan)
+
+    figures = {
+        "avg_sutures": tot["sut"] / len(s),
+        "single_suture_success_rate": ratio(tot["sut"], tot["sut"] + tot["fail"], 100.0),
+        "closure_rate": ratio(tot["closed"], tot["planned"], 100.0),
+        "mean_time_per_suture_s": ratio(tot["dur"], tot["dur_n"], 1.0),
+        "needle_estimate_success_rate": ratio(tot["est_ok"], tot["est"], 100.0),
+        "needle_estimate_success_rate_by_grasp": ratio(tot["g_ok"], tot["g"], 100.0),
+    }
+    q = [50.0 * (1.0 - level), 100.0 - 50.0 * (1.0 - level)]
+    out: dict[str, list[float] | None] = {}
+    for k, v in figures.items():
+        v = v[np.isfinite(v)]
+        out[k] = None if len(v) == 0 else [round(float(x), 4) for x in np.percentile(v, q)]
+    return out
 
 
 def paper_rows(trials: Sequence[Sequence[Event]], max_corrections: int = 2,

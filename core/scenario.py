@@ -92,6 +92,28 @@ class NoiseConfig:
 
 
 @dataclass(frozen=True)
+class ErrorsConfig:
+    """The errors a real setup has that the controller is not told about (magnitudes; each
+    trial draws the directions and signs from its seed, ``core.sim.errors``). Defaults and
+    their sources are listed in ``core.sim.errors``; ``ErrorsConfig.off()`` is an exact world."""
+
+    handeye_mm: float = _f(0.5, 0.0, 20.0, "camera-to-arm (hand-eye) registration error per arm, translation, mm")
+    handeye_deg: float = _f(0.1, 0.0, 10.0, "camera-to-arm registration error per arm, rotation about the arm's base (RCM), degrees")
+    needle_radius_mm: float = _f(0.2, 0.0, 3.0, "|true - nominal| needle radius (perception is told the nominal), mm")
+    stereo_baseline_pct: float = _f(0.3, 0.0, 10.0, "stereo calibration: baseline error, % of the baseline")
+    stereo_rot_deg: float = _f(0.02, 0.0, 1.0, "stereo calibration: rotation error about the cameras' vertical axis, degrees")
+    stereo_rect_px: float = _f(0.3, 0.0, 5.0, "stereo calibration: rectification residual (vertical row offset), px")
+    slip_grasp_deg: float = _f(1.0, 0.0, 30.0, "needle turning in the jaw when it closes (1 sigma), degrees")
+    slip_load_deg: float = _f(1.0, 0.0, 30.0, "needle turning in g1's jaw under tissue load at insertion (1 sigma), degrees")
+    tissue_shift_mm: float = _f(0.5, 0.0, 10.0, "tissue displacement after each cinch (later sites move), mm")
+
+    @classmethod
+    def off(cls) -> "ErrorsConfig":
+        """No error anywhere: the controller is told the simulator's exact values."""
+        return cls(**{f.name: 0.0 for f in dataclasses.fields(cls)})
+
+
+@dataclass(frozen=True)
 class Scenario:
     seed: int = _f(0, 0, 2**31 - 1, "drives every random choice (needle pose, texture, noise)")
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -99,6 +121,7 @@ class Scenario:
     wound: WoundConfig = field(default_factory=WoundConfig)
     lighting: LightingConfig = field(default_factory=LightingConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    errors: ErrorsConfig = field(default_factory=ErrorsConfig)
 
 
 def _build(cls: type, data: Any, path: str) -> Any:

@@ -178,8 +178,13 @@ def test_one_whole_suture_through_the_ports_alone(recorded):
         ctrl.step()
         if ctrl.state.suture == 2 or ctrl.state.phase in (m.Phase.FAILED, m.Phase.PAUSED):
             break
+    # before suture 2 it plans again from fresh images (the tissue may have moved)
+    assert ctrl.state.phase is m.Phase.PLANNING and ctrl.state.suture == 2, [e.kind for e in ctrl.events]
+    ctrl.step()
     kinds = [e.kind for e in ctrl.events]
     assert ctrl.state.phase is m.Phase.AWAITING_APPROVAL and ctrl.state.suture == 2, kinds
+    replan = next(e for e in ctrl.events if e.kind == "replan")
+    assert replan.data["suture"] == 2 and len(replan.data["insertion_moved_mm"]) == 1
     subtasks = [e.data["name"] for e in ctrl.events if e.kind == "subtask"]
     assert subtasks == ["PRE_INSERTION", "INSERTION", "THREAD_SWEEP", "EXTRACTION"]
     assert kinds.count("suture_done") == 1 and kinds.count("needle_estimate") >= 2

@@ -10,14 +10,15 @@ from core.control.ports import NeedleReading
 from core.metrics import table_row
 from core.needle.pose import NeedlePose, Quality
 from core.robot import OperatingState
-from core.scenario import Scenario, WoundConfig
+from core.scenario import ErrorsConfig, Scenario, WoundConfig
 from core.sim import kinematic_error as ke
 from core.sim.bench import trial_config
 from core.sim.trial import SimTrial
 from core.sim.truth import needle_truth
 from test_subtasks import make_plan
 
-SCENARIO = Scenario(wound=WoundConfig(sutures=2))
+# The controller's mechanics on an exact world (the error sources have tests of their own).
+SCENARIO = Scenario(wound=WoundConfig(sutures=2), errors=ErrorsConfig.off())
 
 
 class TruthPerception:

@@ -37,6 +37,7 @@ from core.control import subtasks as st
 from core.control.subtasks import ThreadMode
 from core.control.machine import Command, MachineState, Phase
 from core.control.ports import EstimateCancelled, FrameSource, Perception, TaskWorld
+from core.control.reach import Refusal, Workspace, check_plan
 from core.events import Event, event
 from core.geometry import Array, invert_T
 from core.needle.pose import NeedleNotFound, NeedlePose, NeedleResult, Quality
@@ -54,7 +55,9 @@ class ControllerConfig:
     uncertainty exceeds ``grasp_tol_m`` (the jaw captures the wire within about 2 mm), stops
     in REVIEW (re-measure, accept or take over) instead of driving a grasp;
     ``servo_step_m``: straight paths are streamed as waypoints this far apart (a dVRK faults
-    on setpoint jumps over 10 mm)."""
+    on setpoint jumps over 10 mm); ``replan``: before each suture after the first, plan again
+    from fresh images (the tissue moves as stitches cinch; a plan made at the start is stale)
+    and log what moved; the machine's per-suture hashes make the surgeon approve the new one."""
 
     needle_config: NeedleConfig = "stitch2"
     thread: ThreadMode = "stitch2"
@@ -63,6 +66,7 @@ class ControllerConfig:
     review_doubtful: bool = True
     grasp_tol_m: float = 0.002
     servo_step_m: float = 0.004
+    replan: bool = True
 
 
 @dataclass(frozen=True)
@@ -105,7 +109,28 @@ class _Progress:
 
 
 class _Interrupted(Exception):
-    """A motion was refused or cut short: the robot holds, the subtask unwinds."""
+    """A motion was cut short (a hold): the robot holds, the subtask unwinds."""
+
+
+class _Refused(Exception):
+    """The robot refused a goal itself (``GoalRejected``: outside its workspace...)."""
+
+    def __init__(self, step: str, step_event: str, why: str) -> None:
+        super().__init__(why)
+        self.step, self.step_event, self.why = step, step_event, why
+
+
+def refused_error_type(phase: Phase, step_event: str) -> str:
+    """The error type of a motion the robot refused, by what could not be done: the cinch
+    pull or the thread sweep (T), the insertion (I), a grasp in the extraction or handover
+    (M), the pre-insertion alignment (A)."""
+    if phase is Phase.THREAD_SWEEP or step_event == "cinch":
+        return "T"
+    if phase is Phase.INSERTION:
+        return "I"
+    if phase is Phase.PRE_INSERTION:
+        return "A"
+    return "M"
 
 
 def tip_sigma_m(est: NeedlePose) -> float:
@@ -138,6 +163,7 @@ class Controller:
         trial: dict[str, Any] | None = None,
         start_suture: int = 1,
         continued: bool = False,
+        workspace: Workspace | None = None,
     ) -> None:
         self.robot, self.camera, self.perception, self.world = robot, camera, perception, world
         self.config, self.params = config, params
@@ -162,6 +188,8 @@ class Controller:
         self._g2_home_left = self._tool_left("g2")
         self._suture_t0: float | None = None
         self._ended = False
+        self.workspace = workspace  # the arms' reach, checked at planning (None: not known)
+        self.refused: dict[int, Refusal] = {}  # sutures the plan check refused
 
     @property
     def rig(self) -> StereoRig:
@@ -293,15 +321,34 @@ class Controller:
     # ----------------------------------------------------------------- perception
     def _do_planning(self) -> list[Event]:
         frame = self.camera.grab(1)[0]
+        old, i = self.plan, self.state.suture
         try:
             plan = self.perception.plan(frame, self.state.n_sutures, self._rng)
         except AlignmentError as exc:
-            return self.end(f"no suture plan: {exc}")
+            if old is None:
+                return self.end(f"no suture plan: {exc}")
+            plan, kept = old, f"kept the previous plan: {exc}"  # a re-plan may fail (thread in view)
+        else:
+            kept = ""
+        out: list[Event] = []
+        if old is not None:
+            moved = [1000.0 * float(np.linalg.norm(plan.insertion[j] - old.insertion[j])) for j in range(i - 1, plan.n)]
+            out += self._emit([event(self.t_s, "replan", suture=i, kept=kept,
+                                     insertion_moved_mm=[round(v, 2) for v in moved],
+                                     max_moved_mm=round(max(moved, default=0.0), 2),
+                                     suture_hash_before=old.suture_hash(i), suture_hash=plan.suture_hash(i))])
         self.plan = plan
-        hashes = tuple(plan.suture_hash(i) for i in range(1, plan.n + 1))
+        if self.workspace is not None:
+            tools = {n: self.robot.T_left_base(n) for n in ("g1", "g2")}
+            self.refused = {k: r for k, r in check_plan(plan, tools, self.workspace, self.params).items() if k >= i}
+            if self.refused:
+                out += self._emit([event(self.t_s, "plan_check", refused=[
+                    {"suture": r.suture, "subtask": r.phase, "error_type": r.error_type, "reason": r.reason}
+                    for r in self.refused.values()])])
+        hashes = tuple(plan.suture_hash(j) for j in range(1, plan.n + 1))
         s, evs = m.plan_ready(self.state, plan.plan_hash, hashes, self.t_s)
         self.state = s
-        return self._emit(evs)
+        return out + self._emit(evs)
 
     def _estimate(self, subtask: str) -> tuple[NeedleResult, list[Event]]:
         """A needle estimate (measured again if none is found, up to ``estimate_tries``);
@@ -393,6 +440,11 @@ class Controller:
         if self._suture_t0 is None:
             self._suture_t0 = self.t_s
         if self._progress is None or self._progress.sub.phase != phase.value:
+            refusal = self.refused.get(self.state.suture)
+            if refusal is not None and refusal.phase == phase.value:  # refused at planning:
+                del self.refused[self.state.suture]  # fail before the motion it cannot make
+                return out + self._fail(refusal.error_type, f"refused at planning: {refusal.reason}",
+                                        cause="unreachable")
             try:
                 sub, evs, why_not, doubt = self._new_subtask(phase)
             except EstimateCancelled:
@@ -416,6 +468,10 @@ class Controller:
                 prog.next_step += 1
         except _Interrupted:
             return out + self._pause_now()
+        except _Refused as exc:  # a typed failure that says what was refused and why
+            self._progress = None
+            return out + self._fail(refused_error_type(phase, exc.step_event),
+                                    f"the robot refused {exc.step!r}: {exc.why}", cause="robot_refused")
         except RobotFault as exc:
             self.request_pause(f"fault: {exc}")
             return out + self._pause_now()
@@ -442,10 +498,9 @@ class Controller:
                 if not h.wait() and h.outcome() is not MotionOutcome.REACHED:
                     raise _Interrupted()
         except GoalRejected as exc:
-            # The arm refused the goal itself (outside its workspace...): hold, and say why.
-            if self._pause_request is None:
-                self.request_pause(f"robot refused a motion of {stp.name!r}: {exc}")
-            raise _Interrupted() from exc
+            # The arm refused the goal itself (outside its workspace...): a failure of this
+            # subtask that says what was refused and why, never a plain pause.
+            raise _Refused(stp.name, stp.event, str(exc)) from exc
         except MotionRejected as exc:
             raise _Interrupted() from exc
 
@@ -519,7 +574,13 @@ class Controller:
         out = self._emit(self._suture_done(self.state.suture, closed))
         s, evs = m.subtask_done(self.state, self.t_s)
         self.state = s
-        return out + self._emit(evs)
+        out += self._emit(evs)
+        if self.config.replan and s.phase is Phase.AWAITING_APPROVAL:
+            s, ev = m.transition(s, Phase.PLANNING, self.t_s,
+                                 f"re-plan before suture {s.suture} from fresh images (the tissue may have moved)")
+            self.state = s
+            out += self._emit([ev])
+        return out
 
     def _suture_done(self, index: int, closed: bool) -> list[Event]:
         t0 = self._suture_t0 if self._suture_t0 is not None else self.t_s
@@ -527,10 +588,13 @@ class Controller:
         return [event(self.t_s, "suture_done", index=index, success=True, closed=closed,
                       duration_s=self.t_s - t0)]
 
-    def _fail(self, kind: str, detail: str) -> list[Event]:
+    def _fail(self, kind: str, detail: str, cause: str = "") -> list[Event]:
+        """A typed failure; ``cause`` names a robot refusal ('robot_refused' mid-motion,
+        'unreachable' from the plan check) beside the world's own failures ('')."""
         self.robot.hold()
+        extra = {"cause": cause} if cause else {}
         evs = [event(self.t_s, "failure", error_type=kind, detail=detail, suture=self.state.suture,
-                     subtask=self.state.phase.value)]
+                     subtask=self.state.phase.value, **extra)]
         s, tev = m.fail(self.state, self.t_s, kind, detail)
         self.state = s
         return self._emit(evs + tev)

@@ -312,6 +312,14 @@ class SimDVRK:
     def T_world_base(self, name: str) -> Array:
         return self._T_world_base[self._arm(name).name].copy()
 
+    def move_world(self, delta_world_m: Array) -> None:
+        """The world (the pad and all on it) moved by ``delta_world_m`` relative to the arms'
+        bases (a tissue shift): the bases move by the opposite in world coordinates; the
+        arms' base-frame setpoints and the camera-to-base registrations are unchanged."""
+        with self._guard:
+            for n in ARM_NAMES:
+                self._T_world_base[n] = make_T(np.eye(3), -np.asarray(delta_world_m, float)) @ self._T_world_base[n]
+
     def T_base_home(self, name: str) -> Array:
         return self._T_base_home[self._arm(name).name].copy()
 

@@ -43,6 +43,10 @@ closes on the needle tip with the thread behind the needle, the thread is caught
 with the needle (a tangle) if it lies within ``JAW_CAPTURE_HALF_M + THREAD_CATCH_M`` of the
 needle plane, else it ends crossed under the needle (a cross-stitch); both are thread errors.
 
+Slip (``slip_in_jaw``). A needle held by one jaw may turn in it about the pinch axis (tool
+x) through the pinched wire point: on grasp, and under the tissue's load at insertion; the
+angles come from the scenario's errors (``core.sim.errors``), drawn by the world.
+
 Extraction (``extract``): the needle is out if the jaw holding it twisted it about a pivot
 within ``INSERT_PIVOT_TOL_M`` of its true centre and no part of it is left inside the ridge.
 
@@ -217,6 +221,23 @@ def close_jaw(world: WorldState, arm: str, T_world_tool: Array) -> tuple[WorldSt
     seated = seat_in_jaw(T_tool_needle, needle.radius_m, res.t_arc)
     w = dataclasses.replace(world, holder=arm, T_tool_needle=seated)
     return with_needle_pose(w, T_world_tool @ seated), res
+
+
+def slip_in_jaw(world: WorldState, arm: str, T_world_tool: Array, angle_rad: float) -> WorldState:
+    """The needle held by ``arm`` alone turns by ``angle_rad`` in the jaw: about the pinch axis
+    (tool x) through the pinched wire point, so it turns in its own plane (a slip on grasp,
+    or the tissue's load on the tip). Not held, held by two jaws, or no angle: unchanged."""
+    if angle_rad == 0.0 or world.holder != arm or world.second or world.T_tool_needle is None:
+        return world
+    needle = world.needle
+    res = grasp_check(T_world_tool, needle.T_world_needle, needle.radius_m, needle.arc_rad)
+    if not math.isfinite(res.depth_m):
+        return world
+    pivot = np.array([0.0, 0.0, res.depth_m])
+    R = axis_angle_to_R(np.array([1.0, 0.0, 0.0]), angle_rad)
+    T_tool_needle = make_T(R, pivot - R @ pivot) @ world.T_tool_needle
+    w = dataclasses.replace(world, T_tool_needle=T_tool_needle)
+    return with_needle_pose(w, T_world_tool @ T_tool_needle)
 
 
 def catch_thread_on_grasp(world: WorldState, arm: str) -> WorldState:

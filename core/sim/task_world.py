@@ -10,6 +10,7 @@ noise per pair.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -19,10 +20,11 @@ from core.camera import StereoRig
 from core.control import subtasks as st
 from core.control.ports import HandBackChoice, SubtaskReport
 from core.frames import StereoFrame
-from core.geometry import Array, angle_between
+from core.geometry import Array, angle_between, make_T
 from core.needle.pose import NeedleResult
 from core.sim import physics as ph
 from core.sim.dvrk import SimDVRK
+from core.sim.errors import ErrorDraw, shift_image, tissue_shift
 from core.sim.render import add_sensor_noise, render_clean
 from core.sim.supervisor import correct
 from core.sim.truth import needle_truth
@@ -69,11 +71,31 @@ class _Record:
 class SimWorld:
     """The simulated task world (implements ``core.control.ports.TaskWorld``)."""
 
-    def __init__(self, sim: SimDVRK, world: WorldState, rig: StereoRig, rng: np.random.Generator) -> None:
+    def __init__(self, sim: SimDVRK, world: WorldState, rig: StereoRig, rng: np.random.Generator,
+                 errors: ErrorDraw | None = None) -> None:
         self.sim, self.rig, self._rng = sim, rig, rng
+        self.errors = errors
         self.state = world
         self.state = self.synced()
         self._rec: _Record | None = None
+        self.shift_world_m = np.zeros(3)  # the pad's total shift so far (tissue deformation)
+
+    def _slip(self, arm: str, T_world_tool: Array, sigma_rad: float) -> None:
+        if sigma_rad > 0.0:
+            self.state = ph.slip_in_jaw(self.state, arm, T_world_tool, float(self._rng.normal(0.0, sigma_rad)))
+
+    def _shift_tissue(self) -> None:
+        """After a cinch the pad moves (``core.sim.errors.tissue_shift``): relative to the pad,
+        the arms and the camera move the other way; later sites are elsewhere in the images."""
+        if self.errors is None:
+            return
+        d = tissue_shift(self.errors, self._rng)
+        if not np.any(d):
+            return
+        self.sim.move_world(d)
+        self.rig = dataclasses.replace(self.rig, T_world_left=make_T(np.eye(3), -d) @ self.rig.T_world_left)
+        self.shift_world_m = self.shift_world_m + d
+        self.state = self.synced()
 
     # -- the truth ---------------------------------------------------------------------------
     def true_tools(self) -> tuple[dict[str, Array], dict[str, float]]:
@@ -95,7 +117,10 @@ class SimWorld:
         T, _ = self.true_tools()
         ev, arm = step.event, step.arm
         if ev == "grasp":
+            free = self.state.holder not in ("g1", "g2", "tissue")
             self.state, rec.grasp = ph.close_jaw(self.state, arm, T[arm])
+            if rec.grasp.caught and free and self.errors is not None:
+                self._slip(arm, T[arm], self.errors.slip_grasp_rad)
             if rec.phase == "EXTRACTION" and rec.grasp.caught:
                 self.state = ph.catch_thread_on_grasp(self.state, arm)
                 # The twist-out pivot rides with g2 from here: where it truly is.
@@ -103,12 +128,18 @@ class SimWorld:
                 rec.extract_pivot_err = float(np.linalg.norm(
                     np.cross(pivot - self.state.needle.center, self.state.needle.normal)))
         elif ev == "release":
+            before = self.state.holder
             self.state = ph.open_jaw(self.state, arm, T[arm])
+            other = self.state.holder
+            if before == arm and other in ARMS and other != arm and self.errors is not None:
+                self._slip(other, T[other], self.errors.slip_grasp_rad)  # seated in the other jaw
             if rec.phase == "INSERTION":
                 rec.released_in_tissue = self.state.holder == "tissue"
                 if rec.released_in_tissue:
                     self.state = ph.thread_falls(self.state, self._rng)
         elif ev == "insert_start":
+            if self.errors is not None:  # the tissue's load on the tip turns the needle in the jaw
+                self._slip("g1", T["g1"], self.errors.slip_load_rad)
             rec.insert_path = [T["g1"]]
         elif rec.phase == "INSERTION" and rec.insert_path and rec.insertion is None:
             rec.insert_path.append(T["g1"])
@@ -126,12 +157,16 @@ class SimWorld:
             self.state = ph.let_go_thread(self.state, arm)
         elif ev == "extract":
             self.state, rec.extract_failure = ph.extract(self.state, arm, rec.extract_pivot_err)
+            if not rec.extract_failure and self.errors is not None:  # the tissue drags as it leaves
+                self._slip(arm, T[arm], self.errors.slip_load_rad)
             rec.extracted = not rec.extract_failure
             rec.pull_start = T[arm][:3, 3].copy()
         elif ev == "cinch":
             rec.pull_m = float(np.linalg.norm(T[arm][:3, 3] - rec.pull_start)) if rec.pull_start is not None else 0.0
             self.state, stitch, rec.cinch_reason = ph.cinch(self.state, rec.suture, rec.pull_m, rec.sub.pull_m)
             rec.stitch_closed = None if stitch is None else stitch.closed
+            if stitch is not None:
+                self._shift_tissue()
 
     def finish(self) -> SubtaskReport:
         rec = self._rec
@@ -231,6 +266,9 @@ class SimCamera:
         w = self._world
         world = ph.with_rendered_thread(w.synced())
         clean = render_clean(w.rig, world.scene, w.state.n_sutures)
+        if w.errors is not None and any(w.errors.right_shift_px):
+            # a rig slightly off from the rectified one perception assumes
+            clean = dataclasses.replace(clean, right=shift_image(clean.right, *w.errors.right_shift_px))
         t = w.sim.time_s
         out = []
         for _ in range(k):

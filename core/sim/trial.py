@@ -24,6 +24,7 @@ import numpy as np
 from core.suture_plan import SuturePlan
 from core.control import machine as m
 from core.control.controller import Controller
+from core.control.reach import Workspace
 from core.control.machine import Phase
 from core.control.ports import NeedleReading, Perception, StereoFrame
 from core.control.subtasks import SubtaskParams
@@ -32,7 +33,9 @@ from core.geometry import invert_T
 from core.robot import Bimanual, TimeDriver
 from core.scenario import Scenario
 from core.sim.bench import TrialConfig
+from core.camera import StereoRig
 from core.sim.dvrk import SimArmConfig, SimDVRK
+from core.sim.errors import ErrorDraw, draw_errors, perceived_rig
 from core.sim.supervisor import Supervisor
 from core.sim.task_world import SimCamera, SimWorld
 from core.sim.world import make_scene, rig_from_camera
@@ -59,6 +62,9 @@ START_ASIDE_WORLD = np.array([-0.025, 0.0, 0.0])
 # from the dVRK's limits (the console's simulated arms use them too).
 TRIAL_ARM_CONFIG = SimArmConfig(v_max=0.05, a_max=0.2, w_max=1.2, alpha_max=4.0,
                                 workspace_min=(-0.16, -0.16, -0.26), workspace_max=(0.16, 0.16, -0.03))
+
+
+PerceptionFactory = Callable[[StereoRig, float], Perception]
 
 
 class ModelledPerception:
@@ -93,6 +99,9 @@ class Sim:
     world: SimWorld
     camera: SimCamera
     perception_rng: np.random.Generator
+    errors: ErrorDraw  # this trial's errors (what the controller is not told)
+    perceived_rig: StereoRig  # the rig as its calibration describes it: perception's
+    nominal_radius_m: float  # the needle radius perception is told (the sim's differs by errors)
 
 
 def build_sim(scenario: Scenario, seed: int, *, corrections: dict | None, arm_config: SimArmConfig | None = None,
@@ -103,9 +112,12 @@ def build_sim(scenario: Scenario, seed: int, *, corrections: dict | None, arm_co
     per arm: the paper's assumption 6, the arms are RNN-calibrated) or None for raw arms;
     ``arm_errors``: the simulated arms' error constants (default: the simulator's units)."""
     ss = np.random.SeedSequence(seed)
-    r_scene, r_robot, r_noise, r_phys, r_perc = (np.random.default_rng(s) for s in ss.spawn(5))
+    r_scene, r_robot, r_noise, r_phys, r_perc, r_err = (np.random.default_rng(s) for s in ss.spawn(6))
     rig = rig_from_camera(scenario.camera)
-    scene = make_scene(scenario, r_scene)
+    errors = draw_errors(scenario.errors, scenario.camera.focal_px, r_err)
+    true_needle = dataclasses.replace(scenario.needle, radius_mm=scenario.needle.radius_mm
+                                      + 1000.0 * errors.radius_offset_m)
+    scene = make_scene(dataclasses.replace(scenario, needle=true_needle), r_scene)
     dvrk = SimDVRK(r_robot, config=arm_config or TRIAL_ARM_CONFIG, guard=sim_guard, error_params=arm_errors)
     dvrk.ready()
     robot = dvrk.robot(rig.T_left_world)
@@ -117,26 +129,38 @@ def build_sim(scenario: Scenario, seed: int, *, corrections: dict | None, arm_co
     g1_start = next(g.T_world_tool for g in scene.grippers if g.name == "g1").copy()
     g1_start[:3, 3] += START_ASIDE_WORLD
     robot.g1.move_cp(invert_T(robot.T_left_base("g1")) @ rig.T_left_world @ g1_start).wait()
+    # The controller is given the registrations a hand-eye calibration gives: slightly off.
+    robot = dataclasses.replace(robot, T_left_base_g1=robot.T_left_base_g1 @ errors.T_err_base["g1"],
+                                T_left_base_g2=robot.T_left_base_g2 @ errors.T_err_base["g2"])
     n = scenario.wound.sutures
     state = initial_world(scene, n, initial_gap_m=scene.wound.slit_width_m,
                           thread_seed=int(r_scene.integers(2**31 - 1)))
-    world = SimWorld(dvrk, state, rig, r_phys)
-    return Sim(dvrk, robot, world, SimCamera(world, r_noise), r_perc)
+    world = SimWorld(dvrk, state, rig, r_phys, errors)
+    return Sim(dvrk, robot, world, SimCamera(world, r_noise), r_perc, errors, perceived_rig(rig, errors),
+               scenario.needle.radius_m)
 
 
 class SimTrial:
     """A headless trial: the controller, the simulator and the scripted surgeon."""
 
-    def __init__(self, scenario: Scenario, config: TrialConfig, seed: int, perception: Perception, *,
+    def __init__(self, scenario: Scenario, config: TrialConfig, seed: int,
+                 perception: Perception | PerceptionFactory, *,
                  corrections: dict | None, params: SubtaskParams = SubtaskParams(),
                  arm_errors: dict | None = None, operator: str = "auto") -> None:
+        """``perception``: a perception, or a factory given the rig perception believes in and
+        the nominal needle radius (with the scenario's stereo and radius errors, those
+        differ from the simulator's: pass a factory to have them applied)."""
         self.scenario, self.config, self.seed, self.operator = scenario, config, seed, operator
         self.sim = build_sim(scenario, seed, corrections=corrections, arm_errors=arm_errors)
+        if not hasattr(perception, "needle"):
+            perception = perception(self.sim.perceived_rig, self.sim.nominal_radius_m)
         self.perception = perception
+        lo, hi = TRIAL_ARM_CONFIG.workspace_min, TRIAL_ARM_CONFIG.workspace_max
         self.controller = Controller(
             self.sim.robot, self.sim.camera, ModelledPerception(perception, self.sim.robot.driver), self.sim.world,
             n_sutures=scenario.wound.sutures, rng=self.sim.perception_rng, config=config.controller,
             params=params, trial={"config": config.name, "seed": seed},
+            workspace=Workspace({"g1": lo, "g2": lo}, {"g1": hi, "g2": hi}),
         )
         self.supervisor = Supervisor(config.corrections)
 
