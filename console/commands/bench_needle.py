@@ -40,6 +40,8 @@ def register(add) -> None:
                    help="scenario YAML; default: draw camera, needle and light per scene")
     p.add_argument("--scenarios", type=int, default=100, help="number of scenes (default 100)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stream", choices=("dev", "report"), default="dev",
+                   help="seed stream (core.sim.streams): dev to tune on (default), report for the README")
     p.add_argument("--configs", default="stitch1,no-ekf,stitch2",
                    help="comma-separated configurations (default: all three)")
     p.add_argument("--weights", type=Path, default=None, help="U-Net weights (default: shipped)")
@@ -87,7 +89,10 @@ def run(args: argparse.Namespace) -> int:
     segmenter = _load_segmenter(args.weights, args.threads)
     from tqdm import tqdm
 
-    rng = np.random.default_rng(args.seed)
+    from core.sim.streams import stream
+
+    base_seed = stream(args.stream).seed(args.seed)  # never the training stream's scenes
+    rng = np.random.default_rng(base_seed)
     n_frames = max(pipeline_config(c).n_measurements for c in names)
     rows: dict[str, list[dict]] = {c: [] for c in names}
     redrawn = 0
@@ -112,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         for name in names:
             cfg = pipeline_config(name, radius_m=sc.needle.radius_m)
             t0 = time.perf_counter()
-            est = estimate_needle(frames, rig, segmenter, cfg, np.random.default_rng(args.seed + i),
+            est = estimate_needle(frames, rig, segmenter, cfg, np.random.default_rng(base_seed + i),
                                   clock=time.perf_counter)
             row = {"kind": kind, "estimate_s": time.perf_counter() - t0, **values,
                    "measurements_ms": [sum(m.timings_ms.values()) for m in est.measurements],
@@ -130,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
                 row.update(found=False, tip=np.nan, swage=np.nan, normal=np.nan, center=np.nan,
                            quality="not_found", success=False, reason=pose.reason)
             rows[name].append(row)
-    report = {"scenes": args.scenarios, "seed": args.seed,
+    report = {"scenes": args.scenarios, "stream": args.stream, "seed": args.seed, "base_seed": base_seed,
               "scenario": str(args.scenario) if args.scenario else "random per scene",
               "success_definition": f"both endpoints within {SUCCESS_ENDPOINT_MM} mm and the normal "
                                     f"within {SUCCESS_NORMAL_DEG} degrees of the truth",

@@ -1,12 +1,20 @@
 """`stitch bench trials`: the paper's Table I experiment in simulation.
 
-Every configuration runs the same ``--trials`` scenes (trial k uses seed S + k, so the
-methods are compared on identical starts), each a full headless suturing trial: the real
-perception on rendered images, the calibrated simulated dVRK, the task physics, the
-scripted supervisor for the "+ k corrections" rows. Prints Table I beside the paper's
-figures, writes a histogram of sutures per method (the paper's figure) as PNG and, with
-``--json OUT``, the metrics per configuration (exactly the issue's keys) plus ``_meta``
-(seed, scenario, histograms, wall times).
+Every configuration runs the same ``--trials`` trials; trial k of stream ``--stream`` uses
+the stream's seed ``--seed + k`` (``core.sim.streams``: ``dev`` to tune on, ``report`` for
+the README), so the methods are compared on identical starts. Each trial draws its setup
+(camera, needle, wound, light, noise) from the documented ranges
+(``core.sim.trial_scenarios.TrialRanges``) unless ``--scenario FILE`` fixes one, and carries
+the scenario's error sources (``core.sim.errors``; ``--exact`` turns them off). Each is a
+full headless suturing trial: the real perception on rendered images, the calibrated
+simulated dVRK, the task physics, the scripted supervisor for the "+ k corrections" rows.
+
+Prints Table I beside the paper's figures with bootstrap 95 % intervals, writes a histogram
+of sutures per method as PNG and, with ``--json OUT``, the metrics per configuration, their
+intervals, a per-range breakdown (``by_range``) and ``_meta`` (stream, seeds, each trial's
+setup, timing). Finished trial families are appended to a JSONL file as they finish
+(``--partial``, default next to ``--json``); ``--resume`` continues a killed sweep from it.
+``--ray [ADDRESS]`` runs the families as Ray tasks (a local Ray without an address).
 """
 
 from __future__ import annotations
@@ -14,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 from console.errors import UserError
@@ -22,15 +29,26 @@ from console.errors import UserError
 DEFAULT_CONFIGS = "stitch1,stitch1+2,no-thread,no-ekf,stitch2,stitch2+1,stitch2+2"
 JSON_KEYS = ("avg_sutures", "std_sutures", "single_suture_success_rate", "closure_rate",
              "mean_time_per_suture_s", "errors", "needle_estimate_success_rate")
+EXTRA_KEYS = ("needle_estimate_success_rate_by_grasp", "refused", "corrections", "reviews", "skipped")
+BOOTSTRAP_SEED = 0  # the intervals' resampling is seeded: the same trials give the same JSON
 
 
 def register(add) -> None:
     p = add("bench", "trials", "Table I: suturing trials per method, with error types and a histogram")
-    p.add_argument("--scenario", type=Path, default=None, metavar="FILE", help="scenario YAML (default: defaults)")
+    p.add_argument("--scenario", type=Path, default=None, metavar="FILE",
+                   help="scenario YAML for every trial (default: each trial draws its setup)")
+    p.add_argument("--exact", action="store_true", help="no error sources (the controller is told the truth)")
+    p.add_argument("--stream", choices=("dev", "report"), default="dev",
+                   help="seed stream: dev (tuning; default) or report (the README's figures)")
     p.add_argument("--trials", type=int, default=15, help="trials per configuration")
-    p.add_argument("--seed", type=int, default=0, help="trial k uses seed S + k")
+    p.add_argument("--seed", type=int, default=0, help="trial k uses the stream's seed S + k")
     p.add_argument("--configs", default=DEFAULT_CONFIGS, help="comma-separated configurations")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes (or Ray CPUs)")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run the trials as Ray tasks (no address: a local Ray for the run)")
+    p.add_argument("--partial", type=Path, default=None, metavar="JSONL",
+                   help="finished trial families, appended as they finish (default: next to --json)")
+    p.add_argument("--resume", action="store_true", help="continue the sweep in --partial")
     p.add_argument("--weights", type=Path, default=None, help="needle U-Net weights (default: shipped)")
     p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the metrics here")
     p.add_argument("--png", type=Path, default=None, metavar="OUT",
@@ -38,49 +56,6 @@ def register(add) -> None:
     p.add_argument("--events", type=Path, default=None, metavar="OUT",
                    help="write every trial's events as JSON lines")
     p.set_defaults(func=run)
-
-
-# --- worker side (one process: perception and calibration loaded once) ---------------------
-
-_WORKER: dict = {}
-
-
-def _init_worker(scenario_dict: dict, weights: str | None) -> None:
-    import cv2
-
-    from console.weights import load_needle_segmenter, shipped_corrections
-    from core.perception import PipelinePerception
-    from core.scenario import scenario_from_dict
-    from core.sim.world import rig_from_camera
-
-    cv2.setNumThreads(1)
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover - torch is a dependency
-        pass
-    scenario = scenario_from_dict(scenario_dict)
-    rig = rig_from_camera(scenario.camera)
-    segmenter = load_needle_segmenter(None if weights is None else Path(weights))
-    perception = PipelinePerception.default(rig, scenario.camera.distance_m, segmenter, scenario.needle.radius_m)
-    _WORKER.update(scenario=scenario, perception=perception, corrections=shipped_corrections())
-
-
-def _run_family(job: tuple[tuple[str, ...], int]) -> tuple[int, dict[str, list[dict]], float]:
-    """One seed's trials of one method under every requested number of corrections; the
-    run forks where a correction is first needed (identical events, a fraction of the work)."""
-    from core.sim.bench import run_family, trial_config
-    from core.sim.trial import SimTrial
-
-    names, seed = job
-    t0 = time.perf_counter()
-
-    def make(cfg):
-        return SimTrial(_WORKER["scenario"], cfg, seed, _WORKER["perception"], corrections=_WORKER["corrections"])
-
-    fam = run_family([trial_config(n) for n in names], make)
-    return seed, {n: [e.to_dict() for e in evs] for n, evs in fam.items()}, time.perf_counter() - t0
 
 
 # --- the table and the figure ------------------------------------------------------------------
@@ -151,86 +126,144 @@ def draw_histogram(rows: dict[str, dict], n_sutures: int):
     return img
 
 
+def format_intervals(rows: dict[str, dict], intervals: dict[str, dict]) -> str:
+    """Each method's figures with their bootstrap 95 % intervals."""
+    def iv(v, ci, spec):
+        if v is None:
+            return "-"
+        return f"{format(v, spec)} [{format(ci[0], spec)}, {format(ci[1], spec)}]" if ci else format(v, spec)
+
+    head = (f"{'method':<11} {'sutures':>20} {'succ %':>20} {'closure %':>20} {'s/suture':>22} "
+            f"{'estimate % (3D)':>20} {'estimate % (grasp)':>20} {'refused':>8}")
+    lines = ["bootstrap 95 % intervals", head, "-" * len(head)]
+    for name, r in rows.items():
+        c = intervals[name]
+        lines.append(
+            f"{name:<11} {iv(r['avg_sutures'], c['avg_sutures'], '.2f'):>20} "
+            f"{iv(r['single_suture_success_rate'], c['single_suture_success_rate'], '.1f'):>20} "
+            f"{iv(r['closure_rate'], c['closure_rate'], '.1f'):>20} "
+            f"{iv(r['mean_time_per_suture_s'], c['mean_time_per_suture_s'], '.1f'):>22} "
+            f"{iv(r['needle_estimate_success_rate'], c['needle_estimate_success_rate'], '.1f'):>20} "
+            f"{iv(r['needle_estimate_success_rate_by_grasp'], c['needle_estimate_success_rate_by_grasp'], '.1f'):>20} "
+            f"{r['refused']:>8}")
+    return "\n".join(lines)
+
+
+def by_range(trials: list, values: list[dict], ranges, corrections: int | None) -> dict:
+    """Per drawn value, per bin of its range: trials, average sutures, single-suture success."""
+    from core.metrics import table_row
+    from core.sim.trial_scenarios import range_bin
+
+    out: dict = {}
+    for name in values[0] if values else ():
+        bins: dict[str, list] = {}
+        for evs, v in zip(trials, values):
+            bins.setdefault(range_bin(ranges, name, v[name]), []).append(evs)
+        out[name] = {b: {"trials": len(t), "avg_sutures": round(r["avg_sutures"], 3),
+                         "single_suture_success_rate": round(r["single_suture_success_rate"], 2)}
+                     for b, t in sorted(bins.items()) for r in [table_row(t, corrections=corrections)]}
+    return out
+
+
 # --- the command --------------------------------------------------------------------------------
 
 
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
     import cv2
     from tqdm import tqdm
 
-    from core.sim.bench import CONFIGS
-    from core.events import Event
-    from core.metrics import PAPER_TABLE, paper_rows, table_row
     from console.files import load_scenario, write_json
+    from console.trial_sweep import Job, run_sweep, sweep_header
     from console.weights import load_needle_segmenter
-    from core.scenario import scenario_to_dict
+    from core.events import Event
+    from core.metrics import PAPER_TABLE, bootstrap_intervals, paper_rows, table_row
+    from core.scenario import ErrorsConfig, scenario_to_dict
+    from core.sim.bench import CONFIGS
+    from core.sim.streams import stream
+    from core.sim.trial_scenarios import TrialRanges, draw_trial_scenario, trial_values
 
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
     unknown = [c for c in configs if c not in CONFIGS]
     if unknown or not configs:
         raise UserError(f"--configs: unknown {', '.join(unknown) or '(none given)'} (known: {', '.join(CONFIGS)})")
-    if args.trials < 1 or args.workers < 1:
-        raise UserError("--trials and --workers must be >= 1")
-    scenario = load_scenario(args.scenario)
-    sdict = json.loads(json.dumps(scenario_to_dict(scenario)))  # plain data for the workers
+    if args.trials < 1 or args.workers < 1 or args.seed < 0:
+        raise UserError("--trials and --workers must be >= 1, --seed >= 0")
+    base = load_scenario(args.scenario)
+    if args.exact:
+        base = dataclasses.replace(base, errors=ErrorsConfig.off())
     load_needle_segmenter(args.weights)  # a bad --weights file is a UserError here, not in a worker
     weights = None if args.weights is None else str(args.weights)
+    st = stream(args.stream)
+    seeds = st.seeds(args.seed, args.trials)
+    ranges = TrialRanges()
+    scenarios = {s: (base if args.scenario is not None else draw_trial_scenario(base, ranges, s)) for s in seeds}
+    plain = {s: json.loads(json.dumps(scenario_to_dict(sc))) for s, sc in scenarios.items()}
     families: dict[tuple, list[str]] = {}
     for c in configs:
-        cfg = CONFIGS[c]
-        families.setdefault(cfg.controller, []).append(c)
-    jobs = [(tuple(names), args.seed + k) for k in range(args.trials) for names in families.values()]
-    results: dict[tuple[str, int], list[dict]] = {}
-    walls: list[float] = []  # per job: a method's trials of one seed (forks included)
-    bar = tqdm(total=len(jobs) and len(configs) * args.trials, desc="trials", unit="trial", file=sys.stderr)
-
-    def collect(seed: int, fam: dict, wall: float) -> None:
-        for n, evs in fam.items():
-            results[(n, seed)] = evs
-        walls.append(wall)
-        bar.update(len(fam))
-
-    if args.workers == 1:
-        _init_worker(sdict, weights)
-        for job in jobs:
-            collect(*_run_family(job))
-    else:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(args.workers, initializer=_init_worker, initargs=(sdict, weights)) as pool:
-            for out in pool.imap_unordered(_run_family, jobs):
-                collect(*out)
+        families.setdefault(CONFIGS[c].controller, []).append(c)
+    jobs = [Job(tuple(names), s, plain[s]) for s in seeds for names in families.values()]
+    partial = args.partial or (args.json.with_suffix(".partial.jsonl") if args.json else Path("trials_partial.jsonl"))
+    header = sweep_header(stream=st.name, seeds=seeds, configs=configs, scenarios=[plain[s] for s in seeds],
+                          weights=weights)
+    bar = tqdm(total=len(configs) * args.trials, desc="trials", unit="trial", file=sys.stderr)
+    results = run_sweep(jobs, weights=weights, workers=args.workers, partial=partial, header=header,
+                        resume=args.resume, ray_address=False if args.ray is None else (args.ray or None),
+                        on_result=lambda r: bar.update(len(r.events)))
     bar.close()
-    rows, logs = {}, {}
+    events = {(n, r.seed): evs for r in results.values() for n, evs in r.events.items()}
+    rows, logs, intervals = {}, {}, {}
     for c in configs:
-        trials = [[Event.from_dict(d) for d in results[(c, args.seed + k)]] for k in range(args.trials)]
+        trials = [[Event.from_dict(d) for d in events[(c, s)]] for s in seeds]
         rows[c] = table_row(trials, corrections=CONFIGS[c].corrections)  # the row of its own runs
+        intervals[c] = bootstrap_intervals(trials, CONFIGS[c].corrections, seed=BOOTSTRAP_SEED)
         logs[c] = trials
     print(format_table(rows, PAPER_TABLE))
-    walls.sort()
-    print(f"\n{len(configs) * args.trials} trials in {len(jobs)} runs (a method's correction "
-          f"variants fork from one run); wall time per run: median {walls[len(walls) // 2]:.1f} s, "
-          f"max {walls[-1]:.1f} s ({args.workers} worker{'s' if args.workers > 1 else ''})")
+    print()
+    print(format_intervals(rows, intervals))
+    walls = sorted(r.wall_s for r in results.values())
+    wall, sim = sum(walls), sum(r.sim_s for r in results.values())
+    per_sim = wall / sim if sim > 0 else None
+    print(f"\n{len(configs) * args.trials} trials of stream {st.name!r} (seeds {seeds[0]}..{seeds[-1]}) in "
+          f"{len(jobs)} runs (a method's correction variants fork from one run); wall time per run: median "
+          f"{walls[len(walls) // 2]:.1f} s, max {walls[-1]:.1f} s; {per_sim or float('nan'):.3f} s of wall time "
+          f"per simulated second ({args.workers} worker{'s' if args.workers > 1 else ''}"
+          f"{', Ray' if args.ray is not None else ''}); partial results: {partial}")
+    n_max = max(sc.wound.sutures for sc in scenarios.values())
     png = args.png or (args.json.with_suffix(".png") if args.json else Path("trials_histogram.png"))
     png.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(png), draw_histogram(rows, scenario.wound.sutures)):
+    if not cv2.imwrite(str(png), draw_histogram(rows, n_max)):
         raise UserError(f"cannot write {png}")
     print(f"histogram: {png}")
     if args.json is not None:
-        out: dict = {c: {**{k: rows[c][k] for k in JSON_KEYS},
+        values = [trial_values(scenarios[s]) for s in seeds]
+        out: dict = {c: {**{k: rows[c][k] for k in JSON_KEYS + EXTRA_KEYS},
+                         "intervals_95": intervals[c],
+                         "by_range": by_range(logs[c], values, ranges, CONFIGS[c].corrections)
+                         if args.scenario is None else {},
                          # the paper's autonomous and "+k" rows from this method's own log records
                          "paper_rows": {name: {k: r[k] for k in JSON_KEYS + ("corrections",)}
                                         for name, r in paper_rows(logs[c], CONFIGS[c].corrections).items()}}
                      for c in configs}
-        out["_meta"] = {"seed": args.seed, "trials": args.trials, "scenario": sdict,
-                        "sutures_histogram": {c: rows[c]["sutures_histogram"] for c in configs},
-                        "wall_s_median": walls[len(walls) // 2], "wall_s_max": walls[-1]}
+        out["_meta"] = {
+            "stream": st.name, "seed": args.seed, "seeds": seeds, "trials": args.trials,
+            "scenario": str(args.scenario) if args.scenario else "drawn per trial",
+            "ranges": ranges.as_dict() if args.scenario is None else None,
+            "errors": scenario_to_dict(base)["errors"],
+            "per_trial": [{"seed": s, **trial_values(scenarios[s])} for s in seeds],
+            "sutures_histogram": {c: rows[c]["sutures_histogram"] for c in configs},
+            "bootstrap": {"resamples": 2000, "seed": BOOTSTRAP_SEED, "level": 0.95},
+            # differs from run to run (and between a resumed sweep and an uninterrupted one)
+            "timing": {"wall_s_median": walls[len(walls) // 2], "wall_s_max": walls[-1],
+                       "wall_s_total": wall, "simulated_s_total": sim, "wall_per_simulated_s": per_sim,
+                       "workers": args.workers, "ray": args.ray is not None},
+        }
         write_json(args.json, out)
         print(f"json: {args.json}")
     if args.events is not None:
         with args.events.open("w") as f:
-            for (c, seed), evs in sorted(results.items()):
+            for (c, seed), evs in sorted(events.items()):
                 for e in evs:
                     f.write(json.dumps({"config": c, "seed": seed, **e}) + "\n")
     return 0

@@ -92,6 +92,8 @@ def _training_set(args, render_dataset, ranges, tqdm):
 
     import numpy as np
 
+    from core.sim.streams import TRAINING  # the training stream: the shipped weights' seeds
+
     key = _dataset_key(args, ranges)
     cache = args.data_cache
     if cache is not None and cache.exists():
@@ -99,7 +101,7 @@ def _training_set(args, render_dataset, ranges, tqdm):
         if cached is not None:
             return cached
     with tqdm(total=args.scenes, desc="render training scenes", file=sys.stderr) as bar:
-        fine, coarse = render_dataset(args.scenes, np.random.default_rng(args.seed), ranges,
+        fine, coarse = render_dataset(args.scenes, TRAINING.rng(args.seed), ranges,
                                       crop_px=_CROP_PX, progress=bar.update)
     if cache is not None:
         tmp = cache.with_name(cache.name + ".tmp")
@@ -146,6 +148,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
+    from core.sim.streams import TRAINING
+
     from core.sim.needle_dataset import (
         HELD_OUT_RANGES,
         TRAIN_RANGES,
@@ -181,9 +185,9 @@ def run(args: argparse.Namespace) -> int:
                             lr=args.lr, crop_px=args.crop, progress=tick)
     seg = UNetSegmenter(model)
     report: dict = {"params": n_params, "train_scenes": args.scenes, "steps": args.steps,
-                    "seed": args.seed, "final_loss": float(np.mean(losses[-50:])), "held_out": {}}
+                    "stream": TRAINING.name, "seed": args.seed, "final_loss": float(np.mean(losses[-50:])), "held_out": {}}
     for i, (name, ranges) in enumerate(HELD_OUT_RANGES.items()):
-        rng = np.random.default_rng(10_000 + 7919 * (i + 1) + args.seed)
+        rng = TRAINING.rng(10_000 + 7919 * (i + 1) + args.seed)
         with tqdm(total=args.eval_scenes, desc=f"render held-out {name}", file=sys.stderr) as bar:
             f, c = render_dataset(args.eval_scenes, rng, ranges, progress=bar.update)
         report["held_out"][name] = {

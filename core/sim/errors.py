@@ -18,6 +18,9 @@ key                           default  source
                                        1600 px it shifts disparity by 0.56 px
 ``stereo_rect_px``            0.3      typical RMS reprojection/rectification residual of an
                                        OpenCV stereo calibration (0.1-0.5 px)
+(stereo, coupled)                      the arms' registration is measured through the same rig,
+                                       so it shares the stereo scale error at the work site
+                                       (:func:`registration_through_stereo`)
 ``slip_grasp_deg``            1.0      assumed: the needle turns in the jaw as it closes (the
                                        paper's handover "snap" is the large case of this)
 ``slip_load_deg``             1.0      assumed: the tissue's resistance turns the needle in g1's jaw
@@ -85,6 +88,26 @@ def draw_errors(cfg: ErrorsConfig, focal_px: float, rng: np.random.Generator) ->
 def perceived_rig(rig: StereoRig, draw: ErrorDraw) -> StereoRig:
     """The stereo rig as its (slightly wrong) calibration describes it: what perception uses."""
     return dataclasses.replace(rig, baseline_m=rig.baseline_m * draw.baseline_scale)
+
+
+def stereo_scale(rig: StereoRig, draw: ErrorDraw, point_left: Array) -> float:
+    """How much farther than it is perception places ``point_left`` (left frame, m): with a
+    baseline b' for b and the right image moved by dx, the disparity d = f b / Z is seen as
+    d - dx, so Z' / Z = (b' / b) d / (d - dx); X and Y scale with Z."""
+    d = rig.intrinsics.fx * rig.baseline_m / float(point_left[2])
+    return draw.baseline_scale * d / (d - draw.right_shift_px[0])
+
+
+def registration_through_stereo(rig: StereoRig, draw: ErrorDraw) -> Array:
+    """The camera-to-arm registration is measured through the same stereo rig (the paper's
+    arm calibration is trained on camera observations), so it shares the stereo error at the
+    work site: perception sees the site scaled by ``stereo_scale`` about the left camera, and
+    so does the registration, as a shift of (k - 1) times the site. Returned as the transform
+    applied (on the left) to the true ``T_left_base``; what is left over is the scale's
+    variation across the site, beside the hand-eye residual ``T_err_base``."""
+    site = (rig.T_left_world @ np.array([0.0, 0.0, 0.01, 1.0]))[:3]
+    k = stereo_scale(rig, draw, site)
+    return make_T(np.eye(3), (k - 1.0) * site)
 
 
 def shift_image(img: Array, dx: float, dy: float) -> Array:

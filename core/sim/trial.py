@@ -35,7 +35,7 @@ from core.scenario import Scenario
 from core.sim.bench import TrialConfig
 from core.camera import StereoRig
 from core.sim.dvrk import SimArmConfig, SimDVRK
-from core.sim.errors import ErrorDraw, draw_errors, perceived_rig
+from core.sim.errors import ErrorDraw, draw_errors, perceived_rig, registration_through_stereo
 from core.sim.supervisor import Supervisor
 from core.sim.task_world import SimCamera, SimWorld
 from core.sim.world import make_scene, rig_from_camera
@@ -129,9 +129,11 @@ def build_sim(scenario: Scenario, seed: int, *, corrections: dict | None, arm_co
     g1_start = next(g.T_world_tool for g in scene.grippers if g.name == "g1").copy()
     g1_start[:3, 3] += START_ASIDE_WORLD
     robot.g1.move_cp(invert_T(robot.T_left_base("g1")) @ rig.T_left_world @ g1_start).wait()
-    # The controller is given the registrations a hand-eye calibration gives: slightly off.
-    robot = dataclasses.replace(robot, T_left_base_g1=robot.T_left_base_g1 @ errors.T_err_base["g1"],
-                                T_left_base_g2=robot.T_left_base_g2 @ errors.T_err_base["g2"])
+    # The controller is given the registrations a hand-eye calibration gives: slightly off,
+    # and made through the same stereo rig (``registration_through_stereo``).
+    T_seen = registration_through_stereo(rig, errors)
+    robot = dataclasses.replace(robot, T_left_base_g1=T_seen @ robot.T_left_base_g1 @ errors.T_err_base["g1"],
+                                T_left_base_g2=T_seen @ robot.T_left_base_g2 @ errors.T_err_base["g2"])
     n = scenario.wound.sutures
     state = initial_world(scene, n, initial_gap_m=scene.wound.slit_width_m,
                           thread_seed=int(r_scene.integers(2**31 - 1)))

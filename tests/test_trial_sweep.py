@@ -1,0 +1,90 @@
+"""Table I sweeps: Ray gives the local pool's results; a killed sweep resumes to the same JSON."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from console.trial_sweep import Job, JobResult, run_sweep, sweep_header
+from core.events import Event
+from core.metrics import table_row
+from core.scenario import Scenario, WoundConfig, scenario_to_dict
+from core.sim.streams import DEVELOPMENT
+from core.sim.trial_scenarios import TrialRanges, draw_trial_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _jobs(n: int) -> list[Job]:
+    """n one-suture trials of stitch2 on drawn setups (short: a whole trial in seconds)."""
+    out = []
+    for s in DEVELOPMENT.seeds(500, n):
+        sc = draw_trial_scenario(Scenario(wound=WoundConfig(sutures=1)), TrialRanges(sutures=(1, 1)), s)
+        out.append(Job(("stitch2",), s, json.loads(json.dumps(scenario_to_dict(sc)))))
+    return out
+
+
+def _rows(results: dict[str, JobResult]) -> dict:
+    trials = [[Event.from_dict(d) for d in results[k].events["stitch2"]] for k in sorted(results)]
+    row = table_row(trials)
+    row.pop("per_trial")
+    return row
+
+
+@pytest.mark.slow
+def test_ray_local_gives_the_process_pools_results(tmp_path):
+    pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[cluster]')")
+    jobs = _jobs(4)
+    header = sweep_header(test="ray")
+    pool = run_sweep(jobs, weights=None, workers=2, partial=tmp_path / "pool.jsonl", header=header)
+    ray = run_sweep(jobs, weights=None, workers=2, partial=tmp_path / "ray.jsonl", header=header, ray_address=None)
+    assert sorted(pool) == sorted(ray) == sorted(j.key for j in jobs)
+    for k in pool:
+        assert pool[k].events == ray[k].events  # every event of every trial
+    assert _rows(pool) == _rows(ray)
+    assert len((tmp_path / "ray.jsonl").read_text().splitlines()) == 1 + len(jobs)  # header + one per job
+
+
+def _bench(out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "console.cli", "bench", "trials", "--trials", "3", "--configs", "stitch2",
+            "--seed", "700", "--json", str(out), *extra]
+
+
+@pytest.mark.slow
+def test_a_killed_sweep_resumed_gives_the_uninterrupted_json(tmp_path):
+    scen = tmp_path / "one.yaml"
+    scen.write_text("wound:\n  sutures: 1\n")
+    whole = tmp_path / "whole.json"
+    subprocess.run(_bench(whole, "--scenario", str(scen)), cwd=ROOT, check=True, capture_output=True)
+
+    cut = tmp_path / "cut.json"
+    partial = cut.with_suffix(".partial.jsonl")
+    proc = subprocess.Popen(_bench(cut, "--scenario", str(scen)), cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:  # kill it once the first family is written
+            if partial.exists() and len(partial.read_text().splitlines()) >= 2:
+                break
+            assert proc.poll() is None, "the sweep ended before it could be killed"
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    lines = partial.read_text().splitlines()
+    assert 2 <= len(lines) < 4 and not cut.exists()  # it kept what it had, and had not finished
+    done = subprocess.run(_bench(cut, "--scenario", str(scen), "--resume"), cwd=ROOT, check=True,
+                          capture_output=True, text=True)
+    assert "trials" in done.stdout
+    a, b = json.loads(whole.read_text()), json.loads(cut.read_text())
+    a["_meta"].pop("timing"), b["_meta"].pop("timing")  # wall times differ run to run
+    assert a == b
+    # a partial file from another sweep is refused, not mixed in
+    other = subprocess.run(_bench(cut, "--scenario", str(scen), "--resume", "--seed", "701"), cwd=ROOT,
+                           capture_output=True, text=True)
+    assert other.returncode == 2 and "another sweep" in other.stderr
