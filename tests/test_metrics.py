@@ -116,3 +116,51 @@ def test_a_skipped_suture_is_not_a_success():
     row = table_row([evs])
     assert row["avg_sutures"] == 1 and row["skipped"] == 1 and row["corrections"] == 1
     assert row["errors"]["total"] == 0 and row["closure_rate"] == 50.0
+
+
+def _grasp(subtask: str, suture: int, found: bool, outcome: str, fail: str | None = None) -> list[Event]:
+    evs = [event(0.0, "needle_estimate", config="stitch2", subtask=subtask, suture=suture, success=found,
+                 n_measurements=10, compute_s=1.0, truth={}),
+           event(0.0, "subtask", name=subtask, suture=suture, outcome=outcome, duration_s=1.0, measured={})]
+    if fail:
+        evs.append(event(0.0, "failure", error_type=fail, detail=outcome, suture=suture, subtask=subtask))
+    return evs
+
+
+def test_estimate_success_by_the_grasp_it_drove():
+    from core.metrics import grasp_estimates
+
+    evs = (_grasp("EXTRACTION", 1, True, "ok")
+           + _grasp("HANDOVER", 2, True, "handover grasp missed (x)", "M")
+           + _grasp("EXTRACTION", 2, True, "thread caught on g2", "T")  # the grasp held
+           # superseded by a re-measure: only the last estimate drove the grasp
+           + [event(0.0, "needle_estimate", config="stitch2", subtask="EXTRACTION", suture=3, success=True,
+                    n_measurements=10, compute_s=1.0, truth={})]
+           + _grasp("EXTRACTION", 3, True, "extraction grasp missed (x)", "M")
+           # a pre-insertion estimate drives no grasp
+           + _grasp("PRE_INSERTION", 4, True, "ok"))
+    assert grasp_estimates(evs) == (4, 2)
+    # a subtask the robot refused mid-way drove no grasp
+    refused = [event(0.0, "needle_estimate", config="stitch2", subtask="EXTRACTION", suture=1, success=True,
+                     n_measurements=10, compute_s=1.0, truth={}),
+               event(0.0, "failure", error_type="T", detail="the robot refused 'cinch'", suture=1,
+                     subtask="EXTRACTION", cause="robot_refused")]
+    assert grasp_estimates(refused) == (0, 0)
+    row = table_row([[event(0.0, "trial_start", n_sutures=6)] + refused + [event(0.0, "trial_end", sutures=0)]])
+    assert row["refused"] == 1 and row["errors"]["T"] == 1 and row["needle_estimate_success_rate_by_grasp"] is None
+
+
+def test_bootstrap_intervals_contain_the_figure_and_are_seeded():
+    from core.metrics import bootstrap_intervals
+
+    trials = [trial(6, 6, None), trial(3, 2, "T"), trial(4, 3, "I"), trial(5, 5, "M"), trial(2, 1, "A")]
+    row = table_row(trials)
+    ci = bootstrap_intervals(trials, seed=1)
+    assert ci == bootstrap_intervals(trials, seed=1)
+    for k in ("avg_sutures", "single_suture_success_rate", "closure_rate"):
+        lo, hi = ci[k]
+        assert lo <= row[k] <= hi and lo < hi
+    assert ci["mean_time_per_suture_s"] == [30.0, 30.0]
+    assert ci["needle_estimate_success_rate"] is None  # no estimates at all
+    same = bootstrap_intervals([trial(6, 6, None)] * 4)
+    assert same["avg_sutures"] == [6.0, 6.0]
