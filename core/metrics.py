@@ -33,8 +33,9 @@ Columns (the paper's, made exact for an event log):
 * needle-estimate success by grasp (the paper's definition): an estimate succeeds if the
   grasp it drove succeeded. The estimates that drive a grasp are the extraction's (g2 takes
   the tip) and the handover's (g1 takes the swage end): the last estimate before its subtask
-  ran; it failed if that subtask failed with a missed grasp (M). Estimates superseded by a
-  re-measure, and subtasks cut short by a robot refusal, drove no grasp and do not count.
+  ran; it failed if that subtask failed with a missed grasp (M), or if the estimates found
+  no needle (the grasp could not be tried). Estimates superseded by a re-measure, and
+  subtasks cut short by a robot refusal, drove no grasp and do not count.
 * refused: failures because the robot refused a motion or the plan check refused a suture
   (``cause`` in the failure event), counted within the error types too.
 * intervals: :func:`bootstrap_intervals` resamples the trials (seeded) for 95 % intervals.
@@ -98,11 +99,13 @@ def estimate_ok(e: Event, tol_mm: float = ESTIMATE_TOL_MM) -> bool:
 GRASP_SUBTASKS = ("EXTRACTION", "HANDOVER")
 
 
-def grasp_estimates(events: Sequence[Event]) -> tuple[int, int]:
-    """(estimates that drove a grasp, those whose grasp succeeded): see the module docstring."""
+def grasp_estimates(events: Sequence[Event], upto: int | None = None) -> tuple[int, int]:
+    """(estimates that drove a grasp, those whose grasp succeeded) among the subtasks that
+    ended before ``events[upto]`` (a row's cut: the failure right after the cut is still
+    read, to tell the grasp's outcome); see the module docstring."""
     last: dict[tuple[str, int], bool] = {}  # (subtask, suture) -> its latest estimate found
     n = ok = 0
-    for j, e in enumerate(events):
+    for j, e in enumerate(events[: None if upto is None else upto + 1]):  # the cut is the row's error
         if e.kind == "needle_estimate" and e.data.get("subtask") in GRASP_SUBTASKS:
             last[(str(e.data["subtask"]), int(e.data.get("suture", 0)))] = bool(e.data.get("success"))
         elif e.kind == "subtask" and e.data.get("name") in GRASP_SUBTASKS:
@@ -117,6 +120,11 @@ def grasp_estimates(events: Sequence[Event]) -> tuple[int, int]:
             ok += found and not missed
         elif e.kind == "failure" and e.data.get("cause"):
             last.pop((str(e.data.get("subtask", "")), int(e.data.get("suture", 0))), None)
+        elif (e.kind == "failure" and e.data.get("subtask") in GRASP_SUBTASKS
+              and str(e.data.get("detail", "")).startswith("no needle estimate")):
+            # the estimates found no needle: the grasp they were for never happened (a failure)
+            last.pop((str(e.data["subtask"]), int(e.data.get("suture", 0))), None)
+            n += 1
     return n, ok
 
 
@@ -168,7 +176,7 @@ def summarize_trial(events: Iterable[Event], tol_mm: float = ESTIMATE_TOL_MM,
     planned, sutures, closed, skipped, reviews = 0, 0, 0, 0, 0
     durations: list[float] = []
     n_est = n_ok = 0
-    n_grasp, n_grasp_ok = grasp_estimates(evs[:cut])
+    n_grasp, n_grasp_ok = grasp_estimates(evs, cut)
     failure_at = {i for i, e in enumerate(evs) if e.kind == "failure" and e.data.get("cause")}
     refused = sum(1 for j, iv in ivs if j in failure_at and iv in errors)
     for e in evs[:cut]:

@@ -140,6 +140,11 @@ def test_estimate_success_by_the_grasp_it_drove():
            # a pre-insertion estimate drives no grasp
            + _grasp("PRE_INSERTION", 4, True, "ok"))
     assert grasp_estimates(evs) == (4, 2)
+    none = [event(0.0, "needle_estimate", config="stitch2", subtask="HANDOVER", suture=2, success=False,
+                  n_measurements=10, compute_s=1.0, truth={}),
+            event(0.0, "failure", error_type="M", detail="no needle estimate (no needle in view)", suture=2,
+                  subtask="HANDOVER")]
+    assert grasp_estimates(evs + none) == (5, 2)  # no needle found: the grasp failed before it began
     # a subtask the robot refused mid-way drove no grasp
     refused = [event(0.0, "needle_estimate", config="stitch2", subtask="EXTRACTION", suture=1, success=True,
                      n_measurements=10, compute_s=1.0, truth={}),
@@ -164,3 +169,16 @@ def test_bootstrap_intervals_contain_the_figure_and_are_seeded():
     assert ci["needle_estimate_success_rate"] is None  # no estimates at all
     same = bootstrap_intervals([trial(6, 6, None)] * 4)
     assert same["avg_sutures"] == [6.0, 6.0]
+
+
+def test_a_missed_grasp_that_ends_the_row_still_fails_its_estimate():
+    evs = ([event(0.0, "trial_start", n_sutures=6)] + _grasp("HANDOVER", 2, True, "handover grasp missed (x)", "M")
+           + [event(0.0, "trial_end", sutures=1)])
+    assert table_row([evs], corrections=0)["needle_estimate_success_rate_by_grasp"] == 0.0
+    assert table_row([evs])["needle_estimate_success_rate_by_grasp"] == 0.0
+    nothing = ([event(0.0, "trial_start", n_sutures=6),
+                event(0.0, "needle_estimate", config="stitch2", subtask="EXTRACTION", suture=1, success=False,
+                      n_measurements=10, compute_s=1.0, truth={}),
+                event(0.0, "failure", error_type="M", detail="no needle estimate (x)", suture=1,
+                      subtask="EXTRACTION"), event(0.0, "trial_end", sutures=0)])
+    assert table_row([nothing], corrections=0)["needle_estimate_success_rate_by_grasp"] == 0.0
