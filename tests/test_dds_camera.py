@@ -54,7 +54,7 @@ def test_no_camera_info_is_one_clear_error():
 
 
 def test_hand_back_applies_the_scripted_correction_in_the_stand_in():
-    """PRE_INSERTION 'skip': the 'surgeon' puts the needle into the tissue; the camera shows it."""
+    """INSERTION 'done': the 'surgeon' put the needle into the tissue by hand; the camera shows it."""
     from console.backends.dds_robot import DdsRobotConfig, connect
     from core.geometry import make_T
 
@@ -68,8 +68,8 @@ def test_hand_back_applies_the_scripted_correction_in_the_stand_in():
         a, b = cam.grab(2)
         bim = robot.bimanual({"g1": make_T(np.eye(3), [0, 0, 0]), "g2": make_T(np.eye(3), [0, 0, 0])})
         teleop = robot.teleop(bim)
-        assert teleop.take_over("PRE_INSERTION", 1)
-        teleop.hand_back("skip")
+        assert teleop.take_over("INSERTION", 1)
+        teleop.hand_back("done")
         cam.grab(1)  # a pair rendered before the correction may still be on its way
         c = cam.grab(1)[0]
 
