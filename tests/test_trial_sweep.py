@@ -38,7 +38,7 @@ def _rows(results: dict[str, JobResult]) -> dict:
 
 @pytest.mark.slow
 def test_ray_local_gives_the_process_pools_results(tmp_path):
-    pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[cluster]')")
+    import ray  # noqa: F401 - installed by .ci/setup (the [cluster] extra): this test never skips
     jobs = _jobs(4)
     header = sweep_header(test="ray")
     pool = run_sweep(jobs, weights=None, workers=2, partial=tmp_path / "pool.jsonl", header=header)
