@@ -204,7 +204,7 @@ def create_app(config: ConsoleConfig) -> FastAPI:
         asyncio.get_running_loop().set_default_executor(
             concurrent.futures.ThreadPoolExecutor(16, thread_name_prefix="stitch-worker"))
         store = EventStore(config.db_path, key_path=config.key_path)
-        resume = await asyncio.to_thread(_resume_point, store)  # a trial the last console left
+        resume = await asyncio.to_thread(resume_point_of, store)  # a trial the last console left
         run_config = dataclasses.replace(config, extra={**config.extra, "resume": resume})
         bundle = await asyncio.to_thread(config.build_run or _default_build_run, run_config)
         session = Session(
@@ -312,7 +312,7 @@ def _perception_pool() -> concurrent.futures.ThreadPoolExecutor:
     return concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="stitch-perception")
 
 
-def _resume_point(store: EventStore) -> Any:
+def resume_point_of(store: EventStore) -> Any:
     """Where the trial of an interrupted run goes on, if the log verifies and has one."""
     from console.recovery import interrupted_run, resume_point
     from console.store import StoreError

@@ -234,6 +234,7 @@ def overlay_key(status: Any, layers: frozenset[str]) -> str:
         for name, a in sorted((_get(status, "robot", {}) or {}).items()):
             p = _get(a, "position_left_m")
             parts.append(f"{name}:{None if p is None else tuple(round(float(v), 5) for v in p)}")
+        parts.append(repr(sorted((_get(status, "targets_left", {}) or {}).items())))
     return hashlib.sha1("|".join(parts).encode()).hexdigest()[:16]
 
 
@@ -297,7 +298,8 @@ def draw_overlays(rgb: Array, rig: StereoRig, status: Any, layers: frozenset[str
     """A copy of ``rgb`` with the chosen layers drawn: ``plan`` (insertion and extraction
     points, the next suture highlighted and numbered), ``centre`` (the wound centre line),
     ``needle`` (the EKF circle, tip and swage, and the 3-sigma band of the centre and tips),
-    ``tools`` (each arm's measured tool position). Everything comes in the left camera frame."""
+    ``tools`` (each arm's measured tool position, and a ring where it is going in the step under way).
+    Everything comes in the left camera frame."""
     img = np.ascontiguousarray(rgb).copy()
     proj = _Projector(rig, eye)
     plan = _get(status, "plan")
@@ -321,12 +323,19 @@ def draw_overlays(rgb: Array, rig: StereoRig, status: Any, layers: frozenset[str
     if needle is not None and "needle" in layers:
         _draw_needle(img, proj, needle)
     if "tools" in layers:
+        targets = _get(status, "targets_left", {}) or {}
         for name, arm in (_get(status, "robot", {}) or {}).items():
             p = _get(arm, "position_left_m")
             q = None if p is None else proj.px(np.asarray(p, float))
+            c = _TOOLS.get(name, (255, 255, 255))
+            g = targets.get(name)
+            t = None if g is None else proj.px(np.asarray(g, float))
+            if t is not None:  # where the arm is going in this step: a ring, joined to the tool
+                cv2.circle(img, t, 12, c, 2, cv2.LINE_AA)
+                if q is not None:
+                    cv2.line(img, q, t, c, 1, cv2.LINE_AA)
             if q is None:
                 continue
-            c = _TOOLS.get(name, (255, 255, 255))
             cv2.drawMarker(img, q, c, cv2.MARKER_CROSS, 28, 2, cv2.LINE_AA)
             _label(img, name, (q[0] + 10, q[1] - 10), c)
     return img

@@ -449,3 +449,34 @@ def test_200_random_pause_bodies_all_hold(tmp_path):
         recs = [e for e in c.get("/api/events", params={"limit": 10000}).json()["events"]
                 if e["kind"] == "console.pause_request"]
         assert 1 <= len(recs) <= 5  # one caller holding throughout: coalesced
+
+
+def test_metrics_after_two_take_overs_typed_a_and_t(tmp_path):
+    """Issue 11: a console trial with two take-overs typed A and T: both are in the metrics,
+    as corrections of the trial and as errors of the paper's autonomous and +1 rows."""
+    c, run = make_client(tmp_path, FakeRun(step_delay_s=0.01, ticks_per_subtask=3))
+    with c:
+        for typed in ("A", "T"):
+            s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL")
+            assert c.post("/api/approve", json=approval(s, operator="dr-a"), headers=AUTH).status_code == 200
+            assert c.post("/api/takeover", json={"operator": "dr-a"}, headers=AUTH).status_code == 200
+            r = c.post("/api/handback", headers=AUTH, json={"operator": "dr-a", "error_type": typed,
+                                                          "note": "by hand", "choice": "retry"})
+            assert r.status_code == 200, r.text
+        for _ in range(3):  # then the trial runs to its end
+            s = wait_for(c, lambda s: s["phase"] in ("AWAITING_APPROVAL", "DONE"))
+            if s["phase"] == "DONE":
+                break
+            c.post("/api/approve", json=approval(s), headers=AUTH)
+        wait_for(c, lambda s: s["phase"] == "DONE")
+        end = time.monotonic() + 5
+        while "trial_end" not in kinds(c) and time.monotonic() < end:
+            time.sleep(0.05)
+        m = c.get("/api/metrics").json()["this_run"]
+        assert m["corrections"] == 2 and m["errors"]["total"] == 0 and m["avg_sutures"] == 2
+        rows = m["paper_rows"]
+        assert rows["autonomous"]["errors"] == {"A": 1, "T": 0, "I": 0, "M": 0, "total": 1}
+        assert rows["autonomous"]["errors_by"]["surgeon"]["A"] == 1 and rows["autonomous"]["avg_sutures"] == 0
+        assert rows["+1"]["errors"]["T"] == 1 and rows["+1"]["corrections"] == 1
+        assert rows["+2"]["errors"]["total"] == 0 and rows["+2"]["corrections"] == 2
+        assert rows["+2"]["avg_sutures"] == 2

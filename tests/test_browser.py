@@ -306,6 +306,26 @@ def test_dashboard_states_controls_and_offline(tmp_path, shots):
         expect(page.locator("#verify")).to_contain_text("chain ok")
         expect(page.locator("#events tbody tr[data-kind='console.watchdog']")).to_have_count(0)
 
+        # A second take-over, typed A: both reach the metrics, as corrections and in the rows
+        expect(page.locator("#approve")).to_be_enabled()
+        page.click("#approve")
+        expect(banner).to_have_text("AUTONOMOUS")
+        page.click("#takeover")
+        expect(banner).to_have_text("TAKEN OVER")
+        page.check("input[name=error_type][value=A]")
+        page.select_option("#choice", "retry")
+        page.click("#handback")
+        expect(banner).to_have_text("WAITING FOR YOU")
+        metric = lambda key, col: page.locator(f"#metrics-table tr[data-metric='{key}'] td").nth(col)  # noqa: E731
+        expect(metric("corrections", 1)).to_have_text("2")  # this trial: two corrections
+        expect(metric("errors.total", 1)).to_have_text("0")  # both corrected
+        expect(metric("errors.T", 2)).to_have_text("1")  # autonomous: the first take-over's T
+        expect(metric("errors.A", 3)).to_have_text("1")  # +1: the second's A
+        expect(metric("corrections", 3)).to_have_text("1")
+        expect(metric("errors.total", 4)).to_have_text("0")  # +2: both corrected
+        expect(metric("errors_by.surgeon", 2)).to_have_text("1")
+        shots(page, "metrics-after-two-take-overs")
+
         page.once("dialog", lambda d: d.accept())
         page.click("#abort")
         expect(banner).to_have_text("FINISHED")

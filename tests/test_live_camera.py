@@ -69,6 +69,21 @@ def test_overlays_are_drawn_at_the_projected_points():
     assert not img.any()  # the camera's image itself is never drawn on
 
 
+def test_the_tools_layer_marks_each_arm_and_where_it_is_going():
+    img = np.zeros((240, 320, 3), np.uint8)
+    tool, goal = (0.0, 0.0, 0.1), (0.01, 0.005, 0.1)
+    status = SimpleNamespace(plan=None, suture=1, needle=None, targets_left={"g1": goal},
+                             robot={"g1": SimpleNamespace(position_left_m=tool, jaw_rad=0.0)})
+    out = draw_overlays(img, RIG, status, frozenset({"tools"}))
+    (ut, vt), (ug, vg) = K.project(np.array([tool, goal]))
+    assert out[int(round(vt)), int(round(ut))].any()  # the cross on the tool
+    x, y = int(round(ug)), int(round(vg))  # the goal lies to the right of the tool: its line comes from the left
+    assert out[y, x + 12].any() and out[y - 12, x].any()  # a ring of 12 px around the goal
+    assert not out[y, x + 6].any()  # hollow
+    bare = draw_overlays(img, RIG, SimpleNamespace(**{**vars(status), "targets_left": {}}), frozenset({"tools"}))
+    assert not bare[int(round(vg)) - 13:int(round(vg)) + 14, int(round(ug)) - 13:int(round(ug)) + 14].any()
+
+
 def test_grabs_only_while_the_arms_may_move():
     cam = _Camera()
     phase = {"p": Phase.INSERTION}

@@ -425,11 +425,16 @@ const METRIC_ROWS = [
   ["trials", "trials"], ["avg_sutures", "avg sutures"], ["std_sutures", "std sutures"],
   ["single_suture_success_rate", "single-suture success"], ["closure_rate", "closure rate"],
   ["mean_time_per_suture_s", "mean time / suture (s)"], ["corrections", "corrections"],
+  ["skipped", "skipped sutures"], ["reviews", "estimate reviews"],
   ["errors.A", "errors A"], ["errors.T", "errors T"],
   ["errors.I", "errors I"], ["errors.M", "errors M"], ["errors.total", "errors total"],
+  ["errors_by.surgeon", "typed by the surgeon"],
   ["needle_estimate_success_rate", "needle estimate success"],
 ];
-const pick = (o, path) => path.split(".").reduce((a, k) => (a == null ? a : a[k]), o);
+const pick = (o, path) => {
+  const v = path.split(".").reduce((a, k) => (a == null ? a : a[k]), o);
+  return v && typeof v === "object" ? Object.values(v).reduce((a, b) => a + b, 0) : v; // a count per type: total
+};
 const fmt = (v) => (v == null ? "–" : typeof v === "number" ? (Number.isInteger(v) ? String(v) : v.toFixed(3)) : String(v));
 async function loadMetrics() {
   try {
@@ -437,7 +442,11 @@ async function loadMetrics() {
     const tb = $("metrics-table").querySelector("tbody");
     tb.replaceChildren(...METRIC_ROWS.map(([key, label]) => {
       const tr = el("tr");
-      tr.append(el("td", "", label), el("td", "", fmt(pick(m.this_run, key))), el("td", "", fmt(pick(m.all_runs, key))));
+      const rows = (m.this_run && m.this_run.paper_rows) || {};
+      tr.append(el("td", "", label), el("td", "", fmt(pick(m.this_run, key))),
+        ...["autonomous", "+1", "+2"].map((k) => el("td", "", fmt(pick(rows[k], key)))),
+        el("td", "", fmt(pick(m.all_runs, key))));
+      tr.dataset.metric = key;
       return tr;
     }));
   } catch (e) { /* shown next time */ }

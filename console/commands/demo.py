@@ -126,8 +126,12 @@ def run(args: argparse.Namespace) -> int:
     for name in args.allow_host:
         if not name or any(c in name for c in "/ :@"):
             raise UserError(f"--allow-host: a host name without port or scheme, got {name!r}")
+    from console.app import resume_point_of
+
     try:  # a bad key file or a database that is not one: a clear error before anything starts
-        EventStore(Path(args.db), key_path=args.log_key).close()
+        store = EventStore(Path(args.db), key_path=args.log_key)
+        resume = resume_point_of(store)  # a trial the last console left unfinished goes on
+        store.close()
     except StoreError as exc:
         raise UserError(str(exc)) from exc
     config = ConsoleConfig(
@@ -142,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
         speed=args.speed,
         announce=announce,
         record_dir=None if args.no_record else args.record,
+        extra={"resume": resume},
     )
     camera = args.camera or args.robot
     if camera != args.robot:

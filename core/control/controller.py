@@ -97,6 +97,8 @@ class RunStatus:
     world: Any  # the task world's view (the simulator's grippers, thread, stitches), or None
     left_image: Array | None  # the newest left camera image (uint8 RGB)
     t_s: float
+    targets_left: dict[str, tuple[float, float, float]] = dataclasses.field(default_factory=dict)
+    # where each arm is going in the step under way (tool position, left camera frame, m)
 
 
 @dataclass
@@ -185,6 +187,7 @@ class Controller:
         self._progress: _Progress | None = None
         self._carried: tuple[NeedlePose, Array] | None = None  # pre-insertion estimate, g1 then
         self._pause_request: str | None = None
+        self._targets: dict[str, tuple[float, float, float]] = {}  # the step under way's tool goals
         self._pauses = 0  # pause requests so far (a resume tells old ones from new ones)
         self.hold_problem = ""  # why the last pause could not be confirmed by an arm ('' = it was)
         self._g2_home_left = self._tool_left("g2")
@@ -309,7 +312,7 @@ class Controller:
             needle=self.needle_est,
             needle_found=self.needle_found, pause_source=self.state.pause_source or (self._pause_request or ""),
             robot=robot, world=self.world.view(), left_image=None if latest is None else latest.left,
-            t_s=self.t_s,
+            t_s=self.t_s, targets_left=dict(self._targets),
         )
 
     # ----------------------------------------------------------------- plumbing
@@ -496,6 +499,8 @@ class Controller:
 
     def _execute(self, stp: st.Step) -> None:
         """Run a step's moves together; raise _Interrupted if any is refused or cut short."""
+        self._targets = {mv.arm: (float(mv.T_left_tool[0, 3]), float(mv.T_left_tool[1, 3]), float(mv.T_left_tool[2, 3]))
+                         for mv in stp.moves if mv.T_left_tool is not None}
         try:
             handles = []
             streams = []
@@ -569,6 +574,7 @@ class Controller:
     def _finish_subtask(self, prog: _Progress) -> list[Event]:
         phase = self.state.phase
         report = self.world.finish()
+        self._targets = {}
         out = self._emit([event(self.t_s, "subtask", name=phase.value, suture=self.state.suture,
                                 outcome=report.failure[1] if report.failure else "ok",
                                 duration_s=self.t_s - prog.t0_s, measured=dict(report.measured))])
