@@ -25,6 +25,7 @@ from typing import Any, Callable, Literal
 import cv2
 import numpy as np
 
+from console.snapshots import get as _get
 from core.camera import StereoRig
 from core.control import machine as m
 from core.control.machine import Phase
@@ -55,14 +56,6 @@ class Encoded:
     jpeg: bytes
     etag: str
     seq: int
-
-
-def _get(obj: Any, name: str, default: Any = None) -> Any:
-    if obj is None:
-        return default
-    if isinstance(obj, dict):
-        return obj.get(name, default)
-    return getattr(obj, name, default)
 
 
 def _phase(status: Any) -> Phase | None:

@@ -22,6 +22,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 from fastapi import APIRouter, Request
 
+from console.snapshots import get as _get
 from core.control import machine as m
 from core.control.machine import Phase
 
@@ -80,14 +81,6 @@ def _mm(v_m: float | None, nd: int = 2) -> float | None:
 
 
 # --- the plan review -----------------------------------------------------------------------
-
-
-def _get(obj: Any, name: str, default: Any = None) -> Any:
-    if obj is None:
-        return default
-    if isinstance(obj, dict):
-        return obj.get(name, default)
-    return getattr(obj, name, default)
 
 
 def plan_summary(plan: Any) -> dict[str, Any]:

@@ -41,6 +41,7 @@ from typing import Any, Callable, ClassVar, Protocol
 
 import numpy as np
 
+from console.snapshots import get as _get
 from console.store import EventStore, Record, StoreError
 from core.control import machine as m
 from core.control.machine import Phase
@@ -791,14 +792,6 @@ def _events_of(records: list[Record]) -> list[Any]:
     from core.events import KINDS, Event
 
     return [Event(r.t_s, r.kind, r.data) for r in records if r.kind in KINDS]
-
-
-def _get(obj: Any, name: str, default: Any = None) -> Any:
-    if obj is None:
-        return default
-    if isinstance(obj, dict):
-        return obj.get(name, default)
-    return getattr(obj, name, default)
 
 
 def _to_world(T_world_left: np.ndarray | None, p: Any) -> np.ndarray:

@@ -370,7 +370,11 @@ def test_live_camera_on_the_real_run(tmp_path, shots):
 
     from console.app import ConsoleConfig
 
-    cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None, speed=2.0)
+    from core.scenario import ErrorsConfig, Scenario
+
+    # an exact world: this test is about what the page shows, not about the physics' failures
+    cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None, speed=2.0,
+                        scenario=Scenario(errors=ErrorsConfig.off()))
     with _serve(cfg) as (base, _server, _th), _browser() as browser:
         page = _page(browser, f"{base}/#token={TOKEN}")
         banner = page.locator("#banner-state")
@@ -394,6 +398,8 @@ def test_live_camera_on_the_real_run(tmp_path, shots):
         end = time.monotonic() + 60  # the needle estimate first, then the arms move
         while not np.nanmax(np.abs(arms() - before), initial=0.0) >= 1e-3:
             assert time.monotonic() < end, "the arms did not move"
+            if page.locator("#accept").is_enabled():  # a doubtful estimate: the surgeon accepts it
+                page.click("#accept")
             time.sleep(0.1)
         _, first = _cam(page)
         seqs, t0 = [], time.monotonic()
@@ -422,7 +428,14 @@ def test_live_camera_on_the_real_run(tmp_path, shots):
         assert np.abs(pic_q - pic_p).max() < 2.0
         shots(page, "real-paused")
         page.click("#resume")
-        expect(banner).to_have_text("AUTONOMOUS")
+        end = time.monotonic() + 30  # the red banner clears; a re-measured estimate may ask for review
+        while banner.text_content() != "AUTONOMOUS":
+            assert time.monotonic() < end, (banner.text_content(), {
+                k: v for k, v in httpx.get(f"{base}/api/status").json().items() if k in ("phase", "reason", "allowed")})
+            assert banner.text_content() in ("PAUSED", "WAITING FOR YOU"), banner.text_content()
+            if page.locator("#accept").is_enabled():
+                page.click("#accept")
+            time.sleep(0.1)
         _wait_seq_change(page, seq_q, 10)
 
 

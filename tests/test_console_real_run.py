@@ -41,6 +41,8 @@ def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
 
         end = time.monotonic() + 30
         while np.abs(_true_poses(run) - before).max() < 1e-3 and time.monotonic() < end:
+            if c.get("/api/status").json()["phase"] == "REVIEW":  # a doubtful estimate: go ahead
+                c.post("/api/accept", json={"operator": "dr-a"}, headers=AUTH)
             time.sleep(0.05)
         assert np.abs(_true_poses(run) - before).max() >= 1e-3, "the arms did not move"
         assert c.get("/api/status").json()["phase"] in MOVING

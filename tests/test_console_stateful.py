@@ -52,7 +52,7 @@ COMMANDS = st.one_of(
 
 
 def _poses(run) -> np.ndarray:
-    return np.stack([run.sim.true_cp(a).T for a in ("g1", "g2")])
+    return np.stack([run.world.sim.true_cp(a).T for a in ("g1", "g2")])
 
 
 class TwoClients(RuleBasedStateMachine):

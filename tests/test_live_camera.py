@@ -169,7 +169,7 @@ def test_real_run_frame_is_live_while_moving_and_still_while_paused(tmp_path):
     from tests.test_api import AUTH, TOKEN, approval, wait_for
 
     cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None, speed=2.0,
-                        presence_timeout_s=600.0)
+                        presence_timeout_s=600.0, allow_hosts=("testserver",))
     with TestClient(create_app(cfg)) as c:
         s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL", timeout=60)
         review = c.get("/api/progress").json()["review"]  # what the surgeon approves on
@@ -186,6 +186,8 @@ def test_real_run_frame_is_live_while_moving_and_still_while_paused(tmp_path):
             now = np.stack([run.world.sim.true_cp(a).T for a in ("g1", "g2")])
             if np.abs(now - before).max() > 1e-3:
                 break
+            if c.get("/api/status").json()["phase"] == "REVIEW":  # a doubtful estimate: go ahead
+                c.post("/api/accept", json={"operator": "dr-a"}, headers=AUTH)
             time.sleep(0.05)
         else:
             pytest.fail("the arms did not move")
