@@ -89,7 +89,7 @@ class DdsRobotConfig:
     stale_after_s: float = 0.5
     connect_timeout_s: float = 5.0
     confirm_timeout_s: float = 2.0
-    settle_s: float = 0.05
+    settle_s: float = 0.25  # a not-busy state this long after a move is sent means it ended (a loaded bridge can lag)
     reach_tol_m: float = 0.001
     reach_tol_rad: float = 0.02
 
