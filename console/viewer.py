@@ -383,8 +383,8 @@ class Viewer:
             h.needle_cloud.points = np.asarray(frame.needle_points, np.float32)
             h.needle_cloud.visible = True
         n = frame.needle
-        for key in ("needle_circle", "needle_tip", "needle_swage", "needle_sigma"):
-            h[key].visible = n is not None
+        for node in (h.needle_circle, h.needle_tip, h.needle_swage, h.needle_sigma):
+            node.visible = n is not None
         if n is None:
             return
         h.needle_circle.points = _polyline_segments(circle_points(n.center, n.normal, n.radius_m).astype(np.float32))
@@ -397,8 +397,8 @@ class Viewer:
         h = self._h
         self.shown_suture = (frame.suture_hash, frame.next_index + 1) if frame.insertion is not None else ("", 0)
         if frame.insertion is None or frame.extraction is None:
-            for key in ("plan_in", "plan_out", "plan_next"):
-                h[key].visible = False
+            for node in (h.plan_in, h.plan_out, h.plan_next):
+                node.visible = False
             for lab in h.labels:
                 lab.visible = False
             return

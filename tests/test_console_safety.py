@@ -551,3 +551,34 @@ def test_viser_checks_host_and_origin_like_the_api():
         ws.close()
     finally:
         v.stop()
+
+
+def test_the_3d_view_takes_full_and_empty_frames():
+    """Every scene node is updated through its handle: a frame with everything (plan, needle,
+    grippers, thread, scene cloud, camera image) and then an empty one."""
+    import numpy as np
+
+    from console.viewer import NeedleCircle, ViewFrame, Viewer
+
+    v = Viewer(_Hooks(), port=0)
+    v.start()
+    try:
+        T = np.eye(4)
+        T[:3, 3] = [0.0, -0.3, 0.3]
+        ins = np.array([[-0.0045, 0.0, 0.005], [-0.0045, 0.01, 0.005]])
+        full = ViewFrame(
+            grippers=(("g1", np.eye(4), 0.3), ("g2", np.eye(4), 0.0)),
+            thread=np.array([[0.0, 0.0, 0.0], [0.0, 0.01, 0.0]]), stitches=(np.zeros((3, 3)),),
+            needle_points=np.zeros((64, 3)),
+            needle=NeedleCircle(np.zeros(3), np.array([0.0, 1.0, 0.0]), 0.0127, np.array([0.0127, 0, 0]),
+                                np.array([-0.0127, 0, 0]), 0.0005, "GOOD"),
+            plan_hash="ab" * 32, suture_hash="cd" * 32, insertion=ins, extraction=ins + [0.009, 0, 0],
+            next_index=1, centreline=np.array([[0, -0.03, 0.01], [0, 0.03, 0.01]]),
+            scene_points=np.zeros((100, 3), np.float32), scene_colors=np.zeros((100, 3), np.uint8),
+            scene_version=1, image=np.zeros((24, 32, 3), np.uint8), image_version=1, T_world_left=T)
+        v.update(full)
+        assert v.shown_suture == ("cd" * 32, 2)  # what an Approve click approves: the next suture
+        v.update(ViewFrame())
+        assert v.shown_suture == ("", 0)
+    finally:
+        v.stop()
