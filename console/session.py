@@ -484,13 +484,8 @@ class Session:
     def pause_now(self, source: str) -> float:
         """Hold both arms at once (thread-safe, no queue); returns the hold time in ms."""
         t0 = time.perf_counter()
-        try:
-            if self.run.state.phase is Phase.PAUSED and self._hold_fallback is not None:
-                # Already paused: hold again, but leave no pause request in the run, or it
-                # would pause again right after the next Resume.
-                self._hold_fallback()
-            else:
-                self.run.request_pause(source)
+        try:  # a request made while already paused is served by that hold (the run's rule)
+            self.run.request_pause(source)
         except Exception:  # never let one arm's error keep the other moving
             log.exception("request_pause failed; holding each arm directly")
             if self._hold_fallback is None:
@@ -506,6 +501,8 @@ class Session:
         if hold_ms is None:
             hold_ms = self.pause_now(source)
         data: dict[str, Any] = {"source": source, "hold_ms": round(hold_ms, 3), "phase": self.phase.value}
+        if getattr(self.run, "hold_problem", ""):  # an arm could not confirm its pause (e.g. it is gone)
+            data["hold_problem"] = self.run.hold_problem
         if authenticated is not None:
             data["authenticated"] = authenticated
         rec = await self._log(log_kind, {**data, **(extra or {})})

@@ -43,6 +43,7 @@ class FakeRun:
         self.step_delay_s = step_delay_s
         self.held = False
         self.pending_pause: str | None = None
+        self.pauses = 0  # as the controller: a resume clears requests made while it held
         self.position = 0.0
         self.motions: list[tuple[float, bool]] = []  # (monotonic time, allowed by may_move)
         self.on_move: Callable[[m.MachineState], None] | None = None
@@ -74,6 +75,7 @@ class FakeRun:
         with self._lock:
             self.held = True
             self.pending_pause = source
+            self.pauses += 1
 
     def step(self):
         if self.step_delay_s:
@@ -119,13 +121,15 @@ class FakeRun:
         return []
 
     def submit(self, cmd):
+        pauses = self.pauses
         self.state, ev = m.apply(self.state, cmd, self.t)
         if isinstance(cmd, (m.Pause, m.TakeOver, m.Abort)):
             with self._lock:  # the machine now holds by itself: the request is served
                 self.pending_pause = None
         if isinstance(cmd, (m.Approve, m.Resume)) and self.state.phase is not m.Phase.PAUSED:
             with self._lock:
-                self.held = False
+                if self.pauses == pauses:  # asked for while held: served by that hold
+                    self.pending_pause, self.held = None, False
         return ev
 
     def status(self):

@@ -427,10 +427,6 @@ def test_200_random_pause_bodies_all_hold(tmp_path):
                             max_leaves=8).map(lambda v: __import__("json").dumps(v).encode())
 
     with c:
-        session = c.app.state.session
-        fallback = session._hold_fallback  # a paused run is held again without a pause request
-        session._hold_fallback = lambda: (holds.append("hold"), fallback())
-
         @settings(max_examples=200, deadline=None, database=None,
                   suppress_health_check=list(HealthCheck))
         @given(body=st.binary(max_size=300) | json_ish, ctype=ctypes)

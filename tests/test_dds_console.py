@@ -75,6 +75,8 @@ def test_console_drives_the_stand_in_over_dds_pauses_it_and_holds_when_it_dies(t
             held_after = time.monotonic() - killed
             assert held_after < 1.5, f"held {held_after:.2f} s after the robot vanished"
             assert s["allowed"] and "approve" not in s["allowed"]
+            stale = [e for e in c.get("/api/events").json()["events"] if e["kind"] == "console.stale_data"]
+            assert stale and "hold_problem" in stale[-1]["data"]  # the lost arms could not confirm
         recs = sorted((tmp_path / "rec").glob("*/*.mcap"))  # one finished ROS 2 bag of the run
         assert len(recs) == 1
         from mcap.reader import make_reader
