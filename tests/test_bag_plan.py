@@ -13,25 +13,12 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from console.cli import main
-from console.commands.plan import render_scenario
-from console.commands.render import rig_yaml
 from core.calibration import calibration_from_rig
 from core.camera import Intrinsics, StereoRig
-from core.scenario import Scenario
+from test_plan_command import rendered  # noqa: F401 - the shared rendered pair fixture
 
 TS = get_typestore(Stores.ROS2_HUMBLE)
 LEFT, RIGHT = "/stereo/left/image_rect", "/stereo/right/image_rect"
-
-
-@pytest.fixture(scope="module")
-def rendered(tmp_path_factory):
-    d = tmp_path_factory.mktemp("pair")
-    sc = Scenario()
-    rig, _, pair = render_scenario(sc, sc.seed, clear_view=True)
-    cv2.imwrite(str(d / "left.png"), cv2.cvtColor(pair.left, cv2.COLOR_RGB2BGR))
-    cv2.imwrite(str(d / "right.png"), cv2.cvtColor(pair.right, cv2.COLOR_RGB2BGR))
-    (d / "rig.yaml").write_text(rig_yaml(rig))
-    return d, rig, pair
 
 
 def _header(t_ns: int, frame: str):

@@ -17,14 +17,15 @@ from core.scenario import Scenario
 
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
-    """left.png, right.png and rig.yaml of the default scenario (clear view), and its truth."""
+    """left.png, right.png and rig.yaml of the default scenario (clear view): the folder, the
+    rig and the rendered pair (its ``truth``); shared with the bag tests."""
     d = tmp_path_factory.mktemp("pair")
     sc = Scenario()
     rig, _, pair = render_scenario(sc, sc.seed, clear_view=True)
     cv2.imwrite(str(d / "left.png"), cv2.cvtColor(pair.left, cv2.COLOR_RGB2BGR))
     cv2.imwrite(str(d / "right.png"), cv2.cvtColor(pair.right, cv2.COLOR_RGB2BGR))
     (d / "rig.yaml").write_text(rig_yaml(rig))
-    return d, pair.truth.plan
+    return d, rig, pair
 
 
 def _args(d, *extra):
@@ -33,7 +34,8 @@ def _args(d, *extra):
 
 
 def test_plan_from_image_files_matches_the_rendered_truth(rendered, tmp_path, capsys):
-    d, truth = rendered
+    d, _, pair = rendered
+    truth = pair.truth.plan
     out = tmp_path / "out"
     assert main(_args(d, "--sutures", "6", "--depth-range", "250", "450", "--out", str(out))) == 0
     printed = capsys.readouterr().out
@@ -46,7 +48,8 @@ def test_plan_from_image_files_matches_the_rendered_truth(rendered, tmp_path, ca
 
 
 def test_plan_from_ros_camera_info_pair_with_default_depth_range(rendered, tmp_path, capsys):
-    d, truth = rendered
+    d, _, pair = rendered
+    truth = pair.truth.plan
     ros = tmp_path / "ros"
     assert main(["calib", "--opencv", str(d / "rig.yaml"), "--ros-out", str(ros)]) == 0
     out = tmp_path / "out"
@@ -59,7 +62,7 @@ def test_plan_from_ros_camera_info_pair_with_default_depth_range(rendered, tmp_p
 
 
 def test_plan_from_images_reports_bad_input_clearly(rendered, tmp_path, capsys):
-    d, _ = rendered
+    d, _, _ = rendered
 
     def err(*argv):
         assert main(list(argv)) == 2
