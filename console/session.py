@@ -391,7 +391,7 @@ class Session:
                 log.exception("shutdown: could not log the hold")
         while not self._queue.empty():
             p = self._queue.get_nowait()
-            if not p.future.done():
+            if p.future is not None and not p.future.done():
                 p.future.set_exception(CommandRejected("shutting_down", "the console is stopping", 503))
 
     # -- helpers ---------------------------------------------------------------------------

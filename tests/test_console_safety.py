@@ -582,3 +582,29 @@ def test_the_3d_view_takes_full_and_empty_frames():
         assert v.shown_suture == ("", 0)
     finally:
         v.stop()
+
+
+def test_shutdown_holds_and_refuses_what_is_still_queued(tmp_path):
+    """Queued at shutdown: the machine's side of a hold (nobody waits on it) and a caller's
+    command; the caller gets ``shutting_down``, the robot holds, nothing raises."""
+    import asyncio
+
+    from console.session import CommandRejected, Session, _Pending
+
+    async def go():
+        store = EventStore(tmp_path / "log.db")
+        run = FakeRun(step_delay_s=0.01)
+        session = Session(store, run)
+        await session.open()
+        session._queue_pause("test")  # the owner is not running: both stay queued
+        waiting = asyncio.get_running_loop().create_future()
+        session._queue.put_nowait(_Pending(m.Resume("dr-a"), waiting))
+        await session.shutdown()
+        assert isinstance(waiting.exception(), CommandRejected)
+        assert waiting.exception().error == "shutting_down"
+        kinds = [r.kind for r in store.records()]
+        store.close()
+        return run, kinds
+
+    run, kinds = asyncio.run(go())
+    assert "console.shutdown" in kinds and run.pauses >= 1
