@@ -6,6 +6,12 @@ its own so images never delay arm state), perception is the paper's pipeline and
 world is the real one: :class:`TeleopWorld` hands the arms to the surgeon console's
 teleoperation in a take-over and takes them back at the hand-back. The same code runs
 against ``stitch sim-dvrk --dds`` (the stand-in) and, untested here, a real dVRK.
+
+Against the stand-in the task world is the simulator's, in the stand-in's process
+(:class:`console.backends.dds_world.RemoteWorld`: the same teleoperation, and the task
+physics there decides each subtask's outcome). ``task_world`` chooses: ``auto`` uses it when
+a simulator answers on its topics at start-up, ``sim`` requires it, ``real`` never asks (a
+real dVRK has none).
 """
 
 from __future__ import annotations
@@ -20,6 +26,9 @@ from console.errors import UserError
 from core.control.ports import HandBackChoice, NullWorld
 
 
+TASK_WORLDS = ("auto", "sim", "real")
+
+
 @dataclass(frozen=True)
 class DdsOptions:
     """Where the robot and the camera are on DDS."""
@@ -32,6 +41,13 @@ class DdsOptions:
     corrections: bool = False  # wrap the arms in the shipped kinematic correction (the stand-in's arms)
     connect_timeout_s: float = 15.0
     camera_timeout_s: float = 15.0
+    task_world: str = "auto"  # auto | sim (the stand-in's, required) | real (TeleopWorld only)
+    world_timeout_s: float = 5.0  # a task-world call not answered in this time holds the run
+    world_probe_s: float = 3.0  # auto: how long to wait for a simulator's task world to answer
+
+    def __post_init__(self) -> None:
+        if self.task_world not in TASK_WORLDS:
+            raise ValueError(f"task_world must be one of {', '.join(TASK_WORLDS)}, got {self.task_world!r}")
 
 
 @dataclass(frozen=True)
@@ -112,10 +128,15 @@ def build_dds_run(config: Any, options: DdsOptions) -> Any:
     perception = PipelinePerception.default(rig, scenario.camera.distance_m, load_needle_segmenter(),
                                             scenario.needle.radius_m, clock=time.perf_counter,
                                             mapper=_perception_pool().map)
-    world = TeleopWorld(dvrk.teleop(robot))
+    try:
+        world, world_info = _task_world(dvrk, robot, options, scenario.wound.sutures)
+    except UserError:
+        cam_link.close()
+        dvrk.link.close()
+        raise
     run = Controller(robot, camera, perception, world, n_sutures=scenario.wound.sutures,
                      rng=np.random.default_rng(scenario.seed), config=method.controller,
-                     trial={"config": method.name, "seed": scenario.seed, "robot": "dds"})
+                     trial={"config": method.name, "seed": scenario.seed, "robot": "dds", **world_info})
     view = SceneView(run.status, camera, np.eye(4), scenario.camera.distance_m, perception.backend_factory)
 
     def close() -> None:
@@ -127,3 +148,26 @@ def build_dds_run(config: Any, options: DdsOptions) -> Any:
 
     return RunBundle(run=run, hold=robot.hold, sim_time=robot.driver.now_s, view=view.frame,
                      T_world_left=np.eye(4), close=close, camera=camera)
+
+
+def _task_world(dvrk: Any, robot: Any, options: DdsOptions, n_sutures: int) -> tuple[Any, dict]:
+    """The run's task world and what the trial records of it: the stand-in's simulator where
+    one answers (``options.task_world``), else the real one (teleoperation only)."""
+    teleop = dvrk.teleop(robot)
+    if options.task_world == "real":
+        return TeleopWorld(teleop), {"world": "real"}
+    from console.backends.dds_world import RemoteWorld
+
+    remote = RemoteWorld(dvrk.link, teleop, options.namespace, options.world_timeout_s)
+    wait_s = options.connect_timeout_s if options.task_world == "sim" else options.world_probe_s
+    info = remote.hello(wait_s)
+    if info is None:
+        if options.task_world == "sim":
+            raise UserError(f"--task-world sim: no simulator's task world answered on /stitch_sim/world/request "
+                            f"(DDS domain {options.domain_id}) within {wait_s:.0f} s: is `stitch sim-dvrk --dds` "
+                            "running there?")
+        return TeleopWorld(teleop), {"world": "real"}
+    if info.get("n_sutures") != n_sutures:
+        raise UserError(f"the stand-in simulates {info.get('n_sutures')} sutures, this console's scenario "
+                        f"{n_sutures}: give both the same --scenario")
+    return remote, {"world": "sim-dvrk", "world_seed": info.get("seed")}

@@ -22,7 +22,9 @@ Safety rules enforced here, on top of the state machine's own gates:
 * a controller step that meets ``core.robot.StaleData`` (the robot's state feed stopped: in
   the simulator, its real-time stepping thread stalled or died) holds both arms, logs
   ``console.stale_data`` with the reason and pauses as the watchdog does: resuming goes
-  back to AWAITING_APPROVAL, so only a fresh approval moves again.
+  back to AWAITING_APPROVAL, so only a fresh approval moves again; a remote simulator's task
+  world that stops answering (``core.control.ports.StaleWorld``) does the same and logs
+  ``console.stale_world``.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from console.snapshots import get as _get
 from console.store import EventStore, Record, StoreError
 from core.control import machine as m
 from core.control.machine import Phase
+from core.control.ports import StaleWorld
 from core.robot import StaleData
 
 log = logging.getLogger("stitch.session")
@@ -336,7 +339,7 @@ class Session:
                     try:
                         events = await asyncio.to_thread(self._locked, self.run.step)
                         await self._after(events)
-                    except StaleData as exc:  # the feed stopped: hold, approve again
+                    except (StaleData, StaleWorld) as exc:  # a feed stopped: hold, approve again
                         await self._stale(exc)
                     except Exception as exc:  # a controller or log error: hold for good
                         await self._broke(exc)
@@ -357,13 +360,15 @@ class Session:
         except Exception:
             log.exception("cannot log the failure")
 
-    async def _stale(self, exc: StaleData) -> None:
-        """The robot's state is no longer current: hold, and pause as the watchdog does
-        (``core.control.machine``: resuming a watchdog pause needs a fresh approval)."""
-        log.warning("stale robot data: %s", exc)
-        await self._hold("watchdog", log_kind="console.stale_data",
-                         extra={"reason": f"stale robot data: {exc}"})
-        self.hold_reason = f"stale robot data ({exc})"
+    async def _stale(self, exc: StaleData | StaleWorld) -> None:
+        """The robot's state (or a remote simulator's task world) is no longer current: hold,
+        and pause as the watchdog does (``core.control.machine``: resuming a watchdog pause
+        needs a fresh approval)."""
+        what, kind = (("the task world does not answer", "console.stale_world") if isinstance(exc, StaleWorld)
+                      else ("stale robot data", "console.stale_data"))
+        log.warning("%s: %s", what, exc)
+        await self._hold("watchdog", log_kind=kind, extra={"reason": f"{what}: {exc}"})
+        self.hold_reason = f"{what} ({exc})"
 
     async def watchdog(self, period_s: float = 0.05) -> None:
         """Hold when no operator has been seen for the timeout during autonomous motion."""
@@ -661,7 +666,7 @@ class Session:
             result = await self._dispatch(p.cmd)
         except CommandRejected as exc:
             result = exc
-        except StaleData as exc:  # the command met a lost feed: hold, as in a step
+        except (StaleData, StaleWorld) as exc:  # the command met a lost feed: hold, as in a step
             await self._stale(exc)
             result = CommandRejected("stale_data", f"{name} refused: {self.hold_reason}; "
                                      "the robot holds", 409)

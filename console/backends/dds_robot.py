@@ -446,16 +446,17 @@ class DvrkTeleop:
     ``take_over`` holds both arms, then publishes ``console/teleop/enable`` true (the dVRK
     2.x console topic, ``std_msgs/Bool``); ``hand_back`` publishes false and waits until
     both PSMs report ENABLED and not busy, so the controller can re-read the poses and
-    re-estimate the needle. ``sim/correction`` (``std_msgs/String`` JSON: phase, suture,
-    choice) tells the stand-in (``stitch sim-dvrk``) which scripted correction the
-    "surgeon" makes; a real dVRK has no such topic and ignores it.
+    re-estimate the needle. ``stitch_sim/correction`` (``std_msgs/String`` JSON: phase,
+    suture, and at the hand-back the choice; each message whole) tells the stand-in
+    (``stitch sim-dvrk``) which scripted correction the "surgeon" makes; a real dVRK has no
+    such topic and ignores it.
     """
 
     def __init__(self, link: DdsLink, robot: Bimanual, namespace: str = "", timeout_s: float = 10.0) -> None:
         self._robot = robot
         self.timeout_s = timeout_s
         self._enable = link.writer(ros_topic(namespace, "console", "teleop", "enable"), msg.Bool)
-        self._correction = link.writer(ros_topic(namespace, "sim", "correction"), msg.String)
+        self._correction = link.writer(ros_topic(namespace, "stitch_sim", "correction"), msg.String)
         self._enabled = _Latest()
         self._cv = threading.Condition()
         link.reader(ros_topic(namespace, "console", "teleop", "enabled"), msg.Bool, self._on_enabled,

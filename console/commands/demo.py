@@ -38,6 +38,9 @@ def register(add) -> None:
                    help="JSON {g1, g2: 4x4 T_left_base}: each arm's base in the left camera frame (--robot dds)")
     p.add_argument("--left-topic", default="/stereo/left/image_rect", help="left image topic (--camera dds)")
     p.add_argument("--right-topic", default="/stereo/right/image_rect", help="right image topic (--camera dds)")
+    p.add_argument("--task-world", choices=("auto", "sim", "real"), default="auto",
+                   help="--robot dds: the stand-in's simulated task physics (sim), the real world's "
+                        "(real: no simulator topics), or sim where a stand-in answers (auto, default)")
     p.add_argument("--kinematic-correction", action="store_true",
                    help="wrap DDS arms in the shipped learned correction (the stand-in's simulated arms)")
     p.add_argument("--record", type=Path, default=Path(DEFAULT_RECORDINGS), metavar="DIR",
@@ -157,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
 
         opts = DdsOptions(domain_id=args.domain, namespace=args.namespace, registration=args.registration,
                           left_topic=args.left_topic, right_topic=args.right_topic,
-                          corrections=args.kinematic_correction)
+                          corrections=args.kinematic_correction, task_world=args.task_world)
         print(f"stitch: connecting to the dVRK on DDS domain {args.domain}...", file=sys.stderr, flush=True)
         bundle = build_dds_run(config, opts)  # UserError naming what is missing
     else:

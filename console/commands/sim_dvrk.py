@@ -6,15 +6,20 @@ at 100 Hz), the console's teleop switch, and the rectified stereo camera (render
 scenario with the grippers at the arms' true poses). A lab uses it to rehearse before the
 real robot; tests use it to run the console across a process boundary over real DDS.
 
+Task physics: the simulator's task world (``core.sim.task_world.SimWorld``: grasps, the bite,
+the thread, the cinch) runs here and is served to the console on simulator-only topics
+(``/stitch_sim/...``, :mod:`console.backends.dds_world`), so a trial across the process
+boundary has the simulator's suture outcomes; each subtask's report is printed.
+
 Teleoperation: ``console/teleop/enable`` true hands the arms to "the surgeon" (nothing moves
-here); when it goes false the scripted correction of the take-over (``sim/correction``:
-phase, suture, choice) is applied to the simulated world, as a person's would have been.
+here); when it goes false the scripted correction of the take-over (``stitch_sim/correction``:
+phase, suture, choice) is applied to the served world, as a person's would have been, before
+``console/teleop/enabled`` confirms it.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import threading
 import time
@@ -74,48 +79,31 @@ def run(args: argparse.Namespace) -> int:
 
 
 class StandIn:
-    """The simulator behind the dVRK's topics; :meth:`start` its threads, :meth:`close` them."""
+    """The simulator behind the dVRK's topics; :meth:`start` its threads, :meth:`close` them.
+
+    The simulated world is the console's own (``core.sim.trial.build_sim``: the scenario's
+    scene, errors and task physics, g1 holding the needle beside the wound), stepped in real
+    time; its task world is served on the simulator-only topics (``WorldServer``)."""
 
     def __init__(self, scenario, domain_id: int, namespace: str, camera: str, camera_hz: float,
-                 state_hz: float = 100.0) -> None:
-        import numpy as np
-
+                 state_hz: float = 100.0, log=lambda line: print(f"sim-dvrk: {line}", flush=True)) -> None:
         from console.backends import ros_msgs as msg
         from console.backends.dds import EVENT_READER_QOS, DdsLink, ros_topic
+        from console.backends.dds_world import WorldServer
         from console.realtime import RealTimeDriver
-        from core.geometry import invert_T
-        from core.sim.dvrk import SimArmConfig, SimDVRK
-        from core.sim.world import make_scene, rig_from_camera
-        from core.sim.world_state import initial_world
+        from core.sim.trial import build_sim
 
         self._msg = msg
-        self._np = np
-        rng = np.random.default_rng(scenario.seed)
-        self.rig = rig_from_camera(scenario.camera)
-        scene = make_scene(scenario, np.random.default_rng(rng.integers(2**31 - 1)))
-        self._render_rng = np.random.default_rng(rng.integers(2**31 - 1))
-        self._fix_rng = np.random.default_rng(rng.integers(2**31 - 1))
         self.driver = RealTimeDriver()
-        # The trial limits of headless runs (faster than the console default), as the console's sim.
-        cfg = SimArmConfig(v_max=0.05, a_max=0.2, w_max=1.2, alpha_max=4.0,
-                           workspace_min=(-0.16, -0.16, -0.26), workspace_max=(0.16, 0.16, -0.03))
-        self.sim = SimDVRK(np.random.default_rng(rng.integers(2**31 - 1)), config=cfg,
-                           guard=self.driver.lock, driver=self.driver)
-        self.driver.attach(self.sim.step)
-        self._T_left_world = self.rig.T_left_world
-        n = scenario.wound.sutures
-        self._n = n
-        self._world = initial_world(scene, n, initial_gap_m=scene.wound.slit_width_m,
-                                    thread_seed=int(rng.integers(2**31 - 1)))
-        # The trial starts as headless ones do: g1 holds the needle, 25 mm aside towards -x so
-        # the planning image sees the whole wound.
-        T_world_g1 = next(g.T_world_tool for g in scene.grippers if g.name == "g1").copy()
-        T_world_g1[:3, 3] += (-0.025, 0.0, 0.0)
-        self._start_g1 = invert_T(self.sim.T_world_base("g1")) @ T_world_g1
+        # built (enabled, homed, g1 at the trial's start) in fast-forward, then stepped in real time
+        built = build_sim(scenario, scenario.seed, corrections=None, sim_guard=self.driver.lock)
+        self.sim, self.world, self.camera = built.dvrk, built.world, built.camera
+        self.sim.driver = self.driver
+        self.driver.attach(self.sim.step, clock=lambda: self.sim.time_s)
+        # what a hand-eye calibration gives (with the scenario's error, as the simulated console's)
+        self._T_left_base = {g: built.robot.T_left_base(g) for g in ("g1", "g2")}
         self._camera_hz, self._state_hz = camera_hz, state_hz
-        self._teleop = False
-        self._context: dict = {}
-        self._world_lock = threading.Lock()
+        self._world_lock = threading.Lock()  # the task world's physics vs the camera's exposure
         self._running = False
         self._threads: list[threading.Thread] = []
         self.link = DdsLink(domain_id)
@@ -142,10 +130,9 @@ class StandIn:
                              EVENT_READER_QOS)
             self.link.reader(t("state_command"), msg.StringStamped,
                              self._obey(g, lambda s, psm=psm: psm.state_command(s.string)), EVENT_READER_QOS)
-        self._w_teleop = self.link.writer(ros_topic(namespace, "console", "teleop", "enabled"), msg.Bool)
-        self.link.reader(ros_topic(namespace, "console", "teleop", "enable"), msg.Bool, self._on_teleop,
-                         EVENT_READER_QOS)
-        self.link.reader(ros_topic(namespace, "sim", "correction"), msg.String, self._on_context, EVENT_READER_QOS)
+        self.world_server = WorldServer(self.link, self.world, self._world_lock, lambda: self.world.rig.T_left_world,
+                                        namespace, log=log,
+                                        info={"seed": scenario.seed, "n_sutures": scenario.wound.sutures})
         self._cam: dict[str, object] = {}
         if camera_hz > 0:
             for side in ("left", "right"):
@@ -155,7 +142,7 @@ class StandIn:
 
     def T_left_base(self) -> dict:
         """Each arm's base in the left camera frame (what a hand-eye calibration gives)."""
-        return {g: self._T_left_world @ self.sim.T_world_base(g) for g in ("g1", "g2")}
+        return {g: T.copy() for g, T in self._T_left_base.items()}
 
     # ------------------------------------------------------------------ commands
     def _obey(self, arm: str, act):
@@ -170,32 +157,6 @@ class StandIn:
             self._publish_state(arm)  # a state change is an event: publish it now
 
         return callback
-
-    def _on_context(self, sample, _t: float) -> None:
-        try:
-            ctx = json.loads(sample.data)
-        except json.JSONDecodeError:
-            return
-        if isinstance(ctx, dict):
-            self._context.update(ctx)
-
-    def _on_teleop(self, sample, _t: float) -> None:
-        was, self._teleop = self._teleop, bool(sample.data)
-        if was and not self._teleop:
-            self._apply_correction()
-        self._w_teleop.write(self._msg.Bool(self._teleop))
-
-    def _apply_correction(self) -> None:
-        """The person's correction at the end of a take-over (the simulator's script)."""
-        from core.sim.supervisor import correct  # the one place the script is imported
-
-        ctx = self._context
-        if "phase" not in ctx or "suture" not in ctx:
-            return
-        with self._world_lock:
-            T = {g: self.sim.true_T_world_tool(g) for g in ("g1", "g2")}
-            self._world = correct(self._world, str(ctx["phase"]), int(ctx["suture"]), T, self._fix_rng,
-                                  str(ctx.get("choice", "done")))
 
     # ------------------------------------------------------------------ publishing
     def _publish_state(self, arm: str) -> None:
@@ -227,35 +188,28 @@ class StandIn:
 
     def _camera_loop(self) -> None:
         from core.calibration import calibration_from_rig
-        from core.sim.physics import with_rendered_thread
-        from core.sim.render import render_stereo
-        from core.sim.world_state import with_grippers
 
         msg = self._msg
-        cal = calibration_from_rig(self.rig)
+        cal = calibration_from_rig(self.world.rig)  # the rectified rig: intrinsics and baseline never change
         size = cal.image_size
         period = 1.0 / self._camera_hz
         next_t = time.perf_counter()
         while self._running:
-            T = {g: self.sim.true_T_world_tool(g) for g in ("g1", "g2")}
-            J = {g: self.sim.jaw_angle(g) for g in ("g1", "g2")}
-            with self._world_lock:
-                self._world = with_grippers(self._world, T, J)
-                scene = with_rendered_thread(self._world).scene
-            pair = render_stereo(self.rig, scene, self._render_rng, self._n)
+            with self._world_lock:  # the world as it is between two physics events
+                shot = self.camera.expose()
+            frame = self.camera.develop(shot, 1)[0]
             now = time.time()
-            for side, img, P in (("left", pair.left, cal.P1), ("right", pair.right, cal.P2)):
-                frame = f"camera_{side}"
-                self._cam[f"{side}/info"].write(msg.camera_info_msg(cal.K1, P, size, now, frame))
-                self._cam[f"{side}/image"].write(msg.image_msg(img, now, frame))
+            for side, img, P in (("left", frame.left, cal.P1), ("right", frame.right, cal.P2)):
+                cam = f"camera_{side}"
+                self._cam[f"{side}/info"].write(msg.camera_info_msg(cal.K1, P, size, now, cam))
+                self._cam[f"{side}/image"].write(msg.image_msg(img, now, cam))
             next_t += period
             time.sleep(max(0.0, next_t - time.perf_counter()))
 
     def start(self) -> None:
-        """Start time, enable and home both arms, move g1 to the trial's start, publish."""
+        """Start real time (the arms are ready, g1 at the trial's start), publish, serve."""
         self.driver.start()
-        self.sim.ready()
-        self.sim.psms["g1"].move_cp(self._start_g1).wait(10.0)
+        self.world_server.start()
         self._running = True
         loops = [self._state_loop] + ([self._camera_loop] if self._camera_hz > 0 else [])
         for loop in loops:
@@ -267,5 +221,6 @@ class StandIn:
         self._running = False
         for th in self._threads:
             th.join(2.0)
+        self.world_server.close()
         self.driver.stop()
         self.link.close()

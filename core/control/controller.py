@@ -475,8 +475,10 @@ class Controller:
             if sub is None:
                 kind = "M" if phase in (Phase.EXTRACTION, Phase.HANDOVER) else "A"
                 return out + self._fail(kind, why_not)
-            self._progress = _Progress(sub, t0_s=self.t_s)
+            # the world first: a world that did not take the begin (it stopped answering)
+            # leaves no subtask under way, so the next tick plans it afresh
             self.world.begin(phase.value, self.state.suture, sub)
+            self._progress = _Progress(sub, t0_s=self.t_s)
         prog = self._progress
         try:
             while prog.next_step < len(prog.sub.steps):

@@ -12,6 +12,10 @@ port               simulator                                     real dVRK (``co
 ``TaskWorld``      task physics, a person's correction, truth    :class:`NullWorld` (does nothing)
 =================  ===========================================  ================================
 
+A simulator in another process (the dVRK stand-in, ``stitch sim-dvrk --dds``) serves its task
+world over DDS (``console.backends.dds_world.RemoteWorld``); a world there that stops
+answering raises :class:`StaleWorld`, and the run holds as it does on stale robot data.
+
 ``core.robot.Bimanual`` is the arm port (see :mod:`core.robot` for its contracts). A task
 world is what only a simulator has: it answers a step's physical event (a jaw closing on
 the wire, the bite), says what it measured when a subtask ends, applies the correction a
@@ -38,7 +42,7 @@ from core.perception import EstimateCancelled, NeedleReading
 ErrorType = Literal["A", "T", "I", "M"]
 
 __all__ = ["EstimateCancelled", "ErrorType", "FrameSource", "HandBackChoice", "NeedleReading", "NullWorld", "Perception", "StaleFrames",
-           "StereoFrame", "SubtaskReport", "TaskWorld"]
+           "StaleWorld", "StereoFrame", "SubtaskReport", "TaskWorld"]
 
 
 class FrameSource(Protocol):
@@ -75,6 +79,11 @@ class Perception(Protocol):
         """A needle estimate from pairs of the static scene; raises :class:`EstimateCancelled`
         (between measurements) once ``cancelled()`` is true."""
         ...
+
+
+class StaleWorld(Exception):
+    """The task world did not answer in time (a simulator in another process stopped or is
+    out of reach): the run holds, as on stale robot data."""
 
 
 @dataclass(frozen=True)

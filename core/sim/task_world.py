@@ -26,6 +26,7 @@ from core.needle.pose import NeedleResult
 from core.sim import physics as ph
 from core.sim.dvrk import SimDVRK
 from core.sim.errors import ErrorDraw, shift_image, tissue_shift
+from core.sim.scene import Scene
 from core.sim.render import add_sensor_noise, render_clean
 from core.sim.supervisor import continue_trial, correct
 from core.sim.truth import needle_truth
@@ -259,11 +260,25 @@ class SimWorld:
         return None
 
 
+@dataclass(frozen=True)
+class Exposure:
+    """What the camera sees at one instant: the rig, the scene with the thread drawn, the
+    sutures' count, the right image's offset (px) and the simulated time (s)."""
+
+    rig: StereoRig
+    scene: Scene
+    n_sutures: int
+    right_shift_px: tuple[float, float]
+    t_s: float
+
+
 class SimCamera:
     """The simulated stereo camera (implements ``core.control.ports.FrameSource``).
 
     ``grab`` may be called from several threads (the controller's worker, the console's live
-    view): a lock keeps the noise generator, the sequence numbers and ``latest`` consistent."""
+    view): a lock keeps the noise generator, the sequence numbers and ``latest`` consistent.
+    ``grab`` is :meth:`expose` then :meth:`develop`; a process that guards the world with a
+    lock of its own (the DDS stand-in) exposes under it and develops outside."""
 
     def __init__(self, world: SimWorld, rng: np.random.Generator) -> None:
         self._world, self._rng = world, rng
@@ -283,19 +298,27 @@ class SimCamera:
         return self._world.rig
 
     def grab(self, k: int) -> list[StereoFrame]:
+        return self.develop(self.expose(), k)
+
+    def expose(self) -> Exposure:
+        """The world as the camera sees it now (cheap; a caller that owns the world's lock
+        takes it under that lock and renders it with :meth:`develop` outside)."""
+        w = self._world
+        world = ph.with_rendered_thread(w.synced())
+        shift = w.errors.right_shift_px if w.errors is not None else (0.0, 0.0)
+        return Exposure(w.rig, world.scene, w.state.n_sutures, (float(shift[0]), float(shift[1])), w.sim.time_s)
+
+    def develop(self, shot: Exposure, k: int) -> list[StereoFrame]:
+        """``k`` noisy pairs of ``shot`` (rendered once; fresh sensor noise per pair)."""
+        clean = render_clean(shot.rig, shot.scene, shot.n_sutures)
+        if any(shot.right_shift_px):  # a rig slightly off from the rectified one perception assumes
+            clean = dataclasses.replace(clean, right=shift_image(clean.right, *shot.right_shift_px))
         with self._lock:
-            w = self._world
-            world = ph.with_rendered_thread(w.synced())
-            clean = render_clean(w.rig, world.scene, w.state.n_sutures)
-            if w.errors is not None and any(w.errors.right_shift_px):
-                # a rig slightly off from the rectified one perception assumes
-                clean = dataclasses.replace(clean, right=shift_image(clean.right, *w.errors.right_shift_px))
-            t = w.sim.time_s
             out = []
             for _ in range(k):
                 pair = add_sensor_noise(clean, clean.sensor_sigma, self._rng)
                 self._seq += 1
-                out.append(StereoFrame(pair.left, pair.right, t, self._seq))
+                out.append(StereoFrame(pair.left, pair.right, shot.t_s, self._seq))
             if out:
                 self._latest = out[-1]
             return out
