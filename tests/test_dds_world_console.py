@@ -81,7 +81,10 @@ def test_a_whole_suture_across_processes_has_the_stand_ins_physics(tmp_path):
                 elif s["phase"] == "REVIEW":  # a doubtful estimate: go ahead
                     c.post("/api/accept", json={"operator": "dr-a"}, headers=AUTH)
                 elif s["phase"] == "FAILED":  # the surgeon takes over and does the step by hand
-                    failure = [e for e in evs if e["kind"] == "failure"][-1]["data"]
+                    evs = _events(c)  # (the failure is logged with the transition to FAILED)
+                    failures = [e["data"] for e in evs if e["kind"] == "failure"]
+                    assert failures, [(e["kind"], e["data"]) for e in evs[-10:]]
+                    failure = failures[-1]
                     assert c.post("/api/takeover", json={"operator": "dr-a"}, headers=AUTH).status_code == 200
                     wait_for(c, lambda s: s["phase"] == "TAKEN_OVER", timeout=20)
                     r = c.post("/api/handback", json={"operator": "dr-a", "error_type": failure["error_type"],
@@ -89,7 +92,7 @@ def test_a_whole_suture_across_processes_has_the_stand_ins_physics(tmp_path):
                     assert r.status_code == 200, r.text
                     handbacks.append({"phase": failure["subtask"], "suture": 1, "choice": "done"})
                 time.sleep(0.2)
-            print(f"suture 1 across processes in {time.monotonic() - t0:.0f} s, {len(handbacks)} take-over(s)")
+            print(f"suture 1 across processes in {time.monotonic() - t0:.0f} s, take-overs {handbacks}")
             evs = _events(c)
         start = next(e for e in evs if e["kind"] == "trial_start")["data"]
         assert start["robot"] == "dds" and start["world"] == "sim-dvrk"
@@ -98,6 +101,7 @@ def test_a_whole_suture_across_processes_has_the_stand_ins_physics(tmp_path):
         ours = [(e["data"]["name"], e["data"]["outcome"], e["data"]["measured"]) for e in evs if e["kind"] == "subtask"]
         theirs = [(r["phase"], r["failure"][1] if r["failure"] else "ok", r["measured"])
                   for r in out.json_after("sim-dvrk: world report ")]
+        print("\n".join(f"  {name}: {outcome} {measured}" for name, outcome, measured in ours))
         assert ours and ours == theirs[:len(ours)]
         assert any(m for _, _, m in ours), "no subtask measured anything: not the simulator's physics"
         assert out.json_after("sim-dvrk: world correction ") == handbacks  # each take-over, corrected there
@@ -155,7 +159,7 @@ def test_a_task_world_that_stops_answering_holds_the_run_with_the_reason(tmp_pat
                 c.post("/api/takeover", json={"operator": "dr-a"}, headers=AUTH)
                 c.post("/api/handback", json={"operator": "dr-a", "error_type": "M", "choice": "retry"},
                        headers=AUTH)
-            s = wait_for(c, lambda s: s["paused"], timeout=60)
+            s = wait_for(c, lambda s: s["paused"] and "task world" in (s["hold_reason"] or ""), timeout=60)
             assert "the task world does not answer" in s["hold_reason"], s["hold_reason"]
             assert "did not answer" in s["hold_reason"]
             assert "approve" not in s["allowed"]  # a watchdog pause: resume, then a fresh approval
