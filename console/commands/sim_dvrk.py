@@ -104,6 +104,8 @@ class StandIn:
         self._T_left_base = {g: built.robot.T_left_base(g) for g in ("g1", "g2")}
         self._camera_hz, self._state_hz = camera_hz, state_hz
         self._world_lock = threading.Lock()  # the task world's physics vs the camera's exposure
+        self._publish_lock = threading.Lock()  # the 100 Hz state loop vs the state sent after a command
+        self._published = {g: (-1.0, 0.0) for g in ("g1", "g2")}  # (sim time, wall) of the last state sent
         self._running = False
         self._threads: list[threading.Thread] = []
         self.link = DdsLink(domain_id)
@@ -167,15 +169,19 @@ class StandIn:
             jaw = self.sim.jaw_angle(arm)
             state, homed, busy = psm.operating_state(), psm.is_homed(), psm.is_busy()
             jaw_sp = self.sim.read(arm, lambda a: a.jaw if a.jaw_goal is None else a.jaw_goal)
-        now = time.time()
+            tick, now = self.sim.time_s, time.time()  # stamped in the order the states were read
         ros = self._arm_names[arm]
-        pose = msg.PoseStamped(msg.header(now, f"{ros}_base"), msg.pose_msg(T))
-        self._w[f"{arm}/measured_cp"].write(pose)
-        self._w[f"{arm}/setpoint_cp"].write(pose)
-        self._w[f"{arm}/jaw_measured"].write(msg.JointState(msg.header(now), ["jaw"], [jaw], [0.0], []))
-        self._w[f"{arm}/jaw_setpoint"].write(msg.JointState(msg.header(now), ["jaw"], [jaw_sp], [], []))
-        self._w[f"{arm}/operating_state"].write(
-            msg.OperatingState(msg.header(now), state.value, homed, busy))
+        with self._publish_lock:  # the 100 Hz loop and a command's reply: an older state never goes out last
+            if (tick, now) < self._published[arm]:
+                return
+            self._published[arm] = (tick, now)
+            pose = msg.PoseStamped(msg.header(now, f"{ros}_base"), msg.pose_msg(T))
+            self._w[f"{arm}/measured_cp"].write(pose)
+            self._w[f"{arm}/setpoint_cp"].write(pose)
+            self._w[f"{arm}/jaw_measured"].write(msg.JointState(msg.header(now), ["jaw"], [jaw], [0.0], []))
+            self._w[f"{arm}/jaw_setpoint"].write(msg.JointState(msg.header(now), ["jaw"], [jaw_sp], [], []))
+            self._w[f"{arm}/operating_state"].write(
+                msg.OperatingState(msg.header(now), state.value, homed, busy))
 
     def _state_loop(self) -> None:
         period = 1.0 / self._state_hz
@@ -197,8 +203,8 @@ class StandIn:
         while self._running:
             with self._world_lock:  # the world as it is between two physics events
                 shot = self.camera.expose()
+                now = time.time()  # the stamp is the exposure's, as a camera's (rendering takes a while)
             frame = self.camera.develop(shot, 1)[0]
-            now = time.time()
             for side, img, P in (("left", frame.left, cal.P1), ("right", frame.right, cal.P2)):
                 cam = f"camera_{side}"
                 self._cam[f"{side}/info"].write(msg.camera_info_msg(cal.K1, P, size, now, cam))
