@@ -31,7 +31,7 @@ DEFAULT_CAMERA = "stereo"  # topics stereo/left/image_rect, stereo/left/camera_i
 
 
 def register(add) -> None:
-    p = add(None, "sim-dvrk", "run the simulated dVRK + stereo camera as a DDS (ROS 2) stand-in")
+    p = add(None, "sim-dvrk", "run the simulated dVRK, stereo camera and task physics as a DDS (ROS 2) stand-in")
     p.add_argument("--dds", action="store_true", required=True,
                    help="publish on DDS with ROS 2 topic names and types (the only transport)")
     p.add_argument("--domain", type=int, default=0, help="DDS domain id = ROS_DOMAIN_ID (default 0)")
