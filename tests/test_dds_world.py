@@ -136,3 +136,21 @@ def test_a_call_repeated_after_no_answer_is_done_once(served):
     assert server.handled == before + 1  # the grasp happened once in the world
     world.after_step(sub.steps[2])  # g1 lets go
     assert server.handled == before + 2
+
+
+def test_the_console_picks_the_stand_ins_world_only_where_one_answers():
+    from console.backends.dds_robot import DdsRobot, DdsRobotConfig
+    from console.dds_run import DdsOptions, TeleopWorld, _task_world
+    from console.errors import UserError
+
+    with pytest.raises(ValueError, match="task_world must be one of auto, sim, real"):
+        DdsOptions(task_world="maybe")
+    domain = _domain()
+    with DdsLink(domain) as link:  # a domain where no simulator serves a world (as a real dVRK's)
+        dvrk = DdsRobot(link, DdsRobotConfig(domain_id=domain))
+        world, info = _task_world(dvrk, None, DdsOptions(domain_id=domain, world_probe_s=0.3), 6)
+        assert type(world) is TeleopWorld and info == {"world": "real"}
+        world, info = _task_world(dvrk, None, DdsOptions(domain_id=domain, task_world="real"), 6)
+        assert type(world) is TeleopWorld
+        with pytest.raises(UserError, match="no simulator's task world answered on /stitch_sim/world/request"):
+            _task_world(dvrk, None, DdsOptions(domain_id=domain, task_world="sim", connect_timeout_s=0.5), 6)
