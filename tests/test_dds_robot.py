@@ -214,8 +214,11 @@ def test_killed_stand_in_is_stale_within_one_second(tmp_path):
                 bim.g1.measured_cp()
                 time.sleep(0.01)
         assert time.monotonic() - t0 < 1.5  # 0.5 s limit + the last sample's age, on a loaded machine
-        with pytest.raises(StaleData):
-            bim.g2.measured_cp()
+        with pytest.raises(StaleData):  # g2's last sample may be a little younger than g1's
+            end = time.monotonic() + 0.5
+            while time.monotonic() < end:
+                bim.g2.measured_cp()
+                time.sleep(0.01)
         with pytest.raises(StaleData):
             bim.g1.move_cp(bim.g1.setpoint_cp().T)
         bim.hold()  # a hold still goes out (and never raises for a lost feed)
