@@ -142,7 +142,7 @@ _CONTROL = {
     **_HOST,
     401: _err("the operator token is missing or wrong (checked before the body)"),
     403: _err("a browser request from another origin"),
-    409: _err("the run cannot take this command now (nothing changed)"),
+    409: _err("the run cannot take this command now (nothing changed); `read_only` in a replay"),
     500: _err("the command failed inside the console; the robot holds"),
     503: _err("the console is stopping"),
 }
@@ -163,6 +163,14 @@ def _token_ok(request: Request) -> bool:
     return scheme.lower() == "bearer" and hmac.compare_digest(token.strip().encode(), want.encode())
 
 
+def _read_only(request: Request) -> JSONResponse | None:
+    """409 for any command to a console that has no robot (a replay), before anything else."""
+    why = getattr(request.app.state, "read_only", "")
+    if not why:
+        return None
+    return JSONResponse({"detail": {"error": "read_only", "message": why}}, status_code=409)
+
+
 class _TokenFirst(APIRoute):
     """A control route that answers 401 before it reads the body: an unauthenticated caller
     learns nothing about what a valid body would be."""
@@ -171,6 +179,8 @@ class _TokenFirst(APIRoute):
         handler = super().get_route_handler()
 
         async def checked(request: Request) -> Response:
+            if (refused := _read_only(request)) is not None:
+                return refused
             if not _token_ok(request):
                 return JSONResponse(
                     {"detail": {"error": "unauthorized", "message": "this call needs the operator token"}},
@@ -230,7 +240,8 @@ def _pause_source(raw: bytes, content_type: str, cut: bool) -> tuple[str | None,
 @router.post(
     "/pause", summary="hold the robot now (no token needed; any body; logged)",
     response_model=PauseReply,
-    responses={503: _err("the hold itself failed: use the hardware e-stop")},
+    responses={503: _err("the hold itself failed: use the hardware e-stop"),
+               409: _err("a replay: there is no robot to hold (`read_only`)")},
     openapi_extra={
         "security": [],
         # Any body at all is accepted (and it holds): the schema promises nothing more.
@@ -245,6 +256,8 @@ async def pause(request: Request, session: SessionDep) -> Any:
     (optional, ``{"source": ...}``) is read and whatever could not be used is reported in
     ``problems``: a pause is never refused, whatever its body, content type, Host or Origin.
     Repeats from one caller while the robot holds are coalesced into one log record."""
+    if (refused := _read_only(request)) is not None:  # a replay: there is no robot to hold
+        return refused
     caller = _caller(request)
     try:
         hold_ms = session.pause_now(caller)

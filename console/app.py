@@ -69,6 +69,7 @@ class ConsoleConfig:
     view_hz: float = 5.0
     record_dir: Path | None = None  # record every run as a ROS 2 bag (MCAP) here; None: no recording
     build_run: Callable[["ConsoleConfig"], RunBundle] | None = None
+    replay: Any = None  # a console.replay.Recording: serve it read-only (no run, no log, no robot)
     announce: Callable[[dict[str, Any]], None] | None = None  # called once everything runs
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -199,6 +200,12 @@ def create_app(config: ConsoleConfig) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if config.replay is not None:  # the same app on a recording: console.playback
+            from console.playback import replay_lifespan
+
+            async with replay_lifespan(app, config):
+                yield
+            return
         # Worker threads for the controller's step, the views and the log: never starve
         # the log writes that acknowledge a pause behind a long step.
         asyncio.get_running_loop().set_default_executor(
@@ -293,10 +300,18 @@ def create_app(config: ConsoleConfig) -> FastAPI:
     app.add_middleware(SameOrigin, hosts=(config.host, *config.allow_hosts))
     app.include_router(frames_api.router)
     app.include_router(progress.router)
+    if config.replay is not None:
+        from console.playback import router as playback_router
 
-    @app.get("/api/config", summary="where the 3D view is")
+        app.include_router(playback_router)
+
+    @app.get("/api/config", summary="where the 3D view is; whether this is a replay (read-only)")
     async def ui_config() -> dict[str, Any]:
-        return {"viser_port": app.state.viser_port, "run_id": app.state.session.run_id}
+        replay = None
+        if config.replay is not None:
+            replay = {**app.state.playhead.state(), "read_only": app.state.read_only,
+                      "recording": str(app.state.recording)}
+        return {"viser_port": app.state.viser_port, "run_id": app.state.session.run_id, "replay": replay}
 
     @app.get("/", include_in_schema=False)
     async def index() -> FileResponse:

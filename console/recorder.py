@@ -302,10 +302,12 @@ class RunRecorder:
                      ("/stitch/needle/pose", pose)], t)
 
     def record_event(self, kind: str, data: Mapping[str, Any] | None = None, t_s: float | None = None) -> None:
-        """One event as a JSON object ``{"t": seconds, "kind": ..., **data}``."""
+        """One event as a JSON object ``{**data, "t": seconds, "kind": ...}`` (``t`` and
+        ``kind`` are the recorder's). A console log record's data comes with its ``seq``,
+        ``run_id``, ``t_s`` (the run's clock) and ``hash`` (``console.recording``)."""
         t = self._t(t_s)
         try:
-            text = json.dumps({"t": t, "kind": kind, **(data or {})}, allow_nan=False, default=str)
+            text = json.dumps({**(data or {}), "t": t, "kind": kind}, allow_nan=False, default=str)
         except ValueError as exc:
             raise RecorderError(f"event {kind!r}: numbers must be finite ({exc})") from None
         self._write([("/stitch/events", self._ts.types["std_msgs/msg/String"](data=text))], t)

@@ -51,19 +51,38 @@ class RecordingFeed:
             rec.record_needle(needle)
 
 
+def event_record(r: dict[str, Any]) -> tuple[str, dict[str, Any], float]:
+    """A log record (``Record.to_dict()``) as the recorder's event, at its wall time: its data
+    with the log's ``seq``, ``run_id``, run clock ``t_s`` and ``hash`` beside it (what a
+    replay rebuilds the log, its metrics and its status from)."""
+    data = {**r["data"], "seq": r["seq"], "run_id": r["run_id"], "t_s": r["t_s"], "hash": r["hash"]}
+    return r["kind"], data, r["t_wall"]
+
+
 async def record_loop(session: Any, feed: RecordingFeed, hz: float) -> None:
-    """Feed the recorder at ``hz`` and with every log record the session publishes."""
-    events = session.subscribe()
+    """Feed the recorder at ``hz`` and with every log record of the run: those written before
+    this loop started (read back from the log), then each one the session publishes."""
+    events = session.subscribe()  # first, so nothing falls between the backlog and the feed
+    last = 0
+
+    def drain() -> None:
+        nonlocal last
+        while not events.empty():
+            msg = events.get_nowait()
+            if msg.get("type") == "event" and msg["record"]["seq"] > last:
+                last = msg["record"]["seq"]
+                feed.recorder.record_event(*event_record(msg["record"]))
+
     try:
+        for rec in await asyncio.to_thread(session.store.records, session.run_id):
+            feed.recorder.record_event(*event_record(rec.to_dict()))
+            last = rec.seq
         while True:
             await asyncio.sleep(1.0 / hz)
-            while not events.empty():
-                msg = events.get_nowait()
-                if msg.get("type") == "event":
-                    r = msg["record"]
-                    feed.recorder.record_event(r["kind"], {**r["data"], "seq": r["seq"]})
+            drain()
             await asyncio.to_thread(feed.tick)
     except asyncio.CancelledError:
+        drain()  # the records of the shutdown (its hold), logged just before the loops stop
         raise
     except Exception:  # noqa: BLE001 - recording never stops the console
         log.exception("recording stopped")

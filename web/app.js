@@ -10,6 +10,7 @@ const state = {
   token: "", authed: false, status: null, lastStatusAt: 0, wsOpen: false, ws: null, wsRetry: 500,
   lastSeq: 0, progress: null, phaseNames: {}, frameSeq: -1, camBusy: false, camWanted: -1, camShown: "",
   noCamera: false, lastPhase: "", pausing: false, ackAt: 0,
+  replay: null, // a replay of a recording (GET /api/config): read-only, playback controls
 };
 const wsURL = (path) => (location.protocol === "https:" ? "wss://" : "ws://") + location.host + path;
 
@@ -60,6 +61,7 @@ const offline = () => !state.wsOpen || performance.now() - state.lastStatusAt > 
 // ---- pause: its own acknowledged path, retried until the server says the robot holds ----
 async function pause() {
   const ack = $("pause-ack");
+  if (state.replay) { ack.textContent = state.replay.read_only; return; }
   if (state.pausing) return;
   state.pausing = true;
   ack.textContent = "pausing…";
@@ -85,7 +87,7 @@ const typing = (t) => ["INPUT", "SELECT", "TEXTAREA"].includes(t.tagName) && t.t
 document.addEventListener("keydown", (e) => {
   if (e.code === "Space" && !typing(e.target)) {
     e.preventDefault();
-    pause();
+    if (state.replay) playback({ playing: false }); else pause();
   }
 }, true);
 document.addEventListener("keyup", (e) => { if (e.code === "Space" && !typing(e.target)) e.preventDefault(); }, true);
@@ -144,6 +146,7 @@ $("token-form").addEventListener("submit", (e) => {
 // Why a control cannot be used now ("" when it can): shown on hover, and it disables it.
 function reasonFor(cmd) {
   const s = state.status;
+  if (state.replay) return state.replay.read_only;
   if (offline()) return "offline: the console cannot be reached; use the hardware e-stop";
   if (!state.token) return "observer: type the operator token first (anyone may pause)";
   if (!state.authed) return "observer: this operator token was not accepted (anyone may pause)";
@@ -171,6 +174,13 @@ function updateControls() {
 
 // ---- the banner ----
 function bannerState() {
+  const [text, cls, detail] = liveBannerState();
+  if (!state.replay) return [text, cls, detail];
+  if (cls === "offline") return ["REPLAY · OFFLINE", "offline", "the replay server cannot be reached"];
+  return ["REPLAY · " + text, "replay", `recorded run ${state.status.run_id}, read-only (no robot): ${detail}`];
+}
+
+function liveBannerState() {
   const s = state.status;
   if (offline() || !s) {
     return ["OFFLINE - USE THE HARDWARE E-STOP", "offline", state.wsOpen
@@ -250,6 +260,7 @@ function render(s) {
   $("plan-hash").textContent = s.plan ? s.plan.hash : "–";
   $("simtime").textContent = s.t_s.toFixed(1) + " s at ×" + s.speed;
   if (document.activeElement !== $("speed")) $("speed").value = s.speed;
+  if (s.replay) renderPlayback(s.replay);
   if (s.phase !== state.lastPhase || s.suture !== state.lastSuture) {
     state.lastPhase = s.phase;
     state.lastSuture = s.suture;
@@ -453,6 +464,11 @@ async function loadMetrics() {
 }
 
 async function verify() {
+  if (state.replay) {
+    $("verify").textContent = "recording · no signed chain to verify";
+    $("verify").className = "badge off";
+    return;
+  }
   try {
     const v = await (await fetch("/api/log/verify")).json();
     $("verify").textContent = v.ok ? `chain ok · ${v.records} records` : `BROKEN at #${v.first_bad_seq}`;
@@ -502,6 +518,7 @@ function connect() {
     const msg = JSON.parse(m.data);
     if (msg.type === "status") render(msg.status);
     else if (msg.type === "event") addEvent(msg.record);
+    else if (msg.type === "replay_seek") restartLog();
     else if (msg.type === "auth") {
       state.authed = msg.ok;
       $("role").textContent = msg.ok ? "operator" : "observer (wrong token)";
@@ -524,6 +541,7 @@ function connect() {
   renderBanner();
   try {
     const cfg = await (await fetch("/api/config")).json();
+    if (cfg.replay) setupReplay(cfg.replay);
     if (cfg.viser_port) {
       const url = `${location.protocol}//${location.hostname}:${cfg.viser_port}/`;
       $("viser").src = url;
@@ -540,3 +558,46 @@ function connect() {
   setInterval(verify, 10000);
   setInterval(loadMetrics, 5000);
 })();
+
+// ---- replay: a recording plays back read-only; play / pause, speed and seek ----
+function setupReplay(r) {
+  state.replay = r;
+  document.body.dataset.mode = "replay";
+  $("playback").hidden = false;
+  $("token-form").hidden = true;
+  $("pause").disabled = true;
+  $("pause").title = r.read_only;
+  $("pb-note").textContent = r.read_only;
+  $("pb-seek").max = String(r.duration_s);
+  $("pb-play").addEventListener("click", () => playback({ playing: !state.replay.playing }));
+  $("pb-speed").addEventListener("change", () => playback({ speed: Number($("pb-speed").value) }));
+  $("pb-seek").addEventListener("change", () => playback({ t_s: Number($("pb-seek").value) }));
+  renderPlayback(r);
+  updateControls();
+}
+
+async function playback(body) {
+  try {
+    renderPlayback(await post("/api/replay", body));
+  } catch (e) {
+    say(`playback: ${e.message}`, false);
+  }
+}
+
+function renderPlayback(p) {
+  Object.assign(state.replay, p);
+  $("pb-play").textContent = p.playing ? "❚❚ Pause playback" : "▶ Play";
+  $("pb-play").dataset.playing = String(p.playing);
+  if (document.activeElement !== $("pb-seek")) $("pb-seek").value = String(p.t_s);
+  if (document.activeElement !== $("pb-speed")) $("pb-speed").value = String(p.speed);
+  $("pb-time").textContent = `${fmtS(p.t_s)} / ${fmtS(p.duration_s)}${p.ended ? " (end)" : ""}`;
+}
+
+// A seek back in the recording: the log, the progress and the metrics start again from there.
+function restartLog() {
+  state.lastSeq = 0;
+  $("events").querySelector("tbody").replaceChildren();
+  loadEvents();
+  loadProgress();
+  loadMetrics();
+}

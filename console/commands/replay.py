@@ -1,25 +1,30 @@
-"""`stitch replay RUN.mcap`: a console recording in a read-only 3D view, or its summary.
+"""`stitch replay RUN.mcap`: a console recording in the dashboard and the 3D view, read-only.
 
-The view (viser, bound to 127.0.0.1) has a time slider: the left image of the moment, both
-tools in the left camera frame (through the recorded registration), the plan's insertion
-and extraction points and the needle estimate. Nothing in it commands anything.
+The console's own dashboard and API serve the recording (``console.playback``): status,
+progress, camera, event log and metrics as they were at the playback time, with play /
+pause, speed and seek. Every command is refused (409 ``read_only``): there is no robot.
+``--summary`` prints the topics, the duration and the events instead.
 """
 
 from __future__ import annotations
 
 import argparse
-import time
+import math
 from pathlib import Path
 
 from console.errors import UserError
 
 
 def register(add) -> None:
-    p = add(None, "replay", "replay a console recording (ROS 2 bag, MCAP) read-only in a 3D view")
+    p = add(None, "replay", "replay a console recording (ROS 2 bag, MCAP) read-only in the dashboard and 3D view")
     p.add_argument("recording", type=Path, help="the run's .mcap file (or its folder)")
     p.add_argument("--summary", action="store_true", help="print topics, duration and events, then exit")
-    p.add_argument("--host", default="127.0.0.1", help="address of the 3D view (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8080, help="3D view port (default 8080)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="dashboard port (default 8000)")
+    p.add_argument("--viser-port", type=int, default=8080, help="3D view port (default 8080)")
+    p.add_argument("--no-3d", action="store_true", help="do not start the 3D view (viser)")
+    p.add_argument("--speed", type=float, default=1.0, help="playback speed, 0.1-20 (default 1)")
+    p.add_argument("--paused", action="store_true", help="start paused at the beginning")
     p.set_defaults(func=run)
 
 
@@ -28,77 +33,51 @@ def summary(rec) -> str:
              f"{len(rec.plans)} plans, {len(rec.needles)} needle estimates, {len(rec.events)} events"]
     for topic, (typ, n) in sorted(rec.topics.items()):
         lines.append(f"  {topic:<40} {typ:<45} {n:>6}")
-    for e in rec.events:
-        rest = {k: v for k, v in e.items() if k not in ("t", "kind")}
-        t = e.get("t")
-        lines.append(f"  {'' if t is None else f'{t - rec.t0_s:8.2f} s'}  {e.get('kind')}  {rest if rest else ''}")
+    for r in rec.records():
+        lines.append(f"  {r.t_wall - rec.t0_s:8.2f} s  {r.kind}  {r.data if r.data else ''}")
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
+    import secrets
+
+    import uvicorn
+
+    from console.app import ConsoleConfig, create_app
+    from console.commands.demo import _check_port
     from console.replay import RecordingError, open_recording
 
+    if not (math.isfinite(args.speed) and 0.1 <= args.speed <= 20.0):
+        raise UserError(f"--speed: must be between 0.1 and 20, got {args.speed}")
     try:
         rec = open_recording(args.recording)
     except RecordingError as exc:
         raise UserError(str(exc)) from None
     try:
-        print(summary(rec))
-        if not args.summary:
-            _view(rec, args.host, args.port)
+        print(summary(rec) if args.summary else summary(rec).splitlines()[0])
+        if args.summary:
+            return 0
+        _check_port(args.host, args.port, "port")
+        viser_port = None if args.no_3d else args.viser_port
+        if viser_port is not None:
+            if viser_port == args.port:
+                raise UserError("--viser-port must differ from --port")
+            _check_port(args.host, viser_port, "viser-port")
+        shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+
+        def announce(info: dict) -> None:
+            print("\n".join([
+                "", f"stitch REPLAY of run {info['run_id']} (read-only: nothing reaches a robot)",
+                f"  dashboard : http://{shown}:{args.port}/",
+                f"  3D view   : http://{shown}:{info['viser_port']}/" if info.get("viser_port") else "  3D view   : off",
+                f"  recording : {info['recording']}", "  Ctrl-C stops the replay.", ""]), flush=True)
+
+        config = ConsoleConfig(db_path=rec.path, token=secrets.token_urlsafe(12),  # neither is used
+                               host=args.host, viser_host=args.host, viser_port=viser_port,
+                               speed=args.speed, replay=rec, announce=announce,
+                               extra={"play": not args.paused})
+        uvicorn.Server(uvicorn.Config(create_app(config), host=args.host, port=args.port, log_level="warning",
+                                      lifespan="on", timeout_graceful_shutdown=3)).run()
     finally:
         rec.close()
     return 0
-
-
-def _view(rec, host: str, port: int) -> None:
-    import numpy as np
-    import viser
-
-    from core.geometry import R_to_wxyz
-
-    server = viser.ViserServer(host=host, port=port)
-    gui, scene = server.gui, server.scene
-    slider = gui.add_slider("time (s)", 0.0, max(rec.t1_s - rec.t0_s, 0.1), 0.05, 0.0)
-    image = gui.add_image(np.zeros((48, 64, 3), np.uint8), label="left camera")
-    events = gui.add_markdown("")
-    scene.add_frame("/camera_left", axes_length=0.02, axes_radius=0.001)
-    tools = {a: scene.add_frame(f"/camera_left/{a}", axes_length=0.01, axes_radius=0.0007, visible=False)
-             for a in ("g1", "g2")}
-    drawn: dict[str, object] = {}
-
-    def show(t_rel: float) -> None:
-        t = rec.t0_s + t_rel
-        for arm, frame in tools.items():
-            T = rec.arm_pose(arm, t)
-            if T is not None and arm in rec.registration:
-                T_left = rec.registration[arm] @ T
-                frame.position, frame.wxyz, frame.visible = T_left[:3, 3], R_to_wxyz(T_left[:3, :3]), True
-        plan = rec.latest(rec.plans, t)
-        if plan is not None and drawn.get("plan") is not plan:
-            drawn["plan"] = plan
-            for ns, colour in (("plan/insertion", (40, 120, 255)), ("plan/extraction", (255, 140, 0))):
-                if ns in plan:
-                    scene.add_point_cloud(f"/camera_left/{ns}", plan[ns], colour, point_size=0.002,
-                                          precision="float32")
-        needle = rec.latest(rec.needles, t)
-        if needle is not None and drawn.get("needle") is not needle:
-            drawn["needle"] = needle
-            segs = np.stack([needle[:-1], needle[1:]], axis=1)
-            scene.add_line_segments("/camera_left/needle", segs, (220, 220, 230), thickness=0.0008)
-        pair = rec.image_pair(t)
-        if pair is not None:
-            image.image = pair[0][::2, ::2]
-        past = [e for e in rec.events if e.get("t", rec.t0_s) <= t][-8:]
-        events.content = "\n".join(f"- {e.get('t', t) - rec.t0_s:.1f} s **{e.get('kind')}**" for e in past)
-
-    slider.on_update(lambda _: show(float(slider.value)))
-    show(0.0)
-    print(f"replay: 3D view at http://{host}:{port} (read-only); Ctrl-C to stop", flush=True)
-    try:
-        while True:
-            time.sleep(1.0)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.stop()
