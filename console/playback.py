@@ -97,9 +97,9 @@ class ReplayedState:
 def replay_machine(records: Sequence[LogRecord]) -> ReplayedState:
     """The machine state the console had after ``records`` (its own log, in order).
 
-    Each ``transition`` sets the phase and (before the step it names) the suture; entering
-    approval after an extraction or a hand-back that went on moves to the next suture, as
-    ``core.control.machine`` does. Commands and holds fill in the rest."""
+    Each ``transition`` sets the phase and the suture it names; entering approval after an
+    extraction moves to the next suture, as ``core.control.machine.subtask_done`` does (it
+    names the suture just done). Commands and holds fill in the rest."""
     s = m.MachineState()
     hold, held_since_transition, reason, error, suture_hash, choice = "", False, "", "", "", ""
     for r in records:
@@ -143,9 +143,7 @@ def _transition(s: m.MachineState, d: dict[str, Any], choice: str) -> m.MachineS
     reason = str(d.get("reason", ""))
     kw: dict[str, Any] = {"phase": to, "suture": suture}
     if to is Phase.AWAITING_APPROVAL:
-        next_suture = frm is Phase.EXTRACTION or choice == "skip" or (
-            choice == "done" and s.failed_phase is Phase.EXTRACTION)
-        if next_suture:
+        if frm is Phase.EXTRACTION:  # the event names the suture just done (a hand-back's, the next)
             kw["suture"] = suture + 1
         kw["resume_phase"] = (s.failed_phase if choice == "retry" and s.failed_phase else
                               s.interrupted if frm is Phase.PAUSED and s.interrupted in m.ACTIVE else

@@ -241,7 +241,6 @@ def _read(p: Path, reader: Any) -> Recording:
         counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
     topics = {c.topic: (c.msgtype, counts[c.topic]) for c in reader.connections}
     if "/stitch/events" not in topics:
-        reader.close()
         raise RecordingError(f"{p}: not a stitch recording (no /stitch/events topic)")
     rec = Recording(p, topics, reader.start_time * 1e-9, reader.end_time * 1e-9, _reader=reader)
     small = [c for c in reader.connections if not c.topic.endswith("/compressed")]
