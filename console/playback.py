@@ -40,7 +40,8 @@ _HOLDS = ("console.pause_request", "console.watchdog", "console.stale_data", "co
 
 class Playhead:
     """Where the playback is: seconds from the recording's start, playing at ``speed`` or
-    paused; it stops at the end. Thread-safe; ``clock`` (monotonic seconds) is injected."""
+    paused; it stops at the end (play again starts over). Thread-safe; ``clock`` (monotonic
+    seconds) is injected."""
 
     def __init__(self, duration_s: float, *, speed: float = 1.0, playing: bool = True,
                  clock: Callable[[], float] = time.monotonic) -> None:
@@ -60,6 +61,8 @@ class Playhead:
         """Play or pause, change the speed, seek (clamped to the recording); the new state."""
         with self._lock:
             self._at, self._since = self._now(), self._clock()
+            if self._at >= self.duration_s:  # it stopped at the end: a seek back stays paused
+                self._playing = False
             if t_s is not None:
                 self._at = min(max(float(t_s), 0.0), self.duration_s)
             if speed is not None:
@@ -125,7 +128,7 @@ def replay_machine(records: Sequence[LogRecord]) -> ReplayedState:
             if s.phase is not Phase.PAUSED:
                 hold = ""
     held = s.phase is Phase.PAUSED or (held_since_transition and not s.terminal) or bool(error)
-    return ReplayedState(s, held, hold if held else "", reason, error, suture_hash)
+    return ReplayedState(s, held, (hold or s.pause_source) if held else "", reason, error, suture_hash)
 
 
 def _phase(name: Any) -> Phase | None:

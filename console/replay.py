@@ -292,6 +292,9 @@ def _read(p: Path, reader: Any) -> Recording:
     rec.jaw_t = {a: np.asarray(v) for a, v in jaw_t.items()}
     rec.jaw_rad = {a: np.asarray(v) for a, v in jaw.items()}
     rec.rig = _rig(info)
+    times = [e["t"] for e in rec.events if isinstance(e.get("t"), (int, float))]
+    if times:  # the run's first records (written as the recording started) begin the playback
+        rec.t0_s, rec.t1_s = min(rec.t0_s, min(times)), max(rec.t1_s, max(times))
     for t, n in rec.needles:
         if round(t, 6) in poses:
             n.T_left_needle, n.covariance6 = poses[round(t, 6)]

@@ -110,7 +110,8 @@ def test_the_replay_has_every_record_of_the_log_and_follows_its_phases(real_run)
                     assert s["paused"] and s["phase"] == "PAUSED" and s["hold_reason"]
                 assert s["replay"]["read_only"].startswith("replay: read-only") and s["allowed"] == []
             first = transitions[0]
-            _seek(c, first.t_wall - rec.t0_s - 1e-3)  # before the first transition: IDLE
+            assert rec.t0_s == log[0].t_wall < first.t_wall  # the playback starts with the run's first record
+            _seek(c, 0.0)  # before the first transition: IDLE
             assert c.get("/api/status").json()["machine_phase"] == "IDLE"
             _seek(c, rec.t1_s - rec.t0_s)
             s = c.get("/api/status").json()
@@ -137,7 +138,7 @@ def test_metrics_are_core_metrics_of_the_logs_events(real_run):
             assert got["this_run"] == want and got["this_run"]["trials"] == 1
             assert got["this_run"]["corrections"] >= 1  # the hand-back that retried
             start = next(r for r in log if r.kind == "trial_start")
-            _seek(c, start.t_wall - rec.t0_s - 1e-3)  # before the trial started: nothing yet
+            _seek(c, 0.0)  # before the trial started: nothing yet
             assert c.get("/api/metrics").json()["this_run"] == {"trials": 0}
     finally:
         rec.close()
@@ -267,8 +268,10 @@ def test_playhead_plays_pauses_seeks_and_stops_at_the_end():
     assert p.set(t_s=7.5, playing=True)["t_s"] == 7.5
     now[0] = 10.0
     assert p.state() == {"t_s": 10.0, "duration_s": 10.0, "speed": 2.0, "playing": False, "ended": True}
+    assert p.set(t_s=4.0) == {"t_s": 4.0, "duration_s": 10.0, "speed": 2.0, "playing": False, "ended": False}
+    p.set(t_s=10.0)
     assert p.set(playing=True)["t_s"] == 0.0  # play again from the start
-    assert p.set(t_s=-3.0)["t_s"] == 0.0
+    assert p.set(t_s=-3.0)["t_s"] == 0.0 and p.state()["playing"]
 
 
 def test_playback_controls_through_the_api(tmp_path):
