@@ -368,6 +368,10 @@ class ReplaySession:
             "replay": {**p, "read_only": READ_ONLY, "recording": str(self.rec.path)},
         }
 
+    def wall_clock(self) -> float:
+        """The wall time of the playback (the recording's clock at the playhead)."""
+        return self.run.now_wall()
+
     def metrics(self) -> dict[str, Any]:
         """``core.metrics`` of the recorded events up to the playhead (as the console's
         ``Session.metrics``: ``all_runs`` counts the trial once it has ended)."""
@@ -481,9 +485,11 @@ async def replay_lifespan(app: FastAPI, config: Any) -> AsyncIterator[None]:
                   asyncio.create_task(app.state.live_camera.run(), name="live-camera")]
     try:
         if config.viser_port is not None:
+            from console.guard import guard_viser
             from console.replay_view import ReplayView
 
-            view = ReplayView(rec, playhead, config.viser_host, config.viser_port)
+            with guard_viser((config.viser_host, *config.allow_hosts)):  # Host/Origin, as the API
+                view = await asyncio.to_thread(ReplayView, rec, playhead, config.viser_host, config.viser_port)
             app.state.viser_port = view.port
             tasks.append(asyncio.create_task(view.run(config.view_hz), name="replay-view"))
         if config.announce is not None:

@@ -349,8 +349,9 @@ async def progress(request: Request) -> dict[str, Any]:
         records = session.store.records(session.run_id, 0, 100000)
         status = session.run.status()
         st = session.status()
+        wall = getattr(session, "wall_clock", time.time)  # a replay's: the playback's time
         return tracker.report(records, status, session.run.state, now_s=float(st["t_s"]),
-                              now_wall=time.time(), speed=float(st.get("speed", 1.0) or 1.0))
+                              now_wall=wall(), speed=float(st.get("speed", 1.0) or 1.0))
 
     return _jsonable(await asyncio.to_thread(build))
 

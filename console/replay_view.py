@@ -24,7 +24,7 @@ class ReplayView:
         import viser
 
         self.rec, self.playhead = rec, playhead
-        self.server = viser.ViserServer(host=host, port=port)
+        self.server = viser.ViserServer(host=host, port=port, label="stitch replay", verbose=False)
         self.port = self.server.get_port()
         gui, scene = self.server.gui, self.server.scene
         self._scene = scene

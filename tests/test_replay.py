@@ -117,7 +117,9 @@ def test_the_replay_has_every_record_of_the_log_and_follows_its_phases(real_run)
             s = c.get("/api/status").json()
             assert s["plan"] is not None and len(s["plan"]["insertion"]) == s["plan"]["n"] >= 1
             assert all(s["robot"][a]["position_left_m"] is not None for a in ("g1", "g2"))
-            assert c.get("/api/progress").json()["sutures"][0]["state"] != "pending"
+            prog = c.get("/api/progress").json()
+            assert prog["sutures"][0]["state"] != "pending"
+            assert prog["clock"]["elapsed_wall_s"] <= rec.t1_s - rec.t0_s + 0.1  # the playback's clock
     finally:
         rec.close()
 

@@ -224,7 +224,7 @@ function renderBanner() {
     $("pause-ack").textContent = "";
     $("pause-ack").className = "";
   }
-  $("conn").textContent = offline() ? "offline" : "live";
+  $("conn").textContent = offline() ? "offline" : state.replay ? "replay" : "live";
   $("conn").className = "badge " + (offline() ? "bad" : "on");
   updateControls();
 }
