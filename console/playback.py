@@ -148,15 +148,17 @@ def _transition(s: m.MachineState, d: dict[str, Any], choice: str) -> m.MachineS
     if to is Phase.AWAITING_APPROVAL:
         if frm is Phase.EXTRACTION:  # the event names the suture just done (a hand-back's, the next)
             kw["suture"] = suture + 1
-        kw["resume_phase"] = (s.failed_phase if choice == "retry" and s.failed_phase else
-                              s.interrupted if frm is Phase.PAUSED and s.interrupted in m.ACTIVE else
-                              m.first_phase(kw["suture"]))
+        kw["resume_phase"] = _resume_phase(s, frm, choice, kw["suture"])
+        if frm in (Phase.TAKEN_OVER, Phase.PAUSED):  # a hand-back or a watchdog's resume: approve again
+            kw.update(approved=None, failed_phase=None if frm is Phase.TAKEN_OVER else s.failed_phase)
         if frm is Phase.PLANNING and reason.startswith("plan "):
             kw["plan_hash"] = reason.removeprefix("plan ")
     if to is Phase.PAUSED:
         kw["interrupted"] = frm
     elif frm is Phase.PAUSED:
         kw.update(interrupted=None, pause_source="")
+    if to is Phase.TAKEN_OVER:
+        kw.update(approved=None, interrupted=None, pause_source="")
     if to is Phase.FAILED or to is Phase.TAKEN_OVER:
         kw["failed_phase"] = s.failed_phase if frm in (Phase.FAILED, Phase.PAUSED) and s.failed_phase else (
             s.review_phase if frm is Phase.REVIEW else frm if frm in m.ACTIVE else s.resume_phase)
@@ -165,6 +167,20 @@ def _transition(s: m.MachineState, d: dict[str, Any], choice: str) -> m.MachineS
     elif frm is Phase.REVIEW:
         kw["review_phase"] = None
     return dataclasses.replace(s, **kw)
+
+
+def _resume_phase(s: m.MachineState, frm: Phase | None, choice: str, suture: int) -> Phase:
+    """Where an approval of ``suture`` leads (``machine._hand_back`` and ``_resume``)."""
+    failed = s.failed_phase
+    if frm is Phase.TAKEN_OVER and failed is not None:
+        if choice == "retry":
+            return failed
+        if choice == "done" and failed is not Phase.EXTRACTION:
+            return m.SUBTASKS[m.SUBTASKS.index(failed) + 1]
+        return Phase.PRE_INSERTION if choice == "skip" else m.first_phase(suture)
+    if frm is Phase.PAUSED and s.interrupted in m.ACTIVE:
+        return s.interrupted
+    return m.first_phase(suture)
 
 
 @dataclass(frozen=True)

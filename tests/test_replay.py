@@ -218,7 +218,8 @@ def _recording(tmp_path: Path, run_events: list, with_images: bool = True) -> Pa
 
 def _fake_trial():
     """Events of the real state machine (tests.console_fakes.FakeRun) through approve, pause,
-    resume, take-over, a skip and the next suture, with the machine state after each batch."""
+    resume, take-overs handed back with skip, retry and done, to the trial's end, with the
+    machine state after each batch."""
     from core.control import machine as m
     from tests.console_fakes import FakeRun
 
@@ -244,6 +245,14 @@ def _fake_trial():
     do(run.submit(m.Approve(run.hash_for(3), "dr", 3)))
     for _ in range(2):
         do(run.step())
+    do(run.submit(m.TakeOver("dr")))
+    do(run.submit(m.HandBack("dr", "T", "freed the thread", "retry")))
+    do(run.submit(m.Approve(run.hash_for(3), "dr", 3)))
+    do(run.submit(m.TakeOver("dr")))
+    do(run.submit(m.HandBack("dr", "", "swept by hand", "done")))
+    do(run.submit(m.Approve(run.hash_for(3), "dr", 3)))
+    do(run.step())
+    assert run.state.phase is m.Phase.DONE
     return events, states
 
 
@@ -253,8 +262,9 @@ def test_the_machine_state_is_rebuilt_from_its_events():
     events, states = _fake_trial()
     for n, want in states:
         got = replay_machine(events[:n]).machine
-        assert (got.phase, got.suture, got.n_sutures) == (want.phase, want.suture, want.n_sutures), events[n - 1]
-        assert got.plan_hash == want.plan_hash or not want.plan_hash
+        for f in ("phase", "suture", "n_sutures", "plan_hash", "resume_phase", "interrupted", "failed_phase",
+                  "review_phase", "pause_source", "approved"):
+            assert getattr(got, f) == getattr(want, f), (f, events[n - 1])
 
 
 def test_playhead_plays_pauses_seeks_and_stops_at_the_end():
@@ -288,7 +298,9 @@ def test_playback_controls_through_the_api(tmp_path):
             r = c.post("/api/replay", json={"playing": True, "speed": 20.0})
             assert r.status_code == 200 and r.json()["playing"]
             s = wait_for(c, lambda s: s["replay"]["ended"], timeout=10)
-            assert (s["machine_phase"], s["suture"]) == (last.phase.value, last.suture) == ("THREAD_SWEEP", 3)
+            assert (s["machine_phase"], s["suture"], s["finished"]) == (last.phase.value, last.suture, True)
+            m = c.get("/api/metrics").json()  # the trial ended: it counts in all runs too
+            assert m["all_runs"] == m["this_run"] and m["this_run"]["trials"] == 1
             for bad in ({"speed": 0.0}, {"speed": 100.0}, {"t_s": -1.0}, {"playing": "yes"}, {"seek": 1.0}):
                 assert c.post("/api/replay", json=bad).status_code == 422, bad
             with c.websocket_connect("/api/ws") as ws:

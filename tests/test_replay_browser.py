@@ -38,7 +38,7 @@ def test_dashboard_in_replay_mode_is_read_only_with_playback(tmp_path):
             expect(page.locator("#pb-time")).to_contain_text("(end)")
             last = states[-1][1]
             expect(page.locator("#phase")).to_have_attribute("data-phase", last.phase.value)
-            expect(banner).to_have_text("REPLAY · AUTONOMOUS")
+            expect(banner).to_have_text("REPLAY · FINISHED")
             expect(page.locator("#suture")).to_have_text(f"{last.suture} of {last.n_sutures}")
             expect(page.locator("#events tbody tr")).to_have_count(len(events))
             assert httpx.get(f"{base}/api/replay").json()["ended"]
