@@ -506,7 +506,7 @@ async def replay_lifespan(app: FastAPI, config: Any) -> AsyncIterator[None]:
 
             with guard_viser((config.viser_host, *config.allow_hosts)):  # Host/Origin, as the API
                 view = await asyncio.to_thread(ReplayView, rec, playhead, config.viser_host, config.viser_port)
-            app.state.viser_port = view.port
+            app.state.viser_port, app.state.replay_view = view.port, view
             tasks.append(asyncio.create_task(view.run(config.view_hz), name="replay-view"))
         if config.announce is not None:
             config.announce({"viser_port": app.state.viser_port, "run_id": session.run_id,

@@ -336,3 +336,30 @@ def test_bad_recordings_each_get_one_clear_error(tmp_path, capsys):
         open_recording(tmp_path / "cut.mcap")
     assert main(["replay", str(tmp_path / "cut.mcap")]) == 2
     assert "truncated or damaged" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_3d_view_follows_the_playhead(real_run):
+    import socket
+
+    import httpx
+
+    mcap, log = real_run
+    rec = open_recording(mcap)
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    try:
+        cfg = ConsoleConfig(db_path=rec.path, token=TOKEN, viser_port=port, allow_hosts=("testserver",),
+                            replay=rec, extra={"play": False})
+        with TestClient(create_app(cfg)) as c:
+            assert c.get("/api/config").json()["viser_port"] == port
+            assert httpx.get(f"http://127.0.0.1:{port}/").status_code == 200
+            view = c.app.state.replay_view
+            _seek(c, rec.t1_s - rec.t0_s)
+            view.show(c.app.state.playhead.position())
+            assert view.slider.value == pytest.approx(rec.t1_s - rec.t0_s, abs=0.05)
+            assert all(view.tools[a].visible for a in ("g1", "g2"))
+            assert "handback" in view.events.content and "plan/insertion" in view._drawn["plan"]
+    finally:
+        rec.close()
