@@ -11,7 +11,8 @@ pydantic models (no unknown keys, no NaN/Infinity, no "5" for a number, no true 
 bad input is a 422 that changes nothing. A command the run cannot take now is a 409 with
 the reason, before any effect; a wrong method is a 405; an unknown command a 404 naming the
 known ones. The bearer token is never sent automatically by a browser, so control calls are
-not open to cross-site request forgery.
+not open to cross-site request forgery. A replay (``console.playback``) has no robot: every
+control call and pause answers 409 ``read_only`` before anything else.
 """
 
 from __future__ import annotations
@@ -254,7 +255,8 @@ def _pause_source(raw: bytes, content_type: str, cut: bool) -> tuple[str | None,
 async def pause(request: Request, session: SessionDep) -> Any:
     """Needs **no token**. Both arms hold before anything else is looked at; then the body
     (optional, ``{"source": ...}``) is read and whatever could not be used is reported in
-    ``problems``: a pause is never refused, whatever its body, content type, Host or Origin.
+    ``problems``: a pause is never refused, whatever its body, content type, Host or Origin
+    (only a replay, which has no robot, answers 409 ``read_only``).
     Repeats from one caller while the robot holds are coalesced into one log record."""
     if (refused := _read_only(request)) is not None:  # a replay: there is no robot to hold
         return refused

@@ -209,7 +209,7 @@ class _Needle:
     swage: np.ndarray
     covariance: np.ndarray
     confidence: float = 0.0
-    quality: str = "recorded"
+    quality: str = "recorded (its confidence was not)"
     n_measurements: int = 0
     endpoint_std_m: float = 0.0
 

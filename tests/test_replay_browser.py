@@ -4,11 +4,10 @@ disabled, PAUSE holds nothing, and the playback bar plays, pauses and seeks the 
 from __future__ import annotations
 
 import httpx
-import pytest
 
 from console.app import ConsoleConfig
 from console.replay import open_recording
-from tests.test_browser import _browser, _free_port, _page, _serve, pytestmark  # noqa: F401 - the markers
+from tests.test_browser import _browser, _page, _serve, pytestmark  # noqa: F401 - pytestmark: its markers
 from tests.test_replay import _fake_trial, _recording
 
 
