@@ -12,6 +12,7 @@ robot: every command route, pause included, answers 409 ``read_only`` (``console
 from __future__ import annotations
 
 import asyncio
+import bisect
 import contextlib
 import dataclasses
 import logging
@@ -225,20 +226,17 @@ def _needle(n: Any, estimate: dict[str, Any] | None) -> _Needle:
 
 class ReplayRun:
     """The recorded run at the playhead, in the shape of the controller's status
-    (``RunStatus``): what the status, progress and camera views read. It takes no commands."""
+    (``RunStatus``): what the status, progress and camera views read. It has no commands."""
 
     def __init__(self, rec: Recording, playhead: Playhead) -> None:
         self.rec, self.playhead = rec, playhead
         self.log = rec.records()
         self._t = [r.t_wall for r in self.log]
-        self.finished = True  # nothing to run
 
     def now_wall(self) -> float:
         return self.rec.t0_s + self.playhead.position()
 
     def records_until(self, t_wall: float) -> list[LogRecord]:
-        import bisect
-
         return self.log[: bisect.bisect_right(self._t, t_wall)]
 
     def replayed(self, t_wall: float | None = None) -> tuple[ReplayedState, list[LogRecord]]:
@@ -276,15 +274,6 @@ class ReplayRun:
             "needle_found": None if estimate is None else bool(estimate.get("success")),
             "pause_source": s.pause_source, "robot": robot, "t_s": recs[-1].t_s if recs else 0.0,
         }
-
-    def step(self) -> list[Any]:
-        raise CommandRejected("read_only", READ_ONLY)
-
-    def submit(self, cmd: Any) -> list[Any]:
-        raise CommandRejected("read_only", READ_ONLY)
-
-    def request_pause(self, source: str) -> None:
-        raise CommandRejected("read_only", READ_ONLY)
 
 
 class ReplayCamera:

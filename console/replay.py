@@ -54,9 +54,11 @@ class LogRecord:
 
 
 def log_records(events: list[dict[str, Any]], t0_s: float, run_id: str) -> list[LogRecord]:
-    """The recorded events (JSON objects) as log records, in the order they were recorded."""
-    out = []
-    for i, e in enumerate(events, start=1):
+    """The recorded events (JSON objects) as log records in time order (the recorder's own
+    events can be written a moment before log records drained late)."""
+    out: list[LogRecord] = []
+    ordered = sorted(events, key=lambda e: float(e["t"]) if isinstance(e.get("t"), (int, float)) else t0_s)
+    for i, e in enumerate(ordered, start=1):
         t = float(e.get("t", t0_s))
         data = {k: v for k, v in e.items() if k not in _RECORD_KEYS}
         t_s = e.get("t_s")
