@@ -147,8 +147,9 @@ def test_reach_check_refuses_a_pull_outside_the_workspace():
     assert check_plan(plan, tb, Workspace({"g1": lo, "g2": lo}, {"g1": hi, "g2": hi})) == {}
     small = Workspace({"g1": lo, "g2": (-0.03, -0.03, -0.26)}, {"g1": hi, "g2": (0.03, 0.03, -0.03)})
     refused = check_plan(plan, tb, small)
-    assert refused and all(r.phase == "EXTRACTION" for r in refused.values())
-    assert any("cinch pull" in r.reason and r.error_type == "T" for r in refused.values())
+    # the dry run finds the first subtask that leaves g2's small box (the long pulls are
+    # finished by regrasps, but g2 cannot hold the thread or hand over from that box)
+    assert refused and all("g2's" in r.reason for r in refused.values())
 
 
 def _truth_run(seed=0):
@@ -183,7 +184,7 @@ def test_an_unreachable_suture_is_refused_at_planning_with_the_reason():
     assert check.data["refused"][0]["suture"] == 1
     fail = next(e for e in evs if e.kind == "failure")
     assert fail.data["cause"] == "unreachable" and fail.data["detail"].startswith("refused at planning")
-    assert fail.data["subtask"] == "EXTRACTION"
+    assert fail.data["subtask"] == check.data["refused"][0]["subtask"]  # failed where the dry run said
 
 
 def test_streams_are_disjoint_and_training_keeps_the_plain_seeds():

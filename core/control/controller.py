@@ -37,7 +37,8 @@ from core.control import subtasks as st
 from core.control.subtasks import ThreadMode
 from core.control.machine import Command, MachineState, Phase
 from core.control.ports import EstimateCancelled, FrameSource, Perception, TaskWorld
-from core.control.reach import Refusal, Workspace, check_plan
+from core.control.reach import Refusal, predict
+from core.control.workspace import Reach, Workspace
 from core.events import Event, event
 from core.geometry import Array, invert_T
 from core.needle.pose import NeedleNotFound, NeedlePose, NeedleResult, Quality
@@ -122,11 +123,20 @@ class _Refused(Exception):
         self.step, self.step_event, self.why = step, step_event, why
 
 
+class _Unplannable(Exception):
+    """The subtask planned from a fresh estimate lies beyond the arms' reach (the estimate's
+    events kept for the log)."""
+
+    def __init__(self, why: str, events: list[Event]) -> None:
+        super().__init__(why)
+        self.why, self.events = why, events
+
+
 def refused_error_type(phase: Phase, step_event: str) -> str:
     """The error type of a motion the robot refused, by what could not be done: the cinch
     pull or the thread sweep (T), the insertion (I), a grasp in the extraction or handover
     (M), the pre-insertion alignment (A)."""
-    if phase is Phase.THREAD_SWEEP or step_event == "cinch":
+    if phase is Phase.THREAD_SWEEP or step_event in ("cinch", "pull", "grasp_thread", "release_thread"):
         return "T"
     if phase is Phase.INSERTION:
         return "I"
@@ -166,6 +176,7 @@ class Controller:
         start_suture: int = 1,
         continued: bool = False,
         workspace: Workspace | None = None,
+        needle_radius_m: float = 0.012,
     ) -> None:
         self.robot, self.camera, self.perception, self.world = robot, camera, perception, world
         self.config, self.params = config, params
@@ -194,11 +205,19 @@ class Controller:
         self._suture_t0: float | None = None
         self._ended = False
         self.workspace = workspace  # the arms' reach, checked at planning (None: not known)
+        self.needle_radius_m = needle_radius_m  # the needle's nominal radius (its spec), for the plan check
         self.refused: dict[int, Refusal] = {}  # sutures the plan check refused
 
     @property
     def rig(self) -> StereoRig:
         return self.camera.rig
+
+    @property
+    def reach(self) -> Reach | None:
+        """The arms' reach through the registrations the controller was given (None: unknown)."""
+        if self.workspace is None:
+            return None
+        return Reach({n: self.robot.T_left_base(n) for n in ("g1", "g2")}, self.workspace)
 
     @property
     def t_s(self) -> float:
@@ -358,13 +377,17 @@ class Controller:
                                      max_moved_mm=round(max(moved, default=0.0), 2),
                                      suture_hash_before=old.suture_hash(i), suture_hash=plan.suture_hash(i))])
         self.plan = plan
-        if self.workspace is not None:
-            tools = {n: self.robot.T_left_base(n) for n in ("g1", "g2")}
-            self.refused = {k: r for k, r in check_plan(plan, tools, self.workspace, self.params).items() if k >= i}
-            if self.refused:
+        reach = self.reach
+        if reach is not None:
+            # a dry run of the subtasks still to come, as the arms will be asked to make them
+            radius = self.needle_est.radius_m if self.needle_est is not None else self.needle_radius_m
+            preds = [predict(plan, k, reach, radius, self._tools(), self.params) for k in range(i, plan.n + 1)]
+            self.refused = {pr.suture: pr.refusal for pr in preds if pr.refusal is not None}
+            regrasps = {str(pr.suture): pr.regrasps for pr in preds if pr.refusal is None and pr.regrasps}
+            if self.refused or regrasps:
                 out += self._emit([event(self.t_s, "plan_check", refused=[
                     {"suture": r.suture, "subtask": r.phase, "error_type": r.error_type, "reason": r.reason}
-                    for r in self.refused.values()])])
+                    for r in self.refused.values()], regrasps=regrasps)])
         hashes = tuple(plan.suture_hash(j) for j in range(1, plan.n + 1))
         s, evs = m.plan_ready(self.state, plan.plan_hash, hashes, self.t_s)
         self.state = s
@@ -445,7 +468,10 @@ class Controller:
             ins = st.plan_insertion(plan, i, st.carried_estimate(est, tools["g1"], T_g1), {**tools, "g1": T_g1}, p)
             sub = dataclasses.replace(ins, steps=align.steps + ins.steps)
         elif phase is Phase.EXTRACTION:
-            sub = st.plan_extraction(plan, i, est, tools, p)
+            try:
+                sub = st.plan_extraction(plan, i, est, tools, p, reach=self.reach)
+            except st.Unreachable as exc:
+                raise _Unplannable(str(exc), evs) from exc
         else:
             sub = st.plan_handover(plan, i, est, tools, p, align=cfg.align)
         return sub, evs, "", ""
@@ -469,6 +495,9 @@ class Controller:
                 sub, evs, why_not, doubt = self._new_subtask(phase)
             except EstimateCancelled:
                 return self._pause_now()
+            except _Unplannable as exc:  # planned from this estimate, beyond the arms' reach
+                out += self._emit(exc.events)
+                return out + self._fail("T", f"cannot be carried out: {exc.why}", cause="unreachable")
             out += self._emit(evs)
             if doubt:
                 return out + self._review(doubt)

@@ -39,6 +39,7 @@ from typing import Literal, get_args
 import numpy as np
 
 from core.suture_plan import SuturePlan
+from core.control.workspace import Reach
 from core.geometry import Array, axis_angle_to_R, invert_T, make_T, normalize
 from core.needle.pose import NeedlePose
 
@@ -46,7 +47,7 @@ Arm = Literal["g1", "g2"]
 ARMS: tuple[Arm, ...] = get_args(Arm)
 # The physical event a step ends with, which the task world answers ("" = none).
 StepEvent = Literal["", "grasp", "release", "insert_start", "insert_end", "sweep", "sweep_hold",
-                    "let_go_thread", "extract", "cinch"]
+                    "let_go_thread", "extract", "grasp_thread", "pull", "release_thread", "cinch"]
 EVENTS: tuple[StepEvent, ...] = get_args(StepEvent)
 # Thread management: STITCH 2.0's (g1 then g2 sweep, g1 holds), STITCH 1.0's push (g2 alone), none.
 ThreadMode = Literal["stitch2", "push", "none"]
@@ -76,6 +77,12 @@ class SubtaskParams:
     jaw_tip_m: float = 0.0012  # finger tips beyond the grasp point (gripper geometry)
     jaw_open_rad: float = 0.5  # about 4.5 mm between the fingers at the grasp point
     jaw_closed_rad: float = 0.0
+    # Regrasps of the thread when the cinch pull D_i leaves g2's reach (see plan_extraction):
+    regrasp_from_exit_m: float = 0.006  # g1 takes the taut thread this far out of the exit
+    regrasp_depth_m: float = 0.003  # the thread this deep in g1's jaw (tolerance both ways)
+    regrasp_clear_m: float = 0.025  # a stroke ends this far short of the swage (needle, g2)
+    regrasp_min_m: float = 0.010  # a shorter stroke is no stroke: the pull cannot be finished
+    regrasp_max: int = 12  # more strokes than this: the suture is refused
 
     def translate_m(self, plan: SuturePlan) -> float:
         return plan.width_m if self.insert_translate_m is None else self.insert_translate_m
@@ -127,6 +134,10 @@ class SubtaskPlan:
     pivot_left: Array | None = None
     pull_m: float = 0.0
     info: dict = field(default_factory=dict)
+
+
+class Unreachable(ValueError):
+    """A subtask the arms cannot carry out within their reach (why, for the surgeon)."""
 
 
 # --- frames ----------------------------------------------------------------------------------
@@ -319,8 +330,14 @@ def plan_thread_sweep(plan: SuturePlan, i: int, tools: dict[str, Array], p: Subt
 
 
 def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
-                    p: SubtaskParams) -> SubtaskPlan:
-    """g2 grasps 2 mm from the tip, twists out (mirroring the insertion), pulls D_i."""
+                    p: SubtaskParams, reach: Reach | None = None) -> SubtaskPlan:
+    """g2 grasps 2 mm from the tip, twists out (mirroring the insertion), pulls D_i.
+
+    With ``reach`` known, a pull D_i that would carry g2 out of its reach is cut at the edge
+    of it and finished by g1 as a person would: g1 takes the taut thread just out of the
+    exit, pulls it along the thread, lets go and takes it again nearer the tissue, until D_i
+    is drawn (:func:`plan_regrasps`); ``info['regrasps']`` counts the strokes. Raises
+    :class:`Unreachable` when even that cannot be done."""
     S = site_frame(plan, i)
     x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
     T_n = est.T_left_needle
@@ -341,10 +358,22 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
     # the tissue; one move, the thread following the jaw.
     d = p.cinch_direction_site
     cinch_dir = normalize(d[0] * x + d[1] * y + d[2] * z)
-    T_cinch = translate(T_out, D_i * cinch_dir)
-    cinch_moves = [Step("cinch", (Move("g2", T_cinch),), "cinch", "g2")]
     # g1 lets go and clears the view of the handover over the next suture.
     g1_away = make_T(tools["g1"][:3, :3], plan.positions[i - 1] - 0.035 * x + 0.030 * z)
+    g2_pull = D_i if reach is None else min(D_i, reach.extent("g2", T_out[:3, 3], cinch_dir))
+    T_cinch = translate(T_out, g2_pull * cinch_dir)
+    strokes: list[float] = []
+    if g2_pull < D_i:
+        # the swage where the cinch leaves it (the needle rigid in g2's jaw since the grasp)
+        swage = (T_cinch @ invert_T(T_grasp) @ np.append(est.swage, 1.0))[:3]
+        regrasp, strokes = plan_regrasps(plan, i, swage, D_i - g2_pull, tools["g1"], p, reach)
+        cinch_moves = [Step(f"pull {1000 * g2_pull:.0f} mm, to the edge of g2's reach", (Move("g2", T_cinch),),
+                            "pull", "g2")]
+        cinch_moves += regrasp
+        cinch_moves += [Step("g1 clear of the view", (Move("g1", g1_away),)),
+                        Step("thread cinched", (), "cinch", "g2")]
+    else:
+        cinch_moves = [Step("cinch", (Move("g2", T_cinch),), "cinch", "g2")]
     steps = [
         Step("g2 approach", (Move("g2", T_pre, p.jaw_open_rad),)),
         Step("g2 to 2 mm from the tip", (Move("g2", T_grasp, path=True),)),
@@ -359,11 +388,58 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
     steps += cinch_moves
     if i < plan.n:  # then the needle goes to the handover position over the next suture
         nxt = site_frame(plan, i + 1)
-        T_hand = tool_for_needle(T_cinch, translate(T_n, T_cinch[:3, 3] - T_grasp[:3, 3]),
-                                 make_T(T_n[:3, :3], nxt[:3, 3] + p.handover_height_m * nxt[:3, 2]))
+        # the estimated centre carried by the tool's translation goes over the next site (a
+        # pure translation of the tool: no rotation product to lose orthonormality in)
+        centre = T_n[:3, 3] + T_cinch[:3, 3] - T_grasp[:3, 3]
+        T_hand = translate(T_cinch, nxt[:3, 3] + p.handover_height_m * nxt[:3, 2] - centre)
         steps.append(Step("needle to the handover position", (Move("g2", T_hand),)))
     return SubtaskPlan("EXTRACTION", i, tuple(steps), pivot_left=pivot, pull_m=D_i,
-                       info={"pivot_tool": invert_T(T_grasp) @ np.append(pivot, 1.0)})
+                       info={"pivot_tool": invert_T(T_grasp) @ np.append(pivot, 1.0), "g2_pull_m": g2_pull,
+                             "regrasps": len(strokes), "strokes_m": tuple(strokes)})
+
+
+def plan_regrasps(plan: SuturePlan, i: int, swage: Array, rest_m: float, T_g1: Array, p: SubtaskParams,
+                  reach: Reach) -> tuple[list[Step], list[float]]:
+    """g1 draws the ``rest_m`` of the cinch g2 could not: strokes along the taut thread.
+
+    The thread runs taut from the exit (the plan's extraction point) to ``swage`` (the needle
+    in g2, at the edge of its reach). g1 closes on it ``regrasp_from_exit_m`` out of the exit,
+    the thread ``regrasp_depth_m`` deep in the jaw, and pulls it straight along itself (every
+    mm of the stroke draws a mm through the tissue), at most to its own reach and
+    ``regrasp_clear_m`` short of the swage; then lets go and takes it again as near the
+    tissue as before. Returns the steps and the stroke lengths; raises :class:`Unreachable`
+    if g1 has room for no stroke of ``regrasp_min_m`` (or of what is left, if less) or more
+    than ``regrasp_max`` strokes are needed."""
+    S = site_frame(plan, i)
+    z = S[:3, 2]
+    exit_ = plan.extraction[i - 1]
+    u = normalize(swage - exit_)
+    g0 = exit_ + p.regrasp_from_exit_m * u
+    along = float(np.linalg.norm(swage - g0)) - p.regrasp_clear_m
+    room = min(along, reach.extent("g1", g0, u))  # the longest stroke g1 can make
+    if not room >= min(rest_m, p.regrasp_min_m):
+        raise Unreachable(f"the cinch pull leaves g2's reach {1000 * rest_m:.0f} mm short and g1 can pull the thread "
+                          f"only {1000 * max(room, 0.0):.0f} mm at a time")
+    stroke = min(rest_m, room)
+    k = int(math.ceil(rest_m / stroke - 1e-9))
+    if k > p.regrasp_max:
+        raise Unreachable(f"the cinch pull leaves g2's reach {1000 * rest_m:.0f} mm short: {k} regrasps of "
+                          f"{1000 * stroke:.0f} mm needed (at most {p.regrasp_max})")
+    T = grasp_pose(g0, u, -z, near=T_g1)
+    T_take = translate(T, p.regrasp_depth_m * T[:3, 2])  # the thread at tool z = -depth
+    T_pre = translate(T_take, -p.approach_m * T[:3, 2])
+    strokes = [stroke] * (k - 1) + [rest_m - stroke * (k - 1)]
+    steps: list[Step] = []
+    for j, L in enumerate(strokes, 1):
+        steps += [
+            Step(f"g1 over the thread ({j}/{k})", (Move("g1", T_pre, p.jaw_open_rad),)),
+            Step(f"g1 down to the thread ({j}/{k})", (Move("g1", T_take, path=True),)),
+            Step(f"g1 takes the thread ({j}/{k})", (Move("g1", jaw_rad=p.jaw_closed_rad),), "grasp_thread", "g1"),
+            Step(f"g1 pulls {1000 * L:.0f} mm ({j}/{k})", (Move("g1", translate(T_take, L * u), path=True),),
+                 "pull", "g1"),
+            Step(f"g1 lets go of the thread ({j}/{k})", (Move("g1", jaw_rad=p.jaw_open_rad),), "release_thread", "g1"),
+        ]
+    return steps, strokes
 
 
 def _arc_angle(est: NeedlePose, point: Array) -> float:

@@ -24,6 +24,7 @@ from core.frames import StereoFrame
 from core.geometry import Array, angle_between, make_T
 from core.needle.pose import NeedleResult
 from core.sim import physics as ph
+from core.sim import thread_draw as td
 from core.sim.dvrk import SimDVRK
 from core.sim.errors import ErrorDraw, shift_image, tissue_shift
 from core.sim.render import add_sensor_noise, render_clean
@@ -62,8 +63,9 @@ class _Record:
     extracted: bool | None = None
     extract_failure: str = ""
     extract_pivot_err: float = 0.0
-    pull_start: Array | None = None
     pull_m: float = 0.0
+    regrasps: int = 0
+    regrasp_miss: str = ""
     cinch_reason: str = ""
     stitch_closed: bool | None = None
     released_in_tissue: bool | None = None
@@ -110,6 +112,8 @@ class SimWorld:
     # -- TaskWorld ---------------------------------------------------------------------------
     def begin(self, phase: str, suture: int, sub: st.SubtaskPlan) -> None:
         self._rec = _Record(phase, suture, sub)
+        if self.state.draw is not None:  # a cinch left unfinished was finished by a person
+            self.state = dataclasses.replace(self.state, draw=None)
 
     def after_step(self, step: st.Step) -> None:
         rec = self._rec
@@ -160,14 +164,29 @@ class SimWorld:
             self.state, rec.extract_failure = ph.extract(self.state, arm, rec.extract_pivot_err)
             if not rec.extract_failure and self.errors is not None:  # the tissue drags as it leaves
                 self._slip(arm, T[arm], self.errors.slip_load_rad)
+                self.state = self.synced()
             rec.extracted = not rec.extract_failure
-            rec.pull_start = T[arm][:3, 3].copy()
-        elif ev == "cinch":
-            rec.pull_m = float(np.linalg.norm(T[arm][:3, 3] - rec.pull_start)) if rec.pull_start is not None else 0.0
-            self.state, stitch, rec.cinch_reason = ph.cinch(self.state, rec.suture, rec.pull_m, rec.sub.pull_m)
-            rec.stitch_closed = None if stitch is None else stitch.closed
-            if stitch is not None:
-                self._shift_tissue()
+            if rec.extracted:
+                self.state = td.start_draw(self.state, T[arm][:3, 3])
+        if self.state.draw is not None and ev != "extract":
+            # the arms moved with the thread out of the tissue: what they drew through
+            self.state, why = td.pull(self.state, T)
+            rec.cinch_reason = rec.cinch_reason or why
+            if ev == "grasp_thread":
+                self.state, miss = td.grasp_thread(self.state, arm, T[arm])
+                rec.regrasp_miss = rec.regrasp_miss or miss
+            elif ev == "release_thread":
+                self.state = td.release_thread(self.state, arm)
+            elif ev == "cinch":
+                self.state, rec.pull_m, rec.regrasps = td.finish_draw(self.state)
+                if not rec.cinch_reason:  # (a pull that went wrong on the way forms no stitch)
+                    self.state, stitch, why = ph.cinch(self.state, rec.suture, rec.pull_m, rec.sub.pull_m)
+                    if why == "short pull" and rec.regrasp_miss:
+                        why = f"short pull (a regrasp missed: {rec.regrasp_miss})"
+                    rec.cinch_reason = why
+                    rec.stitch_closed = None if stitch is None else stitch.closed
+                    if stitch is not None:
+                        self._shift_tissue()
 
     def finish(self) -> SubtaskReport:
         rec = self._rec
@@ -225,7 +244,8 @@ class SimWorld:
         if rec.grasp is not None and math.isfinite(rec.grasp.offset_m):
             out |= {"grasp_offset_mm": 1000 * rec.grasp.offset_m, "grasp_depth_mm": 1000 * rec.grasp.depth_m}
         if rec.phase == "EXTRACTION":
-            out |= {"pull_mm": 1000 * rec.pull_m, "twist_pivot_err_mm": 1000 * rec.extract_pivot_err}
+            out |= {"pull_mm": 1000 * rec.pull_m, "twist_pivot_err_mm": 1000 * rec.extract_pivot_err,
+                    "regrasps": float(rec.regrasps)}
         return out
 
     def _failure(self, rec: _Record) -> tuple[str, str] | None:

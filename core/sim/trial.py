@@ -24,7 +24,7 @@ import numpy as np
 from core.suture_plan import SuturePlan
 from core.control import machine as m
 from core.control.controller import Controller
-from core.control.reach import Workspace
+from core.control.workspace import Workspace
 from core.control.machine import Phase
 from core.control.ports import NeedleReading, Perception, StereoFrame
 from core.control.subtasks import SubtaskParams
@@ -163,6 +163,7 @@ class SimTrial:
             n_sutures=scenario.wound.sutures, rng=self.sim.perception_rng, config=config.controller,
             params=params, trial={"config": config.name, "seed": seed},
             workspace=Workspace({"g1": lo, "g2": lo}, {"g1": hi, "g2": hi}),
+            needle_radius_m=self.sim.nominal_radius_m,
         )
         self.supervisor = Supervisor(config.corrections)
 

@@ -73,6 +73,32 @@ class Stitch:
 
 
 @dataclass(frozen=True)
+class Draw:
+    """The thread being drawn through the tissue during one cinch (world points, metres).
+
+    ``exit`` is where the thread leaves the tissue (the bite's exit); ``drawn_m`` how much has
+    been drawn through so far; ``needle_start`` where the jaw holding the needle was when the
+    needle came out (its translation since draws thread: the paper's model of D_i).
+    ``out_m`` is the thread length from the exit to the swage. While a jaw ``grip`` holds the
+    thread itself (a regrasp nearer the tissue), ``grip_out_m`` is the thread length from the
+    exit to that jaw (taut: its distance from the exit) and ``grip_slack_m`` the fixed length
+    from that jaw on to the swage; ``needle_drawn_m`` is what the needle's own pull drew.
+    See :mod:`core.sim.thread_draw`."""
+
+    exit: Array
+    needle_start: Array
+    out_m: float
+    taut_end: Array  # the thread runs taut in a line from the exit to here (swage or a jaw)
+    drawn_m: float = 0.0
+    needle_drawn_m: float = 0.0
+    grip: str = ""
+    grip_out_m: float = 0.0
+    grip_slack_m: float = 0.0
+    grip_in_tool: Array = field(default_factory=lambda: np.zeros(3))  # the caught thread point, tool frame
+    strokes: int = 0  # regrasp strokes so far
+
+
+@dataclass(frozen=True)
 class WorldState:
     """The mutable-by-replacement simulated world.
 
@@ -93,6 +119,7 @@ class WorldState:
     second: str = ""
     T_second_needle: Array | None = None
     thread_seed: int = 0
+    draw: Draw | None = None  # the thread being drawn through (between extraction and cinch)
 
     def __post_init__(self) -> None:
         if self.holder not in HOLDERS:
