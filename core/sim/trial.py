@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -55,12 +56,18 @@ REVIEW_REMEASURES = 2
 # the wound on g1's side, so the suture plan sees the wound whole.
 START_ASIDE_WORLD = np.array([-0.025, 0.0, 0.0])
 
-# The simulated arms in headless trials. Reach: the dVRK PSM's insertion stage travels 24 cm
-# and its RCM yaw/pitch sweep about +-15 cm at the wound, which the D_i pull (up to n d, 20 cm
-# here) needs. Speed: chosen so that our subtasks take about the paper's robot time per
-# suture (35.8 s: 98.74 s less the 63.76 % spent estimating the needle); they are not derived
-# from the dVRK's limits (the console's simulated arms use them too).
-TRIAL_ARM_CONFIG = SimArmConfig(v_max=0.05, a_max=0.2, w_max=1.2, alpha_max=4.0,
+# The simulated arms in headless trials (the console's simulated arms use them too).
+# Reach: the dVRK PSM's insertion stage travels 24 cm and its RCM yaw/pitch sweep about
+# +-15 cm at the wound; a cinch pull D_i beyond it is finished by regrasps.
+# Speed: the dVRK PSM's own trajectory limits for move_jp / move_cp (jhu-dvrk/
+# sawIntuitiveResearchKit, core/components/code/mtsIntuitiveResearchKitPSM.cpp,
+# mtsIntuitiveResearchKitPSM::Init, "initialize trajectory data": outer yaw and pitch 90 deg/s
+# and 90 deg/s^2, insertion 0.2 m/s and 0.2 m/s^2, the four wrist joints (shaft roll, wrist
+# pitch and yaw, jaw) 1080 deg/s and 720 deg/s^2; trajectory_j/set_ratio may only lower them).
+# At the wound, 12-16 cm from the RCM, yaw and pitch alone would allow 0.19-0.25 m/s, so the
+# insertion joint's 0.2 m/s and 0.2 m/s^2 bind the tool's speed; the tool's orientation turns
+# with the wrist's limits. Nothing here is fitted to the paper's robot time per suture.
+TRIAL_ARM_CONFIG = SimArmConfig(v_max=0.2, a_max=0.2, w_max=math.radians(1080.0), alpha_max=math.radians(720.0),
                                 workspace_min=(-0.16, -0.16, -0.26), workspace_max=(0.16, 0.16, -0.03))
 
 
