@@ -10,7 +10,8 @@ and every public entry point runs under ``guard`` (a context manager, e.g. a
 Motion model. The default limits are those of supervised autonomous motion on a dVRK
 (scripted moves run at about 1-3 cm/s): at 20 mm/s a 1 mm overshoot budget leaves 50 ms
 from a pause to standstill, and the simulator stops within one 10 ms tick. Headless trials
-may pass faster limits (``SimArmConfig``) to reproduce the paper's robot time per suture.
+pass the dVRK PSM's own trajectory limits (``core.sim.trial.TRIAL_ARM_CONFIG``, its source
+there).
 
 * ``move_cp``: a joint-space trajectory, as on the dVRK: the RCM joints (yaw, pitch,
   insertion) are interpolated linearly, orientation by slerp, along one trapezoidal profile
