@@ -145,6 +145,13 @@ def refused_error_type(phase: Phase, step_event: str) -> str:
     return "M"
 
 
+def _released(ins: st.SubtaskPlan, est: NeedlePose, T_left_g1: Array) -> NeedlePose:
+    """The insertion's estimate (``est``, with g1 at ``T_left_g1``) carried to where g1 lets
+    go of the needle in the tissue (the end of the insertion's last push)."""
+    T_end = next(s.moves[0].T_left_tool for s in ins.steps if s.event == "insert_end")
+    return st.carried_estimate(est, T_left_g1, T_end)
+
+
 def tip_sigma_m(est: NeedlePose) -> float:
     """1-sigma of the tip along its least certain direction (m), from the 13-D covariance
     (state ``[c, l, r, n, radius]``: the tip is ``l``)."""
@@ -197,6 +204,10 @@ class Controller:
         self._accepted: tuple[Phase, NeedlePose] | None = None  # an estimate the surgeon accepted
         self._progress: _Progress | None = None
         self._carried: tuple[NeedlePose, Array] | None = None  # pre-insertion estimate, g1 then
+        # the insertion's estimate carried to where g1 let go of the needle in the tissue (suture,
+        # estimate): planned, then kept once the insertion succeeded, until the extraction
+        self._in_tissue_planned: tuple[int, NeedlePose] | None = None
+        self._in_tissue: tuple[int, NeedlePose] | None = None
         self._pause_request: str | None = None
         self._targets: dict[str, tuple[float, float, float]] = {}  # the step under way's tool goals
         self._pauses = 0  # pause requests so far (a resume tells old ones from new ones)
@@ -274,6 +285,7 @@ class Controller:
         if isinstance(cmd, m.TakeOver):
             self._progress = None  # the person changes the world: the subtask starts afresh
             self._carried = None
+            self._in_tissue = None
             self._accepted = None
             self.open_stitch = False
             self.reviews = 0
@@ -443,12 +455,24 @@ class Controller:
             est0, T_then = carried
             est = st.carried_estimate(est0, T_then, self._tool_left("g1"))
             self.needle_est = est
-            return st.plan_insertion(plan, i, est, self._tools(), p), [], "", ""
+            sub = st.plan_insertion(plan, i, est, self._tools(), p)
+            self._in_tissue_planned = (i, _released(sub, est, self._tool_left("g1")))
+            return sub, [], "", ""
         accepted, self._accepted = self._accepted, None
         if accepted is not None and accepted[0] is phase:
             est, evs = accepted[1], []
         else:
             est, evs = self._estimate(phase.value)
+            left = self._in_tissue
+            if not est.found and phase is Phase.EXTRACTION and left is not None and left[0] == i \
+                    and self.config.review_doubtful:
+                # Not seen (most of the needle is in the tissue, the tip small in the image):
+                # it has not moved since g1 let go of it there, so the insertion's estimate
+                # carried to the release is where it is. Weak: the surgeon confirms it first.
+                est = dataclasses.replace(left[1], quality=Quality.WEAK,
+                                          note=f"not seen at the extraction ({est.reason}): where the insertion "
+                                               "left it")
+                self.needle_est = est
             if not est.found:
                 return None, evs, f"no needle estimate ({est.reason})", ""
             why = self.doubt(est) if self.config.review_doubtful else ""
@@ -465,8 +489,10 @@ class Controller:
             align = st.plan_pre_insertion(plan, i, est, tools, p)
             T_g1 = align.steps[0].moves[0].T_left_tool
             assert T_g1 is not None
-            ins = st.plan_insertion(plan, i, st.carried_estimate(est, tools["g1"], T_g1), {**tools, "g1": T_g1}, p)
+            est_aligned = st.carried_estimate(est, tools["g1"], T_g1)
+            ins = st.plan_insertion(plan, i, est_aligned, {**tools, "g1": T_g1}, p)
             sub = dataclasses.replace(ins, steps=align.steps + ins.steps)
+            self._in_tissue_planned = (i, _released(ins, est_aligned, T_g1))
         elif phase is Phase.EXTRACTION:
             try:
                 sub = st.plan_extraction(plan, i, est, tools, p, reach=self.reach)
@@ -608,6 +634,10 @@ class Controller:
                                 outcome=report.failure[1] if report.failure else "ok",
                                 duration_s=self.t_s - prog.t0_s, measured=dict(report.measured))])
         self._progress = None
+        if phase is Phase.INSERTION:
+            self._in_tissue = None if report.failure else self._in_tissue_planned
+        elif phase is Phase.EXTRACTION:
+            self._in_tissue = None
         if report.failure:
             return out + self._fail(*report.failure)
         if phase is Phase.EXTRACTION:
