@@ -160,7 +160,7 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
     from core.perception import PipelinePerception
     from core.scenario import scenario_from_dict
     from core.sim.bench import trial_config
-    from core.sim.trial import build_sim
+    from core.sim.trial import build_sim, trial_workspace
 
     scenario = config.scenario or scenario_from_dict(None)
     resume = config.extra.get("resume")
@@ -181,7 +181,8 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
     run = Controller(robot, sim.camera, perception, sim.world, n_sutures=n,
                      rng=sim.perception_rng, config=method.controller,
                      trial={"config": method.name, "seed": scenario.seed},
-                     start_suture=resume.next_suture if continues else 1, continued=continues)
+                     start_suture=resume.next_suture if continues else 1, continued=continues,
+                     workspace=trial_workspace(), needle_radius_m=sim.nominal_radius_m)
 
     def set_speed(factor: float) -> None:
         driver.speed = factor

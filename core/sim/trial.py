@@ -71,6 +71,12 @@ TRIAL_ARM_CONFIG = SimArmConfig(v_max=0.2, a_max=0.2, w_max=math.radians(1080.0)
                                 workspace_min=(-0.16, -0.16, -0.26), workspace_max=(0.16, 0.16, -0.03))
 
 
+def trial_workspace() -> Workspace:
+    """The simulated arms' reach as the controller is told it (the workspace box of each)."""
+    lo, hi = TRIAL_ARM_CONFIG.workspace_min, TRIAL_ARM_CONFIG.workspace_max
+    return Workspace({"g1": lo, "g2": lo}, {"g1": hi, "g2": hi})
+
+
 PerceptionFactory = Callable[[StereoRig, float], Perception]
 
 
@@ -164,13 +170,11 @@ class SimTrial:
         if not hasattr(perception, "needle"):
             perception = perception(self.sim.perceived_rig, self.sim.nominal_radius_m)
         self.perception = perception
-        lo, hi = TRIAL_ARM_CONFIG.workspace_min, TRIAL_ARM_CONFIG.workspace_max
         self.controller = Controller(
             self.sim.robot, self.sim.camera, ModelledPerception(perception, self.sim.robot.driver), self.sim.world,
             n_sutures=scenario.wound.sutures, rng=self.sim.perception_rng, config=config.controller,
             params=params, trial={"config": config.name, "seed": seed},
-            workspace=Workspace({"g1": lo, "g2": lo}, {"g1": hi, "g2": hi}),
-            needle_radius_m=self.sim.nominal_radius_m,
+            workspace=trial_workspace(), needle_radius_m=self.sim.nominal_radius_m,
         )
         self.supervisor = Supervisor(config.corrections)
 
