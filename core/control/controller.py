@@ -37,7 +37,8 @@ from core.control import subtasks as st
 from core.control.subtasks import ThreadMode
 from core.control.machine import Command, MachineState, Phase
 from core.control.ports import EstimateCancelled, FrameSource, Perception, TaskWorld
-from core.control.reach import Refusal, Workspace, check_plan
+from core.control.reach import Refusal, predict
+from core.control.workspace import Reach, Workspace
 from core.events import Event, event
 from core.geometry import Array, invert_T
 from core.needle.pose import NeedleNotFound, NeedlePose, NeedleResult, Quality
@@ -122,17 +123,33 @@ class _Refused(Exception):
         self.step, self.step_event, self.why = step, step_event, why
 
 
+class _Unplannable(Exception):
+    """The subtask planned from a fresh estimate lies beyond the arms' reach (the estimate's
+    events kept for the log)."""
+
+    def __init__(self, why: str, events: list[Event]) -> None:
+        super().__init__(why)
+        self.why, self.events = why, events
+
+
 def refused_error_type(phase: Phase, step_event: str) -> str:
     """The error type of a motion the robot refused, by what could not be done: the cinch
     pull or the thread sweep (T), the insertion (I), a grasp in the extraction or handover
     (M), the pre-insertion alignment (A)."""
-    if phase is Phase.THREAD_SWEEP or step_event == "cinch":
+    if phase is Phase.THREAD_SWEEP or step_event in ("cinch", "pull", "grasp_thread", "release_thread"):
         return "T"
     if phase is Phase.INSERTION:
         return "I"
     if phase is Phase.PRE_INSERTION:
         return "A"
     return "M"
+
+
+def _released(ins: st.SubtaskPlan, est: NeedlePose, T_left_g1: Array) -> NeedlePose:
+    """The insertion's estimate (``est``, with g1 at ``T_left_g1``) carried to where g1 lets
+    go of the needle in the tissue (the end of the insertion's last push)."""
+    T_end = next(s.moves[0].T_left_tool for s in ins.steps if s.event == "insert_end")
+    return st.carried_estimate(est, T_left_g1, T_end)
 
 
 def tip_sigma_m(est: NeedlePose) -> float:
@@ -166,6 +183,7 @@ class Controller:
         start_suture: int = 1,
         continued: bool = False,
         workspace: Workspace | None = None,
+        needle_radius_m: float = 0.012,
     ) -> None:
         self.robot, self.camera, self.perception, self.world = robot, camera, perception, world
         self.config, self.params = config, params
@@ -186,6 +204,10 @@ class Controller:
         self._accepted: tuple[Phase, NeedlePose] | None = None  # an estimate the surgeon accepted
         self._progress: _Progress | None = None
         self._carried: tuple[NeedlePose, Array] | None = None  # pre-insertion estimate, g1 then
+        # the insertion's estimate carried to where g1 let go of the needle in the tissue (suture,
+        # estimate): planned, then kept once the insertion succeeded, until the extraction
+        self._in_tissue_planned: tuple[int, NeedlePose] | None = None
+        self._in_tissue: tuple[int, NeedlePose] | None = None
         self._pause_request: str | None = None
         self._targets: dict[str, tuple[float, float, float]] = {}  # the step under way's tool goals
         self._pauses = 0  # pause requests so far (a resume tells old ones from new ones)
@@ -194,11 +216,19 @@ class Controller:
         self._suture_t0: float | None = None
         self._ended = False
         self.workspace = workspace  # the arms' reach, checked at planning (None: not known)
+        self.needle_radius_m = needle_radius_m  # the needle's nominal radius (its spec), for the plan check
         self.refused: dict[int, Refusal] = {}  # sutures the plan check refused
 
     @property
     def rig(self) -> StereoRig:
         return self.camera.rig
+
+    @property
+    def reach(self) -> Reach | None:
+        """The arms' reach through the registrations the controller was given (None: unknown)."""
+        if self.workspace is None:
+            return None
+        return Reach({n: self.robot.T_left_base(n) for n in ("g1", "g2")}, self.workspace)
 
     @property
     def t_s(self) -> float:
@@ -255,6 +285,7 @@ class Controller:
         if isinstance(cmd, m.TakeOver):
             self._progress = None  # the person changes the world: the subtask starts afresh
             self._carried = None
+            self._in_tissue = None
             self._accepted = None
             self.open_stitch = False
             self.reviews = 0
@@ -358,13 +389,17 @@ class Controller:
                                      max_moved_mm=round(max(moved, default=0.0), 2),
                                      suture_hash_before=old.suture_hash(i), suture_hash=plan.suture_hash(i))])
         self.plan = plan
-        if self.workspace is not None:
-            tools = {n: self.robot.T_left_base(n) for n in ("g1", "g2")}
-            self.refused = {k: r for k, r in check_plan(plan, tools, self.workspace, self.params).items() if k >= i}
-            if self.refused:
+        reach = self.reach
+        if reach is not None:
+            # a dry run of the subtasks still to come, as the arms will be asked to make them
+            radius = self.needle_est.radius_m if self.needle_est is not None else self.needle_radius_m
+            preds = [predict(plan, k, reach, radius, self._tools(), self.params) for k in range(i, plan.n + 1)]
+            self.refused = {pr.suture: pr.refusal for pr in preds if pr.refusal is not None}
+            regrasps = {str(pr.suture): pr.regrasps for pr in preds if pr.refusal is None and pr.regrasps}
+            if self.refused or regrasps:
                 out += self._emit([event(self.t_s, "plan_check", refused=[
                     {"suture": r.suture, "subtask": r.phase, "error_type": r.error_type, "reason": r.reason}
-                    for r in self.refused.values()])])
+                    for r in self.refused.values()], regrasps=regrasps)])
         hashes = tuple(plan.suture_hash(j) for j in range(1, plan.n + 1))
         s, evs = m.plan_ready(self.state, plan.plan_hash, hashes, self.t_s)
         self.state = s
@@ -420,12 +455,24 @@ class Controller:
             est0, T_then = carried
             est = st.carried_estimate(est0, T_then, self._tool_left("g1"))
             self.needle_est = est
-            return st.plan_insertion(plan, i, est, self._tools(), p), [], "", ""
+            sub = st.plan_insertion(plan, i, est, self._tools(), p)
+            self._in_tissue_planned = (i, _released(sub, est, self._tool_left("g1")))
+            return sub, [], "", ""
         accepted, self._accepted = self._accepted, None
         if accepted is not None and accepted[0] is phase:
             est, evs = accepted[1], []
         else:
             est, evs = self._estimate(phase.value)
+            left = self._in_tissue
+            if not est.found and phase is Phase.EXTRACTION and left is not None and left[0] == i \
+                    and self.config.review_doubtful:
+                # Not seen (most of the needle is in the tissue, the tip small in the image):
+                # it has not moved since g1 let go of it there, so the insertion's estimate
+                # carried to the release is where it is. Weak: the surgeon confirms it first.
+                est = dataclasses.replace(left[1], quality=Quality.WEAK,
+                                          note=f"not seen at the extraction ({est.reason}): where the insertion "
+                                               "left it")
+                self.needle_est = est
             if not est.found:
                 return None, evs, f"no needle estimate ({est.reason})", ""
             why = self.doubt(est) if self.config.review_doubtful else ""
@@ -442,10 +489,15 @@ class Controller:
             align = st.plan_pre_insertion(plan, i, est, tools, p)
             T_g1 = align.steps[0].moves[0].T_left_tool
             assert T_g1 is not None
-            ins = st.plan_insertion(plan, i, st.carried_estimate(est, tools["g1"], T_g1), {**tools, "g1": T_g1}, p)
+            est_aligned = st.carried_estimate(est, tools["g1"], T_g1)
+            ins = st.plan_insertion(plan, i, est_aligned, {**tools, "g1": T_g1}, p)
             sub = dataclasses.replace(ins, steps=align.steps + ins.steps)
+            self._in_tissue_planned = (i, _released(ins, est_aligned, T_g1))
         elif phase is Phase.EXTRACTION:
-            sub = st.plan_extraction(plan, i, est, tools, p)
+            try:
+                sub = st.plan_extraction(plan, i, est, tools, p, reach=self.reach)
+            except st.Unreachable as exc:
+                raise _Unplannable(str(exc), evs) from exc
         else:
             sub = st.plan_handover(plan, i, est, tools, p, align=cfg.align)
         return sub, evs, "", ""
@@ -469,6 +521,9 @@ class Controller:
                 sub, evs, why_not, doubt = self._new_subtask(phase)
             except EstimateCancelled:
                 return self._pause_now()
+            except _Unplannable as exc:  # planned from this estimate, beyond the arms' reach
+                out += self._emit(exc.events)
+                return out + self._fail("T", f"cannot be carried out: {exc.why}", cause="unreachable")
             out += self._emit(evs)
             if doubt:
                 return out + self._review(doubt)
@@ -581,6 +636,10 @@ class Controller:
                                 outcome=report.failure[1] if report.failure else "ok",
                                 duration_s=self.t_s - prog.t0_s, measured=dict(report.measured))])
         self._progress = None
+        if phase is Phase.INSERTION:
+            self._in_tissue = None if report.failure else self._in_tissue_planned
+        elif phase is Phase.EXTRACTION:
+            self._in_tissue = None
         if report.failure:
             return out + self._fail(*report.failure)
         if phase is Phase.EXTRACTION:
