@@ -129,14 +129,15 @@ def build_dds_run(config: Any, options: DdsOptions) -> Any:
                                             scenario.needle.radius_m, clock=time.perf_counter,
                                             mapper=_perception_pool().map)
     try:
-        world, world_info = _task_world(dvrk, robot, options, scenario.wound.sutures)
+        world, world_info, workspace = _task_world(dvrk, robot, options, scenario.wound.sutures)
     except UserError:
         cam_link.close()
         dvrk.link.close()
         raise
     run = Controller(robot, camera, perception, world, n_sutures=scenario.wound.sutures,
                      rng=np.random.default_rng(scenario.seed), config=method.controller,
-                     trial={"config": method.name, "seed": scenario.seed, "robot": "dds", **world_info})
+                     trial={"config": method.name, "seed": scenario.seed, "robot": "dds", **world_info},
+                     workspace=workspace, needle_radius_m=scenario.needle.radius_m)
     view = SceneView(run.status, camera, np.eye(4), scenario.camera.distance_m, perception.backend_factory)
 
     def close() -> None:
@@ -150,12 +151,14 @@ def build_dds_run(config: Any, options: DdsOptions) -> Any:
                      T_world_left=np.eye(4), close=close, camera=camera)
 
 
-def _task_world(dvrk: Any, robot: Any, options: DdsOptions, n_sutures: int) -> tuple[Any, dict]:
-    """The run's task world and what the trial records of it: the stand-in's simulator where
-    one answers (``options.task_world``), else the real one (teleoperation only)."""
+def _task_world(dvrk: Any, robot: Any, options: DdsOptions, n_sutures: int) -> tuple[Any, dict, Any]:
+    """The run's task world, what the trial records of it and the arms' reach: the stand-in's
+    simulator where one answers (``options.task_world``; it tells its arms' workspace), else
+    the real one (teleoperation only; reach unknown, so a goal the dVRK refuses is a typed
+    failure of that suture)."""
     teleop = dvrk.teleop(robot)
     if options.task_world == "real":
-        return TeleopWorld(teleop), {"world": "real"}
+        return TeleopWorld(teleop), {"world": "real"}, None
     from console.backends.dds_world import RemoteWorld
 
     remote = RemoteWorld(dvrk.link, teleop, options.namespace, options.world_timeout_s)
@@ -166,8 +169,14 @@ def _task_world(dvrk: Any, robot: Any, options: DdsOptions, n_sutures: int) -> t
             raise UserError(f"--task-world sim: no simulator's task world answered on /stitch_sim/world/request "
                             f"(DDS domain {options.domain_id}) within {wait_s:.0f} s: is `stitch sim-dvrk --dds` "
                             "running there?")
-        return TeleopWorld(teleop), {"world": "real"}
+        return TeleopWorld(teleop), {"world": "real"}, None
     if info.get("n_sutures") != n_sutures:
         raise UserError(f"the stand-in simulates {info.get('n_sutures')} sutures, this console's scenario "
                         f"{n_sutures}: give both the same --scenario")
-    return remote, {"world": "sim-dvrk", "world_seed": info.get("seed")}
+    from console.backends.world_wire import WireError, decode_workspace
+
+    try:
+        workspace = decode_workspace(info.get("workspace"))
+    except WireError as exc:
+        raise UserError(f"the stand-in's hello: {exc}") from None
+    return remote, {"world": "sim-dvrk", "world_seed": info.get("seed")}, workspace

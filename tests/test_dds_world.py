@@ -148,9 +148,55 @@ def test_the_console_picks_the_stand_ins_world_only_where_one_answers():
     domain = _domain()
     with DdsLink(domain) as link:  # a domain where no simulator serves a world (as a real dVRK's)
         dvrk = DdsRobot(link, DdsRobotConfig(domain_id=domain))
-        world, info = _task_world(dvrk, None, DdsOptions(domain_id=domain, world_probe_s=0.3), 6)
-        assert type(world) is TeleopWorld and info == {"world": "real"}
-        world, info = _task_world(dvrk, None, DdsOptions(domain_id=domain, task_world="real"), 6)
-        assert type(world) is TeleopWorld
+        world, info, workspace = _task_world(dvrk, None, DdsOptions(domain_id=domain, world_probe_s=0.3), 6)
+        assert type(world) is TeleopWorld and info == {"world": "real"} and workspace is None
+        world, info, workspace = _task_world(dvrk, None, DdsOptions(domain_id=domain, task_world="real"), 6)
+        assert type(world) is TeleopWorld and workspace is None
         with pytest.raises(UserError, match="no simulator's task world answered on /stitch_sim/world/request"):
             _task_world(dvrk, None, DdsOptions(domain_id=domain, task_world="sim", connect_timeout_s=0.5), 6)
+
+
+def test_the_stand_ins_world_tells_its_arms_reach_and_must_simulate_the_same_sutures():
+    """The controller plans regrasps against the reach the stand-in's arms have; a stand-in
+    simulating another wound is refused before anything moves."""
+    from console.backends import world_wire as wire
+    from console.backends.dds_robot import DdsRobot, DdsRobotConfig
+    from console.dds_run import DdsOptions, _task_world
+    from console.errors import UserError
+    from core.scenario import scenario_from_dict
+    from core.sim.trial import build_sim, trial_workspace
+
+    scenario = scenario_from_dict(None)
+    sim = build_sim(scenario, scenario.seed, corrections=None)
+    domain = _domain()
+    server_link, client_link = DdsLink(domain), DdsLink(domain)
+    server = WorldServer(server_link, sim.world, threading.Lock(), lambda: sim.world.rig.T_left_world,
+                         log=lambda _l: None, info={"n_sutures": 6, "seed": 3,
+                                                    "workspace": wire.encode_workspace(trial_workspace())})
+    server.start()
+    try:
+        dvrk = DdsRobot(client_link, DdsRobotConfig(domain_id=domain))
+        opts = DdsOptions(domain_id=domain, task_world="sim", connect_timeout_s=20.0)
+        world, info, workspace = _task_world(dvrk, None, opts, 6)
+        assert type(world).__name__ == "RemoteWorld" and info == {"world": "sim-dvrk", "world_seed": 3}
+        assert workspace == trial_workspace()
+        with pytest.raises(UserError, match="the stand-in simulates 6 sutures, this console's scenario 4"):
+            _task_world(dvrk, None, opts, 4)
+    finally:
+        server.close()
+        client_link.close()
+        server_link.close()
+
+
+def test_a_workspace_on_the_wire_is_checked():
+    from console.backends import world_wire as wire
+    from core.sim.trial import trial_workspace
+
+    d = wire.encode_workspace(trial_workspace())
+    assert wire.decode_workspace(wire.loads(wire.dumps(d), "hello")) == trial_workspace()
+    with pytest.raises(wire.WireError, match="boxes for g1 and g2"):
+        wire.decode_workspace({"g1": d["g1"]})
+    with pytest.raises(wire.WireError, match="lo must lie below hi"):
+        wire.decode_workspace({**d, "g2": {"lo": d["g2"]["hi"], "hi": d["g2"]["lo"]}})
+    with pytest.raises(wire.WireError, match=r"g1.lo: shape"):
+        wire.decode_workspace({**d, "g1": {"lo": [0, 0], "hi": d["g1"]["hi"]}})

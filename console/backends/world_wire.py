@@ -30,6 +30,7 @@ import numpy as np
 
 from core.control.ports import SubtaskReport
 from core.control.subtasks import Move, Step, SubtaskPlan
+from core.control.workspace import Workspace
 from core.geometry import Array, transform_points
 from core.needle.pose import NeedlePose, Quality
 from core.sim.task_world import WorldView
@@ -140,6 +141,25 @@ def decode_subtask(d: Mapping) -> SubtaskPlan:
 
 
 # -- what the world answers ---------------------------------------------------------------------
+def encode_workspace(ws: Workspace) -> dict:
+    """The arms' reach as the simulator's arms have it (told in ``hello``: the controller's
+    plan check and regrasps then ask the same question as the simulated arms)."""
+    return {arm: {"lo": list(map(float, ws.lo[arm])), "hi": list(map(float, ws.hi[arm]))} for arm in ws.lo}
+
+
+def decode_workspace(d: Any) -> Workspace:
+    if not isinstance(d, dict) or set(d) != {"g1", "g2"}:
+        raise WireError(f"hello.workspace: expected boxes for g1 and g2, got {d!r}")
+    lo, hi = {}, {}
+    for arm, box in d.items():
+        a, b = (_arr(_get(box, k, f"hello.workspace.{arm}"), (3,), f"hello.workspace.{arm}.{k}")
+                for k in ("lo", "hi"))
+        if not np.all(a < b):
+            raise WireError(f"hello.workspace.{arm}: lo must lie below hi")
+        lo[arm], hi[arm] = tuple(map(float, a)), tuple(map(float, b))
+    return Workspace(lo, hi)
+
+
 def encode_report(r: SubtaskReport) -> dict:
     return {"failure": None if r.failure is None else list(r.failure), "measured": dict(r.measured),
             "stitch_closed": r.stitch_closed}

@@ -89,9 +89,10 @@ class StandIn:
                  state_hz: float = 100.0, log=lambda line: print(f"sim-dvrk: {line}", flush=True)) -> None:
         from console.backends import ros_msgs as msg
         from console.backends.dds import EVENT_READER_QOS, DdsLink, ros_topic
+        from console.backends import world_wire as wire
         from console.backends.dds_world import WorldServer
         from console.realtime import RealTimeDriver
-        from core.sim.trial import build_sim
+        from core.sim.trial import build_sim, trial_workspace
 
         self._msg = msg
         self.driver = RealTimeDriver()
@@ -134,7 +135,8 @@ class StandIn:
                              self._obey(g, lambda s, psm=psm: psm.state_command(s.string)), EVENT_READER_QOS)
         self.world_server = WorldServer(self.link, self.world, self._world_lock, lambda: self.world.rig.T_left_world,
                                         namespace, log=log,
-                                        info={"seed": scenario.seed, "n_sutures": scenario.wound.sutures})
+                                        info={"seed": scenario.seed, "n_sutures": scenario.wound.sutures,
+                                              "workspace": wire.encode_workspace(trial_workspace())})
         self._cam: dict[str, object] = {}
         if camera_hz > 0:
             for side in ("left", "right"):
