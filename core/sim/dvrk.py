@@ -36,6 +36,7 @@ task physics only, through :meth:`SimDVRK.true_cp` (not part of the protocol).
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import dataclass, field
 from typing import Callable, ContextManager
 
@@ -112,6 +113,12 @@ def default_T_world_home(name: str) -> Array:
     return make_T(R, [0.03 * side, 0.0, 0.04])
 
 
+def _norm(v: Array) -> float:
+    """``np.linalg.norm`` of a vector by its own formula (sqrt of the dot product), without its
+    overhead: the same bits, on the per-tick path."""
+    return math.sqrt(v.dot(v))
+
+
 def _braking_speed(d: float, a: float, dt: float) -> float:
     """Fastest speed from which steps of ``dt``, slowing by ``a dt`` each, stop within ``d``
     (the discrete-time form of sqrt(2 a d): v^2 / 2a + v dt / 2 = d)."""
@@ -124,17 +131,17 @@ def _track(e: Array, v: Array, v_max: float, a_max: float, dt: float) -> tuple[A
     Returns the new velocity, the step to take and whether this step lands on the goal. A goal that cannot be reached without braking harder than
     ``a_max`` (one that moved behind a moving arm) is overshot and approached again.
     """
-    d = float(np.linalg.norm(e))
+    d = _norm(e)
     v_des = e * (min(v_max, _braking_speed(d, a_max, dt)) / d) if d > 0 else np.zeros(3)
     dv = v_des - v
-    n = float(np.linalg.norm(dv))
+    n = _norm(dv)
     if n > a_max * dt:
         dv = dv * (a_max * dt / n)
     # Snap when stepping exactly onto the goal and stopping there both stay within a_max;
     # the snap step's velocity is kept, so the next tick (stop, or a new goal) is limited
     # relative to it.
     tol = a_max * dt * (1 + 1e-9)
-    if d <= tol * dt and float(np.linalg.norm(e / dt - v)) <= tol:
+    if d <= tol * dt and _norm(e / dt - v) <= tol:
         return e / dt, e, True
     v = v + dv
     return v, v * dt, False
@@ -194,6 +201,13 @@ class _Move:
     T: float
     goal: Array
     handle: _Handle
+    K: Array  # the axis' cross-product matrix and its square: Rodrigues' terms, made once
+    KK: Array
+
+    def R_at(self, u: float) -> Array:
+        """``R0 @ axis_angle_to_R(axis, u * angle)``, with the axis' terms made once."""
+        a = u * self.angle
+        return self.R0 @ (np.eye(3) + np.sin(a) * self.K + (1.0 - np.cos(a)) * self.KK)
 
 
 @dataclass
@@ -379,7 +393,7 @@ class SimDVRK:
                 u = _trapezoid_u(tau, m.a, m.t_acc, m.v_peak, m.T)
                 T = np.eye(4)
                 T[:3, 3] = ke.rcm_position(m.q0 + u * m.dq)
-                T[:3, :3] = m.R0 @ axis_angle_to_R(m.axis, u * m.angle) if m.angle > 0 else m.R0
+                T[:3, :3] = m.R_at(u) if m.angle > 0 else m.R0
                 arm.T_sp = T
             moved = True
         elif isinstance(m, _Servo):
@@ -496,9 +510,11 @@ class SimDVRK:
         v = min(c.v_max / max(s_lin, 1e-12), c.w_max / max(angle, 1e-12))
         a = min(c.a_max / max(s_lin, 1e-12), c.alpha_max / max(angle, 1e-12))
         t_acc, v_peak, T = _trapezoid(v, a)
+        k = normalize(axis)  # as axis_angle_to_R makes its terms
+        K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
         arm.motion = _Move(
             q0, q1 - q0, arm.T_sp[:3, :3].copy(), axis, angle, self._t_s, a, t_acc, v_peak, T,
-            goal, handle,
+            goal, handle, K, K @ K,
         )
         return handle
 

@@ -37,6 +37,7 @@ at the wound); noise sigma 0.1 mm per axis, correlation length 5 mm of path.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,9 @@ def rcm_joints(p: Array) -> Array:
     -cos(pitch) cos(yaw))``.
     """
     p = np.asarray(p, dtype=float)
+    if p.shape == (3,):  # the per-tick case: the same arithmetic on scalars, without stack
+        x, y, z = p
+        return np.array([np.arctan2(x, -z), np.arctan2(-y, np.sqrt(x * x + z * z)), np.sqrt(x * x + y * y + z * z)])
     x, y, z = p[..., 0], p[..., 1], p[..., 2]
     r = np.sqrt(x * x + y * y + z * z)
     yaw = np.arctan2(x, -z)
@@ -62,6 +66,10 @@ def rcm_joints(p: Array) -> Array:
 def rcm_position(q: Array) -> Array:
     """Inverse of :func:`rcm_joints`."""
     q = np.asarray(q, dtype=float)
+    if q.shape == (3,):  # the per-tick case (see rcm_joints)
+        yaw, pitch, r = q
+        cp = np.cos(pitch)
+        return np.array([r * cp * np.sin(yaw), -r * np.sin(pitch), -r * cp * np.cos(yaw)])
     yaw, pitch, r = q[..., 0], q[..., 1], q[..., 2]
     cp = np.cos(pitch)
     return np.stack([r * cp * np.sin(yaw), -r * np.sin(pitch), -r * cp * np.cos(yaw)], axis=-1)
@@ -141,11 +149,12 @@ def update(
 ) -> KinematicErrorState:
     """Advance the state to the commanded position ``p_cmd`` (call once per tick it moved)."""
     p_cmd = np.asarray(p_cmd, float)
-    ds = float(np.linalg.norm(p_cmd - state.p_last_m))
+    d = p_cmd - state.p_last_m
+    ds = math.sqrt(d.dot(d))  # np.linalg.norm's formula for a vector, without its overhead
     if ds == 0.0:
         return state
     q = rcm_joints(p_cmd)
-    play = np.clip(state.play, q - params.play_width, q + params.play_width)
+    play = np.minimum(np.maximum(state.play, q - params.play_width), q + params.play_width)  # np.clip
     decay = np.exp(-ds / params.noise_length_m)
     noise = decay * state.noise_m + params.noise_sigma_m * np.sqrt(1 - decay * decay) * rng.normal(
         size=3
