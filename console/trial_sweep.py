@@ -40,21 +40,26 @@ class Job:
 
 @dataclass(frozen=True)
 class JobResult:
-    """A finished job: each configuration's events (dicts), wall and simulated seconds."""
+    """A finished job: each configuration's events (dicts), and its cost: wall and CPU seconds
+    of the process that ran it (CPU time is what a shared machine does not inflate) against
+    the simulated seconds (the family's longest trial)."""
 
     key: str
     seed: int
     events: dict[str, list[dict]]
     wall_s: float
     sim_s: float
+    cpu_s: float | None = None  # None: a partial file written before CPU time was kept
 
     def to_line(self) -> str:
         return json.dumps({"key": self.key, "seed": self.seed, "events": self.events,
-                           "wall_s": self.wall_s, "sim_s": self.sim_s}) + "\n"
+                           "wall_s": self.wall_s, "sim_s": self.sim_s, "cpu_s": self.cpu_s}) + "\n"
 
     @staticmethod
     def from_line(d: dict) -> "JobResult":
-        return JobResult(str(d["key"]), int(d["seed"]), d["events"], float(d["wall_s"]), float(d["sim_s"]))
+        cpu = d.get("cpu_s")
+        return JobResult(str(d["key"]), int(d["seed"]), d["events"], float(d["wall_s"]), float(d["sim_s"]),
+                         None if cpu is None else float(cpu))
 
 
 # --- the worker side (a pool process or a Ray worker: perception loaded once) -----------------
@@ -63,11 +68,15 @@ _WORKER: dict = {}
 
 
 def init_worker(weights: str | None) -> None:
-    """Load the segmenter and the arms' calibration once per process, one thread each."""
+    """Load the segmenter and the arms' calibration once per process, one thread each, and
+    import what a trial runs (perception pulls in scipy and filterpy: seconds), so a job's
+    time is the trial's own, not the process's start-up."""
     if _WORKER.get("weights", object()) == weights:
         return
     import cv2
 
+    import core.perception  # noqa: F401
+    import core.sim.trial  # noqa: F401
     from console.weights import load_needle_segmenter, shipped_corrections
 
     cv2.setNumThreads(1)
@@ -89,7 +98,7 @@ def run_job(job: Job) -> JobResult:
     from core.sim.bench import run_family, trial_config
     from core.sim.trial import SimTrial
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     scenario = scenario_from_dict(job.scenario)
     seg = _WORKER["segmenter"]
 
@@ -103,7 +112,7 @@ def run_job(job: Job) -> JobResult:
     # Simulated seconds: the family's longest trial (forks share the part before their fork).
     sim_s = max((evs[-1].t_s - evs[0].t_s for evs in fam.values() if evs), default=0.0)
     return JobResult(job.key, job.seed, {n: [e.to_dict() for e in evs] for n, evs in fam.items()},
-                     time.perf_counter() - t0, sim_s)
+                     time.perf_counter() - t0, sim_s, time.process_time() - c0)
 
 
 def _pool_job(args: tuple[Job, str | None]) -> JobResult:

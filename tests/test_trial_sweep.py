@@ -88,3 +88,26 @@ def test_a_killed_sweep_resumed_gives_the_uninterrupted_json(tmp_path):
     other = subprocess.run(_bench(cut, "--scenario", str(scen), "--resume", "--seed", "701"), cwd=ROOT,
                            capture_output=True, text=True)
     assert other.returncode == 2 and "another sweep" in other.stderr
+
+
+def test_a_run_reports_its_wall_and_cpu_time_per_simulated_second():
+    from console.commands.bench_trials import format_timing, run_timing
+    from console.trial_sweep import init_worker, run_job
+
+    job = _jobs(1)[0]
+    init_worker(None)
+    r = run_job(job)
+    assert r.wall_s > 0 and r.cpu_s is not None and r.cpu_s > 0 and r.sim_s > 0
+    old = JobResult.from_line({k: v for k, v in json.loads(r.to_line()).items() if k != "cpu_s"})
+    assert old.cpu_s is None  # a partial file from before CPU time was kept still reads
+    events = {("stitch2", r.seed): r.events["stitch2"]}
+    t = run_timing([r], events)
+    (row,) = t["per_run"]
+    assert row["wall_per_simulated_s"] == pytest.approx(r.wall_s / r.sim_s)
+    assert row["cpu_per_simulated_s"] == pytest.approx(r.cpu_s / r.sim_s) == t["cpu_per_simulated_s"]
+    assert row["sutures"] == {"stitch2": sum(e["kind"] == "suture_done" for e in r.events["stitch2"])}
+    text = format_timing(t)
+    assert "per simulated second" in text and r.key in text
+    t_old = run_timing([old], events)
+    assert t_old["cpu_s_total"] is None and t_old["cpu_per_simulated_s"] is None
+    assert "-" in format_timing(t_old).splitlines()[-1]

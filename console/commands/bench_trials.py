@@ -165,6 +165,47 @@ def by_range(trials: list, values: list[dict], ranges, corrections: int | None) 
     return out
 
 
+def run_timing(results, events: dict[tuple[str, int], list[dict]]) -> dict:
+    """What the runs cost: per run (one seed's family) wall and CPU seconds, simulated seconds,
+    their ratios and the sutures done; the medians and totals over runs."""
+    def ratio(a, b):
+        return None if a is None or not b else a / b
+
+    def median(xs):
+        xs = sorted(x for x in xs if x is not None)
+        return xs[len(xs) // 2] if xs else None
+
+    runs = []
+    for r in sorted(results, key=lambda r: (r.seed, r.key)):
+        names = list(r.events)
+        runs.append({"run": r.key, "seed": r.seed, "wall_s": r.wall_s, "cpu_s": r.cpu_s, "simulated_s": r.sim_s,
+                     "wall_per_simulated_s": ratio(r.wall_s, r.sim_s), "cpu_per_simulated_s": ratio(r.cpu_s, r.sim_s),
+                     "sutures": {n: sum(e["kind"] == "suture_done" for e in events[(n, r.seed)]) for n in names}})
+    wall, sim = sum(x["wall_s"] for x in runs), sum(x["simulated_s"] for x in runs)
+    cpus = [x["cpu_s"] for x in runs]
+    cpu = None if None in cpus else sum(cpus)
+    return {"wall_s_median": median(x["wall_s"] for x in runs), "wall_s_max": max(x["wall_s"] for x in runs),
+            "cpu_s_median": median(cpus), "wall_s_total": wall, "cpu_s_total": cpu, "simulated_s_total": sim,
+            "wall_per_simulated_s": ratio(wall, sim), "cpu_per_simulated_s": ratio(cpu, sim), "per_run": runs}
+
+
+def format_timing(t: dict, max_rows: int = 20) -> str:
+    """The timing summary line, and a row per run when there are few."""
+    def f(v, spec):
+        return "-" if v is None else format(v, spec)
+
+    lines = [f"wall time per run: median {f(t['wall_s_median'], '.1f')} s, max {f(t['wall_s_max'], '.1f')} s "
+             f"(CPU median {f(t['cpu_s_median'], '.1f')} s); {f(t['wall_per_simulated_s'], '.3f')} s of wall time "
+             f"({f(t['cpu_per_simulated_s'], '.3f')} s CPU) per simulated second"]
+    if len(t["per_run"]) <= max_rows:
+        lines.append(f"{'run':<28} {'wall s':>7} {'CPU s':>7} {'sim s':>7} {'wall/sim':>9} {'CPU/sim':>8}  sutures")
+        for x in t["per_run"]:
+            lines.append(f"{x['run']:<28} {x['wall_s']:>7.1f} {f(x['cpu_s'], '.1f'):>7} {x['simulated_s']:>7.1f} "
+                         f"{f(x['wall_per_simulated_s'], '.3f'):>9} {f(x['cpu_per_simulated_s'], '.3f'):>8}  "
+                         + ", ".join(f"{n} {k}" for n, k in x["sutures"].items()))
+    return "\n".join(lines)
+
+
 # --- the command --------------------------------------------------------------------------------
 
 
@@ -222,14 +263,11 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(rows, PAPER_TABLE))
     print()
     print(format_intervals(rows, intervals))
-    walls = sorted(r.wall_s for r in results.values())
-    wall, sim = sum(walls), sum(r.sim_s for r in results.values())
-    per_sim = wall / sim if sim > 0 else None
+    timing = run_timing(results.values(), events)
     print(f"\n{len(configs) * args.trials} trials of stream {st.name!r} (seeds {seeds[0]}..{seeds[-1]}) in "
-          f"{len(jobs)} runs (a method's correction variants fork from one run); wall time per run: median "
-          f"{walls[len(walls) // 2]:.1f} s, max {walls[-1]:.1f} s; {per_sim or float('nan'):.3f} s of wall time "
-          f"per simulated second ({args.workers} worker{'s' if args.workers > 1 else ''}"
-          f"{', Ray' if args.ray is not None else ''}); partial results: {partial}")
+          f"{len(jobs)} runs (a method's correction variants fork from one run; {args.workers} "
+          f"worker{'s' if args.workers > 1 else ''}{', Ray' if args.ray is not None else ''}); partial results: {partial}")
+    print(format_timing(timing))
     n_max = max(sc.wound.sutures for sc in scenarios.values())
     png = args.png or (args.json.with_suffix(".png") if args.json else Path("trials_histogram.png"))
     png.parent.mkdir(parents=True, exist_ok=True)
@@ -255,9 +293,7 @@ def run(args: argparse.Namespace) -> int:
             "sutures_histogram": {c: rows[c]["sutures_histogram"] for c in configs},
             "bootstrap": {"resamples": 2000, "seed": BOOTSTRAP_SEED, "level": 0.95},
             # differs from run to run (and between a resumed sweep and an uninterrupted one)
-            "timing": {"wall_s_median": walls[len(walls) // 2], "wall_s_max": walls[-1],
-                       "wall_s_total": wall, "simulated_s_total": sim, "wall_per_simulated_s": per_sim,
-                       "workers": args.workers, "ray": args.ray is not None},
+            "timing": {**timing, "workers": args.workers, "ray": args.ray is not None},
         }
         write_json(args.json, out)
         print(f"json: {args.json}")

@@ -22,6 +22,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -51,6 +52,7 @@ __all__ = [
     "WoundTruth",
     "PlanTruth",
     "render_clean",
+    "render_inputs",
     "add_sensor_noise",
     "render_stereo",
 ]
@@ -716,6 +718,24 @@ def _render_views(rig: StereoRig, scene: Scene, n_sutures: int) -> tuple[_View, 
         plan=ground_truth_plan(scene.wound, n_sutures, T_lw),
     )
     return left, right, truth
+
+
+def _fingerprint(v: object) -> object:
+    """A comparable value that is equal exactly when ``v``'s data is (arrays by their bytes,
+    dataclasses field by field, so a new field is covered without being named here)."""
+    if isinstance(v, np.ndarray):
+        return ("array", v.dtype.str, v.shape, v.tobytes())
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return (type(v).__qualname__,) + tuple(_fingerprint(getattr(v, f.name)) for f in dataclasses.fields(v))
+    if isinstance(v, (tuple, list)):
+        return (type(v).__name__,) + tuple(_fingerprint(x) for x in v)
+    return v
+
+
+def render_inputs(rig: StereoRig, scene: Scene, n_sutures: int = 6) -> object:
+    """Everything :func:`render_clean`'s output is a function of, as one comparable value:
+    equal values give identical renders (a camera that sees nothing move can reuse one)."""
+    return _fingerprint((rig, scene, int(n_sutures)))
 
 
 def render_clean(rig: StereoRig, scene: Scene, n_sutures: int = 6) -> CleanPair:

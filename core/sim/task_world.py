@@ -5,7 +5,7 @@ dVRK and answers the controller's :class:`~core.control.ports.TaskWorld` calls w
 physics (``core.sim.physics``), always from TRUE poses (the arms' kinematic error included),
 never from estimates. :class:`SimCamera` renders that world at the arms' true poses: each
 ``grab`` renders it once (the scene is static while the arms hold) and hands out fresh sensor
-noise per pair.
+noise per pair; a grab that finds nothing moved since the last one reuses its render.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from core.needle.pose import NeedleResult
 from core.sim import physics as ph
 from core.sim.dvrk import SimDVRK
 from core.sim.errors import ErrorDraw, shift_image, tissue_shift
-from core.sim.render import add_sensor_noise, render_clean
+from core.sim.render import CleanPair, add_sensor_noise, render_clean, render_inputs
 from core.sim.supervisor import continue_trial, correct
 from core.sim.truth import needle_truth
 from core.sim.world import JAW_TIP_M
@@ -263,20 +263,41 @@ class SimCamera:
     """The simulated stereo camera (implements ``core.control.ports.FrameSource``).
 
     ``grab`` may be called from several threads (the controller's worker, the console's live
-    view): a lock keeps the noise generator, the sequence numbers and ``latest`` consistent."""
+    view): a lock keeps the noise generator, the sequence numbers and ``latest`` consistent.
+    The last clean render is kept with what it was made from (``render_inputs``): the
+    renderer is deterministic, so reusing it gives the same images as rendering again."""
 
     def __init__(self, world: SimWorld, rng: np.random.Generator) -> None:
         self._world, self._rng = world, rng
         self._latest: StereoFrame | None = None
         self._seq = 0
         self._lock = threading.Lock()
+        self._last_render: tuple[object, CleanPair] | None = None
 
-    def __getstate__(self) -> dict:  # a forked trial (deepcopy) gets a lock of its own
-        return {k: v for k, v in self.__dict__.items() if k != "_lock"}
+    def __getstate__(self) -> dict:
+        # A forked trial (deepcopy) gets a lock of its own, and renders afresh rather than
+        # copying two clean images it may never use.
+        return {k: (None if k == "_last_render" else v) for k, v in self.__dict__.items() if k != "_lock"}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._lock = threading.Lock()
+
+    def _clean(self) -> CleanPair:
+        """The noise-free pair of the world as it is now, rendered only if it changed."""
+        w = self._world
+        world = ph.with_rendered_thread(w.synced())
+        shift = tuple(w.errors.right_shift_px) if w.errors is not None else (0.0, 0.0)
+        key = (render_inputs(w.rig, world.scene, w.state.n_sutures), shift)
+        if self._last_render is not None and self._last_render[0] == key:
+            return self._last_render[1]
+        clean = render_clean(w.rig, world.scene, w.state.n_sutures)
+        if any(shift):  # a rig slightly off from the rectified one perception assumes
+            clean = dataclasses.replace(clean, right=shift_image(clean.right, *shift))
+        for img in (clean.left, clean.right):
+            img.flags.writeable = False
+        self._last_render = (key, clean)
+        return clean
 
     @property
     def rig(self) -> StereoRig:
@@ -284,13 +305,8 @@ class SimCamera:
 
     def grab(self, k: int) -> list[StereoFrame]:
         with self._lock:
-            w = self._world
-            world = ph.with_rendered_thread(w.synced())
-            clean = render_clean(w.rig, world.scene, w.state.n_sutures)
-            if w.errors is not None and any(w.errors.right_shift_px):
-                # a rig slightly off from the rectified one perception assumes
-                clean = dataclasses.replace(clean, right=shift_image(clean.right, *w.errors.right_shift_px))
-            t = w.sim.time_s
+            clean = self._clean()
+            t = self._world.sim.time_s
             out = []
             for _ in range(k):
                 pair = add_sensor_noise(clean, clean.sensor_sigma, self._rng)
