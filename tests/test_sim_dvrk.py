@@ -326,6 +326,30 @@ def test_rcm_joints_round_trip(x, y, z):
     np.testing.assert_allclose(ke.rcm_position(ke.rcm_joints(p)), p, atol=1e-12)
 
 
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-0.08, 0.08), st.floats(-0.08, 0.08), st.floats(-0.24, -0.06))
+def test_rcm_maps_of_one_point_are_those_of_a_batch_bit_for_bit(x, y, z):
+    p = np.array([x, y, z])
+    batch = np.array([p, -p])
+    assert np.array_equal(ke.rcm_joints(p), ke.rcm_joints(batch)[0])  # the per-tick scalar path
+    q = ke.rcm_joints(batch)
+    assert np.array_equal(ke.rcm_position(q[0]), ke.rcm_position(q)[0])
+
+
+def test_a_move_with_a_rotation_below_resolution_is_a_translation():
+    sim = ready_sim()
+    arm = sim.psms["g1"]
+    start = arm.measured_cp().T.copy()
+    start[:3, :3] = np.diag([1.0, -1.0, -1.0])  # exact entries: the products below are exact
+    assert arm.move_cp(start).wait()
+    goal = offset(start, [0.01, 0.0, 0.0])
+    # rounding noise with no skew part: an angle of ~3e-8 rad (under _MIN_ANGLE) about no axis
+    goal[:3, :3] = goal[:3, :3] @ np.diag([1.0, 1.0, 1.0 - 1e-15])
+    assert 1e-9 < R_to_axis_angle(arm.measured_cp().T[:3, :3].T @ goal[:3, :3])[1] < 1e-7
+    assert arm.move_cp(goal).wait()
+    np.testing.assert_allclose(arm.measured_cp().T, goal, atol=1e-12)
+
+
 def test_sleep_advances_whole_ticks():
     sim = ready_sim()
     t0 = sim.time_s

@@ -510,8 +510,10 @@ class SimDVRK:
         v = min(c.v_max / max(s_lin, 1e-12), c.w_max / max(angle, 1e-12))
         a = min(c.a_max / max(s_lin, 1e-12), c.alpha_max / max(angle, 1e-12))
         t_acc, v_peak, T = _trapezoid(v, a)
-        k = normalize(axis)  # as axis_angle_to_R makes its terms
-        K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        K = np.zeros((3, 3))
+        if angle > 0:  # as axis_angle_to_R makes its terms (no axis to a rotation of none)
+            k = normalize(axis)
+            K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
         arm.motion = _Move(
             q0, q1 - q0, arm.T_sp[:3, :3].copy(), axis, angle, self._t_s, a, t_acc, v_peak, T,
             goal, handle, K, K @ K,
