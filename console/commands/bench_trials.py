@@ -198,9 +198,10 @@ def format_timing(t: dict, max_rows: int = 20) -> str:
              f"(CPU median {f(t['cpu_s_median'], '.1f')} s); {f(t['wall_per_simulated_s'], '.3f')} s of wall time "
              f"({f(t['cpu_per_simulated_s'], '.3f')} s CPU) per simulated second"]
     if len(t["per_run"]) <= max_rows:
-        lines.append(f"{'run':<28} {'wall s':>7} {'CPU s':>7} {'sim s':>7} {'wall/sim':>9} {'CPU/sim':>8}  sutures")
+        w = max(len(x["run"]) for x in t["per_run"])
+        lines.append(f"{'run':<{w}} {'wall s':>7} {'CPU s':>7} {'sim s':>7} {'wall/sim':>9} {'CPU/sim':>8}  sutures")
         for x in t["per_run"]:
-            lines.append(f"{x['run']:<28} {x['wall_s']:>7.1f} {f(x['cpu_s'], '.1f'):>7} {x['simulated_s']:>7.1f} "
+            lines.append(f"{x['run']:<{w}} {x['wall_s']:>7.1f} {f(x['cpu_s'], '.1f'):>7} {x['simulated_s']:>7.1f} "
                          f"{f(x['wall_per_simulated_s'], '.3f'):>9} {f(x['cpu_per_simulated_s'], '.3f'):>8}  "
                          + ", ".join(f"{n} {k}" for n, k in x["sutures"].items()))
     return "\n".join(lines)
