@@ -28,7 +28,7 @@ from core.sim import thread_draw as td
 from core.sim.dvrk import SimDVRK
 from core.sim.errors import ErrorDraw, shift_image, tissue_shift
 from core.sim.scene import Scene
-from core.sim.render import add_sensor_noise, render_clean
+from core.sim.render import CleanPair, add_sensor_noise, render_clean, render_inputs
 from core.sim.supervisor import continue_trial, correct
 from core.sim.truth import needle_truth
 from core.sim.world import JAW_TIP_M
@@ -298,16 +298,21 @@ class SimCamera:
     ``grab`` may be called from several threads (the controller's worker, the console's live
     view): a lock keeps the noise generator, the sequence numbers and ``latest`` consistent.
     ``grab`` is :meth:`expose` then :meth:`develop`; a process that guards the world with a
-    lock of its own (the DDS stand-in) exposes under it and develops outside."""
+    lock of its own (the DDS stand-in) exposes under it and develops outside. The last clean
+    render is kept with what it was made from (``render_inputs``): the renderer is
+    deterministic, so reusing it gives the same images as rendering again."""
 
     def __init__(self, world: SimWorld, rng: np.random.Generator) -> None:
         self._world, self._rng = world, rng
         self._latest: StereoFrame | None = None
         self._seq = 0
         self._lock = threading.Lock()
+        self._last_render: tuple[object, CleanPair] | None = None
 
-    def __getstate__(self) -> dict:  # a forked trial (deepcopy) gets a lock of its own
-        return {k: v for k, v in self.__dict__.items() if k != "_lock"}
+    def __getstate__(self) -> dict:
+        # A forked trial (deepcopy) gets a lock of its own, and renders afresh rather than
+        # copying two clean images it may never use.
+        return {k: (None if k == "_last_render" else v) for k, v in self.__dict__.items() if k != "_lock"}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
@@ -328,11 +333,23 @@ class SimCamera:
         shift = w.errors.right_shift_px if w.errors is not None else (0.0, 0.0)
         return Exposure(w.rig, world.scene, w.state.n_sutures, (float(shift[0]), float(shift[1])), w.sim.time_s)
 
-    def develop(self, shot: Exposure, k: int) -> list[StereoFrame]:
-        """``k`` noisy pairs of ``shot`` (rendered once; fresh sensor noise per pair)."""
+    def _clean(self, shot: Exposure) -> CleanPair:
+        """The noise-free pair of ``shot``, rendered only if it differs from the last one."""
+        key = (render_inputs(shot.rig, shot.scene, shot.n_sutures), shot.right_shift_px)
+        last = self._last_render
+        if last is not None and last[0] == key:
+            return last[1]
         clean = render_clean(shot.rig, shot.scene, shot.n_sutures)
         if any(shot.right_shift_px):  # a rig slightly off from the rectified one perception assumes
             clean = dataclasses.replace(clean, right=shift_image(clean.right, *shot.right_shift_px))
+        for img in (clean.left, clean.right):
+            img.flags.writeable = False
+        self._last_render = (key, clean)
+        return clean
+
+    def develop(self, shot: Exposure, k: int) -> list[StereoFrame]:
+        """``k`` noisy pairs of ``shot`` (rendered once; fresh sensor noise per pair)."""
+        clean = self._clean(shot)
         with self._lock:
             out = []
             for _ in range(k):
