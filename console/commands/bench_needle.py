@@ -1,11 +1,20 @@
 """`stitch bench needle`: the paper's needle-estimate ablation on rendered suturing scenes.
 
-Each scene draws a scenario (or uses ``--scenario FILE``'s values) and a suturing needle
-pose (held and partly hidden by a jaw, hovering at handover, facing the camera, turned
-away), renders it once and draws 10 noisy stereo pairs of the stationary needle. A pose whose
-needle is more than half hidden by an instrument in either image is drawn again. Every
-configuration estimates the needle from those pairs with the shipped U-Net. Success is
-defined in 3D: both endpoints within 2 mm and the normal within 5 degrees of the truth.
+Each scene draws a scenario (or uses ``--scenario FILE``'s values) and a needle pose of one
+kind, the kinds taken in turn (``--poses``; default all): four drawn by hand (held and partly
+hidden by a jaw, hovering at handover, facing the camera, turned away) and three a trial makes
+(``core.sim.trial_poses``: the world at a trial's pre-insertion, extraction and handover
+estimates, from the trial's own controller and kinematics). It renders the scene once and
+draws 10 noisy stereo pairs of the stationary needle; every configuration estimates the needle
+from those pairs with the shipped U-Net. Success is defined in 3D: both endpoints within
+2 mm and the normal within 5 degrees of the truth.
+
+Redraws: a pose whose needle an instrument hides over half its arc in either image is drawn
+again (a person would move the camera or the arm first). That choice reads the renderer's
+ground-truth labels, so it selects the easier scenes; the bench therefore scores the first
+draw of every scene as well, and reports both: ``no_redraw`` (every first draw counts, hidden
+or not: the pose distribution as drawn) beside the figures with redraws (a hidden first draw
+replaced by the redraw that was visible).
 
 Timing: ``estimate_s`` is the whole estimate with every pair at hand (10 measurements, EKF,
 tip refinement); ``latency_after_last_frame_s`` feeds the same pairs at ``--camera-fps``,
@@ -27,7 +36,7 @@ from console.errors import UserError
 SUCCESS_ENDPOINT_MM = 2.0
 SUCCESS_NORMAL_DEG = 5.0
 # A pose whose needle an instrument hides over half its arc in either image is drawn again
-# (a person would move the camera or the arm first); each scene's share is in the JSON.
+# (see the module docstring); each scene's share is in the JSON.
 MIN_VISIBLE_SHARE = 0.5
 _MAX_REDRAWS = 10
 _BINS = {  # scenario value -> bin edges, for the "same accuracy across ranges" table
@@ -49,6 +58,10 @@ def register(add) -> None:
                    help="seed stream (core.sim.streams): dev to tune on (default), report for the README")
     p.add_argument("--configs", default="stitch1,no-ekf,stitch2",
                    help="comma-separated configurations (default: all three)")
+    p.add_argument("--poses", default="all",
+                   help="comma-separated needle pose kinds, taken in turn (default all: "
+                        "held, handover, facing, turned_away, trial_pre_insertion, trial_extraction, "
+                        "trial_handover)")
     p.add_argument("--weights", type=Path, default=None, help="U-Net weights (default: shipped)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: on a shared 2-core machine two threads "
@@ -77,25 +90,20 @@ def _bin_of(value: float, edges: tuple[float, ...]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from console.files import load_scenario, write_json
-    from core.geometry import angle_between
     from concurrent.futures import ThreadPoolExecutor
 
-    from core.needle.pipeline import CONFIGS, NeedleEstimator, estimate_needle, pipeline_config
+    from core.needle.pipeline import CONFIGS, pipeline_config
     from core.scenario import Scenario
-    from core.sim.needle_poses import (
-        POSE_KINDS,
-        SceneRanges,
-        random_scenario,
-        sample_needle_scene,
-        visible_share,
-    )
+    from core.sim.needle_poses import SceneRanges, random_scenario, visible_share
+    from core.sim.trial_poses import ALL_POSE_KINDS, posed_scene
     from core.sim.render import add_sensor_noise, render_clean
-    from core.sim.world import make_scene, rig_from_camera
+    from core.sim.world import rig_from_camera
 
     names = [c.strip() for c in args.configs.split(",") if c.strip()]
     unknown = [c for c in names if c not in CONFIGS]
     if unknown or not names:
         raise UserError(f"--configs: unknown {', '.join(unknown) or '(none)'}; known: {', '.join(CONFIGS)}")
+    kinds = _pose_kinds(args.poses, ALL_POSE_KINDS)
     if args.scenarios < 1:
         raise UserError("--scenarios must be at least 1")
     if args.workers < 1:
@@ -118,55 +126,40 @@ def run(args: argparse.Namespace) -> int:
     for i in tqdm(range(args.scenarios), desc="needle scenes", file=sys.stderr):
         sc = fixed if fixed is not None else random_scenario(Scenario(), SceneRanges(), rng)
         rig = rig_from_camera(sc.camera)
-        kind = POSE_KINDS[i % len(POSE_KINDS)]
-        base = make_scene(sc, rng)
+        kind = kinds[i % len(kinds)]
+        draws = []
         for _ in range(_MAX_REDRAWS):
-            scene = sample_needle_scene(base, rig, kind, rng)
-            clean = render_clean(rig, scene)
-            share = visible_share(rig, scene, clean.truth.labels_left, clean.truth.labels_right)
+            posed = posed_scene(sc, rig, kind, rng)
+            clean = render_clean(rig, posed.scene)
+            share = visible_share(rig, posed.scene, clean.truth.labels_left, clean.truth.labels_right)
+            draws.append((posed, clean, share))
             if share >= MIN_VISIBLE_SHARE:
                 break
             redrawn += 1
-        frames = [(p.left, p.right) for p in
-                  (add_sensor_noise(clean, clean.sensor_sigma, rng) for _ in range(n_frames))]
-        truth = clean.truth.needle
-        values = {"visible_share": round(share, 3), "radius_mm": sc.needle.radius_mm, "distance_mm": sc.camera.distance_mm,
-                  "baseline_mm": sc.camera.baseline_mm, "lighting": sc.lighting.intensity,
-                  "specularity": sc.needle.specularity}
-        for name in names:
-            cfg = pipeline_config(name, radius_m=sc.needle.radius_m)
-            t0, c0 = time.perf_counter(), time.process_time()
-            est = estimate_needle(frames, rig, segmenter, cfg, np.random.default_rng(base_seed + i),
-                                  clock=time.perf_counter, mapper=mapper)
-            estimate_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
-            latency_s = np.nan
-            if args.camera_fps > 0:
-                paced = NeedleEstimator(rig, segmenter, cfg, np.random.default_rng(base_seed + i),
-                                        mapper=mapper)
-                latency_s = _camera_paced_latency(paced, frames, args.camera_fps)
-            row = {"kind": kind, "estimate_s": estimate_s, "estimate_cpu_s": cpu_s, "latency_s": latency_s,
-                   **values,
-                   "measurements_ms": [sum(m.timings_ms.values()) for m in est.measurements],
-                   "stages_ms": [m.timings_ms for m in est.measurements], "timings_ms": est.timings_ms}
-            pose = est.result
-            if pose.found:
-                e_tip = 1000 * float(np.linalg.norm(pose.tip - truth.tip))
-                e_swage = 1000 * float(np.linalg.norm(pose.swage - truth.swage))
-                e_n = float(np.degrees(angle_between(pose.normal, truth.normal)))
-                row.update(found=True, tip=e_tip, swage=e_swage, normal=e_n,
-                           center=1000 * float(np.linalg.norm(pose.center - truth.center)),
-                           quality=pose.quality.value,
-                           success=bool(max(e_tip, e_swage) <= SUCCESS_ENDPOINT_MM and e_n <= SUCCESS_NORMAL_DEG))
-            else:
-                row.update(found=False, tip=np.nan, swage=np.nan, normal=np.nan, center=np.nan,
-                           quality="not_found", success=False, reason=pose.reason)
-            rows[name].append(row)
+        # the first draw always; the kept draw too where a hidden first draw was replaced
+        scored = [(0, *draws[0])] + ([(len(draws) - 1, *draws[-1])] if len(draws) > 1 else [])
+        for draw, posed, clean, share in scored:
+            frames = [(p.left, p.right) for p in
+                      (add_sensor_noise(clean, clean.sensor_sigma, rng) for _ in range(n_frames))]
+            truth = clean.truth.needle
+            values = {"scene": i, "draw": draw, "first_draw": draw == 0, "kept": draw == len(draws) - 1,
+                      "suture": posed.suture, "visible_share": round(share, 3),
+                      "radius_mm": sc.needle.radius_mm, "distance_mm": sc.camera.distance_mm,
+                      "baseline_mm": sc.camera.baseline_mm, "lighting": sc.lighting.intensity,
+                      "specularity": sc.needle.specularity}
+            for name in names:
+                rows[name].append(_estimate_row(name, kind, values, frames, rig, segmenter, truth, sc,
+                                                base_seed + i, args.camera_fps, mapper))
     report = {"scenes": args.scenarios, "stream": args.stream, "seed": args.seed, "base_seed": base_seed,
               "scenario": str(args.scenario) if args.scenario else "random per scene",
               "success_definition": f"both endpoints within {SUCCESS_ENDPOINT_MM} mm and the normal "
                                     f"within {SUCCESS_NORMAL_DEG} degrees of the truth",
               "min_visible_share": MIN_VISIBLE_SHARE,
+              "poses": list(kinds),
               "poses_redrawn_as_hidden": redrawn,
+              "redraw_rule": "a pose drawn again while an instrument hides over "
+                             f"{100 * (1 - MIN_VISIBLE_SHARE):.0f} % of the needle in an image (read "
+                             "from the renderer's labels); no_redraw: every first draw scored",
               "configs": {name: _summary(r) for name, r in rows.items()}}
     if pool is not None:
         pool.shutdown()
@@ -175,6 +168,49 @@ def run(args: argparse.Namespace) -> int:
         write_json(args.json, report)
         print(f"wrote {args.json}")
     return 0
+
+
+def _pose_kinds(arg: str, known: tuple[str, ...]) -> tuple[str, ...]:
+    if arg.strip() == "all":
+        return known
+    kinds = tuple(k.strip() for k in arg.split(",") if k.strip())
+    unknown = [k for k in kinds if k not in known]
+    if unknown or not kinds:
+        raise UserError(f"--poses: unknown {', '.join(unknown) or '(none)'}; known: all, {', '.join(known)}")
+    return kinds
+
+
+def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, camera_fps, mapper) -> dict:
+    """One configuration's estimate of one scored scene, with its errors against the truth."""
+    from core.geometry import angle_between
+    from core.needle.pipeline import NeedleEstimator, estimate_needle, pipeline_config
+
+    cfg = pipeline_config(name, radius_m=sc.needle.radius_m)
+    t0, c0 = time.perf_counter(), time.process_time()
+    est = estimate_needle(frames, rig, segmenter, cfg, np.random.default_rng(seed),
+                          clock=time.perf_counter, mapper=mapper)
+    estimate_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    latency_s = np.nan
+    if camera_fps > 0:
+        paced = NeedleEstimator(rig, segmenter, cfg, np.random.default_rng(seed), mapper=mapper)
+        latency_s = _camera_paced_latency(paced, frames, camera_fps)
+    row = {"kind": kind, "estimate_s": estimate_s, "estimate_cpu_s": cpu_s, "latency_s": latency_s,
+           **values,
+           "measurements_ms": [sum(m.timings_ms.values()) for m in est.measurements],
+           "stages_ms": [m.timings_ms for m in est.measurements], "timings_ms": est.timings_ms}
+    pose = est.result
+    if pose.found:
+        e_tip = 1000 * float(np.linalg.norm(pose.tip - truth.tip))
+        e_swage = 1000 * float(np.linalg.norm(pose.swage - truth.swage))
+        e_n = float(np.degrees(angle_between(pose.normal, truth.normal)))
+        row.update(found=True, tip=e_tip, swage=e_swage, normal=e_n,
+                   center=1000 * float(np.linalg.norm(pose.center - truth.center)),
+                   quality=pose.quality.value,
+                   success=bool(max(e_tip, e_swage) <= SUCCESS_ENDPOINT_MM and e_n <= SUCCESS_NORMAL_DEG))
+    else:
+        row.update(found=False, tip=np.nan, swage=np.nan, normal=np.nan, center=np.nan,
+                   quality="not_found", success=False, reason=pose.reason)
+    return row
 
 
 def _camera_paced_latency(estimator, frames: list, fps: float) -> float:
@@ -201,7 +237,26 @@ def _load_segmenter(path: Path | None, threads: int):
     return load_needle_segmenter(path)
 
 
-def _summary(rows: list[dict]) -> dict:
+def _rate(rows: list[dict]) -> float | None:
+    return round(float(np.mean([r["success"] for r in rows])), 4) if rows else None
+
+
+def _pose_figures(rows: list[dict]) -> dict:
+    """Success and tip error of one pose kind (or all), with redraws and without."""
+    kept = [r for r in rows if r["kept"]]
+    first = [r for r in rows if r["first_draw"]]
+    return {"n": len(kept), "success_rate": _rate(kept), "tip_error_mm": _stats([r["tip"] for r in kept]),
+            "tip_error_mm_median": _stats([r["tip"] for r in kept])["median"],
+            "no_redraw": {"n": len(first), "success_rate": _rate(first),
+                          "tip_error_mm": _stats([r["tip"] for r in first]),
+                          "hidden_first_draws": int(sum(not r["kept"] for r in first))}}
+
+
+def _summary(scored: list[dict]) -> dict:
+    """One configuration's figures. ``scored`` holds every scored draw: the first of each scene
+    (``first_draw``) and the one kept (``kept``; the same row unless the first was hidden).
+    The top-level figures are on the kept draws; ``no_redraw`` on the first draws."""
+    rows = [r for r in scored if r["kept"]]
     meas = [t for r in rows for t in r["measurements_ms"]]
     first = [r["measurements_ms"][0] for r in rows if r["measurements_ms"]]
     stages: dict[str, list[float]] = {}
@@ -212,8 +267,11 @@ def _summary(rows: list[dict]) -> dict:
         for k, v in r["timings_ms"].items():
             if k != "measurements":
                 stages.setdefault(k, []).append(v)
+    figures = _pose_figures(scored)
     out = {
-        "success_rate": round(float(np.mean([r["success"] for r in rows])), 4),
+        "n": figures["n"],
+        "success_rate": figures["success_rate"],
+        "no_redraw": figures["no_redraw"],
         "not_found": int(sum(not r["found"] for r in rows)),
         "weak": int(sum(r["quality"] == "weak" for r in rows)),
         "tip_error_mm": _stats([r["tip"] for r in rows]),
@@ -227,13 +285,10 @@ def _summary(rows: list[dict]) -> dict:
         # wall time to other processes sharing the machine
         "estimate_cpu_s": _stats([r["estimate_cpu_s"] for r in rows]),
         "stage_ms_median": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
-        "by_pose": {},
+        "by_pose": {kind: _pose_figures([r for r in scored if r["kind"] == kind])
+                    for kind in dict.fromkeys(r["kind"] for r in scored)},
         "by_range": {},
     }
-    for kind in sorted({r["kind"] for r in rows}):
-        sel = [r for r in rows if r["kind"] == kind]
-        out["by_pose"][kind] = {"n": len(sel), "success_rate": round(float(np.mean([r["success"] for r in sel])), 3),
-                                "tip_error_mm_median": _stats([r["tip"] for r in sel])["median"]}
     for key, edges in _BINS.items():
         groups: dict[str, list[dict]] = {}
         for r in rows:
@@ -247,7 +302,7 @@ def _summary(rows: list[dict]) -> dict:
         {k: ((round(v, 3) if np.isfinite(v) else None) if isinstance(v, float) else v)
          for k, v in r.items()
          if k not in ("measurements_ms", "stages_ms", "timings_ms")}
-        for r in rows
+        for r in scored
     ]
     reasons = [r.get("reason") for r in rows if not r["found"]]
     if reasons:
@@ -268,7 +323,7 @@ def _print_table(report: dict) -> None:
             f"{'cpu s':>6s}")
     print(head)
     for name, s in report["configs"].items():
-        print(f"{name:9s} {100 * s['success_rate']:7.1f}% {f(s['tip_error_mm']['median']):>7s}/"
+        print(f"{name:9s} {_pct(s['success_rate']):>8s} {f(s['tip_error_mm']['median']):>7s}/"
               f"{f(s['tip_error_mm']['p95']):<7s} {f(s['center_error_mm']['median']):>10s} "
               f"{f(s['normal_error_deg']['median']):>11s} {f(s['measurement_ms']['median']):>8s} "
               f"{f(s['measurement_ms']['first_with_locate_median']):>9s} {f(s['estimate_s']['median']):>11s} "
@@ -276,3 +331,13 @@ def _print_table(report: dict) -> None:
     for name, s in report["configs"].items():
         stages = ", ".join(f"{k} {v:.1f}" for k, v in s["stage_ms_median"].items())
         print(f"  {name} stage medians (ms): {stages}")
+    print("by pose kind: success (tip mm median) with redraws | without redraws (every first draw)")
+    for name, s in report["configs"].items():
+        for kind, p in {"all": s, **s["by_pose"]}.items():
+            nr = p["no_redraw"]
+            print(f"  {name:9s} {kind:20s} n={p['n']:<3d} {_pct(p['success_rate'])} ({f(p['tip_error_mm']['median'])}) | "
+                  f"{_pct(nr['success_rate'])} ({f(nr['tip_error_mm']['median'])})")
+
+
+def _pct(x) -> str:
+    return "     -" if x is None else f"{100 * x:5.1f}%"

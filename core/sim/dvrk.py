@@ -487,7 +487,9 @@ class SimDVRK:
         path = ke.rcm_position(q0 + u[:, None] * (q1 - q0))
         s_lin = float(np.linalg.norm(np.diff(path, axis=0), axis=1).max()) * (len(u) - 1)
         axis, angle = R_to_axis_angle(arm.T_sp[:3, :3].T @ goal[:3, :3])
-        if angle < _MIN_ANGLE:  # below arccos' resolution: the axis is meaningless
+        # Below arccos' resolution the axis is meaningless; a goal whose rotation is the
+        # setpoint's up to rounding can give an angle above it with a zero axis (exact arms).
+        if angle < _MIN_ANGLE or np.linalg.norm(axis) < 0.5:
             angle = 0.0
         if s_lin < 1e-9 and angle == 0.0:
             arm.T_sp = goal
