@@ -15,6 +15,15 @@ intervals, a per-range breakdown (``by_range``) and ``_meta`` (stream, seeds, ea
 setup, timing). Finished trial families are appended to a JSONL file as they finish
 (``--partial``, default next to ``--json``); ``--resume`` continues a killed sweep from it.
 ``--ray [ADDRESS]`` runs the families as Ray tasks (a local Ray without an address).
+
+``--per-setup K --trials-per-setup N``: the paper's ablation claims checked on single setups.
+K setups are drawn from the documented ranges (setup j is that of the stream's seed
+``--seed + j N``); each method runs N trials on each (seeds ``--seed + j N .. + N - 1``: the
+setup is shared, the noise, errors and arms differ). Per setup the table and the JSON
+(``per_setup``) give each method's figures with bootstrap 95 % intervals and whether the
+ablation orders as the paper's (``core.ablation``: stitch2 > no-ekf > stitch1 and stitch2 >
+no-thread in average sutures, stitch2's interval above stitch1's); the pooled table covers
+all K N trials.
 """
 
 from __future__ import annotations
@@ -41,6 +50,12 @@ def register(add) -> None:
     p.add_argument("--stream", choices=("dev", "report"), default="dev",
                    help="seed stream: dev (tuning; default) or report (the README's figures)")
     p.add_argument("--trials", type=int, default=15, help="trials per configuration")
+    p.add_argument("--per-setup", type=int, default=None, metavar="K",
+                   help="draw K single setups and check the ablation's order on each (with --trials-per-setup)")
+    p.add_argument("--trials-per-setup", type=int, default=None, metavar="N",
+                   help="trials per method on each --per-setup setup (K N trials per method in all)")
+    p.add_argument("--sutures", type=int, default=None, metavar="N",
+                   help="every drawn setup has N sutures (default: drawn from the documented range)")
     p.add_argument("--seed", type=int, default=0, help="trial k uses the stream's seed S + k")
     p.add_argument("--configs", default=DEFAULT_CONFIGS, help="comma-separated configurations")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes (or Ray CPUs)")
@@ -165,6 +180,54 @@ def by_range(trials: list, values: list[dict], ranges, corrections: int | None) 
     return out
 
 
+SETUP_KEYS = ("avg_sutures", "std_sutures", "single_suture_success_rate", "closure_rate",
+              "mean_time_per_suture_s", "needle_estimate_success_rate")
+
+
+def per_setup(logs: dict[str, list], n_per: int, corrections: dict[str, int], values: list[dict]) -> list[dict]:
+    """Each setup's figures and ablation check: setup j is trials ``j n_per .. (j + 1) n_per - 1``
+    of every method's ``logs`` (event lists); ``values`` each trial's drawn setup values."""
+    from core.ablation import ablation_order
+    from core.metrics import bootstrap_intervals, table_row
+
+    n_trials = {len(t) for t in logs.values()}
+    if len(n_trials) != 1 or n_per < 1 or next(iter(n_trials)) % n_per:
+        raise ValueError(f"every method needs the same whole number of setups of {n_per} trials")
+    out = []
+    for j in range(next(iter(n_trials)) // n_per):
+        sl = slice(j * n_per, (j + 1) * n_per)
+        rows = {c: table_row(t[sl], corrections=corrections[c]) for c, t in logs.items()}
+        ivs = {c: bootstrap_intervals(t[sl], corrections[c], seed=BOOTSTRAP_SEED) for c, t in logs.items()}
+        out.append({"setup": j, "values": values[j * n_per], "trials": n_per,
+                    "methods": {c: {**{k: rows[c][k] for k in SETUP_KEYS}, "intervals_95": ivs[c]} for c in logs},
+                    "ablation": ablation_order(rows, ivs).to_dict()})
+    return out
+
+
+def format_per_setup(setups: list[dict]) -> str:
+    """One line per setup: its main values, each method's average sutures [95 % interval], and
+    whether the ablation orders as the paper's (each claim ok / NO, missing ones named)."""
+    lines = ["per setup: average sutures [95 % interval]; ablation as the paper's "
+             "(stitch2 > no-ekf > stitch1, stitch2 > no-thread, stitch2's interval above stitch1's)"]
+    for s in setups:
+        v = s["values"]
+        head = (f"setup {s['setup']} ({s['trials']} trials/method; {v['sutures']:.0f} sutures, camera "
+                f"{v['distance_mm']:.0f} mm, needle r {v['radius_mm']:.1f} mm, light {v['lighting']:.2f})")
+        meth = "  ".join(
+            f"{c} {m['avg_sutures']:.2f} [{_fmt((m['intervals_95']['avg_sutures'] or [None])[0], '.2f')}, "
+            f"{_fmt((m['intervals_95']['avg_sutures'] or [None, None])[-1], '.2f')}]"
+            for c, m in s["methods"].items())
+        a = s["ablation"]
+        claims = ", ".join(f"{c['claim']} {'ok' if c['holds'] else 'NO'}" for c in a["checks"])
+        if a["missing"]:
+            claims += f"; not checked: {', '.join(a['missing'])}"
+        lines += [head, f"  {meth}", f"  {'ORDERS AS THE PAPER' if a['orders_as_paper'] else 'does not order as the paper'}"
+                  f": {claims}"]
+    held = sum(s["ablation"]["orders_as_paper"] for s in setups)
+    lines.append(f"{held} of {len(setups)} setups order as the paper's")
+    return "\n".join(lines)
+
+
 # --- the command --------------------------------------------------------------------------------
 
 
@@ -178,6 +241,7 @@ def run(args: argparse.Namespace) -> int:
     from console.trial_sweep import Job, run_sweep, sweep_header
     from console.weights import load_needle_segmenter
     from core.events import Event
+    from core.ablation import ablation_order
     from core.metrics import PAPER_TABLE, bootstrap_intervals, paper_rows, table_row
     from core.scenario import ErrorsConfig, scenario_to_dict
     from core.sim.bench import CONFIGS
@@ -190,6 +254,17 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--configs: unknown {', '.join(unknown) or '(none given)'} (known: {', '.join(CONFIGS)})")
     if args.trials < 1 or args.workers < 1 or args.seed < 0:
         raise UserError("--trials and --workers must be >= 1, --seed >= 0")
+    n_per = args.trials_per_setup
+    if (args.per_setup is None) != (n_per is None):
+        raise UserError("--per-setup K and --trials-per-setup N go together")
+    if args.per_setup is not None:
+        if args.per_setup < 1 or n_per < 1:
+            raise UserError("--per-setup and --trials-per-setup must be >= 1")
+        if args.scenario is not None:
+            raise UserError("--per-setup draws its setups from the ranges: not with --scenario")
+        args.trials = args.per_setup * n_per
+    if args.sutures is not None and not 1 <= args.sutures <= 20:
+        raise UserError("--sutures must be in 1..20")
     base = load_scenario(args.scenario)
     if args.exact:
         base = dataclasses.replace(base, errors=ErrorsConfig.off())
@@ -197,8 +272,11 @@ def run(args: argparse.Namespace) -> int:
     weights = None if args.weights is None else str(args.weights)
     st = stream(args.stream)
     seeds = st.seeds(args.seed, args.trials)
-    ranges = TrialRanges()
-    scenarios = {s: (base if args.scenario is not None else draw_trial_scenario(base, ranges, s)) for s in seeds}
+    ranges = TrialRanges() if args.sutures is None else TrialRanges(sutures=(args.sutures, args.sutures))
+    # per setup: the setup of its first trial's seed, shared by its trials
+    setup_seed = {s: seeds[(k // n_per) * n_per] if n_per else s for k, s in enumerate(seeds)}
+    scenarios = {s: (base if args.scenario is not None else draw_trial_scenario(base, ranges, setup_seed[s]))
+                 for s in seeds}
     plain = {s: json.loads(json.dumps(scenario_to_dict(sc))) for s, sc in scenarios.items()}
     families: dict[tuple, list[str]] = {}
     for c in configs:
@@ -222,6 +300,16 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(rows, PAPER_TABLE))
     print()
     print(format_intervals(rows, intervals))
+    pooled = ablation_order(rows, intervals)
+    print(f"all trials pooled: {'orders as the paper' if pooled.holds else 'does not order as the paper'} ("
+          + ", ".join(f"{c.to_dict()['claim']} {'ok' if c.holds else 'NO'}" for c in pooled.checks)
+          + (f"; not checked: {', '.join(pooled.missing)}" if pooled.missing else "") + ")")
+    setups = None
+    if n_per:
+        setups = per_setup(logs, n_per, {c: CONFIGS[c].corrections for c in configs},
+                           [trial_values(scenarios[s]) for s in seeds])
+        print()
+        print(format_per_setup(setups))
     walls = sorted(r.wall_s for r in results.values())
     wall, sim = sum(walls), sum(r.sim_s for r in results.values())
     per_sim = wall / sim if sim > 0 else None
@@ -246,8 +334,13 @@ def run(args: argparse.Namespace) -> int:
                          "paper_rows": {name: {k: r[k] for k in JSON_KEYS + ("corrections",)}
                                         for name, r in paper_rows(logs[c], CONFIGS[c].corrections).items()}}
                      for c in configs}
+        out["_ablation_order"] = pooled.to_dict()
+        if setups is not None:
+            out["_per_setup"] = {"setups": setups, "trials_per_setup": n_per,
+                                 "setups_ordered_as_paper": sum(x["ablation"]["orders_as_paper"] for x in setups)}
         out["_meta"] = {
             "stream": st.name, "seed": args.seed, "seeds": seeds, "trials": args.trials,
+            "per_setup": args.per_setup, "trials_per_setup": n_per,
             "scenario": str(args.scenario) if args.scenario else "drawn per trial",
             "ranges": ranges.as_dict() if args.scenario is None else None,
             "errors": scenario_to_dict(base)["errors"],
