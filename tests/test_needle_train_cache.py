@@ -15,7 +15,7 @@ from core.sim.needle_dataset import (
 
 
 def _args(tmp_path, **kw):
-    return argparse.Namespace(**{"seed": 0, "scenes": 2, "data_cache": tmp_path / "set.npz", **kw})
+    return argparse.Namespace(**{"seed": 0, "scenes": 2, "poses": "all", "data_cache": tmp_path / "set.npz", **kw})
 
 
 class _Renderer:
@@ -24,7 +24,7 @@ class _Renderer:
     def __init__(self):
         self.calls = 0
 
-    def __call__(self, n, rng, ranges, crop_px, progress):
+    def __call__(self, n, rng, ranges, crop_px, progress, kinds):
         self.calls += 1
         img = rng.integers(0, 255, (n, 4, 4, 3), dtype=np.uint8)
         tgt = np.zeros((n, 3, 4, 4), np.uint8)
@@ -41,10 +41,11 @@ def test_key_covers_every_dataset_argument(tmp_path):
     others = {
         tr._dataset_key(_args(tmp_path, seed=1), TRAIN_RANGES),
         tr._dataset_key(_args(tmp_path, scenes=3), TRAIN_RANGES),
+        tr._dataset_key(_args(tmp_path, poses="held,trial_handover"), TRAIN_RANGES),
         tr._dataset_key(_args(tmp_path), HELD_OUT_RANGES["small_needle_dim_light"]),
         tr._dataset_key(_args(tmp_path), dataclasses.replace(TRAIN_RANGES, lighting=(0.7, 1.31))),
     }
-    assert base not in others and len(others) == 4
+    assert base not in others and len(others) == 5
 
 
 def test_cache_is_reused_for_the_same_key_and_rendered_again_otherwise(tmp_path):

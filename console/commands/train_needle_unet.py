@@ -1,8 +1,16 @@
 """`stitch train needle-unet`: render a training set with the simulator, train, write weights.
 
 Reproducible from the command line: the seed fixes the scenes, the noise, the batches and
-the initial weights. Prints the held-out mask IoU, in distribution and for needle sizes and
-lighting outside the training ranges.
+the initial weights (or ``--init FILE``: fine-tune from those weights, same architecture).
+Prints the held-out mask IoU, in distribution and for needle sizes and lighting outside the
+training ranges, and the needle IoU by pose kind (the hand-drawn kinds and the trial's own,
+``core.sim.trial_poses``). ``--eval-only`` prints the same for existing weights, training
+nothing. The weights' metadata records the command, the training stream and its seed.
+
+Streams (``core.sim.streams``): the training set is the ``train`` stream's seed ``--seed``; the
+held-out sets by range are other seeds of the ``train`` stream (never the training set's
+generator); the by-pose sets are the ``dev`` stream's (what one decides on); the ``report``
+stream is never used here.
 """
 
 from __future__ import annotations
@@ -26,6 +34,13 @@ def register(add) -> None:
     p.add_argument("--lr", type=float, default=4e-3, help="peak learning rate")
     p.add_argument("--crop", type=int, default=128, help="training crop size, px (default 128)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--poses", default="all",
+                   help="comma-separated needle pose kinds to train on (default all; see bench needle --poses)")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from these weights (fine-tune; --base/--levels are taken from the file); "
+                        "with --eval-only, the weights to evaluate (default: shipped)")
+    p.add_argument("--eval-only", action="store_true",
+                   help="evaluate --init (default: the shipped weights) on the held-out sets; train nothing")
     p.add_argument("--threads", type=int, default=0,
                    help="torch CPU threads (default: torch's choice; 1 is faster on a busy machine)")
     p.add_argument("--data-cache", type=Path, default=None,
@@ -41,26 +56,38 @@ _CROP_PX = 160  # fine training crops, px
 
 def _dataset_key(args, ranges) -> str:
     """A digest of everything that decides the rendered training set: the dataset version,
-    seed, scene count, crop size, scene ranges and base scenario, and the source of the
-    modules that render and label it (an edited renderer must not reuse old images)."""
+    seed, scene count, crop size, pose kinds, scene ranges and base scenario, and the source
+    of the modules that render, pose and label it (an edited renderer must not reuse old
+    images; the trial's poses come from the controller and the simulator: all of both)."""
     import dataclasses
     import hashlib
     import json
 
+    import core.control
+    import core.sim
     import core.sim.needle_dataset as nd
-    import core.sim.needle_poses
-    import core.sim.render
-    import core.sim.scene
-    import core.sim.world
     from core.scenario import Scenario
 
     h = hashlib.sha256(json.dumps({
-        "version": nd.DATASET_VERSION, "seed": args.seed, "scenes": args.scenes,
+        "version": nd.DATASET_VERSION, "seed": args.seed, "scenes": args.scenes, "poses": args.poses,
         "crop_px": _CROP_PX, "ranges": dataclasses.asdict(ranges), "base": repr(Scenario()),
     }, sort_keys=True).encode())
-    for mod in (nd, core.sim.needle_poses, core.sim.render, core.sim.scene, core.sim.world):
-        h.update(Path(mod.__file__).read_bytes())
+    for pkg in (core.sim, core.control):
+        for f in sorted(Path(pkg.__file__).parent.glob("*.py")):
+            h.update(f.read_bytes())
     return h.hexdigest()
+
+
+def _kinds(arg: str) -> tuple[str, ...]:
+    from core.sim.trial_poses import ALL_POSE_KINDS
+
+    if arg.strip() == "all":
+        return ALL_POSE_KINDS
+    kinds = tuple(k.strip() for k in arg.split(",") if k.strip())
+    unknown = [k for k in kinds if k not in ALL_POSE_KINDS]
+    if unknown or not kinds:
+        raise UserError(f"--poses: unknown {', '.join(unknown) or '(none)'}; known: all, {', '.join(ALL_POSE_KINDS)}")
+    return kinds
 
 
 def _read_cache(cache: Path, key: str):
@@ -102,7 +129,7 @@ def _training_set(args, render_dataset, ranges, tqdm):
             return cached
     with tqdm(total=args.scenes, desc="render training scenes", file=sys.stderr) as bar:
         fine, coarse = render_dataset(args.scenes, TRAINING.rng(args.seed), ranges,
-                                      crop_px=_CROP_PX, progress=bar.update)
+                                      crop_px=_CROP_PX, progress=bar.update, kinds=_kinds(args.poses))
     if cache is not None:
         tmp = cache.with_name(cache.name + ".tmp")
         try:
@@ -141,39 +168,100 @@ def _save_weights(out: Path, state: dict) -> None:
         raise UserError(f"cannot write {out}: {exc.strerror or exc}") from None
 
 
+def _initial_model(path: Path, UNet):
+    """The model in the weights file ``path``, trainable (not fused), and its metadata."""
+    import torch
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        model = UNet(**state["config"])
+        model.load_state_dict(state["state_dict"])
+    except FileNotFoundError:
+        raise UserError(f"--init {path}: not found") from None
+    except Exception as exc:  # a damaged or foreign file: one line, nothing lost
+        raise UserError(f"--init {path}: not a needle U-Net weights file ({type(exc).__name__})") from None
+    return model, dict(state.get("meta", {}))
+
+
+def _evaluate(seg, args, tqdm) -> dict:
+    """Held-out IoU by scene ranges (train stream, other seeds) and needle IoU by pose kind
+    (dev stream, in-distribution ranges)."""
+    from core.segmentation.unet import GRIPPER, NEEDLE, THREAD, mask_iou
+    from core.sim.needle_dataset import HELD_OUT_RANGES, TRAIN_RANGES, render_dataset
+    from core.sim.streams import DEVELOPMENT, TRAINING
+    from core.sim.trial_poses import ALL_POSE_KINDS
+
+    out: dict = {"held_out": {}, "by_pose": {}, "held_out_stream": TRAINING.name,
+                 "by_pose_stream": DEVELOPMENT.name, "eval_scenes": args.eval_scenes}
+    for i, (name, ranges) in enumerate(HELD_OUT_RANGES.items()):
+        rng = TRAINING.rng(10_000 + 7919 * (i + 1) + args.seed)
+        with tqdm(total=args.eval_scenes, desc=f"render held-out {name}", file=sys.stderr) as bar:
+            f, c = render_dataset(args.eval_scenes, rng, ranges, progress=bar.update)
+        out["held_out"][name] = {
+            "needle_iou": round(mask_iou(seg, f, NEEDLE), 4),
+            "thread_iou": round(mask_iou(seg, f, THREAD), 4),
+            "gripper_iou": round(mask_iou(seg, f, GRIPPER), 4),
+            "coarse_needle_iou": round(mask_iou(seg, c, NEEDLE), 4),
+            "radius_mm": list(ranges.radius_mm),
+            "lighting": list(ranges.lighting),
+        }
+    for k, kind in enumerate(ALL_POSE_KINDS):
+        rng = DEVELOPMENT.rng(70_000 + 101 * k + args.seed)
+        with tqdm(total=args.eval_scenes, desc=f"render {kind}", file=sys.stderr) as bar:
+            f, c = render_dataset(args.eval_scenes, rng, TRAIN_RANGES, progress=bar.update, kinds=(kind,))
+        out["by_pose"][kind] = {"needle_iou": round(mask_iou(seg, f, NEEDLE), 4),
+                                "coarse_needle_iou": round(mask_iou(seg, c, NEEDLE), 4)}
+    return out
+
+
+def _print_eval(report: dict) -> None:
+    print(f"{'held-out set':28s} {'needle IoU':>10s} {'thread IoU':>10s} {'gripper IoU':>11s} "
+          f"{'coarse IoU':>10s}")
+    for name, r in report["held_out"].items():
+        print(f"{name:28s} {r['needle_iou']:10.3f} {r['thread_iou']:10.3f} {r['gripper_iou']:11.3f} "
+              f"{r['coarse_needle_iou']:10.3f}")
+    print(f"{'pose kind (dev stream)':28s} {'needle IoU':>10s} {'coarse IoU':>10s}")
+    for kind, r in report["by_pose"].items():
+        print(f"{kind:28s} {r['needle_iou']:10.3f} {r['coarse_needle_iou']:10.3f}")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.scenes < 1 or args.steps < 1 or args.batch < 1 or args.eval_scenes < 1:
         raise UserError("--scenes, --eval-scenes, --steps and --batch must be positive")
+    import shlex
+
     import numpy as np
     import torch
     from tqdm import tqdm
 
+    from core.sim.needle_dataset import DATASET_VERSION, TRAIN_RANGES, render_dataset
     from core.sim.streams import TRAINING
+    from core.segmentation.unet import WEIGHTS_PATH, UNet, UNetSegmenter, checkpoint, train_unet
 
-    from core.sim.needle_dataset import (
-        HELD_OUT_RANGES,
-        TRAIN_RANGES,
-        render_dataset,
-    )
-    from core.segmentation.unet import (
-        GRIPPER,
-        NEEDLE,
-        THREAD,
-        WEIGHTS_PATH,
-        UNet,
-        UNetSegmenter,
-        checkpoint,
-        mask_iou,
-        train_unet,
-    )
-
-    out = args.out or WEIGHTS_PATH
+    kinds = _kinds(args.poses)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     t0 = time.perf_counter()
+    if args.eval_only:
+        model, meta = _initial_model(args.init or WEIGHTS_PATH, UNet)
+        model.eval()
+        report = {"weights": str(args.init or "shipped"), "trained_with": {k: meta.get(k) for k in
+                  ("command", "stream", "seed", "poses", "train_scenes", "steps")},
+                  **_evaluate(UNetSegmenter(model), args, tqdm)}
+        report["minutes"] = round((time.perf_counter() - t0) / 60.0, 1)
+        _print_eval(report)
+        if args.json:
+            from console.files import write_json
+
+            write_json(args.json, report)
+        return 0
+    out = args.out or WEIGHTS_PATH
     fine, coarse = _training_set(args, render_dataset, TRAIN_RANGES, tqdm)
-    model = UNet(base=args.base, levels=args.levels)
+    if args.init is not None:
+        model, init_meta = _initial_model(args.init, UNet)
+    else:
+        model, init_meta = UNet(base=args.base, levels=args.levels), None
     n_params = sum(p.numel() for p in model.parameters())
     with tqdm(total=args.steps, desc=f"train U-Net ({n_params} params)", file=sys.stderr) as bar:
 
@@ -183,28 +271,15 @@ def run(args: argparse.Namespace) -> int:
 
         losses = train_unet(model, [fine, coarse, fine], args.steps, args.batch, args.seed,
                             lr=args.lr, crop_px=args.crop, progress=tick)
-    seg = UNetSegmenter(model)
     report: dict = {"params": n_params, "train_scenes": args.scenes, "steps": args.steps,
-                    "stream": TRAINING.name, "seed": args.seed, "final_loss": float(np.mean(losses[-50:])), "held_out": {}}
-    for i, (name, ranges) in enumerate(HELD_OUT_RANGES.items()):
-        rng = TRAINING.rng(10_000 + 7919 * (i + 1) + args.seed)
-        with tqdm(total=args.eval_scenes, desc=f"render held-out {name}", file=sys.stderr) as bar:
-            f, c = render_dataset(args.eval_scenes, rng, ranges, progress=bar.update)
-        report["held_out"][name] = {
-            "needle_iou": round(mask_iou(seg, f, NEEDLE), 4),
-            "thread_iou": round(mask_iou(seg, f, THREAD), 4),
-            "gripper_iou": round(mask_iou(seg, f, GRIPPER), 4),
-            "coarse_needle_iou": round(mask_iou(seg, c, NEEDLE), 4),
-            "radius_mm": list(ranges.radius_mm),
-            "lighting": list(ranges.lighting),
-        }
+                    "command": shlex.join(["stitch", *sys.argv[1:]]), "stream": TRAINING.name,
+                    "seed": args.seed, "poses": list(kinds), "dataset_version": DATASET_VERSION,
+                    "init": None if args.init is None else {"path": str(args.init), "meta": init_meta},
+                    "final_loss": float(np.mean(losses[-50:]))}
+    report.update(_evaluate(UNetSegmenter(model), args, tqdm))
     report["minutes"] = round((time.perf_counter() - t0) / 60.0, 1)
     _save_weights(out, checkpoint(model, **report))
-    print(f"{'held-out set':28s} {'needle IoU':>10s} {'thread IoU':>10s} {'gripper IoU':>11s} "
-          f"{'coarse IoU':>10s}")
-    for name, r in report["held_out"].items():
-        print(f"{name:28s} {r['needle_iou']:10.3f} {r['thread_iou']:10.3f} {r['gripper_iou']:11.3f} "
-              f"{r['coarse_needle_iou']:10.3f}")
+    _print_eval(report)
     print(f"weights: {out} ({out.stat().st_size / 1e6:.2f} MB, {n_params} params, "
           f"{report['minutes']} min)")
     if args.json:

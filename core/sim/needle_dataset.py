@@ -2,8 +2,10 @@
 paint; the renderer's label image is the mask, exactly, with no paint to wear off).
 
 Each scene draws a scenario (needle size, camera distance and baseline, light, needle shine)
-and a suturing pose (``core.sim.needle_poses``: held and partly hidden by a jaw, hovering at
-handover, facing the camera, turned away), with the thread always in view from the swage.
+and a suturing pose of a kind drawn from ``kinds`` (``core.sim.trial_poses``: by default the
+four drawn by hand, held and partly hidden by a jaw, hovering at handover, facing the camera,
+turned away, and the three a trial makes, at its pre-insertion, extraction and handover
+estimates), with the thread always in view from the swage.
 A few scenes have no needle, so "nothing there" is learnt too. One render gives, for both
 views, samples at the two scales the segmenter runs at:
 
@@ -25,14 +27,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from core.scenario import Scenario
-from core.sim.needle_poses import POSE_KINDS, SceneRanges, random_scenario, sample_needle_scene
+from core.sim.needle_poses import SceneRanges, random_scenario
 from core.sim.render import add_sensor_noise, render_clean
 from core.sim.scene import Label
-from core.sim.world import make_scene, rig_from_camera
+from core.sim.trial_poses import ALL_POSE_KINDS, posed_scene
+from core.sim.world import rig_from_camera
 
 # Bump when render_dataset's output changes for the same arguments (labels, crops, scenes):
 # `stitch train needle-unet --data-cache` keys its cache on it.
-DATASET_VERSION = 1
+DATASET_VERSION = 2  # 2: the trial's own poses in the mix (``kinds``)
 COARSE_SCALE = 4
 _NO_NEEDLE_SHARE = 0.05
 _COARSE_COVER = 0.3  # share of a 4x4 block the needle must cover to be labelled needle
@@ -101,13 +104,13 @@ def coarse_sample(
 
 
 def render_scene_samples(
-    base: Scenario, ranges: SceneRanges, rng: np.random.Generator, crop_px: int
+    base: Scenario, ranges: SceneRanges, rng: np.random.Generator, crop_px: int,
+    kinds: tuple[str, ...] = ALL_POSE_KINDS,
 ) -> tuple[list, list]:
     """(fine samples, coarse samples) of one random scene, both stereo views."""
     scenario = random_scenario(base, ranges, rng)
     rig = rig_from_camera(scenario.camera)
-    scene = make_scene(scenario, rng)
-    scene = sample_needle_scene(scene, rig, POSE_KINDS[int(rng.integers(len(POSE_KINDS)))], rng)
+    scene = posed_scene(scenario, rig, kinds[int(rng.integers(len(kinds)))], rng).scene
     if rng.random() < _NO_NEEDLE_SHARE:
         scene = dataclasses.replace(scene, needle=None)
     clean = render_clean(rig, scene)
@@ -130,12 +133,14 @@ def render_dataset(
     crop_px: int = 192,
     base: Scenario | None = None,
     progress=None,
+    kinds: tuple[str, ...] = ALL_POSE_KINDS,
 ) -> tuple[SegmentationSet, SegmentationSet]:
-    """(fine, coarse) sets from ``n_scenes`` rendered scenes; ``progress(1)`` after each."""
+    """(fine, coarse) sets from ``n_scenes`` rendered scenes, poses drawn from ``kinds``;
+    ``progress(1)`` after each."""
     base = base or Scenario()
     fine, coarse = [], []
     for _ in range(n_scenes):
-        f, c = render_scene_samples(base, ranges, rng, crop_px)
+        f, c = render_scene_samples(base, ranges, rng, crop_px, kinds)
         fine.extend(f)
         coarse.extend(c)
         if progress is not None:
