@@ -53,6 +53,10 @@ def register(add) -> None:
     p.add_argument("--scenario", type=Path, default=None,
                    help="scenario YAML; default: draw camera, needle and light per scene")
     p.add_argument("--scenarios", type=int, default=100, help="number of scenes (default 100)")
+    p.add_argument("--setups", choices=("needle", "trial"), default="needle",
+                   help="ranges each scene's scenario is drawn from: needle (camera distance and baseline, "
+                        "needle size and shine, light; default) or trial (bench trials' ranges: also focal "
+                        "length, camera tilt, sensor noise and the wound)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stream", choices=("dev", "report"), default="dev",
                    help="seed stream (core.sim.streams): dev to tune on (default), report for the README")
@@ -96,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
     from core.scenario import Scenario
     from core.sim.needle_poses import SceneRanges, random_scenario, visible_share
     from core.sim.trial_poses import ALL_POSE_KINDS, posed_scene
+    from core.sim.trial_scenarios import TrialRanges, draw_trial_scenario
     from core.sim.render import add_sensor_noise, render_clean
     from core.sim.world import rig_from_camera
 
@@ -124,7 +129,12 @@ def run(args: argparse.Namespace) -> int:
     rows: dict[str, list[dict]] = {c: [] for c in names}
     redrawn = 0
     for i in tqdm(range(args.scenarios), desc="needle scenes", file=sys.stderr):
-        sc = fixed if fixed is not None else random_scenario(Scenario(), SceneRanges(), rng)
+        if fixed is not None:
+            sc = fixed
+        elif args.setups == "trial":
+            sc = draw_trial_scenario(Scenario(), TrialRanges(), int(rng.integers(0, 2**31 - 1)))
+        else:
+            sc = random_scenario(Scenario(), SceneRanges(), rng)
         rig = rig_from_camera(sc.camera)
         kind = kinds[i % len(kinds)]
         draws = []
@@ -151,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
                 rows[name].append(_estimate_row(name, kind, values, frames, rig, segmenter, truth, sc,
                                                 base_seed + i, args.camera_fps, mapper))
     report = {"scenes": args.scenarios, "stream": args.stream, "seed": args.seed, "base_seed": base_seed,
-              "scenario": str(args.scenario) if args.scenario else "random per scene",
+              "scenario": str(args.scenario) if args.scenario else f"random per scene ({args.setups} ranges)",
               "success_definition": f"both endpoints within {SUCCESS_ENDPOINT_MM} mm and the normal "
                                     f"within {SUCCESS_NORMAL_DEG} degrees of the truth",
               "min_visible_share": MIN_VISIBLE_SHARE,

@@ -132,9 +132,10 @@ def sample_trial_pose(scenario: Scenario, kind: str, rng: np.random.Generator, t
     """One pose of ``kind`` (a key of :data:`TRIAL_POSE_PHASES`) from a trial of ``scenario``.
 
     Pre-insertion: the trial's first estimate, or (one time in three) suture 2's, after the
-    handover; extraction: suture 1's or 2's; handover: the first (it opens suture 2). A harvest
-    trial that ends before it (a setup the exact arms cannot work) is run again with another
-    seed, up to ``tries`` times."""
+    handover; extraction: suture 1's or 2's; handover: the first (it opens suture 2). Where the
+    harvest trial ends before suture 2 (a setup the arms cannot work, e.g. a goal outside
+    their workspace) suture 1's estimate of the kind is taken; where it ends before any, it
+    runs again with another seed, up to ``tries`` times (then ValueError)."""
     if kind not in TRIAL_POSE_PHASES:
         raise ValueError(f"unknown trial pose kind {kind!r} (known: {', '.join(TRIAL_POSE_PHASES)})")
     n = scenario.wound.sutures
@@ -144,10 +145,11 @@ def sample_trial_pose(scenario: Scenario, kind: str, rng: np.random.Generator, t
     suture = 2 if (n >= 2 and rng.random() < later) else 1
     for _ in range(tries):
         seed = int(rng.integers(0, 2**31 - 1))
-        poses = trial_poses(scenario, seed, lambda k, i: k == kind and i == suture, lambda ps: bool(ps))
+        poses = trial_poses(scenario, seed, lambda k, i: k == kind and i <= suture,
+                            lambda ps: any(p.suture == suture for p in ps))
         if poses:
-            return poses[0]
-    raise ValueError(f"{tries} harvest trials ended before a {kind} estimate of suture {suture}")
+            return next((p for p in poses if p.suture == suture), poses[0])
+    raise ValueError(f"{tries} harvest trials ended before a {kind} estimate")
 
 
 def posed_scene(scenario: Scenario, rig: StereoRig, kind: str, rng: np.random.Generator) -> PosedScene:
