@@ -26,6 +26,12 @@ _HUBER_K = 2.0  # residuals beyond 2 sigma get linearly (not quadratically) grow
 _MAX_PIXELS = 160  # skeleton pixels per image used by the stereo refinement
 _MIN_FIT_PIXELS = 6  # fewer pixels in an image fit no ellipse and refine no circle
 _SHORT_ARC = 0.75  # seen over less of its arc, a needle's circle is refined from every start
+# The circle's samples (0.5 degree apart) that skeleton pixels are paired with, and how far
+# from its last pairing a pixel's nearest sample is searched during the refinement.
+_T_DENSE = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
+_COS_DENSE, _SIN_DENSE = np.cos(_T_DENSE)[:, None], np.sin(_T_DENSE)[:, None]
+_PAIR_WINDOW = 10
+_WINDOW_OFFSETS = np.arange(-_PAIR_WINDOW, _PAIR_WINDOW + 1)
 
 
 @dataclass(frozen=True)
@@ -151,26 +157,29 @@ def stereo_skeleton_refine(
     :func:`skeleton_distances` then tells how well the circle follows the pixels.
     """
     K = intrinsics
+    fx, fy, cx, cy = K.fx, K.fy, K.cx, K.cy
     c0, n0 = c, n
     uv_l, uv_r = _subsample(uv_left, _MAX_PIXELS), _subsample(uv_right, _MAX_PIXELS)
+    n_left = len(uv_l)
     uv = np.vstack([uv_l, uv_r])
     uv_u, uv_v = uv[:, 0], uv[:, 1]
     offset = np.zeros((len(uv), 3))
-    offset[len(uv_l):, 0] = baseline_m
-    t_dense = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
-    cos_dense, sin_dense = np.cos(t_dense)[:, None], np.sin(t_dense)[:, None]
-    shift = np.array([baseline_m, 0.0, 0.0])
+    offset[n_left:, 0] = baseline_m
     h = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])
     probes = np.vstack([np.zeros(5), np.diag(h)])
+    pairing: Array | None = None
     for _ in range(iterations):
         e1, e2 = plane_basis(n)
-        P = c + radius * (cos_dense * e1 + sin_dense * e2)  # circle_at(c, n, radius, t_dense)
-        if np.any(P[:, 2] <= 0.0):
+        P = c + radius * (_COS_DENSE * e1 + _SIN_DENSE * e2)  # circle_at(c, n, radius, _T_DENSE)
+        Z = P[:, 2]
+        if np.any(Z <= 0.0):
             break  # stepped behind the camera (projection NaN): diverged, checked below
-        t = np.concatenate([
-            t_dense[cKDTree(K.project(P)).query(uv_l)[1]],
-            t_dense[cKDTree(K.project(P - shift)).query(uv_r)[1]],
-        ])
+        # the projected samples: left u, right u (the camera shifted by the baseline), v
+        su_l = fx * P[:, 0] / Z + cx
+        su_r = su_l - fx * baseline_m / Z
+        sv = fy * P[:, 1] / Z + cy
+        pairing = _nearest_samples(su_l, su_r, sv, uv_u, uv_v, n_left, pairing)
+        t = _T_DENSE[pairing]
         cos_t, sin_t = np.cos(t)[None, :, None], np.sin(t)[None, :, None]
 
         def residuals(deltas: Array) -> Array:
@@ -183,20 +192,20 @@ def stereo_skeleton_refine(
             X = (c + deltas[:, :3])[:, None, :] + radius * (cos_t * a1[:, None] + sin_t * a2[:, None]) - offset
             T = -sin_t * a1[:, None] + cos_t * a2[:, None]
             X0, X1, Z = X[..., 0], X[..., 1], X[..., 2]
-            u = K.fx * X0 / Z + K.cx
-            v = K.fy * X1 / Z + K.cy
-            du = K.fx * (T[..., 0] * Z - X0 * T[..., 2])
-            dv = K.fy * (T[..., 1] * Z - X1 * T[..., 2])
+            u = fx * X0 / Z + cx
+            v = fy * X1 / Z + cy
+            du = fx * (T[..., 0] * Z - X0 * T[..., 2])
+            dv = fy * (T[..., 1] * Z - X1 * T[..., 2])
             norm = np.maximum(np.hypot(du, dv), 1e-18)
             return ((uv_u - u) * -dv + (uv_v - v) * du) / norm
 
         R = residuals(probes)
         r0 = R[0]
-        scale = max(1.4826 * np.median(np.abs(r0)), 0.3)
+        scale = max(1.4826 * float(np.median(np.abs(r0))), 0.3)
         a = np.abs(r0) / (_HUBER_K * scale)
         w = np.sqrt(np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12)))
         J = ((R[1:] - r0) / h[:, None]).T
-        step, *_ = np.linalg.lstsq(J * w[:, None], -r0 * w, rcond=None)
+        step = _least_squares(J * w[:, None], -r0 * w)
         cost0 = _huber_cost(r0, scale)
         for _ in range(4):  # backtrack: a wrong pairing must not throw the circle away
             if _huber_cost(residuals(step[None])[0], scale) < cost0:
@@ -212,6 +221,42 @@ def stereo_skeleton_refine(
             or c[2] <= radius):
         c, n = c0, n0  # diverged (nothing in the images matched): keep the pointcloud fit
     return c, n
+
+
+def _nearest_samples(
+    su_l: Array, su_r: Array, sv: Array, uv_u: Array, uv_v: Array, n_left: int, last: Array | None
+) -> Array:
+    """(M,) index of each pixel's nearest projected circle sample (left pixels first).
+
+    A Gauss-Newton step moves the circle by a fraction of a pixel, so each pixel's nearest
+    sample is searched within :data:`_PAIR_WINDOW` samples of its ``last`` pairing; where
+    one lands on the window's edge (the nearest may lie beyond), or on the first iteration,
+    every pixel is searched over all samples (k-d trees), as the window search is checked
+    to give on the bench's measurements.
+    """
+    if last is not None:
+        idx = (last[:, None] + _WINDOW_OFFSETS) % len(_T_DENSE)
+        su = np.where(np.arange(len(uv_u))[:, None] < n_left, su_l[idx], su_r[idx])
+        d2 = (su - uv_u[:, None]) ** 2 + (sv[idx] - uv_v[:, None]) ** 2
+        k = np.argmin(d2, axis=1)
+        if not np.any((k == 0) | (k == len(_WINDOW_OFFSETS) - 1)):
+            return idx[np.arange(len(idx)), k]
+    left = cKDTree(np.column_stack([su_l, sv])).query(np.column_stack([uv_u[:n_left], uv_v[:n_left]]))[1]
+    right = cKDTree(np.column_stack([su_r, sv])).query(np.column_stack([uv_u[n_left:], uv_v[n_left:]]))[1]
+    return np.concatenate([left, right])
+
+
+def _least_squares(A: Array, b: Array) -> Array:
+    """argmin |A x - b| by the normal equations on unit-norm columns (A is (M, 5), tall and
+    well conditioned once scaled; ``lstsq``'s SVD costs more than the rest of a step)."""
+    s = np.sqrt(np.add.reduce(A * A, axis=0))
+    if np.any(s < 1e-300):
+        return np.linalg.lstsq(A, b, rcond=None)[0]
+    As = A / s
+    try:
+        return np.linalg.solve(As.T @ As, As.T @ b) / s
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
 def skeleton_distances(

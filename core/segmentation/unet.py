@@ -96,13 +96,22 @@ def _fused(model: UNet) -> UNet:
     return m
 
 
+def _frozen(model: UNet, multiple: int) -> torch.jit.ScriptModule:
+    """``model`` traced and frozen (weights as constants): the same outputs for any input
+    size (the network has no size-dependent branches), ~15 % less CPU per crop than eager
+    (no module dispatch; measured on the bench's needle crops). Thread-safe to call."""
+    example = torch.zeros(1, 3, multiple, multiple).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode(False), torch.no_grad():
+        return torch.jit.freeze(torch.jit.trace(model, example))
+
+
 class UNetSegmenter:
     """Runs a trained :class:`UNet` on uint8 RGB images of any size (padded internally)."""
 
     def __init__(self, model: UNet) -> None:
-        # channels-last convolutions run ~25 % faster on the CPU (measured at 320x240)
-        self.model = _fused(model).to(memory_format=torch.channels_last)
         self._multiple = 2**model.levels
+        # channels-last convolutions run ~25 % faster on the CPU (measured at 320x240)
+        self.model = _frozen(_fused(model).to(memory_format=torch.channels_last), self._multiple)
 
     @classmethod
     def from_state(cls, state: dict) -> "UNetSegmenter":
