@@ -43,9 +43,15 @@ def circle_ransac_inliers(
         return np.arange(len(P))
     centre, n = centre[good], axn[ok][good]
     n = n / np.linalg.norm(n, axis=1, keepdims=True)
-    D = P[None, :, :] - centre[:, None, :]
-    h = np.einsum("hnk,hk->hn", D, n)
-    radial = np.linalg.norm(D - h[..., None] * n[:, None, :], axis=2) - radius
+    # (H, N) heights over each circle's plane and squared distances from its centre, as
+    # matrix products (about the points' mean, so nothing large cancels) rather than an
+    # (H, N, 3) array of differences
+    m = P.mean(axis=0)
+    Q, centre = P - m, centre - m
+    h = Q @ n.T - np.sum(centre * n, axis=1)
+    h = h.T
+    d2 = np.sum(Q * Q, axis=1)[None, :] - 2.0 * (centre @ Q.T) + np.sum(centre * centre, axis=1)[:, None]
+    radial = np.sqrt(np.maximum(d2 - h * h, 0.0)) - radius
     dist2 = h * h + radial * radial
     cost = np.minimum(dist2, threshold_m**2).sum(axis=1)
     best = int(np.argmin(cost))
