@@ -43,7 +43,6 @@ from typing import Any, Callable, Iterable, Literal, Protocol, Sequence
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from core.camera import StereoRig
 from core.geometry import Array
@@ -222,9 +221,10 @@ def mask_components(
     n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
     if n <= 1:
         return np.zeros(m.shape, bool)
-    area = stats[1:, cv2.CC_STAT_AREA]
-    keep = np.flatnonzero(area >= max(min_px, min_share * area.max())) + 1
-    return np.isin(lab, keep)
+    area = stats[:, cv2.CC_STAT_AREA]
+    keep = area >= max(min_px, min_share * area[1:].max())
+    keep[0] = False  # the background
+    return keep[lab]
 
 
 def bounding_box(mask: NDArray[np.bool_], margin: int, shape: tuple[int, int], scale: int = 1) -> Box | None:
@@ -348,7 +348,9 @@ def near_pieces(mask: NDArray[np.bool_], anchor: NDArray[np.bool_], reach_px: fl
         return anchor
     dist = cv2.distanceTransform((~anchor).astype(np.uint8), cv2.DIST_L2, 3)
     n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-    gap = np.asarray(ndimage.minimum(dist, lab, index=np.arange(n)))
+    vs, us = np.nonzero(mask)
+    gap = np.full(n, np.inf, np.float32)
+    np.minimum.at(gap, lab[vs, us], dist[vs, us])  # each piece's nearest pixel to the anchor
     keep = gap <= reach_px
     keep[0] = False  # the background
     return keep[lab]
