@@ -337,6 +337,23 @@ def segment_whole_needle(image: Image, box: Box, segmenter: Segmenter, cfg: Pipe
     return box, segment_crop(image, box, segmenter, cfg)
 
 
+@dataclass(frozen=True)
+class TimedCrop:
+    """:func:`segment_whole_needle`'s (box, masks) and the milliseconds it took (0 without
+    a clock)."""
+
+    result: tuple[Box, tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]]
+    ms: float
+
+
+def segment_crop_timed(image: Image, box: Box, segmenter: Segmenter, cfg: PipelineConfig,
+                       clock: Clock | None = None) -> TimedCrop:
+    """:func:`segment_whole_needle` with its own time (it may run on another thread)."""
+    t0 = clock() if clock else 0.0
+    result = segment_whole_needle(image, box, segmenter, cfg)
+    return TimedCrop(result, 1000.0 * (clock() - t0) if clock else 0.0)
+
+
 def near_pieces(mask: NDArray[np.bool_], anchor: NDArray[np.bool_], reach_px: float) -> NDArray[np.bool_]:
     """The mask's components within ``reach_px`` of ``anchor`` (its largest component).
 
@@ -478,22 +495,34 @@ def segment_pair(
     rois: NeedleRois | None = None,
     clock: Clock | None = None,
     mapper: Mapper = map,
+    crops: tuple[TimedCrop, TimedCrop] | None = None,
 ) -> SegmentedPair:
     """Step 1 of :func:`measure_needle`: locate (without ``rois``) and segment the needle in
-    both images (side by side if ``mapper`` runs in parallel), stray pieces dropped."""
+    both images (side by side if ``mapper`` runs in parallel), stray pieces dropped.
+
+    ``crops``: both images' :func:`segment_crop_timed` at ``rois``, if already done (e.g.
+    beside the previous measurement); the "segment" stage then counts the longer of the two
+    (they ran side by side) and the stray-piece filter.
+    """
     K = rig.intrinsics
     for name, img in (("left", left), ("right", right)):
         if img.shape != (K.height, K.width, 3) or img.dtype != np.uint8:
             raise ValueError(f"{name} image must be ({K.height}, {K.width}, 3) uint8, got {img.shape} {img.dtype}")
     sw = _Stopwatch(clock)
-    if rois is None:
-        rois = locate_needle(left, right, segmenter, cfg, rig.baseline_m)
-        sw.lap("locate")
+    if crops is not None:
         if rois is None:
-            return SegmentedPair("no needle in view", sw.ms)
-    (box_l, (lmask, lthread, lgripper)), (box_r, (rmask, _, _)) = mapper(
-        lambda image_box: segment_whole_needle(*image_box, segmenter, cfg), ((left, rois.left), (right, rois.right))
-    )
+            raise ValueError("crops segmented ahead need the regions of interest they were cut at")
+        if clock is not None:
+            sw.ms["segment"] = max(crops[0].ms, crops[1].ms)
+    else:
+        if rois is None:
+            rois = locate_needle(left, right, segmenter, cfg, rig.baseline_m)
+            sw.lap("locate")
+            if rois is None:
+                return SegmentedPair("no needle in view", sw.ms)
+        crops = tuple(mapper(lambda image_box: segment_crop_timed(*image_box, segmenter, cfg, clock),
+                             ((left, rois.left), (right, rois.right))))
+    (box_l, (lmask, lthread, lgripper)), (box_r, (rmask, _, _)) = crops[0].result, crops[1].result
     rois = NeedleRois(box_l, box_r)
     if not lmask.any() or not rmask.any():
         sw.lap("segment")
@@ -826,9 +855,10 @@ def estimate_needle(
         if mapper is map:
             est.add(left, right)
             continue
-        # In parallel: this measurement's geometry beside the next pair's segmentation, at
+        # In parallel: this measurement's geometry beside the next pair's two U-Net crops, at
         # the regions this one found (the next measurement's, unless this one then finds no
-        # needle: that pair is then segmented again where it is located).
+        # needle: that pair is then segmented again where it is located). Three jobs on the
+        # caller's workers: whichever finishes first takes the third.
         here = ahead[1] if ahead is not None and est.rois is not None and ahead[0] == est.rois else None
         here = here or segment_pair(left, right, rig, segmenter, cfg, est.rois, clock, mapper)
         nxt = here.next_rois if k + 1 < need and not here.reason else None
@@ -836,10 +866,12 @@ def estimate_needle(
             est.add(left, right, here)
             ahead = None
             continue
+        left_next, right_next = frames[k + 1]
         jobs = (lambda: est.add(left, right, here),
-                lambda: segment_pair(*frames[k + 1], rig, segmenter, cfg, nxt, clock))
-        _, seg_next = mapper(_run, jobs)
-        ahead = (nxt, seg_next)
+                lambda: segment_crop_timed(left_next, nxt.left, segmenter, cfg, clock),
+                lambda: segment_crop_timed(right_next, nxt.right, segmenter, cfg, clock))
+        _, crop_l, crop_r = mapper(_run, jobs)
+        ahead = (nxt, segment_pair(left_next, right_next, rig, segmenter, cfg, nxt, clock, crops=(crop_l, crop_r)))
     return est.finish()
 
 
