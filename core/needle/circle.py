@@ -8,6 +8,7 @@ measured in ``plane_basis(n)``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,11 +43,21 @@ def _cross(a: Array, b: Array) -> Array:
 
 
 def plane_basis(normal: Array) -> tuple[Array, Array]:
-    """Two unit vectors (e1, e2) with e1 x e2 = normal: the plane's 2D coordinate axes."""
-    n = normalize(normal)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = normalize(_cross(helper, n))
-    return e1, _cross(n, e1)
+    """Two unit vectors (e1, e2) with e1 x e2 = normal: the plane's 2D coordinate axes.
+
+    In plain floats: the refinements call it every iteration, and numpy's overhead on
+    3-vectors is most of its cost. Raises ValueError on a zero-length normal.
+    """
+    x, y, z = (float(v) for v in np.asarray(normal, dtype=float).reshape(3))
+    s = math.sqrt(x * x + y * y + z * z)
+    if not s >= 1e-12:
+        raise ValueError("cannot normalize a zero-length vector")
+    x, y, z = x / s, y / s, z / s
+    # e1 = helper x n, helper the x axis (or y where n is near it)
+    a, b, c = (0.0, -z, y) if abs(x) < 0.9 else (z, 0.0, -x)
+    s = math.sqrt(a * a + b * b + c * c)
+    a, b, c = a / s, b / s, c / s
+    return np.array([a, b, c]), np.array([y * c - z * b, z * a - x * c, x * b - y * a])
 
 
 def fit_circle_2d(xy: Array, radius: float | None = None) -> tuple[Array, float]:

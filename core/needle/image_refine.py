@@ -10,6 +10,7 @@ mirrored circle, perturbed normals), with stray mask pixels trimmed
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -213,9 +214,10 @@ def stereo_skeleton_refine(
             step = step / 2.0
         else:
             break
-        n = normalize(n + step[3] * e1 + step[4] * e2)
+        n = n + step[3] * e1 + step[4] * e2
+        n = n / math.sqrt(float(n @ n))
         c = c + step[:3]
-        if np.linalg.norm(step[:3]) < 2e-6 and np.linalg.norm(step[3:]) < 2e-5:  # 2 um, 0.001 deg
+        if float(step[:3] @ step[:3]) < 4e-12 and float(step[3:] @ step[3:]) < 4e-10:  # 2 um, 0.001 deg
             break
     if (np.linalg.norm(c - c0) > radius / 2 or abs(n @ n0) < np.cos(np.radians(25.0))
             or c[2] <= radius):
@@ -236,7 +238,7 @@ def _nearest_samples(
     """
     if last is not None:
         idx = (last[:, None] + _WINDOW_OFFSETS) % len(_T_DENSE)
-        su = np.where(np.arange(len(uv_u))[:, None] < n_left, su_l[idx], su_r[idx])
+        su = np.concatenate([su_l[idx[:n_left]], su_r[idx[n_left:]]])
         d2 = (su - uv_u[:, None]) ** 2 + (sv[idx] - uv_v[:, None]) ** 2
         k = np.argmin(d2, axis=1)
         if not np.any((k == 0) | (k == len(_WINDOW_OFFSETS) - 1)):
