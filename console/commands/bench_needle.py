@@ -8,9 +8,12 @@ configuration estimates the needle from those pairs with the shipped U-Net. Succ
 defined in 3D: both endpoints within 2 mm and the normal within 5 degrees of the truth.
 
 Timing: ``estimate_s`` is the whole estimate with every pair at hand (10 measurements, EKF,
-tip refinement); ``latency_after_last_frame_s`` feeds the same pairs at ``--camera-fps``,
-measuring each as it arrives, and times the estimate from the last pair's arrival; per-stage
-medians in ``stage_ms_median``.
+tip refinement) and ``estimate_cpu_s`` the CPU seconds it took (all threads: on a shared
+machine the steadier figure); ``measurement_ms`` sums each measurement's stages there (the
+first's includes locating the needle). ``latency_after_last_frame_s`` feeds the same pairs at
+``--camera-fps``, measuring each as it arrives, and times the estimate from the last pair's
+arrival; ``measurement_paced_ms`` is each of those measurements from its pair's arrival to
+its circle. Per-stage medians in ``stage_ms_median``.
 """
 
 from __future__ import annotations
@@ -139,14 +142,15 @@ def run(args: argparse.Namespace) -> int:
             est = estimate_needle(frames, rig, segmenter, cfg, np.random.default_rng(base_seed + i),
                                   clock=time.perf_counter, mapper=mapper)
             estimate_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
-            latency_s = np.nan
+            latency_s, paced_ms = np.nan, []
             if args.camera_fps > 0:
                 paced = NeedleEstimator(rig, segmenter, cfg, np.random.default_rng(base_seed + i),
-                                        mapper=mapper)
-                latency_s = _camera_paced_latency(paced, frames, args.camera_fps)
+                                        clock=time.perf_counter, mapper=mapper)
+                latency_s, paced_ms = _camera_paced_latency(paced, frames, args.camera_fps)
             row = {"kind": kind, "estimate_s": estimate_s, "estimate_cpu_s": cpu_s, "latency_s": latency_s,
                    **values,
                    "measurements_ms": [sum(m.timings_ms.values()) for m in est.measurements],
+                   "paced_measurements_ms": paced_ms,
                    "stages_ms": [m.timings_ms for m in est.measurements], "timings_ms": est.timings_ms}
             pose = est.result
             if pose.found:
@@ -177,18 +181,23 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _camera_paced_latency(estimator, frames: list, fps: float) -> float:
+def _camera_paced_latency(estimator, frames: list, fps: float) -> tuple[float, list[float]]:
     """Seconds from the arrival of the last pair to the estimate, pairs arriving at ``fps``
-    and each measured as it arrives (a camera feeding the estimator)."""
+    and each measured as it arrives (a camera feeding the estimator); and each measurement's
+    milliseconds from its pair's arrival (or from the end of the one before, if that ran
+    late) to its circle."""
     n = estimator.remaining
     t0 = time.perf_counter()
+    each = []
     for k, (left, right) in enumerate(frames[:n]):
         wait = t0 + k / fps - time.perf_counter()
         if wait > 0:
             time.sleep(wait)
+        t = time.perf_counter()
         estimator.add(left, right)
+        each.append(1000.0 * (time.perf_counter() - t))
     estimator.finish()
-    return time.perf_counter() - (t0 + (n - 1) / fps)
+    return time.perf_counter() - (t0 + (n - 1) / fps), each
 
 
 def _load_segmenter(path: Path | None, threads: int):
@@ -204,6 +213,8 @@ def _load_segmenter(path: Path | None, threads: int):
 def _summary(rows: list[dict]) -> dict:
     meas = [t for r in rows for t in r["measurements_ms"]]
     first = [r["measurements_ms"][0] for r in rows if r["measurements_ms"]]
+    paced = [t for r in rows for t in r.get("paced_measurements_ms", [])]
+    paced_first = [r["paced_measurements_ms"][0] for r in rows if r.get("paced_measurements_ms")]
     stages: dict[str, list[float]] = {}
     for r in rows:
         for st in r["stages_ms"]:
@@ -220,7 +231,11 @@ def _summary(rows: list[dict]) -> dict:
         "swage_error_mm": _stats([r["swage"] for r in rows]),
         "center_error_mm": _stats([r["center"] for r in rows]),
         "normal_error_deg": _stats([r["normal"] for r in rows]),
+        # per measurement, the stage times summed (in the estimate with every pair at hand,
+        # where the next pair's U-Net runs beside this one's geometry)
         "measurement_ms": {**_stats(meas), "first_with_locate_median": _stats(first)["median"]},
+        # per measurement fed at camera rate: from its pair's arrival to its circle
+        "measurement_paced_ms": {**_stats(paced), "first_with_locate_median": _stats(paced_first)["median"]},
         "estimate_s": _stats([r["estimate_s"] for r in rows]),
         "latency_after_last_frame_s": _stats([r["latency_s"] for r in rows]),
         # CPU seconds of this process (all its threads) per estimate: less sensitive than the
@@ -246,7 +261,7 @@ def _summary(rows: list[dict]) -> dict:
     out["scenes"] = [
         {k: ((round(v, 3) if np.isfinite(v) else None) if isinstance(v, float) else v)
          for k, v in r.items()
-         if k not in ("measurements_ms", "stages_ms", "timings_ms")}
+         if k not in ("measurements_ms", "paced_measurements_ms", "stages_ms", "timings_ms")}
         for r in rows
     ]
     reasons = [r.get("reason") for r in rows if not r["found"]]
@@ -276,3 +291,8 @@ def _print_table(report: dict) -> None:
     for name, s in report["configs"].items():
         stages = ", ".join(f"{k} {v:.1f}" for k, v in s["stage_ms_median"].items())
         print(f"  {name} stage medians (ms): {stages}")
+        paced = s["measurement_paced_ms"]
+        if paced["median"] is not None:
+            print(f"  {name} fed at camera rate: measurement {f(paced['median'])} ms median, first "
+                  f"{f(paced['first_with_locate_median'])} ms, estimate {f(s['latency_after_last_frame_s']['median'])} s "
+                  f"after the last frame")

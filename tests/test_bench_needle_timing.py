@@ -1,0 +1,54 @@
+"""`stitch bench needle` reports the timings the speed targets are stated in."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from console.commands.bench_needle import _camera_paced_latency, _summary
+
+
+def _row(first: float, rest: float, paced_first: float, paced_rest: float) -> dict:
+    return {"kind": "held", "estimate_s": 0.3, "estimate_cpu_s": 0.5, "latency_s": 0.04, "visible_share": 1.0,
+            "radius_mm": 12.0, "distance_mm": 300.0, "baseline_mm": 60.0, "lighting": 1.0, "specularity": 0.5,
+            "measurements_ms": [first] + [rest] * 9, "paced_measurements_ms": [paced_first] + [paced_rest] * 9,
+            "stages_ms": [{"locate": 30.0, "segment": 10.0}] + [{"segment": 10.0, "stereo": 5.0}] * 9,
+            "timings_ms": {"measurements": 200.0, "ekf": 1.0, "tip_refinement": 12.0},
+            "found": True, "tip": 0.1, "swage": 0.1, "normal": 0.3, "center": 0.05, "quality": "good",
+            "success": True}
+
+
+def test_summary_reports_first_median_paced_latency_cpu_and_stages():
+    s = _summary([_row(70.0, 20.0, 75.0, 22.0), _row(90.0, 24.0, 95.0, 26.0)])
+    assert s["measurement_ms"]["median"] == 24.0 and s["measurement_ms"]["first_with_locate_median"] == 80.0
+    assert s["measurement_paced_ms"]["median"] == 26.0
+    assert s["measurement_paced_ms"]["first_with_locate_median"] == 85.0
+    assert s["latency_after_last_frame_s"]["median"] == 0.04 and s["estimate_cpu_s"]["median"] == 0.5
+    assert s["stage_ms_median"] == {"locate": 30.0, "segment": 10.0, "stereo": 5.0, "ekf": 1.0,
+                                    "tip_refinement": 12.0}
+    assert "paced_measurements_ms" not in s["scenes"][0]
+
+
+class _Estimator:
+    """Takes `work_s` per pair (a stand-in for the pipeline's timing only: the bench's
+    pacing arithmetic is what is tested here)."""
+
+    def __init__(self, n: int, work_s: float) -> None:
+        self.remaining, self.work_s = n, work_s
+
+    def add(self, left, right) -> None:
+        import time
+
+        time.sleep(self.work_s)
+        self.remaining -= 1
+
+    def finish(self) -> None:
+        pass
+
+
+def test_camera_paced_latency_counts_from_the_last_frame_and_times_each_measurement():
+    frames = [(None, None)] * 4
+    latency, each = _camera_paced_latency(_Estimator(4, 0.01), frames, fps=20.0)
+    assert len(each) == 4 and all(9.0 <= ms < 40.0 for ms in each)
+    # each pair is measured before the next arrives (50 ms apart): ready ~one measurement after the last
+    assert 0.009 <= latency < 0.045
+    assert np.isfinite(latency)
