@@ -130,3 +130,26 @@ def test_shipped_weights_read_as_a_resource_and_load_safely(tmp_path):
         load_needle_segmenter(bad)
     with pytest.raises(UserError, match="not found"):
         load_needle_segmenter(tmp_path / "missing.pt")
+
+
+def test_the_frozen_segmenter_gives_the_eager_networks_output_on_any_size_and_thread():
+    from concurrent.futures import ThreadPoolExecutor
+
+    from core.segmentation.unet import _fused
+
+    torch.manual_seed(3)
+    model = UNet(base=4, levels=2).eval()
+    seg = UNetSegmenter(model)
+    assert isinstance(seg.model, torch.jit.ScriptModule)
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 255, (h, w, 3), dtype=np.uint8) for h, w in ((37, 51), (64, 64), (20, 90))]
+    eager = _fused(model)
+    with ThreadPoolExecutor(2) as pool:
+        masks = list(pool.map(seg, images * 2))
+    for img, m in zip(images * 2, masks):
+        h, w = img.shape[:2]
+        x = torch.from_numpy(img).permute(2, 0, 1)[None].float()
+        x = torch.nn.functional.pad(x, (0, (-w) % 4, 0, (-h) % 4), mode="replicate")
+        with torch.no_grad():
+            want = torch.sigmoid(eager(x))[0, 0, :h, :w].numpy()
+        assert np.allclose(m.needle, want, atol=1e-5)

@@ -1,0 +1,137 @@
+"""The needle measurement's fast paths give what the plain formulas give (property tests).
+
+Each speed-up replaced a direct computation by a cheaper one claimed to be equivalent: the
+claim is checked here against the direct formula, written out in the test.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from core.geometry import normalize
+from core.needle import image_refine as ir
+from core.needle.circle import plane_basis
+from core.needle.circle_3d import circle_ransac_inliers
+from core.needle.pipeline import mask_components, near_pieces
+
+unit = st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda v: np.linalg.norm(v) > 1e-3)
+
+
+@given(unit, st.floats(1e-3, 1e3))
+def test_plane_basis_is_a_right_handed_orthonormal_basis_of_the_plane(v, scale):
+    n = normalize(np.array(v)) * scale
+    e1, e2 = plane_basis(n)
+    u = n / np.linalg.norm(n)
+    assert np.allclose([e1 @ e1, e2 @ e2, e1 @ e2, e1 @ u, e2 @ u], [1, 1, 0, 0, 0], atol=1e-12)
+    assert np.allclose(np.cross(e1, e2), u, atol=1e-12)
+
+
+def test_plane_basis_refuses_a_zero_normal():
+    import pytest
+
+    with pytest.raises(ValueError, match="zero-length"):
+        plane_basis(np.zeros(3))
+
+
+def _ransac_direct(P, radius, threshold_m, iterations, rng):
+    """The inlier selection with (H, N, 3) differences, as first written."""
+    idx = rng.integers(0, len(P), size=(iterations, 3))
+    a, b, c = P[idx[:, 0]], P[idx[:, 1]], P[idx[:, 2]]
+    ab, ac = b - a, c - a
+    axn = np.cross(ab, ac)
+    den = 2.0 * np.sum(axn * axn, axis=1)
+    ok = den > 1e-18
+    centre = a[ok] + (np.sum(ac * ac, axis=1)[ok, None] * np.cross(axn[ok], ab[ok])
+                      + np.sum(ab * ab, axis=1)[ok, None] * np.cross(ac[ok], axn[ok])) / den[ok, None]
+    r = np.linalg.norm(centre - a[ok], axis=1)
+    good = np.abs(r - radius) < 0.2 * radius
+    if not np.any(good):
+        return np.arange(len(P))
+    centre, n = centre[good], axn[ok][good]
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    D = P[None, :, :] - centre[:, None, :]
+    h = np.einsum("hnk,hk->hn", D, n)
+    radial = np.linalg.norm(D - h[..., None] * n[:, None, :], axis=2) - radius
+    dist2 = h * h + radial * radial
+    best = int(np.argmin(np.minimum(dist2, threshold_m**2).sum(axis=1)))
+    return np.flatnonzero(dist2[best] <= threshold_m**2)
+
+
+@settings(max_examples=30, deadline=None)
+@given(unit, st.floats(0.008, 0.018), st.floats(0.25, 0.45), st.integers(0, 2**31 - 1))
+def test_circle_ransac_by_matrix_products_picks_the_direct_formulas_inliers(v, radius, z, seed):
+    rng = np.random.default_rng(seed)
+    e1, e2 = plane_basis(np.array(v))
+    t = rng.uniform(0, np.pi, 150)
+    P = np.array([0.01, -0.01, z]) + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
+    P += rng.normal(0, 3e-4, P.shape)
+    P[:15] += rng.normal(0, 6e-3, (15, 3))  # a run of wrong depths
+    fast = circle_ransac_inliers(P, radius, 0.0015, 200, np.random.default_rng(seed))
+    assert np.array_equal(fast, _ransac_direct(P, radius, 0.0015, 200, np.random.default_rng(seed)))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(0.0, 2 * np.pi), st.floats(0.2, 1.4), st.floats(40, 160), st.integers(0, 2**31 - 1))
+def test_the_pairing_window_finds_each_pixels_nearest_sample_after_a_small_step(phi, tilt, radius_px, seed):
+    rng = np.random.default_rng(seed)
+    t = ir._T_DENSE
+
+    def ellipse(dx: float, dy: float, shrink: float):
+        a, b = radius_px, radius_px * max(np.cos(tilt), 0.15) * shrink
+        u = 640 + dx + a * np.cos(t) * np.cos(phi) - b * np.sin(t) * np.sin(phi)
+        return u, 480 + dy + a * np.cos(t) * np.sin(phi) + b * np.sin(t) * np.cos(phi)
+
+    u0, v0 = ellipse(0.0, 0.0, 1.0)
+    on = rng.choice(len(t) // 2, 120, replace=False)  # a half circle of skeleton pixels
+    n_left = 70  # the first 70 pixels are the left image's, the rest the right's (30 px of disparity)
+    uu = u0[on] + rng.normal(0, 0.5, 120) - np.where(np.arange(120) < n_left, 0.0, 30.0)
+    vv = v0[on] + rng.normal(0, 0.5, 120)
+    last = ir._nearest_samples(u0, u0 - 30.0, v0, uu, vv, n_left, None)
+    # a Gauss-Newton step: the projected circle moves and tilts by a fraction of a pixel
+    u1, v1 = ellipse(*rng.normal(0, 0.4, 2), 1.0 + rng.normal(0, 0.002))
+    got = ir._nearest_samples(u1, u1 - 30.0, v1, uu, vv, n_left, last)
+    want = np.concatenate([cKDTree(np.column_stack([u1, v1])).query(np.column_stack([uu, vv])[:n_left])[1],
+                           cKDTree(np.column_stack([u1 - 30.0, v1])).query(np.column_stack([uu, vv])[n_left:])[1]])
+    d_got = np.hypot(np.where(np.arange(120) < n_left, u1[got], u1[got] - 30.0) - uu, v1[got] - vv)
+    d_want = np.hypot(np.where(np.arange(120) < n_left, u1[want], u1[want] - 30.0) - uu, v1[want] - vv)
+    assert np.allclose(d_got, d_want, atol=1e-9)  # the nearest (ties aside: the same distance)
+
+
+def test_a_pixel_beyond_the_pairing_window_is_searched_over_all_samples():
+    t = ir._T_DENSE
+    u, v = 640 + 100 * np.cos(t), 480 + 100 * np.sin(t)
+    uu, vv = u[[0, 360]], v[[0, 360]]
+    stale = np.array([200, 360])  # the first pixel's last pairing is far from its nearest
+    got = ir._nearest_samples(u, u, v, uu, vv, 2, stale)
+    assert list(got) == [0, 360]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.3, 0.7), st.floats(3.0, 40.0))
+def test_mask_components_and_near_pieces_match_the_label_formulas(seed, threshold, reach):
+    rng = np.random.default_rng(seed)
+    prob = ndimage.gaussian_filter(rng.random((60, 80)), 2.0)
+    prob = (prob - prob.min()) / (prob.max() - prob.min() + 1e-12)
+    mask = mask_components(prob.astype(np.float32), threshold, 3, 0.05)
+    m = prob >= threshold
+    lab, n = ndimage.label(m, structure=np.ones((3, 3)))
+    if n:
+        area = np.bincount(lab.ravel())[1:]
+        keep = np.flatnonzero(area >= max(3, 0.05 * area.max())) + 1
+        assert np.array_equal(mask, np.isin(lab, keep))
+    else:
+        assert not mask.any()
+    if not mask.any():
+        return
+    lab, n = ndimage.label(mask, structure=np.ones((3, 3)))
+    anchor = lab == 1 + int(np.argmax(np.bincount(lab.ravel())[1:]))
+    import cv2
+
+    dist = cv2.distanceTransform((~anchor).astype(np.uint8), cv2.DIST_L2, 3)
+    gap = np.asarray(ndimage.minimum(dist, lab, index=np.arange(n + 1)))
+    want = (gap <= reach)[lab] & (lab > 0)
+    assert np.array_equal(near_pieces(mask, anchor, reach), want)
