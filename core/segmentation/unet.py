@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 import io
 import pickle
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -101,7 +102,10 @@ def _frozen(model: UNet, multiple: int) -> torch.jit.ScriptModule:
     size (the network has no size-dependent branches), ~15 % less CPU per crop than eager
     (no module dispatch; measured on the bench's needle crops). Thread-safe to call."""
     example = torch.zeros(1, 3, multiple, multiple).contiguous(memory_format=torch.channels_last)
-    with torch.inference_mode(False), torch.no_grad():
+    with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+        # torch 2.13 (pinned) marks tracing deprecated in favour of torch.compile, which
+        # needs a C++ toolchain at run time; tracing is still supported there
+        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.jit")
         return torch.jit.freeze(torch.jit.trace(model, example))
 
 
