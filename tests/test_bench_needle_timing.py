@@ -52,3 +52,10 @@ def test_camera_paced_latency_counts_from_the_last_frame_and_times_each_measurem
     # each pair is measured before the next arrives (50 ms apart): ready ~one measurement after the last
     assert 0.009 <= latency < 0.045
     assert np.isfinite(latency)
+
+
+def test_cpu_stage_timings_refuse_parallel_workers(capsys):
+    from console.cli import main
+
+    assert main(["bench", "needle", "--scenarios", "1", "--stage-clock", "cpu", "--workers", "2"]) == 2
+    assert "use --workers 1" in capsys.readouterr().err

@@ -13,7 +13,9 @@ machine the steadier figure); ``measurement_ms`` sums each measurement's stages 
 first's includes locating the needle). ``latency_after_last_frame_s`` feeds the same pairs at
 ``--camera-fps``, measuring each as it arrives, and times the estimate from the last pair's
 arrival; ``measurement_paced_ms`` is each of those measurements from its pair's arrival to
-its circle. Per-stage medians in ``stage_ms_median``.
+its circle. Per-stage medians in ``stage_ms_median``: wall milliseconds, or with
+``--stage-clock cpu --workers 1`` the CPU milliseconds of each stage (``measurement_ms`` then
+counts CPU too).
 """
 
 from __future__ import annotations
@@ -59,6 +61,9 @@ def register(add) -> None:
     p.add_argument("--workers", type=int, default=2,
                    help="threads that segment a pair's two images side by side (default 2: "
                         "both cores; 1: one after the other)")
+    p.add_argument("--stage-clock", choices=("wall", "cpu"), default="wall",
+                   help="what the stage timings of the estimate count: wall time (default) or the CPU "
+                        "time of the thread running them (with --workers 1: steadier on a shared machine)")
     p.add_argument("--camera-fps", type=float, default=33.0,
                    help="also feed each scene's pairs at this frame rate, measuring as they arrive, "
                         "and report the latency from the last frame to the estimate (0: skip)")
@@ -103,6 +108,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--scenarios must be at least 1")
     if args.workers < 1:
         raise UserError("--workers must be at least 1")
+    if args.stage_clock == "cpu" and args.workers > 1:
+        raise UserError("--stage-clock cpu times each stage on the thread that runs it: use --workers 1")
+    stage_clock = time.thread_time if args.stage_clock == "cpu" else time.perf_counter
     if not (args.camera_fps >= 0 and np.isfinite(args.camera_fps)):
         raise UserError("--camera-fps must be 0 (off) or a positive frame rate")
     fixed: Scenario | None = None if args.scenario is None else load_scenario(args.scenario)
@@ -140,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
             cfg = pipeline_config(name, radius_m=sc.needle.radius_m)
             t0, c0 = time.perf_counter(), time.process_time()
             est = estimate_needle(frames, rig, segmenter, cfg, np.random.default_rng(base_seed + i),
-                                  clock=time.perf_counter, mapper=mapper)
+                                  clock=stage_clock, mapper=mapper)
             estimate_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
             latency_s, paced_ms = np.nan, []
             if args.camera_fps > 0:
@@ -166,6 +174,7 @@ def run(args: argparse.Namespace) -> int:
                            quality="not_found", success=False, reason=pose.reason)
             rows[name].append(row)
     report = {"scenes": args.scenarios, "stream": args.stream, "seed": args.seed, "base_seed": base_seed,
+              "stage_clock": args.stage_clock, "workers": args.workers,
               "scenario": str(args.scenario) if args.scenario else "random per scene",
               "success_definition": f"both endpoints within {SUCCESS_ENDPOINT_MM} mm and the normal "
                                     f"within {SUCCESS_NORMAL_DEG} degrees of the truth",
