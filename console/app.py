@@ -308,7 +308,12 @@ def create_app(config: ConsoleConfig) -> FastAPI:
 
 def _perception_pool() -> concurrent.futures.ThreadPoolExecutor:
     """Two threads for perception: both images of a pair are segmented side by side (OpenCV
-    and torch release the GIL)."""
+    and torch release the GIL). torch then gets one thread per call: its default (a thread
+    per core) in each of the two would oversubscribe the cores, as ``bench needle
+    --threads`` notes."""
+    import torch
+
+    torch.set_num_threads(1)
     return concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="stitch-perception")
 
 
