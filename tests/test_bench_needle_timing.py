@@ -8,7 +8,8 @@ from console.commands.bench_needle import _camera_paced_latency, _summary
 
 
 def _row(first: float, rest: float, paced_first: float, paced_rest: float) -> dict:
-    return {"kind": "held", "estimate_s": 0.3, "estimate_cpu_s": 0.5, "latency_s": 0.04, "visible_share": 1.0,
+    return {"kind": "held", "scene": 0, "draw": 0, "first_draw": True, "kept": True, "suture": 0,
+            "estimate_s": 0.3, "estimate_cpu_s": 0.5, "latency_s": 0.04, "visible_share": 1.0,
             "radius_mm": 12.0, "distance_mm": 300.0, "baseline_mm": 60.0, "lighting": 1.0, "specularity": 0.5,
             "measurements_ms": [first] + [rest] * 9, "paced_measurements_ms": [paced_first] + [paced_rest] * 9,
             "stages_ms": [{"locate": 30.0, "segment": 10.0}] + [{"segment": 10.0, "stereo": 5.0}] * 9,
