@@ -17,9 +17,14 @@ or not: the pose distribution as drawn) beside the figures with redraws (a hidde
 replaced by the redraw that was visible).
 
 Timing: ``estimate_s`` is the whole estimate with every pair at hand (10 measurements, EKF,
-tip refinement); ``latency_after_last_frame_s`` feeds the same pairs at ``--camera-fps``,
-measuring each as it arrives, and times the estimate from the last pair's arrival; per-stage
-medians in ``stage_ms_median``.
+tip refinement) and ``estimate_cpu_s`` the CPU seconds it took (all threads: on a shared
+machine the steadier figure); ``measurement_ms`` sums each measurement's stages there (the
+first's includes locating the needle). ``latency_after_last_frame_s`` feeds the same pairs at
+``--camera-fps``, measuring each as it arrives, and times the estimate from the last pair's
+arrival; ``measurement_paced_ms`` is each of those measurements from its pair's arrival to
+its circle. Per-stage medians in ``stage_ms_median``: wall milliseconds, or with
+``--stage-clock cpu --workers 1`` the CPU milliseconds of each stage (``measurement_ms`` then
+counts CPU too).
 """
 
 from __future__ import annotations
@@ -73,6 +78,9 @@ def register(add) -> None:
     p.add_argument("--workers", type=int, default=2,
                    help="threads that segment a pair's two images side by side (default 2: "
                         "both cores; 1: one after the other)")
+    p.add_argument("--stage-clock", choices=("wall", "cpu"), default="wall",
+                   help="what the stage timings of the estimate count: wall time (default) or the CPU "
+                        "time of the thread running them (with --workers 1: steadier on a shared machine)")
     p.add_argument("--camera-fps", type=float, default=33.0,
                    help="also feed each scene's pairs at this frame rate, measuring as they arrive, "
                         "and report the latency from the last frame to the estimate (0: skip)")
@@ -113,6 +121,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--scenarios must be at least 1")
     if args.workers < 1:
         raise UserError("--workers must be at least 1")
+    if args.stage_clock == "cpu" and args.workers > 1:
+        raise UserError("--stage-clock cpu times each stage on the thread that runs it: use --workers 1")
+    stage_clock = time.thread_time if args.stage_clock == "cpu" else time.perf_counter
     if not (args.camera_fps >= 0 and np.isfinite(args.camera_fps)):
         raise UserError("--camera-fps must be 0 (off) or a positive frame rate")
     fixed: Scenario | None = None if args.scenario is None else load_scenario(args.scenario)
@@ -159,8 +170,9 @@ def run(args: argparse.Namespace) -> int:
                       "specularity": sc.needle.specularity}
             for name in names:
                 rows[name].append(_estimate_row(name, kind, values, frames, rig, segmenter, truth, sc,
-                                                base_seed + i, args.camera_fps, mapper))
+                                                base_seed + i, args.camera_fps, mapper, stage_clock))
     report = {"scenes": args.scenarios, "stream": args.stream, "seed": args.seed, "base_seed": base_seed,
+              "stage_clock": args.stage_clock, "workers": args.workers,
               "scenario": str(args.scenario) if args.scenario else f"random per scene ({args.setups} ranges)",
               "success_definition": f"both endpoints within {SUCCESS_ENDPOINT_MM} mm and the normal "
                                     f"within {SUCCESS_NORMAL_DEG} degrees of the truth",
@@ -190,7 +202,8 @@ def _pose_kinds(arg: str, known: tuple[str, ...]) -> tuple[str, ...]:
     return kinds
 
 
-def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, camera_fps, mapper) -> dict:
+def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, camera_fps, mapper,
+                  stage_clock=time.perf_counter) -> dict:
     """One configuration's estimate of one scored scene, with its errors against the truth."""
     from core.geometry import angle_between
     from core.needle.pipeline import NeedleEstimator, estimate_needle, pipeline_config
@@ -198,15 +211,17 @@ def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, c
     cfg = pipeline_config(name, radius_m=sc.needle.radius_m)
     t0, c0 = time.perf_counter(), time.process_time()
     est = estimate_needle(frames, rig, segmenter, cfg, np.random.default_rng(seed),
-                          clock=time.perf_counter, mapper=mapper)
+                          clock=stage_clock, mapper=mapper)
     estimate_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
-    latency_s = np.nan
+    latency_s, paced_ms = np.nan, []
     if camera_fps > 0:
-        paced = NeedleEstimator(rig, segmenter, cfg, np.random.default_rng(seed), mapper=mapper)
-        latency_s = _camera_paced_latency(paced, frames, camera_fps)
+        paced = NeedleEstimator(rig, segmenter, cfg, np.random.default_rng(seed), clock=time.perf_counter,
+                                mapper=mapper)
+        latency_s, paced_ms = _camera_paced_latency(paced, frames, camera_fps)
     row = {"kind": kind, "estimate_s": estimate_s, "estimate_cpu_s": cpu_s, "latency_s": latency_s,
            **values,
            "measurements_ms": [sum(m.timings_ms.values()) for m in est.measurements],
+           "paced_measurements_ms": paced_ms,
            "stages_ms": [m.timings_ms for m in est.measurements], "timings_ms": est.timings_ms}
     pose = est.result
     if pose.found:
@@ -223,18 +238,23 @@ def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, c
     return row
 
 
-def _camera_paced_latency(estimator, frames: list, fps: float) -> float:
+def _camera_paced_latency(estimator, frames: list, fps: float) -> tuple[float, list[float]]:
     """Seconds from the arrival of the last pair to the estimate, pairs arriving at ``fps``
-    and each measured as it arrives (a camera feeding the estimator)."""
+    and each measured as it arrives (a camera feeding the estimator); and each measurement's
+    milliseconds from its pair's arrival (or from the end of the one before, if that ran
+    late) to its circle."""
     n = estimator.remaining
     t0 = time.perf_counter()
+    each = []
     for k, (left, right) in enumerate(frames[:n]):
         wait = t0 + k / fps - time.perf_counter()
         if wait > 0:
             time.sleep(wait)
+        t = time.perf_counter()
         estimator.add(left, right)
+        each.append(1000.0 * (time.perf_counter() - t))
     estimator.finish()
-    return time.perf_counter() - (t0 + (n - 1) / fps)
+    return time.perf_counter() - (t0 + (n - 1) / fps), each
 
 
 def _load_segmenter(path: Path | None, threads: int):
@@ -269,6 +289,8 @@ def _summary(scored: list[dict]) -> dict:
     rows = [r for r in scored if r["kept"]]
     meas = [t for r in rows for t in r["measurements_ms"]]
     first = [r["measurements_ms"][0] for r in rows if r["measurements_ms"]]
+    paced = [t for r in rows for t in r.get("paced_measurements_ms", [])]
+    paced_first = [r["paced_measurements_ms"][0] for r in rows if r.get("paced_measurements_ms")]
     stages: dict[str, list[float]] = {}
     for r in rows:
         for st in r["stages_ms"]:
@@ -288,7 +310,11 @@ def _summary(scored: list[dict]) -> dict:
         "swage_error_mm": _stats([r["swage"] for r in rows]),
         "center_error_mm": _stats([r["center"] for r in rows]),
         "normal_error_deg": _stats([r["normal"] for r in rows]),
+        # per measurement, the stage times summed (in the estimate with every pair at hand,
+        # where the next pair's U-Net runs beside this one's geometry)
         "measurement_ms": {**_stats(meas), "first_with_locate_median": _stats(first)["median"]},
+        # per measurement fed at camera rate: from its pair's arrival to its circle
+        "measurement_paced_ms": {**_stats(paced), "first_with_locate_median": _stats(paced_first)["median"]},
         "estimate_s": _stats([r["estimate_s"] for r in rows]),
         "latency_after_last_frame_s": _stats([r["latency_s"] for r in rows]),
         # CPU seconds of this process (all its threads) per estimate: less sensitive than the
@@ -311,7 +337,7 @@ def _summary(scored: list[dict]) -> dict:
     out["scenes"] = [
         {k: ((round(v, 3) if np.isfinite(v) else None) if isinstance(v, float) else v)
          for k, v in r.items()
-         if k not in ("measurements_ms", "stages_ms", "timings_ms")}
+         if k not in ("measurements_ms", "paced_measurements_ms", "stages_ms", "timings_ms")}
         for r in scored
     ]
     reasons = [r.get("reason") for r in rows if not r["found"]]
@@ -341,6 +367,11 @@ def _print_table(report: dict) -> None:
     for name, s in report["configs"].items():
         stages = ", ".join(f"{k} {v:.1f}" for k, v in s["stage_ms_median"].items())
         print(f"  {name} stage medians (ms): {stages}")
+        paced = s["measurement_paced_ms"]
+        if paced["median"] is not None:
+            print(f"  {name} fed at camera rate: measurement {f(paced['median'])} ms median, first "
+                  f"{f(paced['first_with_locate_median'])} ms, estimate {f(s['latency_after_last_frame_s']['median'])} s "
+                  f"after the last frame")
     print("by pose kind: success (tip mm median) with redraws | without redraws (every first draw)")
     for name, s in report["configs"].items():
         for kind, p in {"all": s, **s["by_pose"]}.items():
