@@ -52,6 +52,9 @@ class RunBundle:
     T_world_left: Any = None  # (4, 4): plan and needle estimates are in the left camera frame
     camera: Any = None  # the run's frame source (core.control.ports.FrameSource, thread-safe): live, recorded
     close: Callable[[], None] | None = None  # release the backends (after the last hold)
+    # raises core.robot.StaleData when a robot feed stopped (a remote robot's; None: cannot go
+    # stale): watched while the arms move, so a lost robot holds even mid-computation
+    check_feeds: Callable[[], None] | None = None
 
 
 @dataclass(frozen=True)
@@ -244,6 +247,8 @@ def create_app(config: ConsoleConfig) -> FastAPI:
                 asyncio.create_task(session.broadcast_status(), name="broadcast"),
                 asyncio.create_task(session.refresh(), name="refresh"),
             ]
+            if bundle.check_feeds is not None:
+                tasks.append(asyncio.create_task(session.watch_feeds(bundle.check_feeds), name="feeds"))
             app.state.progress = ProgressTracker()
             tasks.append(asyncio.create_task(progress.watch(app.state.progress, bundle.run.status), name="progress"))
             if bundle.camera is not None:

@@ -147,7 +147,7 @@ def build_dds_run(config: Any, options: DdsOptions) -> Any:
             cam_link.close()
             dvrk.link.close()
 
-    return RunBundle(run=run, hold=robot.hold, sim_time=robot.driver.now_s, view=view.frame,
+    return RunBundle(run=run, hold=robot.hold, sim_time=robot.driver.now_s, view=view.frame, check_feeds=dvrk.check_fresh,
                      T_world_left=np.eye(4), close=close, camera=camera)
 
 

@@ -285,6 +285,7 @@ class Session:
         self.log_problem = ""  # set at start if the event log does not verify: it holds
         self._bursts: dict[tuple[str, bool], _Burst] = {}  # pause requests, per caller
         self._pause_queued = False
+        self._stale_logged = ""  # the kind of the last stale-feed hold logged (one per hold)
         self.last_seq = 0
 
     # -- life cycle ------------------------------------------------------------------------
@@ -338,6 +339,7 @@ class Session:
                 if self._may_step():
                     try:
                         events = await asyncio.to_thread(self._locked, self.run.step)
+                        self._stale_logged = ""
                         await self._after(events)
                     except (StaleData, StaleWorld) as exc:  # a feed stopped: hold, approve again
                         await self._stale(exc)
@@ -366,9 +368,33 @@ class Session:
         needs a fresh approval)."""
         what, kind = (("the task world does not answer", "console.stale_world") if isinstance(exc, StaleWorld)
                       else ("stale robot data", "console.stale_data"))
+        if self._stale_logged == kind and (self._still_held()
+                                           or getattr(self.run, "pause_pending", None) is not None):
+            # the feed watch held for this already (the step met the same lost feed after it)
+            reason = self.hold_reason
+            self.pause_now("watchdog")
+            self.hold_reason = reason
+            return
         log.warning("%s: %s", what, exc)
         await self._hold("watchdog", log_kind=kind, extra={"reason": f"{what}: {exc}"})
+        self._stale_logged = kind
         self.hold_reason = f"{what} ({exc})"
+
+    async def watch_feeds(self, check: Callable[[], None], period_s: float = 0.05) -> None:
+        """Hold when a robot feed stops during autonomous motion, whatever the step is doing.
+
+        The step meets :class:`StaleData` itself at its next robot read, but a step busy
+        computing (a needle estimate) reads none for a while; this watch does not wait for it.
+        The step's own stale error then finds the hold already logged (see :meth:`_stale`)."""
+        while True:
+            await asyncio.sleep(period_s)
+            if not self._moving() or self._still_held() or getattr(self.run, "pause_pending", None) is not None:
+                continue
+            self._stale_logged = ""  # running again: a new loss is a new hold
+            try:
+                check()
+            except StaleData as exc:
+                await self._stale(exc)
 
     async def watchdog(self, period_s: float = 0.05) -> None:
         """Hold when no operator has been seen for the timeout during autonomous motion."""

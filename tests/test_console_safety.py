@@ -608,3 +608,45 @@ def test_shutdown_holds_and_refuses_what_is_still_queued(tmp_path):
 
     run, kinds = asyncio.run(go())
     assert "console.shutdown" in kinds and run.pauses >= 1
+
+
+def test_a_robot_lost_during_a_long_computation_holds_at_once_and_is_logged_once(tmp_path):
+    """The feed watch holds while a step is busy (a needle estimate reads no robot state);
+    the step that then meets the lost feed itself adds no second record."""
+    import threading
+
+    from console.app import ConsoleConfig, RunBundle, create_app
+    from core.robot import StaleData
+    from fastapi.testclient import TestClient
+
+    lost = threading.Event()
+
+    class BusyWhenLost(FakeRun):
+        def step(self):
+            if lost.is_set() and self.state.phase in m.ACTIVE:
+                time.sleep(1.5)  # computing, then the next robot read finds the feed gone
+                raise StaleData("g1 (PSM1): measured_cp none for 2.00 s (limit 0.50 s)")
+            return super().step()
+
+    def check_feeds():
+        if lost.is_set():
+            raise StaleData("g1 (PSM1): measured_cp none for 0.55 s (limit 0.50 s)")
+
+    run = BusyWhenLost(step_delay_s=0.01, ticks_per_subtask=1000)
+    cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None, presence_timeout_s=60.0,
+                        allow_hosts=("testserver",),
+                        build_run=lambda _c: RunBundle(run=run, hold=run.hold, sim_time=lambda: run.t,
+                                                       check_feeds=check_feeds))
+    with TestClient(create_app(cfg)) as c:
+        approve(c)
+        wait_for(c, lambda s: s["phase"] in MOVING)
+        lost.set()
+        t0 = time.monotonic()
+        while not run.held and time.monotonic() - t0 < 5.0:
+            time.sleep(0.01)
+        assert run.held and time.monotonic() - t0 < 1.0  # before the busy step ended (1.5 s)
+        s = wait_for(c, lambda s: s["phase"] == "PAUSED", timeout=10)  # the step ended, stale too
+        assert "stale robot data" in s["hold_reason"]
+        time.sleep(0.3)
+        kinds = [r["kind"] for r in c.get("/api/events").json()["events"]]
+        assert kinds.count("console.stale_data") == 1, kinds
