@@ -429,10 +429,10 @@ def test_live_camera_on_the_real_run(tmp_path, shots):
         shots(page, "real-paused")
         page.click("#resume")
         end = time.monotonic() + 30  # the red banner clears; a re-measured estimate may ask for review
-        while banner.text_content() != "AUTONOMOUS":
-            assert time.monotonic() < end, (banner.text_content(), {
+        while (text := banner.text_content()) != "AUTONOMOUS":  # read once: it may change between reads
+            assert time.monotonic() < end, (text, {
                 k: v for k, v in httpx.get(f"{base}/api/status").json().items() if k in ("phase", "reason", "allowed")})
-            assert banner.text_content() in ("PAUSED", "WAITING FOR YOU"), banner.text_content()
+            assert text in ("PAUSED", "WAITING FOR YOU"), text
             if page.locator("#accept").is_enabled():
                 page.click("#accept")
             time.sleep(0.1)
