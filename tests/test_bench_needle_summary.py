@@ -37,10 +37,10 @@ def test_hidden_first_draws_count_without_redraws_and_are_replaced_with_them():
 
 def test_pose_kinds_are_parsed_and_checked():
     known = ("held", "trial_handover")
-    assert bn._pose_kinds("all", known) == known
-    assert bn._pose_kinds(" trial_handover ", known) == ("trial_handover",)
+    assert bn.pose_kinds("all", known) == known
+    assert bn.pose_kinds(" trial_handover ", known) == ("trial_handover",)
     with pytest.raises(bn.UserError, match="unknown upside"):
-        bn._pose_kinds("held,upside", known)
+        bn.pose_kinds("held,upside", known)
 
 
 @pytest.mark.slow

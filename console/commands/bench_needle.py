@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     unknown = [c for c in names if c not in CONFIGS]
     if unknown or not names:
         raise UserError(f"--configs: unknown {', '.join(unknown) or '(none)'}; known: {', '.join(CONFIGS)}")
-    kinds = _pose_kinds(args.poses, ALL_POSE_KINDS)
+    kinds = pose_kinds(args.poses, ALL_POSE_KINDS)
     if args.scenarios < 1:
         raise UserError("--scenarios must be at least 1")
     if args.workers < 1:
@@ -192,7 +192,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _pose_kinds(arg: str, known: tuple[str, ...]) -> tuple[str, ...]:
+def pose_kinds(arg: str, known: tuple[str, ...]) -> tuple[str, ...]:
+    """The ``--poses`` list (``all`` or comma-separated kinds of ``known``)."""
     if arg.strip() == "all":
         return known
     kinds = tuple(k.strip() for k in arg.split(",") if k.strip())

@@ -54,6 +54,16 @@ def register(add) -> None:
     p.set_defaults(func=run)
 
 
+def check_ports(host: str, port: int, viser_port: int | None) -> int | None:
+    """The API's and the 3D view's ports, each free to listen on (``viser_port`` None: no 3D view)."""
+    _check_port(host, port, "port")
+    if viser_port is not None:
+        if viser_port == port:
+            raise UserError("--viser-port must differ from --port")
+        _check_port(host, viser_port, "viser-port")
+    return viser_port
+
+
 def _check_port(host: str, port: int, what: str) -> None:
     if not 1 <= port <= 65535:
         raise UserError(f"--{what}: must be a port number 1-65535, got {port}")
@@ -88,12 +98,7 @@ def run(args: argparse.Namespace) -> int:
         loopback = ipaddress.ip_address(args.host).is_loopback
     except ValueError as exc:
         raise UserError(f"--host: not an IP address: {args.host!r}") from exc
-    _check_port(args.host, args.port, "port")
-    viser_port = None if args.no_3d else args.viser_port
-    if viser_port is not None:
-        if viser_port == args.port:
-            raise UserError("--viser-port must differ from --port")
-        _check_port(args.host, viser_port, "viser-port")
+    viser_port = check_ports(args.host, args.port, None if args.no_3d else args.viser_port)
     token = os.environ.get("STITCH_OPERATOR_TOKEN") or secrets.token_urlsafe(12)
     if len(token) < 8:
         raise UserError("STITCH_OPERATOR_TOKEN: use at least 8 characters")

@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from console.app import ConsoleConfig, create_app
-    from console.commands.demo import _check_port
+    from console.commands.demo import check_ports
     from console.replay import RecordingError, open_recording
 
     if not (math.isfinite(args.speed) and 0.1 <= args.speed <= 20.0):
@@ -57,12 +57,7 @@ def run(args: argparse.Namespace) -> int:
         print(summary(rec) if args.summary else summary(rec).splitlines()[0])
         if args.summary:
             return 0
-        _check_port(args.host, args.port, "port")
-        viser_port = None if args.no_3d else args.viser_port
-        if viser_port is not None:
-            if viser_port == args.port:
-                raise UserError("--viser-port must differ from --port")
-            _check_port(args.host, viser_port, "viser-port")
+        viser_port = check_ports(args.host, args.port, None if args.no_3d else args.viser_port)
         shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
 
         def announce(info: dict) -> None:

@@ -79,15 +79,10 @@ def _dataset_key(args, ranges) -> str:
 
 
 def _kinds(arg: str) -> tuple[str, ...]:
+    from console.commands.bench_needle import pose_kinds
     from core.sim.trial_poses import ALL_POSE_KINDS
 
-    if arg.strip() == "all":
-        return ALL_POSE_KINDS
-    kinds = tuple(k.strip() for k in arg.split(",") if k.strip())
-    unknown = [k for k in kinds if k not in ALL_POSE_KINDS]
-    if unknown or not kinds:
-        raise UserError(f"--poses: unknown {', '.join(unknown) or '(none)'}; known: all, {', '.join(ALL_POSE_KINDS)}")
-    return kinds
+    return pose_kinds(arg, ALL_POSE_KINDS)
 
 
 def _read_cache(cache: Path, key: str):
