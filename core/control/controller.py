@@ -37,7 +37,7 @@ from core.control import subtasks as st
 from core.control.subtasks import ThreadMode
 from core.control.machine import Command, MachineState, Phase
 from core.control.ports import EstimateCancelled, FrameSource, Perception, TaskWorld
-from core.control.reach import Refusal, predict
+from core.control.reach import Refusal, predict, refusal_type
 from core.control.workspace import Reach, Workspace
 from core.events import Event, event
 from core.geometry import Array, invert_T
@@ -118,9 +118,9 @@ class _Interrupted(Exception):
 class _Refused(Exception):
     """The robot refused a goal itself (``GoalRejected``: outside its workspace...)."""
 
-    def __init__(self, step: str, step_event: str, why: str) -> None:
+    def __init__(self, step: str, why: str) -> None:
         super().__init__(why)
-        self.step, self.step_event, self.why = step, step_event, why
+        self.step, self.why = step, why
 
 
 class _Unplannable(Exception):
@@ -130,19 +130,6 @@ class _Unplannable(Exception):
     def __init__(self, why: str, events: list[Event]) -> None:
         super().__init__(why)
         self.why, self.events = why, events
-
-
-def refused_error_type(phase: Phase, step_event: str) -> str:
-    """The error type of a motion the robot refused, by what could not be done: the cinch
-    pull or the thread sweep (T), the insertion (I), a grasp in the extraction or handover
-    (M), the pre-insertion alignment (A)."""
-    if phase is Phase.THREAD_SWEEP or step_event in ("cinch", "pull", "grasp_thread", "release_thread"):
-        return "T"
-    if phase is Phase.INSERTION:
-        return "I"
-    if phase is Phase.PRE_INSERTION:
-        return "A"
-    return "M"
 
 
 def _released(ins: st.SubtaskPlan, est: NeedlePose, T_left_g1: Array) -> NeedlePose:
@@ -209,7 +196,6 @@ class Controller:
         self._in_tissue_planned: tuple[int, NeedlePose] | None = None
         self._in_tissue: tuple[int, NeedlePose] | None = None
         self._pause_request: str | None = None
-        self._targets: dict[str, tuple[float, float, float]] = {}  # the step under way's tool goals
         self._pauses = 0  # pause requests so far (a resume tells old ones from new ones)
         self.hold_problem = ""  # why the last pause could not be confirmed by an arm ('' = it was)
         self._g2_home_left = self._tool_left("g2")
@@ -343,7 +329,7 @@ class Controller:
             needle=self.needle_est,
             needle_found=self.needle_found, pause_source=self.state.pause_source or (self._pause_request or ""),
             robot=robot, world=self.world.view(), left_image=None if latest is None else latest.left,
-            t_s=self.t_s, targets_left=dict(self._targets),
+            t_s=self.t_s, targets_left=self._targets(),
         )
 
     # ----------------------------------------------------------------- plumbing
@@ -547,17 +533,23 @@ class Controller:
             return out + self._pause_now()
         except _Refused as exc:  # a typed failure that says what was refused and why
             self._progress = None
-            return out + self._fail(refused_error_type(phase, exc.step_event),
+            return out + self._fail(refusal_type(prog.sub, prog.next_step),
                                     f"the robot refused {exc.step!r}: {exc.why}", cause="robot_refused")
         except RobotFault as exc:
             self.request_pause(f"fault: {exc}")
             return out + self._pause_now()
         return out + self._finish_subtask(prog)
 
+    def _targets(self) -> dict[str, tuple[float, float, float]]:
+        """Where each arm is going in the step under way (left frame, m; none between steps)."""
+        prog = self._progress
+        if prog is None or prog.next_step >= len(prog.sub.steps):
+            return {}
+        return {mv.arm: tuple(float(v) for v in mv.T_left_tool[:3, 3])
+                for mv in prog.sub.steps[prog.next_step].moves if mv.T_left_tool is not None}
+
     def _execute(self, stp: st.Step) -> None:
         """Run a step's moves together; raise _Interrupted if any is refused or cut short."""
-        self._targets = {mv.arm: (float(mv.T_left_tool[0, 3]), float(mv.T_left_tool[1, 3]), float(mv.T_left_tool[2, 3]))
-                         for mv in stp.moves if mv.T_left_tool is not None}
         try:
             handles = []
             streams = []
@@ -579,7 +571,7 @@ class Controller:
         except GoalRejected as exc:
             # The arm refused the goal itself (outside its workspace...): a failure of this
             # subtask that says what was refused and why, never a plain pause.
-            raise _Refused(stp.name, stp.event, str(exc)) from exc
+            raise _Refused(stp.name, str(exc)) from exc
         except MotionRejected as exc:
             raise _Interrupted() from exc
 
@@ -631,7 +623,6 @@ class Controller:
     def _finish_subtask(self, prog: _Progress) -> list[Event]:
         phase = self.state.phase
         report = self.world.finish()
-        self._targets = {}
         out = self._emit([event(self.t_s, "subtask", name=phase.value, suture=self.state.suture,
                                 outcome=report.failure[1] if report.failure else "ok",
                                 duration_s=self.t_s - prog.t0_s, measured=dict(report.measured))])

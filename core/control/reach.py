@@ -30,9 +30,19 @@ from core.geometry import Array, make_T
 from core.needle.pose import NeedlePose, Quality
 from core.suture_plan import SuturePlan
 
-__all__ = ["Prediction", "Refusal", "Workspace", "check_plan", "predict"]
+__all__ = ["Prediction", "Refusal", "Workspace", "check_plan", "predict", "refusal_type"]
 
 _KIND = {"PRE_INSERTION": "A", "INSERTION": "I", "THREAD_SWEEP": "T", "EXTRACTION": "M", "HANDOVER": "M"}
+
+
+def refusal_type(sub: st.SubtaskPlan, k: int) -> str:
+    """The error type of step ``k`` of ``sub`` when it cannot be carried out (at planning or
+    refused by the robot), by what could not be done: the cinch pull with its regrasps or the
+    thread sweep (T), the insertion (I), a grasp in the extraction or handover (M), the
+    pre-insertion alignment (A)."""
+    if sub.phase == "EXTRACTION" and k in _cinch_steps(sub):
+        return "T"
+    return _KIND[sub.phase]
 
 
 @dataclass(frozen=True)
@@ -135,9 +145,8 @@ def predict(plan: SuturePlan, i: int, reach: Reach, radius_m: float, tools: Mapp
         return refuse("EXTRACTION", str(exc), "T")
     hit = _misses(ext, reach)
     if hit is not None:
-        kind = "T" if hit[3] in _cinch_steps(ext) else "M"
         return refuse("EXTRACTION", f"{hit[1]!r} lies {1000 * hit[2]:.0f} mm outside {hit[0]}'s workspace "
-                                    f"(margin {1000 * ws.margin_m:.0f} mm)", kind)
+                                    f"(margin {1000 * ws.margin_m:.0f} mm)", refusal_type(ext, hit[3]))
     if i < plan.n:  # the handover over the next site, the needle where the extraction leaves it
         T_grasp = next(s.moves[0].T_left_tool for s in ext.steps if s.name == "g2 to 2 mm from the tip")
         T_end = _carry(ext, "g2", T_grasp)
