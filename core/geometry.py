@@ -58,10 +58,14 @@ def rotate_vectors(T_a_b: Array, V_b: Array) -> Array:
     return np.asarray(V_b, dtype=float) @ T_a_b[:3, :3].T
 
 
+def skew(v: Array) -> Array:
+    """The (3, 3) matrix ``K`` with ``K @ x == cross(v, x)``."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
 def axis_angle_to_R(axis: Array, angle: float) -> Array:
     """Rodrigues' rotation matrix for a rotation of ``angle`` radians about ``axis``."""
-    k = normalize(axis)
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    K = skew(normalize(axis))
     return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
 
 

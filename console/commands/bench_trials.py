@@ -343,13 +343,13 @@ def run(args: argparse.Namespace) -> int:
     print()
     print(format_intervals(rows, intervals))
     pooled = ablation_order(rows, intervals)
+    values = [trial_values(scenarios[s]) for s in seeds]  # each trial's drawn setup
     print(f"all trials pooled: {'orders as the paper' if pooled.holds else 'does not order as the paper'} ("
           + ", ".join(f"{c.to_dict()['claim']} {'ok' if c.holds else 'NO'}" for c in pooled.checks)
           + (f"; not checked: {', '.join(pooled.missing)}" if pooled.missing else "") + ")")
     setups = None
     if n_per:
-        setups = per_setup(logs, n_per, {c: CONFIGS[c].corrections for c in configs},
-                           [trial_values(scenarios[s]) for s in seeds])
+        setups = per_setup(logs, n_per, {c: CONFIGS[c].corrections for c in configs}, values)
         print()
         print(format_per_setup(setups))
     timing = run_timing(results.values(), events)
@@ -364,7 +364,6 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"cannot write {png}")
     print(f"histogram: {png}")
     if args.json is not None:
-        values = [trial_values(scenarios[s]) for s in seeds]
         out: dict = {c: {**{k: rows[c][k] for k in JSON_KEYS + EXTRA_KEYS},
                          "intervals_95": intervals[c],
                          "by_range": by_range(logs[c], values, ranges, CONFIGS[c].corrections)
@@ -383,7 +382,7 @@ def run(args: argparse.Namespace) -> int:
             "scenario": str(args.scenario) if args.scenario else "drawn per trial",
             "ranges": ranges.as_dict() if args.scenario is None else None,
             "errors": scenario_to_dict(base)["errors"],
-            "per_trial": [{"seed": s, **trial_values(scenarios[s])} for s in seeds],
+            "per_trial": [{"seed": s, **v} for s, v in zip(seeds, values)],
             "sutures_histogram": {c: rows[c]["sutures_histogram"] for c in configs},
             "bootstrap": {"resamples": 2000, "seed": BOOTSTRAP_SEED, "level": 0.95},
             # differs from run to run (and between a resumed sweep and an uninterrupted one)

@@ -395,7 +395,7 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
         steps.append(Step("needle to the handover position", (Move("g2", T_hand),)))
     return SubtaskPlan("EXTRACTION", i, tuple(steps), pivot_left=pivot, pull_m=D_i,
                        info={"pivot_tool": invert_T(T_grasp) @ np.append(pivot, 1.0), "g2_pull_m": g2_pull,
-                             "regrasps": len(strokes), "strokes_m": tuple(strokes)})
+                             "regrasps": len(strokes)})
 
 
 def plan_regrasps(plan: SuturePlan, i: int, swage: Array, rest_m: float, T_g1: Array, p: SubtaskParams,

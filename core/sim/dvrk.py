@@ -50,6 +50,7 @@ from core.geometry import (
     invert_T,
     make_T,
     normalize,
+    skew,
 )
 from core.robot import (
     ARM_NAMES,
@@ -193,7 +194,6 @@ class _Move:
     q0: Array
     dq: Array
     R0: Array
-    axis: Array  # rotation axis in the start tool frame
     angle: float
     t0: float
     a: float  # profile in the path parameter u in [0, 1]
@@ -515,10 +515,9 @@ class SimDVRK:
         t_acc, v_peak, T = _trapezoid(v, a)
         K = np.zeros((3, 3))
         if angle > 0:  # as axis_angle_to_R makes its terms (no axis to a rotation of none)
-            k = normalize(axis)
-            K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+            K = skew(normalize(axis))
         arm.motion = _Move(
-            q0, q1 - q0, arm.T_sp[:3, :3].copy(), axis, angle, self._t_s, a, t_acc, v_peak, T,
+            q0, q1 - q0, arm.T_sp[:3, :3].copy(), angle, self._t_s, a, t_acc, v_peak, T,
             goal, handle, K, K @ K,
         )
         return handle
