@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from console.commands.bench_needle import _camera_paced_latency, _summary
 
@@ -29,17 +30,28 @@ def test_summary_reports_first_median_paced_latency_cpu_and_stages():
     assert "paced_measurements_ms" not in s["scenes"][0]
 
 
-class _Estimator:
-    """Takes `work_s` per pair (a stand-in for the pipeline's timing only: the bench's
-    pacing arithmetic is what is tested here)."""
+class _Clock:
+    """Simulated time: sleeping and the stand-in's work advance it, nothing else does."""
 
-    def __init__(self, n: int, work_s: float) -> None:
-        self.remaining, self.work_s = n, work_s
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, dt: float) -> None:
+        self.t += dt
+
+
+class _Estimator:
+    """Takes `work_s` per pair on ``clock`` (a stand-in for the pipeline's timing only: the
+    bench's pacing arithmetic is what is tested here)."""
+
+    def __init__(self, n: int, work_s: float, clock: _Clock) -> None:
+        self.remaining, self.work_s, self.clock = n, work_s, clock
 
     def add(self, left, right) -> None:
-        import time
-
-        time.sleep(self.work_s)
+        self.clock.sleep(self.work_s)
         self.remaining -= 1
 
     def finish(self) -> None:
@@ -48,11 +60,18 @@ class _Estimator:
 
 def test_camera_paced_latency_counts_from_the_last_frame_and_times_each_measurement():
     frames = [(None, None)] * 4
-    latency, each = _camera_paced_latency(_Estimator(4, 0.01), frames, fps=20.0)
-    assert len(each) == 4 and all(9.0 <= ms < 40.0 for ms in each)
-    # each pair is measured before the next arrives (50 ms apart): ready ~one measurement after the last
-    assert 0.009 <= latency < 0.045
-    assert np.isfinite(latency)
+    clock = _Clock()
+    latency, each = _camera_paced_latency(_Estimator(4, 0.01, clock), frames, fps=20.0,
+                                          clock=clock, sleep=clock.sleep)
+    assert each == pytest.approx([10.0] * 4)
+    # each pair is measured before the next arrives (50 ms apart): ready one measurement after the last
+    assert latency == pytest.approx(0.01) and np.isfinite(latency)
+    # a measurement slower than the frame period: each later pair waits, the latency grows
+    clock = _Clock()
+    latency, each = _camera_paced_latency(_Estimator(4, 0.08, clock), frames, fps=20.0,
+                                          clock=clock, sleep=clock.sleep)
+    assert each == pytest.approx([80.0] * 4)
+    assert latency == pytest.approx(4 * 0.08 - 3 * 0.05)
 
 
 def test_cpu_stage_timings_refuse_parallel_workers(capsys):

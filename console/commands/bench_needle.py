@@ -215,7 +215,7 @@ def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, c
                           clock=stage_clock, mapper=mapper)
     estimate_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     latency_s, paced_ms = np.nan, []
-    if camera_fps > 0:
+    if camera_fps > 0 and values["kept"]:  # the summary reads the paced figures of kept draws only
         paced = NeedleEstimator(rig, segmenter, cfg, np.random.default_rng(seed), clock=time.perf_counter,
                                 mapper=mapper)
         latency_s, paced_ms = _camera_paced_latency(paced, frames, camera_fps)
@@ -239,23 +239,24 @@ def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, c
     return row
 
 
-def _camera_paced_latency(estimator, frames: list, fps: float) -> tuple[float, list[float]]:
+def _camera_paced_latency(estimator, frames: list, fps: float, clock=time.perf_counter,
+                          sleep=time.sleep) -> tuple[float, list[float]]:
     """Seconds from the arrival of the last pair to the estimate, pairs arriving at ``fps``
     and each measured as it arrives (a camera feeding the estimator); and each measurement's
     milliseconds from its pair's arrival (or from the end of the one before, if that ran
     late) to its circle."""
     n = estimator.remaining
-    t0 = time.perf_counter()
+    t0 = clock()
     each = []
     for k, (left, right) in enumerate(frames[:n]):
-        wait = t0 + k / fps - time.perf_counter()
+        wait = t0 + k / fps - clock()
         if wait > 0:
-            time.sleep(wait)
-        t = time.perf_counter()
+            sleep(wait)
+        t = clock()
         estimator.add(left, right)
-        each.append(1000.0 * (time.perf_counter() - t))
+        each.append(1000.0 * (clock() - t))
     estimator.finish()
-    return time.perf_counter() - (t0 + (n - 1) / fps), each
+    return clock() - (t0 + (n - 1) / fps), each
 
 
 def _load_segmenter(path: Path | None, threads: int):
@@ -277,7 +278,6 @@ def _pose_figures(rows: list[dict]) -> dict:
     kept = [r for r in rows if r["kept"]]
     first = [r for r in rows if r["first_draw"]]
     return {"n": len(kept), "success_rate": _rate(kept), "tip_error_mm": _stats([r["tip"] for r in kept]),
-            "tip_error_mm_median": _stats([r["tip"] for r in kept])["median"],
             "no_redraw": {"n": len(first), "success_rate": _rate(first),
                           "tip_error_mm": _stats([r["tip"] for r in first]),
                           "hidden_first_draws": int(sum(not r["kept"] for r in first))}}
