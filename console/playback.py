@@ -26,7 +26,7 @@ from fastapi import APIRouter, FastAPI, Request
 from pydantic import BaseModel, ConfigDict, Field
 
 from console.replay import LogRecord, Recording
-from console.session import CommandRejected, Presence, jsonable, needle_world, plan_world
+from console.session import HOLD_KINDS, CommandRejected, Presence, jsonable, needle_world, plan_world
 from core.control import machine as m
 from core.control.machine import Phase
 from core.frames import StereoFrame
@@ -34,9 +34,6 @@ from core.frames import StereoFrame
 log = logging.getLogger("stitch.playback")
 
 READ_ONLY = "replay: read-only (a recording plays back; there is no robot to command)"
-# The console's hold records (``console.session``): the robot held, for this reason.
-_HOLDS = ("console.pause_request", "console.watchdog", "console.stale_data", "console.recovered",
-          "console.shutdown", "console.error")
 
 
 class Playhead:
@@ -118,10 +115,10 @@ def replay_machine(records: Sequence[LogRecord]) -> ReplayedState:
             s = dataclasses.replace(s, pause_source=str(d.get("source", "")))
         elif r.kind == "handback":
             choice = str(d.get("choice", ""))
-        elif r.kind in _HOLDS:
+        elif r.kind in HOLD_KINDS:
             held_since_transition = True
             hold = str(d.get("reason") or d.get("source") or r.kind.removeprefix("console."))
-            if r.kind == "console.error":
+            if r.kind == "console.error" and "command" not in d:  # the run failed (a failed command only held)
                 error = str(d.get("error", ""))
         elif r.kind == "transition":
             s, reason = _transition(s, d, choice), str(d.get("reason", ""))
@@ -304,7 +301,7 @@ class ReplayCamera:
         return frame
 
     def grab(self, k: int) -> list[StereoFrame]:
-        f = self.refresh()
+        f = self.latest()  # the playback's camera loop is the one decoder (refresh)
         return [] if f is None else [f] * k
 
     def latest(self) -> StereoFrame | None:

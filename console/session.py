@@ -211,6 +211,11 @@ def new_run_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + "-" + uuid.uuid4().hex[:6]
 
 
+# The records the console writes when it holds the robot (a replay shows the robot held
+# from each): pauses, the watchdog, a lost feed, recovery, shutdown, a failure.
+HOLD_KINDS = ("console.pause_request", "console.watchdog", "console.stale_data", "console.stale_world",
+              "console.recovered", "console.shutdown", "console.error")
+
 # Pause requests from one caller closer than this while the robot holds are one burst
 # (one record, then its count); a burst is closed after PAUSE_BURST_MAX_S in any case.
 PAUSE_BURST_S = 1.0
