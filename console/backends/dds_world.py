@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
 import math
 import queue
 import threading
@@ -48,6 +49,8 @@ from core.control.ports import StaleWorld, SubtaskReport
 from core.control.subtasks import Step, SubtaskPlan
 from core.needle.pose import NeedleResult
 from core.sim.task_world import WorldView
+
+log = logging.getLogger("stitch.dds_world")
 
 VIEW_READER_QOS = Qos(  # a view is tens of kB (several fragments): reliable, newest only
     Policy.Reliability.Reliable(duration(milliseconds=100)),
@@ -90,7 +93,6 @@ class RemoteWorld(TeleopWorld):
         self._unanswered: tuple[str, str, str] | None = None  # (op, arguments, id)
         self._view: WorldView | None = None
         self._view_t = -math.inf
-        self.bad_messages: list[str] = []  # replies or views that were not the protocol's
         self._w_request = link.writer(world_topic(namespace, "world", "request"), msg.String)
         link.reader(world_topic(namespace, "world", "reply"), msg.String, self._on_reply, EVENT_READER_QOS)
         link.reader(world_topic(namespace, "world", "view"), msg.String, self._on_view, VIEW_READER_QOS)
@@ -101,7 +103,7 @@ class RemoteWorld(TeleopWorld):
             reply = wire.loads(sample.data, "world reply")
             rid = wire._get(reply, "id", "world reply")
         except wire.WireError as exc:
-            self.bad_messages.append(str(exc))
+            log.warning("a world reply that is not the protocol's: %s", exc)
             return
         if not (isinstance(rid, str) and rid.startswith(self._nonce + "-")):
             return  # another console's
@@ -113,7 +115,7 @@ class RemoteWorld(TeleopWorld):
         try:
             view = wire.decode_view(wire.loads(sample.data, "world view"))
         except wire.WireError as exc:
-            self.bad_messages.append(str(exc))
+            log.warning("a world view that is not the protocol's: %s", exc)
             return
         self._view, self._view_t = view, t_mono
 
@@ -235,7 +237,6 @@ class WorldServer:
         self._taken = False  # a take-over whose correction is still to come
         self._context: dict = {}
         self._subtask = ("", 0)  # the phase and suture begun (for the log)
-        self.errors: list[str] = []
         self._w_reply = link.writer(world_topic(namespace, "world", "reply"), msg.String)
         self._w_view = link.writer(world_topic(namespace, "world", "view"), msg.String)
         self._w_teleop = link.writer(ros_topic(namespace, "console", "teleop", "enabled"), msg.Bool)
@@ -275,8 +276,8 @@ class WorldServer:
                 elif kind == "teleop":
                     self._on_teleop(bool(data))
             except Exception as exc:  # noqa: BLE001 - keep serving; the caller hears of it
-                self.errors.append(f"{kind}: {type(exc).__name__}: {exc}")
-            if kind is None or kind != "request" or time.monotonic() >= next_view:
+                self._log(f"error in {kind}: {type(exc).__name__}: {exc}")
+            if kind != "request" or time.monotonic() >= next_view:
                 self._publish_view()
                 next_view = time.monotonic() + self._period
 
@@ -285,7 +286,7 @@ class WorldServer:
             req = wire.loads(data, "world request")
             rid, op = wire._get(req, "id", "world request"), wire._get(req, "op", "world request")
         except wire.WireError as exc:
-            self.errors.append(str(exc))
+            self._log(f"error: {exc}")
             return  # no id to answer to
         if rid in self._answered:  # a repeated request: the same answer, nothing done twice
             self._w_reply.write(msg.String(self._answered[rid]))
@@ -377,4 +378,4 @@ class WorldServer:
                 view, T = self.world.view(), self._T_left_world()
             self._w_view.write(msg.String(wire.dumps(wire.encode_view(view, T))))
         except Exception as exc:  # noqa: BLE001 - a view is for people; the world goes on
-            self.errors.append(f"view: {type(exc).__name__}: {exc}")
+            self._log(f"error in the view: {type(exc).__name__}: {exc}")
