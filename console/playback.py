@@ -33,6 +33,7 @@ from core.frames import StereoFrame
 
 log = logging.getLogger("stitch.playback")
 
+_PUSH_MAX = 128  # events pushed in one tick at most (a subscriber's queue holds 256)
 READ_ONLY = "replay: read-only (a recording plays back; there is no robot to command)"
 
 
@@ -412,18 +413,20 @@ class ReplaySession:
 
     async def broadcast(self, period_s: float = 0.1) -> None:
         """Push the status at 10 Hz and each recorded event as the playhead passes it; a seek
-        back says ``{"type": "replay_seek"}`` first (the page reloads the log)."""
+        back, or a jump past more events than a subscriber's queue should take at once, says
+        ``{"type": "replay_seek"}`` instead (the page reloads the log from ``/api/events``;
+        pushed one by one, the oldest would be dropped and never fetched)."""
         shown = 0
         while True:
             await asyncio.sleep(period_s)
             if not self._subscribers:
                 continue
             recs = self.run.records_until(self.run.now_wall())
-            if len(recs) < shown:
+            if len(recs) < shown or len(recs) - shown > _PUSH_MAX:
                 self._publish({"type": "replay_seek", "t_s": self.playhead.position()})
-                shown = 0
-            for r in recs[shown:]:
-                self._publish({"type": "event", "record": jsonable(r.to_dict())})
+            else:
+                for r in recs[shown:]:
+                    self._publish({"type": "event", "record": jsonable(r.to_dict())})
             shown = len(recs)
             self._publish({"type": "status", "status": self.status()})
 
