@@ -341,16 +341,16 @@ class WorldServer:
         self._maybe_correct()
 
     def _on_teleop(self, on: bool) -> None:
-        was, self._teleop = self._teleop, on
+        self._teleop = on
         if on:
-            self._taken = True
+            # a new take-over: an older hand-back's choice must not be applied to it (the
+            # hand-back's own message carries phase, suture and choice together)
+            self._taken, self._context = True, {}
             self._w_teleop.write(msg.Bool(True))
-            return
-        if not (was and self._taken and self._maybe_correct()):
-            if not self._taken:
-                self._w_teleop.write(msg.Bool(False))
-            # else: teleoperation ended before the hand-back's choice arrived; confirmed
-            # once the correction is applied (_on_context)
+        elif self._taken:
+            self._maybe_correct()  # confirmed once the correction is applied (now, or in _on_context)
+        else:
+            self._w_teleop.write(msg.Bool(False))
 
     def _maybe_correct(self) -> bool:
         """Apply the take-over's correction once teleoperation ended and the choice is known."""
