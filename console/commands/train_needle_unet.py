@@ -163,19 +163,19 @@ def _save_weights(out: Path, state: dict) -> None:
         raise UserError(f"cannot write {out}: {exc.strerror or exc}") from None
 
 
-def _initial_model(path: Path, UNet):
-    """The model in the weights file ``path``, trainable (not fused), and its metadata."""
-    import torch
+def _initial_model(path: Path | None):
+    """The model in the weights file ``path`` (None: the shipped weights), trainable (not
+    fused), and its metadata."""
+    from console.weights import read_shipped_unet
+    from core.segmentation.unet import load_unet_model
 
+    what = f"--init {path}" if path is not None else "the shipped weights"
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        model = UNet(**state["config"])
-        model.load_state_dict(state["state_dict"])
+        return load_unet_model(read_shipped_unet() if path is None else path.read_bytes())
     except FileNotFoundError:
-        raise UserError(f"--init {path}: not found") from None
-    except Exception as exc:  # a damaged or foreign file: one line, nothing lost
-        raise UserError(f"--init {path}: not a needle U-Net weights file ({type(exc).__name__})") from None
-    return model, dict(state.get("meta", {}))
+        raise UserError(f"{what}: not found") from None
+    except ValueError as exc:  # a damaged or foreign file: one line, nothing lost
+        raise UserError(f"{what}: {exc}") from None
 
 
 def _evaluate(seg, args, tqdm) -> dict:
@@ -239,7 +239,7 @@ def run(args: argparse.Namespace) -> int:
     torch.manual_seed(args.seed)
     t0 = time.perf_counter()
     if args.eval_only:
-        model, meta = _initial_model(args.init or WEIGHTS_PATH, UNet)
+        model, meta = _initial_model(args.init)
         model.eval()
         report = {"weights": str(args.init or "shipped"), "trained_with": {k: meta.get(k) for k in
                   ("command", "stream", "seed", "poses", "train_scenes", "steps")},
@@ -254,7 +254,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or WEIGHTS_PATH
     fine, coarse = _training_set(args, render_dataset, TRAIN_RANGES, tqdm)
     if args.init is not None:
-        model, init_meta = _initial_model(args.init, UNet)
+        model, init_meta = _initial_model(args.init)
     else:
         model, init_meta = UNet(base=args.base, levels=args.levels), None
     n_params = sum(p.numel() for p in model.parameters())

@@ -144,9 +144,16 @@ class UNetSegmenter:
 def load_unet(data: bytes) -> UNetSegmenter:
     """A segmenter from the bytes of a weights file written by ``torch.save(checkpoint(...))``.
 
+    The bytes come from ``console.weights.read_shipped_unet()`` or a file the user names;
+    checked as :func:`load_unet_model` does."""
+    return UNetSegmenter(load_unet_model(data)[0])
+
+
+def load_unet_model(data: bytes) -> tuple[UNet, dict]:
+    """The (trainable, unfused) network in a weights file's bytes, and its metadata.
+
     Only tensors and plain data are unpickled (``weights_only=True``): a weights file the
     user names cannot run code. A damaged or foreign file raises ValueError, one line.
-    The bytes come from ``console.weights.read_shipped_unet()`` or a file the user names.
     """
     try:
         state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
@@ -160,11 +167,13 @@ def load_unet(data: bytes) -> UNetSegmenter:
     if not isinstance(state, dict) or not {"config", "state_dict"} <= state.keys():
         raise ValueError("not a needle U-Net weights file (no config and state_dict)")
     try:
-        return UNetSegmenter.from_state(state)
+        model = UNet(**state["config"])
+        model.load_state_dict(state["state_dict"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), "")
         raise ValueError(f"damaged needle U-Net weights file ({type(exc).__name__}: "
                          f"{first[:120]})") from None
+    return model, dict(state.get("meta", {}))
 
 
 def checkpoint(model: UNet, **meta: object) -> dict:
