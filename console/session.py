@@ -374,7 +374,7 @@ class Session:
         what, kind = (("the task world does not answer", "console.stale_world") if isinstance(exc, StaleWorld)
                       else ("stale robot data", "console.stale_data"))
         if self._stale_logged == kind and (self._still_held()
-                                           or getattr(self.run, "pause_pending", None) is not None):
+                                           or self._pause_pending()):
             # the feed watch held for this already (the step met the same lost feed after it)
             reason = self.hold_reason
             self.pause_now("watchdog")
@@ -393,7 +393,7 @@ class Session:
         The step's own stale error then finds the hold already logged (see :meth:`_stale`)."""
         while True:
             await asyncio.sleep(period_s)
-            if not self._moving() or self._still_held() or getattr(self.run, "pause_pending", None) is not None:
+            if not self._moving() or self._still_held() or self._pause_pending():
                 continue
             self._stale_logged = ""  # running again: a new loss is a new hold
             try:
@@ -405,7 +405,7 @@ class Session:
         """Hold when no operator has been seen for the timeout during autonomous motion."""
         while True:
             await asyncio.sleep(period_s)
-            if (self._moving() and getattr(self.run, "pause_pending", None) is None
+            if (self._moving() and not self._pause_pending()
                     and self.presence.seconds_without_operator() > self.presence.timeout_s):
                 # (a hold already requested is on its way to the machine: not logged again)
                 await self._hold("watchdog", log_kind="console.watchdog",
@@ -469,6 +469,10 @@ class Session:
         if self.terminal:
             return not getattr(self.run, "finished", True)
         return self.phase in _TICKING
+
+    def _pause_pending(self) -> bool:
+        """A hold the run has made and its machine has not reached PAUSED for yet."""
+        return getattr(self.run, "pause_pending", None) is not None
 
     def _moving(self) -> bool:
         return self.phase in m.ACTIVE
@@ -759,7 +763,7 @@ class Session:
         # The arms hold as soon as a pause is requested; the machine reaches PAUSED at its
         # next safe point (a motion's end, the next measurement). The robot is held now:
         # the status says PAUSED now (``machine_phase`` is where the machine still is).
-        pending = getattr(self.run, "pause_pending", None) is not None and not state.terminal
+        pending = self._pause_pending() and not state.terminal
         held = state.phase is Phase.PAUSED or pending
         phase = Phase.PAUSED.value if pending else state.phase.value
         allowed = [] if self.error or self.log_problem else list(m.allowed_names(state))
