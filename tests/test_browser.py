@@ -153,6 +153,13 @@ def _panel_input(page: Any, label: str) -> Any:
     return page.locator(f"xpath=//label[normalize-space()='{label}']/ancestor::div[2]//input")
 
 
+def _since_pause(base: str) -> list[tuple]:
+    evs = _events(base)
+    last = max((e["seq"] for e in evs if e["kind"] == "pause"), default=0)
+    return [(e["seq"], e["kind"], {k: v for k, v in e["data"].items() if k in ("source", "to", "reason", "error")})
+            for e in evs if e["seq"] >= last]
+
+
 def test_panel_pause_is_fast_and_resume_is_never_followed_by_a_pause(tmp_path):
     """The 3D panel: masked token; PAUSE held within 200 ms of the press; Resume from the panel
     is never followed by a pause nobody asked for (five cycles)."""
@@ -212,7 +219,9 @@ def test_panel_pause_is_fast_and_resume_is_never_followed_by_a_pause(tmp_path):
             page.get_by_role("button", name="Resume").click()
             end = time.monotonic() + 10
             while httpx.get(f"{base}/api/status").json()["phase"] not in MOVING:
-                assert time.monotonic() < end, "resume did not move"
+                # (seen once in CI: say what the log holds since this cycle's pause, to tell a
+                # dropped panel click from a refused or re-paused resume)
+                assert time.monotonic() < end, f"cycle {cycle}: resume did not move: {_since_pause(base)}"
                 time.sleep(0.02)
             time.sleep(0.5)  # a replayed or lingering pause lands at the first step after resume
             evs = _events(base)
