@@ -17,6 +17,7 @@ real dVRK has none).
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,7 @@ class DdsOptions:
     domain_id: int = 0
     namespace: str = ""
     registration: Path | None = None  # JSON {"g1": 4x4, "g2": 4x4}: T_left_base (hand-eye)
+    workspace: Path | None = None  # JSON {"g1": {"lo", "hi"}, "g2": ...}: each arm's reach (base frame, m)
     left_topic: str = "/stereo/left/image_rect"
     right_topic: str = "/stereo/right/image_rect"
     corrections: bool = False  # wrap the arms in the shipped kinematic correction (the stand-in's arms)
@@ -84,7 +86,7 @@ def build_dds_run(config: Any, options: DdsOptions) -> Any:
     from console.app import RunBundle
     from console.backends.cameras import CameraError, DdsCamera
     from console.backends.dds import DdsLink
-    from console.backends.dds_robot import DdsRobotConfig, NoRobot, connect, load_registration
+    from console.backends.dds_robot import DdsRobotConfig, NoRobot, connect, load_registration, load_workspace
     from console.scene_view import SceneView
     from console.weights import load_needle_segmenter, shipped_corrections
     from core.control.controller import Controller
@@ -102,6 +104,10 @@ def build_dds_run(config: Any, options: DdsOptions) -> Any:
         T_left_base = load_registration(options.registration)
     except ValueError as exc:
         raise UserError(f"--registration: {exc}") from None
+    try:
+        reach_file = None if options.workspace is None else load_workspace(options.workspace)
+    except ValueError as exc:
+        raise UserError(f"--workspace: {exc}") from None
     scenario = config.scenario or scenario_from_dict(None)
     try:
         dvrk = connect(DdsRobotConfig(domain_id=options.domain_id, namespace=options.namespace,
@@ -134,6 +140,11 @@ def build_dds_run(config: Any, options: DdsOptions) -> Any:
         cam_link.close()
         dvrk.link.close()
         raise
+    if reach_file is not None:  # the user's reach wins over what a stand-in tells
+        workspace, world_info = reach_file, {**world_info, "workspace": str(options.workspace)}
+    elif workspace is None:
+        print("stitch: no --workspace: the plan check cannot see the arms' reach; a goal the dVRK "
+              "refuses ends that suture as a typed failure", file=sys.stderr, flush=True)
     run = Controller(robot, camera, perception, world, n_sutures=scenario.wound.sutures,
                      rng=np.random.default_rng(scenario.seed), config=method.controller,
                      trial={"config": method.name, "seed": scenario.seed, "robot": "dds", **world_info},
@@ -154,8 +165,8 @@ def build_dds_run(config: Any, options: DdsOptions) -> Any:
 def _task_world(dvrk: Any, robot: Any, options: DdsOptions, n_sutures: int) -> tuple[Any, dict, Any]:
     """The run's task world, what the trial records of it and the arms' reach: the stand-in's
     simulator where one answers (``options.task_world``; it tells its arms' workspace), else
-    the real one (teleoperation only; reach unknown, so a goal the dVRK refuses is a typed
-    failure of that suture)."""
+    the real one (teleoperation only; its reach is unknown unless ``options.workspace`` gives
+    it, so a goal the dVRK refuses is a typed failure of that suture)."""
     teleop = dvrk.teleop(robot)
     if options.task_world == "real":
         return TeleopWorld(teleop), {"world": "real"}, None

@@ -28,16 +28,19 @@ def _poses(watch) -> np.ndarray:
 def test_console_drives_the_stand_in_over_dds_pauses_it_and_holds_when_it_dies(tmp_path):
     domain = _domain()
     reg = tmp_path / "registration.json"
-    proc = start_stand_in(domain, "--camera-hz", "5", "--registration-out", str(reg))
+    reach = tmp_path / "workspace.json"  # the reach a real dVRK is given by file (here the stand-in's own)
+    proc = start_stand_in(domain, "--camera-hz", "5", "--registration-out", str(reg), "--workspace-out", str(reach))
     watch = None
     try:
         watch = connect(DdsRobotConfig(domain_id=domain, connect_timeout_s=60.0))  # the other process's arms
-        opts = DdsOptions(domain_id=domain, registration=reg, corrections=True)
+        opts = DdsOptions(domain_id=domain, registration=reg, workspace=reach, corrections=True)
         cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None, presence_timeout_s=600.0,
                             allow_hosts=("testserver",),
                             record_dir=tmp_path / "rec", build_run=lambda c: build_dds_run(c, opts))
         with TestClient(create_app(cfg)) as c:
             s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL", timeout=90)
+            start = next(e for e in c.get("/api/events").json()["events"] if e["kind"] == "trial_start")
+            assert start["data"]["workspace"] == str(reach)  # planned against the file's reach
             before = _poses(watch)
             r = c.post("/api/approve", json=approval(s, operator="dr-a"), headers=AUTH)
             assert r.status_code == 200, r.text

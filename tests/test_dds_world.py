@@ -200,3 +200,26 @@ def test_a_workspace_on_the_wire_is_checked():
         wire.decode_workspace({**d, "g2": {"lo": d["g2"]["hi"], "hi": d["g2"]["lo"]}})
     with pytest.raises(wire.WireError, match=r"g1.lo: shape"):
         wire.decode_workspace({**d, "g1": {"lo": [0, 0], "hi": d["g1"]["hi"]}})
+
+
+def test_a_workspace_file_for_a_real_dvrk_is_read_and_checked(tmp_path):
+    import json
+
+    from console.backends import world_wire as wire
+    from console.backends.dds_robot import load_workspace
+    from core.sim.trial import trial_workspace
+
+    good = tmp_path / "workspace.json"
+    good.write_text(json.dumps(wire.encode_workspace(trial_workspace())))
+    assert load_workspace(good) == trial_workspace()
+    with pytest.raises(ValueError, match="workspace file not found"):
+        load_workspace(tmp_path / "none.json")
+    bad = tmp_path / "bad.json"
+    for text, why in (("{", "cannot read the workspace"), ('{"g1": {}}', "boxes for g1 and g2"),
+                      (json.dumps({"g1": {"lo": [0, 0, 0], "hi": [1, 1, 1]},
+                                   "g2": {"lo": [0, 0, "x"], "hi": [1, 1, 1]}}), "workspace.g2.lo: not an array"),
+                      (json.dumps({"g1": {"lo": [0, 0, 0], "hi": [1, 1, 1]},
+                                   "g2": {"lo": [0, 0, -1e999], "hi": [1, 1, 1]}}), "workspace.g2: lo and hi must be finite")):
+        bad.write_text(text)
+        with pytest.raises(ValueError, match=why):
+            load_workspace(bad)

@@ -54,6 +54,7 @@ import numpy as np
 
 from console.backends import ros_msgs as msg
 from console.backends.dds import EVENT_READER_QOS, DdsLink, ros_topic
+from core.control.workspace import Workspace
 from core.geometry import Array, R_to_axis_angle
 from core.robot import (
     ARM_NAMES,
@@ -583,3 +584,23 @@ def load_registration(path: str | Path) -> dict[str, Array]:
         except (TypeError, ValueError) as exc:
             raise ValueError(str(exc)) from None
     return out
+
+
+def load_workspace(path: str | Path) -> Workspace:
+    """Each arm's reach from a JSON file ``{"g1": {"lo": [x, y, z], "hi": [x, y, z]}, "g2": ...}``
+    (metres, a box in that arm's base frame): what the plan check and the regrasps of long
+    cinch pulls plan against on a real dVRK, which does not tell its reach itself
+    (``stitch sim-dvrk --workspace-out`` writes the stand-in's)."""
+    from console.backends.world_wire import WireError, decode_workspace
+
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{p}: workspace file not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{p}: cannot read the workspace ({exc})") from None
+    try:
+        return decode_workspace(data, where=f"{p}: workspace")
+    except WireError as exc:
+        raise ValueError(str(exc)) from None

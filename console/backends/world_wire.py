@@ -147,15 +147,19 @@ def encode_workspace(ws: Workspace) -> dict:
     return {arm: {"lo": list(map(float, ws.lo[arm])), "hi": list(map(float, ws.hi[arm]))} for arm in ws.lo}
 
 
-def decode_workspace(d: Any) -> Workspace:
+def decode_workspace(d: Any, where: str = "hello.workspace") -> Workspace:
+    """The boxes of :func:`encode_workspace` (also a ``--workspace`` file's content, ``where``
+    naming it in the errors)."""
     if not isinstance(d, dict) or set(d) != {"g1", "g2"}:
-        raise WireError(f"hello.workspace: expected boxes for g1 and g2, got {d!r}")
+        raise WireError(f"{where}: expected boxes for g1 and g2, got {d!r}")
     lo, hi = {}, {}
     for arm, box in d.items():
-        a, b = (_arr(_get(box, k, f"hello.workspace.{arm}"), (3,), f"hello.workspace.{arm}.{k}")
+        a, b = (_arr(_get(box, k, f"{where}.{arm}"), (3,), f"{where}.{arm}.{k}")
                 for k in ("lo", "hi"))
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            raise WireError(f"{where}.{arm}: lo and hi must be finite (metres)")
         if not np.all(a < b):
-            raise WireError(f"hello.workspace.{arm}: lo must lie below hi")
+            raise WireError(f"{where}.{arm}: lo must lie below hi")
         lo[arm], hi[arm] = tuple(map(float, a)), tuple(map(float, b))
     return Workspace(lo, hi)
 

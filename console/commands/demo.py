@@ -36,6 +36,10 @@ def register(add) -> None:
     p.add_argument("--namespace", default="", help="ROS namespace of the dVRK topics (--robot dds)")
     p.add_argument("--registration", type=Path, default=None,
                    help="JSON {g1, g2: 4x4 T_left_base}: each arm's base in the left camera frame (--robot dds)")
+    p.add_argument("--workspace", type=Path, default=None, metavar="FILE",
+                   help="each arm's reach for the plan check (--robot dds; JSON {\"g1\": {\"lo\": [x,y,z], "
+                        "\"hi\": [x,y,z]}, \"g2\": ...}, metres in the arm's base frame; default: what a "
+                        "stand-in tells, none on a real dVRK)")
     p.add_argument("--left-topic", default="/stereo/left/image_rect", help="left image topic (--camera dds)")
     p.add_argument("--right-topic", default="/stereo/right/image_rect", help="right image topic (--camera dds)")
     p.add_argument("--task-world", choices=("auto", "sim", "real"), default="auto",
@@ -164,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
         from console.dds_run import DdsOptions, build_dds_run
 
         opts = DdsOptions(domain_id=args.domain, namespace=args.namespace, registration=args.registration,
+                          workspace=args.workspace,
                           left_topic=args.left_topic, right_topic=args.right_topic,
                           corrections=args.kinematic_correction, task_world=args.task_world)
         print(f"stitch: connecting to the dVRK on DDS domain {args.domain}...", file=sys.stderr, flush=True)

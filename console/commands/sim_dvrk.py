@@ -42,6 +42,8 @@ def register(add) -> None:
     p.add_argument("--camera-hz", type=float, default=5.0, help="stereo pairs per second (default 5; 0 = none)")
     p.add_argument("--registration-out", type=Path, default=None,
                    help="write each arm's T_left_base (JSON) for `--registration` of the console")
+    p.add_argument("--workspace-out", type=Path, default=None,
+                   help="write the simulated arms' reach (JSON) for `--workspace` of the console")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.set_defaults(func=run)
 
@@ -64,6 +66,12 @@ def run(args: argparse.Namespace) -> int:
         from console.files import write_json
 
         write_json(args.registration_out, {n: T.tolist() for n, T in stand_in.T_left_base().items()})
+    if args.workspace_out is not None:
+        from console.backends.world_wire import encode_workspace
+        from console.files import write_json
+        from core.sim.trial import trial_workspace
+
+        write_json(args.workspace_out, encode_workspace(trial_workspace()))
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     print(f"sim-dvrk: PSM1, PSM2 and camera '{args.camera}' on DDS domain {args.domain}"
