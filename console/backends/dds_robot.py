@@ -441,6 +441,13 @@ class DdsPSM:
                 self._lock.wait(left)
 
 
+# The dVRK console's teleoperation topics (the real one publishes ``enabled``), and the
+# stand-in's simulator-only topic naming a take-over's scripted correction.
+TELEOP_ENABLE = ("console", "teleop", "enable")
+TELEOP_ENABLED = ("console", "teleop", "enabled")
+CORRECTION = ("stitch_sim", "correction")
+
+
 class DvrkTeleop:
     """Take-over and hand-back on a real dVRK: the surgeon console's PSM teleoperation.
 
@@ -456,11 +463,11 @@ class DvrkTeleop:
     def __init__(self, link: DdsLink, robot: Bimanual, namespace: str = "", timeout_s: float = 10.0) -> None:
         self._robot = robot
         self.timeout_s = timeout_s
-        self._enable = link.writer(ros_topic(namespace, "console", "teleop", "enable"), msg.Bool)
-        self._correction = link.writer(ros_topic(namespace, "stitch_sim", "correction"), msg.String)
+        self._enable = link.writer(ros_topic(namespace, *TELEOP_ENABLE), msg.Bool)
+        self._correction = link.writer(ros_topic(namespace, *CORRECTION), msg.String)
         self._enabled = _Latest()
         self._cv = threading.Condition()
-        link.reader(ros_topic(namespace, "console", "teleop", "enabled"), msg.Bool, self._on_enabled,
+        link.reader(ros_topic(namespace, *TELEOP_ENABLED), msg.Bool, self._on_enabled,
                     EVENT_READER_QOS)
         self._context: dict[str, object] = {}
 

@@ -43,6 +43,7 @@ from cyclonedds.util import duration
 from console.backends import ros_msgs as msg
 from console.backends import world_wire as wire
 from console.backends.dds import EVENT_READER_QOS, DdsLink, ros_topic
+from console.backends.dds_robot import CORRECTION, TELEOP_ENABLE, TELEOP_ENABLED
 from console.dds_run import TeleopView, TeleopWorld
 from core.control.machine import HandBackChoice
 from core.control.ports import StaleWorld, SubtaskReport
@@ -239,11 +240,11 @@ class WorldServer:
         self._subtask = ("", 0)  # the phase and suture begun (for the log)
         self._w_reply = link.writer(world_topic(namespace, "world", "reply"), msg.String)
         self._w_view = link.writer(world_topic(namespace, "world", "view"), msg.String)
-        self._w_teleop = link.writer(ros_topic(namespace, "console", "teleop", "enabled"), msg.Bool)
+        self._w_teleop = link.writer(ros_topic(namespace, *TELEOP_ENABLED), msg.Bool)
         put = lambda kind: lambda s, _t: self._jobs.put((kind, s.data))  # noqa: E731
         link.reader(world_topic(namespace, "world", "request"), msg.String, put("request"), EVENT_READER_QOS)
-        link.reader(world_topic(namespace, "correction"), msg.String, put("context"), EVENT_READER_QOS)
-        link.reader(ros_topic(namespace, "console", "teleop", "enable"), msg.Bool, put("teleop"), EVENT_READER_QOS)
+        link.reader(ros_topic(namespace, *CORRECTION), msg.String, put("context"), EVENT_READER_QOS)
+        link.reader(ros_topic(namespace, *TELEOP_ENABLE), msg.Bool, put("teleop"), EVENT_READER_QOS)
         self._running = False
         self._thread: threading.Thread | None = None
 
