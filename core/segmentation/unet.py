@@ -106,7 +106,9 @@ def _frozen(model: UNet, multiple: int) -> torch.jit.ScriptModule:
         # torch 2.13 (pinned) marks tracing deprecated in favour of torch.compile, which
         # needs a C++ toolchain at run time; tracing is still supported there
         warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.jit")
-        return torch.jit.freeze(torch.jit.trace(model, example))
+        # (no trace check: it traces a second time, ~2 s per load here, and the frozen model is
+        # checked against the eager one in tests/test_unet.py)
+        return torch.jit.freeze(torch.jit.trace(model, example, check_trace=False))
 
 
 class UNetSegmenter:
