@@ -135,3 +135,73 @@ def test_mask_components_and_near_pieces_match_the_label_formulas(seed, threshol
     gap = np.asarray(ndimage.minimum(dist, lab, index=np.arange(n + 1)))
     want = (gap <= reach)[lab] & (lab > 0)
     assert np.array_equal(near_pieces(mask, anchor, reach), want)
+
+
+def _short_arc(phi: float, tilt: float, seed: int):
+    """A 12 mm needle tilted ``tilt`` from the line of sight, seen over a third of its arc
+    (the case that searched every start): centre, normal, K, left and right pixels (0.2 px
+    noise)."""
+    from core.camera import Intrinsics
+
+    c, radius, rng = np.array([0.004, -0.003, 0.33]), 0.012, np.random.default_rng(seed)
+    d = c / np.linalg.norm(c)
+    a, b = plane_basis(-d)
+    n = np.cos(tilt) * -d + np.sin(tilt) * (np.cos(phi) * a + np.sin(phi) * b)
+    K = Intrinsics(1600.0, 1600.0, 639.5, 479.5, 1280, 960)
+    e1, e2 = plane_basis(n)
+    t = np.linspace(0.3, 0.3 + np.pi / 3, 120)
+    P = c + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
+    uv_l = K.project(P) + rng.normal(size=(120, 2)) * 0.2
+    uv_r = K.project(P - [0.05, 0, 0]) + rng.normal(size=(120, 2)) * 0.2
+    return c, n, K, uv_l, uv_r
+
+
+def _counted_refinements(monkeypatch) -> list[int]:
+    calls = [0]
+    plain = ir.stereo_skeleton_refine
+
+    def counted(*args, **kwargs):
+        calls[0] += 1
+        return plain(*args, **kwargs)
+
+    monkeypatch.setattr(ir, "stereo_skeleton_refine", counted)
+    return calls
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.floats(0.0, 2 * np.pi), st.floats(np.radians(30.0), np.radians(55.0)), st.integers(0, 2**31 - 1),
+       st.booleans())
+def test_the_previous_measurements_circle_as_a_start_gives_the_full_searchs_circle(phi, tilt, seed, mirror):
+    """A short arc searched every start; started also from the last measurement's circle of
+    the same needle (the search's answer on other noise, or its mirror), it needs three
+    refinements and ends on the circle the full search ends on."""
+    import pytest
+
+    monkeypatch = pytest.MonkeyPatch()
+    try:
+        c, n, K, uv_l, uv_r = _short_arc(phi, tilt, seed)
+        calls = _counted_refinements(monkeypatch)
+        start = (c, ir.refinement_starts(c, n, 0.012)[0][1])  # the pointcloud's circle mirrored
+        full = ir.refine_on_skeletons(*start, 0.012, uv_l, uv_r, K, 0.05, arc_rad=np.pi)
+        n_full = calls[0]
+        _, _, _, uv_l2, uv_r2 = _short_arc(phi, tilt, seed + 1)  # the previous frame
+        prev = ir.refine_on_skeletons(*start, 0.012, uv_l2, uv_r2, K, 0.05, arc_rad=np.pi)
+        prior = (prev.center, ir.refinement_starts(prev.center, prev.normal, 0.012)[0][1] if mirror else prev.normal)
+        calls[0] = 0
+        warm = ir.refine_on_skeletons(*start, 0.012, uv_l, uv_r, K, 0.05, arc_rad=np.pi, prior=prior)
+    finally:
+        monkeypatch.undo()
+    assert calls[0] <= 5 < n_full  # (each kept circle may be refined once more, trimmed)
+    assert np.linalg.norm(warm.center - full.center) < 1e-5
+    assert np.degrees(np.arccos(min(abs(float(warm.normal @ full.normal)), 1.0))) < 0.05
+    assert abs(warm.misfit_px - full.misfit_px) < 0.01
+
+
+def test_a_wrong_previous_circle_falls_back_to_the_full_search():
+    """A prior 40 mm off (the needle moved) comes nowhere near: every start is tried as before."""
+    c, n, K, uv_l, uv_r = _short_arc(1.0, np.radians(40.0), 3)
+    start = (c, ir.refinement_starts(c, n, 0.012)[0][1])
+    full = ir.refine_on_skeletons(*start, 0.012, uv_l, uv_r, K, 0.05, arc_rad=np.pi)
+    wrong = (c + [0.04, 0.0, 0.0], np.array([1.0, 0.0, 0.0]))
+    warm = ir.refine_on_skeletons(*start, 0.012, uv_l, uv_r, K, 0.05, arc_rad=np.pi, prior=wrong)
+    assert np.allclose(warm.center, full.center, atol=1e-9) and np.allclose(warm.normal, full.normal, atol=1e-9)

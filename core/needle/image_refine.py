@@ -63,6 +63,7 @@ def refine_on_skeletons(
     restart_px: float = 0.8,
     trim_px: float = 3.0,
     arc_rad: float | None = None,
+    prior: tuple[Array, Array] | None = None,
 ) -> SkeletonFit:
     """:func:`stereo_skeleton_refine` made robust: stray pixels trimmed, other starts tried.
 
@@ -76,6 +77,12 @@ def refine_on_skeletons(
        thread) pulls the Huber fit by its whole distance: after each refinement kept,
        pixels farther than ``trim_px`` from its circle are dropped and the circle refined
        again on the rest.
+
+    ``prior`` (centre, normal): the same stationary needle's circle from the previous
+    measurement of an estimate, itself the winner of such a search. Where restarts are due
+    it and its mirror are tried first (the two circles a short arc leaves to choose from),
+    and the search above runs only if neither comes within ``restart_px``: a short arc
+    then costs three refinements instead of ten.
     """
     K = intrinsics
     uv_left, uv_right = np.asarray(uv_left, float), np.asarray(uv_right, float)
@@ -100,7 +107,14 @@ def refine_on_skeletons(
 
     best = trimmed(refine(c, n))
     short = arc_rad is not None and arc_coverage(best.angles[best.dl <= trim_px], arc_rad) < _SHORT_ARC
-    if best.median > restart_px or short:
+    search = best.median > restart_px or short
+    if search and prior is not None:
+        for c0, n0 in ((prior[0], prior[1]), refinement_starts(prior[0], prior[1], radius)[0]):
+            cand = refine(c0, n0)
+            if cand.score < best.score:
+                best = trimmed(cand)
+        search = best.median > restart_px
+    if search:
         # the images' own circles and the mirrored one first; the perturbed starts only if
         # none of those comes close (each refinement costs ~10-25 ms)
         perturbed = refinement_starts(c, n, radius)

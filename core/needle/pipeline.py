@@ -557,12 +557,15 @@ def measure_needle(
     backend_factory: DisparityFactory | None = None,
     mapper: Mapper = map,
     segmented: SegmentedPair | None = None,
+    prior: tuple[Array, Array] | None = None,
 ) -> Measurement:
     """One measurement: stereo pair in, labelled circle (or the reason for none) out.
 
     ``backend_factory`` builds the disparity backend (default :func:`needle_sgbm_factory`);
     ``mapper`` (like ``map``) segments the two images, side by side if it runs in parallel.
     ``segmented``: this pair's :func:`segment_pair` with these ``rois``, if already done.
+    ``prior``: (centre, normal) of the previous measurement's circle of this stationary
+    needle, the first start where the refinement would search (``refine_on_skeletons``).
     """
     K = rig.intrinsics
     if segmented is None:
@@ -601,7 +604,7 @@ def measure_needle(
             reason = f"the needle is mostly hidden in the {blocked} image"
             return Measurement(None, reason, next_rois, sw.ms)
         sk = refine_on_skeletons(fit.center, fit.normal, fit.radius_m, uv_l, uv_r, K, rig.baseline_m,
-                                 cfg.restart_misfit_px, arc_rad=cfg.arc_rad)
+                                 cfg.restart_misfit_px, arc_rad=cfg.arc_rad, prior=prior)
         sw.lap("stereo_refine")
         if sk.misfit_px > cfg.max_misfit_px:
             reason = f"the fitted circle misses the needle's skeletons by {sk.misfit_px:.1f} px"
@@ -725,8 +728,8 @@ class EstimateCancelled(Exception):
 class NeedleEstimator:
     """One estimate fed a stereo pair at a time, so each measurement runs as its frame arrives.
 
-    ``add`` measures a pair (the regions of interest carried over from the last measurement
-    that found the needle), ``finish`` runs the EKF and the tip refinement: fed at camera rate,
+    ``add`` measures a pair (the regions of interest, and the circle as the refinement's first
+    start, carried over from the last measurement if it found the needle), ``finish`` runs the EKF and the tip refinement: fed at camera rate,
     the estimate is ready about one measurement after the last frame. :func:`estimate_needle`
     is the same on a list of pairs. ``mapper`` (like the builtin ``map``, e.g. a thread pool's
     ``map`` given by the caller) segments the two images of a pair side by side; core starts
@@ -747,6 +750,7 @@ class NeedleEstimator:
         self.clock, self.backend_factory, self.mapper = clock, backend_factory, mapper
         self.measurements: list[Measurement] = []
         self._rois: NeedleRois | None = None
+        self._prior: tuple[Array, Array] | None = None
         self._last_good: tuple[Image, Image, Measurement] | None = None
         self._measuring_ms = 0.0
 
@@ -767,11 +771,12 @@ class NeedleEstimator:
             raise ValueError(f"configuration {self.cfg.name} takes {self.cfg.n_measurements} stereo pairs")
         sw = _Stopwatch(self.clock)
         m = measure_needle(left, right, self.rig, self.segmenter, self.cfg, self.rng, self._rois, self.clock,
-                           self.backend_factory, self.mapper, segmented)
+                           self.backend_factory, self.mapper, segmented, self._prior)
         sw.lap("measurements")
         self._measuring_ms += sw.ms.get("measurements", 0.0)
         self.measurements.append(m)
         self._rois = m.rois if m.circle is not None else None
+        self._prior = (m.circle.center, m.circle.normal) if m.circle is not None else None
         if m.circle is not None:
             self._last_good = (left, right, m)
         return m
