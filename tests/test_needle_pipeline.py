@@ -40,6 +40,7 @@ def _oracle(monkeypatch, labels_by_image):
         return lab == Label.NEEDLE, lab == Label.THREAD, lab == Label.GRIPPER
 
     monkeypatch.setattr(pl, "locate_needle", locate)
+    monkeypatch.setattr(pl, "needle_extent", lambda image, box, segmenter, cfg: box)  # boxes from the labels
     monkeypatch.setattr(pl, "segment_crop", segment)
 
 
@@ -194,3 +195,29 @@ def test_a_needle_hidden_in_one_image_is_not_measured(monkeypatch):
     cfg = pl.pipeline_config("stitch2", radius_m=sc.needle.radius_m)
     m = pl.measure_needle(pair.left, pair.right, rig, _no_segmenter, cfg, np.random.default_rng(0))
     assert m.circle is None and "mostly hidden in the right image" in m.reason
+
+
+@pytest.mark.parametrize("kind,seed", [("held", 6), ("turned_away", 2)])
+def test_the_half_resolution_extent_keeps_the_whole_needle_of_the_located_box(kind, seed):
+    """The first measurement's crop is cut at the needle's extent found at half resolution,
+    not at the located box (a needle radius larger each way): the shipped U-Net's needle
+    mask is the same as on the located box, the crop a fraction of its pixels."""
+    from console.weights import load_needle_segmenter
+
+    seg = load_needle_segmenter()
+    rig, sc, truth, frames = _frames(kind, seed, n=1)
+    cfg = pl.pipeline_config("stitch2", radius_m=sc.needle.radius_m)
+    left, right = frames[0]
+    rois = pl.locate_needle(left, right, seg, cfg, rig.baseline_m)
+    assert rois is not None
+    for image, box in ((left, rois.left), (right, rois.right)):
+        big_box, (big, _, _) = pl.segment_whole_needle(image, box, seg, cfg)
+        extent = pl.needle_extent(image, box, seg, cfg)
+        small_box, (small, _, _) = pl.segment_whole_needle(image, extent, seg, cfg)
+        area = lambda b: (b[2] - b[0]) * (b[3] - b[1])
+        assert area(small_box) < 0.5 * area(big_box)
+        full = np.zeros(image.shape[:2], bool), np.zeros(image.shape[:2], bool)
+        full[0][big_box[1] : big_box[3], big_box[0] : big_box[2]] = big
+        full[1][small_box[1] : small_box[3], small_box[0] : small_box[2]] = small
+        iou = np.count_nonzero(full[0] & full[1]) / np.count_nonzero(full[0] | full[1])
+        assert iou > 0.97, iou

@@ -62,6 +62,7 @@ Image = NDArray[np.uint8]
 CropMask = tuple[NDArray[np.bool_], Box]  # a (v1 - v0, u1 - u0) mask and the box it fills
 
 COARSE_SCALE = 4
+EXTENT_SCALE = 2  # the located boxes are searched at half resolution for the needle's extent
 _COARSE_SHARE, _FINE_SHARE = 0.2, 0.02  # smaller mask components (share of the largest) are noise
 _MIN_POINTS = 15
 # Mask pieces farther apart than the needle's diameter (2.5 radii allows for a depth read
@@ -125,7 +126,7 @@ class PipelineConfig:
     radius_m: float | None = None  # the needle's known radius (the paper assumes it)
     arc_rad: float = float(np.pi)  # the needle's arc: a half circle
     mask_threshold: float = 0.5
-    roi_margin_px: int = 16
+    roi_margin_px: int = 8
     max_roi_px: int = 640  # a needle region larger than this is a segmentation failure
     sgbm_block: int = 3  # the default matcher's block on the needle crop
     tip_sgbm_block: int = 5  # ... and on the tip window
@@ -293,6 +294,27 @@ def locate_needle(
     return NeedleRois(lbox, rbox)
 
 
+def needle_extent(image: Image, box: Box, segmenter: Segmenter, cfg: PipelineConfig) -> Box:
+    """The needle's own box (grown by ``roi_margin_px``) inside a located box, from the U-Net
+    on the box at half resolution; ``box`` itself where that finds nothing.
+
+    A located box is grown by a whole needle radius past what the coarse search saw, so it
+    is mostly background; at half resolution the wire (a few pixels wide) is still found,
+    for a quarter of the full-resolution crop's cost. The full-resolution crop is then cut
+    at this box, and grown where its mask reaches an edge (:func:`segment_whole_needle`).
+    """
+    u0, v0, u1, v1 = box
+    w, h = (u1 - u0) // EXTENT_SCALE, (v1 - v0) // EXTENT_SCALE
+    if min(w, h) < 2:
+        return box
+    small = cv2.resize(image[v0:v1, u0:u1], (w, h), interpolation=cv2.INTER_AREA)
+    mask = mask_components(segmenter(small).needle, cfg.mask_threshold, 3, _FINE_SHARE)
+    found = bounding_box(mask, cfg.roi_margin_px + EXTENT_SCALE, (v1 - v0, u1 - u0), EXTENT_SCALE)
+    if found is None:
+        return box
+    return (found[0] + u0, found[1] + v0, found[2] + u0, found[3] + v0)
+
+
 def _grown(box: Box, px: int, shape: tuple[int, int]) -> Box:
     h, w = shape
     return (max(box[0] - px, 0), max(box[1] - px, 0), min(box[2] + px, w), min(box[3] + px, h))
@@ -352,6 +374,17 @@ def segment_crop_timed(image: Image, box: Box, segmenter: Segmenter, cfg: Pipeli
     t0 = clock() if clock else 0.0
     result = segment_whole_needle(image, box, segmenter, cfg)
     return TimedCrop(result, 1000.0 * (clock() - t0) if clock else 0.0)
+
+
+def _segment_job(image: Image, box: Box, located: bool, segmenter: Segmenter, cfg: PipelineConfig,
+                 clock: Clock | None) -> TimedCrop:
+    """:func:`segment_crop_timed` at ``box``, or (``located``) at its :func:`needle_extent`
+    (timed with it)."""
+    if not located:
+        return segment_crop_timed(image, box, segmenter, cfg, clock)
+    t0 = clock() if clock else 0.0
+    crop = segment_crop_timed(image, needle_extent(image, box, segmenter, cfg), segmenter, cfg)
+    return TimedCrop(crop.result, 1000.0 * (clock() - t0) if clock else 0.0)
 
 
 def near_pieces(mask: NDArray[np.bool_], anchor: NDArray[np.bool_], reach_px: float) -> NDArray[np.bool_]:
@@ -520,8 +553,10 @@ def segment_pair(
             sw.lap("locate")
             if rois is None:
                 return SegmentedPair("no needle in view", sw.ms)
-        crops = tuple(mapper(lambda image_box: segment_crop_timed(*image_box, segmenter, cfg, clock),
-                             ((left, rois.left), (right, rois.right))))
+            jobs = ((left, rois.left, True), (right, rois.right, True))
+        else:
+            jobs = ((left, rois.left, False), (right, rois.right, False))
+        crops = tuple(mapper(lambda job: _segment_job(*job, segmenter, cfg, clock), jobs))
     (box_l, (lmask, lthread, lgripper)), (box_r, (rmask, _, _)) = crops[0].result, crops[1].result
     rois = NeedleRois(box_l, box_r)
     if not lmask.any() or not rmask.any():
