@@ -168,7 +168,7 @@ def _counted_refinements(monkeypatch) -> list[int]:
     return calls
 
 
-@settings(max_examples=10, deadline=None)
+@settings(max_examples=20, deadline=None)
 @given(st.floats(0.0, 2 * np.pi), st.floats(np.radians(30.0), np.radians(55.0)), st.integers(0, 2**31 - 1),
        st.booleans())
 def test_the_previous_measurements_circle_as_a_start_gives_the_full_searchs_circle(phi, tilt, seed, mirror):
@@ -192,8 +192,10 @@ def test_the_previous_measurements_circle_as_a_start_gives_the_full_searchs_circ
     finally:
         monkeypatch.undo()
     assert calls[0] <= 5 < n_full  # (each kept circle may be refined once more, trimmed)
-    assert np.linalg.norm(warm.center - full.center) < 1e-5
-    assert np.degrees(np.arccos(min(abs(float(warm.normal @ full.normal)), 1.0))) < 0.05
+    # (the refinement stops on 2 um steps; along a short arc's flat depth two starts stop
+    # up to some 10 um apart)
+    assert np.linalg.norm(warm.center - full.center) < 5e-5
+    assert np.degrees(np.arccos(min(abs(float(warm.normal @ full.normal)), 1.0))) < 0.1
     assert abs(warm.misfit_px - full.misfit_px) < 0.01
 
 
@@ -205,3 +207,36 @@ def test_a_wrong_previous_circle_falls_back_to_the_full_search():
     wrong = (c + [0.04, 0.0, 0.0], np.array([1.0, 0.0, 0.0]))
     warm = ir.refine_on_skeletons(*start, 0.012, uv_l, uv_r, K, 0.05, arc_rad=np.pi, prior=wrong)
     assert np.allclose(warm.center, full.center, atol=1e-9) and np.allclose(warm.normal, full.normal, atol=1e-9)
+
+
+def test_the_located_search_in_two_halves_gives_the_whole_images_needle_probabilities():
+    """Row bands overlapping by the U-Net's reach, run side by side, give its outputs on the
+    whole image (to float rounding: oneDNN sums in a shape's own order) and the same mask; a
+    shorter overlap does not (the reach is not overstated much)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import cv2
+
+    from console.weights import load_needle_segmenter
+    from core.needle.pipeline import needle_probabilities
+
+    seg = load_needle_segmenter()
+    rng = np.random.default_rng(5)
+    with ThreadPoolExecutor(2) as pool:
+        for h, w in ((240, 320), (232, 200), (120, 96)):
+            image = rng.integers(60, 200, (h, w, 3)).astype(np.uint8)
+            cv2.ellipse(image, (w // 2, h // 2), (w // 3, h // 3), 20.0, 0, 180, (230, 230, 230), 2)
+            whole = seg(image).needle
+            halves = needle_probabilities(image, seg, pool.map)
+            assert np.abs(halves - whole).max() < 1e-5
+            assert np.array_equal(halves >= 0.5, whole >= 0.5)
+            assert np.array_equal(needle_probabilities(image, seg), whole)  # serial: the whole image
+
+        class Shorter:
+            multiple, reach_px = seg.multiple, seg.reach_px - seg.multiple
+
+            def __call__(self, image):
+                return seg(image)
+
+        image = rng.integers(60, 200, (240, 320, 3)).astype(np.uint8)
+        assert np.abs(needle_probabilities(image, Shorter(), pool.map) - seg(image).needle).max() > 1e-4

@@ -242,8 +242,10 @@ def bounding_box(mask: NDArray[np.bool_], margin: int, shape: tuple[int, int], s
     )
 
 
-def coarse_box(image: Image, window: Box, segmenter: Segmenter, cfg: PipelineConfig) -> Box | None:
-    """Full-resolution box of the needle found by the U-Net in ``window`` downscaled 4x.
+def coarse_box(image: Image, window: Box, segmenter: Segmenter, cfg: PipelineConfig,
+               mapper: Mapper = map) -> Box | None:
+    """Full-resolution box of the needle found by the U-Net in ``window`` downscaled 4x
+    (with a parallel ``mapper``, its two halves side by side: :func:`needle_probabilities`).
 
     A region larger than any needle in view (``max_roi_px``) keeps only the largest piece;
     if that is still too large, nothing was found.
@@ -251,7 +253,7 @@ def coarse_box(image: Image, window: Box, segmenter: Segmenter, cfg: PipelineCon
     u0, v0, u1, v1 = window
     small = cv2.resize(image[v0:v1, u0:u1], ((u1 - u0) // COARSE_SCALE, (v1 - v0) // COARSE_SCALE),
                        interpolation=cv2.INTER_AREA)
-    mask = mask_components(segmenter(small).needle, cfg.mask_threshold, 3, _COARSE_SHARE)
+    mask = mask_components(needle_probabilities(small, segmenter, mapper), cfg.mask_threshold, 3, _COARSE_SHARE)
     shape = (v1 - v0, u1 - u0)
     margin = cfg.roi_margin_px + COARSE_SCALE
     box = bounding_box(mask, margin, shape, COARSE_SCALE)
@@ -263,17 +265,35 @@ def coarse_box(image: Image, window: Box, segmenter: Segmenter, cfg: PipelineCon
     return (box[0] + u0, box[1] + v0, box[2] + u0, box[3] + v0)
 
 
+def needle_probabilities(image: Image, segmenter: Segmenter, mapper: Mapper = map) -> NDArray[np.float32]:
+    """The segmenter's needle channel of ``image``. With a parallel ``mapper`` and a segmenter
+    that says how far its outputs reach (``reach_px``, ``multiple``: the U-Net's), the top
+    and bottom halves run side by side, each with that many rows of the other: the same
+    values (to float rounding), sooner on two cores (the located search is the one step with nothing beside it).
+    """
+    reach, multiple = getattr(segmenter, "reach_px", None), getattr(segmenter, "multiple", None)
+    h = image.shape[0]
+    cut = None if multiple is None else (h // 2) // multiple * multiple
+    if mapper is map or reach is None or cut is None or cut < reach or h - cut < reach:
+        return segmenter(image).needle
+    top, bottom = mapper(lambda rows: segmenter(np.ascontiguousarray(image[rows])).needle,
+                         (slice(0, cut + reach), slice(cut - reach, h)))
+    return np.vstack([top[:cut], bottom[reach:]])
+
+
 def locate_needle(
-    left: Image, right: Image, segmenter: Segmenter, cfg: PipelineConfig, baseline_m: float
+    left: Image, right: Image, segmenter: Segmenter, cfg: PipelineConfig, baseline_m: float,
+    mapper: Mapper = map,
 ) -> NeedleRois | None:
     """Coarse regions of interest from the U-Net on the images downscaled 4x, or None.
 
     The right image is searched only where the left box allows: the same rows (rectified)
     and columns left of its right edge (disparity is positive). With a known radius both
-    boxes grow by one needle radius.
+    boxes grow by one needle radius. A parallel ``mapper`` segments the left image's halves
+    side by side (:func:`needle_probabilities`).
     """
     h, w = left.shape[:2]
-    lbox = coarse_box(left, (0, 0, w, h), segmenter, cfg)
+    lbox = coarse_box(left, (0, 0, w, h), segmenter, cfg, mapper)
     if lbox is None:
         return None
     band = (0, lbox[1], lbox[2], lbox[3])
@@ -549,7 +569,7 @@ def segment_pair(
             sw.ms["segment"] = max(crops[0].ms, crops[1].ms)
     else:
         if rois is None:
-            rois = locate_needle(left, right, segmenter, cfg, rig.baseline_m)
+            rois = locate_needle(left, right, segmenter, cfg, rig.baseline_m, mapper)
             sw.lap("locate")
             if rois is None:
                 return SegmentedPair("no needle in view", sw.ms)

@@ -117,6 +117,23 @@ class UNetSegmenter:
         # channels-last convolutions run ~25 % faster on the CPU (measured at 320x240)
         self.model = _frozen(_fused(model).to(memory_format=torch.channels_last), self._multiple)
 
+    @property
+    def multiple(self) -> int:
+        """Inputs are padded to a multiple of this many pixels (2 ** levels)."""
+        return self._multiple
+
+    @property
+    def reach_px(self) -> int:
+        """How far from an output pixel the input still changes it, rounded up to
+        :attr:`multiple`: the 3x3 convolutions reach 2 px per level on the way down (and at
+        the bottom), 2 on the way up, each in its level's pixels; pooling and up-sampling stay
+        within cells of :attr:`multiple` pixels. Row bands cut at multiples of it and
+        overlapping by this much give the whole image's outputs, to float rounding (checked
+        in the tests)."""
+        levels = self._multiple.bit_length() - 1
+        convs = 2 * (2 ** (levels + 1) - 1) + 2 * (2**levels - 1)
+        return -(-convs // self._multiple) * self._multiple
+
     @classmethod
     def from_state(cls, state: dict) -> "UNetSegmenter":
         """A segmenter from a checkpoint dict ``{"config": {...}, "state_dict": ...}``."""
