@@ -30,7 +30,7 @@ class _Masks:
 def _oracle(monkeypatch, labels_by_image):
     """Segment by the truth labels of whichever rendered image the pipeline looks at."""
 
-    def locate(left, right, segmenter, cfg, baseline_m):
+    def locate(left, right, segmenter, cfg, baseline_m, mapper=map):
         boxes = [pl.bounding_box(labels_by_image[id(im)] == Label.NEEDLE, cfg.roi_margin_px,
                                  im.shape[:2]) for im in (left, right)]
         return None if None in boxes else pl.NeedleRois(*boxes)
