@@ -4,7 +4,8 @@ One **measurement** (a rectified stereo pair in, a labelled circle out):
 
 1. find the needle: the U-Net on both images downscaled 4x (skipped when the previous
    measurement's regions of interest are passed in: the needle is stationary while it is
-   measured), then the U-Net on full-resolution crops around it in both images; mask
+   measured; the located boxes are then narrowed to the needle's extent by the U-Net at half
+   resolution), then the U-Net on full-resolution crops around it in both images; mask
    pieces farther from the largest than the needle's diameter are dropped;
 2. flood-fill the needle region in both crops with its mean colour (specular spots out);
 3. disparity of the flood-filled pair on the needle's region only, searching only the
@@ -12,10 +13,10 @@ One **measurement** (a rectified stereo pair in, a labelled circle out):
    ``DisparityFactory``; the default is semi-global matching tuned for filled crops);
 4. the Zhang-Suen skeleton of the left mask, applied to the depth: the needle pointcloud;
 5. RANSAC plane + 3D circle of known radius from the pointcloud, then (an addition to the
-   paper) the circle refined against both images' sub-pixel centre lines (a measurement
-   whose needle one image barely sees is refused); endpoints along the arc, completed to
-   the known half circle where a jaw hides one end; tip and swage told apart by the
-   thread (``core.needle.circle_3d``, ``image_refine``, ``endpoints``).
+   paper) the circle refined against both images' sub-pixel centre lines, from the previous
+   measurement's circle before any other start (a measurement whose needle one image barely
+   sees is refused); endpoints along the arc, completed to the known half circle where a jaw
+   hides one end; tip and swage told apart by the thread (``core.needle.circle_3d``, ``image_refine``, ``endpoints``).
 
 A full **estimate**: ``n_init + n_update`` measurements -> the EKF (``core.needle.ekf``) ->
 tip refinement on the last pair's disparity (``core.needle.tip``) -> a :class:`NeedlePose`.
