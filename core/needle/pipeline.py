@@ -16,7 +16,8 @@ One **measurement** (a rectified stereo pair in, a labelled circle out):
    paper) the circle refined against both images' sub-pixel centre lines, from the previous
    measurement's circle before any other start (a measurement whose needle one image barely
    sees is refused); endpoints along the arc, completed to the known half circle where a jaw
-   hides one end; tip and swage told apart by the thread (``core.needle.circle_3d``, ``image_refine``, ``endpoints``).
+   hides one end; tip and swage told apart by the thread (``core.needle.circle_3d``,
+   ``image_refine``, ``endpoints``).
 
 A full **estimate**: ``n_init + n_update`` measurements -> the EKF (``core.needle.ekf``) ->
 tip refinement on the last pair's disparity (``core.needle.tip``) -> a :class:`NeedlePose`.
