@@ -786,8 +786,9 @@ class NeedleEstimator:
     """One estimate fed a stereo pair at a time, so each measurement runs as its frame arrives.
 
     ``add`` measures a pair (the regions of interest, and the circle as the refinement's first
-    start, carried over from the last measurement if it found the needle), ``finish`` runs the EKF and the tip refinement: fed at camera rate,
-    the estimate is ready about one measurement after the last frame. :func:`estimate_needle`
+    start, carried over from the last measurement if it found the needle), ``finish`` runs
+    the EKF and the tip refinement: fed at camera rate, the estimate is ready about one
+    measurement after the last frame. :func:`estimate_needle`
     is the same on a list of pairs. ``mapper`` (like the builtin ``map``, e.g. a thread pool's
     ``map`` given by the caller) segments the two images of a pair side by side; core starts
     no threads itself.
