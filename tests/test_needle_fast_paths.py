@@ -240,3 +240,37 @@ def test_the_located_search_in_two_halves_gives_the_whole_images_needle_probabil
 
         image = rng.integers(60, 200, (240, 320, 3)).astype(np.uint8)
         assert np.abs(needle_probabilities(image, Shorter(), pool.map) - seg(image).needle).max() > 1e-4
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(-150, 150), st.integers(-150, 150))
+def test_the_tip_window_filled_from_the_crop_masks_matches_the_pasted_full_masks(seed, du, dv):
+    """The tip window is flood-filled from the crop masks where they reach into it, as from
+    the masks pasted into full frames (the needle lies inside its crop, off its edges)."""
+    from core.needle.pipeline import needle_sgbm_factory, roi_disparity, search_backend
+    from core.scenario import Scenario
+    from core.sim.world import rig_from_camera
+
+    import cv2
+
+    rig = rig_from_camera(Scenario().camera)
+    K = rig.intrinsics
+    rng = np.random.default_rng(seed)
+    left = cv2.GaussianBlur(rng.integers(0, 255, (K.height, K.width, 3)).astype(np.uint8), (5, 5), 1.5)
+    right = np.roll(left, -40, axis=1)
+    masks = []
+    for shift in (0, 40):
+        box = (500 - shift, 380, 780 - shift, 560)
+        m = np.zeros((box[3] - box[1], box[2] - box[0]), np.uint8)
+        cv2.ellipse(m, (140, 170), (120, 150), 0, 180, 360, 1, 5)  # a half ring, off the crop's edges
+        masks.append((m.astype(bool), box))
+    full = []
+    for m, box in masks:
+        f = np.zeros((K.height, K.width), bool)
+        f[box[1] : box[3], box[0] : box[2]] = m
+        full.append((f, (0, 0, K.width, K.height)))
+    win = (540 + du, 300 + dv, 740 + du, 500 + dv)
+    backend = search_backend(needle_sgbm_factory(5), rig, (24, 32))
+    got = roi_disparity(left, right, win, (24, 32), backend, tuple(masks), 5)
+    want = roi_disparity(left, right, win, (24, 32), backend, tuple(full), 5)
+    assert np.array_equal(got, want, equal_nan=True)

@@ -711,12 +711,6 @@ def _box_in_image(mask: NDArray[np.bool_], box: Box, margin: int, shape: tuple[i
             min(b[2] + box[0] + margin, w), min(b[3] + box[1] + margin, h))
 
 
-def _paste(mask: NDArray[np.bool_], box: Box, shape: tuple[int, int]) -> NDArray[np.bool_]:
-    out = np.zeros(shape, bool)
-    out[box[1] : box[3], box[0] : box[2]] = mask
-    return out
-
-
 # ----------------------------------------------------------------------------- full estimate
 def _pose_from_state(x: Array, P: Array, n: int, confidence: float, quality: Quality, note: str) -> NeedlePose:
     return NeedlePose(center=x[:3], normal=x[N], radius_m=float(x[RADIUS]), tip=x[L], swage=x[R],
@@ -756,12 +750,10 @@ def refine_pose_tip(
     d_lo = int(np.floor(fb / (z + _TIP_DEPTH_RANGE_M[1])))
     d_hi = int(np.ceil(fb / max(z + _TIP_DEPTH_RANGE_M[0], 1e-3)))
     search = (max(d_lo, 0), max(16, int(np.ceil((d_hi - d_lo) / 16.0)) * 16))
-    full = (0, 0, K.width, K.height)
     backend = search_backend(backend_factory or needle_sgbm_factory(cfg.tip_sgbm_block), rig, search)
-    shape = (K.height, K.width)
-    fill = ((_paste(*m.left_mask, shape), full), (_paste(*m.right_mask, shape), full))
-    crop = roi_disparity(left, right, win, search, backend, fill,
-                         cfg.tip_sgbm_block)
+    # the crop masks fill the window where they reach into it (the needle lies inside its
+    # crop: segment_whole_needle grew it until the mask left its edges)
+    crop = roi_disparity(left, right, win, search, backend, (m.left_mask, m.right_mask), cfg.tip_sgbm_block)
     tip = refine_tip(crop, win[:2], K, pose.center, pose.normal, pose.radius_m, pose.tip)
     if tip is None:
         return pose, False
