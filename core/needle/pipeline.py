@@ -271,7 +271,8 @@ def needle_probabilities(image: Image, segmenter: Segmenter, mapper: Mapper = ma
     """The segmenter's needle channel of ``image``. With a parallel ``mapper`` and a segmenter
     that says how far its outputs reach (``reach_px``, ``multiple``: the U-Net's), the top
     and bottom halves run side by side, each with that many rows of the other: the same
-    values (to float rounding), sooner on two cores (the located search is the one step with nothing beside it).
+    values (to float rounding), sooner on two cores (locating is the one step with nothing
+    to run beside it).
     """
     reach, multiple = getattr(segmenter, "reach_px", None), getattr(segmenter, "multiple", None)
     h = image.shape[0]
