@@ -128,7 +128,7 @@ class PipelineConfig:
     radius_m: float | None = None  # the needle's known radius (the paper assumes it)
     arc_rad: float = float(np.pi)  # the needle's arc: a half circle
     mask_threshold: float = 0.5
-    roi_margin_px: int = 8
+    roi_margin_px: int = 12
     max_roi_px: int = 640  # a needle region larger than this is a segmentation failure
     sgbm_block: int = 3  # the default matcher's block on the needle crop
     tip_sgbm_block: int = 5  # ... and on the tip window
