@@ -135,3 +135,142 @@ def test_mask_components_and_near_pieces_match_the_label_formulas(seed, threshol
     gap = np.asarray(ndimage.minimum(dist, lab, index=np.arange(n + 1)))
     want = (gap <= reach)[lab] & (lab > 0)
     assert np.array_equal(near_pieces(mask, anchor, reach), want)
+
+
+def _short_arc(phi: float, tilt: float, seed: int):
+    """A 12 mm needle tilted ``tilt`` from the line of sight, seen over a third of its arc
+    (the case that searched every start): centre, normal, K, left and right pixels (0.2 px
+    noise)."""
+    from core.camera import Intrinsics
+
+    c, radius, rng = np.array([0.004, -0.003, 0.33]), 0.012, np.random.default_rng(seed)
+    d = c / np.linalg.norm(c)
+    a, b = plane_basis(-d)
+    n = np.cos(tilt) * -d + np.sin(tilt) * (np.cos(phi) * a + np.sin(phi) * b)
+    K = Intrinsics(1600.0, 1600.0, 639.5, 479.5, 1280, 960)
+    e1, e2 = plane_basis(n)
+    t = np.linspace(0.3, 0.3 + np.pi / 3, 120)
+    P = c + radius * (np.outer(np.cos(t), e1) + np.outer(np.sin(t), e2))
+    uv_l = K.project(P) + rng.normal(size=(120, 2)) * 0.2
+    uv_r = K.project(P - [0.05, 0, 0]) + rng.normal(size=(120, 2)) * 0.2
+    return c, n, K, uv_l, uv_r
+
+
+def _counted_refinements(monkeypatch) -> list[int]:
+    calls = [0]
+    plain = ir.stereo_skeleton_refine
+
+    def counted(*args, **kwargs):
+        calls[0] += 1
+        return plain(*args, **kwargs)
+
+    monkeypatch.setattr(ir, "stereo_skeleton_refine", counted)
+    return calls
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.floats(0.0, 2 * np.pi), st.floats(np.radians(30.0), np.radians(55.0)), st.integers(0, 2**31 - 1),
+       st.booleans())
+def test_the_previous_measurements_circle_as_a_start_gives_the_full_searchs_circle(phi, tilt, seed, mirror):
+    """A short arc searched every start; started also from the last measurement's circle of
+    the same needle (the search's answer on other noise, or its mirror), it needs three
+    refinements and ends on the circle the full search ends on."""
+    import pytest
+
+    monkeypatch = pytest.MonkeyPatch()
+    try:
+        c, n, K, uv_l, uv_r = _short_arc(phi, tilt, seed)
+        calls = _counted_refinements(monkeypatch)
+        start = (c, ir.refinement_starts(c, n, 0.012)[0][1])  # the pointcloud's circle mirrored
+        full = ir.refine_on_skeletons(*start, 0.012, uv_l, uv_r, K, 0.05, arc_rad=np.pi)
+        n_full = calls[0]
+        _, _, _, uv_l2, uv_r2 = _short_arc(phi, tilt, seed + 1)  # the previous frame
+        prev = ir.refine_on_skeletons(*start, 0.012, uv_l2, uv_r2, K, 0.05, arc_rad=np.pi)
+        prior = (prev.center, ir.refinement_starts(prev.center, prev.normal, 0.012)[0][1] if mirror else prev.normal)
+        calls[0] = 0
+        warm = ir.refine_on_skeletons(*start, 0.012, uv_l, uv_r, K, 0.05, arc_rad=np.pi, prior=prior)
+    finally:
+        monkeypatch.undo()
+    assert calls[0] <= 5 < n_full  # (each kept circle may be refined once more, trimmed)
+    # (the refinement stops on 2 um steps; along a short arc's flat depth two starts stop
+    # up to some 10 um apart)
+    assert np.linalg.norm(warm.center - full.center) < 5e-5
+    assert np.degrees(np.arccos(min(abs(float(warm.normal @ full.normal)), 1.0))) < 0.1
+    assert abs(warm.misfit_px - full.misfit_px) < 0.01
+
+
+def test_a_wrong_previous_circle_falls_back_to_the_full_search():
+    """A prior 40 mm off (the needle moved) comes nowhere near: every start is tried as before."""
+    c, n, K, uv_l, uv_r = _short_arc(1.0, np.radians(40.0), 3)
+    start = (c, ir.refinement_starts(c, n, 0.012)[0][1])
+    full = ir.refine_on_skeletons(*start, 0.012, uv_l, uv_r, K, 0.05, arc_rad=np.pi)
+    wrong = (c + [0.04, 0.0, 0.0], np.array([1.0, 0.0, 0.0]))
+    warm = ir.refine_on_skeletons(*start, 0.012, uv_l, uv_r, K, 0.05, arc_rad=np.pi, prior=wrong)
+    assert np.allclose(warm.center, full.center, atol=1e-9) and np.allclose(warm.normal, full.normal, atol=1e-9)
+
+
+def test_the_located_search_in_two_halves_gives_the_whole_images_needle_probabilities():
+    """Row bands overlapping by the U-Net's reach, run side by side, give its outputs on the
+    whole image (to float rounding: oneDNN sums in a shape's own order) and the same mask; a
+    shorter overlap does not (the reach is not overstated much)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import cv2
+
+    from console.weights import load_needle_segmenter
+    from core.needle.pipeline import needle_probabilities
+
+    seg = load_needle_segmenter()
+    rng = np.random.default_rng(5)
+    with ThreadPoolExecutor(2) as pool:
+        for h, w in ((240, 320), (232, 200), (120, 96)):
+            image = rng.integers(60, 200, (h, w, 3)).astype(np.uint8)
+            cv2.ellipse(image, (w // 2, h // 2), (w // 3, h // 3), 20.0, 0, 180, (230, 230, 230), 2)
+            whole = seg(image).needle
+            halves = needle_probabilities(image, seg, pool.map)
+            assert np.abs(halves - whole).max() < 1e-5
+            assert np.array_equal(halves >= 0.5, whole >= 0.5)
+            assert np.array_equal(needle_probabilities(image, seg), whole)  # serial: the whole image
+
+        class Shorter:
+            multiple, reach_px = seg.multiple, seg.reach_px - seg.multiple
+
+            def __call__(self, image):
+                return seg(image)
+
+        image = rng.integers(60, 200, (240, 320, 3)).astype(np.uint8)
+        assert np.abs(needle_probabilities(image, Shorter(), pool.map) - seg(image).needle).max() > 1e-4
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(-150, 150), st.integers(-150, 150))
+def test_the_tip_window_filled_from_the_crop_masks_matches_the_pasted_full_masks(seed, du, dv):
+    """The tip window is flood-filled from the crop masks where they reach into it, as from
+    the masks pasted into full frames (the needle lies inside its crop, off its edges)."""
+    from core.needle.pipeline import needle_sgbm_factory, roi_disparity, search_backend
+    from core.scenario import Scenario
+    from core.sim.world import rig_from_camera
+
+    import cv2
+
+    rig = rig_from_camera(Scenario().camera)
+    K = rig.intrinsics
+    rng = np.random.default_rng(seed)
+    left = cv2.GaussianBlur(rng.integers(0, 255, (K.height, K.width, 3)).astype(np.uint8), (5, 5), 1.5)
+    right = np.roll(left, -40, axis=1)
+    masks = []
+    for shift in (0, 40):
+        box = (500 - shift, 380, 780 - shift, 560)
+        m = np.zeros((box[3] - box[1], box[2] - box[0]), np.uint8)
+        cv2.ellipse(m, (140, 170), (120, 150), 0, 180, 360, 1, 5)  # a half ring, off the crop's edges
+        masks.append((m.astype(bool), box))
+    full = []
+    for m, box in masks:
+        f = np.zeros((K.height, K.width), bool)
+        f[box[1] : box[3], box[0] : box[2]] = m
+        full.append((f, (0, 0, K.width, K.height)))
+    win = (540 + du, 300 + dv, 740 + du, 500 + dv)
+    backend = search_backend(needle_sgbm_factory(5), rig, (24, 32))
+    got = roi_disparity(left, right, win, (24, 32), backend, tuple(masks), 5)
+    want = roi_disparity(left, right, win, (24, 32), backend, tuple(full), 5)
+    assert np.array_equal(got, want, equal_nan=True)

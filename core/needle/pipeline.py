@@ -4,7 +4,8 @@ One **measurement** (a rectified stereo pair in, a labelled circle out):
 
 1. find the needle: the U-Net on both images downscaled 4x (skipped when the previous
    measurement's regions of interest are passed in: the needle is stationary while it is
-   measured), then the U-Net on full-resolution crops around it in both images; mask
+   measured; the located boxes are then narrowed to the needle's extent by the U-Net at half
+   resolution), then the U-Net on full-resolution crops around it in both images; mask
    pieces farther from the largest than the needle's diameter are dropped;
 2. flood-fill the needle region in both crops with its mean colour (specular spots out);
 3. disparity of the flood-filled pair on the needle's region only, searching only the
@@ -12,10 +13,11 @@ One **measurement** (a rectified stereo pair in, a labelled circle out):
    ``DisparityFactory``; the default is semi-global matching tuned for filled crops);
 4. the Zhang-Suen skeleton of the left mask, applied to the depth: the needle pointcloud;
 5. RANSAC plane + 3D circle of known radius from the pointcloud, then (an addition to the
-   paper) the circle refined against both images' sub-pixel centre lines (a measurement
-   whose needle one image barely sees is refused); endpoints along the arc, completed to
-   the known half circle where a jaw hides one end; tip and swage told apart by the
-   thread (``core.needle.circle_3d``, ``image_refine``, ``endpoints``).
+   paper) the circle refined against both images' sub-pixel centre lines, from the previous
+   measurement's circle before any other start (a measurement whose needle one image barely
+   sees is refused); endpoints along the arc, completed to the known half circle where a jaw
+   hides one end; tip and swage told apart by the thread (``core.needle.circle_3d``,
+   ``image_refine``, ``endpoints``).
 
 A full **estimate**: ``n_init + n_update`` measurements -> the EKF (``core.needle.ekf``) ->
 tip refinement on the last pair's disparity (``core.needle.tip``) -> a :class:`NeedlePose`.
@@ -62,6 +64,7 @@ Image = NDArray[np.uint8]
 CropMask = tuple[NDArray[np.bool_], Box]  # a (v1 - v0, u1 - u0) mask and the box it fills
 
 COARSE_SCALE = 4
+EXTENT_SCALE = 2  # the located boxes are searched at half resolution for the needle's extent
 _COARSE_SHARE, _FINE_SHARE = 0.2, 0.02  # smaller mask components (share of the largest) are noise
 _MIN_POINTS = 15
 # Mask pieces farther apart than the needle's diameter (2.5 radii allows for a depth read
@@ -125,7 +128,7 @@ class PipelineConfig:
     radius_m: float | None = None  # the needle's known radius (the paper assumes it)
     arc_rad: float = float(np.pi)  # the needle's arc: a half circle
     mask_threshold: float = 0.5
-    roi_margin_px: int = 16
+    roi_margin_px: int = 12
     max_roi_px: int = 640  # a needle region larger than this is a segmentation failure
     sgbm_block: int = 3  # the default matcher's block on the needle crop
     tip_sgbm_block: int = 5  # ... and on the tip window
@@ -241,8 +244,10 @@ def bounding_box(mask: NDArray[np.bool_], margin: int, shape: tuple[int, int], s
     )
 
 
-def coarse_box(image: Image, window: Box, segmenter: Segmenter, cfg: PipelineConfig) -> Box | None:
-    """Full-resolution box of the needle found by the U-Net in ``window`` downscaled 4x.
+def coarse_box(image: Image, window: Box, segmenter: Segmenter, cfg: PipelineConfig,
+               mapper: Mapper = map) -> Box | None:
+    """Full-resolution box of the needle found by the U-Net in ``window`` downscaled 4x
+    (with a parallel ``mapper``, its two halves side by side: :func:`needle_probabilities`).
 
     A region larger than any needle in view (``max_roi_px``) keeps only the largest piece;
     if that is still too large, nothing was found.
@@ -250,7 +255,7 @@ def coarse_box(image: Image, window: Box, segmenter: Segmenter, cfg: PipelineCon
     u0, v0, u1, v1 = window
     small = cv2.resize(image[v0:v1, u0:u1], ((u1 - u0) // COARSE_SCALE, (v1 - v0) // COARSE_SCALE),
                        interpolation=cv2.INTER_AREA)
-    mask = mask_components(segmenter(small).needle, cfg.mask_threshold, 3, _COARSE_SHARE)
+    mask = mask_components(needle_probabilities(small, segmenter, mapper), cfg.mask_threshold, 3, _COARSE_SHARE)
     shape = (v1 - v0, u1 - u0)
     margin = cfg.roi_margin_px + COARSE_SCALE
     box = bounding_box(mask, margin, shape, COARSE_SCALE)
@@ -262,17 +267,36 @@ def coarse_box(image: Image, window: Box, segmenter: Segmenter, cfg: PipelineCon
     return (box[0] + u0, box[1] + v0, box[2] + u0, box[3] + v0)
 
 
+def needle_probabilities(image: Image, segmenter: Segmenter, mapper: Mapper = map) -> NDArray[np.float32]:
+    """The segmenter's needle channel of ``image``. With a parallel ``mapper`` and a segmenter
+    that says how far its outputs reach (``reach_px``, ``multiple``: the U-Net's), the top
+    and bottom halves run side by side, each with that many rows of the other: the same
+    values (to float rounding), sooner on two cores (locating is the one step with nothing
+    to run beside it).
+    """
+    reach, multiple = getattr(segmenter, "reach_px", None), getattr(segmenter, "multiple", None)
+    h = image.shape[0]
+    cut = None if multiple is None else (h // 2) // multiple * multiple
+    if mapper is map or reach is None or cut is None or cut < reach or h - cut < reach:
+        return segmenter(image).needle
+    top, bottom = mapper(lambda rows: segmenter(np.ascontiguousarray(image[rows])).needle,
+                         (slice(0, cut + reach), slice(cut - reach, h)))
+    return np.vstack([top[:cut], bottom[reach:]])
+
+
 def locate_needle(
-    left: Image, right: Image, segmenter: Segmenter, cfg: PipelineConfig, baseline_m: float
+    left: Image, right: Image, segmenter: Segmenter, cfg: PipelineConfig, baseline_m: float,
+    mapper: Mapper = map,
 ) -> NeedleRois | None:
     """Coarse regions of interest from the U-Net on the images downscaled 4x, or None.
 
     The right image is searched only where the left box allows: the same rows (rectified)
     and columns left of its right edge (disparity is positive). With a known radius both
-    boxes grow by one needle radius.
+    boxes grow by one needle radius. A parallel ``mapper`` segments the left image's halves
+    side by side (:func:`needle_probabilities`).
     """
     h, w = left.shape[:2]
-    lbox = coarse_box(left, (0, 0, w, h), segmenter, cfg)
+    lbox = coarse_box(left, (0, 0, w, h), segmenter, cfg, mapper)
     if lbox is None:
         return None
     band = (0, lbox[1], lbox[2], lbox[3])
@@ -291,6 +315,27 @@ def locate_needle(
         grow = int(np.clip(cfg.radius_m * d / baseline_m, 0, cfg.max_roi_px / 4)) if d > 0 else 0
         lbox, rbox = (_grown(b, grow, (h, w)) for b in (lbox, rbox))
     return NeedleRois(lbox, rbox)
+
+
+def needle_extent(image: Image, box: Box, segmenter: Segmenter, cfg: PipelineConfig) -> Box:
+    """The needle's own box (grown by ``roi_margin_px``) inside a located box, from the U-Net
+    on the box at half resolution; ``box`` itself where that finds nothing.
+
+    A located box is grown by a whole needle radius past what the coarse search saw, so it
+    is mostly background; at half resolution the wire (a few pixels wide) is still found,
+    for a quarter of the full-resolution crop's cost. The full-resolution crop is then cut
+    at this box, and grown where its mask reaches an edge (:func:`segment_whole_needle`).
+    """
+    u0, v0, u1, v1 = box
+    w, h = (u1 - u0) // EXTENT_SCALE, (v1 - v0) // EXTENT_SCALE
+    if min(w, h) < 2:
+        return box
+    small = cv2.resize(image[v0:v1, u0:u1], (w, h), interpolation=cv2.INTER_AREA)
+    mask = mask_components(segmenter(small).needle, cfg.mask_threshold, 3, _FINE_SHARE)
+    found = bounding_box(mask, cfg.roi_margin_px + EXTENT_SCALE, (v1 - v0, u1 - u0), EXTENT_SCALE)
+    if found is None:
+        return box
+    return (found[0] + u0, found[1] + v0, found[2] + u0, found[3] + v0)
 
 
 def _grown(box: Box, px: int, shape: tuple[int, int]) -> Box:
@@ -352,6 +397,17 @@ def segment_crop_timed(image: Image, box: Box, segmenter: Segmenter, cfg: Pipeli
     t0 = clock() if clock else 0.0
     result = segment_whole_needle(image, box, segmenter, cfg)
     return TimedCrop(result, 1000.0 * (clock() - t0) if clock else 0.0)
+
+
+def _segment_job(image: Image, box: Box, located: bool, segmenter: Segmenter, cfg: PipelineConfig,
+                 clock: Clock | None) -> TimedCrop:
+    """:func:`segment_crop_timed` at ``box``, or (``located``) at its :func:`needle_extent`
+    (timed with it)."""
+    if not located:
+        return segment_crop_timed(image, box, segmenter, cfg, clock)
+    t0 = clock() if clock else 0.0
+    crop = segment_crop_timed(image, needle_extent(image, box, segmenter, cfg), segmenter, cfg)
+    return TimedCrop(crop.result, 1000.0 * (clock() - t0) if clock else 0.0)
 
 
 def near_pieces(mask: NDArray[np.bool_], anchor: NDArray[np.bool_], reach_px: float) -> NDArray[np.bool_]:
@@ -516,12 +572,14 @@ def segment_pair(
             sw.ms["segment"] = max(crops[0].ms, crops[1].ms)
     else:
         if rois is None:
-            rois = locate_needle(left, right, segmenter, cfg, rig.baseline_m)
+            rois = locate_needle(left, right, segmenter, cfg, rig.baseline_m, mapper)
             sw.lap("locate")
             if rois is None:
                 return SegmentedPair("no needle in view", sw.ms)
-        crops = tuple(mapper(lambda image_box: segment_crop_timed(*image_box, segmenter, cfg, clock),
-                             ((left, rois.left), (right, rois.right))))
+            jobs = ((left, rois.left, True), (right, rois.right, True))
+        else:
+            jobs = ((left, rois.left, False), (right, rois.right, False))
+        crops = tuple(mapper(lambda job: _segment_job(*job, segmenter, cfg, clock), jobs))
     (box_l, (lmask, lthread, lgripper)), (box_r, (rmask, _, _)) = crops[0].result, crops[1].result
     rois = NeedleRois(box_l, box_r)
     if not lmask.any() or not rmask.any():
@@ -557,12 +615,15 @@ def measure_needle(
     backend_factory: DisparityFactory | None = None,
     mapper: Mapper = map,
     segmented: SegmentedPair | None = None,
+    prior: tuple[Array, Array] | None = None,
 ) -> Measurement:
     """One measurement: stereo pair in, labelled circle (or the reason for none) out.
 
     ``backend_factory`` builds the disparity backend (default :func:`needle_sgbm_factory`);
     ``mapper`` (like ``map``) segments the two images, side by side if it runs in parallel.
     ``segmented``: this pair's :func:`segment_pair` with these ``rois``, if already done.
+    ``prior``: (centre, normal) of the previous measurement's circle of this stationary
+    needle, the first start where the refinement would search (``refine_on_skeletons``).
     """
     K = rig.intrinsics
     if segmented is None:
@@ -601,7 +662,7 @@ def measure_needle(
             reason = f"the needle is mostly hidden in the {blocked} image"
             return Measurement(None, reason, next_rois, sw.ms)
         sk = refine_on_skeletons(fit.center, fit.normal, fit.radius_m, uv_l, uv_r, K, rig.baseline_m,
-                                 cfg.restart_misfit_px, arc_rad=cfg.arc_rad)
+                                 cfg.restart_misfit_px, arc_rad=cfg.arc_rad, prior=prior)
         sw.lap("stereo_refine")
         if sk.misfit_px > cfg.max_misfit_px:
             reason = f"the fitted circle misses the needle's skeletons by {sk.misfit_px:.1f} px"
@@ -651,12 +712,6 @@ def _box_in_image(mask: NDArray[np.bool_], box: Box, margin: int, shape: tuple[i
             min(b[2] + box[0] + margin, w), min(b[3] + box[1] + margin, h))
 
 
-def _paste(mask: NDArray[np.bool_], box: Box, shape: tuple[int, int]) -> NDArray[np.bool_]:
-    out = np.zeros(shape, bool)
-    out[box[1] : box[3], box[0] : box[2]] = mask
-    return out
-
-
 # ----------------------------------------------------------------------------- full estimate
 def _pose_from_state(x: Array, P: Array, n: int, confidence: float, quality: Quality, note: str) -> NeedlePose:
     return NeedlePose(center=x[:3], normal=x[N], radius_m=float(x[RADIUS]), tip=x[L], swage=x[R],
@@ -696,12 +751,10 @@ def refine_pose_tip(
     d_lo = int(np.floor(fb / (z + _TIP_DEPTH_RANGE_M[1])))
     d_hi = int(np.ceil(fb / max(z + _TIP_DEPTH_RANGE_M[0], 1e-3)))
     search = (max(d_lo, 0), max(16, int(np.ceil((d_hi - d_lo) / 16.0)) * 16))
-    full = (0, 0, K.width, K.height)
     backend = search_backend(backend_factory or needle_sgbm_factory(cfg.tip_sgbm_block), rig, search)
-    shape = (K.height, K.width)
-    fill = ((_paste(*m.left_mask, shape), full), (_paste(*m.right_mask, shape), full))
-    crop = roi_disparity(left, right, win, search, backend, fill,
-                         cfg.tip_sgbm_block)
+    # the crop masks fill the window where they reach into it (the needle lies inside its
+    # crop: segment_whole_needle grew it until the mask left its edges)
+    crop = roi_disparity(left, right, win, search, backend, (m.left_mask, m.right_mask), cfg.tip_sgbm_block)
     tip = refine_tip(crop, win[:2], K, pose.center, pose.normal, pose.radius_m, pose.tip)
     if tip is None:
         return pose, False
@@ -725,9 +778,10 @@ class EstimateCancelled(Exception):
 class NeedleEstimator:
     """One estimate fed a stereo pair at a time, so each measurement runs as its frame arrives.
 
-    ``add`` measures a pair (the regions of interest carried over from the last measurement
-    that found the needle), ``finish`` runs the EKF and the tip refinement: fed at camera rate,
-    the estimate is ready about one measurement after the last frame. :func:`estimate_needle`
+    ``add`` measures a pair (the regions of interest, and the circle as the refinement's first
+    start, carried over from the last measurement if it found the needle), ``finish`` runs
+    the EKF and the tip refinement: fed at camera rate, the estimate is ready about one
+    measurement after the last frame. :func:`estimate_needle`
     is the same on a list of pairs. ``mapper`` (like the builtin ``map``, e.g. a thread pool's
     ``map`` given by the caller) segments the two images of a pair side by side; core starts
     no threads itself.
@@ -747,6 +801,7 @@ class NeedleEstimator:
         self.clock, self.backend_factory, self.mapper = clock, backend_factory, mapper
         self.measurements: list[Measurement] = []
         self._rois: NeedleRois | None = None
+        self._prior: tuple[Array, Array] | None = None
         self._last_good: tuple[Image, Image, Measurement] | None = None
         self._measuring_ms = 0.0
 
@@ -767,11 +822,12 @@ class NeedleEstimator:
             raise ValueError(f"configuration {self.cfg.name} takes {self.cfg.n_measurements} stereo pairs")
         sw = _Stopwatch(self.clock)
         m = measure_needle(left, right, self.rig, self.segmenter, self.cfg, self.rng, self._rois, self.clock,
-                           self.backend_factory, self.mapper, segmented)
+                           self.backend_factory, self.mapper, segmented, self._prior)
         sw.lap("measurements")
         self._measuring_ms += sw.ms.get("measurements", 0.0)
         self.measurements.append(m)
         self._rois = m.rois if m.circle is not None else None
+        self._prior = (m.circle.center, m.circle.normal) if m.circle is not None else None
         if m.circle is not None:
             self._last_good = (left, right, m)
         return m
