@@ -56,6 +56,7 @@ KINDS = frozenset(
         "trial_end",
         "replan",  # a plan made again before a suture, and what moved
         "plan_check",  # sutures the arms cannot carry out, refused at planning with the reason
+        "handover_check",  # the aligned needle measured again: how far it was from the prediction, what was done
     }
 )
 

@@ -58,6 +58,25 @@ def test_grasp_misses_outside_the_jaw_and_past_the_end():
     assert not res.caught and res.reason == "past the needle end"
 
 
+def test_an_end_between_the_fingers_is_pinched_though_the_plane_cuts_the_arc_elsewhere():
+    """A jaw closing just past the swage end, its plane also cutting the wire far away
+    (outside the jaw), pinches the end if it lies within the fingers' width of the plane."""
+    needle = world0().needle
+    # the jaw at the swage end, the wire 25 degrees off its y axis (so the plane cuts the arc again)
+    T_end = jaw_on(needle, math.pi) @ make_T(axis_angle_to_R(np.array([1.0, 0.0, 0.0]), math.radians(25.0)), np.zeros(3))
+    into = np.linalg.inv(T_end)[:3, :3] @ -needle_tangent(needle, math.pi)  # along the wire into the needle (tool)
+    for gap, caught in ((0.0005, True), (0.0015, False)):  # the end this far from the jaw plane
+        T = T_end @ make_T(np.eye(3), np.array([0.0, -gap * math.copysign(1.0, into[1]), 0.0]))
+        T_tool_needle = np.linalg.inv(T) @ needle.T_world_needle
+        far = ph._wire_crossing(T_tool_needle, R, math.pi)
+        assert far and all(np.linalg.norm(T_tool_needle[:3, :3] @ [R * math.cos(t), R * math.sin(t), 0]
+                                          + T_tool_needle[:3, 3]) > 0.005 for t in far)  # cut far from the jaw
+        res = ph.grasp_check(T, needle.T_world_needle, R, math.pi)
+        assert res.caught is caught, res
+        if caught:
+            assert res.t_arc == pytest.approx(math.pi) and abs(res.depth_m) < 1e-6
+
+
 def test_handover_snap_drop_and_tissue_hold():
     w = world0()
     T_g1 = w.gripper("g1").T_world_tool

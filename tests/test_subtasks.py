@@ -1,5 +1,6 @@
 """Geometry of the five subtasks: the paper's parameters, frames, grasp points, the twist."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -166,11 +167,56 @@ def test_handover_aligns_normal_and_levels_endpoints_then_grasps_below_swage():
     mid, _ = st.arc_point(needle, R_NEEDLE, math.pi / 2)
     assert mid[2] < tip[2]  # the arc hangs below the endpoints
     T_g1 = next(s for s in sub.steps if s.name.startswith("g1 to")).moves[0].T_left_tool
-    chord = np.linalg.norm(T_g1[:3, 3] - swage)
+    depth = st.SubtaskParams().handover_grasp_depth_m
+    wire = T_g1[:3, 3] - depth * T_g1[:3, 2]  # the wire sits this deep in the jaw
+    chord = np.linalg.norm(wire - swage)
     assert math.isclose(2 * R_NEEDLE * math.asin(chord / (2 * R_NEEDLE)), 0.002, rel_tol=1e-6)
-    assert T_g1[2, 3] < swage[2]  # below the swage end
+    assert wire[2] < swage[2]  # below the swage end
     events = [s.event for s in sub.steps]
     assert events.index("grasp") < events.index("release")  # g1 holds before g2 lets go
+    assert "remeasure_at" not in sub.info
+
+
+def test_handover_grasp_puts_the_wire_deep_in_the_jaw():
+    """The wire ends ``handover_grasp_depth_m`` behind the grasp point, along the jaw, so an
+    approach that falls short or overshoots by less than that still closes on it."""
+    plan, est, tl = make_plan(), some_needle(), tools()
+    p = st.SubtaskParams(handover_grasp_depth_m=0.003)
+    sub = st.plan_handover_grasp(plan, 2, est, tl, p)
+    T_pre, T_g1 = (s.moves[0].T_left_tool for s in sub.steps[:2])
+    t = st._arc_angle(est, est.swage) - p.handover_grasp_below_swage_m / R_NEEDLE
+    point, tan = st.arc_point(est.T_left_needle, R_NEEDLE, t)
+    local = np.linalg.inv(T_g1) @ np.append(point, 1.0)
+    assert np.allclose(local[:3], [0.0, 0.0, -0.003], atol=1e-9)
+    assert math.isclose(abs(T_g1[:3, 1] @ tan), 1.0, abs_tol=1e-9)  # the wire along the jaw's y
+    assert np.allclose(T_g1[:3, 3] - T_pre[:3, 3], p.approach_m * T_g1[:3, 2], atol=1e-12)  # comes in along z
+    assert [s.event for s in sub.steps] == ["", "", "grasp", "release", ""]
+
+
+def test_handover_with_a_remeasure_aligns_first_and_marks_the_grasp_to_replan():
+    plan, est, tl = make_plan(), some_needle(), tools()
+    p = st.SubtaskParams()
+    one = st.plan_handover(plan, 2, est, tl, p)
+    two = st.plan_handover(plan, 2, est, tl, p, remeasure=True)
+    k = two.info["remeasure_at"]
+    assert [m.arm for m in two.steps[0].moves] == ["g2"]  # g1 waits out of the view while measured
+    assert np.allclose(two.steps[0].moves[0].T_left_tool, one.steps[0].moves[0].T_left_tool)
+    assert two.steps[k].name == "g1 approaches" and two.steps[k + 2].event == "grasp"
+    assert np.allclose(two.info["T_g2_est"], tl["g2"])
+    # the same grasp as the one-shot plan when the aligned needle is where it was predicted
+    g1 = lambda sub: next(s for s in sub.steps if s.name.startswith("g1 to")).moves[0].T_left_tool  # noqa: E731
+    assert np.allclose(g1(one), g1(two), atol=1e-12)
+
+
+def test_handover_disagreement_sees_a_flipped_needle():
+    est = some_needle()
+    p = st.SubtaskParams()
+    assert st.handover_disagreement(est, est, p) == pytest.approx((0.0, 0.0), abs=1e-7)
+    flipped = dataclasses.replace(est, normal=-est.normal, tip=est.swage, swage=est.tip)
+    d, a = st.handover_disagreement(est, flipped, p)
+    assert d > 2 * R_NEEDLE - 0.005  # the grasp points at opposite ends of the arc
+    moved = st.carried_estimate(est, np.eye(4), st.translate(np.eye(4), np.array([0.001, 0.0, 0.0])))
+    assert st.handover_disagreement(est, moved, p)[0] == pytest.approx(0.001, abs=1e-9)
 
 
 def test_pre_insertion_tilt_and_standoff():

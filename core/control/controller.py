@@ -58,7 +58,13 @@ class ControllerConfig:
     ``servo_step_m``: straight paths are streamed as waypoints this far apart (a dVRK faults
     on setpoint jumps over 10 mm); ``replan``: before each suture after the first, plan again
     from fresh images (the tissue moves as stitches cinch; a plan made at the start is stale)
-    and log what moved; the machine's per-suture hashes make the surgeon approve the new one."""
+    and log what moved; the machine's per-suture hashes make the surgeon approve the new one.
+    ``handover_remeasure``: at the handover (with ``align``) g2 aligns the needle, the aligned
+    needle is measured again and g1's grasp is planned from that view; a view that puts the
+    grasp more than ``grasp_tol_m`` (or ``handover_agree_rad``) from where the alignment should
+    have brought it means one of the two views was wrong (at some poses a needle's image fits a
+    mirrored circle): g2 aligns again from the new view and it is measured once more, up to
+    ``handover_realigns`` times."""
 
     needle_config: NeedleConfig = "stitch2"
     thread: ThreadMode = "stitch2"
@@ -68,6 +74,9 @@ class ControllerConfig:
     grasp_tol_m: float = 0.002
     servo_step_m: float = 0.004
     replan: bool = True
+    handover_remeasure: bool = True
+    handover_agree_rad: float = math.radians(20.0)
+    handover_realigns: int = 2
 
 
 @dataclass(frozen=True)
@@ -109,6 +118,7 @@ class _Progress:
     sub: st.SubtaskPlan
     next_step: int = 0
     t0_s: float = 0.0
+    realigns: int = 0  # handover: alignments made again after a view disagreed
 
 
 class _Interrupted(Exception):
@@ -195,6 +205,10 @@ class Controller:
         # estimate): planned, then kept once the insertion succeeded, until the extraction
         self._in_tissue_planned: tuple[int, NeedlePose] | None = None
         self._in_tissue: tuple[int, NeedlePose] | None = None
+        # the extraction's estimate and g2's measured pose as g2 closed on the needle in the
+        # tissue: carried along g2's motion it predicts the needle at the handover, a view of
+        # its own (kept until the handover is done or a person takes over)
+        self._in_g2: tuple[NeedlePose, Array] | None = None
         self._pause_request: str | None = None
         self._pauses = 0  # pause requests so far (a resume tells old ones from new ones)
         self.hold_problem = ""  # why the last pause could not be confirmed by an arm ('' = it was)
@@ -272,6 +286,7 @@ class Controller:
             self._progress = None  # the person changes the world: the subtask starts afresh
             self._carried = None
             self._in_tissue = None
+            self._in_g2 = None
             self._accepted = None
             self.open_stitch = False
             self.reviews = 0
@@ -485,7 +500,8 @@ class Controller:
             except st.Unreachable as exc:
                 raise _Unplannable(str(exc), evs) from exc
         else:
-            sub = st.plan_handover(plan, i, est, tools, p, align=cfg.align)
+            sub = st.plan_handover(plan, i, est, tools, p, align=cfg.align,
+                                   remeasure=cfg.align and cfg.handover_remeasure)
         return sub, evs, "", ""
 
     def _do_subtask(self) -> list[Event]:
@@ -525,11 +541,16 @@ class Controller:
             while prog.next_step < len(prog.sub.steps):
                 if self._pause_request is not None:
                     raise _Interrupted()
+                if prog.next_step == prog.sub.info.get("remeasure_at"):
+                    out += self._remeasure_handover(prog)
+                    continue
                 stp = prog.sub.steps[prog.next_step]
                 self._execute(stp)
                 self.world.after_step(stp)
                 prog.next_step += 1
-        except _Interrupted:
+                if phase is Phase.EXTRACTION and stp.event == "grasp" and self.needle_est is not None:
+                    self._in_g2 = (self.needle_est, self._tool_left("g2"))
+        except (_Interrupted, EstimateCancelled):
             return out + self._pause_now()
         except _Refused as exc:  # a typed failure that says what was refused and why
             self._progress = None
@@ -539,6 +560,69 @@ class Controller:
             self.request_pause(f"fault: {exc}")
             return out + self._pause_now()
         return out + self._finish_subtask(prog)
+
+    def _remeasure_handover(self, prog: _Progress) -> list[Event]:
+        """The handover's needle measured again where g2 aligned it; the rest of the subtask
+        re-planned from that view (``ControllerConfig.handover_remeasure``).
+
+        The estimate the alignment was planned from, carried along g2's measured motion since,
+        is where the needle should be. The new view agrees with it: g1's grasp is planned from
+        the new view. It disagrees: g2 aligns the needle again from the new view and it is
+        measured once more (up to ``handover_realigns`` times; then of the two the one nearer
+        the extraction's estimate carried along g2's motion is used, else the newest). Not seen
+        once aligned: g2 aligns again from that carried extraction estimate (else the
+        prediction is used). Raises ``EstimateCancelled`` on a hold (the re-measure runs again
+        on resume)."""
+        sub, k, cfg, p = prog.sub, prog.next_step, self.config, self.params
+        before = self.needle_est
+        assert before is not None and self.plan is not None
+        predicted = st.carried_estimate(before, sub.info["T_g2_est"], self._tool_left("g2"))
+        est, evs = self._estimate(Phase.HANDOVER.value)
+        out = self._emit(evs)
+        tools = self._tools()
+        i = self.state.suture
+        check: dict[str, Any] = {"suture": i, "realigns": prog.realigns}
+        prior = None if self._in_g2 is None else st.carried_estimate(*self._in_g2, self._tool_left("g2"))
+        if not est.found and prior is not None and prog.realigns < cfg.handover_realigns:
+            # Not seen where the alignment should have put it: that estimate is in doubt. The
+            # extraction's estimate carried along g2's motion is a view of its own: align from it.
+            self.needle_est = prior
+            return out + self._realign(prog, prior, check | {"decision": f"not seen once aligned ({est.reason}): g2 "
+                                                                         "aligns again from the extraction's estimate "
+                                                                         "carried along g2's motion"})
+        if not est.found:
+            use, decision = predicted, f"not seen once aligned ({est.reason}): the alignment's prediction is used"
+            self.needle_est = predicted
+        else:
+            gap_m, angle = st.handover_disagreement(est, predicted, p)
+            check |= {"gap_mm": round(1000 * gap_m, 2), "angle_deg": round(math.degrees(angle), 1)}
+            agree = gap_m <= cfg.grasp_tol_m and angle <= cfg.handover_agree_rad
+            if not agree and prog.realigns < cfg.handover_realigns:
+                return out + self._realign(prog, est, check | {"decision": "the views disagree: g2 aligns again "
+                                                                           "from the new one"})
+            use = est
+            decision = "the views agree: g1's grasp planned from the aligned view"
+            if not agree and prior is not None and st.handover_disagreement(predicted, prior, p)[0] \
+                    < st.handover_disagreement(est, prior, p)[0]:
+                use, decision = predicted, "the views still disagree: the one nearer the extraction's estimate is used"
+                self.needle_est = predicted
+            elif not agree:
+                decision = "the views still disagree: the newest is used"
+        grasp = st.plan_handover_grasp(self.plan, i, use, tools, p, align=True)
+        info = {key: v for key, v in sub.info.items() if key != "remeasure_at"}
+        prog.sub = dataclasses.replace(sub, steps=sub.steps[:k] + grasp.steps, info=info)
+        return out + self._emit([event(self.t_s, "handover_check", **check, decision=decision)])
+
+    def _realign(self, prog: _Progress, est: NeedlePose, check: dict[str, Any]) -> list[Event]:
+        """The rest of the handover planned again from ``est`` (g2 aligns, then a re-measure)."""
+        assert self.plan is not None
+        prog.realigns += 1
+        sub, k = prog.sub, prog.next_step
+        again = st.plan_handover(self.plan, self.state.suture, est, self._tools(), self.params, align=True,
+                                 remeasure=True)
+        prog.sub = dataclasses.replace(sub, steps=sub.steps[:k] + again.steps,
+                                       info={**sub.info, **again.info, "remeasure_at": k + 1})
+        return self._emit([event(self.t_s, "handover_check", **check)])
 
     def _targets(self) -> dict[str, tuple[float, float, float]]:
         """Where each arm is going in the step under way (left frame, m; none between steps)."""
@@ -631,6 +715,8 @@ class Controller:
             self._in_tissue = None if report.failure else self._in_tissue_planned
         elif phase is Phase.EXTRACTION:
             self._in_tissue = None
+        elif phase is Phase.HANDOVER:
+            self._in_g2 = None
         if report.failure:
             return out + self._fail(*report.failure)
         if phase is Phase.EXTRACTION:

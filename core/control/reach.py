@@ -76,10 +76,12 @@ def _nominal(T_left_needle: Array, radius: float) -> NeedlePose:
 
 
 def _held_by_g1(T_left_needle: Array, radius: float, p: st.SubtaskParams, near: Array) -> Array:
-    """g1's tool pose holding the needle 2 mm below its swage end (the handover grasp)."""
+    """g1's tool pose holding the needle 2 mm below its swage end (the handover grasp, the
+    wire ``handover_grasp_depth_m`` deep in the jaw)."""
     t = math.pi - p.handover_grasp_below_swage_m / radius
     point, tan = st.arc_point(T_left_needle, radius, t)
-    return st.grasp_pose(point, tan, T_left_needle[:3, 0], near=near)
+    T = st.grasp_pose(point, tan, T_left_needle[:3, 0], near=near)
+    return st.translate(T, p.handover_grasp_depth_m * T[:3, 2])
 
 
 def _carry(sub: st.SubtaskPlan, arm: str, T_tool: Array) -> Array:

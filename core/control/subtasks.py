@@ -20,7 +20,8 @@ The paper's parameters are the defaults of :class:`SubtaskParams`:
 * extraction: g2 grasps 2 mm from the tip, twists out mirroring the insertion, pulls the
   thread by D_i = n d - (i - 1) d;
 * alignment and handover: needle normal parallel to the wound, endpoints level, g1 grasps
-  2 mm below the swage end, g2 releases;
+  2 mm below the swage end, g2 releases (optionally measured again once aligned, g1's grasp
+  planned from that estimate: :func:`plan_handover_grasp`);
 * pre-insertion: normal along the wound, tip-to-centre line 20 degrees from vertical, g1 to
   the next insertion point while g2 holds the thread forward.
 
@@ -66,6 +67,12 @@ class SubtaskParams:
     extract_grasp_from_tip_m: float = 0.002
     extract_pullout_m: float = 0.015  # after the twist: clear the needle body of the tissue
     handover_grasp_below_swage_m: float = 0.002
+    # The wire this deep in g1's jaw at the handover (tool z = -depth). The jaw catches a wire
+    # from about 7 mm behind the grasp point to the finger tips 1.2 mm beyond it, so aiming at
+    # the grasp point itself misses an approach that falls 1.2 mm short; 3 mm deep leaves about
+    # 4 mm either way (as ``regrasp_depth_m`` for the thread). The needle hangs in mid-air
+    # there: the fingers passing beyond the wire touch nothing.
+    handover_grasp_depth_m: float = 0.003
     approach_m: float = 0.008  # jaw approach distance before a grasp
     sweep_tip_clearance_m: float = 0.0003  # finger tips above the ridge top when sweeping
     sweep_height_m: float = 0.010  # travel height above the ridge top
@@ -451,39 +458,68 @@ def _arc_angle(est: NeedlePose, point: Array) -> float:
 
 
 def plan_handover(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
-                  p: SubtaskParams, align: bool = True) -> SubtaskPlan:
+                  p: SubtaskParams, align: bool = True, remeasure: bool = False) -> SubtaskPlan:
     """Align the needle over suture i (normal along the wound, endpoints
     level), g1 grasps 2 mm below the swage end, g2 releases and goes home.
 
     The needle is where the extraction left it (over suture i). Without ``align``
-    (STITCH 1.0) it is not rotated and g1 grasps it as it hangs, approaching from above."""
+    (STITCH 1.0) it is not rotated and g1 grasps it as it hangs, approaching from above.
+    With ``remeasure`` (and ``align``) g2 aligns the needle alone and ``info['remeasure_at']``
+    is the index of the first grasp step: the controller measures the aligned needle there
+    and plans g1's grasp from that estimate (:func:`plan_handover_grasp`) instead of from
+    this one carried through the rotation; ``info['T_g2_est']`` is g2 when ``est`` was made."""
     S = site_frame(plan, i)
-    x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
-    centre_goal = est.center
+    x, y = S[:3, 0], S[:3, 1]
     if align:
         # Endpoints level, the arc hanging below them (a U): tip towards +x, swage towards
         # -x, normal along the wound (+y), the same face the insertion pose needs.
-        goal = needle_frame(centre_goal, x, y)
+        goal = needle_frame(est.center, x, y)
         T_g2 = tool_for_needle(tools["g2"], est.T_left_needle, goal)
-        T_needle = goal
+        aligned = carried_estimate(est, tools["g2"], T_g2)
     else:
-        T_g2 = tools["g2"]
-        T_needle = est.T_left_needle
+        T_g2, aligned = tools["g2"], est
+    grasp = plan_handover_grasp(plan, i, aligned, tools, p, align=align).steps
+    if align and remeasure:
+        steps = (Step("g2 aligns the needle", (Move("g2", T_g2),)),) + grasp
+        return SubtaskPlan("HANDOVER", i, steps, info={"remeasure_at": 1, "T_g2_est": tools["g2"]})
+    first = grasp[0]
+    steps = (Step("g2 aligns the needle; g1 approaches", (Move("g2", T_g2),) + first.moves),) + grasp[1:]
+    return SubtaskPlan("HANDOVER", i, steps, info={"T_g2_est": tools["g2"]})
+
+
+def plan_handover_grasp(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
+                        p: SubtaskParams, align: bool = True) -> SubtaskPlan:
+    """g1 takes the needle in g2 (estimate ``est``, where it is now) 2 mm below its swage
+    end, the wire ``handover_grasp_depth_m`` deep in the jaw; g2 releases and goes home."""
+    S = site_frame(plan, i)
+    x, z = S[:3, 0], S[:3, 2]
     # 2 mm along the arc from the estimated swage end (its own estimate, not the semicircle's
     # far end from the tip), towards the tip.
     t = _arc_angle(est, est.swage) - p.handover_grasp_below_swage_m / est.radius_m
-    point, tan = arc_point(T_needle, est.radius_m, t)
+    point, tan = arc_point(est.T_left_needle, est.radius_m, t)
     # The U's ends are vertical there, so g1 comes in level from its own (-x) side: its
     # shaft then stays clear of the needle, and once the needle is turned for insertion the
     # jaw points down the wall with the shaft up towards g1's remote centre.
     approach = x if align else -z
     T_g1 = grasp_pose(point, tan, approach, near=tools["g1"])
+    T_g1 = translate(T_g1, p.handover_grasp_depth_m * T_g1[:3, 2])  # the wire deep in the jaw
     T_g1_pre = translate(T_g1, -p.approach_m * T_g1[:3, 2])
     steps = (
-        Step("g2 aligns the needle; g1 approaches", (Move("g2", T_g2), Move("g1", T_g1_pre, p.jaw_open_rad))),
+        Step("g1 approaches", (Move("g1", T_g1_pre, p.jaw_open_rad),)),
         Step("g1 to 2 mm below the swage end", (Move("g1", T_g1, path=True),)),
         Step("g1 grasp", (Move("g1", jaw_rad=p.jaw_closed_rad),), "grasp", "g1"),
         Step("g2 release", (Move("g2", jaw_rad=p.jaw_open_rad),), "release", "g2"),
         Step("g2 home", (Move("g2", tools["g2_home"]),)),
     )
     return SubtaskPlan("HANDOVER", i, steps)
+
+
+def handover_disagreement(a: NeedlePose, b: NeedlePose, p: SubtaskParams) -> tuple[float, float]:
+    """How far apart two estimates of one needle put g1's handover grasp: the distance
+    between their grasp points (m) and the angle between their wires there (rad)."""
+    out = []
+    for est in (a, b):
+        t = _arc_angle(est, est.swage) - p.handover_grasp_below_swage_m / est.radius_m
+        out.append(arc_point(est.T_left_needle, est.radius_m, t))
+    (pa, ta), (pb, tb) = out
+    return float(np.linalg.norm(pa - pb)), float(np.arccos(np.clip(abs(float(ta @ tb)), 0.0, 1.0)))

@@ -8,9 +8,10 @@ never sees any of this; it sees images.
 
 Model and constants (metres / radians; W, H the ridge width and height):
 
-Grasp (``close_jaw``). The jaw plane (tool x-z) must cut the needle wire: the wire point
-with tool y = 0 is found on the arc (none, and no end of the wire within the fingers' width
-``JAW_RADIUS_M`` of that plane: the jaw closed past an end of the needle -> miss).
+Grasp (``close_jaw``). The jaw plane (tool x-z) must cut the needle wire: the candidates are
+the wire points with tool y = 0 on the arc and the ends of the wire within the fingers' width
+``JAW_RADIUS_M`` of that plane, wherever else the plane cuts the arc (none: the jaw closed
+past an end of the needle -> miss); the one nearest the jaw centre is taken.
 It is caught if it lies within the closing jaws: ``|x| <= JAW_CAPTURE_HALF_M`` (half the
 opening at the grasp point) and ``JAW_Z_MIN_M <= z <= JAW_Z_MAX_M`` (between the pivot and
 the finger tips), with the wire no more than ``GRASP_MAX_TILT_RAD`` off the jaw's y axis.
@@ -164,10 +165,11 @@ def grasp_check(T_world_tool: Array, T_world_needle: Array, radius: float, arc: 
     """Would a jaw closing at ``T_world_tool`` catch the wire? (Pure geometry.)"""
     T_tool_needle = invert_T(T_world_tool) @ T_world_needle
     roots = _wire_crossing(T_tool_needle, radius, arc)
-    if not roots:  # the fingers are 2 JAW_RADIUS_M wide: an end within that is still pinched
-        ends = [(t, transform_points(T_tool_needle, radius * np.array([math.cos(t), math.sin(t), 0.0])))
-                for t in (0.0, arc)]
-        roots = [t for t, p in ends if abs(p[1]) <= JAW_RADIUS_M]
+    # The fingers are 2 JAW_RADIUS_M wide: an end within that of the jaw plane is pinched too,
+    # whether or not the plane also cuts the wire elsewhere (far along the arc, outside the jaw).
+    ends = [(t, transform_points(T_tool_needle, radius * np.array([math.cos(t), math.sin(t), 0.0])))
+            for t in (0.0, arc)]
+    roots = roots + [t for t, p in ends if abs(p[1]) <= JAW_RADIUS_M]
     if not roots:
         return GraspResult(False, "past the needle end")
 
