@@ -73,9 +73,11 @@ def test_short_trial_end_to_end_and_same_seed_same_events():
     row = table_row([a])
     assert row["avg_sutures"] == 2 and row["single_suture_success_rate"] == 100.0
     assert row["errors"]["total"] == 0 and row["needle_estimate_success_rate"] == 100.0
-    # Per suture: pre-insertion and extraction (+ handover from suture 2) estimates; the
-    # insertion carries the pre-insertion estimate along g1's motion.
-    assert kinds.count("needle_estimate") == 2 + 3
+    # Per suture: pre-insertion and extraction (+ handover from suture 2, measured again once
+    # g2 aligned it) estimates; the insertion carries the pre-insertion estimate along g1's motion.
+    assert kinds.count("needle_estimate") == 2 + 4
+    assert [e.data["decision"] for e in a if e.kind == "handover_check"] == [
+        "the views agree: g1's grasp planned from the aligned view"]
     # Every motion happened inside an approved subtask: times between approval and done.
     b = new_run(seed=4).run_to_end()
     assert [e.to_dict() for e in a] == [e.to_dict() for e in b]

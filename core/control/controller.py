@@ -64,7 +64,12 @@ class ControllerConfig:
     grasp more than ``grasp_tol_m`` (or ``handover_agree_rad``) from where the alignment should
     have brought it means one of the two views was wrong (at some poses a needle's image fits a
     mirrored circle): g2 aligns again from the new view and it is measured once more, up to
-    ``handover_realigns`` times."""
+    ``handover_realigns`` times, unless the extraction's estimate carried along g2's motion
+    (a third view: it adds that estimate's error, the needle's slip under the extraction's load
+    and g2's kinematic error, a few mm; a mirrored circle is off by about a diameter) sides
+    within ``handover_prior_tol_m`` with the first view: then the new view is the wrong one.
+    ``handover_agree_rad`` (the wires' angle at the grasp) is well inside the jaw's tolerance of
+    an oblique wire; two good views of one needle differ by a few degrees."""
 
     needle_config: NeedleConfig = "stitch2"
     thread: ThreadMode = "stitch2"
@@ -76,6 +81,7 @@ class ControllerConfig:
     replan: bool = True
     handover_remeasure: bool = True
     handover_agree_rad: float = math.radians(20.0)
+    handover_prior_tol_m: float = 0.005
     handover_realigns: int = 2
 
 
@@ -569,9 +575,10 @@ class Controller:
         is where the needle should be. The new view agrees with it: g1's grasp is planned from
         the new view. It disagrees: g2 aligns the needle again from the new view and it is
         measured once more (up to ``handover_realigns`` times; then of the two the one nearer
-        the extraction's estimate carried along g2's motion is used, else the newest). Not seen
-        once aligned: g2 aligns again from that carried extraction estimate (else the
-        prediction is used). Raises ``EstimateCancelled`` on a hold (the re-measure runs again
+        the extraction's estimate carried along g2's motion is used, else the newest), unless
+        that carried extraction estimate sides with the first view and not the new one: then
+        the prediction is used. Not seen once aligned: g2 aligns again from the carried
+        extraction estimate if the prediction is not near it (else the prediction is used). Raises ``EstimateCancelled`` on a hold (the re-measure runs again
         on resume)."""
         sub, k, cfg, p = prog.sub, prog.next_step, self.config, self.params
         before = self.needle_est
@@ -583,31 +590,45 @@ class Controller:
         i = self.state.suture
         check: dict[str, Any] = {"suture": i, "realigns": prog.realigns}
         prior = None if self._in_g2 is None else st.carried_estimate(*self._in_g2, self._tool_left("g2"))
-        if not est.found and prior is not None and prog.realigns < cfg.handover_realigns:
-            # Not seen where the alignment should have put it: that estimate is in doubt. The
-            # extraction's estimate carried along g2's motion is a view of its own: align from it.
-            self.needle_est = prior
-            return out + self._realign(prog, prior, check | {"decision": f"not seen once aligned ({est.reason}): g2 "
-                                                                         "aligns again from the extraction's estimate "
-                                                                         "carried along g2's motion"})
+        left = prog.realigns < cfg.handover_realigns
+
+        def near(a: NeedlePose, b: NeedlePose | None, tol_m: float) -> bool:
+            if b is None:
+                return False
+            gap, ang = st.handover_disagreement(a, b, p)
+            return gap <= tol_m and ang <= cfg.handover_agree_rad
+
+        tol, prior_tol = cfg.grasp_tol_m, cfg.handover_prior_tol_m
         if not est.found:
+            if left and prior is not None and not near(predicted, prior, prior_tol):
+                # Not seen where the alignment should have put it, and not where the extraction
+                # left it either: align from the extraction's estimate carried along g2.
+                self.needle_est = prior
+                return out + self._realign(prog, prior, check | {
+                    "decision": f"not seen once aligned ({est.reason}): g2 aligns again from the extraction's "
+                                "estimate carried along g2's motion"})
             use, decision = predicted, f"not seen once aligned ({est.reason}): the alignment's prediction is used"
             self.needle_est = predicted
         else:
             gap_m, angle = st.handover_disagreement(est, predicted, p)
             check |= {"gap_mm": round(1000 * gap_m, 2), "angle_deg": round(math.degrees(angle), 1)}
-            agree = gap_m <= cfg.grasp_tol_m and angle <= cfg.handover_agree_rad
-            if not agree and prog.realigns < cfg.handover_realigns:
-                return out + self._realign(prog, est, check | {"decision": "the views disagree: g2 aligns again "
-                                                                           "from the new one"})
-            use = est
-            decision = "the views agree: g1's grasp planned from the aligned view"
-            if not agree and prior is not None and st.handover_disagreement(predicted, prior, p)[0] \
-                    < st.handover_disagreement(est, prior, p)[0]:
-                use, decision = predicted, "the views still disagree: the one nearer the extraction's estimate is used"
-                self.needle_est = predicted
-            elif not agree:
-                decision = "the views still disagree: the newest is used"
+            use, decision = est, "the views agree: g1's grasp planned from the aligned view"
+            if not near(est, predicted, tol):
+                if near(predicted, prior, prior_tol) and not near(est, prior, prior_tol):
+                    # the extraction's estimate sides with the first view: the new one is wrong
+                    use, decision = predicted, ("the views disagree; the extraction's estimate carried along g2 "
+                                                "sides with the first: the alignment's prediction is used")
+                    self.needle_est = predicted
+                elif left:
+                    return out + self._realign(prog, est, check | {
+                        "decision": "the views disagree: g2 aligns again from the new one"})
+                elif near(predicted, prior, prior_tol) or (
+                        prior is not None and st.handover_disagreement(predicted, prior, p)[0]
+                        < st.handover_disagreement(est, prior, p)[0]):
+                    use, decision = predicted, "the views still disagree: the one nearer the extraction's estimate is used"
+                    self.needle_est = predicted
+                else:
+                    decision = "the views still disagree: the newest is used"
         grasp = st.plan_handover_grasp(self.plan, i, use, tools, p, align=True)
         info = {key: v for key, v in sub.info.items() if key != "remeasure_at"}
         prog.sub = dataclasses.replace(sub, steps=sub.steps[:k] + grasp.steps, info=info)
