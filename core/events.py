@@ -56,6 +56,7 @@ KINDS = frozenset(
         "trial_end",
         "replan",  # a plan made again before a suture, and what moved
         "plan_check",  # sutures the arms cannot carry out, refused at planning with the reason
+        "present",  # g1 carries the needle where both cameras see it before it is measured
     }
 )
 

@@ -36,6 +36,7 @@ from core.control import machine as m
 from core.control import subtasks as st
 from core.control.subtasks import ThreadMode
 from core.control.machine import Command, MachineState, Phase
+from core.control.presentation import PresentParams, Presentation, present_target
 from core.control.ports import EstimateCancelled, FrameSource, Perception, TaskWorld
 from core.control.reach import Refusal, predict, refusal_type
 from core.control.workspace import Reach, Workspace
@@ -58,7 +59,10 @@ class ControllerConfig:
     ``servo_step_m``: straight paths are streamed as waypoints this far apart (a dVRK faults
     on setpoint jumps over 10 mm); ``replan``: before each suture after the first, plan again
     from fresh images (the tissue moves as stitches cinch; a plan made at the start is stale)
-    and log what moved; the machine's per-suture hashes make the surgeon approve the new one."""
+    and log what moved; the machine's per-suture hashes make the surgeon approve the new one;
+    ``present``: before the needle in g1 is measured (and again after an estimate that finds
+    none or a doubtful one), g1 carries it where both cameras see it well if its predicted view
+    is poor (:mod:`core.control.presentation`; None: never)."""
 
     needle_config: NeedleConfig = "stitch2"
     thread: ThreadMode = "stitch2"
@@ -68,6 +72,7 @@ class ControllerConfig:
     grasp_tol_m: float = 0.002
     servo_step_m: float = 0.004
     replan: bool = True
+    present: PresentParams | None = PresentParams()
 
 
 @dataclass(frozen=True)
@@ -123,6 +128,19 @@ class _Refused(Exception):
         self.step, self.why = step, why
 
 
+class _Present(Exception):
+    """g1 should first present the needle to the cameras (the events of an estimate made
+    before, if any, kept for the log)."""
+
+    def __init__(self, target: Presentation, why: str, events: list[Event]) -> None:
+        super().__init__(why)
+        self.target, self.why, self.events = target, why, events
+
+
+# Where the needle is in g1's jaw when it is measured: a presentation can move it first.
+_IN_G1 = (Phase.PRE_INSERTION, Phase.INSERTION)
+
+
 class _Unplannable(Exception):
     """The subtask planned from a fresh estimate lies beyond the arms' reach (the estimate's
     events kept for the log)."""
@@ -171,6 +189,7 @@ class Controller:
         continued: bool = False,
         workspace: Workspace | None = None,
         needle_radius_m: float = 0.012,
+        rig: StereoRig | None = None,
     ) -> None:
         self.robot, self.camera, self.perception, self.world = robot, camera, perception, world
         self.config, self.params = config, params
@@ -204,10 +223,13 @@ class Controller:
         self.workspace = workspace  # the arms' reach, checked at planning (None: not known)
         self.needle_radius_m = needle_radius_m  # the needle's nominal radius (its spec), for the plan check
         self.refused: dict[int, Refusal] = {}  # sutures the plan check refused
+        self._rig = rig  # the stereo rig as calibrated (None: the camera's own)
+        self._presented: dict[tuple[int, Phase], int] = {}  # presentations so far, per subtask
 
     @property
     def rig(self) -> StereoRig:
-        return self.camera.rig
+        """The stereo rig as calibrated (what the controller predicts views with)."""
+        return self._rig if self._rig is not None else self.camera.rig
 
     @property
     def reach(self) -> Reach | None:
@@ -273,6 +295,7 @@ class Controller:
             self._carried = None
             self._in_tissue = None
             self._accepted = None
+            self._presented.clear()  # the person may have re-seated the needle: its view is new
             self.open_stitch = False
             self.reviews = 0
             self._resume_arms()  # the person drives the arms (teleoperation)
@@ -448,6 +471,8 @@ class Controller:
         if accepted is not None and accepted[0] is phase:
             est, evs = accepted[1], []
         else:
+            if phase in _IN_G1:
+                self._check_view(phase, [], "")
             est, evs = self._estimate(phase.value)
             left = self._in_tissue
             if not est.found and phase is Phase.EXTRACTION and left is not None and left[0] == i \
@@ -459,9 +484,11 @@ class Controller:
                                           note=f"not seen at the extraction ({est.reason}): where the insertion "
                                                "left it")
                 self.needle_est = est
+            why = (self.doubt(est) if self.config.review_doubtful else "") if est.found else ""
+            if phase in _IN_G1 and (not est.found or why):
+                self._check_view(phase, evs, why or f"no needle estimate ({est.reason})")
             if not est.found:
                 return None, evs, f"no needle estimate ({est.reason})", ""
-            why = self.doubt(est) if self.config.review_doubtful else ""
             if why:
                 return None, evs, "", why
         self.reviews = 0
@@ -488,6 +515,51 @@ class Controller:
             sub = st.plan_handover(plan, i, est, tools, p, align=cfg.align)
         return sub, evs, "", ""
 
+    def _check_view(self, phase: Phase, evs: list[Event], after: str) -> None:
+        """Raise ``_Present`` if g1 should first present the needle: before an estimate
+        (``after`` '') when its predicted view is short of the wanted margin; after one that
+        found no needle or a doubtful one (``after`` says which) for a view twice as central
+        per presentation made. At most ``tries`` presentations per subtask."""
+        p, reach, plan = self.config.present, self.reach, self.plan
+        if p is None or reach is None or plan is None:
+            return
+        k = self._presented.get((self.state.suture, phase), 0)
+        if k >= p.tries:
+            return
+        want = p.margin_px * (2.0 ** k if after else 1.0)
+        target = present_target(self.rig, plan, self.state.suture, self._tool_left("g1"), self.needle_radius_m,
+                                reach, p, want)
+        if target is None:
+            return
+        why = after or f"predicted view {target.margin_before_px:.0f} px from an image edge (wanted {want:.0f})"
+        raise _Present(target, why, evs)
+
+    def _present(self, phase: Phase, pr: _Present) -> list[Event]:
+        """g1 carries the needle to the presentation pose (one streamed, reach-checked step);
+        the next tick measures it there."""
+        key = (self.state.suture, phase)
+        self._presented[key] = self._presented.get(key, 0) + 1
+        stp = st.Step("present the needle to the cameras", (st.Move("g1", pr.target.T_left_tool, path=True),))
+        t = pr.target
+        out = self._emit([event(self.t_s, "present", subtask=phase.value, suture=self.state.suture,
+                                attempt=self._presented[key], reason=pr.why,
+                                margin_before_px=round(t.margin_before_px, 1),
+                                margin_after_px=round(t.margin_after_px, 1), moved_mm=round(1000.0 * t.moved_m, 1),
+                                target_left_mm=[round(1000.0 * float(v), 1) for v in t.T_left_tool[:3, 3]])])
+        if self._pause_request is not None:
+            return out + self._pause_now()
+        try:
+            self._execute(stp)
+        except _Interrupted:
+            return out + self._pause_now()
+        except _Refused as exc:
+            kind = refusal_type(st.SubtaskPlan(phase.value, self.state.suture, (stp,)), 0)
+            return out + self._fail(kind, f"the robot refused {exc.step!r}: {exc.why}", cause="robot_refused")
+        except RobotFault as exc:
+            self.request_pause(f"fault: {exc}")
+            return out + self._pause_now()
+        return out
+
     def _do_subtask(self) -> list[Event]:
         if not m.may_move(self.state):  # the gate: never move without this suture's approval
             raise m.InvalidCommand(f"{self.state.phase.value} without an approval of the current plan")
@@ -507,6 +579,9 @@ class Controller:
                 sub, evs, why_not, doubt = self._new_subtask(phase)
             except EstimateCancelled:
                 return self._pause_now()
+            except _Present as pr:  # the needle first where both cameras see it well
+                out += self._emit(pr.events)
+                return out + self._present(phase, pr)
             except _Unplannable as exc:  # planned from this estimate, beyond the arms' reach
                 out += self._emit(exc.events)
                 return out + self._fail("T", f"cannot be carried out: {exc.why}", cause="unreachable")

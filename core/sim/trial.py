@@ -174,7 +174,7 @@ class SimTrial:
             self.sim.robot, self.sim.camera, ModelledPerception(perception, self.sim.robot.driver), self.sim.world,
             n_sutures=scenario.wound.sutures, rng=self.sim.perception_rng, config=config.controller,
             params=params, trial={"config": config.name, "seed": seed},
-            workspace=trial_workspace(), needle_radius_m=self.sim.nominal_radius_m,
+            workspace=trial_workspace(), needle_radius_m=self.sim.nominal_radius_m, rig=self.sim.perceived_rig,
         )
         self.supervisor = Supervisor(config.corrections)
 

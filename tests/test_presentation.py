@@ -1,0 +1,86 @@
+"""The needle's presentation pose (core.control.presentation) on a trial's own start pose."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from core.control.presentation import PresentParams, ball_points, present_target, ridge_clearance_m, view_margin_px
+from core.control.subtasks import site_frame
+from core.control.workspace import Reach
+from core.geometry import transform_points
+from core.scenario import CameraConfig, Scenario
+from core.sim.dvrk import default_T_world_base
+from core.sim.trial import START_ASIDE_WORLD, trial_workspace
+from core.sim.world import make_scene, rig_from_camera
+from test_subtasks import make_plan
+
+CLOSE = CameraConfig(distance_mm=256.0, focal_px=1773.0, baseline_mm=62.0, tilt_deg=32.0)
+FAR = CameraConfig(distance_mm=450.0, focal_px=1400.0, baseline_mm=45.0, tilt_deg=25.0)
+
+
+def start(camera: CameraConfig, seed: int, radius_mm: float = 13.6):
+    """The trial's start (core.sim.trial.build_sim): g1 holding the needle beside the wound;
+    the rig, plan, reach, g1's pose (left frame) and the needle's points (world)."""
+    sc = dataclasses.replace(Scenario(), camera=camera,
+                             needle=dataclasses.replace(Scenario().needle, radius_mm=radius_mm))
+    scene = make_scene(sc, np.random.default_rng(seed))
+    rig = rig_from_camera(camera)
+    T_world_g1 = next(g.T_world_tool for g in scene.grippers if g.name == "g1").copy()
+    T_world_g1[:3, 3] += START_ASIDE_WORLD
+    needle_world = scene.needle.points_world(100) + START_ASIDE_WORLD
+    reach = Reach({n: rig.T_left_world @ default_T_world_base(n) for n in ("g1", "g2")}, trial_workspace())
+    return rig, make_plan(rig.T_left_world, 6), reach, rig.T_left_world @ T_world_g1, needle_world
+
+
+def margin_px(rig, P_world) -> float:
+    """The needle's smallest distance from an edge of either image (px), by the rig's own
+    projections (not the module's)."""
+    K = rig.intrinsics
+    out = np.inf
+    for uv in (rig.project_left(P_world), rig.project_right(P_world)):
+        out = min(out, float(np.min([uv[:, 0], K.width - 1 - uv[:, 0], uv[:, 1], K.height - 1 - uv[:, 1]])))
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_close_rig_presents_the_needle_inside_both_images(seed):
+    rig, plan, reach, T_g1, needle = start(CLOSE, seed)
+    p = PresentParams()
+    assert margin_px(rig, needle) < 0.0  # the start pose: the needle partly off the right image
+    pr = present_target(rig, plan, 1, T_g1, 0.0136, reach, p)
+    assert pr is not None and pr.margin_before_px < 0.0 <= p.margin_px <= pr.margin_after_px
+    move_left = pr.T_left_tool[:3, 3] - T_g1[:3, 3]
+    assert np.allclose(pr.T_left_tool[:3, :3], T_g1[:3, :3])  # a translation: the grasp is kept
+    moved = needle + rig.T_world_left[:3, :3] @ move_left
+    assert margin_px(rig, moved) >= p.margin_px
+    # the ball the prediction rests on holds the needle (every point within 2 r of the grasp)
+    d = np.linalg.norm(transform_points(rig.T_left_world, needle) - T_g1[:3, 3], axis=1)
+    assert d.max() <= 2 * 0.0136 + 1e-6
+    # reachable, never lower, and clear of the ridge (or no nearer than it was)
+    assert reach.miss("g1", pr.T_left_tool[:3, 3]) == 0.0
+    assert move_left @ site_frame(plan, 1)[:3, 2] >= -1e-9
+    clear = ridge_clearance_m(plan, np.array([T_g1[:3, 3], pr.T_left_tool[:3, 3]]), 2 * 0.0136)
+    assert clear[1] >= min(clear[0], p.clearance_m) - 1e-9
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_far_rig_needs_no_presentation_or_gets_a_good_one(seed):
+    rig, plan, reach, T_g1, needle = start(FAR, seed, radius_mm=12.7)
+    p = PresentParams()
+    assert margin_px(rig, needle) >= p.margin_px  # the default-like setup sees it at the start
+    pr = present_target(rig, plan, 1, T_g1, 0.0127, reach, p)
+    before = float(view_margin_px(rig, T_g1[:3, 3] + ball_points(2 * 0.0127)))
+    if before >= p.margin_px:
+        assert pr is None  # a good view is left alone
+    else:
+        assert pr is not None and pr.margin_after_px >= p.margin_px
+        moved = needle + rig.T_world_left[:3, :3] @ (pr.T_left_tool[:3, 3] - T_g1[:3, 3])
+        assert margin_px(rig, moved) >= p.margin_px
+
+
+def test_view_margin_matches_the_rig_projection():
+    rig = rig_from_camera(CLOSE)
+    P_world = np.random.default_rng(0).uniform(-0.05, 0.05, (50, 3))
+    got = float(view_margin_px(rig, transform_points(rig.T_left_world, P_world)))
+    assert got == pytest.approx(margin_px(rig, P_world), abs=1e-6)
