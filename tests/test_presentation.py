@@ -69,7 +69,7 @@ def test_far_rig_needs_no_presentation_or_gets_a_good_one(seed):
     rig, plan, reach, T_g1, needle = start(FAR, seed, radius_mm=12.7)
     p = PresentParams()
     assert margin_px(rig, needle) >= p.margin_px  # the default-like setup sees it at the start
-    pr = present_target(rig, plan, 1, T_g1, 0.0127, reach, p)
+    pr = present_target(rig, plan, 1, T_g1, 0.0127, reach, p, trigger_px=p.margin_px)
     before = float(view_margin_px(rig, T_g1[:3, 3] + ball_points(2 * 0.0127)))
     if before >= p.margin_px:
         assert pr is None  # a good view is left alone

@@ -40,7 +40,8 @@ class TruthPerception:
     def needle(self, frames, config, rng, cancelled=lambda: False):
         self.calls += 1
         assert frames[0].left.dtype == np.uint8
-        t = needle_truth(self.run.sim.world.state.needle, self.run.sim.camera.rig.T_left_world)
+        # the world as the camera sees it now (a motion without a world event moves it too)
+        t = needle_truth(self.run.sim.world.synced().needle, self.run.sim.camera.rig.T_left_world)
         e = lambda: rng.normal(0, self.sigma, 3)  # noqa: E731
         b = self.bias.get(self.run.state.phase.value, 0.0) * t.normal  # the whole circle shifted
         pose = NeedlePose(center=t.center + e() + b, normal=t.normal, radius_m=t.radius,

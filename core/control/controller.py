@@ -517,7 +517,7 @@ class Controller:
 
     def _check_view(self, phase: Phase, evs: list[Event], after: str) -> None:
         """Raise ``_Present`` if g1 should first present the needle: before an estimate
-        (``after`` '') when its predicted view is short of the wanted margin; after one that
+        (``after`` '') when its predicted view is short of ``trigger_px``; after one that
         found no needle or a doubtful one (``after`` says which) for a view twice as central
         per presentation made. At most ``tries`` presentations per subtask."""
         p, reach, plan = self.config.present, self.reach, self.plan
@@ -528,7 +528,7 @@ class Controller:
             return
         want = p.margin_px * (2.0 ** k if after else 1.0)
         target = present_target(self.rig, plan, self.state.suture, self._tool_left("g1"), self.needle_radius_m,
-                                reach, p, want)
+                                reach, p, want, None if after else p.trigger_px)
         if target is None:
             return
         why = after or f"predicted view {target.margin_before_px:.0f} px from an image edge (wanted {want:.0f})"

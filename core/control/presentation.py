@@ -36,13 +36,16 @@ __all__ = ["PresentParams", "Presentation", "ball_points", "present_target", "ri
 class PresentParams:
     """How the needle is presented (metres, pixels).
 
-    ``margin_px``: the needle's ball this far inside each image edge (the wanted view; a view
-    short of it is presented first); ``clearance_m``: from the wound ridge; the search spans
+    ``margin_px``: the needle's ball this far inside each image edge (the wanted view);
+    ``trigger_px``: before the first estimate, g1 presents the needle only when its ball comes
+    nearer an image edge than this (0: part of it may be outside an image), so a view that
+    is good enough is left as it is; ``clearance_m``: from the wound ridge; the search spans
     ``span_m`` (x across, y along, z up of the site frame; z only upwards) in ``step_m`` steps;
     ``min_move_m``: a shorter move is not worth making; ``tries``: presentations per subtask
     (each after the first doubles the wanted margin: a more central view)."""
 
     margin_px: float = 40.0
+    trigger_px: float = 0.0
     clearance_m: float = 0.003
     span_m: tuple[float, float, float] = (0.070, 0.040, 0.050)
     step_m: float = 0.003
@@ -104,18 +107,19 @@ def ridge_clearance_m(plan: SuturePlan, p_left: Array, reach_m: float) -> Array:
 
 def present_target(rig: StereoRig, plan: SuturePlan, i: int, T_left_tool: Array, radius_m: float,
                    reach: Reach, p: PresentParams = PresentParams(), margin_px: float | None = None,
-                   ) -> Presentation | None:
+                   trigger_px: float | None = None) -> Presentation | None:
     """The smallest translation of g1 (at ``T_left_tool``, holding a needle of nominal radius
     ``radius_m``) that shows the needle's ball ``margin_px`` (default ``p.margin_px``) inside
     both images, in suture ``i``'s site frame; where no reachable pose gives that margin, the
-    one with the largest margin (then the nearest). ``None`` when g1 need not move (its view
-    is already as good, or no move of at least ``p.min_move_m`` improves it)."""
+    one with the largest margin (then the nearest). ``None`` when g1 need not move: its view
+    is not short of ``trigger_px`` (default: the wanted margin), or no move of at least
+    ``p.min_move_m`` improves it."""
     want = p.margin_px if margin_px is None else margin_px
     reach_m = 2.0 * radius_m
     ball = ball_points(reach_m)
     p0 = T_left_tool[:3, 3]
     before = float(view_margin_px(rig, p0 + ball))
-    if before >= want:
+    if before >= (want if trigger_px is None else trigger_px):
         return None
     S = site_frame(plan, i)
     axes = [np.arange(-s, s + 1e-9, p.step_m) for s in p.span_m[:2]] + [np.arange(0.0, p.span_m[2] + 1e-9, p.step_m)]

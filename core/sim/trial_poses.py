@@ -104,7 +104,7 @@ class _Oracle:
         if kind is not None and self.wanted(kind, suture):
             scene = ph.with_rendered_thread(w.synced()).scene
             self.poses.append(PosedScene(kind, suture, scene, w.state.holder))
-        t = needle_truth(w.state.needle, w.rig.T_left_world)
+        t = needle_truth(w.synced().needle, w.rig.T_left_world)  # where it is now (after any motion)
         pose = NeedlePose(center=t.center, normal=t.normal, radius_m=t.radius, tip=t.tip, swage=t.swage,
                           covariance=np.eye(13) * 1e-8, n_measurements=1, confidence=1.0, quality=Quality.GOOD)
         return NeedleReading(pose, 1, 0.0)
