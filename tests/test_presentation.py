@@ -84,3 +84,45 @@ def test_view_margin_matches_the_rig_projection():
     P_world = np.random.default_rng(0).uniform(-0.05, 0.05, (50, 3))
     got = float(view_margin_px(rig, transform_points(rig.T_left_world, P_world)))
     assert got == pytest.approx(margin_px(rig, P_world), abs=1e-6)
+
+
+def first_estimate(present: bool, seed: int = 503):
+    """A close-camera dev setup (dev seed 503's draw, the camera 256 mm away) run with the
+    real perception up to its first pre-insertion estimate: (present events, estimate events)."""
+    from console.weights import load_needle_segmenter, shipped_corrections
+    from core.perception import PipelinePerception
+    from core.sim.bench import trial_config
+    from core.sim.streams import stream
+    from core.sim.trial import SimTrial
+    from core.sim.trial_scenarios import TrialRanges, draw_trial_scenario
+
+    s = stream("dev").seed(seed)
+    sc = draw_trial_scenario(Scenario(), TrialRanges(), s)
+    sc = dataclasses.replace(sc, camera=dataclasses.replace(sc.camera, distance_mm=256.0))
+    cfg = trial_config("stitch2")
+    if not present:
+        cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, present=None))
+    seg = load_needle_segmenter()
+    run = SimTrial(sc, cfg, s, lambda rig, r: PipelinePerception.default(rig, sc.camera.distance_m, seg, r),
+                   corrections=shipped_corrections())
+    for _ in range(40):
+        evs = run.step()
+        if any(e.kind == "needle_estimate" for e in evs) or run.finished:
+            break
+    kinds = lambda k: [e for e in run.events if e.kind == k]  # noqa: E731
+    return kinds("present"), kinds("needle_estimate"), run
+
+
+@pytest.mark.slow
+def test_presenting_the_needle_finds_the_first_estimate_a_close_camera_missed():
+    # without a presentation the needle is mostly off the right image: no estimate
+    pres, ests, _ = first_estimate(present=False)
+    assert pres == [] and ests and not any(e.data["success"] for e in ests)
+    # with it, g1 first carries the needle into both views, then it is found there
+    pres, ests, run = first_estimate(present=True)
+    assert len(pres) == 1 and pres[0].data["subtask"] == "PRE_INSERTION" and pres[0].data["margin_before_px"] < 0
+    assert pres[0].t_s <= ests[0].t_s and ests[0].data["success"]
+    assert ests[0].data["truth"]["tip_err_mm"] < 2.0
+    # and the pre-insertion goes on from that estimate, unasked
+    assert [e.data["outcome"] for e in run.events if e.kind == "subtask"] == ["ok"]
+    assert not any(e.kind in ("review", "failure") for e in run.events)

@@ -212,7 +212,8 @@ class SimWorld:
         """Errors of an estimate against the simulator (for the bench; never for control)."""
         if not est.found:
             return {}
-        t = needle_truth(self.state.needle, self.rig.T_left_world)
+        # where the needle is now: the arms may have moved it since the last step's event
+        t = needle_truth(self.synced().needle, self.rig.T_left_world)
         return {
             "center_err_mm": 1000 * float(np.linalg.norm(est.center - t.center)),
             "tip_err_mm": 1000 * float(np.linalg.norm(est.tip - t.tip)),
