@@ -126,3 +126,43 @@ def test_presenting_the_needle_finds_the_first_estimate_a_close_camera_missed():
     # and the pre-insertion goes on from that estimate, unasked
     assert [e.data["outcome"] for e in run.events if e.kind == "subtask"] == ["ok"]
     assert not any(e.kind in ("review", "failure") for e in run.events)
+
+
+def test_a_pause_during_the_presentation_holds_and_resume_presents_again():
+    from core.control import machine as m
+    from core.robot import OperatingState
+    from core.scenario import ErrorsConfig, WoundConfig
+    from test_trial import new_run
+
+    sc = Scenario(camera=CLOSE, wound=WoundConfig(sutures=2), errors=ErrorsConfig.off())
+    trial = new_run(scenario=sc)
+    while trial.state.phase is not m.Phase.PRE_INSERTION:
+        trial.step()
+    run, sim = trial.controller, trial.sim.dvrk
+    driver = run.robot.driver
+    real_wait, calls = driver.wait_until, {"n": 0}
+
+    def wait_until(done, timeout_s=None):  # the console's pause arrives mid-presentation
+        calls["n"] += 1
+        if calls["n"] == 3:
+            run.request_pause("console")
+        return real_wait(done, timeout_s)
+
+    driver.wait_until = wait_until
+    evs = run.step()
+    driver.wait_until = real_wait
+    assert [e.kind for e in evs] == ["present", "pause", "transition"]
+    assert run.state.phase is m.Phase.PAUSED and run.state.interrupted is m.Phase.PRE_INSERTION
+    assert all(run.robot.arm(n).operating_state() is OperatingState.PAUSED for n in ("g1", "g2"))
+    still = sim.true_T_world_tool("g1")
+    sim.step(0.5)
+    assert np.allclose(still, sim.true_T_world_tool("g1"))  # it holds, short of the goal
+    goal = np.array(evs[0].data["target_left_mm"]) / 1000.0
+    assert np.linalg.norm(run._tool_left("g1")[:3, 3] - goal) > 0.002
+    run.submit(m.Resume("ann"))
+    evs = run.step()  # the presentation again, from where it held, to an absolute goal
+    assert [e.kind for e in evs] == ["present"] and evs[0].data["attempt"] == 2
+    assert np.linalg.norm(run._tool_left("g1")[:3, 3] - np.array(evs[0].data["target_left_mm"]) / 1000.0) < 0.001
+    evs = run.step()  # then it measures and goes on
+    ests = [e for e in evs if e.kind == "needle_estimate"]
+    assert ests and ests[0].data["success"] and not any(e.kind == "present" for e in evs)

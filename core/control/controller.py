@@ -543,7 +543,8 @@ class Controller:
         t = pr.target
         out = self._emit([event(self.t_s, "present", subtask=phase.value, suture=self.state.suture,
                                 attempt=self._presented[key], reason=pr.why,
-                                margin_before_px=round(t.margin_before_px, 1),
+                                # (-inf: a point behind a camera; the log keeps finite numbers)
+                                margin_before_px=round(max(t.margin_before_px, -1e4), 1),
                                 margin_after_px=round(t.margin_after_px, 1), moved_mm=round(1000.0 * t.moved_m, 1),
                                 target_left_mm=[round(1000.0 * float(v), 1) for v in t.T_left_tool[:3, 3]])])
         if self._pause_request is not None:
