@@ -5,7 +5,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from core.control.presentation import PresentParams, ball_points, present_target, ridge_clearance_m, view_margin_px
+from core.control.presentation import (PresentParams, arc_points, ball_points, present_target, ridge_clearance_m,
+                                       tool_clearance_m, view_margin_px)
 from core.control.subtasks import site_frame
 from core.control.workspace import Reach
 from core.geometry import transform_points
@@ -21,7 +22,7 @@ FAR = CameraConfig(distance_mm=450.0, focal_px=1400.0, baseline_mm=45.0, tilt_de
 
 def start(camera: CameraConfig, seed: int, radius_mm: float = 13.6):
     """The trial's start (core.sim.trial.build_sim): g1 holding the needle beside the wound;
-    the rig, plan, reach, g1's pose (left frame) and the needle's points (world)."""
+    the rig, plan, reach, g1's and g2's poses (left frame) and the needle's points (world)."""
     sc = dataclasses.replace(Scenario(), camera=camera,
                              needle=dataclasses.replace(Scenario().needle, radius_mm=radius_mm))
     scene = make_scene(sc, np.random.default_rng(seed))
@@ -30,7 +31,8 @@ def start(camera: CameraConfig, seed: int, radius_mm: float = 13.6):
     T_world_g1[:3, 3] += START_ASIDE_WORLD
     needle_world = scene.needle.points_world(100) + START_ASIDE_WORLD
     reach = Reach({n: rig.T_left_world @ default_T_world_base(n) for n in ("g1", "g2")}, trial_workspace())
-    return rig, make_plan(rig.T_left_world, 6), reach, rig.T_left_world @ T_world_g1, needle_world
+    T_left_g2 = rig.T_left_world @ next(g.T_world_tool for g in scene.grippers if g.name == "g2")
+    return rig, make_plan(rig.T_left_world, 6), reach, rig.T_left_world @ T_world_g1, T_left_g2, needle_world
 
 
 def margin_px(rig, P_world) -> float:
@@ -45,10 +47,11 @@ def margin_px(rig, P_world) -> float:
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_close_rig_presents_the_needle_inside_both_images(seed):
-    rig, plan, reach, T_g1, needle = start(CLOSE, seed)
+    rig, plan, reach, T_g1, T_g2, needle = start(CLOSE, seed)
     p = PresentParams()
     assert margin_px(rig, needle) < 0.0  # the start pose: the needle partly off the right image
-    pr = present_target(rig, plan, 1, T_g1, 0.0136, reach, p)
+    ball = ball_points(T_g1[:3, 3], 2 * 0.0136)  # the model with no estimate
+    pr = present_target(rig, plan, 1, T_g1, ball, reach, p, T_left_other=T_g2)
     assert pr is not None and pr.margin_before_px < 0.0 <= p.margin_px <= pr.margin_after_px
     move_left = pr.T_left_tool[:3, 3] - T_g1[:3, 3]
     assert np.allclose(pr.T_left_tool[:3, :3], T_g1[:3, :3])  # a translation: the grasp is kept
@@ -60,17 +63,20 @@ def test_close_rig_presents_the_needle_inside_both_images(seed):
     # reachable, never lower, and clear of the ridge (or no nearer than it was)
     assert reach.miss("g1", pr.T_left_tool[:3, 3]) == 0.0
     assert move_left @ site_frame(plan, 1)[:3, 2] >= -1e-9
-    clear = ridge_clearance_m(plan, np.array([T_g1[:3, 3], pr.T_left_tool[:3, 3]]), 2 * 0.0136)
-    assert clear[1] >= min(clear[0], p.clearance_m) - 1e-9
+    after = ball + move_left
+    assert ridge_clearance_m(plan, after) >= min(ridge_clearance_m(plan, ball), p.clearance_m) - 1e-9
+    g2 = [tool_clearance_m(T_g2, p.shaft_m, P) for P in (ball, after)]
+    assert g2[1] >= min(g2[0], p.tool_clearance_m) - 1e-9
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_far_rig_needs_no_presentation_or_gets_a_good_one(seed):
-    rig, plan, reach, T_g1, needle = start(FAR, seed, radius_mm=12.7)
+    rig, plan, reach, T_g1, T_g2, needle = start(FAR, seed, radius_mm=12.7)
     p = PresentParams()
     assert margin_px(rig, needle) >= p.margin_px  # the default-like setup sees it at the start
-    pr = present_target(rig, plan, 1, T_g1, 0.0127, reach, p, trigger_px=p.margin_px)
-    before = float(view_margin_px(rig, T_g1[:3, 3] + ball_points(2 * 0.0127)))
+    ball = ball_points(T_g1[:3, 3], 2 * 0.0127)
+    pr = present_target(rig, plan, 1, T_g1, ball, reach, p, T_left_other=T_g2)
+    before = float(view_margin_px(rig, ball))
     if before >= p.margin_px:
         assert pr is None  # a good view is left alone
     else:
@@ -118,11 +124,12 @@ def test_presenting_the_needle_finds_the_first_estimate_a_close_camera_missed():
     # without a presentation the needle is mostly off the right image: no estimate
     pres, ests, _ = first_estimate(present=False)
     assert pres == [] and ests and not any(e.data["success"] for e in ests)
-    # with it, g1 first carries the needle into both views, then it is found there
+    # with it, g1 (its jaw out of the right image) first carries the needle into both views,
+    # and there the first estimate finds it
     pres, ests, run = first_estimate(present=True)
     assert len(pres) == 1 and pres[0].data["subtask"] == "PRE_INSERTION" and pres[0].data["margin_before_px"] < 0
-    assert pres[0].t_s <= ests[0].t_s and ests[0].data["success"]
-    assert ests[0].data["truth"]["tip_err_mm"] < 2.0
+    assert pres[0].data["reason"].startswith("g1's jaw is out of an image")
+    assert pres[0].t_s <= ests[0].t_s and ests[0].data["success"] and ests[0].data["truth"]["tip_err_mm"] < 2.0
     # and the pre-insertion goes on from that estimate, unasked
     assert [e.data["outcome"] for e in run.events if e.kind == "subtask"] == ["ok"]
     assert not any(e.kind in ("review", "failure") for e in run.events)
@@ -135,7 +142,7 @@ def test_a_pause_during_the_presentation_holds_and_resume_presents_again():
     from test_trial import new_run
 
     sc = Scenario(camera=CLOSE, wound=WoundConfig(sutures=2), errors=ErrorsConfig.off())
-    trial = new_run(scenario=sc)
+    trial = new_run(scenario=sc)  # (here g1's jaw starts out of the right image: it presents first)
     while trial.state.phase is not m.Phase.PRE_INSERTION:
         trial.step()
     run, sim = trial.controller, trial.sim.dvrk
@@ -152,6 +159,7 @@ def test_a_pause_during_the_presentation_holds_and_resume_presents_again():
     evs = run.step()
     driver.wait_until = real_wait
     assert [e.kind for e in evs] == ["present", "pause", "transition"]
+    assert evs[0].data["reason"].startswith("g1's jaw is out of an image")
     assert run.state.phase is m.Phase.PAUSED and run.state.interrupted is m.Phase.PRE_INSERTION
     assert all(run.robot.arm(n).operating_state() is OperatingState.PAUSED for n in ("g1", "g2"))
     still = sim.true_T_world_tool("g1")
@@ -166,3 +174,29 @@ def test_a_pause_during_the_presentation_holds_and_resume_presents_again():
     evs = run.step()  # then it measures and goes on
     ests = [e for e in evs if e.kind == "needle_estimate"]
     assert ests and ests[0].data["success"] and not any(e.kind == "present" for e in evs)
+
+
+def test_an_estimate_near_an_image_edge_is_presented_by_its_own_arc():
+    from test_subtasks import pose_from_T
+
+    rig, plan, reach, T_g1, T_g2, needle = start(CLOSE, 0)
+    # an estimate where the needle truly is (its frame from three of its points)
+    from core.geometry import make_T, normalize
+
+    P = transform_points(rig.T_left_world, needle)
+    tip, mid, swage = P[0], P[len(P) // 2], P[-1]
+    n = normalize(np.cross(mid - tip, swage - tip))
+    a = np.linalg.norm(swage - tip) / 2
+    centre = 0.5 * (tip + swage)  # a half circle: the centre is the chord's middle
+    x = normalize(tip - centre)
+    est = pose_from_T(make_T(np.column_stack([x, np.cross(n, x), n]), centre), r=a)
+    arc = arc_points(est)
+    assert np.max(np.abs(np.linalg.norm(arc - centre, axis=1) - a)) < 1e-9
+    assert float(view_margin_px(rig, arc)) < 0.0  # its own arc says part of it is out of view
+    pr = present_target(rig, plan, 1, T_g1, arc, reach, PresentParams(), T_left_other=T_g2)
+    assert pr is not None and pr.margin_after_px >= PresentParams().margin_px
+    ball = present_target(rig, plan, 1, T_g1, ball_points(T_g1[:3, 3], 2 * 0.0136), reach, PresentParams(),
+                          T_left_other=T_g2)
+    assert pr.moved_m < ball.moved_m  # the estimate asks less of g1 than the conservative ball
+    moved = needle + rig.T_world_left[:3, :3] @ (pr.T_left_tool[:3, 3] - T_g1[:3, 3])
+    assert margin_px(rig, moved) >= PresentParams().margin_px - 5.0  # (the arc model: 24 points)

@@ -36,7 +36,7 @@ from core.control import machine as m
 from core.control import subtasks as st
 from core.control.subtasks import ThreadMode
 from core.control.machine import Command, MachineState, Phase
-from core.control.presentation import PresentParams, Presentation, present_target
+from core.control.presentation import PresentParams, Presentation, arc_points, ball_points, present_target, view_margin_px
 from core.control.ports import EstimateCancelled, FrameSource, Perception, TaskWorld
 from core.control.reach import Refusal, predict, refusal_type
 from core.control.workspace import Reach, Workspace
@@ -486,7 +486,7 @@ class Controller:
                 self.needle_est = est
             why = (self.doubt(est) if self.config.review_doubtful else "") if est.found else ""
             if phase in _IN_G1 and (not est.found or why):
-                self._check_view(phase, evs, why or f"no needle estimate ({est.reason})")
+                self._check_view(phase, evs, why or f"no needle estimate ({est.reason})", est if est.found else None)
             if not est.found:
                 return None, evs, f"no needle estimate ({est.reason})", ""
             if why:
@@ -515,23 +515,27 @@ class Controller:
             sub = st.plan_handover(plan, i, est, tools, p, align=cfg.align)
         return sub, evs, "", ""
 
-    def _check_view(self, phase: Phase, evs: list[Event], after: str) -> None:
-        """Raise ``_Present`` if g1 should first present the needle: before an estimate
-        (``after`` '') when its predicted view is short of ``trigger_px``; after one that
-        found no needle or a doubtful one (``after`` says which) for a view twice as central
+    def _check_view(self, phase: Phase, evs: list[Event], after: str, est: NeedlePose | None = None) -> None:
+        """Raise ``_Present`` if g1 should first present the needle (``core.control.presentation``):
+        before an estimate (``after`` '') only when g1's jaw is out of an image; after one that
+        found no needle (the needle's 2 r ball about the jaw as the model) or a doubtful one
+        ``est`` (its own arc) when that model is short of the wanted margin, twice as central
         per presentation made. At most ``tries`` presentations per subtask."""
         p, reach, plan = self.config.present, self.reach, self.plan
         if p is None or reach is None or plan is None:
             return
         k = self._presented.get((self.state.suture, phase), 0)
-        if k >= p.tries:
+        T_g1 = self._tool_left("g1")
+        if k >= p.tries or (not after and float(view_margin_px(self.rig, T_g1[None, :3, 3])) >= 0.0):
             return
-        want = p.margin_px * (2.0 ** k if after else 1.0)
-        target = present_target(self.rig, plan, self.state.suture, self._tool_left("g1"), self.needle_radius_m,
-                                reach, p, want, None if after else p.trigger_px)
+        model = arc_points(est) if est is not None else ball_points(T_g1[:3, 3], 2.0 * self.needle_radius_m)
+        want = p.margin_px * 2.0 ** k
+        target = present_target(self.rig, plan, self.state.suture, T_g1, model, reach, p, want,
+                                T_left_other=self._tool_left("g2"))
         if target is None:
             return
-        why = after or f"predicted view {target.margin_before_px:.0f} px from an image edge (wanted {want:.0f})"
+        why = (f"{after}; " if after else "g1's jaw is out of an image; ") + \
+            f"the {'estimate' if est is not None else 'needle reach'} {target.margin_before_px:.0f} px from an image edge"
         raise _Present(target, why, evs)
 
     def _present(self, phase: Phase, pr: _Present) -> list[Event]:
