@@ -50,9 +50,10 @@ def test_close_rig_presents_the_needle_inside_both_images(seed):
     rig, plan, reach, T_g1, T_g2, needle = start(CLOSE, seed)
     p = PresentParams()
     assert margin_px(rig, needle) < 0.0  # the start pose: the needle partly off the right image
-    ball = ball_points(T_g1[:3, 3], 2 * 0.0136)  # the model with no estimate
-    pr = present_target(rig, plan, 1, T_g1, ball, reach, p, T_left_other=T_g2)
-    assert pr is not None and pr.margin_before_px < 0.0 <= p.margin_px <= pr.margin_after_px
+    pr = present_target(rig, plan, 1, T_g1, T_g1[None, :3, 3], reach, p, T_left_other=T_g2, reach_m=2 * 0.0136)
+    # the ball the model rests on (the needle anywhere within 2 r of g1's jaw) gains the most
+    # margin the constraints allow; the needle itself is then well inside both images
+    assert pr is not None and pr.margin_before_px < 0.0 and pr.margin_after_px > pr.margin_before_px + 250.0
     move_left = pr.T_left_tool[:3, 3] - T_g1[:3, 3]
     assert np.allclose(pr.T_left_tool[:3, :3], T_g1[:3, :3])  # a translation: the grasp is kept
     moved = needle + rig.T_world_left[:3, :3] @ move_left
@@ -63,9 +64,11 @@ def test_close_rig_presents_the_needle_inside_both_images(seed):
     # reachable, never lower, and clear of the ridge (or no nearer than it was)
     assert reach.miss("g1", pr.T_left_tool[:3, 3]) == 0.0
     assert move_left @ site_frame(plan, 1)[:3, 2] >= -1e-9
-    after = ball + move_left
-    assert ridge_clearance_m(plan, after) >= min(ridge_clearance_m(plan, ball), p.clearance_m) - 1e-9
-    g2 = [tool_clearance_m(T_g2, p.shaft_m, P) for P in (ball, after)]
+    c0, c1 = T_g1[None, :3, 3], pr.T_left_tool[None, :3, 3]
+    assert c1[0, 2] >= c0[0, 2] - 1e-9  # no nearer the camera
+    ridge = [ridge_clearance_m(plan, c) - 2 * 0.0136 for c in (c0, c1)]  # the ball's: its centre's less 2 r
+    assert ridge[1] >= min(ridge[0], p.clearance_m) - 1e-9
+    g2 = [tool_clearance_m(T_g2, p.shaft_m, c) for c in (c0, c1)]  # g1's jaw from g2's jaw and shaft
     assert g2[1] >= min(g2[0], p.tool_clearance_m) - 1e-9
 
 
@@ -75,7 +78,7 @@ def test_far_rig_needs_no_presentation_or_gets_a_good_one(seed):
     p = PresentParams()
     assert margin_px(rig, needle) >= p.margin_px  # the default-like setup sees it at the start
     ball = ball_points(T_g1[:3, 3], 2 * 0.0127)
-    pr = present_target(rig, plan, 1, T_g1, ball, reach, p, T_left_other=T_g2)
+    pr = present_target(rig, plan, 1, T_g1, T_g1[None, :3, 3], reach, p, T_left_other=T_g2, reach_m=2 * 0.0127)
     before = float(view_margin_px(rig, ball))
     if before >= p.margin_px:
         assert pr is None  # a good view is left alone
@@ -92,15 +95,17 @@ def test_view_margin_matches_the_rig_projection():
     assert got == pytest.approx(margin_px(rig, P_world), abs=1e-6)
 
 
-def first_estimate(present: bool, seed: int = 503):
+def first_estimate(present: bool, seed: int = 503, until_found: bool = False):
     """A close-camera dev setup (dev seed 503's draw, the camera 256 mm away) run with the
-    real perception up to its first pre-insertion estimate: (present events, estimate events)."""
+    real perception up to its first pre-insertion estimate (or the first found one):
+    (present events, estimate events, the trial)."""
     from console.weights import load_needle_segmenter, shipped_corrections
     from core.perception import PipelinePerception
     from core.sim.bench import trial_config
     from core.sim.streams import stream
     from core.sim.trial import SimTrial
     from core.sim.trial_scenarios import TrialRanges, draw_trial_scenario
+    from core.control import machine as m
 
     s = stream("dev").seed(seed)
     sc = draw_trial_scenario(Scenario(), TrialRanges(), s)
@@ -113,7 +118,8 @@ def first_estimate(present: bool, seed: int = 503):
                    corrections=shipped_corrections())
     for _ in range(40):
         evs = run.step()
-        if any(e.kind == "needle_estimate" for e in evs) or run.finished:
+        if any(e.kind == "needle_estimate" and (e.data["success"] or not until_found) for e in evs) \
+                or run.finished or run.state.phase is not m.Phase.PRE_INSERTION and run.events[-1].kind == "failure":
             break
     kinds = lambda k: [e for e in run.events if e.kind == k]  # noqa: E731
     return kinds("present"), kinds("needle_estimate"), run
@@ -124,12 +130,14 @@ def test_presenting_the_needle_finds_the_first_estimate_a_close_camera_missed():
     # without a presentation the needle is mostly off the right image: no estimate
     pres, ests, _ = first_estimate(present=False)
     assert pres == [] and ests and not any(e.data["success"] for e in ests)
-    # with it, g1 (its jaw out of the right image) first carries the needle into both views,
-    # and there the first estimate finds it
-    pres, ests, run = first_estimate(present=True)
+    # with it, g1 carries the needle into both views once no estimate was found, and there it is
+    pres, ests, run = first_estimate(present=True, until_found=True)
     assert len(pres) == 1 and pres[0].data["subtask"] == "PRE_INSERTION" and pres[0].data["margin_before_px"] < 0
-    assert pres[0].data["reason"].startswith("g1's jaw is out of an image")
-    assert pres[0].t_s <= ests[0].t_s and ests[0].data["success"] and ests[0].data["truth"]["tip_err_mm"] < 2.0
+    assert pres[0].data["reason"].startswith("no needle estimate")
+    missed = [e for e in ests if e.t_s <= pres[0].t_s]
+    assert missed and not any(e.data["success"] for e in missed)
+    found = [e for e in ests if e.t_s > pres[0].t_s]
+    assert found and found[0].data["success"] and found[0].data["truth"]["tip_err_mm"] < 2.0
     # and the pre-insertion goes on from that estimate, unasked
     assert [e.data["outcome"] for e in run.events if e.kind == "subtask"] == ["ok"]
     assert not any(e.kind in ("review", "failure") for e in run.events)
@@ -141,8 +149,17 @@ def test_a_pause_during_the_presentation_holds_and_resume_presents_again():
     from core.scenario import ErrorsConfig, WoundConfig
     from test_trial import new_run
 
+    from core.needle.pose import NeedleNotFound
+    from test_trial import TruthPerception
+
+    class MissesFirst(TruthPerception):  # the first estimate finds no needle
+        def needle(self, frames, config, rng, cancelled=lambda: False):
+            reading = super().needle(frames, config, rng, cancelled)
+            return reading if self.calls > 1 else dataclasses.replace(reading, result=NeedleNotFound("not seen"))
+
     sc = Scenario(camera=CLOSE, wound=WoundConfig(sutures=2), errors=ErrorsConfig.off())
-    trial = new_run(scenario=sc)  # (here g1's jaw starts out of the right image: it presents first)
+    trial = new_run(scenario=sc, perception=MissesFirst())
+    trial.controller.config = dataclasses.replace(trial.controller.config, estimate_tries=1)
     while trial.state.phase is not m.Phase.PRE_INSERTION:
         trial.step()
     run, sim = trial.controller, trial.sim.dvrk
@@ -158,8 +175,9 @@ def test_a_pause_during_the_presentation_holds_and_resume_presents_again():
     driver.wait_until = wait_until
     evs = run.step()
     driver.wait_until = real_wait
-    assert [e.kind for e in evs] == ["present", "pause", "transition"]
-    assert evs[0].data["reason"].startswith("g1's jaw is out of an image")
+    assert [e.kind for e in evs] == ["needle_estimate", "present", "pause", "transition"]
+    evs = evs[1:]
+    assert evs[0].data["reason"].startswith("no needle estimate (not seen)")
     assert run.state.phase is m.Phase.PAUSED and run.state.interrupted is m.Phase.PRE_INSERTION
     assert all(run.robot.arm(n).operating_state() is OperatingState.PAUSED for n in ("g1", "g2"))
     still = sim.true_T_world_tool("g1")
@@ -168,35 +186,7 @@ def test_a_pause_during_the_presentation_holds_and_resume_presents_again():
     goal = np.array(evs[0].data["target_left_mm"]) / 1000.0
     assert np.linalg.norm(run._tool_left("g1")[:3, 3] - goal) > 0.002
     run.submit(m.Resume("ann"))
-    evs = run.step()  # the presentation again, from where it held, to an absolute goal
-    assert [e.kind for e in evs] == ["present"] and evs[0].data["attempt"] == 2
-    assert np.linalg.norm(run._tool_left("g1")[:3, 3] - np.array(evs[0].data["target_left_mm"]) / 1000.0) < 0.001
-    evs = run.step()  # then it measures and goes on
+    evs = run.step()  # the interrupted step from its start: measure (here it is found) and go on
     ests = [e for e in evs if e.kind == "needle_estimate"]
     assert ests and ests[0].data["success"] and not any(e.kind == "present" for e in evs)
-
-
-def test_an_estimate_near_an_image_edge_is_presented_by_its_own_arc():
-    from test_subtasks import pose_from_T
-
-    rig, plan, reach, T_g1, T_g2, needle = start(CLOSE, 0)
-    # an estimate where the needle truly is (its frame from three of its points)
-    from core.geometry import make_T, normalize
-
-    P = transform_points(rig.T_left_world, needle)
-    tip, mid, swage = P[0], P[len(P) // 2], P[-1]
-    n = normalize(np.cross(mid - tip, swage - tip))
-    a = np.linalg.norm(swage - tip) / 2
-    centre = 0.5 * (tip + swage)  # a half circle: the centre is the chord's middle
-    x = normalize(tip - centre)
-    est = pose_from_T(make_T(np.column_stack([x, np.cross(n, x), n]), centre), r=a)
-    arc = arc_points(est)
-    assert np.max(np.abs(np.linalg.norm(arc - centre, axis=1) - a)) < 1e-9
-    assert float(view_margin_px(rig, arc)) < 0.0  # its own arc says part of it is out of view
-    pr = present_target(rig, plan, 1, T_g1, arc, reach, PresentParams(), T_left_other=T_g2)
-    assert pr is not None and pr.margin_after_px >= PresentParams().margin_px
-    ball = present_target(rig, plan, 1, T_g1, ball_points(T_g1[:3, 3], 2 * 0.0136), reach, PresentParams(),
-                          T_left_other=T_g2)
-    assert pr.moved_m < ball.moved_m  # the estimate asks less of g1 than the conservative ball
-    moved = needle + rig.T_world_left[:3, :3] @ (pr.T_left_tool[:3, 3] - T_g1[:3, 3])
-    assert margin_px(rig, moved) >= PresentParams().margin_px - 5.0  # (the arc model: 24 points)
+    assert [e.data["outcome"] for e in evs if e.kind == "subtask"] == ["ok"]

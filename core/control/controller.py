@@ -36,7 +36,7 @@ from core.control import machine as m
 from core.control import subtasks as st
 from core.control.subtasks import ThreadMode
 from core.control.machine import Command, MachineState, Phase
-from core.control.presentation import PresentParams, Presentation, arc_points, ball_points, present_target, view_margin_px
+from core.control.presentation import PresentParams, Presentation, arc_points, present_target
 from core.control.ports import EstimateCancelled, FrameSource, Perception, TaskWorld
 from core.control.reach import Refusal, predict, refusal_type
 from core.control.workspace import Reach, Workspace
@@ -60,9 +60,9 @@ class ControllerConfig:
     on setpoint jumps over 10 mm); ``replan``: before each suture after the first, plan again
     from fresh images (the tissue moves as stitches cinch; a plan made at the start is stale)
     and log what moved; the machine's per-suture hashes make the surgeon approve the new one;
-    ``present``: before the needle in g1 is measured (and again after an estimate that finds
-    none or a doubtful one), g1 carries it where both cameras see it well if its predicted view
-    is poor (:mod:`core.control.presentation`; None: never)."""
+    ``present``: after an estimate of the needle in g1 that finds none or a doubtful one near
+    an image edge, g1 carries it where both cameras see it well and it is measured again
+    (:mod:`core.control.presentation`; None: never)."""
 
     needle_config: NeedleConfig = "stitch2"
     thread: ThreadMode = "stitch2"
@@ -137,7 +137,7 @@ class _Present(Exception):
         self.target, self.why, self.events = target, why, events
 
 
-# Where the needle is in g1's jaw when it is measured: a presentation can move it first.
+# Where the needle is in g1's jaw when it is measured: a presentation can move it.
 _IN_G1 = (Phase.PRE_INSERTION, Phase.INSERTION)
 
 
@@ -471,8 +471,6 @@ class Controller:
         if accepted is not None and accepted[0] is phase:
             est, evs = accepted[1], []
         else:
-            if phase in _IN_G1:
-                self._check_view(phase, [], "")
             est, evs = self._estimate(phase.value)
             left = self._in_tissue
             if not est.found and phase is Phase.EXTRACTION and left is not None and left[0] == i \
@@ -516,26 +514,27 @@ class Controller:
         return sub, evs, "", ""
 
     def _check_view(self, phase: Phase, evs: list[Event], after: str, est: NeedlePose | None = None) -> None:
-        """Raise ``_Present`` if g1 should first present the needle (``core.control.presentation``):
-        before an estimate (``after`` '') only when g1's jaw is out of an image; after one that
-        found no needle (the needle's 2 r ball about the jaw as the model) or a doubtful one
-        ``est`` (its own arc) when that model is short of the wanted margin, twice as central
-        per presentation made. At most ``tries`` presentations per subtask."""
+        """Raise ``_Present`` if g1 should present the needle and measure it again
+        (``core.control.presentation``) after an estimate that found none (``after`` says why;
+        the model: the needle's 2 r ball about g1's jaw) or a doubtful one ``est`` (its own
+        arc), when that model is short of the wanted margin, twice as central per presentation
+        made. At most ``tries`` presentations per subtask."""
         p, reach, plan = self.config.present, self.reach, self.plan
         if p is None or reach is None or plan is None:
             return
         k = self._presented.get((self.state.suture, phase), 0)
-        T_g1 = self._tool_left("g1")
-        if k >= p.tries or (not after and float(view_margin_px(self.rig, T_g1[None, :3, 3])) >= 0.0):
+        if k >= p.tries:
             return
-        model = arc_points(est) if est is not None else ball_points(T_g1[:3, 3], 2.0 * self.needle_radius_m)
+        T_g1 = self._tool_left("g1")
+        model = arc_points(est) if est is not None else T_g1[None, :3, 3]
         want = p.margin_px * 2.0 ** k
         target = present_target(self.rig, plan, self.state.suture, T_g1, model, reach, p, want,
-                                T_left_other=self._tool_left("g2"))
+                                T_left_other=self._tool_left("g2"),
+                                reach_m=0.0 if est is not None else 2.0 * self.needle_radius_m)
         if target is None:
             return
-        why = (f"{after}; " if after else "g1's jaw is out of an image; ") + \
-            f"the {'estimate' if est is not None else 'needle reach'} {target.margin_before_px:.0f} px from an image edge"
+        why = f"{after}; the {'estimate' if est is not None else 'needle reach'} " \
+            f"{target.margin_before_px:.0f} px from an image edge"
         raise _Present(target, why, evs)
 
     def _present(self, phase: Phase, pr: _Present) -> list[Event]:
