@@ -513,9 +513,9 @@ class Controller:
             sub = st.plan_handover(plan, i, est, tools, p, align=cfg.align)
         return sub, evs, "", ""
 
-    def _check_view(self, phase: Phase, evs: list[Event], after: str, est: NeedlePose | None = None) -> None:
+    def _check_view(self, phase: Phase, evs: list[Event], reason: str, est: NeedlePose | None = None) -> None:
         """Raise ``_Present`` if g1 should present the needle and measure it again
-        (``core.control.presentation``) after an estimate that found none (``after`` says why;
+        (``core.control.presentation``) after an estimate that found none (``reason`` says why;
         the model: the needle's 2 r ball about g1's jaw) or a doubtful one ``est`` (its own
         arc), when that model is short of the wanted margin, twice as central per presentation
         made. At most ``tries`` presentations per subtask."""
@@ -533,7 +533,7 @@ class Controller:
                                 reach_m=0.0 if est is not None else 2.0 * self.needle_radius_m)
         if target is None:
             return
-        why = f"{after}; the {'estimate' if est is not None else 'needle reach'} " \
+        why = f"{reason}; the {'estimate' if est is not None else 'needle reach'} " \
             f"{target.margin_before_px:.0f} px from an image edge"
         raise _Present(target, why, evs)
 
