@@ -36,6 +36,7 @@ from core.control import machine as m
 from core.control import subtasks as st
 from core.control.subtasks import ThreadMode
 from core.control.machine import Command, MachineState, Phase
+from core.control.presentation import PresentParams, Presentation, arc_points, present_target
 from core.control.ports import EstimateCancelled, FrameSource, Perception, TaskWorld
 from core.control.reach import Refusal, predict, refusal_type
 from core.control.workspace import Reach, Workspace
@@ -69,7 +70,10 @@ class ControllerConfig:
     and g2's kinematic error, a few mm; a mirrored circle is off by about a diameter) sides
     within ``handover_prior_tol_m`` with the first view: then the new view is the wrong one.
     ``handover_agree_rad`` (the wires' angle at the grasp) is well inside the jaw's tolerance of
-    an oblique wire; two good views of one needle differ by a few degrees."""
+    an oblique wire; two good views of one needle differ by a few degrees.
+    ``present``: after an estimate of the needle in g1 that finds none or a doubtful one near
+    an image edge, g1 carries it where both cameras see it well and it is measured again
+    (:mod:`core.control.presentation`; None: never)."""
 
     needle_config: NeedleConfig = "stitch2"
     thread: ThreadMode = "stitch2"
@@ -83,6 +87,7 @@ class ControllerConfig:
     handover_agree_rad: float = math.radians(20.0)
     handover_prior_tol_m: float = 0.005
     handover_realigns: int = 2
+    present: PresentParams | None = PresentParams()
 
 
 @dataclass(frozen=True)
@@ -139,6 +144,19 @@ class _Refused(Exception):
         self.step, self.why = step, why
 
 
+class _Present(Exception):
+    """g1 should first present the needle to the cameras (the events of an estimate made
+    before, if any, kept for the log)."""
+
+    def __init__(self, target: Presentation, why: str, events: list[Event]) -> None:
+        super().__init__(why)
+        self.target, self.why, self.events = target, why, events
+
+
+# Where the needle is in g1's jaw when it is measured: a presentation can move it.
+_IN_G1 = (Phase.PRE_INSERTION, Phase.INSERTION)
+
+
 class _Unplannable(Exception):
     """The subtask planned from a fresh estimate lies beyond the arms' reach (the estimate's
     events kept for the log)."""
@@ -187,6 +205,7 @@ class Controller:
         continued: bool = False,
         workspace: Workspace | None = None,
         needle_radius_m: float = 0.012,
+        rig: StereoRig | None = None,
     ) -> None:
         self.robot, self.camera, self.perception, self.world = robot, camera, perception, world
         self.config, self.params = config, params
@@ -224,10 +243,13 @@ class Controller:
         self.workspace = workspace  # the arms' reach, checked at planning (None: not known)
         self.needle_radius_m = needle_radius_m  # the needle's nominal radius (its spec), for the plan check
         self.refused: dict[int, Refusal] = {}  # sutures the plan check refused
+        self._rig = rig  # the stereo rig as calibrated (None: the camera's own)
+        self._presented: dict[tuple[int, Phase], int] = {}  # presentations so far, per subtask
 
     @property
     def rig(self) -> StereoRig:
-        return self.camera.rig
+        """The stereo rig as calibrated (what the controller predicts views with)."""
+        return self._rig if self._rig is not None else self.camera.rig
 
     @property
     def reach(self) -> Reach | None:
@@ -294,6 +316,7 @@ class Controller:
             self._in_tissue = None
             self._in_g2 = None
             self._accepted = None
+            self._presented.clear()  # the person may have re-seated the needle: its view is new
             self.open_stitch = False
             self.reviews = 0
             self._resume_arms()  # the person drives the arms (teleoperation)
@@ -480,9 +503,11 @@ class Controller:
                                           note=f"not seen at the extraction ({est.reason}): where the insertion "
                                                "left it")
                 self.needle_est = est
+            why = (self.doubt(est) if self.config.review_doubtful else "") if est.found else ""
+            if phase in _IN_G1 and (not est.found or why):
+                self._check_view(phase, evs, why or f"no needle estimate ({est.reason})", est if est.found else None)
             if not est.found:
                 return None, evs, f"no needle estimate ({est.reason})", ""
-            why = self.doubt(est) if self.config.review_doubtful else ""
             if why:
                 return None, evs, "", why
         self.reviews = 0
@@ -510,6 +535,57 @@ class Controller:
                                    remeasure=cfg.align and cfg.handover_remeasure)
         return sub, evs, "", ""
 
+    def _check_view(self, phase: Phase, evs: list[Event], reason: str, est: NeedlePose | None = None) -> None:
+        """Raise ``_Present`` if g1 should present the needle and measure it again
+        (``core.control.presentation``) after an estimate that found none (``reason`` says why;
+        the model: the needle's 2 r ball about g1's jaw) or a doubtful one ``est`` (its own
+        arc), when that model is short of the wanted margin, twice as central per presentation
+        made. At most ``tries`` presentations per subtask."""
+        p, reach, plan = self.config.present, self.reach, self.plan
+        if p is None or reach is None or plan is None:
+            return
+        k = self._presented.get((self.state.suture, phase), 0)
+        if k >= p.tries:
+            return
+        T_g1 = self._tool_left("g1")
+        model = arc_points(est) if est is not None else T_g1[None, :3, 3]
+        want = p.margin_px * 2.0 ** k
+        target = present_target(self.rig, plan, self.state.suture, T_g1, model, reach, p, want,
+                                T_left_other=self._tool_left("g2"),
+                                reach_m=0.0 if est is not None else 2.0 * self.needle_radius_m)
+        if target is None:
+            return
+        why = f"{reason}; the {'estimate' if est is not None else 'needle reach'} " \
+            f"{target.margin_before_px:.0f} px from an image edge"
+        raise _Present(target, why, evs)
+
+    def _present(self, phase: Phase, pr: _Present) -> list[Event]:
+        """g1 carries the needle to the presentation pose (one streamed, reach-checked step);
+        the next tick measures it there."""
+        key = (self.state.suture, phase)
+        self._presented[key] = self._presented.get(key, 0) + 1
+        stp = st.Step("present the needle to the cameras", (st.Move("g1", pr.target.T_left_tool, path=True),))
+        t = pr.target
+        out = self._emit([event(self.t_s, "present", subtask=phase.value, suture=self.state.suture,
+                                attempt=self._presented[key], reason=pr.why,
+                                # (-inf: a point behind a camera; the log keeps finite numbers)
+                                margin_before_px=round(max(t.margin_before_px, -1e4), 1),
+                                margin_after_px=round(t.margin_after_px, 1), moved_mm=round(1000.0 * t.moved_m, 1),
+                                target_left_mm=[round(1000.0 * float(v), 1) for v in t.T_left_tool[:3, 3]])])
+        if self._pause_request is not None:
+            return out + self._pause_now()
+        try:
+            self._execute(stp)
+        except _Interrupted:
+            return out + self._pause_now()
+        except _Refused as exc:
+            kind = refusal_type(st.SubtaskPlan(phase.value, self.state.suture, (stp,)), 0)
+            return out + self._fail(kind, f"the robot refused {exc.step!r}: {exc.why}", cause="robot_refused")
+        except RobotFault as exc:
+            self.request_pause(f"fault: {exc}")
+            return out + self._pause_now()
+        return out
+
     def _do_subtask(self) -> list[Event]:
         if not m.may_move(self.state):  # the gate: never move without this suture's approval
             raise m.InvalidCommand(f"{self.state.phase.value} without an approval of the current plan")
@@ -529,6 +605,9 @@ class Controller:
                 sub, evs, why_not, doubt = self._new_subtask(phase)
             except EstimateCancelled:
                 return self._pause_now()
+            except _Present as pr:  # the needle first where both cameras see it well
+                out += self._emit(pr.events)
+                return out + self._present(phase, pr)
             except _Unplannable as exc:  # planned from this estimate, beyond the arms' reach
                 out += self._emit(exc.events)
                 return out + self._fail("T", f"cannot be carried out: {exc.why}", cause="unreachable")
