@@ -21,11 +21,14 @@ def _jaw_to_needle_m(scene, name):
 
 
 def test_a_trial_records_its_estimates_in_order_where_the_arms_put_the_needle():
-    poses = trial_poses(SC, 3, lambda k, i: True, lambda ps: len(ps) >= 4)
+    poses = trial_poses(SC, 3, lambda k, i: True, lambda ps: len(ps) >= 5)
+    # (the handover measures twice: as the extraction left the needle, then aligned by g2)
     assert [(p.kind, p.suture) for p in poses] == [
-        ("trial_pre_insertion", 1), ("trial_extraction", 1), ("trial_handover", 2), ("trial_pre_insertion", 2)]
-    first, extraction, handover, second = poses
-    assert [p.holder for p in poses] == ["g1", "tissue", "g2", "g1"]
+        ("trial_pre_insertion", 1), ("trial_extraction", 1), ("trial_handover", 2), ("trial_handover", 2),
+        ("trial_pre_insertion", 2)]
+    first, extraction, handover, aligned, second = poses
+    assert [p.holder for p in poses] == ["g1", "tissue", "g2", "g2", "g1"]
+    assert _jaw_to_needle_m(aligned.scene, "g2") < 0.002
     # the first estimate: g1 holds the needle at the trial's start, beside the wound on g1's
     # side (build_sim moves make_scene's grasp by START_ASIDE_WORLD; the arms are exact here)
     start = make_scene(SC, np.random.default_rng(np.random.SeedSequence(3).spawn(6)[0]))
