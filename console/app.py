@@ -177,8 +177,10 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
     sim.dvrk.driver = driver
     robot = dc.replace(sim.robot, driver=driver)
     driver.attach(sim.dvrk.step, clock=lambda: sim.dvrk.time_s)
-    rig = sim.camera.rig
-    perception = PipelinePerception.default(rig, scenario.camera.distance_m, load_needle_segmenter(),
+    rig = sim.camera.rig  # where the simulated camera is (the 3D view's frame)
+    # perception and the controller work with the rig as its calibration describes it, as in
+    # the trials (``build_sim``'s error draw; the registration was made through it)
+    perception = PipelinePerception.default(sim.perceived_rig, scenario.camera.distance_m, load_needle_segmenter(),
                                             scenario.needle.radius_m, clock=time.perf_counter,
                                             mapper=_perception_pool().map)
     n = resume.n_sutures if continues else scenario.wound.sutures
@@ -186,7 +188,7 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
                      rng=sim.perception_rng, config=method.controller,
                      trial={"config": method.name, "seed": scenario.seed},
                      start_suture=resume.next_suture if continues else 1, continued=continues,
-                     workspace=trial_workspace(), needle_radius_m=sim.nominal_radius_m)
+                     workspace=trial_workspace(), needle_radius_m=sim.nominal_radius_m, rig=sim.perceived_rig)
 
     def set_speed(factor: float) -> None:
         driver.speed = factor

@@ -31,6 +31,9 @@ def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
     with TestClient(create_app(cfg)) as c:
         run = c.app.state.session.run
         assert type(run).__name__ == "Controller"
+        # perception and the controller see the rig as its calibration has it (as in the
+        # trials), not the simulated camera's exact one
+        assert run.rig is run.perception.rig and run.rig.baseline_m != run.camera.rig.baseline_m
         s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL", timeout=60)
         assert s["plan"]["n"] >= 1 and s["suture"] == 1
         before = _true_poses(run)
