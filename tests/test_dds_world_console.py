@@ -67,14 +67,25 @@ def test_a_whole_suture_across_processes_has_the_stand_ins_physics(tmp_path):
                           connect_timeout_s=60.0)
         with TestClient(create_app(_config(tmp_path, opts))) as c:
             t0 = time.monotonic()
-            handbacks = []
+            handbacks, stale = [], []
             while True:
                 evs = _events(c)
                 if any(e["kind"] == "suture_done" and e["data"]["index"] == 1 for e in evs):
                     break
                 assert time.monotonic() - t0 < 900, [(e["kind"], e["data"]) for e in evs[-10:]]
                 s = c.get("/api/status").json()
-                assert not s["paused"], s["hold_reason"]
+                if s["paused"] and len(stale) < 2:
+                    # Two processes share this machine's cores with the console's perception: a
+                    # starved stand-in can miss its feed deadline, and the console then holds as
+                    # it must (console.stale_data / stale_world). The surgeon resumes and approves
+                    # again; anything else that pauses is a failure of this test.
+                    s = wait_for(c, lambda s: s["machine_phase"] == "PAUSED", timeout=20)
+                    if any(e["kind"] in ("console.stale_data", "console.stale_world") for e in _events(c)[-4:]):
+                        stale.append(s["hold_reason"])
+                        r = c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH)
+                        assert r.status_code == 200, r.text
+                        continue
+                assert not s["paused"], (s["hold_reason"], [(e["kind"], e["data"]) for e in _events(c)[-6:]])
                 if s["phase"] == "AWAITING_APPROVAL":
                     r = c.post("/api/approve", json=approval(s, operator="dr-a"), headers=AUTH)
                     assert r.status_code in (200, 409), r.text  # 409: the status moved on meanwhile
@@ -92,7 +103,8 @@ def test_a_whole_suture_across_processes_has_the_stand_ins_physics(tmp_path):
                     assert r.status_code == 200, r.text
                     handbacks.append({"phase": failure["subtask"], "suture": 1, "choice": "done"})
                 time.sleep(0.2)
-            print(f"suture 1 across processes in {time.monotonic() - t0:.0f} s, take-overs {handbacks}")
+            print(f"suture 1 across processes in {time.monotonic() - t0:.0f} s, take-overs {handbacks}, "
+                  f"stale holds {stale}")
             evs = _events(c)
         start = next(e for e in evs if e["kind"] == "trial_start")["data"]
         assert start["robot"] == "dds" and start["world"] == "sim-dvrk"
@@ -183,7 +195,18 @@ def test_a_task_world_that_stops_answering_holds_the_run_with_the_reason(tmp_pat
             end = time.monotonic() + 180
             while not any(e["kind"] == "needle_estimate" and e["data"]["truth"] for e in _events(c)[len(evs):]):
                 s = c.get("/api/status").json()
-                assert not s["paused"], s["hold_reason"]
+                if s["paused"] and len(stale) < 2:
+                    # Two processes share this machine's cores with the console's perception: a
+                    # starved stand-in can miss its feed deadline, and the console then holds as
+                    # it must (console.stale_data / stale_world). The surgeon resumes and approves
+                    # again; anything else that pauses is a failure of this test.
+                    s = wait_for(c, lambda s: s["machine_phase"] == "PAUSED", timeout=20)
+                    if any(e["kind"] in ("console.stale_data", "console.stale_world") for e in _events(c)[-4:]):
+                        stale.append(s["hold_reason"])
+                        r = c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH)
+                        assert r.status_code == 200, r.text
+                        continue
+                assert not s["paused"], (s["hold_reason"], [(e["kind"], e["data"]) for e in _events(c)[-6:]])
                 if s["phase"] == "REVIEW":
                     c.post("/api/accept", json={"operator": "dr-a"}, headers=AUTH)
                 assert time.monotonic() < end, "the world answered no estimate after it came back"
