@@ -56,6 +56,22 @@ def _events(c) -> list[dict]:
     return c.get("/api/events", params={"limit": 10000}).json()["events"]
 
 
+def _resumed_after_a_stale_hold(c, stale: list[str]) -> bool:
+    """Two processes share this machine's cores with the console's perception: a starved
+    stand-in can miss its feed deadline, and the console then holds as it must
+    (``console.stale_data`` / ``console.stale_world``). The surgeon resumes (and approves
+    again): True, at most twice per test; any other pause is left to fail the test."""
+    if len(stale) >= 2:
+        return False
+    s = wait_for(c, lambda s: s["machine_phase"] == "PAUSED", timeout=20)
+    if not any(e["kind"] in ("console.stale_data", "console.stale_world") for e in _events(c)[-4:]):
+        return False
+    stale.append(s["hold_reason"])
+    r = c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    return True
+
+
 def test_a_whole_suture_across_processes_has_the_stand_ins_physics(tmp_path):
     domain = _domain()
     reg = tmp_path / "registration.json"
@@ -74,17 +90,8 @@ def test_a_whole_suture_across_processes_has_the_stand_ins_physics(tmp_path):
                     break
                 assert time.monotonic() - t0 < 900, [(e["kind"], e["data"]) for e in evs[-10:]]
                 s = c.get("/api/status").json()
-                if s["paused"] and len(stale) < 2:
-                    # Two processes share this machine's cores with the console's perception: a
-                    # starved stand-in can miss its feed deadline, and the console then holds as
-                    # it must (console.stale_data / stale_world). The surgeon resumes and approves
-                    # again; anything else that pauses is a failure of this test.
-                    s = wait_for(c, lambda s: s["machine_phase"] == "PAUSED", timeout=20)
-                    if any(e["kind"] in ("console.stale_data", "console.stale_world") for e in _events(c)[-4:]):
-                        stale.append(s["hold_reason"])
-                        r = c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH)
-                        assert r.status_code == 200, r.text
-                        continue
+                if s["paused"] and _resumed_after_a_stale_hold(c, stale):
+                    continue
                 assert not s["paused"], (s["hold_reason"], [(e["kind"], e["data"]) for e in _events(c)[-6:]])
                 if s["phase"] == "AWAITING_APPROVAL":
                     r = c.post("/api/approve", json=approval(s, operator="dr-a"), headers=AUTH)
@@ -192,23 +199,16 @@ def test_a_task_world_that_stops_answering_holds_the_run_with_the_reason(tmp_pat
             assert c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH).status_code == 200
             s = wait_for(c, lambda s: s["phase"] == "AWAITING_APPROVAL", timeout=20)
             assert c.post("/api/approve", json=approval(s, operator="dr-a"), headers=AUTH).status_code == 200
-            end = time.monotonic() + 180
+            end, starved = time.monotonic() + 180, []
             while not any(e["kind"] == "needle_estimate" and e["data"]["truth"] for e in _events(c)[len(evs):]):
                 s = c.get("/api/status").json()
-                if s["paused"] and len(stale) < 2:
-                    # Two processes share this machine's cores with the console's perception: a
-                    # starved stand-in can miss its feed deadline, and the console then holds as
-                    # it must (console.stale_data / stale_world). The surgeon resumes and approves
-                    # again; anything else that pauses is a failure of this test.
-                    s = wait_for(c, lambda s: s["machine_phase"] == "PAUSED", timeout=20)
-                    if any(e["kind"] in ("console.stale_data", "console.stale_world") for e in _events(c)[-4:]):
-                        stale.append(s["hold_reason"])
-                        r = c.post("/api/resume", json={"operator": "dr-a"}, headers=AUTH)
-                        assert r.status_code == 200, r.text
-                        continue
+                if s["paused"] and _resumed_after_a_stale_hold(c, starved):
+                    continue
                 assert not s["paused"], (s["hold_reason"], [(e["kind"], e["data"]) for e in _events(c)[-6:]])
                 if s["phase"] == "REVIEW":
                     c.post("/api/accept", json={"operator": "dr-a"}, headers=AUTH)
+                elif s["phase"] == "AWAITING_APPROVAL":  # (after a stale hold's resume)
+                    c.post("/api/approve", json=approval(s, operator="dr-a"), headers=AUTH)
                 assert time.monotonic() < end, "the world answered no estimate after it came back"
                 time.sleep(0.2)
     finally:

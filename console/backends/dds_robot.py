@@ -570,16 +570,21 @@ def connect(config: DdsRobotConfig = DdsRobotConfig(), link: DdsLink | None = No
     return DdsRobot(link, config, arms)
 
 
+def _read_json(p: Path, what: str) -> object:
+    """The JSON content of ``p``; a missing or unreadable file is one ``ValueError`` naming it."""
+    try:
+        return json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{p}: {what} file not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{p}: cannot read the {what} ({exc})") from None
+
+
 def load_registration(path: str | Path) -> dict[str, Array]:
     """``T_left_base`` of g1 and g2 from a JSON file ``{"g1": 4x4, "g2": 4x4}`` (metres,
     each arm's base in the left camera frame, as a hand-eye calibration gives it)."""
     p = Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{p}: registration file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{p}: cannot read the registration ({exc})") from None
+    data = _read_json(p, "registration")
     if not isinstance(data, dict):
         raise ValueError(f"{p}: expected an object with keys g1 and g2")
     out = {}
@@ -601,12 +606,7 @@ def load_workspace(path: str | Path) -> Workspace:
     from console.backends.world_wire import WireError, decode_workspace
 
     p = Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{p}: workspace file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{p}: cannot read the workspace ({exc})") from None
+    data = _read_json(p, "workspace")
     try:
         return decode_workspace(data, where=f"{p}: workspace")
     except WireError as exc:
