@@ -493,10 +493,7 @@ def plan_handover_grasp(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[s
     end, the wire ``handover_grasp_depth_m`` deep in the jaw; g2 releases and goes home."""
     S = site_frame(plan, i)
     x, z = S[:3, 0], S[:3, 2]
-    # 2 mm along the arc from the estimated swage end (its own estimate, not the semicircle's
-    # far end from the tip), towards the tip.
-    t = _arc_angle(est, est.swage) - p.handover_grasp_below_swage_m / est.radius_m
-    point, tan = arc_point(est.T_left_needle, est.radius_m, t)
+    point, tan = _handover_point(est, p)
     # The U's ends are vertical there, so g1 comes in level from its own (-x) side: its
     # shaft then stays clear of the needle, and once the needle is turned for insertion the
     # jaw points down the wall with the shaft up towards g1's remote centre.
@@ -514,12 +511,16 @@ def plan_handover_grasp(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[s
     return SubtaskPlan("HANDOVER", i, steps)
 
 
+def _handover_point(est: NeedlePose, p: SubtaskParams) -> tuple[Array, Array]:
+    """Where g1 takes the needle at the handover (point and wire tangent, left frame): 2 mm
+    along the arc from the estimated swage end (its own estimate, not the semicircle's far
+    end from the tip), towards the tip."""
+    t = _arc_angle(est, est.swage) - p.handover_grasp_below_swage_m / est.radius_m
+    return arc_point(est.T_left_needle, est.radius_m, t)
+
+
 def handover_disagreement(a: NeedlePose, b: NeedlePose, p: SubtaskParams) -> tuple[float, float]:
     """How far apart two estimates of one needle put g1's handover grasp: the distance
     between their grasp points (m) and the angle between their wires there (rad)."""
-    out = []
-    for est in (a, b):
-        t = _arc_angle(est, est.swage) - p.handover_grasp_below_swage_m / est.radius_m
-        out.append(arc_point(est.T_left_needle, est.radius_m, t))
-    (pa, ta), (pb, tb) = out
+    (pa, ta), (pb, tb) = _handover_point(a, p), _handover_point(b, p)
     return float(np.linalg.norm(pa - pb)), float(np.arccos(np.clip(abs(float(ta @ tb)), 0.0, 1.0)))
