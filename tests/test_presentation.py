@@ -147,7 +147,7 @@ def test_a_pause_during_the_presentation_holds_and_resume_presents_again():
     from core.control import machine as m
     from core.robot import OperatingState
     from core.scenario import ErrorsConfig, WoundConfig
-    from test_trial import new_run
+    from test_trial import new_run, step_paused_mid_motion
 
     from core.needle.pose import NeedleNotFound
     from test_trial import TruthPerception
@@ -163,18 +163,7 @@ def test_a_pause_during_the_presentation_holds_and_resume_presents_again():
     while trial.state.phase is not m.Phase.PRE_INSERTION:
         trial.step()
     run, sim = trial.controller, trial.sim.dvrk
-    driver = run.robot.driver
-    real_wait, calls = driver.wait_until, {"n": 0}
-
-    def wait_until(done, timeout_s=None):  # the console's pause arrives mid-presentation
-        calls["n"] += 1
-        if calls["n"] == 3:
-            run.request_pause("console")
-        return real_wait(done, timeout_s)
-
-    driver.wait_until = wait_until
-    evs = run.step()
-    driver.wait_until = real_wait
+    evs = step_paused_mid_motion(run)  # the console's pause arrives mid-presentation
     assert [e.kind for e in evs] == ["needle_estimate", "present", "pause", "transition"]
     evs = evs[1:]
     assert evs[0].data["reason"].startswith("no needle estimate (not seen)")

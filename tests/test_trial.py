@@ -57,6 +57,25 @@ def ideal_arms() -> dict:
     return {"g1": p, "g2": p}
 
 
+def step_paused_mid_motion(run, at_wait: int = 3) -> list:
+    """``run.step()`` with the console's pause requested at the ``at_wait``-th wait for a
+    motion (while the arms move); the step's events."""
+    driver = run.robot.driver
+    real_wait, calls = driver.wait_until, {"n": 0}
+
+    def wait_until(done, timeout_s=None):
+        calls["n"] += 1
+        if calls["n"] == at_wait:
+            run.request_pause("console")
+        return real_wait(done, timeout_s)
+
+    driver.wait_until = wait_until
+    try:
+        return run.step()
+    finally:
+        driver.wait_until = real_wait
+
+
 def new_run(config="stitch2", seed=0, perception=None, scenario=SCENARIO) -> SimTrial:
     perc = perception or TruthPerception()
     run = SimTrial(scenario, trial_config(config), seed, perc, arm_errors=ideal_arms(), corrections=None)
@@ -107,20 +126,8 @@ def test_pause_during_motion_holds_and_resume_finishes_the_subtask():
     while trial.state.phase is not m.Phase.INSERTION:
         trial.step()
     run, sim, world = trial.controller, trial.sim.dvrk, trial.sim.world
-    driver = run.robot.driver
-    real_wait = driver.wait_until
-    calls = {"n": 0}
-
-    def wait_until(done, timeout_s=None):  # the console's pause arrives mid-insertion
-        calls["n"] += 1
-        if calls["n"] == 3:
-            run.request_pause("console")
-        return real_wait(done, timeout_s)
-
-    driver.wait_until = wait_until
     holder_before = world.state.holder
-    evs = run.step()
-    driver.wait_until = real_wait
+    evs = step_paused_mid_motion(run)  # the console's pause arrives mid-insertion
     assert run.state.phase is m.Phase.PAUSED and run.state.interrupted is m.Phase.INSERTION
     assert [e.kind for e in evs][-2:] == ["pause", "transition"]
     assert all(run.robot.arm(n).operating_state() is OperatingState.PAUSED for n in ("g1", "g2"))
