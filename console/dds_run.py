@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from console.errors import UserError
+from core.control.machine import Phase
 from core.control.ports import HandBackChoice, NullWorld
 
 
@@ -70,10 +71,10 @@ class TeleopWorld(NullWorld):
     def __init__(self, teleop: Any) -> None:
         self.teleop = teleop
 
-    def take_over(self, phase: str, suture: int) -> None:
-        self.teleop.take_over(phase, suture)
+    def take_over(self, phase: Phase, suture: int) -> None:
+        self.teleop.take_over(phase.value, suture)
 
-    def correct(self, phase: str, suture: int, choice: HandBackChoice) -> None:
+    def correct(self, phase: Phase, suture: int, choice: HandBackChoice) -> None:
         self.teleop.hand_back(choice)
 
     def view(self) -> TeleopView:

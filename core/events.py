@@ -35,33 +35,34 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping, cast, get_args
 
-KINDS = frozenset(
-    {
-        "trial_start",
-        "transition",
-        "approval",
-        "pause",
-        "resume",
-        "takeover",
-        "handback",
-        "review",
-        "review_decision",
-        "abort",
-        "failure",
-        "needle_estimate",
-        "subtask",
-        "suture_done",
-        "trial_end",
-        "replan",  # a plan made again before a suture, and what moved
-        "plan_check",  # sutures the arms cannot carry out, refused at planning with the reason
-        "handover_check",  # the aligned needle measured again: how far it was from the prediction, what was done
-        "present",  # g1 carries the needle where both cameras see it before it is measured
-    }
-)
+EventKind = Literal[
+    "trial_start",
+    "transition",
+    "approval",
+    "pause",
+    "resume",
+    "takeover",
+    "handback",
+    "review",
+    "review_decision",
+    "abort",
+    "failure",
+    "needle_estimate",
+    "subtask",
+    "suture_done",
+    "trial_end",
+    "replan",  # a plan made again before a suture, and what moved
+    "plan_check",  # sutures the arms cannot carry out, refused at planning with the reason
+    "handover_check",  # the aligned needle measured again: how far it was from the prediction, what was done
+    "present",  # g1 carries the needle where both cameras see it before it is measured
+]
+KINDS: frozenset[str] = frozenset(get_args(EventKind))
 
-ERROR_TYPES = ("A", "T", "I", "M")
+# The paper's error types: alignment, thread, insertion, missed grasp.
+ErrorType = Literal["A", "T", "I", "M"]
+ERROR_TYPES: tuple[ErrorType, ...] = get_args(ErrorType)
 
 
 def _check_json(value: Any, path: str) -> Any:
@@ -88,7 +89,7 @@ class Event:
     """One timestamped record; ``data`` is validated JSON-able and copied on creation."""
 
     t_s: float
-    kind: str
+    kind: EventKind
     data: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -107,9 +108,9 @@ class Event:
         missing = {"t_s", "kind"} - set(d)
         if missing:
             raise ValueError(f"event dict lacks {', '.join(sorted(missing))}")
-        return Event(float(d["t_s"]), str(d["kind"]), dict(d.get("data", {})))
+        return Event(float(d["t_s"]), cast(EventKind, str(d["kind"])), dict(d.get("data", {})))  # checked on creation
 
 
-def event(t_s: float, kind: str, **data: Any) -> Event:
+def event(t_s: float, kind: EventKind, **data: Any) -> Event:
     """Shorthand: ``event(3.2, 'pause', source='console', phase='INSERTION')``."""
     return Event(t_s, kind, data)

@@ -13,6 +13,7 @@ import pytest
 from console.backends import world_wire as wire
 from console.backends.dds import LOOPBACK_CONFIG, DdsLink
 from console.backends.dds_world import RemoteWorld, RemoteWorldError, WorldServer
+from core.control.machine import Phase
 from core.control.ports import StaleWorld, SubtaskReport
 from core.control.subtasks import Move, Step, SubtaskPlan
 from core.geometry import make_T
@@ -27,14 +28,14 @@ def _sub() -> SubtaskPlan:
              Step("grasp", (Move("g2", jaw_rad=0.0),), "grasp", "g2"),
              Step("release", (Move("g1", jaw_rad=0.5),), "release", "g1"),
              Step("pull", (Move("g1", T, path=True),)))
-    return SubtaskPlan("HANDOVER", 1, steps, np.array([0.001, 0.002, 0.1]), 0.03,
+    return SubtaskPlan(Phase.HANDOVER, 1, steps, np.array([0.001, 0.002, 0.1]), 0.03,
                        {"pivot_tool": np.array([0.0, 0.001, 0.002, 1.0])})
 
 
 def test_wire_round_trips_plans_steps_reports_and_estimates_exactly():
     sub = _sub()
     back = wire.decode_subtask(wire.loads(wire.dumps(wire.encode_subtask(sub)), "t"))
-    assert back.phase == sub.phase and back.suture == sub.suture and back.pull_m == sub.pull_m
+    assert back.phase is sub.phase and back.suture == sub.suture and back.pull_m == sub.pull_m
     for a, b in zip(sub.steps, back.steps, strict=True):
         assert (a.name, a.event, a.arm) == (b.name, b.event, b.arm)
         for ma, mb in zip(a.moves, b.moves, strict=True):
@@ -48,13 +49,14 @@ def test_wire_round_trips_plans_steps_reports_and_estimates_exactly():
 
 
 @pytest.mark.parametrize("text, field", [
-    ('{"phase": "X", "suture": 1, "steps": [{"name": "a", "moves": [{"arm": "g3", "T_left_tool": null, '
+    ('{"phase": "X", "suture": 1, "steps": [], "pivot_left": null, "pull_m": 0, "info": {}}', "not a valid Phase"),
+    ('{"phase": "HANDOVER", "suture": 1, "steps": [{"name": "a", "moves": [{"arm": "g3", "T_left_tool": null, '
      '"jaw_rad": 0.1, "path": false}], "event": "", "arm": ""}], "pivot_left": null, "pull_m": 0, "info": {}}',
      "unknown arm"),
-    ('{"phase": "X", "suture": 1, "steps": [{"name": "a", "moves": [{"arm": "g1", "T_left_tool": [[1, 0], [0, 1]], '
+    ('{"phase": "HANDOVER", "suture": 1, "steps": [{"name": "a", "moves": [{"arm": "g1", "T_left_tool": [[1, 0], [0, 1]], '
      '"jaw_rad": null, "path": false}], "event": "", "arm": ""}], "pivot_left": null, "pull_m": 0, "info": {}}',
      "shape"),
-    ('{"phase": "X", "suture": 1, "steps": []}', "missing 'info'"),
+    ('{"phase": "HANDOVER", "suture": 1, "steps": []}', "missing 'info'"),
     ('[1, 2]', "expected a JSON object"),
     ('{"phase": ', "not JSON"),
 ])
@@ -68,7 +70,7 @@ def test_a_world_nobody_serves_is_stale_within_its_timeout():
         world = RemoteWorld(link, teleop=None, timeout_s=0.6, resend_s=0.2)
         t0 = time.monotonic()
         with pytest.raises(StaleWorld, match="did not answer 'begin' within 0.6 s"):
-            world.begin("HANDOVER", 1, _sub())
+            world.begin(Phase.HANDOVER, 1, _sub())
         assert 0.55 < time.monotonic() - t0 < 2.0
         assert world.hello(0.3) is None
 
@@ -101,8 +103,8 @@ def test_remote_world_reports_what_the_served_physics_decided(served):
     sim, server, world, lines = served
     local = sim.world
     sub = _sub()
-    world.begin("HANDOVER", 1, sub)
-    assert local._rec is not None and local._rec.phase == "HANDOVER"  # it began over there
+    world.begin(Phase.HANDOVER, 1, sub)
+    assert local._rec is not None and local._rec.phase is Phase.HANDOVER  # it began over there
     for step in sub.steps:
         world.after_step(step)
     report = world.finish()
@@ -125,7 +127,7 @@ def test_remote_world_reports_what_the_served_physics_decided(served):
 def test_a_call_repeated_after_no_answer_is_done_once(served):
     sim, server, world, _ = served
     sub = _sub()
-    world.begin("HANDOVER", 1, sub)
+    world.begin(Phase.HANDOVER, 1, sub)
     server.close()  # the world stops answering (its requests wait in its queue)
     with pytest.raises(StaleWorld):
         world.after_step(sub.steps[1])  # g2's grasp

@@ -109,7 +109,7 @@ def test_slip_turns_the_needle_about_the_pinched_point():
 def test_slip_under_load_is_applied_at_insertion_start():
     def needle_after_insert_start(scenario):
         sim = build_sim(scenario, 5, corrections=None)
-        sim.world.begin("INSERTION", 1, None)
+        sim.world.begin(m.Phase.INSERTION, 1, None)
         before = sim.world.state.T_tool_needle.copy()
         sim.world.after_step(Step("touch", (), "insert_start", "g1"))
         return before, sim.world.state.T_tool_needle

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from core.control import subtasks as st
+from core.control.machine import Phase
 from core.control.reach import check_plan, predict
 from core.control.workspace import Reach, Workspace
 from core.geometry import make_T, normalize
@@ -53,7 +54,7 @@ def test_a_pull_no_regrasp_can_finish_is_refused_at_planning():
     # the strokes capped: the cinch beyond g2's reach cannot be finished, refused with the reason
     p = st.SubtaskParams(regrasp_max=0)
     refused = check_plan(plan, reach.T_left_base, FULL, p, radius_m=0.0127, tools=_tools(plan))
-    assert 1 in refused and refused[1].phase == "EXTRACTION" and refused[1].error_type == "T"
+    assert 1 in refused and refused[1].phase is Phase.EXTRACTION and refused[1].error_type == "T"
     assert "cinch pull" in refused[1].reason and "regrasps" in refused[1].reason
 
 

@@ -45,7 +45,7 @@ from console.backends import world_wire as wire
 from console.backends.dds import EVENT_READER_QOS, DdsLink, ros_topic
 from console.backends.dds_robot import CORRECTION, TELEOP_ENABLE, TELEOP_ENABLED
 from console.dds_run import TeleopView, TeleopWorld
-from core.control.machine import HandBackChoice
+from core.control.machine import HandBackChoice, Phase
 from core.control.ports import StaleWorld, SubtaskReport
 from core.control.subtasks import Step, SubtaskPlan
 from core.needle.pose import NeedleResult
@@ -159,8 +159,8 @@ class RemoteWorld(TeleopWorld):
         return info if isinstance(info, dict) else None
 
     # ------------------------------------------------------------------ TaskWorld
-    def begin(self, phase: str, suture: int, sub: SubtaskPlan) -> None:
-        self.call("begin", phase=phase, suture=int(suture), sub=wire.encode_subtask(sub))
+    def begin(self, phase: Phase, suture: int, sub: SubtaskPlan) -> None:
+        self.call("begin", phase=phase.value, suture=int(suture), sub=wire.encode_subtask(sub))
 
     def after_step(self, step: Step) -> None:
         self.call("after_step", step=wire.encode_step(step))
@@ -172,12 +172,12 @@ class RemoteWorld(TeleopWorld):
         except wire.WireError as exc:
             raise RemoteWorldError(f"the simulator's report: {exc}") from None
 
-    def correct(self, phase: str, suture: int, choice: HandBackChoice) -> None:
+    def correct(self, phase: Phase, suture: int, choice: HandBackChoice) -> None:
         """Teleoperation ends (the stand-in's "surgeon" corrects as it does), then check that
         the served world applied exactly this correction."""
         before = self._corrections()
         super().correct(phase, suture, choice)
-        want = {"phase": phase, "suture": int(suture), "choice": choice}
+        want = {"phase": phase.value, "suture": int(suture), "choice": choice}
         end = time.monotonic() + self.timeout_s
         while True:
             now = self._corrections()
@@ -316,7 +316,7 @@ class WorldServer:
             sub = wire.decode_subtask(wire._get(req, "sub", "begin"))
             self._subtask = (str(wire._get(req, "phase", "begin")), int(wire._get(req, "suture", "begin")))
             with self._lock:
-                w.begin(*self._subtask, sub)
+                w.begin(Phase(self._subtask[0]), self._subtask[1], sub)
             return None
         if op == "after_step":
             step = wire.decode_step(wire._get(req, "step", "after_step"))
@@ -363,7 +363,7 @@ class WorldServer:
         done: dict = {"phase": phase, "suture": suture, "choice": choice}
         try:
             with self._lock:
-                self.world.correct(phase, suture, choice)
+                self.world.correct(Phase(phase), suture, choice)
         except Exception as exc:  # noqa: BLE001 - the hand-back's check reports it
             done["error"] = f"{type(exc).__name__}: {exc}"
         self.corrections += 1

@@ -28,6 +28,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from core.control.machine import Phase
 from core.control.ports import SubtaskReport
 from core.control.subtasks import Move, Step, SubtaskPlan
 from core.control.workspace import Workspace
@@ -119,7 +120,7 @@ def decode_step(d: Mapping) -> Step:
 
 def encode_subtask(sub: SubtaskPlan) -> dict:
     info = {k: np.asarray(v).tolist() if isinstance(v, np.ndarray) else v for k, v in sub.info.items()}
-    return {"phase": sub.phase, "suture": sub.suture, "steps": [encode_step(s) for s in sub.steps],
+    return {"phase": sub.phase.value, "suture": sub.suture, "steps": [encode_step(s) for s in sub.steps],
             "pivot_left": None if sub.pivot_left is None else np.asarray(sub.pivot_left).tolist(),
             "pull_m": sub.pull_m, "info": info}
 
@@ -129,7 +130,7 @@ def decode_subtask(d: Mapping) -> SubtaskPlan:
     if not isinstance(steps, list) or not isinstance(info, dict):
         raise WireError("sub: steps must be a list and info an object")
     try:
-        return SubtaskPlan(str(_get(d, "phase", "sub")), int(_get(d, "suture", "sub")),
+        return SubtaskPlan(Phase(_get(d, "phase", "sub")), int(_get(d, "suture", "sub")),
                            tuple(decode_step(s) for s in steps),
                            None if pivot is None else _arr(pivot, None, "sub.pivot_left"),
                            float(_get(d, "pull_m", "sub")),

@@ -40,7 +40,7 @@ from core.control.presentation import PresentParams, Presentation, arc_points, p
 from core.control.ports import EstimateCancelled, FrameSource, Perception, TaskWorld
 from core.control.reach import Refusal, predict, refusal_type
 from core.control.workspace import Reach, Workspace
-from core.events import Event, event
+from core.events import ErrorType, Event, event
 from core.geometry import Array, invert_T
 from core.needle.pose import NeedleNotFound, NeedlePose, NeedleResult, Quality
 from core.robot import Bimanual, GoalRejected, MotionOutcome, MotionRejected, OperatingState, RobotError, RobotFault
@@ -321,7 +321,7 @@ class Controller:
             self.reviews = 0
             self._resume_arms()  # the person drives the arms (teleoperation)
             assert new.failed_phase is not None
-            self.world.take_over(new.failed_phase.value, new.suture)
+            self.world.take_over(new.failed_phase, new.suture)
         if isinstance(cmd, m.HandBack):
             self._progress = None
             evs = self._after_handback(prev, cmd, evs)
@@ -428,7 +428,7 @@ class Controller:
             regrasps = {str(pr.suture): pr.regrasps for pr in preds if pr.refusal is None and pr.regrasps}
             if self.refused or regrasps:
                 out += self._emit([event(self.t_s, "plan_check", refused=[
-                    {"suture": r.suture, "subtask": r.phase, "error_type": r.error_type, "reason": r.reason}
+                    {"suture": r.suture, "subtask": r.phase.value, "error_type": r.error_type, "reason": r.reason}
                     for r in self.refused.values()], regrasps=regrasps)])
         hashes = tuple(plan.suture_hash(j) for j in range(1, plan.n + 1))
         s, evs = m.plan_ready(self.state, plan.plan_hash, hashes, self.t_s)
@@ -579,7 +579,7 @@ class Controller:
         except _Interrupted:
             return out + self._pause_now()
         except _Refused as exc:
-            kind = refusal_type(st.SubtaskPlan(phase.value, self.state.suture, (stp,)), 0)
+            kind = refusal_type(st.SubtaskPlan(phase, self.state.suture, (stp,)), 0)
             return out + self._fail(kind, f"the robot refused {exc.step!r}: {exc.why}", cause="robot_refused")
         except RobotFault as exc:
             self.request_pause(f"fault: {exc}")
@@ -595,9 +595,9 @@ class Controller:
         out: list[Event] = []
         if self._suture_t0 is None:
             self._suture_t0 = self.t_s
-        if self._progress is None or self._progress.sub.phase != phase.value:
+        if self._progress is None or self._progress.sub.phase is not phase:
             refusal = self.refused.get(self.state.suture)
-            if refusal is not None and refusal.phase == phase.value:  # refused at planning:
+            if refusal is not None and refusal.phase is phase:  # refused at planning:
                 del self.refused[self.state.suture]  # fail before the motion it cannot make
                 return out + self._fail(refusal.error_type, f"refused at planning: {refusal.reason}",
                                         cause="unreachable")
@@ -615,11 +615,11 @@ class Controller:
             if doubt:
                 return out + self._review(doubt)
             if sub is None:
-                kind = "M" if phase in (Phase.EXTRACTION, Phase.HANDOVER) else "A"
+                kind: ErrorType = "M" if phase in (Phase.EXTRACTION, Phase.HANDOVER) else "A"
                 return out + self._fail(kind, why_not)
             # the world first: a world that did not take the begin (it stopped answering)
             # leaves no subtask under way, so the next tick plans it afresh
-            self.world.begin(phase.value, self.state.suture, sub)
+            self.world.begin(phase, self.state.suture, sub)
             self._progress = _Progress(sub, t0_s=self.t_s)
         prog = self._progress
         try:
@@ -849,7 +849,7 @@ class Controller:
         return [event(self.t_s, "suture_done", index=index, success=True, closed=closed,
                       duration_s=self.t_s - t0)]
 
-    def _fail(self, kind: str, detail: str, cause: str = "") -> list[Event]:
+    def _fail(self, kind: ErrorType, detail: str, cause: str = "") -> list[Event]:
         """A typed failure; ``cause`` names a robot refusal ('robot_refused' mid-motion,
         'unreachable' from the plan check) beside the world's own failures ('')."""
         self.robot.hold()
@@ -866,7 +866,7 @@ class Controller:
             return evs
         failed = prev.failed_phase
         assert failed is not None
-        self.world.correct(failed.value, prev.suture, cmd.choice)
+        self.world.correct(failed, prev.suture, cmd.choice)
         if cmd.choice == "done" and failed is Phase.EXTRACTION:
             evs = evs[:1] + self._suture_done(prev.suture, closed=True) + evs[1:]
         elif cmd.choice == "skip":

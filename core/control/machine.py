@@ -30,7 +30,7 @@ from dataclasses import dataclass, replace
 from enum import Enum
 from typing import ClassVar, Literal, get_args
 
-from core.events import ERROR_TYPES, Event, event
+from core.events import ERROR_TYPES, ErrorType, Event, event
 
 
 class Phase(Enum):
@@ -142,7 +142,7 @@ class TakeOver:
 class HandBack:
     name: ClassVar[str] = "handback"
     operator: str
-    error_type: str  # 'A', 'T', 'I', 'M' or '' (none)
+    error_type: ErrorType | Literal[""]  # '' : none
     note: str
     choice: HandBackChoice
 
@@ -306,7 +306,7 @@ def subtask_done(s: MachineState, t_s: float) -> tuple[MachineState, list[Event]
     return s2, [ev]
 
 
-def fail(s: MachineState, t_s: float, error_type: str, detail: str) -> tuple[MachineState, list[Event]]:
+def fail(s: MachineState, t_s: float, error_type: ErrorType, detail: str) -> tuple[MachineState, list[Event]]:
     """A failure detected in the current subtask: the robot holds in FAILED."""
     if error_type not in ERROR_TYPES:
         raise ValueError(f"error type must be one of {ERROR_TYPES}, got {error_type!r}")

@@ -27,19 +27,18 @@ is scored against truth: :class:`NullWorld`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, Literal, Mapping, Protocol, Sequence
+from typing import Any, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
 from core.suture_plan import SuturePlan
 from core.camera import StereoRig
-from core.control.machine import HandBackChoice
+from core.events import ErrorType
+from core.control.machine import HandBackChoice, Phase
 from core.control.subtasks import Step, SubtaskPlan
 from core.frames import StaleFrames, StereoFrame
 from core.needle.pose import NeedleResult
 from core.perception import EstimateCancelled, NeedleReading
-
-ErrorType = Literal["A", "T", "I", "M"]
 
 __all__ = ["EstimateCancelled", "ErrorType", "FrameSource", "HandBackChoice", "NeedleReading", "NullWorld", "Perception", "StaleFrames",
            "StaleWorld", "StereoFrame", "SubtaskReport", "TaskWorld"]
@@ -102,7 +101,7 @@ class SubtaskReport:
 class TaskWorld(Protocol):
     """What only a simulated world has (a real one: :class:`NullWorld`)."""
 
-    def begin(self, phase: str, suture: int, sub: SubtaskPlan) -> None:
+    def begin(self, phase: Phase, suture: int, sub: SubtaskPlan) -> None:
         """A subtask's motions are about to start."""
         ...
 
@@ -114,11 +113,11 @@ class TaskWorld(Protocol):
         """The subtask's motions all completed: what happened."""
         ...
 
-    def take_over(self, phase: str, suture: int) -> None:
+    def take_over(self, phase: Phase, suture: int) -> None:
         """A person takes the arms (the robot already holds): on a real dVRK, teleoperation."""
         ...
 
-    def correct(self, phase: str, suture: int, choice: HandBackChoice) -> None:
+    def correct(self, phase: Phase, suture: int, choice: HandBackChoice) -> None:
         """The person hands back after correcting ``phase`` of suture ``suture`` (on a real
         dVRK: teleoperation ends and the arms are still and ENABLED when this returns)."""
         ...
@@ -135,7 +134,7 @@ class TaskWorld(Protocol):
 class NullWorld:
     """The task world of a real robot: the tissue answers by itself, nothing is scored."""
 
-    def begin(self, phase: str, suture: int, sub: SubtaskPlan) -> None:
+    def begin(self, phase: Phase, suture: int, sub: SubtaskPlan) -> None:
         return None
 
     def after_step(self, step: Step) -> None:
@@ -144,10 +143,10 @@ class NullWorld:
     def finish(self) -> SubtaskReport:
         return SubtaskReport()
 
-    def take_over(self, phase: str, suture: int) -> None:
+    def take_over(self, phase: Phase, suture: int) -> None:
         return None
 
-    def correct(self, phase: str, suture: int, choice: HandBackChoice) -> None:
+    def correct(self, phase: Phase, suture: int, choice: HandBackChoice) -> None:
         return None
 
     def estimate_truth(self, est: NeedleResult) -> dict[str, float]:

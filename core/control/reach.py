@@ -25,34 +25,37 @@ from typing import Mapping
 import numpy as np
 
 from core.control import subtasks as st
+from core.control.machine import Phase
 from core.control.workspace import Reach, Workspace
+from core.events import ErrorType
 from core.geometry import Array, make_T
 from core.needle.pose import NeedlePose, Quality
 from core.suture_plan import SuturePlan
 
 __all__ = ["Prediction", "Refusal", "Workspace", "check_plan", "predict", "refusal_type"]
 
-_KIND = {"PRE_INSERTION": "A", "INSERTION": "I", "THREAD_SWEEP": "T", "EXTRACTION": "M", "HANDOVER": "M"}
+_KIND: dict[Phase, ErrorType] = {Phase.PRE_INSERTION: "A", Phase.INSERTION: "I", Phase.THREAD_SWEEP: "T",
+                                 Phase.EXTRACTION: "M", Phase.HANDOVER: "M"}
 
 
-def refusal_type(sub: st.SubtaskPlan, k: int) -> str:
+def refusal_type(sub: st.SubtaskPlan, k: int) -> ErrorType:
     """The error type of step ``k`` of ``sub`` when it cannot be carried out (at planning or
     refused by the robot), by what could not be done: the cinch pull with its regrasps or the
     thread sweep (T), the insertion (I), a grasp in the extraction or handover (M), the
     pre-insertion alignment (A)."""
-    if sub.phase == "EXTRACTION" and k in _cinch_steps(sub):
+    if sub.phase is Phase.EXTRACTION and k in _cinch_steps(sub):
         return "T"
     return _KIND[sub.phase]
 
 
 @dataclass(frozen=True)
 class Refusal:
-    """Suture ``suture`` cannot be carried out: the subtask (phase name) that cannot, the
-    error type it fails with and why."""
+    """Suture ``suture`` cannot be carried out: the subtask that cannot, the error type it
+    fails with and why."""
 
     suture: int
-    phase: str
-    error_type: str
+    phase: Phase
+    error_type: ErrorType
     reason: str
 
 
@@ -117,7 +120,7 @@ def predict(plan: SuturePlan, i: int, reach: Reach, radius_m: float, tools: Mapp
     frame), the needle of nominal radius ``radius_m`` in g1."""
     ws = reach.workspace
 
-    def refuse(phase: str, why: str, kind: str | None = None) -> Prediction:
+    def refuse(phase: Phase, why: str, kind: ErrorType | None = None) -> Prediction:
         return Prediction(i, Refusal(i, phase, kind or _KIND[phase], why))
 
     tools = dict(tools)
@@ -144,10 +147,10 @@ def predict(plan: SuturePlan, i: int, reach: Reach, radius_m: float, tools: Mapp
     try:
         ext = st.plan_extraction(plan, i, _nominal(T_in, radius_m), tools, p, reach=reach)
     except st.Unreachable as exc:
-        return refuse("EXTRACTION", str(exc), "T")
+        return refuse(Phase.EXTRACTION, str(exc), "T")
     hit = _misses(ext, reach)
     if hit is not None:
-        return refuse("EXTRACTION", f"{hit[1]!r} lies {1000 * hit[2]:.0f} mm outside {hit[0]}'s workspace "
+        return refuse(Phase.EXTRACTION, f"{hit[1]!r} lies {1000 * hit[2]:.0f} mm outside {hit[0]}'s workspace "
                                     f"(margin {1000 * ws.margin_m:.0f} mm)", refusal_type(ext, hit[3]))
     if i < plan.n:  # the handover over the next site, the needle where the extraction leaves it
         T_grasp = next(s.moves[0].T_left_tool for s in ext.steps if s.name == "g2 to 2 mm from the tip")
@@ -157,7 +160,7 @@ def predict(plan: SuturePlan, i: int, reach: Reach, radius_m: float, tools: Mapp
                                 {**tools, "g1": _carry(ext, "g1", tools["g1"]), "g2": T_end}, p)
         hit = _misses(hand, reach)
         if hit is not None:
-            return refuse("HANDOVER", f"{hit[1]!r} lies {1000 * hit[2]:.0f} mm outside {hit[0]}'s workspace "
+            return refuse(Phase.HANDOVER, f"{hit[1]!r} lies {1000 * hit[2]:.0f} mm outside {hit[0]}'s workspace "
                                       f"(margin {1000 * ws.margin_m:.0f} mm)")
     return Prediction(i, None, int(ext.info["regrasps"]), float(ext.info["g2_pull_m"]))
 

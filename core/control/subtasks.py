@@ -40,6 +40,7 @@ from typing import Literal, get_args
 import numpy as np
 
 from core.suture_plan import SuturePlan
+from core.control.machine import Phase
 from core.control.workspace import Reach
 from core.geometry import Array, axis_angle_to_R, invert_T, make_T, normalize
 from core.needle.pose import NeedlePose
@@ -90,6 +91,25 @@ class SubtaskParams:
     regrasp_clear_m: float = 0.025  # a stroke ends this far short of the swage (needle, g2)
     regrasp_min_m: float = 0.010  # a shorter stroke is no stroke: the pull cannot be finished
     regrasp_max: int = 12  # more strokes than this: the suture is refused
+    # Where g2 holds the thread during the pre-insertion (site frame from the insertion point:
+    # towards the insertion side, back along the wound, up): low on the insertion side,
+    # beyond the needle's reach, so g2's shaft does not hide the needle from the camera.
+    g2_hold_across_m: float = 0.030
+    g2_hold_back_m: float = 0.008
+    g2_hold_up_m: float = 0.003
+    # A thread sweep runs along the wound centre from this many suture spacings before the
+    # suture to ``sweep_end_m`` before it.
+    sweep_start_spacings: float = 0.8
+    sweep_end_m: float = 0.002
+    sweep_approach_tilt: float = 0.4  # the sweeping jaw's approach, down and this much across (tan)
+    # The extraction grasp's approach: down, this much towards the insertion side and this
+    # much back along the wound (behind the needle plane, far from the camera).
+    extract_approach_across: float = 0.5
+    extract_approach_back: float = 0.8
+    # Where g1 waits once it let go of the thread in the extraction (from the suture site:
+    # towards the insertion side, up), clear of the view of the handover over the next suture.
+    g1_away_across_m: float = 0.035
+    g1_away_up_m: float = 0.030
 
     def translate_m(self, plan: SuturePlan) -> float:
         return plan.width_m if self.insert_translate_m is None else self.insert_translate_m
@@ -135,7 +155,7 @@ class SubtaskPlan:
     """A subtask as steps; ``pivot_left`` is the commanded twist axis point (insertion),
     ``pull_m`` the planned thread pull (extraction)."""
 
-    phase: str
+    phase: Phase
     suture: int
     steps: tuple[Step, ...]
     pivot_left: Array | None = None
@@ -248,14 +268,13 @@ def plan_pre_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[st
     x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
     goal = translate(insertion_needle_pose(plan, i, est.radius_m, p.insert_tilt_rad), -p.standoff_m * x)
     T_g1 = tool_for_needle(tools["g1"], est.T_left_needle, goal)
-    # Low on the insertion side, beyond the needle's reach, so g2's shaft does not hide the
-    # needle from the camera when the insertion measures it.
-    hold_point = plan.insertion[i - 1] - 0.030 * x - 0.008 * y + 0.003 * z
+    # (``g2_hold_*``: g2's shaft does not hide the needle when the insertion measures it)
+    hold_point = plan.insertion[i - 1] - p.g2_hold_across_m * x - p.g2_hold_back_m * y + p.g2_hold_up_m * z
     T_g2 = grasp_pose(hold_point, x, -z, near=tools["g2"])
     steps = (
         Step("align needle, hold thread", (Move("g1", T_g1), Move("g2", T_g2, p.jaw_closed_rad))),
     )
-    return SubtaskPlan("PRE_INSERTION", i, steps)
+    return SubtaskPlan(Phase.PRE_INSERTION, i, steps)
 
 
 def plan_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
@@ -285,7 +304,7 @@ def plan_insertion(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, A
         Step("release", (Move("g1", jaw_rad=p.jaw_open_rad),), "release", "g1"),
         Step("retreat", (Move("g1", T_out),)),
     ]
-    return SubtaskPlan("INSERTION", i, tuple(steps), pivot_left=pivot,
+    return SubtaskPlan(Phase.INSERTION, i, tuple(steps), pivot_left=pivot,
                        info={"pivot_tool": invert_T(T1) @ np.append(pivot, 1.0)})
 
 
@@ -295,8 +314,8 @@ def _sweep(plan: SuturePlan, i: int, arm: str, p: SubtaskParams, side: float, ho
     S = site_frame(plan, i)
     x, y, z = S[:3, 0], S[:3, 1], S[:3, 2]
     top = plan.positions[i - 1]
-    start = top - 0.8 * plan.spacing_m * y
-    end = top - 0.002 * y
+    start = top - p.sweep_start_spacings * plan.spacing_m * y
+    end = top - p.sweep_end_m * y
     low = p.sweep_tip_clearance_m + p.jaw_tip_m  # grasp point height so the tips clear the top
     R = grasp_pose(np.zeros(3), x, approach, near=near)[:3, :3]
     T_above = make_T(R, start + p.sweep_height_m * z)
@@ -321,8 +340,8 @@ def plan_thread_sweep(plan: SuturePlan, i: int, tools: dict[str, Array], p: Subt
     z = S[:3, 2]
     x = S[:3, 0]
     steps: list[Step] = []
-    down_left = normalize(-z - 0.4 * x)
-    down_right = normalize(-z + 0.4 * x)
+    down_left = normalize(-z - p.sweep_approach_tilt * x)
+    down_right = normalize(-z + p.sweep_approach_tilt * x)
     if mode == "stitch2":
         g1 = _sweep(plan, i, "g1", p, +1.0, True, down_left, tools["g1"])
         g2 = _sweep(plan, i, "g2", p, -1.0, False, down_right, tools["g2"])
@@ -333,7 +352,7 @@ def plan_thread_sweep(plan: SuturePlan, i: int, tools: dict[str, Array], p: Subt
         steps += _sweep(plan, i, "g2", p, -1.0, True, down_right, tools["g2"])
     if mode != "none":
         steps.append(Step("g2 home", (Move("g2", tools["g2_home"]),), "let_go_thread", "g2"))
-    return SubtaskPlan("THREAD_SWEEP", i, tuple(steps))
+    return SubtaskPlan(Phase.THREAD_SWEEP, i, tuple(steps))
 
 
 def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
@@ -353,7 +372,8 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
     # The wire there runs in the wound's cross-section, so the jaw comes in across it, from
     # behind the needle plane (far from the camera) and above: the shaft stays behind the
     # needle in the camera's view while it is measured and handed over.
-    T_grasp = grasp_pose(point, tan, normalize(-z - 0.5 * x - 0.8 * y), near=tools["g2"])
+    approach = normalize(-z - p.extract_approach_across * x - p.extract_approach_back * y)
+    T_grasp = grasp_pose(point, tan, approach, near=tools["g2"])
     T_pre = translate(T_grasp, -p.approach_m * T_grasp[:3, 2])
     pivot = est.center
     twist = [rotate_about(T_grasp, -y, p.insert_rotate_rad * k / p.twist_waypoints, pivot)
@@ -366,7 +386,7 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
     d = p.cinch_direction_site
     cinch_dir = normalize(d[0] * x + d[1] * y + d[2] * z)
     # g1 lets go and clears the view of the handover over the next suture.
-    g1_away = make_T(tools["g1"][:3, :3], plan.positions[i - 1] - 0.035 * x + 0.030 * z)
+    g1_away = make_T(tools["g1"][:3, :3], plan.positions[i - 1] - p.g1_away_across_m * x + p.g1_away_up_m * z)
     g2_pull = D_i if reach is None else min(D_i, reach.extent("g2", T_out[:3, 3], cinch_dir))
     T_cinch = translate(T_out, g2_pull * cinch_dir)
     strokes: list[float] = []
@@ -400,7 +420,7 @@ def plan_extraction(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, 
         centre = T_n[:3, 3] + T_cinch[:3, 3] - T_grasp[:3, 3]
         T_hand = translate(T_cinch, nxt[:3, 3] + p.handover_height_m * nxt[:3, 2] - centre)
         steps.append(Step("needle to the handover position", (Move("g2", T_hand),)))
-    return SubtaskPlan("EXTRACTION", i, tuple(steps), pivot_left=pivot, pull_m=D_i,
+    return SubtaskPlan(Phase.EXTRACTION, i, tuple(steps), pivot_left=pivot, pull_m=D_i,
                        info={"pivot_tool": invert_T(T_grasp) @ np.append(pivot, 1.0), "g2_pull_m": g2_pull,
                              "regrasps": len(strokes)})
 
@@ -481,10 +501,10 @@ def plan_handover(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Ar
     grasp = plan_handover_grasp(plan, i, aligned, tools, p, align=align).steps
     if align and remeasure:
         steps = (Step("g2 aligns the needle", (Move("g2", T_g2),)),) + grasp
-        return SubtaskPlan("HANDOVER", i, steps, info={"remeasure_at": 1, "T_g2_est": tools["g2"]})
+        return SubtaskPlan(Phase.HANDOVER, i, steps, info={"remeasure_at": 1, "T_g2_est": tools["g2"]})
     first = grasp[0]
     steps = (Step("g2 aligns the needle; g1 approaches", (Move("g2", T_g2),) + first.moves),) + grasp[1:]
-    return SubtaskPlan("HANDOVER", i, steps, info={"T_g2_est": tools["g2"]})
+    return SubtaskPlan(Phase.HANDOVER, i, steps, info={"T_g2_est": tools["g2"]})
 
 
 def plan_handover_grasp(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[str, Array],
@@ -508,7 +528,7 @@ def plan_handover_grasp(plan: SuturePlan, i: int, est: NeedlePose, tools: dict[s
         Step("g2 release", (Move("g2", jaw_rad=p.jaw_open_rad),), "release", "g2"),
         Step("g2 home", (Move("g2", tools["g2_home"]),)),
     )
-    return SubtaskPlan("HANDOVER", i, steps)
+    return SubtaskPlan(Phase.HANDOVER, i, steps)
 
 
 def _handover_point(est: NeedlePose, p: SubtaskParams) -> tuple[Array, Array]:

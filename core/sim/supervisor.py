@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.control.machine import Phase
 from core.geometry import Array, axis_angle_to_R, invert_T, make_T, normalize
 from core.sim import physics as ph
 from core.sim.scene import Gripper
@@ -92,7 +93,7 @@ def _in_jaw(world: WorldState, arm: str, T_world_tool: Array, T_tool_needle: Arr
     return with_needle_pose(w, T_world_tool @ T_tool_needle)
 
 
-def correct(world: WorldState, phase: str, suture: int, T_world_tool: dict[str, Array],
+def correct(world: WorldState, phase: Phase, suture: int, T_world_tool: dict[str, Array],
             rng: np.random.Generator, choice: str = "done") -> WorldState:
     """The world after a person's correction of a failure in ``phase`` of suture ``suture``."""
     r = world.needle.radius_m
@@ -102,26 +103,26 @@ def correct(world: WorldState, phase: str, suture: int, T_world_tool: dict[str, 
     if choice == "skip":  # no stitch here: the needle back in g1, ready for the next suture
         T_tn = grasp_in_jaw(w, _u_pose(np.zeros(3)), near_swage, normalize(np.array([-0.5, 0, -1.0])))
         return dataclasses.replace(_in_jaw(w, "g1", T_world_tool["g1"], T_tn), bite=None)
-    if phase == "PRE_INSERTION" or (phase == "INSERTION" and choice == "retry"):
+    if phase is Phase.PRE_INSERTION or (phase is Phase.INSERTION and choice == "retry"):
         # the needle back in g1, seated as after a handover (for a pre-insertion done by hand,
         # the insertion then measures it afresh)
         T_tn = grasp_in_jaw(w, _u_pose(np.zeros(3)), near_swage, normalize(np.array([-0.5, 0, -1.0])))
         return dataclasses.replace(_in_jaw(w, "g1", T_world_tool["g1"], T_tn), bite=None)
-    if phase == "INSERTION":
+    if phase is Phase.INSERTION:
         T_needle, bite = ideal_inserted_needle(w, suture)
         w = dataclasses.replace(w, holder="tissue", T_tool_needle=None, second="", T_second_needle=None,
                                 bite=bite)
         return ph.thread_falls(with_needle_pose(w, T_needle), rng)
-    if phase == "THREAD_SWEEP":
+    if phase is Phase.THREAD_SWEEP:
         return w
-    if phase == "EXTRACTION" and any(st.suture == suture for st in w.stitches):
+    if phase is Phase.EXTRACTION and any(st.suture == suture for st in w.stitches):
         # The stitch formed but left the gap open: re-tensioned by hand, the edges meet.
         stitches = tuple(dataclasses.replace(st, closed=True) if st.suture == suture else st
                          for st in w.stitches)
         gap = list(w.gap_m)
         gap[suture - 1] = 0.0
         return dataclasses.replace(w, stitches=stitches, gap_m=tuple(gap))
-    if phase == "EXTRACTION":
+    if phase is Phase.EXTRACTION:
         bite = w.bite if (w.bite is not None and w.bite.stable) else ideal_inserted_needle(w, suture)[1]
         T_needle = w.needle.T_world_needle if w.holder == "tissue" else ideal_inserted_needle(w, suture)[0]
         if choice == "retry":  # the needle left in (or put back into) the tissue, thread freed
@@ -134,13 +135,13 @@ def correct(world: WorldState, phase: str, suture: int, T_world_tool: dict[str, 
             w, stitches=w.stitches + (Stitch(suture, bite.entry, bite.exit, True),), bite=None,
             gap_m=tuple(gap))
         return _in_jaw(w, "g2", T_world_tool["g2"], T_tn)
-    if phase == "HANDOVER":
+    if phase is Phase.HANDOVER:
         if choice == "retry":  # a dropped needle replaced into g2's jaw
             T_tn = grasp_in_jaw(w, _u_pose(np.zeros(3)), near_tip, normalize(np.array([0.5, 0, -1.0])))
             return _in_jaw(w, "g2", T_world_tool["g2"], T_tn)
         T_tn = grasp_in_jaw(w, _u_pose(np.zeros(3)), near_swage, normalize(np.array([-0.5, 0, -1.0])))
         return _in_jaw(w, "g1", T_world_tool["g1"], T_tn)
-    raise ValueError(f"nothing to correct in phase {phase!r}")
+    raise ValueError(f"nothing to correct in phase {phase.value}")
 
 
 def continue_trial(world: WorldState, T_world_tool: dict[str, Array], placed: dict[int, bool]) -> WorldState:

@@ -19,7 +19,8 @@ import numpy as np
 
 from core.camera import StereoRig
 from core.control import subtasks as st
-from core.control.ports import HandBackChoice, SubtaskReport
+from core.control.machine import Phase
+from core.control.ports import ErrorType, HandBackChoice, SubtaskReport
 from core.frames import StereoFrame
 from core.geometry import Array, angle_between, make_T
 from core.needle.pose import NeedleResult
@@ -53,7 +54,7 @@ class WorldView:
 class _Record:
     """What the physics recorded during one subtask (true values)."""
 
-    phase: str
+    phase: Phase
     suture: int
     sub: st.SubtaskPlan
     insert_path: list[Array] = field(default_factory=list)
@@ -111,7 +112,7 @@ class SimWorld:
         return with_grippers(self.state, T, J)
 
     # -- TaskWorld ---------------------------------------------------------------------------
-    def begin(self, phase: str, suture: int, sub: st.SubtaskPlan) -> None:
+    def begin(self, phase: Phase, suture: int, sub: st.SubtaskPlan) -> None:
         self._rec = _Record(phase, suture, sub)
         if self.state.draw is not None:  # a cinch left unfinished was finished by a person
             self.state = dataclasses.replace(self.state, draw=None)
@@ -127,7 +128,7 @@ class SimWorld:
             self.state, rec.grasp = ph.close_jaw(self.state, arm, T[arm])
             if rec.grasp.caught and free and self.errors is not None:
                 self._slip(arm, T[arm], self.errors.slip_grasp_rad)
-            if rec.phase == "EXTRACTION" and rec.grasp.caught:
+            if rec.phase is Phase.EXTRACTION and rec.grasp.caught:
                 self.state = ph.catch_thread_on_grasp(self.state, arm)
                 # The twist-out pivot rides with g2 from here: where it truly is.
                 pivot = (T[arm] @ rec.sub.info["pivot_tool"])[:3]
@@ -139,7 +140,7 @@ class SimWorld:
             other = self.state.holder
             if before == arm and other in ARMS and other != arm and self.errors is not None:
                 self._slip(other, T[other], self.errors.slip_grasp_rad)  # seated in the other jaw
-            if rec.phase == "INSERTION":
+            if rec.phase is Phase.INSERTION:
                 rec.released_in_tissue = self.state.holder == "tissue"
                 if rec.released_in_tissue:
                     self.state = ph.thread_falls(self.state, self._rng)
@@ -147,7 +148,7 @@ class SimWorld:
             if self.errors is not None:  # the tissue's load on the tip turns the needle in the jaw
                 self._slip("g1", T["g1"], self.errors.slip_load_rad)
             rec.insert_path = [T["g1"]]
-        elif rec.phase == "INSERTION" and rec.insert_path and rec.insertion is None:
+        elif rec.phase is Phase.INSERTION and rec.insert_path and rec.insertion is None:
             rec.insert_path.append(T["g1"])
             if step.name == st.TRANSLATE_STEP:
                 # The commanded twist pivot rides with the tool from here: where it truly is.
@@ -194,12 +195,12 @@ class SimWorld:
         assert rec is not None, "finish before begin"
         self._rec = None
         return SubtaskReport(failure=self._failure(rec), measured=self._measured(rec),
-                             stitch_closed=rec.stitch_closed if rec.phase == "EXTRACTION" else None)
+                             stitch_closed=rec.stitch_closed if rec.phase is Phase.EXTRACTION else None)
 
-    def take_over(self, phase: str, suture: int) -> None:
+    def take_over(self, phase: Phase, suture: int) -> None:
         return None  # the simulated person needs nothing until the hand-back
 
-    def correct(self, phase: str, suture: int, choice: HandBackChoice) -> None:
+    def correct(self, phase: Phase, suture: int, choice: HandBackChoice) -> None:
         T, _ = self.true_tools()
         self.state = correct(self.state, phase, suture, T, self._rng, choice)
 
@@ -245,23 +246,23 @@ class SimWorld:
                     "entry_z_mm": 1000 * float(r.entry[2]), "exit_z_mm": 1000 * float(r.exit[2])}
         if rec.grasp is not None and math.isfinite(rec.grasp.offset_m):
             out |= {"grasp_offset_mm": 1000 * rec.grasp.offset_m, "grasp_depth_mm": 1000 * rec.grasp.depth_m}
-        if rec.phase == "EXTRACTION":
+        if rec.phase is Phase.EXTRACTION:
             out |= {"pull_mm": 1000 * rec.pull_m, "twist_pivot_err_mm": 1000 * rec.extract_pivot_err,
                     "regrasps": float(rec.regrasps)}
         return out
 
-    def _failure(self, rec: _Record) -> tuple[str, str] | None:
+    def _failure(self, rec: _Record) -> tuple[ErrorType, str] | None:
         """The paper's error type and a detail, from what the physics measured (never from
         the method); None = ok."""
-        if rec.phase == "INSERTION":
+        if rec.phase is Phase.INSERTION:
             r = rec.insertion
             if r is None or not r.stable:
                 cause = "no insertion" if r is None else r.cause
-                kind = "A" if (r is not None and r.alignment) else "I"
+                kind: ErrorType = "A" if (r is not None and r.alignment) else "I"
                 return kind, f"insertion: {cause}"
             if not rec.released_in_tissue:
                 return "I", "insertion: the needle fell out of the tissue"
-        if rec.phase == "EXTRACTION":
+        if rec.phase is Phase.EXTRACTION:
             if rec.grasp is None or not rec.grasp.caught:
                 return "M", f"extraction grasp missed ({rec.grasp.reason if rec.grasp else 'no grasp'})"
             if self.state.thread.caught_on:
@@ -272,7 +273,7 @@ class SimWorld:
                 return "M", f"extraction: {rec.extract_failure or 'not done'}"
             if rec.cinch_reason:
                 return "T", f"cinch failed: {rec.cinch_reason}"
-        if rec.phase == "HANDOVER":
+        if rec.phase is Phase.HANDOVER:
             if self.state.holder == "pad":
                 why = rec.grasp.reason if rec.grasp else "no grasp"
                 return "M", f"handover grasp missed ({why}); the needle dropped"

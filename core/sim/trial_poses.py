@@ -22,6 +22,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from core.control.machine import Phase
 from core.control.ports import NeedleReading, StereoFrame
 from core.needle.pose import NeedlePose, Quality
 from core.camera import StereoRig
@@ -37,8 +38,8 @@ from core.suture_plan import PlanDiagnostics, PlaneEstimate, SuturePlan
 from core.suture_rule import cinch_distance
 
 # pose kind -> the controller phase whose estimate it records
-TRIAL_POSE_PHASES = {"trial_pre_insertion": "PRE_INSERTION", "trial_extraction": "EXTRACTION",
-                     "trial_handover": "HANDOVER"}
+TRIAL_POSE_PHASES: dict[str, Phase] = {"trial_pre_insertion": Phase.PRE_INSERTION,
+                                       "trial_extraction": Phase.EXTRACTION, "trial_handover": Phase.HANDOVER}
 ALL_POSE_KINDS = POSE_KINDS + tuple(TRIAL_POSE_PHASES)
 _MAX_STEPS = 400
 
@@ -99,8 +100,8 @@ class _Oracle:
     def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
                cancelled: Callable[[], bool] = lambda: False) -> NeedleReading:
         trial, w = self.trial, self.trial.sim.world
-        phase, suture = trial.state.phase.value, trial.state.suture
-        kind = next((k for k, p in TRIAL_POSE_PHASES.items() if p == phase), None)
+        phase, suture = trial.state.phase, trial.state.suture
+        kind = next((k for k, p in TRIAL_POSE_PHASES.items() if p is phase), None)
         if kind is not None and self.wanted(kind, suture):
             scene = ph.with_rendered_thread(w.synced()).scene
             self.poses.append(PosedScene(kind, suture, scene, w.state.holder))
