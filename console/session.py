@@ -477,6 +477,17 @@ class Session:
     def _moving(self) -> bool:
         return self.phase in m.ACTIVE
 
+    def _as_held(self, state: m.MachineState) -> m.MachineState:
+        """The state commands are judged on (and the status's ``allowed`` read from): while a
+        hold is on its way to the machine (the run holds, its Pause is queued), the PAUSED
+        state it lands in (``machine.apply`` of that Pause). A command accepted then queues
+        behind that Pause, so the owner applies it once the machine is PAUSED, checked again
+        on the state it then has."""
+        source = getattr(self.run, "pause_pending", None)
+        if source is None or not self._pause_queued or m.Pause not in m.allowed(state):
+            return state
+        return m.apply(state, m.Pause(source), 0.0)[0]
+
     async def _after(self, events: list[Any]) -> list[Record]:
         recs = []
         if any(ev.kind == "transition" and ev.data.get("to") == Phase.AWAITING_APPROVAL.value for ev in events):
@@ -648,7 +659,7 @@ class Session:
         elif isinstance(cmd, m.Approve):
             raise CommandRejected("stale_view", "an approval must name the run and the status "
                                   "sequence number it approves", 409)
-        self._refuse_unless_accepted(cmd, self._machine)
+        self._refuse_unless_accepted(cmd, self._as_held(self._machine))
         if isinstance(cmd, _HOLD_FIRST) and self._machine.phase in m.ACTIVE:
             self.pause_now(f"{cmd.name}:{cmd.operator}")
         assert self._loop is not None
@@ -763,10 +774,12 @@ class Session:
         # The arms hold as soon as a pause is requested; the machine reaches PAUSED at its
         # next safe point (a motion's end, the next measurement). The robot is held now:
         # the status says PAUSED now (``machine_phase`` is where the machine still is).
+        # What it accepts is what PAUSED accepts (:meth:`_as_held`): Resume is not refused
+        # while the banner says PAUSED.
         pending = self._pause_pending() and not state.terminal
         held = state.phase is Phase.PAUSED or pending
         phase = Phase.PAUSED.value if pending else state.phase.value
-        allowed = [] if self.error or self.log_problem else list(m.allowed_names(state))
+        allowed = [] if self.error or self.log_problem else list(m.allowed_names(self._as_held(state)))
         if "pause" not in allowed:
             allowed.append("pause")  # the console holds at any time (not a machine command then)
         return {

@@ -73,6 +73,19 @@ class AlignmentError(ValueError):
     """The images or clouds do not support a plan; the message names the problem."""
 
 
+class PlanCancelled(Exception):
+    """Planning stopped between its stages because ``cancelled()`` said so (a hold need not
+    wait for the whole plan)."""
+
+
+Cancelled = Callable[[], bool] | None
+
+
+def _stop_if(cancelled: Cancelled, before: str) -> None:
+    if cancelled is not None and cancelled():
+        raise PlanCancelled(f"planning cancelled before {before}")
+
+
 @dataclass(frozen=True)
 class AlignmentConfig:
     """Tuning of the alignment; defaults suit a 250-450 mm working distance."""
@@ -382,11 +395,13 @@ def plan_from_disparity(
     rng: np.random.Generator,
     cfg: AlignmentConfig = AlignmentConfig(),
     disparity_right: Array | None = None,
+    cancelled: Cancelled = None,
 ) -> SuturePlan:
     """Segment the wound on the left image + disparity and align the sutures.
 
     ``disparity_right`` (the right view's, see ``core.stereo.right_view_disparity``) is
-    optional and sharpens the width (see :func:`wound_width`).
+    optional and sharpens the width (see :func:`wound_width`). ``cancelled`` is asked before
+    the segmentation and before the alignment (:class:`PlanCancelled`).
     """
     disparity = np.asarray(disparity, dtype=np.float32)
     valid = np.isfinite(disparity) & (disparity > 0)
@@ -396,7 +411,9 @@ def plan_from_disparity(
             f"no usable depth: only {frac:.1%} of the pixels have a valid disparity "
             "(NaN depth, a blank image or an uncalibrated pair?)"
         )
+    _stop_if(cancelled, "the wound segmentation")
     masks = _segment(segmenter, left_rgb, disparity, rig, rng, n, cfg)
+    _stop_if(cancelled, "the alignment")
     clouds = [points_from_disparity(disparity, rig, m) for m in (masks.surface, masks.phantom, masks.centre)]
     right = None
     if disparity_right is not None:
@@ -456,22 +473,27 @@ def plan_from_images(
     rng: np.random.Generator,
     cfg: AlignmentConfig = AlignmentConfig(),
     coarse_backend: DisparityBackend | None = None,
+    cancelled: Cancelled = None,
 ) -> SuturePlan:
     """The full Phase A chain on a rectified stereo pair (uint8 RGB, the rig's image size).
 
     With ``coarse_backend`` (a backend for the half-size rig, ``core.stereo.scaled_rig``) the
     wound is first located on half-size images and full-resolution stereo runs only on a
-    region around it: the same plan for a fraction of the matching cost.
+    region around it: the same plan for a fraction of the matching cost. ``cancelled`` is
+    asked between the stages (locating, stereo, segmentation, alignment); once it returns
+    True planning stops with :class:`PlanCancelled`.
     """
     check_stereo_pair(left_rgb, right_rgb, rig)
+    _stop_if(cancelled, "the stereo matching")
     if coarse_backend is None:
         left, right = to_gray(left_rgb), to_gray(right_rgb)
         disparity = backend.compute(left, right)
         disparity_right = right_view_disparity(backend, left, right)
-        return plan_from_disparity(left_rgb, disparity, rig, segmenter, n, rng, cfg, disparity_right)
+        return plan_from_disparity(left_rgb, disparity, rig, segmenter, n, rng, cfg, disparity_right, cancelled)
     roi_l, roi_r, (d_lo, d_hi) = locate_wound(
         left_rgb, right_rgb, rig, coarse_backend, segmenter, rng, n=n, cfg=cfg
     )
+    _stop_if(cancelled, "the full-resolution stereo matching")
     backend = backend.narrowed(d_lo, d_hi)
     # Work on the crop holding both regions: the same rectified pair, with the principal
     # point moved, so every later step touches only the pixels around the wound.
@@ -483,7 +505,7 @@ def plan_from_images(
     shift = lambda r: (r[0] - x0, r[1] - y0, r[2] - x0, r[3] - y0)  # noqa: E731
     disparity = backend.compute(left, right, shift(roi_l))
     disparity_right = right_view_disparity(backend, left, right, shift(roi_r))
-    return plan_from_disparity(left_rgb_c, disparity, crop, segmenter, n, rng, cfg, disparity_right)
+    return plan_from_disparity(left_rgb_c, disparity, crop, segmenter, n, rng, cfg, disparity_right, cancelled)
 
 
 def locate_wound(
@@ -650,9 +672,11 @@ class SuturePlanner:
         )
 
     def plan(
-        self, left_rgb: Array, right_rgb: Array, rig: StereoRig, n: int, rng: np.random.Generator
+        self, left_rgb: Array, right_rgb: Array, rig: StereoRig, n: int, rng: np.random.Generator,
+        cancelled: Cancelled = None,
     ) -> SuturePlan:
+        """The plan (:func:`plan_from_images`); :class:`PlanCancelled` once ``cancelled()``."""
         return plan_from_images(
             left_rgb, right_rgb, rig, self.backend, self.segmenter, n, rng, self.cfg,
-            self.coarse_backend,
+            self.coarse_backend, cancelled,
         )

@@ -8,11 +8,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
-__all__ = ["EstimateCancelled", "NeedleReading", "PipelinePerception"]
+__all__ = ["EstimateCancelled", "NeedleReading", "PipelinePerception", "PlanCancelled"]
 
 import numpy as np
 
-from core.alignment import SuturePlanner
+from core.alignment import PlanCancelled, SuturePlanner
 from core.suture_plan import SuturePlan
 from core.camera import StereoRig
 from core.frames import StereoFrame
@@ -61,8 +61,10 @@ class PipelinePerception:
         planner = SuturePlanner.default(rig, 0.7 * distance_m, 1.4 * distance_m, backend_factory)
         return cls(rig, planner, needle_segmenter, needle_radius_m, clock, backend_factory, mapper)
 
-    def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator) -> SuturePlan:
-        return self.planner.plan(frame.left, frame.right, self.rig, n, rng)
+    def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator,
+             cancelled: Callable[[], bool] = lambda: False) -> SuturePlan:
+        """The plan; ``PlanCancelled`` between its stages once ``cancelled()``."""
+        return self.planner.plan(frame.left, frame.right, self.rig, n, rng, cancelled)
 
     def n_frames(self, config: str) -> int:
         from core.needle.pipeline import pipeline_config

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from contextlib import contextmanager
 
@@ -650,3 +651,52 @@ def test_a_robot_lost_during_a_long_computation_holds_at_once_and_is_logged_once
         time.sleep(0.3)
         kinds = [r["kind"] for r in c.get("/api/events").json()["events"]]
         assert kinds.count("console.stale_data") == 1, kinds
+
+
+class _HoldsAtTheStepsEnd(FakeRun):
+    """As the controller: a hold requested during a long step (a needle estimate) holds the
+    arms at once, and its machine reaches PAUSED when that step ends (``pause_pending``
+    until then). ``gate`` cleared: the next subtask step waits for it."""
+
+    def __init__(self, **kw) -> None:
+        super().__init__(**kw)
+        self.gate, self.blocked = threading.Event(), threading.Event()
+        self.gate.set()
+
+    @property
+    def pause_pending(self) -> str | None:
+        return self.pending_pause
+
+    def step(self):
+        if self.state.phase in m.ACTIVE and not self.gate.is_set():
+            self.blocked.set()
+            self.gate.wait(10.0)
+        return super().step()
+
+
+def test_resume_is_offered_and_accepted_while_the_hold_reaches_the_machine(tmp_path):
+    """While the banner says PAUSED and the machine is still in its step, ``allowed`` is what
+    PAUSED accepts and a resume is taken (not 409): it is applied once the machine is PAUSED."""
+    run = _HoldsAtTheStepsEnd(step_delay_s=0.01, ticks_per_subtask=1000)
+    with started(tmp_path, run=run) as (c, _):
+        approve(c)
+        wait_for(c, lambda s: s["phase"] in MOVING)
+        run.gate.clear()
+        assert run.blocked.wait(5.0)
+        assert c.post("/api/pause", headers=AUTH).status_code == 200
+        s = wait_for(c, lambda s: s["phase"] == "PAUSED")
+        interrupted = s["machine_phase"]
+        assert interrupted in MOVING and run.state.phase.value == interrupted  # the machine is not there yet
+        assert "resume" in s["allowed"] and "approve" not in s["allowed"] and "takeover" in s["allowed"]
+        replies: list = []
+        t = threading.Thread(target=lambda: replies.append(c.post("/api/resume", headers=AUTH)))
+        t.start()
+        time.sleep(0.3)
+        assert t.is_alive() and not replies  # taken: it waits behind the hold for the machine
+        run.gate.set()
+        t.join(10.0)
+        assert replies and replies[0].status_code == 200, replies[0].text
+        assert replies[0].json()["phase"] == interrupted
+        to = [r["data"]["to"] for r in c.get("/api/events").json()["events"] if r["kind"] == "transition"]
+        assert to[-2:] == ["PAUSED", interrupted]
+        wait_for(c, lambda s: s["phase"] == interrupted and s["machine_phase"] == interrupted)

@@ -47,7 +47,7 @@ class ScriptedPerception:
         self.T_g2_needle: np.ndarray | None = None
         self.handover_views: list[str] = []
 
-    def plan(self, frame, n, rng):
+    def plan(self, frame, n, rng, cancelled=lambda: False):
         return make_plan(n=n)
 
     def n_frames(self, config: str) -> int:

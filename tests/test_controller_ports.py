@@ -225,3 +225,61 @@ def test_a_hold_during_a_needle_estimate_stops_it_before_the_next_measurement(re
     assert ctrl.state.phase is m.Phase.PAUSED and ctrl.state.interrupted is m.Phase.PRE_INSERTION
     assert [e.kind for e in evs] == ["pause", "transition"]
     assert not any(c == "move_cp" or c == "servo_cp" for arm in arms.values() for c, _ in arm.commands)
+
+
+class _PausingBackend:
+    """A disparity backend that, on its first match, asks for a hold (as the console's pause
+    arriving mid-planning would, from another thread), then matches as the wrapped one."""
+
+    def __init__(self, inner, on_compute) -> None:
+        self.inner, self.on_compute, self.calls = inner, on_compute, 0
+
+    def compute(self, *args, **kw):
+        self.calls += 1
+        self.on_compute()
+        return self.inner.compute(*args, **kw)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+@pytest.mark.parametrize("replan", [False, True])
+def test_a_hold_during_planning_stops_it_before_the_next_stage(recorded, replan):
+    """The pause arrives while the planner locates the wound (the first plan, or a re-plan
+    from fresh images): the machine reaches PAUSED at once, without a new plan (no transition
+    to AWAITING_APPROVAL, no replan event, no full-resolution stereo); resumed, it plans again."""
+    import dataclasses
+
+    from console.weights import load_needle_segmenter
+    from core.perception import PipelinePerception
+
+    sc, rig, pairs, poses, bases = recorded
+    clock = Clock()
+    arms = {a: KinematicPSM(a, poses[a], clock) for a in ARM_NAMES}
+    robot = Bimanual(arms["g1"], arms["g2"], bases["g1"], bases["g2"], clock)
+    perception = PipelinePerception.default(rig, sc.camera.distance_m, load_needle_segmenter(), sc.needle.radius_m)
+    ctrl = Controller(robot, ListCamera(rig, pairs), perception, NullWorld(), n_sutures=2,
+                      rng=np.random.default_rng(0))
+    ctrl.step()  # IDLE -> PLANNING
+    old = None
+    if replan:  # planned once, then planning again (as before each later suture)
+        ctrl.step()
+        old = ctrl.plan
+        assert ctrl.state.phase is m.Phase.AWAITING_APPROVAL and old is not None
+        ctrl.state, _ = m.transition(ctrl.state, m.Phase.PLANNING, ctrl.t_s, "re-plan")
+    n_before = len(ctrl.events)
+    planner = perception.planner
+    coarse = _PausingBackend(planner.coarse_backend, lambda: ctrl.request_pause("console"))
+    full = _PausingBackend(planner.backend, lambda: None)
+    perception.planner = dataclasses.replace(planner, coarse_backend=coarse, backend=full)
+    assert ctrl.state.phase is m.Phase.PLANNING
+    evs = ctrl.step()
+    assert ctrl.state.phase is m.Phase.PAUSED and ctrl.state.interrupted is m.Phase.PLANNING
+    assert [e.kind for e in evs] == ["pause", "transition"] and ctrl.events[n_before:] == evs
+    assert coarse.calls >= 1 and full.calls == 0  # stopped after locating the wound
+    assert ctrl.plan is old
+    perception.planner = planner
+    ctrl.submit(m.Resume("dr-a"))
+    assert ctrl.state.phase is m.Phase.PLANNING
+    ctrl.step()
+    assert ctrl.state.phase is m.Phase.AWAITING_APPROVAL and ctrl.plan is not None and ctrl.plan is not old

@@ -55,3 +55,21 @@ def test_cancelled_stops_before_the_next_measurement(monkeypatch):
         pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0),
                            cancelled=lambda: len(measured) >= 3)
     assert len(measured) == 3
+
+
+def test_cancelled_after_the_last_measurement_stops_before_the_tip_refinement(monkeypatch):
+    rig, sc, _, frames = _frames("facing", 1, monkeypatch=monkeypatch)
+    cfg = pl.pipeline_config("stitch2", radius_m=sc.needle.radius_m)
+    measured, finished = [], []
+    real_measure, real_finish = pl.measure_needle, pl.NeedleEstimator.finish
+
+    def counting(*a, **k):
+        measured.append(1)
+        return real_measure(*a, **k)
+
+    monkeypatch.setattr(pl, "measure_needle", counting)
+    monkeypatch.setattr(pl.NeedleEstimator, "finish", lambda self: finished.append(1) or real_finish(self))
+    with pytest.raises(pl.EstimateCancelled, match="before the tip refinement"):
+        pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0),
+                           cancelled=lambda: len(measured) >= cfg.n_measurements)
+    assert len(measured) == cfg.n_measurements and finished == []

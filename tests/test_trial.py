@@ -30,7 +30,7 @@ class TruthPerception:
         self.bias = normal_bias_m or {}
         self.calls = 0
 
-    def plan(self, frame, n, rng):
+    def plan(self, frame, n, rng, cancelled=lambda: False):
         assert frame.left.dtype == np.uint8 and frame.left.ndim == 3  # it was handed an image
         return make_plan(self.run.sim.camera.rig.T_left_world, n)
 

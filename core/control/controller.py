@@ -37,7 +37,7 @@ from core.control import subtasks as st
 from core.control.subtasks import ThreadMode
 from core.control.machine import Command, MachineState, Phase
 from core.control.presentation import PresentParams, Presentation, arc_points, present_target
-from core.control.ports import EstimateCancelled, FrameSource, Perception, TaskWorld
+from core.control.ports import EstimateCancelled, FrameSource, Perception, PlanCancelled, TaskWorld
 from core.control.reach import Refusal, predict, refusal_type
 from core.control.workspace import Reach, Workspace
 from core.events import ErrorType, Event, event
@@ -404,7 +404,10 @@ class Controller:
         frame = self.camera.grab(1)[0]
         old, i = self.plan, self.state.suture
         try:
-            plan = self.perception.plan(frame, self.state.n_sutures, self._rng)
+            plan = self.perception.plan(frame, self.state.n_sutures, self._rng,
+                                        cancelled=lambda: self._pause_request is not None)
+        except PlanCancelled:  # a hold while planning: PAUSED now, planned again on resume
+            return self._pause_now()
         except AlignmentError as exc:
             if old is None:
                 return self.end(f"no suture plan: {exc}")

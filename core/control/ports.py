@@ -38,9 +38,9 @@ from core.control.machine import HandBackChoice, Phase
 from core.control.subtasks import Step, SubtaskPlan
 from core.frames import StaleFrames, StereoFrame
 from core.needle.pose import NeedleResult
-from core.perception import EstimateCancelled, NeedleReading
+from core.perception import EstimateCancelled, NeedleReading, PlanCancelled
 
-__all__ = ["EstimateCancelled", "ErrorType", "FrameSource", "HandBackChoice", "NeedleReading", "NullWorld", "Perception", "StaleFrames",
+__all__ = ["EstimateCancelled", "ErrorType", "FrameSource", "HandBackChoice", "NeedleReading", "NullWorld", "Perception", "PlanCancelled", "StaleFrames",
            "StaleWorld", "StereoFrame", "SubtaskReport", "TaskWorld"]
 
 
@@ -65,8 +65,10 @@ class FrameSource(Protocol):
 class Perception(Protocol):
     """Images in, plan and needle pose out (perception never sees a simulator's state)."""
 
-    def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator) -> SuturePlan:
-        """The suture plan; raises ``core.alignment.AlignmentError`` if the images allow none."""
+    def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator,
+             cancelled: Callable[[], bool] = lambda: False) -> SuturePlan:
+        """The suture plan; raises ``core.alignment.AlignmentError`` if the images allow none
+        and :class:`PlanCancelled` (between its stages) once ``cancelled()`` is true."""
         ...
 
     def n_frames(self, config: str) -> int:

@@ -892,8 +892,8 @@ def estimate_needle(
 
     ``backend_factory`` builds every disparity backend of the estimate (the measurements'
     and the tip refinement's); by default SGBM tuned for needle crops
-    (:func:`needle_sgbm_factory`). ``cancelled`` is asked before each measurement; when it
-    returns True the estimate stops with :class:`EstimateCancelled` (a pause need not wait
+    (:func:`needle_sgbm_factory`). ``cancelled`` is asked before each measurement and before the
+    tip refinement (``finish``); when it returns True the estimate stops with :class:`EstimateCancelled` (a pause need not wait
     for the whole estimate). A parallel ``mapper`` (see :class:`NeedleEstimator`) also
     segments the next pair while the current one is measured: the same estimate, sooner.
 
@@ -928,6 +928,8 @@ def estimate_needle(
                 lambda: segment_crop_timed(right_next, nxt.right, segmenter, cfg, clock))
         _, crop_l, crop_r = mapper(_run, jobs)
         ahead = (nxt, segment_pair(left_next, right_next, rig, segmenter, cfg, nxt, clock, crops=(crop_l, crop_r)))
+    if cancelled is not None and cancelled():  # the tip refinement is a stereo pass of its own
+        raise EstimateCancelled(f"needle estimate cancelled after its {need} measurements, before the tip refinement")
     return est.finish()
 
 

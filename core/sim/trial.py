@@ -27,7 +27,7 @@ from core.control import machine as m
 from core.control.controller import Controller
 from core.control.workspace import Workspace
 from core.control.machine import Phase
-from core.control.ports import NeedleReading, Perception, StereoFrame
+from core.control.ports import EstimateCancelled, NeedleReading, Perception, PlanCancelled, StereoFrame
 from core.control.subtasks import SubtaskParams
 from core.events import Event
 from core.geometry import invert_T
@@ -82,14 +82,17 @@ PerceptionFactory = Callable[[StereoRig, float], Perception]
 
 class ModelledPerception:
     """Perception whose compute time is modelled: the arms hold for ``PLANNING_S`` per plan
-    and ``PERCEPTION_S_PER_FRAME`` per stereo pair of a needle estimate, in simulated time."""
+    and ``PERCEPTION_S_PER_FRAME`` per stereo pair of a needle estimate, in simulated time;
+    a hold (``cancelled()``) cuts that time short as it would the computation."""
 
     def __init__(self, inner: Perception, driver: TimeDriver) -> None:
         self.inner, self.driver = inner, driver
 
-    def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator) -> SuturePlan:
-        self.driver.sleep(PLANNING_S)
-        return self.inner.plan(frame, n, rng)
+    def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator,
+             cancelled: Callable[[], bool] = lambda: False) -> SuturePlan:
+        if self.driver.wait_until(cancelled, PLANNING_S):  # the compute time, cut short by a hold
+            raise PlanCancelled("planning cancelled during its compute time")
+        return self.inner.plan(frame, n, rng, cancelled)
 
     def n_frames(self, config: str) -> int:
         return self.inner.n_frames(config)
@@ -98,7 +101,8 @@ class ModelledPerception:
                cancelled: Callable[[], bool] = lambda: False) -> NeedleReading:
         reading = self.inner.needle(frames, config, rng, cancelled)
         compute_s = reading.n_frames * PERCEPTION_S_PER_FRAME
-        self.driver.sleep(compute_s)
+        if self.driver.wait_until(cancelled, compute_s):  # the compute time, cut short by a hold
+            raise EstimateCancelled("needle estimate cancelled during its compute time")
         return dataclasses.replace(reading, compute_s=compute_s)
 
 

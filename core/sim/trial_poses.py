@@ -90,7 +90,8 @@ class _Oracle:
         self.wanted = wanted
         self.poses: list[PosedScene] = []
 
-    def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator) -> SuturePlan:
+    def plan(self, frame: StereoFrame, n: int, rng: np.random.Generator,
+             cancelled: Callable[[], bool] = lambda: False) -> SuturePlan:
         w = self.trial.sim.world
         return truth_plan(w.state.scene, n, w.rig.T_left_world)
 
