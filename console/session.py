@@ -281,6 +281,8 @@ class Session:
         self._awaiting_seq = 0  # log seq of the transition into the current approval wait
         self._live: Any = None  # refreshed during steps too: display
         self._live_machine = m.MachineState()
+        self._live_t = 0.0  # (monotonic) when the live snapshot was started
+        self._arms_read: tuple[float, dict[str, str]] | None = None  # (when, states) read at a hold
         self._version = 0
         self._accepting = True
         self.recovered_from: str | None = None
@@ -435,7 +437,9 @@ class Session:
     def _locked(self, fn: Callable[..., Any], *args: Any) -> Any:
         with self._run_lock:
             out = fn(*args)
+            t = time.monotonic()
             self._snapshot = self._live = self.run.status()
+            self._live_t = t
             self._machine = self._live_machine = self.run.state
             self._version += 1
             return out
@@ -448,10 +452,10 @@ class Session:
         """
         while True:
             await asyncio.sleep(period_s)
-            v = self._version
+            v, t = self._version, time.monotonic()
             snap, state = await asyncio.to_thread(lambda: (self.run.status(), self.run.state))
             if v == self._version:  # not older than what the owner took meanwhile
-                self._live, self._live_machine = snap, state
+                self._live, self._live_machine, self._live_t = snap, state, t
 
     @property
     def phase(self) -> Phase:
@@ -543,7 +547,21 @@ class Session:
                 raise
             self._hold_fallback()
         self.hold_reason = source
-        return (time.perf_counter() - t0) * 1000.0
+        ms = (time.perf_counter() - t0) * 1000.0
+        self._read_arms()
+        return ms
+
+    def _read_arms(self) -> None:
+        """The arms' operating states right after a hold, for the status until a newer
+        snapshot comes (a run that cannot read them cheaply: nothing)."""
+        read = getattr(self.run, "arm_states", None)
+        if read is None:
+            return
+        t = time.monotonic()
+        try:
+            self._arms_read = (t, dict(read()))
+        except Exception:  # noqa: BLE001 - a view's detail; the hold itself happened
+            log.exception("cannot read the arms' states after a hold")
 
     async def _hold(
         self, source: str, log_kind: str, extra: dict[str, Any] | None = None,
@@ -797,7 +815,7 @@ class Session:
             "log_problem": self.log_problem,
             "plan": jsonable(plan_world(s, self.T_world_left)),
             "needle": jsonable(needle_world(s, self.T_world_left)),
-            "robot": jsonable(_get(s, "robot", {}) or {}),
+            "robot": self._robot_view(s, held),
             "operators": self.presence.operators(),
             "seconds_without_operator": round(self.presence.seconds_without_operator(), 2),
             "speed": self._speed,
@@ -809,6 +827,18 @@ class Session:
             "recovered_from": self.recovered_from,
             "recovery": None if self.resume is None else jsonable(self.resume.to_dict()),
         }
+
+    def _robot_view(self, snapshot: Any, held: bool) -> dict[str, Any]:
+        """The arms as the snapshot has them; while held, each arm's operating state as read
+        at the hold if that read is newer than the snapshot (it may be up to a refresh
+        period old: the status must not show a held arm ENABLED)."""
+        robot = jsonable(_get(snapshot, "robot", {}) or {})
+        arms = self._arms_read
+        if held and arms is not None and arms[0] >= self._live_t:
+            for name, state in arms[1].items():
+                if isinstance(robot.get(name), dict):
+                    robot[name]["operating_state"] = state
+        return robot
 
     def metrics(self) -> dict[str, Any]:
         """Table I columns (``core.metrics``) from the durable log: this run and all runs."""

@@ -77,6 +77,11 @@ class FakeRun:
             self.pending_pause = source
             self.pauses += 1
 
+    def arm_states(self) -> dict[str, str]:
+        """The arms' operating states read now (``Controller.arm_states``)."""
+        with self._lock:
+            return {g: "PAUSED" if self.held else "ENABLED" for g in ("g1", "g2")}
+
     def step(self):
         if self.step_delay_s:
             time.sleep(self.step_delay_s)

@@ -53,10 +53,9 @@ def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
         r = c.post("/api/pause")
         assert r.status_code == 200 and r.json()["held"], r.text
         held = _true_poses(run)
-        # the status says PAUSED at once; the arms' own report follows with the next snapshot
+        # the status that first says paused shows both arms' own PAUSED (read at the hold)
         s = wait_for(c, lambda s: s["paused"], timeout=10)
-        s = wait_for(c, lambda s: all(s["robot"][a]["operating_state"] == "PAUSED"
-                                      for a in ("g1", "g2")), timeout=10)
+        assert all(s["robot"][a]["operating_state"] == "PAUSED" for a in ("g1", "g2")), s["robot"]
         t_sim = run.world.sim.time_s
         time.sleep(1.0)  # 4 simulated seconds at x4
         assert run.world.sim.time_s > t_sim + 1.0  # time passes ...

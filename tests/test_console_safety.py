@@ -700,3 +700,19 @@ def test_resume_is_offered_and_accepted_while_the_hold_reaches_the_machine(tmp_p
         to = [r["data"]["to"] for r in c.get("/api/events").json()["events"] if r["kind"] == "transition"]
         assert to[-2:] == ["PAUSED", interrupted]
         wait_for(c, lambda s: s["phase"] == interrupted and s["machine_phase"] == interrupted)
+
+
+def test_the_status_right_after_a_pause_shows_both_arms_paused(tmp_path):
+    """The reply to a pause means the arms hold: the very next status says so for each arm,
+    whatever the age of the last snapshot (slow steps, as the controller's: snapshots lag)."""
+    with started(tmp_path, run=_HoldsAtTheStepsEnd(step_delay_s=0.25, ticks_per_subtask=1000)) as (c, run):
+        approve(c)
+        for _ in range(4):
+            wait_for(c, lambda s: s["phase"] in MOVING and all(
+                s["robot"][a]["operating_state"] == "ENABLED" for a in ("g1", "g2")))
+            assert c.post("/api/pause", headers=AUTH).status_code == 200
+            s = c.get("/api/status").json()
+            assert s["paused"] and s["phase"] == "PAUSED", s
+            assert [s["robot"][a]["operating_state"] for a in ("g1", "g2")] == ["PAUSED", "PAUSED"], s["robot"]
+            wait_for(c, lambda s: s["machine_phase"] == "PAUSED")
+            assert c.post("/api/resume", headers=AUTH).status_code == 200

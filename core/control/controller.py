@@ -355,6 +355,11 @@ class Controller:
             return out + self._end_trial()
         return out  # AWAITING_APPROVAL, PAUSED, FAILED, TAKEN_OVER: waiting for a person
 
+    def arm_states(self) -> dict[str, str]:
+        """Each arm's CRTK operating state read now (cheap, any thread: a view right after a
+        hold shows the arms' own report, not the last snapshot's)."""
+        return {name: self.robot.arm(name).operating_state().value for name in ("g1", "g2")}
+
     def status(self) -> RunStatus:
         robot = {}
         for name in ("g1", "g2"):
