@@ -55,8 +55,6 @@ log = logging.getLogger("stitch.session")
 # Phases in which the owner ticks the run (a subtask, or start-up and planning); in the
 # others it waits for a person, or (DONE, ABORTED) only closes the trial.
 _TICKING = m.ACTIVE | frozenset({Phase.IDLE, Phase.PLANNING})
-# The arms may be moving autonomously: a take-over or an abort holds them before queueing.
-_HOLD_FIRST = (m.TakeOver, m.Abort)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -662,8 +660,9 @@ class Session:
         """The one path for operator commands (REST, dashboard, 3D panel).
 
         Refused with the reason (409) before any effect unless the machine accepts ``cmd`` on
-        the run's current state; a take-over or an abort while the arms may be moving holds
-        them here, before the owner reaches the queue. A pause goes to :meth:`pause`.
+        the run's current state; a command that holds first (``machine.HOLDS_FIRST``: a
+        take-over, an abort) while the arms may be moving holds them here, before the owner
+        reaches the queue. A pause goes to :meth:`pause`.
 
         The owner checks again on the state it then has: from a subtask (where both are
         always accepted) only the trial's end can come in between, where a hold changes
@@ -678,7 +677,7 @@ class Session:
             raise CommandRejected("stale_view", "an approval must name the run and the status "
                                   "sequence number it approves", 409)
         self._refuse_unless_accepted(cmd, self._as_held(self._machine))
-        if isinstance(cmd, _HOLD_FIRST) and self._machine.phase in m.ACTIVE:
+        if isinstance(cmd, m.HOLDS_FIRST) and self._machine.phase in m.ACTIVE:  # the arms may be moving
             self.pause_now(f"{cmd.name}:{cmd.operator}")
         assert self._loop is not None
         fut = self._loop.create_future()

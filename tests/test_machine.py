@@ -255,3 +255,9 @@ def test_review_of_a_doubtful_estimate():
     assert m.apply(p, Resume("ann"), 5.0)[0].phase is Phase.REVIEW
     with pytest.raises(InvalidCommand):
         m.review(r, 5.0, "again")
+
+
+def test_the_commands_that_stop_autonomy_say_so_themselves():
+    """The console holds the arms before queueing these (no table of its own to keep)."""
+    assert m.HOLDS_FIRST == (m.TakeOver, m.Abort)
+    assert all(not getattr(c, "holds_first", False) for c in m.COMMANDS if c not in m.HOLDS_FIRST)

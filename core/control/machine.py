@@ -135,6 +135,7 @@ class Resume:
 @dataclass(frozen=True)
 class TakeOver:
     name: ClassVar[str] = "takeover"
+    holds_first: ClassVar[bool] = True  # see HOLDS_FIRST
     operator: str
 
 
@@ -150,6 +151,7 @@ class HandBack:
 @dataclass(frozen=True)
 class Abort:
     name: ClassVar[str] = "abort"
+    holds_first: ClassVar[bool] = True  # see HOLDS_FIRST
     operator: str
 
 
@@ -171,6 +173,9 @@ class Accept:
 
 Command = Approve | Pause | Resume | TakeOver | HandBack | Abort | Remeasure | Accept
 COMMANDS: tuple[type[Command], ...] = (Approve, Pause, Resume, TakeOver, HandBack, Abort, Remeasure, Accept)
+# Commands that stop autonomy (a class with ``holds_first = True``): whoever takes one while
+# the arms may be moving holds them at once, before it is queued for the machine.
+HOLDS_FIRST: tuple[type[Command], ...] = tuple(c for c in COMMANDS if getattr(c, "holds_first", False))
 
 
 @dataclass(frozen=True)
