@@ -26,7 +26,8 @@ from fastapi import APIRouter, FastAPI, Request
 from pydantic import BaseModel, ConfigDict, Field
 
 from console.replay import LogRecord, Recording
-from console.session import HOLD_KINDS, CommandRejected, Presence, jsonable, needle_world, plan_world
+from console.scene_view import needle_world, plan_world
+from console.session import HOLD_KINDS, CommandRejected, Presence, jsonable
 from core.control import machine as m
 from core.control.machine import Phase
 from core.frames import StereoFrame

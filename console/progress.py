@@ -28,21 +28,21 @@ from core.control.machine import Phase
 
 log = logging.getLogger("stitch.progress")
 
-PHASE_NAMES: dict[str, str] = {
-    "IDLE": "Starting up",
-    "PLANNING": "Planning the sutures",
-    "AWAITING_APPROVAL": "Waiting for your approval",
-    "HANDOVER": "Needle handover (g1 to g2 and back)",
-    "PRE_INSERTION": "Pre-insertion alignment",
-    "INSERTION": "Needle insertion",
-    "THREAD_SWEEP": "Thread sweep",
-    "EXTRACTION": "Needle extraction and cinch",
-    "REVIEW": "Review the needle estimate",
-    "PAUSED": "Paused: robot holding",
-    "FAILED": "Failure: robot holding",
-    "TAKEN_OVER": "Taken over by a person",
-    "DONE": "Trial finished",
-    "ABORTED": "Trial aborted",
+PHASE_NAMES: dict[Phase, str] = {
+    Phase.IDLE: "Starting up",
+    Phase.PLANNING: "Planning the sutures",
+    Phase.AWAITING_APPROVAL: "Waiting for your approval",
+    Phase.HANDOVER: "Needle handover (g1 to g2 and back)",
+    Phase.PRE_INSERTION: "Pre-insertion alignment",
+    Phase.INSERTION: "Needle insertion",
+    Phase.THREAD_SWEEP: "Thread sweep",
+    Phase.EXTRACTION: "Needle extraction and cinch",
+    Phase.REVIEW: "Review the needle estimate",
+    Phase.PAUSED: "Paused: robot holding",
+    Phase.FAILED: "Failure: robot holding",
+    Phase.TAKEN_OVER: "Taken over by a person",
+    Phase.DONE: "Trial finished",
+    Phase.ABORTED: "Trial aborted",
 }
 ERROR_NAMES = {"A": "alignment", "T": "thread", "I": "insertion", "M": "missed grasp"}
 # What a person would look at first, by error type (the paper's Table I categories).
@@ -59,8 +59,14 @@ CHECKS = {
 }
 
 
-def phase_name(phase: str) -> str:
-    return PHASE_NAMES.get(phase, phase.replace("_", " ").capitalize())
+def phase_name(phase: Phase | str) -> str:
+    """A phase for people; ``phase`` a :class:`Phase` or its value (as the log has it)."""
+    if not isinstance(phase, Phase):
+        try:
+            phase = Phase(phase)
+        except ValueError:  # not a phase (an older log's name)
+            return phase.replace("_", " ").capitalize()
+    return PHASE_NAMES[phase]
 
 
 @dataclass(frozen=True)
@@ -191,7 +197,7 @@ def subtasks_of(records: list[_Rec], machine: m.MachineState, now_s: float) -> l
     out = []
     for j, p in enumerate(order):
         typical = statistics.median(durations[p.value]) if durations.get(p.value) else None
-        row: dict[str, Any] = {"phase": p.value, "name": phase_name(p.value),
+        row: dict[str, Any] = {"phase": p.value, "name": phase_name(p),
                                "typical_s": None if typical is None else round(typical, 1)}
         if p is Phase.HANDOVER and i == 1:
             row["state"] = "not needed"  # the first suture starts with the needle in g1
@@ -333,7 +339,7 @@ class ProgressTracker:
             "clock": clock_of(recs, machine, now_s, now_wall, speed),
             "failures": failures_of(recs),
             "review": review,
-            "phase_names": PHASE_NAMES,
+            "phase_names": {p.value: name for p, name in PHASE_NAMES.items()},
         }
 
 

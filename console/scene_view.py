@@ -1,5 +1,6 @@
-"""From the controller's status to the 3D view's frame (world frame, metres): the one place
-where view data is built.
+"""From the controller's status to view data (world frame, metres): the one place where it
+is built, for the 3D view's frame (:class:`SceneView`) and for the status's plan and needle
+(:func:`plan_world`, :func:`needle_world`).
 
 The scene pointcloud is what the camera measured: SGBM on a half-size copy of the newest
 stereo pair the camera delivered (the frames perception used), voxel-downsampled, recomputed
@@ -15,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from console.snapshots import get as _get
 from console.viewer import NeedleCircle, ViewFrame
 from core.control.controller import RunStatus
 from core.control.ports import FrameSource
@@ -111,6 +113,53 @@ class SceneView:
         if s.needle is None:
             return None
         n = s.needle.in_frame(self.T_world_left)
-        cov = np.asarray(n.covariance, dtype=float)
-        sigma = float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0) / 3.0))
-        return NeedleCircle(n.center, n.normal, n.radius_m, n.tip, n.swage, sigma, n.quality.value)
+        return NeedleCircle(n.center, n.normal, n.radius_m, n.tip, n.swage, centre_sigma_m(n.covariance),
+                            n.quality.value)
+
+
+def centre_sigma_m(covariance: Any) -> float:
+    """The needle centre's 1-sigma (RMS over the axes) from the 13x13 estimate covariance,
+    the size the views draw its uncertainty at (0 where no covariance is known)."""
+    cov = np.asarray(covariance, dtype=float)
+    return float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0) / 3.0)) if cov.shape == (13, 13) else 0.0
+
+
+def plan_world(snapshot: Any, T_world_left: Array | None) -> dict[str, Any] | None:
+    """The current plan (``core.suture_plan.SuturePlan``, left camera frame) in the world
+    frame (``SuturePlan.in_frame``); without ``T_world_left`` (a replay), as it is."""
+    plan, h = _get(snapshot, "plan"), _get(snapshot, "plan_hash")
+    if plan is None or not h:
+        return None
+    if T_world_left is not None:
+        plan = plan.in_frame(T_world_left, "world")
+    return {
+        "hash": h,
+        "suture_hash": _get(snapshot, "suture_hash", "") or "",  # the current suture's (approvals name it)
+        "n": int(_get(plan, "n", len(_get(plan, "insertion")))),
+        "insertion": np.asarray(_get(plan, "insertion"), dtype=float),
+        "extraction": np.asarray(_get(plan, "extraction"), dtype=float),
+        "centreline": np.asarray(_get(plan, "centreline"), dtype=float),
+        "frame": "world" if T_world_left is not None else "left_camera",
+    }
+
+
+def needle_world(snapshot: Any, T_world_left: Array | None) -> dict[str, Any] | None:
+    """The last needle estimate (``core.needle.pose.NeedlePose``) in the world frame
+    (``NeedlePose.in_frame``); without ``T_world_left`` (a replay), as it is."""
+    pose = _get(snapshot, "needle")
+    if pose is None:
+        return None if _get(snapshot, "needle_found") is None else {"found": False}
+    if T_world_left is not None:
+        pose = pose.in_frame(T_world_left)
+    return {
+        "found": True,
+        "center_world": np.asarray(_get(pose, "center"), dtype=float),
+        "normal_world": np.asarray(_get(pose, "normal"), dtype=float),
+        "tip_world": np.asarray(_get(pose, "tip"), dtype=float),
+        "swage_world": np.asarray(_get(pose, "swage"), dtype=float),
+        "radius_m": float(_get(pose, "radius_m")),
+        "sigma_m": centre_sigma_m(_get(pose, "covariance")),
+        "confidence": float(_get(pose, "confidence", 0.0)),
+        "quality": _get(pose, "quality", ""),
+        "n_measurements": int(_get(pose, "n_measurements", 0)),
+    }

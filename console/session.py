@@ -1,7 +1,7 @@
 """One supervised suturing run: the single owner of the controller's state machine.
 
 Every command reaches the run through one asyncio queue and one owner task, so the state
-machine (``core.control.runner.SutureRun``) is never touched by two threads at once. The
+machine (``core.control.controller.Controller``) is never touched by two threads at once. The
 blocking work (a controller tick: perception, rendering, waiting on simulated motion) runs in
 a worker thread so the event loop stays free for the API, the WebSocket and the watchdog.
 
@@ -43,6 +43,7 @@ from typing import Any, Callable, ClassVar, Protocol
 
 import numpy as np
 
+from console.scene_view import needle_world, plan_world
 from console.snapshots import get as _get
 from console.store import EventStore, Record, StoreError
 from core.control import machine as m
@@ -194,7 +195,7 @@ class Presence:
 
 
 class RunPort(Protocol):
-    """What the session needs of ``core.control.runner.SutureRun``: ``status().phase`` is a
+    """What the session needs of ``core.control.controller.Controller``: ``status().phase`` is a
     ``Phase``; ``state`` is the machine's state, which ``machine.allowed`` reads."""
 
     state: m.MachineState
@@ -236,7 +237,7 @@ class _Pending:
 
 
 class Session:
-    """Owns one ``SutureRun``: the only code that calls its ``step``/``submit``.
+    """Owns one run (a ``Controller``): the only code that calls its ``step``/``submit``.
 
     ``run`` is built by the caller (the app wires the simulator and its real-time driver);
     ``store`` is the durable log every event goes to. Console-side records (the approval as
@@ -445,7 +446,7 @@ class Session:
     async def refresh(self, period_s: float = 0.1) -> None:
         """Keep a live snapshot for the views while a long step runs in its worker.
 
-        ``SutureRun.status`` only reads immutable values and the simulator's guarded state,
+        ``Controller.status`` only reads immutable values and the simulator's guarded state,
         so it may run beside ``step``; the owner's own snapshot stays the one it decides on.
         """
         while True:
@@ -871,48 +872,3 @@ def _events_of(records: list[Record]) -> list[Any]:
     from core.events import KINDS, Event
 
     return [Event(r.t_s, r.kind, r.data) for r in records if r.kind in KINDS]
-
-
-def _to_world(T_world_left: np.ndarray | None, p: Any) -> np.ndarray:
-    a = np.asarray(p, dtype=float)
-    if T_world_left is None:
-        return a
-    return a @ T_world_left[:3, :3].T + T_world_left[:3, 3]
-
-
-def plan_world(snapshot: Any, T_world_left: np.ndarray | None) -> dict[str, Any] | None:
-    """The current plan (``core.alignment.SuturePlan``, left camera frame) in the world frame."""
-    plan, h = _get(snapshot, "plan"), _get(snapshot, "plan_hash")
-    if plan is None or not h:
-        return None
-    return {
-        "hash": h,
-        "suture_hash": _get(snapshot, "suture_hash", "") or "",  # the current suture's (approvals name it)
-        "n": int(_get(plan, "n", len(_get(plan, "insertion")))),
-        "insertion": _to_world(T_world_left, _get(plan, "insertion")),
-        "extraction": _to_world(T_world_left, _get(plan, "extraction")),
-        "centreline": _to_world(T_world_left, _get(plan, "centreline")),
-        "frame": "world" if T_world_left is not None else "left_camera",
-    }
-
-
-def needle_world(snapshot: Any, T_world_left: np.ndarray | None) -> dict[str, Any] | None:
-    """The last needle estimate (``core.needle.pose.NeedlePose``) in the world frame."""
-    pose = _get(snapshot, "needle")
-    if pose is None:
-        return None if _get(snapshot, "needle_found") is None else {"found": False}
-    R = np.eye(3) if T_world_left is None else T_world_left[:3, :3]
-    cov = np.asarray(_get(pose, "covariance"), dtype=float)
-    sigma = float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0) / 3.0)) if cov.shape == (13, 13) else 0.0
-    return {
-        "found": True,
-        "center_world": _to_world(T_world_left, _get(pose, "center")),
-        "normal_world": R @ np.asarray(_get(pose, "normal"), dtype=float),
-        "tip_world": _to_world(T_world_left, _get(pose, "tip")),
-        "swage_world": _to_world(T_world_left, _get(pose, "swage")),
-        "radius_m": float(_get(pose, "radius_m")),
-        "sigma_m": sigma,
-        "confidence": float(_get(pose, "confidence", 0.0)),
-        "quality": jsonable(_get(pose, "quality", "")),
-        "n_measurements": int(_get(pose, "n_measurements", 0)),
-    }

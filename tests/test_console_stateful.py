@@ -1,6 +1,6 @@
 """Two clients send random commands to the console on the REAL controller (hypothesis.stateful).
 
-``console.app.build_simulated_run``: ``SutureRun`` with its perception and the simulated dVRK
+``console.app.build_simulated_run``: the ``Controller`` with its perception and the simulated dVRK
 in real time (x8). Each example starts a fresh console; each step is one command, or two
 commands sent at once from two threads (two browser tabs, a pedal and a script). After every
 step:

@@ -21,9 +21,9 @@ def _progress(c):
 
 
 def test_every_phase_has_a_human_name():
-    assert set(PHASE_NAMES) == {p.value for p in m.Phase}
+    assert set(PHASE_NAMES) == set(m.Phase)
     assert all("_" not in v for v in PHASE_NAMES.values())
-    assert PHASE_NAMES["PRE_INSERTION"] == "Pre-insertion alignment"
+    assert PHASE_NAMES[m.Phase.PRE_INSERTION] == "Pre-insertion alignment"
 
 
 def test_progress_through_approve_takeover_and_skip(tmp_path):

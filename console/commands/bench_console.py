@@ -29,7 +29,7 @@ from pathlib import Path
 
 from console.errors import UserError
 from console.files import write_json
-from core.control.machine import ACTIVE
+from core.control.machine import ACTIVE, Phase
 
 
 ACTIVE_PHASES = frozenset(p.value for p in ACTIVE)
@@ -176,25 +176,25 @@ def run(args: argparse.Namespace) -> int:
                     break
                 st = http.get("/api/status").json()
                 phase = st["phase"]
-                if phase == "AWAITING_APPROVAL":
+                if phase == Phase.AWAITING_APPROVAL.value:
                     http.post("/api/approve", headers=auth, json={
                         "run_id": st["run_id"], "suture": st["suture"], "suture_hash": st["plan"]["suture_hash"],
                         "status_seq": st["last_seq"], "operator": "bench"})
                     continue
-                if phase == "PAUSED":
+                if phase == Phase.PAUSED.value:
                     http.post("/api/resume", json={"operator": "bench"}, headers=auth)
                     continue
-                if phase == "REVIEW":  # a doubtful estimate: the bench goes ahead with it
+                if phase == Phase.REVIEW.value:  # a doubtful estimate: the bench goes ahead with it
                     http.post("/api/accept", json={"operator": "bench"}, headers=auth)
                     continue
-                if phase in ("FAILED",):
+                if phase == Phase.FAILED.value:
                     http.post("/api/takeover", json={"operator": "bench"}, headers=auth)
                     continue
-                if phase == "TAKEN_OVER":
+                if phase == Phase.TAKEN_OVER.value:
                     http.post("/api/handback", headers=auth, json={
                         "operator": "bench", "error_type": "A", "note": "bench", "choice": "done"})
                     continue
-                if phase in ("DONE", "ABORTED"):
+                if phase in (Phase.DONE.value, Phase.ABORTED.value):
                     print(f"bench console: the trial ended ({phase})", file=sys.stderr)
                     break
                 if phase not in ACTIVE_PHASES:
@@ -219,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
                 if r.status_code != 200 or len(holds) <= n_before:
                     raise UserError(f"pause not acknowledged: {r.status_code} {r.text}")
                 t_hold, at_hold = holds[n_before]
-                while http.get("/api/status").json()["phase"] != "PAUSED":
+                while http.get("/api/status").json()["phase"] != Phase.PAUSED.value:
                     if time.perf_counter() - t0 > 10.0:
                         raise UserError("the status never showed PAUSED after an acknowledged pause")
                     time.sleep(0.002)
