@@ -208,3 +208,25 @@ def test_stitch_off_its_site_forms_but_stays_open_unless_the_supervisor_retensio
     helped = new_run("stitch2+2", perception=TruthPerception(normal_bias_m=bias)).run_to_end()
     assert [e.data["note"] for e in helped if e.kind == "handback"] == ["stitch re-tensioned to close the gap"] * 2
     assert table_row([helped])["closure_rate"] == 100.0
+
+
+@pytest.mark.parametrize("config", ["stitch1", "stitch2"])
+def test_a_failed_alignment_check_is_an_A_error_whatever_the_method(config):
+    """The needle inserted 35 degrees off the wall's tilt (beyond the physics' 30 degree
+    tolerance): the world types it A (needle alignment) from what it measured, with or without
+    the method's handover alignment (STITCH 1.0's ``align`` off)."""
+    import dataclasses
+    import math
+
+    from core.control.subtasks import SubtaskParams
+
+    params = dataclasses.replace(SubtaskParams(), insert_tilt_rad=math.radians(55.0))
+    perc = TruthPerception()
+    trial = SimTrial(SCENARIO, trial_config(config), 0, perc, arm_errors=ideal_arms(), corrections=None,
+                     params=params)
+    perc.run = trial
+    assert trial.controller.config.align is (config == "stitch2")
+    evs = trial.run_to_end()
+    fail = next(e for e in evs if e.kind == "failure")
+    assert fail.data["subtask"] == "INSERTION" and fail.data["error_type"] == "A", fail.data
+    assert fail.data["detail"] == "insertion: needle tilt wrong for the wall"
