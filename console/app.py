@@ -33,6 +33,7 @@ from console.progress import ProgressTracker
 from console.recording import RecordingFeed, record_loop
 from console.session import RunPort, Session
 from console.store import EventStore
+from console.viewer import PanelStatus
 
 log = logging.getLogger("stitch.app")
 
@@ -110,7 +111,7 @@ class _ViewerHooks:
     def open_presence(self) -> Any:
         return self.session.presence.open_client("viser", sticky=True)
 
-    def status_text(self) -> str:
+    def panel_status(self) -> PanelStatus:
         s = self.session.status()
         self._shown = (s["run_id"], int(s["last_seq"]))
         hold = "**HOLDING**" if s["paused"] else ("waiting for approval" if s["awaiting_approval"] else "")
@@ -123,7 +124,7 @@ class _ViewerHooks:
             lines.append(f"Needle: {n.get('quality', '')}, conf {n.get('confidence', 0):.2f}")
         if s["plan"]:
             lines.append(f"Plan `{s['plan']['hash'][:12]}`")
-        return "  \n".join(lines)
+        return PanelStatus("  \n".join(lines), frozenset(s["allowed"]), int(s["n_sutures"]))
 
 
 def robot_text(robot: dict[str, Any]) -> str:

@@ -10,7 +10,9 @@ viser has no authentication and any client can fire any callback, including thos
 disabled buttons. So the panel is built per client, every click is re-checked here against
 that client's role and then again by the session against the run's phase, and only **Pause**
 works for a client that has not typed the operator token into its panel (the token field is
-masked). Pause does not go through the queue: it calls the session's thread-safe hold at
+masked). The buttons are only the display of that rule: each refresh enables a command
+button when the status's ``allowed`` (the machine's own) has it and this client may use it,
+with the reason as hint otherwise. Pause does not go through the queue: it calls the session's thread-safe hold at
 once, on the press (viser's hold message, sent on pointer down) with the click on release as
 a fallback, one hold per press; then the client gets an acknowledgement notification. The
 browser's 50 ms panel throttle can drop a message that is followed quickly by another panel
@@ -22,7 +24,7 @@ from __future__ import annotations
 import concurrent.futures
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import numpy as np
@@ -90,6 +92,16 @@ class ViewFrame:
     aspect: float = 4 / 3
 
 
+@dataclass(frozen=True)
+class PanelStatus:
+    """What every panel shows, from one read of the session's status: the text, the commands
+    the run accepts now (``status()["allowed"]``, the machine's own rule) and the suture count."""
+
+    text: str
+    allowed: frozenset[str] = frozenset()
+    n_sutures: int = 0
+
+
 class ViewerHooks(Protocol):
     """What the panel needs from the session; all safe to call from any thread."""
 
@@ -99,7 +111,7 @@ class ViewerHooks(Protocol):
     def submit(self, cmd: Any) -> concurrent.futures.Future: ...
     def approval(self, operator: str, suture_hash: str, suture: int) -> Any: ...
     def open_presence(self) -> Any: ...
-    def status_text(self) -> str: ...
+    def panel_status(self) -> PanelStatus: ...
 
 
 def _polyline_segments(p: np.ndarray) -> np.ndarray:
@@ -153,12 +165,71 @@ class _Scene:
     image_panel: "viser.GuiImageHandle"
 
 
+# The hand-back dropdowns start on a prompt, not on an answer: nothing is handed back until
+# the surgeon has chosen what failed and what happens next (and they return to it after).
+_CHOOSE_ERROR = "what failed?"
+_CHOOSE_NEXT = "then?"
+
+
+@dataclass
+class _PanelHandles:
+    """One client's panel: its nodes, created in :meth:`Viewer._on_connect`."""
+
+    status: "viser.GuiMarkdownHandle"
+    pause: "viser.GuiButtonHandle"
+    token: "viser.GuiTextHandle"
+    role: "viser.GuiMarkdownHandle"
+    approve: "viser.GuiButtonHandle"
+    remeasure: "viser.GuiButtonHandle"
+    accept: "viser.GuiButtonHandle"
+    resume: "viser.GuiButtonHandle"
+    takeover: "viser.GuiButtonHandle"
+    abort: "viser.GuiButtonHandle"
+    error_type: "viser.GuiDropdownHandle"
+    note: "viser.GuiTextHandle"
+    choice: "viser.GuiDropdownHandle"
+    handback: "viser.GuiButtonHandle"
+
+    def commands(self) -> dict[str, "viser.GuiButtonHandle"]:
+        """The command buttons by their machine command name (``Command.name``)."""
+        return {m.Approve.name: self.approve, m.Remeasure.name: self.remeasure, m.Accept.name: self.accept,
+                m.Resume.name: self.resume, m.TakeOver.name: self.takeover, m.Abort.name: self.abort,
+                m.HandBack.name: self.handback}
+
+    def hand_back_chosen(self) -> bool:
+        return self.error_type.value in ERROR_TYPES and self.choice.value in m.HANDBACK_CHOICES
+
+    def clear_hand_back(self) -> None:
+        """The next hand-back starts blank (the last one's note and choice do not linger)."""
+        self.error_type.value, self.note.value, self.choice.value = _CHOOSE_ERROR, "", _CHOOSE_NEXT
+
+
 @dataclass
 class _ClientPanel:
     presence: Any
     authorized: bool = False
     last_pause: float = -1e9  # time.monotonic() of this client's last pause press
-    handles: dict[str, Any] = field(default_factory=dict)
+    handles: _PanelHandles | None = None
+
+
+def _set(handle: Any, **props: Any) -> None:
+    """Assign only the properties that change (each assignment is a message to the client)."""
+    for k, v in props.items():
+        if getattr(handle, k, None) != v:
+            setattr(handle, k, v)
+
+
+def _why_not(cmd: str, status: PanelStatus, authorized: bool, shown: tuple[str, int], chosen: bool) -> str:
+    """Why this client cannot use ``cmd`` now ("" when it can): it disables the button, as hint."""
+    if not authorized:
+        return "observer: type the operator token first (anyone may pause)"
+    if cmd not in status.allowed:
+        return "not possible now"
+    if cmd == m.Approve.name and not shown[0]:
+        return "no plan shown in the 3D view yet"
+    if cmd == m.HandBack.name and not chosen:
+        return "choose what failed and what happens next"
+    return ""
 
 
 class Viewer:
@@ -241,38 +312,44 @@ class Viewer:
 
     def _on_connect(self, client: Any) -> None:
         panel = _ClientPanel(presence=self.hooks.open_presence())
+        g = client.gui
+        status = g.add_markdown(self.hooks.panel_status().text)
+        pause_button = g.add_button("PAUSE (robot holds)", color="red", icon=None,
+                                    hint="anyone may pause; holds on press")
+        g.add_markdown("_Pause from the dashboard is acknowledged over REST; use it when in doubt._")
+        with g.add_folder("Operator"):
+            token = g.add_text("Operator token", "", hint="shown by `stitch demo`")
+            _mask(g, token)
+            role = g.add_markdown("Role: **observer** (pause only)")
+            approve = g.add_button("Approve plan", color="green")
+            remeasure = g.add_button("Re-measure", hint="a doubtful needle estimate: estimate again")
+            accept = g.add_button("Accept estimate", hint="a doubtful needle estimate: go ahead with it")
+            resume = g.add_button("Resume")
+            takeover = g.add_button("Take over", color="orange")
+            abort = g.add_button("Abort trial", color="red")
+        with g.add_folder("Hand back"):
+            error_type = g.add_dropdown("Error type", (_CHOOSE_ERROR, *ERROR_TYPES), initial_value=_CHOOSE_ERROR)
+            note = g.add_text("Note", "")
+            choice = g.add_dropdown("Then", (_CHOOSE_NEXT, *m.HANDBACK_CHOICES), initial_value=_CHOOSE_NEXT)
+            handback = g.add_button("Hand back")
+        h = _PanelHandles(status=status, pause=pause_button, token=token, role=role, approve=approve,
+                          remeasure=remeasure, accept=accept, resume=resume, takeover=takeover, abort=abort,
+                          error_type=error_type, note=note, choice=choice, handback=handback)
+        panel.handles = h
         with self._lock:
             self._panels[client.client_id] = panel
-        g = client.gui
-        h = panel.handles
-        h["status"] = g.add_markdown(self.hooks.status_text())
-        h["pause"] = g.add_button("PAUSE (robot holds)", color="red", icon=None, hint="anyone may pause; holds on press")
-        h["pause_note"] = g.add_markdown(
-            "_Pause from the dashboard is acknowledged over REST; use it when in doubt._"
-        )
-        with g.add_folder("Operator"):
-            h["token"] = g.add_text("Operator token", "", hint="shown by `stitch demo`")
-            _mask(g, h["token"])
-            h["role"] = g.add_markdown("Role: **observer** (pause only)")
-            h["approve"] = g.add_button("Approve plan", color="green")
-            h["resume"] = g.add_button("Resume")
-            h["takeover"] = g.add_button("Take over", color="orange")
-            h["abort"] = g.add_button("Abort trial", color="red")
-        with g.add_folder("Hand back"):
-            h["error_type"] = g.add_dropdown("Error type", ERROR_TYPES, initial_value=ERROR_TYPES[0])
-            h["note"] = g.add_text("Note", "")
-            h["choice"] = g.add_dropdown("Then", m.HANDBACK_CHOICES, initial_value=m.HANDBACK_CHOICES[0])
-            h["handback"] = g.add_button("Hand back")
+        self._show(panel, self.hooks.panel_status())
 
-        @h["token"].on_update
+        @h.token.on_update
         def _(_event: Any) -> None:
-            ok = self.hooks.check_token(str(h["token"].value))
+            ok = self.hooks.check_token(str(h.token.value))
             panel.authorized = ok
             if ok and not panel.presence.authenticated:
                 panel.presence.authenticate()
             elif not ok and panel.presence.authenticated:
                 panel.presence.revoke()  # presence follows the role
-            h["role"].content = "Role: **operator**" if ok else "Role: **observer** (pause only; wrong token)"
+            h.role.content = "Role: **operator**" if ok else "Role: **observer** (pause only; wrong token)"
+            self._show(panel, self.hooks.panel_status())
 
         def pause(_event: Any) -> None:
             # The press (pointer down) holds at once; the click that follows on release, or the
@@ -292,34 +369,60 @@ class Viewer:
             self.hooks.pause_now(f"viser:{client.client_id}", panel.authorized)
             client.add_notification("Paused", "Robot holding (acknowledged).", color="red", auto_close_seconds=5.0)
 
-        h["pause"].on_hold(pause, callback_hz=2.0)
-        h["pause"].on_click(pause)
+        h.pause.on_hold(pause, callback_hz=2.0)
+        h.pause.on_click(pause)
 
-        def control(build: Callable[[str], m.Command]) -> Callable[[Any], None]:
+        def control(build: Callable[[str], m.Command | None], title: str) -> Callable[[Any], None]:
             def on_click(_event: Any) -> None:
                 if not panel.authorized:  # re-checked here: disabled buttons still fire
                     client.add_notification("Not allowed", "Type the operator token first.", color="yellow")
                     return
                 cmd = build(f"viser:{client.client_id}")
+                if cmd is None:
+                    client.add_notification(f"{title}: choose first", "Choose what failed and what happens next.",
+                                            color="yellow")
+                    return
                 fut = self.hooks.submit(cmd)
 
                 def done(f: concurrent.futures.Future) -> None:
                     exc = f.exception()
                     if exc is None:
-                        client.add_notification(cmd.name.title(), "Done.", color="green", auto_close_seconds=3.0)
+                        if isinstance(cmd, m.HandBack):
+                            h.clear_hand_back()
+                        client.add_notification(title, "Done.", color="green", auto_close_seconds=3.0)
                     else:
-                        client.add_notification(f"{cmd.name.title()} refused", str(exc), color="yellow")
+                        client.add_notification(f"{title} refused", str(exc), color="yellow")
 
                 fut.add_done_callback(done)
 
             return on_click
 
-        h["approve"].on_click(control(lambda who: self.hooks.approval(who, *self.shown_suture)))
-        h["resume"].on_click(control(m.Resume))
-        h["takeover"].on_click(control(m.TakeOver))
-        h["abort"].on_click(control(m.Abort))
-        h["handback"].on_click(control(lambda who: m.HandBack(
-            who, str(h["error_type"].value), str(h["note"].value)[:500], str(h["choice"].value))))
+        def hand_back(who: str) -> m.HandBack | None:
+            if not h.hand_back_chosen():
+                return None
+            return m.HandBack(who, str(h.error_type.value), str(h.note.value)[:500], str(h.choice.value))
+
+        h.approve.on_click(control(lambda who: self.hooks.approval(who, *self.shown_suture), "Approve"))
+        h.remeasure.on_click(control(m.Remeasure, "Re-measure"))
+        h.accept.on_click(control(m.Accept, "Accept estimate"))
+        h.resume.on_click(control(m.Resume, "Resume"))
+        h.takeover.on_click(control(m.TakeOver, "Take over"))
+        h.abort.on_click(control(m.Abort, "Abort"))
+        h.handback.on_click(control(hand_back, "Hand back"))
+
+    def _show(self, panel: _ClientPanel, status: PanelStatus) -> None:
+        """One panel as the status says: its text, the Approve label naming the suture the 3D
+        view shows, each command button enabled only when the run accepts it from this client."""
+        h = panel.handles
+        if h is None:
+            return
+        _set(h.status, content=status.text)
+        shown = self.shown_suture
+        _set(h.approve, label=f"Approve suture {shown[1]} of {status.n_sutures}" if shown[1] else "Approve plan")
+        chosen = h.hand_back_chosen()
+        for name, button in h.commands().items():
+            why = _why_not(name, status, panel.authorized, shown, chosen)
+            _set(button, disabled=bool(why), hint=why or None)
 
     def _on_disconnect(self, client: Any) -> None:
         with self._lock:
@@ -415,10 +518,9 @@ class Viewer:
             h.plan_next.position = ins[nxt]
 
     def refresh_panels(self) -> None:
-        """Update each client's status text (a few Hz is plenty)."""
-        text = self.hooks.status_text()
+        """Bring every client's panel up to date (a few Hz is plenty)."""
+        status = self.hooks.panel_status()
         with self._lock:
             panels = list(self._panels.values())
         for p in panels:
-            if "status" in p.handles:
-                p.handles["status"].content = text
+            self._show(p, status)

@@ -220,8 +220,13 @@ class _Hooks:
 
         return Presence().open_client("viser", sticky=True)
 
-    def status_text(self):
-        return "status"
+    allowed = frozenset(c.name for c in m.COMMANDS)  # the fake run accepts every command
+    n_sutures = 2
+
+    def panel_status(self):
+        from console.viewer import PanelStatus
+
+        return PanelStatus("status", self.allowed, self.n_sutures)
 
     def approval(self, operator, suture_hash, suture):
         from console.session import SeenApproval
@@ -262,11 +267,82 @@ def test_viser_clicks_without_the_token_only_pause():
     assert hooks.calls[-1].approve == m.Approve("ab" * 32, "viser:7", 1)
     choice = client.gui.handles["Then"]
     choice.value = "skip"
+    _click(client, "Hand back")  # what failed is still unchosen: nothing is sent
+    assert not isinstance(hooks.calls[-1], m.HandBack)
+    client.gui.handles["Error type"].value = "A"
     _click(client, "Hand back")
     assert hooks.calls[-1] == m.HandBack("viser:7", "A", "", "skip")
     _click(client, "PAUSE (robot holds)")
     assert hooks.calls[-1] == ("pause", True)
     v._on_disconnect(client)
+
+
+def _type_token(client, text):
+    token = client.gui.handles["Operator token"]
+    token.value = text
+    for f in token.updates:
+        f(None)
+
+
+def _buttons(client):
+    labels = ("Approve plan", "Re-measure", "Accept estimate", "Resume", "Take over", "Abort trial", "Hand back")
+    return {k: client.gui.handles[k] for k in labels}
+
+
+def test_viser_buttons_follow_the_runs_allowed_commands_and_name_the_suture():
+    """Each refresh enables exactly the commands the status allows (and only for the
+    operator); Approve names the suture the 3D view shows; a REVIEW is answered from the panel."""
+    from console.viewer import Viewer
+
+    hooks, client = _Hooks(), _Client()
+    hooks.n_sutures = 6
+    v = Viewer(hooks)
+    v.shown_suture = ("ab" * 32, 3)
+    v._on_connect(client)
+    buttons = _buttons(client)
+    assert all(b.disabled for b in buttons.values())  # an observer: every command disabled
+    assert "operator token" in buttons["Resume"].hint
+    _type_token(client, TOKEN)
+    hooks.allowed = frozenset({"approve", "pause", "takeover", "abort"})  # AWAITING_APPROVAL
+    v.refresh_panels()
+    assert buttons["Approve plan"].label == "Approve suture 3 of 6"
+    enabled = {k for k, b in buttons.items() if not b.disabled}
+    assert enabled == {"Approve plan", "Take over", "Abort trial"}
+    assert buttons["Resume"].hint == "not possible now"
+    hooks.allowed = frozenset({"takeover", "abort", "remeasure", "accept"})  # REVIEW
+    v.refresh_panels()
+    enabled = {k for k, b in buttons.items() if not b.disabled}
+    assert enabled == {"Re-measure", "Accept estimate", "Take over", "Abort trial"}
+    _click(client, "Re-measure")
+    _click(client, "Accept estimate")
+    assert hooks.calls[-2:] == [m.Remeasure("viser:7"), m.Accept("viser:7")]
+    v.shown_suture = ("", 0)  # nothing drawn in the 3D view: nothing to approve
+    hooks.allowed = frozenset({"approve", "abort"})
+    v.refresh_panels()
+    assert buttons["Approve plan"].disabled and buttons["Approve plan"].label == "Approve plan"
+    v._on_disconnect(client)
+
+
+def test_viser_hand_back_needs_a_choice_and_is_blank_again_after():
+    from console.viewer import Viewer
+
+    hooks, client = _Hooks(), _Client()
+    v = Viewer(hooks)
+    v._on_connect(client)
+    _type_token(client, TOKEN)
+    hooks.allowed = frozenset({"handback", "abort"})  # TAKEN_OVER
+    handback, g = client.gui.handles["Hand back"], client.gui.handles
+    v.refresh_panels()
+    assert handback.disabled and "choose" in handback.hint
+    g["Error type"].value, g["Note"].value, g["Then"].value = "T", "thread caught on g2", "retry"
+    v.refresh_panels()
+    assert not handback.disabled
+    _click(client, "Hand back")
+    assert hooks.calls[-1] == m.HandBack("viser:7", "T", "thread caught on g2", "retry")
+    assert g["Note"].value == "" and g["Error type"].value not in ("A", "T", "I", "M")
+    assert g["Then"].value not in m.HANDBACK_CHOICES  # the next hand-back starts blank
+    v.refresh_panels()
+    assert handback.disabled
 
 
 def test_viser_presence_follows_the_role():
