@@ -124,7 +124,10 @@ def plan_review(status: Any, suture: int, approved: dict[str, Any] | None) -> di
         p = _get(_get(_get(status, "robot", {}), arm), "position_left_m")
         if p is not None:
             motions[arm] = _mm(float(np.linalg.norm(np.asarray(p, float) - goal)), 1)
-    out["arm_travel_mm"] = motions  # from each tool now to its bite point (g1 inserts, g2 extracts)
+    # The straight line from each tool now to its bite point (g1 inserts, g2 extracts): the
+    # subtasks' waypoints are planned only once the needle is measured, after the approval,
+    # so the status has no planned path whose extent a review could show.
+    out["arm_travel_mm"] = motions
     diag = _get(plan, "diagnostics")
     unc: dict[str, Any] = {}
     if diag is not None:
@@ -163,21 +166,28 @@ def _changes(now: dict[str, Any], before: dict[str, Any] | None, i: int) -> dict
 def _current_subtask(machine: m.MachineState) -> Phase | None:
     if machine.phase in m.ACTIVE:
         return machine.phase
-    if machine.phase is Phase.PAUSED and machine.interrupted in m.ACTIVE:
-        return machine.interrupted
+    here = machine.interrupted if machine.phase is Phase.PAUSED else machine.phase
+    if here in m.ACTIVE:
+        return here
+    if here is Phase.REVIEW:
+        return machine.review_phase
     if machine.phase in (Phase.FAILED, Phase.TAKEN_OVER):
         return machine.failed_phase
     return None
 
 
 def subtasks_of(records: list[_Rec], machine: m.MachineState, now_s: float) -> list[dict[str, Any]]:
-    """The five subtasks of the current suture: done / current / pending / not needed."""
+    """The five subtasks of the current suture: done / current / review (its needle estimate
+    awaits the surgeon) / failed / taken over / pending / not needed. A subtask a person took over is "failed" only if a failure was
+    detected in it (since it was last entered or handed back); a voluntary take-over is not
+    a failure."""
     i = machine.suture
     cur = _current_subtask(machine)
     nxt = machine.resume_phase if machine.phase is Phase.AWAITING_APPROVAL else None
     durations: dict[str, list[float]] = {}
     done_here: dict[str, float] = {}
     entered: dict[str, float] = {}
+    detected = False  # a failure detected in the current subtask, not yet handed back
     for r in records:
         if r.kind == "subtask" and r.data.get("outcome") == "ok":
             durations.setdefault(str(r.data.get("name")), []).append(float(r.data.get("duration_s", 0.0)))
@@ -185,6 +195,12 @@ def subtasks_of(records: list[_Rec], machine: m.MachineState, now_s: float) -> l
                 done_here[str(r.data.get("name"))] = float(r.data.get("duration_s", 0.0))
         elif r.kind == "transition" and r.data.get("to") in m.Phase.__members__:
             entered[str(r.data["to"])] = r.t_s
+            if cur is not None and r.data["to"] == cur.value:
+                detected = False
+        elif r.kind == "failure" and cur is not None:
+            detected = r.data.get("suture") == i and r.data.get("subtask") == cur.value
+        elif r.kind == "handback":
+            detected = False
     order = [p for p in m.SUBTASKS]
     pivot = cur or nxt
     k = order.index(pivot) if pivot in order else len(order)
@@ -204,7 +220,9 @@ def subtasks_of(records: list[_Rec], machine: m.MachineState, now_s: float) -> l
             if p.value in done_here:
                 row["duration_s"] = round(done_here[p.value], 1)
         elif j == k and cur is not None:
-            row["state"] = "failed" if machine.phase in (Phase.FAILED, Phase.TAKEN_OVER) else "current"
+            row["state"] = ("failed" if machine.phase is Phase.FAILED or (machine.phase is Phase.TAKEN_OVER and detected)
+                            else "taken over" if machine.phase is Phase.TAKEN_OVER
+                            else "review" if Phase.REVIEW in (machine.phase, machine.interrupted) else "current")
             if p.value in entered:
                 row["elapsed_s"] = round(max(0.0, now_s - entered[p.value]), 1)
         else:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import socket
 import threading
@@ -44,12 +45,12 @@ def _free_port() -> int:
 
 
 @contextlib.contextmanager
-def _serve(cfg: Any) -> Iterator[tuple[str, Any, threading.Thread]]:
+def _serve(cfg: Any, port: int | None = None) -> Iterator[tuple[str, Any, threading.Thread]]:
     import uvicorn
 
     from console.app import create_app
 
-    port = _free_port()
+    port = port or _free_port()
     app = create_app(cfg)
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     th = threading.Thread(target=server.run, daemon=True)
@@ -294,6 +295,10 @@ def test_dashboard_states_controls_and_offline(tmp_path, shots):
         expect(page.locator("#banner")).not_to_have_class("banner b-paused")
         page.click("#takeover")
         expect(banner).to_have_text("TAKEN OVER")
+        # a voluntary take-over: the subtask is taken over, not failed, and everything names it
+        expect(page.locator("#subtasks li[data-phase=PRE_INSERTION]")).to_have_attribute("data-state", "taken over")
+        expect(page.locator("#banner-detail")).to_contain_text("Pre-insertion alignment taken over by a person")
+        expect(page.locator("#choice-retry")).to_have_text("retry pre-insertion alignment")
         expect(page.locator("#handback")).to_be_disabled()  # what failed? then what?
         assert "choose what failed" in page.locator("#handback").get_attribute("title")
         page.check("input[name=error_type][value=T]")
@@ -304,7 +309,7 @@ def test_dashboard_states_controls_and_offline(tmp_path, shots):
         page.click("#handback")
         expect(banner).to_have_text("WAITING FOR YOU")
         expect(page.locator("#message")).to_have_text(
-            __import__("re").compile(r"^\d\d:\d\d:\d\d Hand back: done, now Waiting for your approval$"))
+            re.compile(r"^\d\d:\d\d:\d\d Hand back: done, now Waiting for your approval$"))
         assert page.locator("input[name=error_type]:checked").count() == 0  # the form is blank again
         assert page.input_value("#note") == "" and page.input_value("#choice") in ("", None)
         expect(page.locator("#strip span").first).to_contain_text("corrected")
@@ -312,7 +317,8 @@ def test_dashboard_states_controls_and_offline(tmp_path, shots):
         expect(log).to_have_count(1)
         expect(log).to_contain_text('"error_type":"T"')
         expect(page.locator("#events tbody tr[data-kind='console.approval']")).to_contain_text('"operator":"dr-b"')
-        expect(page.locator("#verify")).to_contain_text("chain ok")
+        expect(page.locator("#verify")).to_have_text(
+            re.compile(r"^chain ok · \d+ records · [1-9]\d* signed heads · head [0-9a-f]{12}$"))
         expect(page.locator("#events tbody tr[data-kind='console.watchdog']")).to_have_count(0)
 
         # A second take-over, typed A: both reach the metrics, as corrections and in the rows
@@ -338,6 +344,8 @@ def test_dashboard_states_controls_and_offline(tmp_path, shots):
         page.once("dialog", lambda d: d.accept())
         page.click("#abort")
         expect(banner).to_have_text("FINISHED")
+        expect(page.locator("#review-title")).to_have_text("Plan review: the trial has ended")  # no plan lingers
+        expect(page.locator("#approve")).to_have_text("Approve")
         shots(page, "finished")
 
         server.should_exit = True  # the console dies
@@ -350,6 +358,8 @@ def test_dashboard_states_controls_and_offline(tmp_path, shots):
         expect(page.locator("#pause-ack")).to_contain_text("NOT ACKNOWLEDGED")
         expect(page.locator("#pause-ack")).to_contain_text("retrying")
         expect(page.locator("#pause-ack")).to_contain_text("HARDWARE E-STOP")
+        for card in ("#review", "#progress", "#controls", "#state", "#failures", "#metrics", "#log"):
+            expect(page.locator(card)).to_have_class(re.compile(r"\bstale\b"))  # not what is now
         shots(page, "offline")
         for tab in (observer, wrong):
             expect(tab.locator("#banner-state")).to_have_text("OFFLINE - USE THE HARDWARE E-STOP")
@@ -389,7 +399,7 @@ def test_live_camera_on_the_real_run(tmp_path, shots):
         banner = page.locator("#banner-state")
         expect(banner).to_have_text("WAITING FOR YOU", timeout=60000)
         expect(page.locator("#review-body")).to_contain_text("Thread length d")
-        for row in ("Wound width W", "Insertion depth", "Arm travel", "Plan fit"):
+        for row in ("Wound width W", "Insertion depth", "Tool to bite point", "Plan fit"):
             cell = page.locator("#review-body tr", has_text=row).locator("td").nth(1)
             expect(cell).to_contain_text("mm")
         expect(page.locator("#cam")).not_to_have_attribute("data-seq", "-1")  # the planning frame
@@ -500,3 +510,77 @@ def test_a_detected_failure_asks_for_you_with_what_was_measured(tmp_path, shots)
         expect(banner).to_have_text("WAITING FOR YOU")
         expect(page.locator("#strip span").first).to_contain_text("skipped")
         expect(card).to_contain_text("Handed back: skip")
+
+
+def test_the_banner_across_a_console_restart(tmp_path, shots):
+    """The console stops mid-suture and a new one starts on the same log and port: the page,
+    never reloaded, says OFFLINE, then the recovered PAUSED (what was finished, where it goes
+    on), and clears on resume (a recovered trial waits for a new approval)."""
+    from playwright.sync_api import expect
+
+    port = _free_port()
+    run = FakeRun(step_delay_s=0.02, ticks_per_subtask=100000)
+    with _browser() as browser:
+        with _serve(_fake_cfg(tmp_path, run), port) as (base, server, th):
+            page = _page(browser, f"{base}/#token={TOKEN}")
+            banner = page.locator("#banner-state")
+            expect(page.locator("#role")).to_have_text("operator")
+            expect(page.locator("#approve")).to_be_enabled()
+            page.click("#approve")
+            expect(banner).to_have_text("AUTONOMOUS")
+        expect(banner).to_have_text("OFFLINE - USE THE HARDWARE E-STOP", timeout=5000)
+        expect(page.locator("#review")).to_have_class(re.compile(r"\bstale\b"))
+        with _serve(_fake_cfg(tmp_path, FakeRun(step_delay_s=0.02, ticks_per_subtask=100000)), port):
+            expect(banner).to_have_text("PAUSED", timeout=20000)
+            expect(page.locator("#banner-detail")).to_contain_text("recovered after a restart")
+            expect(page.locator("#banner-detail")).to_contain_text("stopped in Pre-insertion alignment of suture 1")
+            expect(page.locator("#review")).not_to_have_class(re.compile(r"\bstale\b"))
+            shots(page, "recovered-after-restart")
+            expect(page.locator("#role")).to_have_text("operator")
+            expect(page.locator("#resume")).to_be_enabled()
+            page.click("#resume")
+            expect(banner).to_have_text("WAITING FOR YOU")
+            expect(page.locator("#banner")).not_to_have_class("banner b-paused")
+            expect(page.locator("#banner-detail")).not_to_contain_text("recovered")
+
+
+class _ReviewRun(FakeRun):
+    """The fake run whose first pre-insertion asks for a review of a doubtful estimate."""
+
+    reviewed = False
+
+    def step(self):
+        s = self.state
+        if s.phase.value == "PRE_INSERTION" and not self.reviewed and not self.held:
+            from core.control import machine as m
+
+            self.reviewed = True
+            self.t += self.tick_s
+            self.state, ev = m.review(s, self.t, "needle confidence 0.41 below 0.60")
+            return ev
+        return super().step()
+
+
+def test_a_doubtful_estimate_is_reviewed_from_the_dashboard(tmp_path, shots):
+    """REVIEW: WAITING FOR YOU with the reason; Re-measure and Accept enabled, Approve not;
+    Accept goes on with the subtask."""
+    from playwright.sync_api import expect
+
+    run = _ReviewRun(step_delay_s=0.02, ticks_per_subtask=1000)
+    with _serve(_fake_cfg(tmp_path, run)) as (base, _server, _th), _browser() as browser:
+        page = _page(browser, f"{base}/#token={TOKEN}")
+        banner = page.locator("#banner-state")
+        expect(page.locator("#approve")).to_be_enabled()
+        page.click("#approve")
+        expect(page.locator("#banner-detail")).to_contain_text("doubtful needle estimate")
+        expect(banner).to_have_text("WAITING FOR YOU")
+        expect(page.locator("#banner-detail")).to_contain_text("needle confidence 0.41")
+        expect(page.locator("#accept")).to_be_enabled()
+        expect(page.locator("#remeasure")).to_be_enabled()
+        expect(page.locator("#approve")).to_be_disabled()
+        expect(page.locator("#subtasks li[data-phase=PRE_INSERTION]")).to_have_attribute("data-state", "review")
+        shots(page, "review-doubtful-estimate")
+        page.click("#accept")
+        expect(banner).to_have_text("AUTONOMOUS")
+        expect(page.locator("#message")).to_contain_text("Accept estimate: done, now Pre-insertion alignment")
+        assert any(e["kind"] == "review_decision" and e["data"]["decision"] == "accept" for e in _events(base))

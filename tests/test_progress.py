@@ -8,7 +8,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from console.progress import PHASE_NAMES, ProgressTracker, plan_review
+from console.progress import PHASE_NAMES, ProgressTracker, _recs, plan_review
 from core.control import machine as m
 from core.suture_plan import PlaneEstimate
 from tests.test_api import AUTH, approval, make_client, wait_for
@@ -49,7 +49,9 @@ def test_progress_through_approve_takeover_and_skip(tmp_path):
         assert r.status_code == 200, r.text
         p = _progress(c)
         assert p["phase_name"] == "Taken over by a person"
-        assert [x["state"] for x in p["subtasks"]].count("failed") == 1  # the subtask taken over
+        states = {x["phase"]: x["state"] for x in p["subtasks"]}
+        assert states["INSERTION"] == "taken over"  # a voluntary take-over: nothing failed
+        assert "failed" not in states.values()
         r = c.post("/api/handback", json={"operator": "dr-a", "error_type": "T", "note": "thread caught",
                                           "choice": "skip"}, headers=AUTH)
         assert r.status_code == 200, r.text
@@ -103,3 +105,39 @@ def test_plan_review_numbers_and_changes_since_the_last_approval():
     rep = tracker.report(recs, moved, state, now_s=1.0, now_wall=time.time())
     ch = rep["review"]["changes"]
     assert ch["known"] and not ch["same"] and ch["insertion_moved_mm"] == 0.5
+
+
+def test_a_take_over_shows_failed_only_after_a_detected_failure():
+    """Taken over after a detected failure: "failed"; after a hand-back (retry) and a new,
+    voluntary take-over of the same subtask: "taken over"."""
+    from console.progress import subtasks_of
+
+    def rec(seq, kind, **data):
+        return SimpleNamespace(seq=seq, t_s=float(seq), t_wall=100.0 + seq, kind=kind, data=data)
+
+    recs = [rec(1, "transition", **{"from": "PRE_INSERTION", "to": "INSERTION", "suture": 1}),
+            rec(2, "failure", error_type="I", detail="bite too shallow", suture=1, subtask="INSERTION"),
+            rec(3, "transition", **{"from": "INSERTION", "to": "FAILED", "suture": 1}),
+            rec(4, "transition", **{"from": "FAILED", "to": "TAKEN_OVER", "suture": 1})]
+    taken = m.MachineState(phase=m.Phase.TAKEN_OVER, n_sutures=2, suture=1, failed_phase=m.Phase.INSERTION)
+    state = lambda rs: {x["phase"]: x["state"] for x in subtasks_of(_recs(rs), taken, 10.0)}["INSERTION"]  # noqa: E731
+    assert state(recs) == "failed"
+    recs += [rec(5, "handback", error_type="I", note="", choice="retry"),
+             rec(6, "transition", **{"from": "TAKEN_OVER", "to": "AWAITING_APPROVAL", "suture": 1}),
+             rec(7, "transition", **{"from": "AWAITING_APPROVAL", "to": "INSERTION", "suture": 1}),
+             rec(8, "transition", **{"from": "INSERTION", "to": "TAKEN_OVER", "suture": 1})]
+    assert state(recs) == "taken over"
+    assert state(recs[:6] + [rec(8, "transition", **{"from": "AWAITING_APPROVAL", "to": "TAKEN_OVER",
+                                                     "suture": 1})]) == "taken over"  # taken over while waiting
+
+
+def test_a_review_marks_its_subtask_as_waiting_for_the_surgeon():
+    from console.progress import subtasks_of
+
+    review = m.MachineState(phase=m.Phase.REVIEW, n_sutures=2, suture=1, review_phase=m.Phase.PRE_INSERTION)
+    paused = m.MachineState(phase=m.Phase.PAUSED, n_sutures=2, suture=1, review_phase=m.Phase.PRE_INSERTION,
+                            interrupted=m.Phase.REVIEW)
+    for state in (review, paused):
+        rows = {x["phase"]: x["state"] for x in subtasks_of([], state, 1.0)}
+        assert rows == {"HANDOVER": "not needed", "PRE_INSERTION": "review", "INSERTION": "pending",
+                        "THREAD_SWEEP": "pending", "EXTRACTION": "pending"}

@@ -169,8 +169,18 @@ function updateControls() {
     if (b.parentElement.classList.contains("why")) b.parentElement.title = why; // hover on disabled
   }
   const s = state.status;
-  $("approve").textContent = s && s.n_sutures ? `Approve suture ${s.suture} of ${s.n_sutures}` : "Approve";
+  $("approve").textContent = s && s.n_sutures && !s.finished ? `Approve suture ${s.suture} of ${s.n_sutures}` : "Approve";
 }
+
+// The subtask a failure or a take-over stopped, as /api/progress says for the status shown
+// (null while the progress is from another phase or suture).
+function stoppedSubtask() {
+  const p = state.progress;
+  const s = state.status;
+  if (!p || !s || p.phase !== s.phase || p.suture !== s.suture) return null;
+  return p.subtasks.find((t) => ["failed", "taken over"].includes(t.state)) || null;
+}
+const lower = (name) => name.charAt(0).toLowerCase() + name.slice(1);
 
 // ---- the banner ----
 function bannerState() {
@@ -201,7 +211,10 @@ function liveBannerState() {
   if (ACTIVE.includes(s.phase) && arms.length && arms.every((a) => a === "PAUSED")) {
     return ["PAUSED", "paused", `robot holding (${s.hold_reason || "pause requested"}) · ${where}`];
   }
-  if (s.phase === "TAKEN_OVER") return ["TAKEN OVER", "takenover", `${where}: autonomy is not commanding${s.teleop ? "; the surgeon console teleoperates the arms" : ""}; hand back when done`];
+  if (s.phase === "TAKEN_OVER") {
+    const t = stoppedSubtask();
+    return ["TAKEN OVER", "takenover", `Suture ${s.suture} of ${s.n_sutures} · ${t ? t.name + " taken over by a person" : phaseName(s.phase)}: autonomy is not commanding${s.teleop ? "; the surgeon console teleoperates the arms" : ""}; hand back when done`];
+  }
   if (s.phase === "REVIEW") return ["WAITING FOR YOU", "waiting", `a doubtful needle estimate (${s.reason || "review"}): re-measure, accept or take over · the robot holds`];
   if (s.phase === "AWAITING_APPROVAL") return ["WAITING FOR YOU", "waiting", `review and approve suture ${s.suture} of ${s.n_sutures} · the robot holds`];
   if (s.phase === "FAILED") return ["WAITING FOR YOU", "waiting", `failure detected, the robot holds: take over · ${s.reason || where}`];
@@ -217,8 +230,11 @@ function renderBanner() {
   $("banner").className = "banner b-" + cls;
   document.body.dataset.banner = text;
   $("cam-box").classList.toggle("frozen", cls === "offline");
+  // Offline, every card shows what was last known, not what is: marked stale.
+  for (const c of document.querySelectorAll(".card:not(#camera)")) c.classList.toggle("stale", cls === "offline");
   if (cls === "offline") $("cam-note").textContent = "OFFLINE: this image is not live";
-  else if (!state.noCamera && state.frameSeq >= 0) $("cam-note").textContent = "";
+  else if (state.noCamera) $("cam-note").textContent = "this run has no camera";
+  else if (state.frameSeq >= 0) $("cam-note").textContent = "";
   // The acknowledgement belongs to the pause: gone once the run moves on (it never outlives it).
   if ($("pause-ack").className === "ack-ok" && cls !== "paused" && performance.now() - state.ackAt > 1500) {
     $("pause-ack").textContent = "";
@@ -297,7 +313,7 @@ function renderProgress(p) {
     const li = el("li", "s-" + t.state.replace(/ /g, "-"), t.name);
     li.dataset.state = t.state;
     li.dataset.phase = t.phase;
-    const extra = t.state === "current" || t.state === "failed"
+    const extra = ["current", "review", "failed", "taken over"].includes(t.state)
       ? `${t.state} · ${t.elapsed_s != null ? t.elapsed_s.toFixed(0) + " s" : ""}${t.typical_s != null ? " of ~" + t.typical_s.toFixed(0) + " s" : ""}`
       : t.state === "done" && t.duration_s != null ? `done · ${t.duration_s.toFixed(0)} s` : t.state;
     li.append(el("small", "", extra));
@@ -314,14 +330,24 @@ function renderProgress(p) {
   $("left").textContent = c.left_text ? `Time left: ${c.left_text}` : "";
   renderReview(p);
   renderFailures(p.failures);
+  const t = stoppedSubtask(); // the hand-back's choices name the step they are about
+  $("choice-retry").textContent = t ? `retry ${lower(t.name)}` : "retry the current step";
+  $("choice-done").textContent = t ? `I did ${lower(t.name)} by hand: go on` : "I did this step by hand: go on";
+  renderBanner();
 }
 const fmtS = (s) => (s == null ? "–" : `${Math.floor(s / 60)}:${String(Math.floor(s % 60)).padStart(2, "0")}`);
 
 function renderReview(p) {
   const r = p.review;
   const s = state.status;
-  $("review-title").textContent = r ? `Plan review: suture ${r.suture} of ${r.n_sutures}` : "Plan review";
   const body = $("review-body");
+  if (["DONE", "ABORTED"].includes(p.phase)) { // nothing is left to approve: no plan lingers
+    $("review-title").textContent = "Plan review: the trial has ended";
+    body.textContent = `${phaseName(p.phase)}: nothing to approve.`;
+    body.className = "dim";
+    return;
+  }
+  $("review-title").textContent = r ? `Plan review: suture ${r.suture} of ${r.n_sutures}` : "Plan review";
   if (!r) { body.textContent = "no plan yet"; body.className = "dim"; return; }
   body.className = "";
   const u = r.uncertainty || {};
@@ -331,7 +357,7 @@ function renderReview(p) {
     ["Bite span (insertion to extraction)", num(r.bite_span_mm, "mm")],
     ["Insertion depth below the top", num(r.insertion_depth_mm, "mm")],
     ["Thread length d / cinch distance D" + r.suture, `${num(r.thread_length_mm, "mm")} / ${num(r.cinch_mm, "mm")}`],
-    ["Arm travel to the bite (g1 in, g2 out)", travel],
+    ["Tool to bite point, straight line (g1 in, g2 out)", travel],
     ["Plan fit (top / centre RMS, valid depth)", `${num(u.top_rms_mm, "mm")} / ${num(u.centre_rms_mm, "mm")}, ${u.valid_depth_pct != null ? u.valid_depth_pct + " %" : "–"}`],
     ["Needle estimate (tip 3σ, confidence)", u.needle_tip_3sigma_mm != null ? `${u.needle_tip_3sigma_mm} mm, ${u.needle_confidence} (${u.needle_quality})` : "not measured yet"],
   ];
@@ -471,7 +497,10 @@ async function verify() {
   }
   try {
     const v = await (await fetch("/api/log/verify")).json();
-    $("verify").textContent = v.ok ? `chain ok · ${v.records} records` : `BROKEN at #${v.first_bad_seq}`;
+    $("verify").textContent = v.ok
+      ? `chain ok · ${v.records} records · ${v.checkpoints} signed heads · head ${v.head_hash.slice(0, 12)}`
+      : `LOG DOES NOT VERIFY${v.first_bad_seq != null ? " at #" + v.first_bad_seq : ""}: ${v.reason}`;
+    $("verify").title = v.ok ? `head hash ${v.head_hash}` : v.reason;
     $("verify").className = "badge " + (v.ok ? "on" : "bad");
   } catch (e) { /* offline */ }
 }
