@@ -20,7 +20,7 @@ import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any, Callable, Literal
+from typing import Any, Awaitable, Callable, Literal
 
 import cv2
 import numpy as np
@@ -94,15 +94,17 @@ class LiveCamera:
     ``status`` returns the run's snapshot (``core.control.controller.RunStatus``) and
     ``pause_pending`` the source of a hold requested but not yet reached (or None); both
     are called from a worker thread. The frame source must be thread-safe (the controller
-    grabs from its own worker)."""
+    grabs from its own worker). ``clock`` and ``sleep`` pace the loop (a test passes a fake
+    pair to check the published rate exactly, whatever the machine's load)."""
 
     def __init__(self, camera: FrameSource, status: Callable[[], Any],
                  pause_pending: Callable[[], str | None] = lambda: None, hz: float = LIVE_HZ,
-                 still_period_s: float = STILL_PERIOD_S, clock: Callable[[], float] = time.monotonic) -> None:
+                 still_period_s: float = STILL_PERIOD_S, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], Awaitable[None]] = asyncio.sleep) -> None:
         if not (math.isfinite(hz) and hz > 0):
             raise ValueError(f"hz must be positive, got {hz!r}")
         self.camera, self._status_fn, self._pause_pending, self.hz = camera, status, pause_pending, hz
-        self.still_period_s, self._clock = still_period_s, clock
+        self.still_period_s, self._clock, self._sleep = still_period_s, clock, sleep
         self.status: Any = None  # the snapshot of the last tick (for the overlays)
         self.grabs = 0
         self._last_arms: Any = object()  # the arms' poses when they last moved
@@ -140,11 +142,10 @@ class LiveCamera:
 
     async def run(self) -> None:
         """The loop (started by the app's lifespan): tick at ``hz`` and wake frame waiters."""
-        loop = asyncio.get_running_loop()
         self._changed = asyncio.Event()
         period, failing = 1.0 / self.hz, False
         while True:
-            t0 = loop.time()
+            t0 = self._clock()
             try:
                 await asyncio.to_thread(self.tick)
                 failing = False
@@ -159,7 +160,7 @@ class LiveCamera:
                 self._seq = seq
                 self._changed.set()
                 self._changed = asyncio.Event()
-            await asyncio.sleep(max(0.0, period - (loop.time() - t0)))
+            await self._sleep(max(0.0, period - (self._clock() - t0)))
 
     async def wait_newer(self, seq: int, timeout_s: float) -> int:
         """The newest seq once it differs from ``seq`` (or after ``timeout_s``)."""

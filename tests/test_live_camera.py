@@ -1,6 +1,7 @@
 """The live camera: overlays land where the geometry says, the JPEG route's ETag/304
-contract, and on the real run (simulated dVRK) the frame changes at >= 5 Hz while the arms
-move and not at all while paused."""
+contract, the loop publishing >= 5 new frames a second during motion (on a fake clock, so
+exactly), and on the real run (simulated dVRK) the frame changing while the arms move and
+not at all while paused."""
 
 from __future__ import annotations
 
@@ -117,6 +118,56 @@ def test_grabs_follow_the_arms_and_idle_slowly_when_they_stand_still():
     assert cam.n == 5 + 4 + 2  # 0.5-1.0 s at the full rate, then at 2.0 s and 3.0 s
 
 
+def _published_per_second(hz: float, render_s: float, seconds: float = 3.0) -> float:
+    """New frames :meth:`LiveCamera.run` publishes (what the frame push and ``wait_newer``
+    see) per second of a fake clock, the arms moving every tick and each render taking
+    ``render_s``: exact, however loaded the machine running the test is."""
+    import asyncio
+
+    now = [0.0]
+
+    class SlowCamera(_Camera):
+        def grab(self, k):
+            now[0] += render_s  # the render's time, on the loop's clock
+            return super().grab(k)
+
+    async def sleep(dt: float) -> None:  # the loop's pause: the page's waiters are served in it
+        now[0] += dt
+        for _ in range(20):
+            await asyncio.sleep(0)
+
+    moving = lambda: SimpleNamespace(phase=Phase.INSERTION, robot={  # noqa: E731 - 1 cm/s
+        "g1": SimpleNamespace(position_left_m=(0.01 * now[0], 0.0, 0.1), jaw_rad=0.0)})
+    live = LiveCamera(SlowCamera(), moving, hz=hz, clock=lambda: now[0], sleep=sleep)
+
+    async def go() -> list[float]:
+        loop = asyncio.create_task(live.run())
+        while live._changed is None:  # the loop has started: waiters are woken from now on
+            await asyncio.sleep(0)
+        published, seq = [], -1
+        while now[0] < seconds:
+            seq = await live.wait_newer(seq, timeout_s=10.0)
+            published.append(now[0])
+        loop.cancel()
+        return published
+
+    published = asyncio.run(go())
+    return sum(t <= seconds for t in published) / seconds
+
+
+def test_the_live_camera_publishes_at_least_5_hz_during_motion():
+    """At the default rate, with renders as slow as a loaded machine's (up to 190 ms; about
+    75 ms idle), at least 5 new frames a second reach the page while the arms move; the same
+    measurement reads below 5 Hz for a loop that publishes slower."""
+    from console.live_camera import LIVE_HZ
+
+    for render_s in (0.0, 0.075, 0.19):
+        rate = _published_per_second(LIVE_HZ, render_s)
+        assert rate >= 5.0, f"{rate:.2f} Hz with a {1000 * render_s:.0f} ms render"
+    assert _published_per_second(LIVE_HZ, 0.075) == LIVE_HZ  # one frame per period
+    assert _published_per_second(4.0, 0.075) < 5.0  # the measurement tells a slow loop
+
+
 def test_jpeg_route_etag_304_and_layers():
     cam = _Camera()
     app = FastAPI()
@@ -196,7 +247,8 @@ def test_real_run_frame_is_live_while_moving_and_still_while_paused(tmp_path):
         seqs = sorted({q for _, _, q, _ in moving})
         rate = (len({e for _, e, _, _ in moving}) - 1) / (moving[-1][0] - moving[0][0])
         print(f"frame ETag rate during motion: {rate:.1f} Hz over {len(moving)} requests")
-        # >= 5 Hz on a quiet machine (README: 5.6-7.9 Hz measured); a loaded one renders slower
+        # >= 5 Hz on a quiet machine (README: 5.6-7.9 Hz measured); a loaded one renders slower.
+        # The 5 Hz itself is checked exactly, on a fake clock: the test above.
         assert rate >= 2.0, f"only {rate:.1f} new frames per second during motion"
         assert len(seqs) >= 10
         diffs = [np.abs(_small(a[3]) - _small(b[3])).max() for a, b in zip(moving[::5], moving[5::5])]
