@@ -84,7 +84,7 @@ def _fake_view(run: FakeRun) -> Callable[[], Any]:
         T[:3, 3] = [-0.01 + run.position % 0.01, 0.0, 0.02]
         return ViewFrame(
             grippers=(("g1", T, 0.3), ("g2", np.eye(4), 0.0)),
-            plan_hash=run.state.plan_hash,
+            plan_hash=run.state.plan_hash, suture_hash=run.hash_for(run.state.suture),
             insertion=run.plan.insertion, extraction=run.plan.extraction,
             next_index=run.state.suture - 1, centreline=run.plan.centreline,
             needle=NeedleCircle(np.array([0, 0, 0.02]), np.array([0, 1.0, 0]), 0.0127,
@@ -194,6 +194,10 @@ def test_panel_pause_is_fast_and_resume_is_never_followed_by_a_pause(tmp_path):
         token.fill(TOKEN)
         assert token.evaluate("e => getComputedStyle(e).webkitTextSecurity") == "disc"  # masked
         expect(page.get_by_text("Role: operator")).to_be_visible()  # the panel is the operator now
+        # its buttons follow the run: Approve names the suture shown, Resume waits for a pause
+        expect(page.get_by_role("button", name="Approve suture 1 of 2")).to_be_enabled()
+        expect(page.get_by_role("button", name="Resume")).to_be_disabled()
+        expect(page.get_by_role("button", name="Accept estimate")).to_be_disabled()
         s = httpx.get(f"{base}/api/status").json()
         assert httpx.post(f"{base}/api/approve", json=approval(s), headers=auth).status_code == 200
         page.evaluate("""() => { window.__down = [];
