@@ -588,3 +588,29 @@ def test_a_doubtful_estimate_is_reviewed_from_the_dashboard(tmp_path, shots):
         expect(banner).to_have_text("AUTONOMOUS")
         expect(page.locator("#message")).to_contain_text("Accept estimate: done, now Pre-insertion alignment")
         assert any(e["kind"] == "review_decision" and e["data"]["decision"] == "accept" for e in _events(base))
+
+
+def test_a_log_that_does_not_verify_is_named_on_the_badge(tmp_path, shots):
+    """A tampered log: the console holds, and the chain badge says where and why."""
+    import sqlite3
+
+    from playwright.sync_api import expect
+
+    from console.store import EventStore
+
+    store = EventStore(tmp_path / "log.db")
+    for i in range(3):
+        store.append("old-run", "console.run_start", {"i": i}, 0.0)
+    store.close()
+    con = sqlite3.connect(tmp_path / "log.db")
+    con.executescript("DROP TRIGGER events_no_update; UPDATE events SET kind='forged' WHERE seq=2")
+    con.close()
+    with _serve(_fake_cfg(tmp_path, FakeRun(step_delay_s=0.02))) as (base, _server, _th), _browser() as browser:
+        page = _page(browser, f"{base}/#token={TOKEN}")
+        expect(page.locator("#banner-state")).to_have_text("PAUSED")
+        badge = page.locator("#verify")
+        expect(badge).to_have_text(re.compile(r"^LOG DOES NOT VERIFY at #2: .+"))
+        assert badge.get_attribute("title") and badge.get_attribute("title") in badge.text_content()
+        expect(badge).to_have_class("badge bad")
+        page.locator("#log").scroll_into_view_if_needed()
+        shots(page, "log-does-not-verify")
