@@ -7,6 +7,8 @@ Times are simulated robot seconds passed in by the caller; ``core`` has no clock
 Kinds and their ``data`` (all JSON-able):
 
 * ``trial_start``  config, seed, n_sutures
+* ``trial_continue``  config, seed, n_sutures, suture: an interrupted trial goes on in a new
+  run (after a crash) at that suture; what was pending when the last run stopped ends there
 * ``transition``   from, to, reason (phase names of :class:`core.control.machine.Phase`)
 * ``approval``     operator, plan_hash (the whole plan's), suture_hash (the approved suture's
   own, ``SuturePlan.suture_hash``), suture (1-based)
@@ -40,6 +42,7 @@ from typing import Any, Mapping
 KINDS = frozenset(
     {
         "trial_start",
+        "trial_continue",
         "transition",
         "approval",
         "pause",

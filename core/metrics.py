@@ -6,7 +6,10 @@ Interventions. A person intervenes where autonomy could not go on: after a detec
 hand-back: *surgeon*; a hand-back with no type is an intervention without an error). Every
 take-over and hand-back in the log counts, whoever made it (the console's surgeon or the
 benchmark's scripted supervisor go through the same commands). An intervention is corrected
-when a ``handback`` that does not end the trial follows it.
+when a ``handback`` that does not end the trial follows it. A ``trial_continue`` (the trial
+goes on in a new run after a crash) closes what was pending: a failure nobody took over and a
+take-over nobody handed back are uncorrected interventions there, not merged with the next
+run's own.
 
 Rows. The paper's "+ k corrections" row of a trial is the trial up to its (k + 1)-th
 intervention, its first k interventions counted as corrections: that (k + 1)-th
@@ -24,7 +27,10 @@ Columns (the paper's, made exact for an event log):
 * wound-gap closure rate: sutures that closed the gap (``closed``) / planned sutures.
 * mean time per suture: mean ``duration_s`` of the successful sutures (simulated robot
   seconds, modelled perception time included).
-* errors A/T/I/M: uncorrected errors by type, and by who typed them.
+* errors A/T/I/M: uncorrected errors by type, and by who typed them; corrections likewise
+  (``corrections_by``, ``none`` for an intervention handed back without an error type).
+* review decisions: what the surgeon chose at each review of a doubtful estimate
+  (re-measure, accept, or take over).
 * needle-estimate success rate: estimates that found the needle and, where the event carries
   the simulator's truth, put both endpoints within ``ESTIMATE_TOL_MM`` and the normal within
   ``ESTIMATE_TOL_DEG`` of it (the paper judged by eye that the overlaid endpoint circles
@@ -43,6 +49,7 @@ Columns (the paper's, made exact for an event log):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Iterable, Literal, Sequence
@@ -86,6 +93,9 @@ class TrialSummary:
     grasp_estimates: int = 0  # estimates that drove a grasp (the paper's definition)
     grasp_estimates_ok: int = 0  # ... whose grasp succeeded
     refused: int = 0  # failures the robot or the plan check refused (in the row)
+    # the row's interventions: its corrections, then the one that ends the row (uncorrected)
+    in_row: tuple[Intervention, ...] = ()
+    review_decisions: tuple[tuple[str, int], ...] = ()  # (remeasure | accept | takeover, count)
 
 
 def estimate_ok(e: Event, tol_mm: float = ESTIMATE_TOL_MM) -> bool:
@@ -134,7 +144,13 @@ def interventions(events: Sequence[Event]) -> list[tuple[int, Intervention]]:
     pending: tuple[int, str, str, int] | None = None  # failure: (index, type, subtask, suture)
     opened: list[tuple[int, str, TypedBy, str, int]] = []  # awaiting their hand-back
     for i, e in enumerate(events):
-        if e.kind == "failure":
+        if e.kind == "trial_continue":  # a crash between runs: nothing pending carries over
+            if pending is not None:
+                out.append((pending[0], Intervention(pending[1], "automatic", pending[2], pending[3], False)))
+                pending = None
+            out += [(j, Intervention(kind, by, subtask, suture, False)) for j, kind, by, subtask, suture in opened]
+            opened = []
+        elif e.kind == "failure":
             if pending is not None:  # a failure nobody took over: the trial ended there
                 out.append((pending[0], Intervention(pending[1], "automatic", pending[2], pending[3], False)))
             pending = (i, str(e.data["error_type"]), str(e.data.get("subtask", "")), int(e.data.get("suture", 0)))
@@ -165,11 +181,13 @@ def summarize_trial(events: Iterable[Event], tol_mm: float = ESTIMATE_TOL_MM,
     ivs = interventions(evs)
     cut = len(evs)
     counted = [iv for _, iv in ivs]
+    in_row = list(counted)
     errors = [iv for iv in counted if not iv.corrected and iv.error_type]
     if corrections is not None and len(ivs) > corrections:
         cut = ivs[corrections][0]
-        last = ivs[corrections][1]
+        last = dataclasses.replace(ivs[corrections][1], corrected=False)  # nothing after it counts
         counted = [iv for _, iv in ivs[:corrections]]
+        in_row = counted + [last]
         errors = [iv for iv in counted if not iv.corrected and iv.error_type]
         if last.error_type:
             errors.append(last)
@@ -198,7 +216,30 @@ def summarize_trial(events: Iterable[Event], tol_mm: float = ESTIMATE_TOL_MM,
     return TrialSummary(sutures, closed, planned, skipped, tuple(iv.error_type for iv in errors),
                         tuple(iv.typed_by for iv in errors), sum(iv.corrected for iv in counted),
                         tuple(durations), n_est, n_ok, reviews, tuple(iv for _, iv in ivs),
-                        n_grasp, n_grasp_ok, refused)
+                        n_grasp, n_grasp_ok, refused, tuple(in_row),
+                        tuple(review_decisions(evs[: cut + 1]).items()))
+
+
+REVIEW_DECISIONS = ("remeasure", "accept", "takeover")
+
+
+def review_decisions(events: Sequence[Event]) -> dict[str, int]:
+    """What was decided at the reviews of doubtful estimates: re-measure, accept, or a take-over
+    while a review waited (the row's cut is its own take-over: pass the events through it)."""
+    out = dict.fromkeys(REVIEW_DECISIONS, 0)
+    waiting = False
+    for e in events:
+        if e.kind == "review":
+            waiting = True
+        elif e.kind == "review_decision" and e.data.get("decision") in out:
+            out[str(e.data["decision"])] += 1
+            waiting = False
+        elif e.kind == "takeover" and waiting:
+            out["takeover"] += 1
+            waiting = False
+        elif e.kind in ("failure", "abort", "trial_end", "trial_continue"):
+            waiting = False
+    return out
 
 
 def _mean(xs: Sequence[float]) -> float:
@@ -225,6 +266,10 @@ def table_row(trials: Sequence[Sequence[Event]], tol_mm: float = ESTIMATE_TOL_MM
     errors["total"] = sum(errors[k] for k in ERROR_TYPES)
     by = {who: {k: sum(1 for x in s for t, b in zip(x.failures, x.failures_by) if t == k and b == who)
                 for k in ERROR_TYPES} for who in ("automatic", "surgeon")}
+    fixed = [iv for x in s for iv in x.in_row if iv.corrected]
+    corrections_by = {who: {k: sum(1 for iv in fixed if iv.typed_by == who and (iv.error_type or "none") == k)
+                            for k in ERROR_TYPES + ("none",)} for who in ("automatic", "surgeon")}
+    decisions = {k: sum(dict(x.review_decisions).get(k, 0) for x in s) for k in REVIEW_DECISIONS}
     n_est = sum(x.estimates for x in s)
     durations = [d for x in s for d in x.durations_s]
     return {
@@ -242,11 +287,14 @@ def table_row(trials: Sequence[Sequence[Event]], tol_mm: float = ESTIMATE_TOL_MM
                                                   if (n_grasp := sum(x.grasp_estimates for x in s)) else None),
         "refused": sum(x.refused for x in s),
         "corrections": sum(x.corrected for x in s),
+        "corrections_by": corrections_by,
         "skipped": sum(x.skipped for x in s),
         "reviews": sum(x.reviews for x in s),
+        "review_decisions": decisions,
         "sutures_histogram": [counts.count(float(k)) for k in range(max([x.planned for x in s] + [0]) + 1)],
         "per_trial": [{"sutures": x.sutures, "corrections": x.corrected, "skipped": x.skipped,
-                       "errors": list(x.failures), "errors_by": list(x.failures_by)} for x in s],
+                       "errors": list(x.failures), "errors_by": list(x.failures_by),
+                       "interventions": [dataclasses.asdict(iv) for iv in x.in_row]} for x in s],
     }
 
 

@@ -3,6 +3,7 @@ it stands in, weak, for the surgeon to confirm (never ground truth)."""
 
 import pytest
 
+from core.control import machine as m
 from core.control.machine import Phase
 from core.control.ports import NeedleReading
 from core.needle.pose import NeedleNotFound
@@ -21,11 +22,16 @@ class BlindAtExtraction(TruthPerception):
 @pytest.mark.slow
 def test_an_unseen_needle_at_extraction_is_grasped_where_the_insertion_left_it_once_confirmed():
     run = new_run(perception=BlindAtExtraction())
-    evs = run.run_to_end()
+    while not run.finished:  # the surgeon confirms each review (the scripted one would take over)
+        if run.state.phase is Phase.REVIEW:
+            run.controller.submit(m.Accept("ann"))
+        else:
+            run.step()
+    evs = run.events
     reviews = [e for e in evs if e.kind == "review" and e.data["subtask"] == "EXTRACTION"]
     assert reviews and "not seen at the extraction" in reviews[0].data["reason"]
     assert "where the insertion left it" in reviews[0].data["reason"]
-    # the scripted surgeon re-measures (still not seen), then goes ahead: the grasp holds
+    # confirmed as it is (not seen), the carried estimate drives the grasp: it holds
     assert [e.data["success"] for e in evs if e.kind == "needle_estimate" and e.data["subtask"] == "EXTRACTION"][0] \
         is False
     ext = [e for e in evs if e.kind == "subtask" and e.data["name"] == "EXTRACTION"]

@@ -182,3 +182,58 @@ def test_a_missed_grasp_that_ends_the_row_still_fails_its_estimate():
                 event(0.0, "failure", error_type="M", detail="no needle estimate (x)", suture=1,
                       subtask="EXTRACTION"), event(0.0, "trial_end", sutures=0)])
     assert table_row([nothing], corrections=0)["needle_estimate_success_rate_by_grasp"] == 0.0
+
+
+def test_a_failure_pending_at_a_crash_is_not_merged_with_the_next_runs_take_over():
+    """Failure I at suture 2, the console killed, the trial continued in a new run, then the
+    surgeon takes over at suture 3 typing T: two interventions, the I one uncorrected."""
+    first = [event(0.0, "trial_start", config="stitch2", seed=0, n_sutures=4),
+             event(1.0, "suture_done", index=1, success=True, closed=True, duration_s=30.0),
+             event(2.0, "failure", error_type="I", detail="", suture=2, subtask="INSERTION")]  # then killed
+    second = [event(3.0, "trial_continue", config="stitch2", seed=0, n_sutures=4, suture=3),
+              *_takeover(4.0, 3, "T", subtask="THREAD_SWEEP"),
+              event(5.0, "suture_done", index=3, success=True, closed=True, duration_s=30.0),
+              event(6.0, "trial_end", sutures=1, reason="")]
+    ivs = summarize_trial(first + second).interventions
+    assert [(iv.error_type, iv.typed_by, iv.suture, iv.corrected) for iv in ivs] == [
+        ("I", "automatic", 2, False), ("T", "surgeon", 3, True)]
+    whole = table_row([first + second])
+    assert whole["errors"]["I"] == 1 and whole["corrections"] == 1 and whole["avg_sutures"] == 2
+    assert whole["corrections_by"]["surgeon"]["T"] == 1
+    # without the boundary the two would be one take-over of the failure, retyped T
+    merged = summarize_trial(first + second[1:]).interventions
+    assert [(iv.error_type, iv.suture) for iv in merged] == [("T", 2)]
+    # a take-over nobody handed back before the crash also ends there
+    open_ = first[:2] + [event(2.0, "takeover", operator="dr-a", phase="INSERTION", suture=2)] + second
+    assert [(iv.error_type, iv.corrected) for iv in summarize_trial(open_).interventions] == [("", False),
+                                                                                              ("T", True)]
+
+
+def test_corrections_and_review_decisions_by_type_and_who_typed_them():
+    evs = [event(0.0, "trial_start", config="x", seed=0, n_sutures=3),
+           event(1.0, "review", subtask="PRE_INSERTION", suture=1, reason="weak", quality="weak",
+                 confidence=0.1, tip_3sigma_mm=1.0),
+           event(1.0, "review_decision", operator="a", decision="remeasure", subtask="PRE_INSERTION", suture=1),
+           event(1.5, "review", subtask="PRE_INSERTION", suture=1, reason="weak", quality="weak",
+                 confidence=0.1, tip_3sigma_mm=1.0),
+           event(1.5, "review_decision", operator="a", decision="accept", subtask="PRE_INSERTION", suture=1),
+           event(2.0, "suture_done", index=1, success=True, closed=True, duration_s=30.0),
+           event(2.5, "review", subtask="EXTRACTION", suture=2, reason="weak", quality="weak",
+                 confidence=0.1, tip_3sigma_mm=1.0),
+           *_takeover(3.0, 2, "", subtask="EXTRACTION"),  # taken over at the review, no type given
+           event(4.0, "failure", error_type="M", detail="", suture=2, subtask="HANDOVER"),
+           *_takeover(4.0, 2, "A", choice="done", subtask="HANDOVER"),  # retyped by the surgeon
+           event(5.0, "failure", error_type="T", detail="", suture=3, subtask="THREAD_SWEEP"),
+           *_takeover(5.0, 3, "T", subtask="THREAD_SWEEP"),
+           event(6.0, "trial_end", sutures=1, reason="")]
+    row = table_row([evs])
+    assert row["corrections"] == 3 and row["errors"]["total"] == 0
+    assert row["corrections_by"] == {"automatic": {"A": 0, "T": 1, "I": 0, "M": 0, "none": 0},
+                                     "surgeon": {"A": 1, "T": 0, "I": 0, "M": 0, "none": 1}}
+    assert row["review_decisions"] == {"remeasure": 1, "accept": 1, "takeover": 1}
+    assert [iv["error_type"] for iv in row["per_trial"][0]["interventions"]] == ["", "A", "T"]
+    auto = table_row([evs], corrections=0)  # up to the review's take-over, which is in the row
+    assert auto["review_decisions"] == {"remeasure": 1, "accept": 1, "takeover": 1}
+    assert auto["corrections"] == 0 and auto["per_trial"][0]["interventions"][0]["corrected"] is False
+    plus1 = table_row([evs], corrections=1)  # up to the failure M retyped A: an error of the row
+    assert plus1["corrections_by"]["surgeon"]["none"] == 1 and plus1["errors_by"]["surgeon"]["A"] == 1

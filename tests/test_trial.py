@@ -201,10 +201,67 @@ def test_bench_table_and_histogram_render():
     assert img.shape == (520, 1000, 3) and img.dtype == np.uint8 and (img < 255).any()
 
 
-def test_stitch_off_its_site_forms_but_stays_open_unless_the_supervisor_retensions_it():
+def test_a_stitch_left_open_is_retensioned_by_the_supervisor_or_ends_the_trial_without_a_correction():
     bias = {"PRE_INSERTION": 0.010}  # the needle put 10 mm (> spacing / 4) along the wound
-    plain = table_row([new_run("stitch2", perception=TruthPerception(normal_bias_m=bias)).run_to_end()])
-    assert plain["avg_sutures"] == 2 and plain["closure_rate"] == 0.0 and plain["errors"]["total"] == 0
+    plain = new_run("stitch2", perception=TruthPerception(normal_bias_m=bias)).run_to_end()
+    # no correction left: the supervisor's take-over (an intervention) ends the trial there
+    assert [(e.data["choice"], e.data["error_type"]) for e in plain if e.kind == "handback"] == [("end", "")]
+    row = table_row([plain])
+    assert row["avg_sutures"] == 0 and row["closure_rate"] == 0.0 and row["errors"]["total"] == 0
+    assert row["per_trial"][0]["interventions"] == [
+        {"error_type": "", "typed_by": "surgeon", "subtask": "EXTRACTION", "suture": 1, "corrected": False}]
     helped = new_run("stitch2+2", perception=TruthPerception(normal_bias_m=bias)).run_to_end()
     assert [e.data["note"] for e in helped if e.kind == "handback"] == ["stitch re-tensioned to close the gap"] * 2
-    assert table_row([helped])["closure_rate"] == 100.0
+    row = table_row([helped])
+    assert row["closure_rate"] == 100.0 and row["corrections_by"]["surgeon"]["none"] == 2
+
+
+class WeakAtFirst(TruthPerception):
+    """The stand-in perception, whose first ``n`` estimates are weak (the doubt gate asks)."""
+
+    def __init__(self, n: int, **kw):
+        super().__init__(**kw)
+        self.weak_left = n
+
+    def needle(self, frames, config, rng, cancelled=lambda: False):
+        reading = super().needle(frames, config, rng, cancelled)
+        if self.weak_left <= 0:
+            return reading
+        self.weak_left -= 1
+        return dataclasses.replace(reading, result=dataclasses.replace(reading.result, quality=Quality.WEAK,
+                                                                     note="test: weak"))
+
+
+@pytest.mark.slow
+def test_the_autonomous_and_plus_k_rows_of_one_log_equal_the_separate_runs_rows():
+    """The supervisor's policy does not depend on its budget, so the largest-k run's log gives
+    the smaller-k runs' own rows: a doubtful estimate (re-measured twice, then taken over), a
+    stitch left open (re-tensioned) and a missed grasp (a failure), one per seed."""
+    from core.metrics import paper_rows
+
+    perceptions = {0: lambda: WeakAtFirst(3), 1: lambda: TruthPerception(normal_bias_m={"PRE_INSERTION": 0.010}),
+                   2: lambda: TruthPerception(normal_bias_m={"EXTRACTION": 0.005})}
+    logs = {k: [new_run(f"stitch2{'+' + str(k) if k else ''}", seed=s, perception=p()).run_to_end()
+                for s, p in perceptions.items()] for k in (0, 1, 2)}
+    rows = paper_rows(logs[2])
+    assert rows["autonomous"] == table_row(logs[0], corrections=0)
+    assert rows["+1"] == table_row(logs[1], corrections=1)
+    assert rows["+2"] == table_row(logs[2], corrections=2)
+    assert rows["autonomous"]["avg_sutures"] < rows["+1"]["avg_sutures"] <= rows["+2"]["avg_sutures"]
+    assert rows["autonomous"]["errors"]["M"] == 1 and rows["autonomous"]["corrections"] == 0
+    # the doubtful estimate: two re-measures, then the take-over; the supervisor never accepts
+    first = table_row(logs[0][:1], corrections=0)
+    assert first["review_decisions"] == {"remeasure": 2, "accept": 0, "takeover": 1}
+    assert first["avg_sutures"] == 0 and first["errors"]["total"] == 0
+    assert table_row(logs[1][:1], corrections=1)["corrections_by"]["surgeon"]["none"] == 1
+
+
+def test_a_continued_run_marks_where_it_begins_for_the_metrics():
+    from core.control.controller import Controller
+
+    c = new_run().controller
+    run = Controller(c.robot, c.camera, c.perception, c.world, n_sutures=2, rng=np.random.default_rng(0),
+                     trial={"config": "stitch2", "seed": 0}, start_suture=2, continued=True)
+    first = run.step()[0]
+    assert first.kind == "trial_continue" and first.data["suture"] == 2 and first.data["config"] == "stitch2"
+    assert not any(e.kind == "trial_start" for e in run.events)

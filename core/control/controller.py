@@ -186,7 +186,8 @@ class Controller:
     ``rng`` seeds perception (RANSAC, restarts), so a run is reproducible from its seeds;
     ``trial`` is copied into the ``trial_start`` event (e.g. the method's name and seed); a
     ``continued`` run goes on with an interrupted trial from ``start_suture`` (its earlier
-    sutures done, the needle in g1) and logs no second ``trial_start``: the trial counts once.
+    sutures done, the needle in g1) and logs ``trial_continue`` instead of a second
+    ``trial_start``: the trial counts once, and its metrics see where the crash was.
     """
 
     def __init__(
@@ -338,8 +339,10 @@ class Controller:
         if self._ended:
             return []
         out: list[Event] = []
-        if not self.events and not self._continued:
-            out += self._emit([event(self.t_s, "trial_start", **self._trial, n_sutures=self.state.n_sutures)])
+        if not self.events:  # a continued trial marks where its new run begins (the metrics close there)
+            out += self._emit([event(self.t_s, "trial_continue" if self._continued else "trial_start",
+                                     **self._trial, n_sutures=self.state.n_sutures,
+                                     **({"suture": self.state.suture} if self._continued else {}))])
         if self._pause_request is not None and not self.state.terminal and self.state.phase is not Phase.PAUSED:
             return out + self._pause_now()
         phase = self.state.phase

@@ -2,8 +2,11 @@
 
 A method is a controller configuration (needle perception, thread management, handover
 alignment) plus how many corrections the scripted supervisor may make. Runs of one seed whose
-methods differ only in corrections are identical until the first failure one may correct and
-another may not, so :func:`run_family` runs the family once and forks there.
+methods differ only in corrections are identical until the first intervention one may correct
+and another may not (the supervisor's policy does not depend on its budget; without one left
+the trial ends at that intervention), so :func:`run_family` runs the family once and forks
+there, and the largest-k run's log holds the autonomous and "+ k" rows of every smaller k
+(``core.metrics.paper_rows``; :func:`family_log` names it).
 """
 
 from __future__ import annotations
@@ -53,6 +56,15 @@ def trial_config(name: str) -> TrialConfig:
     if name not in CONFIGS:
         raise ValueError(f"unknown trial configuration {name!r} (known: {', '.join(CONFIGS)})")
     return CONFIGS[name]
+
+
+def family_log(name: str, configs: Sequence[str]) -> str:
+    """The configuration among ``configs`` whose log gives ``name``'s row: the one of the same
+    method with the most corrections (its "+ k" row, k = ``name``'s corrections, is
+    ``name``'s own row: the runs agree up to their k-th correction)."""
+    method = trial_config(name).controller
+    return max((c for c in configs if trial_config(c).controller == method),
+               key=lambda c: trial_config(c).corrections)
 
 
 def run_family(configs: Sequence[TrialConfig], make_run: Callable[[TrialConfig], "SimTrial"],

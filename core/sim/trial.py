@@ -3,10 +3,16 @@
 :func:`build_sim` wires the simulator behind the controller's ports (a seeded scene, the
 simulated dVRK with its kinematic error and, optionally, the learned correction; the task
 world; the rendered camera). :class:`SimTrial` is the headless harness around that
-controller: it approves each plan as the surgeon would, lets the scripted supervisor
-(``core.sim.supervisor``) take over and correct a failure while it has corrections left (else
-the trial ends), and forks for the "+ k corrections" rows. The console builds the same
-controller with :func:`build_sim` and lets a person answer instead.
+controller: it approves each plan as the surgeon would and lets the scripted supervisor
+(``core.sim.supervisor``) intervene where autonomy cannot go on: a failure, a stitch left
+open (re-tensioned), an estimate still doubtful after ``REVIEW_REMEASURES`` re-measures (a
+take-over). The policy does not depend on the corrections left: with one left the
+intervention is a correction and the trial goes on, without, the trial ends at it (the
+paper's autonomous row: up to the first failure or take-over). So the runs of one method
+with 0, 1, 2 corrections agree up to their last correction, and the "+ k" rows can be read
+from the largest-k run's log (``core.metrics.paper_rows``); :meth:`SimTrial.fork` continues a
+run under more corrections. The console builds the same controller with :func:`build_sim`
+and lets a person answer instead.
 
 Modelled time: headless trials stay deterministic by letting modelled compute time pass with
 the arms holding (:class:`ModelledPerception`); the console lets real compute time pass.
@@ -50,7 +56,7 @@ PLANNING_S = 2.0
 # A person's correction in a take-over (the scripted supervisor), s.
 CORRECTION_S = 20.0
 # At a review of a doubtful estimate the scripted surgeon asks for this many new estimates
-# before it takes over (while it may correct) or goes ahead with the estimate.
+# before it takes over (a correction while it has one left, else the trial ends there).
 REVIEW_REMEASURES = 2
 # Where g1 holds the needle at the start relative to the scene's start pose (world, m): beside
 # the wound on g1's side, so the suture plan sees the wound whole.
@@ -191,8 +197,9 @@ class SimTrial:
         return self.controller.state
 
     def needs_correction(self) -> bool:
-        """Where the scripted surgeon would take over if it may: a failure, a stitch left
-        open, an estimate still doubtful after its re-measures."""
+        """Where the scripted surgeon intervenes (a correction while it has one left, else the
+        trial ends there): a failure, a stitch left open, an estimate still doubtful after its
+        re-measures."""
         c = self.controller
         return (c.state.phase is Phase.FAILED or c.open_stitch
                 or (c.state.phase is Phase.REVIEW and c.reviews > REVIEW_REMEASURES))
@@ -209,10 +216,10 @@ class SimTrial:
             return self._after_failure()
         if c.state.phase is Phase.REVIEW:
             return self._review()
-        if c.open_stitch and self.supervisor.may_correct():
+        if c.open_stitch:
             # The stitch formed but does not close the gap: re-tensioned by hand (with two
             # corrections the paper closes every gap).
-            return self._correct("", "stitch re-tensioned to close the gap", "done")
+            return self._intervene("", "stitch re-tensioned to close the gap", "done")
         return c.step()
 
     def run_to_end(self, max_steps: int = 1000) -> list[Event]:
@@ -249,17 +256,23 @@ class SimTrial:
         return self._correct(kind, f"corrected: {detail}", "done")
 
     def _review(self) -> list[Event]:
-        """A doubtful estimate: measure again, then take over (a correction) while corrections
-        are left, else go ahead with it as an unsupervised run would."""
+        """A doubtful estimate: measure again up to ``REVIEW_REMEASURES`` times, then take over."""
         c = self.controller
         if c.reviews <= REVIEW_REMEASURES:
             return c.submit(m.Remeasure(self.operator))
+        return self._intervene("", "needle re-seated after a doubtful estimate", "retry")
+
+    def _intervene(self, error_type: str, note: str, choice: m.HandBackChoice) -> list[Event]:
+        """The scripted supervisor takes over: it corrects while it has a correction left, else
+        it ends the trial at this take-over (an intervention either way)."""
         if self.supervisor.may_correct():
-            return self._correct("", "needle re-seated after a doubtful estimate", "retry")
-        return c.submit(m.Accept(self.operator))
+            return self._correct(error_type, note, choice)
+        c = self.controller
+        return c.submit(m.TakeOver("supervisor")) + c.submit(
+            m.HandBack("supervisor", error_type, f"no correction left ({note}): the trial ends", "end"))
 
     def _correct(self, error_type: str, note: str, choice: m.HandBackChoice) -> list[Event]:
-        """The scripted supervisor's take-over: hold, correct by hand, hand back."""
+        """The scripted supervisor's correction: hold, correct by hand, hand back."""
         c = self.controller
         out = c.submit(m.TakeOver("supervisor"))
         self.supervisor.used += 1
