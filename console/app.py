@@ -157,6 +157,7 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
     import dataclasses as dc
     import time
 
+    from console.options import with_grasp_tol
     from console.realtime import RealTimeDriver
     from console.scene_view import SceneView
     from console.weights import load_needle_segmenter, shipped_corrections
@@ -185,7 +186,8 @@ def build_simulated_run(config: ConsoleConfig) -> RunBundle:
                                             mapper=_perception_pool().map)
     n = resume.n_sutures if continues else scenario.wound.sutures
     run = Controller(robot, sim.camera, perception, sim.world, n_sutures=n,
-                     rng=sim.perception_rng, config=method.controller,
+                     rng=sim.perception_rng,
+                     config=with_grasp_tol(method.controller, config.extra.get("grasp_tol_m")),
                      trial={"config": method.name, "seed": scenario.seed},
                      start_suture=resume.next_suture if continues else 1, continued=continues,
                      workspace=trial_workspace(), needle_radius_m=sim.nominal_radius_m, rig=sim.perceived_rig)

@@ -88,6 +88,7 @@ def build_dds_run(config: Any, options: DdsOptions) -> Any:
     from console.backends.dds import DdsLink
     from console.backends.dds_robot import DdsRobotConfig, NoRobot, connect, load_registration, load_workspace
     from console.scene_view import SceneView
+    from console.options import with_grasp_tol
     from console.weights import load_needle_segmenter, shipped_corrections
     from core.control.controller import Controller
     from core.perception import PipelinePerception
@@ -146,7 +147,8 @@ def build_dds_run(config: Any, options: DdsOptions) -> Any:
         print("stitch: no --workspace: the plan check cannot see the arms' reach; a goal the dVRK "
               "refuses ends that suture as a typed failure", file=sys.stderr, flush=True)
     run = Controller(robot, camera, perception, world, n_sutures=scenario.wound.sutures,
-                     rng=np.random.default_rng(scenario.seed), config=method.controller,
+                     rng=np.random.default_rng(scenario.seed),
+                     config=with_grasp_tol(method.controller, config.extra.get("grasp_tol_m")),
                      trial={"config": method.name, "seed": scenario.seed, "robot": "dds", **world_info},
                      workspace=workspace, needle_radius_m=scenario.needle.radius_m)
     view = SceneView(run.status, camera, np.eye(4), scenario.camera.distance_m, perception.backend_factory)

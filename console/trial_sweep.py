@@ -15,6 +15,7 @@ nodes have this package installed. Each Ray worker process loads perception once
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -32,6 +33,7 @@ class Job:
     names: tuple[str, ...]
     seed: int
     scenario: dict
+    grasp_tol_m: float | None = None  # --grasp-tol-mm (None: each method's own)
 
     @property
     def key(self) -> str:
@@ -93,6 +95,7 @@ def init_worker(weights: str | None) -> None:
 
 def run_job(job: Job) -> JobResult:
     """Run one job in this process (``init_worker`` first)."""
+    from console.options import with_grasp_tol
     from core.perception import PipelinePerception
     from core.scenario import scenario_from_dict
     from core.sim.bench import run_family, trial_config
@@ -108,7 +111,9 @@ def run_job(job: Job) -> JobResult:
     def make(cfg):
         return SimTrial(scenario, cfg, job.seed, perception, corrections=_WORKER["corrections"])
 
-    fam = run_family([trial_config(n) for n in job.names], make)
+    cfgs = [dataclasses.replace(c, controller=with_grasp_tol(c.controller, job.grasp_tol_m))
+            for c in map(trial_config, job.names)]
+    fam = run_family(cfgs, make)
     # Simulated seconds: the family's longest trial (forks share the part before their fork).
     sim_s = max((evs[-1].t_s - evs[0].t_s for evs in fam.values() if evs), default=0.0)
     return JobResult(job.key, job.seed, {n: [e.to_dict() for e in evs] for n, evs in fam.items()},

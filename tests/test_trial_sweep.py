@@ -111,3 +111,40 @@ def test_a_run_reports_its_wall_and_cpu_time_per_simulated_second():
     t_old = run_timing([old], events)
     assert t_old["cpu_s_total"] is None and t_old["cpu_per_simulated_s"] is None
     assert "-" in format_timing(t_old).splitlines()[-1]
+
+
+@pytest.mark.slow
+def test_bench_rows_of_a_method_come_from_one_log_with_the_grasp_tolerance_given(tmp_path):
+    """``--grasp-tol-mm 0.1``: every estimate is doubtful, so the supervisor re-measures twice
+    and takes over; stitch2's row is the autonomous row of stitch2+1's log, as its own runs'."""
+    from console.cli import main
+
+    scen = tmp_path / "one.yaml"
+    scen.write_text("wound:\n  sutures: 1\n")
+    out, evs = tmp_path / "t.json", tmp_path / "ev.jsonl"
+    assert main(["bench", "trials", "--trials", "1", "--configs", "stitch2,stitch2+1", "--seed", "700",
+                 "--scenario", str(scen), "--grasp-tol-mm", "0.1", "--json", str(out), "--events", str(evs)]) == 0
+    d = json.loads(out.read_text())
+    assert d["_meta"]["grasp_tol_m"] == pytest.approx(1e-4)
+    reviews = [json.loads(ln) for ln in evs.read_text().splitlines() if '"review"' in ln]
+    assert reviews and all("grasp tolerance 0.1 mm" in r["data"]["reason"] for r in reviews if r["kind"] == "review")
+    auto, plus1 = d["stitch2"], d["stitch2+1"]
+    assert auto["log"] == plus1["log"] == "stitch2+1" and auto["same_as_own_runs"] and plus1["same_as_own_runs"]
+    assert auto["review_decisions"] == {"remeasure": 2, "accept": 0, "takeover": 1}
+    assert plus1["corrections"] == 1 and plus1["corrections_by"]["surgeon"]["none"] == 1
+    for k in ("errors_by", "per_trial", "corrections_by", "paper_rows"):
+        assert k in auto
+    assert list(auto["paper_rows"]) == ["autonomous", "+1"]
+    assert auto["paper_rows"]["autonomous"]["avg_sutures"] == auto["avg_sutures"]
+    assert auto["paper_rows"]["+1"] == plus1["paper_rows"]["+1"]
+    assert [iv["corrected"] for iv in plus1["per_trial"][0]["interventions"]] == [True, False]
+
+
+@pytest.mark.parametrize("bad", ["0", "-1", "nan", "inf", "two"])
+def test_grasp_tolerance_must_be_a_positive_finite_number(bad, capsys):
+    from console.cli import main
+
+    for cmd in (["bench", "trials"], ["demo"]):
+        with pytest.raises(SystemExit) as exc:
+            main(cmd + ["--grasp-tol-mm", bad])
+        assert exc.value.code == 2 and "--grasp-tol-mm" in capsys.readouterr().err

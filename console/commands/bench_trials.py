@@ -34,11 +34,17 @@ import sys
 from pathlib import Path
 
 from console.errors import UserError
+from console.options import GRASP_TOL_HELP, grasp_tol_mm
 
 DEFAULT_CONFIGS = "stitch1,stitch1+2,no-thread,no-ekf,stitch2,stitch2+1,stitch2+2"
 JSON_KEYS = ("avg_sutures", "std_sutures", "single_suture_success_rate", "closure_rate",
              "mean_time_per_suture_s", "errors", "needle_estimate_success_rate")
-EXTRA_KEYS = ("needle_estimate_success_rate_by_grasp", "refused", "corrections", "reviews", "skipped")
+EXTRA_KEYS = ("needle_estimate_success_rate_by_grasp", "refused", "corrections", "reviews", "skipped",
+              "errors_by", "corrections_by", "review_decisions", "per_trial")
+# each paper row in the JSON (``paper_rows``)
+ROW_KEYS = JSON_KEYS + ("errors_by", "corrections", "corrections_by", "review_decisions")
+# the scripted supervisor's policy, in the partial file's header: a sweep's trials all ran under one
+SUPERVISOR = "re-measure twice then take over; open stitch re-tensioned; no correction left: ends there"
 BOOTSTRAP_SEED = 0  # the intervals' resampling is seeded: the same trials give the same JSON
 
 
@@ -65,6 +71,7 @@ def register(add) -> None:
                    help="finished trial families, appended as they finish (default: next to --json)")
     p.add_argument("--resume", action="store_true", help="continue the sweep in --partial")
     p.add_argument("--weights", type=Path, default=None, help="needle U-Net weights (default: shipped)")
+    p.add_argument("--grasp-tol-mm", type=grasp_tol_mm, default=None, metavar="MM", help=GRASP_TOL_HELP)
     p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the metrics here")
     p.add_argument("--png", type=Path, default=None, metavar="OUT",
                    help="histogram PNG (default: next to --json, else trials_histogram.png)")
@@ -286,7 +293,7 @@ def run(args: argparse.Namespace) -> int:
     from core.ablation import ablation_order
     from core.metrics import PAPER_TABLE, bootstrap_intervals, paper_rows, table_row
     from core.scenario import ErrorsConfig, scenario_to_dict
-    from core.sim.bench import CONFIGS
+    from core.sim.bench import CONFIGS, family_log
     from core.sim.streams import stream
     from core.sim.trial_scenarios import TrialRanges, draw_trial_scenario, trial_values
 
@@ -323,23 +330,37 @@ def run(args: argparse.Namespace) -> int:
     families: dict[tuple, list[str]] = {}
     for c in configs:
         families.setdefault(CONFIGS[c].controller, []).append(c)
-    jobs = [Job(tuple(names), s, plain[s]) for s in seeds for names in families.values()]
+    grasp_tol_m = None if args.grasp_tol_mm is None else args.grasp_tol_mm / 1000.0
+    jobs = [Job(tuple(names), s, plain[s], grasp_tol_m) for s in seeds for names in families.values()]
     partial = args.partial or (args.json.with_suffix(".partial.jsonl") if args.json else Path("trials_partial.jsonl"))
     header = sweep_header(stream=st.name, seeds=seeds, configs=configs, scenarios=[plain[s] for s in seeds],
-                          weights=weights)
+                          weights=weights, supervisor=SUPERVISOR,
+                          **({} if grasp_tol_m is None else {"grasp_tol_m": grasp_tol_m}))
     bar = tqdm(total=len(configs) * args.trials, desc="trials", unit="trial", file=sys.stderr)
     results = run_sweep(jobs, weights=weights, workers=args.workers, partial=partial, header=header,
                         resume=args.resume, ray_address=False if args.ray is None else (args.ray or None),
                         on_result=lambda r: bar.update(len(r.events)))
     bar.close()
     events = {(n, r.seed): evs for r in results.values() for n, evs in r.events.items()}
-    rows, logs, intervals = {}, {}, {}
+    own = {c: [[Event.from_dict(d) for d in events[(c, s)]] for s in seeds] for c in configs}
+    # A method's rows all come from one log, its family's largest-k run: "stitch2" is the
+    # autonomous row of stitch2+2's trials, "stitch2+1" their "+1" row (the smaller-k runs agree
+    # with it up to their last correction: checked here, tested in tests/test_trial.py).
+    source = {c: family_log(c, configs) for c in configs}
+    rows, logs, intervals, agrees = {}, {}, {}, {}
     for c in configs:
-        trials = [[Event.from_dict(d) for d in events[(c, s)]] for s in seeds]
-        rows[c] = table_row(trials, corrections=CONFIGS[c].corrections)  # the row of its own runs
-        intervals[c] = bootstrap_intervals(trials, CONFIGS[c].corrections, seed=BOOTSTRAP_SEED)
-        logs[c] = trials
+        logs[c] = own[source[c]]
+        rows[c] = table_row(logs[c], corrections=CONFIGS[c].corrections)
+        intervals[c] = bootstrap_intervals(logs[c], CONFIGS[c].corrections, seed=BOOTSTRAP_SEED)
+        agrees[c] = rows[c] == table_row(own[c], corrections=CONFIGS[c].corrections)
     print(format_table(rows, PAPER_TABLE))
+    from_family = [f"{c} = {'autonomous' if CONFIGS[c].corrections == 0 else f'+{CONFIGS[c].corrections}'} row"
+                   f" of {source[c]}" for c in configs if source[c] != c]
+    if from_family:
+        print("  (one log per method: " + "; ".join(from_family) + ")")
+    for c in configs:
+        if not agrees[c]:
+            print(f"WARNING: {c}'s own runs give another row than {source[c]}'s log", file=sys.stderr)
     print()
     print(format_intervals(rows, intervals))
     pooled = ablation_order(rows, intervals)
@@ -368,9 +389,12 @@ def run(args: argparse.Namespace) -> int:
                          "intervals_95": intervals[c],
                          "by_range": by_range(logs[c], values, ranges, CONFIGS[c].corrections)
                          if args.scenario is None else {},
-                         # the paper's autonomous and "+k" rows from this method's own log records
-                         "paper_rows": {name: {k: r[k] for k in JSON_KEYS + ("corrections",)}
-                                        for name, r in paper_rows(logs[c], CONFIGS[c].corrections).items()}}
+                         # the configuration whose log records gave these figures, and whether
+                         # this configuration's own runs give the same row
+                         "log": source[c], "same_as_own_runs": agrees[c],
+                         # the method's autonomous and "+k" rows from those same log records
+                         "paper_rows": {name: {k: r[k] for k in ROW_KEYS}
+                                        for name, r in paper_rows(logs[c], CONFIGS[source[c]].corrections).items()}}
                      for c in configs}
         out["_ablation_order"] = pooled.to_dict()
         if setups is not None:
@@ -383,6 +407,7 @@ def run(args: argparse.Namespace) -> int:
             "ranges": ranges.as_dict() if args.scenario is None else None,
             "errors": scenario_to_dict(base)["errors"],
             "per_trial": [{"seed": s, **v} for s, v in zip(seeds, values)],
+            "grasp_tol_m": grasp_tol_m,  # None: each method's own (ControllerConfig.grasp_tol_m)
             "sutures_histogram": {c: rows[c]["sutures_histogram"] for c in configs},
             "bootstrap": {"resamples": 2000, "seed": BOOTSTRAP_SEED, "level": 0.95},
             # differs from run to run (and between a resumed sweep and an uninterrupted one)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from console.errors import UserError
 from console.files import load_scenario
+from console.options import GRASP_TOL_HELP, grasp_tol_mm
 
 DEFAULT_DB = "runs/stitch.db"
 DEFAULT_RECORDINGS = "runs/recordings"
@@ -28,6 +29,7 @@ def register(add) -> None:
                    help="simulated seconds per wall second, 0.1-20 (default 1 = real time)")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--no-3d", action="store_true", help="do not start the 3D view (viser)")
+    p.add_argument("--grasp-tol-mm", type=grasp_tol_mm, default=None, metavar="MM", help=GRASP_TOL_HELP)
     p.add_argument("--robot", choices=("sim", "dds"), default="sim",
                    help="sim: the embedded simulator; dds: a dVRK (or `stitch sim-dvrk --dds`) on ROS 2 topics")
     p.add_argument("--camera", choices=("sim", "dds"), default=None,
@@ -158,7 +160,8 @@ def run(args: argparse.Namespace) -> int:
         speed=args.speed,
         announce=announce,
         record_dir=None if args.no_record else args.record,
-        extra={"resume": resume},
+        extra={"resume": resume,
+               **({} if args.grasp_tol_mm is None else {"grasp_tol_m": args.grasp_tol_mm / 1000.0})},
     )
     camera = args.camera or args.robot
     if camera != args.robot:
