@@ -12,7 +12,11 @@ simulated dVRK, the task physics, the scripted supervisor for the "+ k correctio
 Prints Table I beside the paper's figures with bootstrap 95 % intervals, writes a histogram
 of sutures per method as PNG and, with ``--json OUT``, the metrics per configuration, their
 intervals, a per-range breakdown (``by_range``) and ``_meta`` (stream, seeds, each trial's
-setup, timing). Finished trial families are appended to a JSONL file as they finish
+setup, timing). A method's rows all come from one log, the largest-k run of its family
+(``core.sim.bench.family_log``): ``stitch2`` is the autonomous row, ``stitch2+1`` the "+1"
+row of ``stitch2+2``'s trials (``core.metrics.paper_rows``); each configuration's own runs
+are checked to give the same row (JSON ``same_as_own_runs``). ``--grasp-tol-mm`` sets every
+method's grasp tolerance (``ControllerConfig.grasp_tol_m``). Finished trial families are appended to a JSONL file as they finish
 (``--partial``, default next to ``--json``); ``--resume`` continues a killed sweep from it.
 ``--ray [ADDRESS]`` runs the families as Ray tasks (a local Ray without an address).
 
