@@ -16,8 +16,9 @@ setup, timing). A method's rows all come from one log, the largest-k run of its 
 (``core.sim.bench.family_log``): ``stitch2`` is the autonomous row, ``stitch2+1`` the "+1"
 row of ``stitch2+2``'s trials (``core.metrics.paper_rows``); each configuration's own runs
 are checked to give the same row (JSON ``same_as_own_runs``). ``--grasp-tol-mm`` sets every
-method's grasp tolerance (``ControllerConfig.grasp_tol_m``). Finished trial families are appended to a JSONL file as they finish
-(``--partial``, default next to ``--json``); ``--resume`` continues a killed sweep from it.
+method's grasp tolerance (``ControllerConfig.grasp_tol_m``). Finished trial families are
+appended to a JSONL file as they finish (``--partial``, default next to ``--json``);
+``--resume`` continues a killed sweep from it (one run under the same supervisor policy).
 ``--ray [ADDRESS]`` runs the families as Ray tasks (a local Ray without an address).
 
 ``--per-setup K --trials-per-setup N``: the paper's ablation claims checked on single setups.
