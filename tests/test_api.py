@@ -470,6 +470,7 @@ def test_metrics_after_two_take_overs_typed_a_and_t(tmp_path):
             time.sleep(0.05)
         m = c.get("/api/metrics").json()["this_run"]
         assert m["corrections"] == 2 and m["errors"]["total"] == 0 and m["avg_sutures"] == 2
+        assert m["corrections_by"]["surgeon"] == {"A": 1, "T": 1, "I": 0, "M": 0, "none": 0}
         rows = m["paper_rows"]
         assert rows["autonomous"]["errors"] == {"A": 1, "T": 0, "I": 0, "M": 0, "total": 1}
         assert rows["autonomous"]["errors_by"]["surgeon"]["A"] == 1 and rows["autonomous"]["avg_sutures"] == 0

@@ -343,6 +343,8 @@ def test_dashboard_states_controls_and_offline(tmp_path, shots):
         expect(metric("corrections", 3)).to_have_text("1")
         expect(metric("errors.total", 4)).to_have_text("0")  # +2: both corrected
         expect(metric("errors_by.surgeon", 2)).to_have_text("1")
+        expect(metric("corrections_by.surgeon.T", 1)).to_have_text("1")  # this trial: each type named
+        expect(metric("corrections_by.surgeon.A", 1)).to_have_text("1")
         shots(page, "metrics-after-two-take-overs")
 
         page.once("dialog", lambda d: d.accept())

@@ -466,6 +466,11 @@ const METRIC_ROWS = [
   ["errors.A", "errors A"], ["errors.T", "errors T"],
   ["errors.I", "errors I"], ["errors.M", "errors M"], ["errors.total", "errors total"],
   ["errors_by.surgeon", "typed by the surgeon"],
+  ["corrections_by.surgeon.A", "corrections A (surgeon)"], ["corrections_by.surgeon.T", "corrections T (surgeon)"],
+  ["corrections_by.surgeon.I", "corrections I (surgeon)"], ["corrections_by.surgeon.M", "corrections M (surgeon)"],
+  ["corrections_by.automatic", "corrections after a detected failure"],
+  ["review_decisions.remeasure", "reviews: re-measured"], ["review_decisions.accept", "reviews: accepted"],
+  ["review_decisions.takeover", "reviews: taken over"],
   ["needle_estimate_success_rate", "needle estimate success"],
 ];
 const pick = (o, path) => {
