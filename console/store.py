@@ -5,15 +5,21 @@ Why this shape (see FIELD-NOTES, "Durable logs", and 21 CFR Part 11's audit trai
 * WAL mode with ``synchronous=FULL``: a commit that returned survives a crash *and* a power
   loss, so an event is "acknowledged" only once :meth:`EventStore.append` has returned.
   Approvals are appended (committed) before the motion they allow is started.
-* Append-only in the database: triggers refuse ``UPDATE``, ``DELETE`` and any ``INSERT``
-  that is not the next sequence number (so ``INSERT OR REPLACE`` of an existing row too).
+* Append-only in the database: triggers refuse ``UPDATE``, ``DELETE``, any ``INSERT`` that
+  is not the next sequence number, and any whose seq or hash is already there. The last
+  matters for ``INSERT OR REPLACE``: its conflict resolution deletes the row it collides
+  with (through the ``UNIQUE`` hash too) without firing the delete trigger, but BEFORE
+  INSERT triggers run first. ``meta`` is guarded the same way. The triggers are made with
+  ``IF NOT EXISTS`` on every open, so a log from an older schema gets the new ones.
 * Each record holds ``prev_hash`` (the previous record's ``hash``) and its own
   ``hash = HMAC-SHA256(key, canonical JSON of the record including prev_hash)``. The key is
   a per-installation secret kept outside the database (:func:`default_key_path`, file mode
   0600, created on first run), so whoever can edit the database cannot recompute the chain.
 * After every commit a signed head checkpoint (``seq``, ``hash``, HMAC) is appended to a
   separate append-only file beside the database (``<db>.heads``). Deleting the last rows
-  (even with the chain recomputed) leaves a checkpoint naming a record that is gone.
+  (even with the chain recomputed) leaves a checkpoint naming a record that is gone; deleting
+  or emptying the file as well leaves records that no checkpoint covers (every record has
+  one, but for the last one written before a crash), which :meth:`EventStore.verify` names.
 * :func:`export_log` writes the records and a signed head to JSON lines that
   :func:`verify_export` checks without the database.
 
@@ -58,7 +64,13 @@ BEGIN SELECT RAISE(ABORT, 'the event log is append-only'); END;
 CREATE TRIGGER IF NOT EXISTS events_append_only BEFORE INSERT ON events
 WHEN NEW.seq IS NOT (SELECT IFNULL(MAX(seq), 0) + 1 FROM events)
 BEGIN SELECT RAISE(ABORT, 'the event log is append-only: only the next seq may be inserted'); END;
+CREATE TRIGGER IF NOT EXISTS events_no_replace BEFORE INSERT ON events
+WHEN EXISTS (SELECT 1 FROM events WHERE seq = NEW.seq OR hash = NEW.hash)
+BEGIN SELECT RAISE(ABORT, 'the event log is append-only: that seq or hash is already there'); END;
 CREATE TABLE IF NOT EXISTS meta (k TEXT PRIMARY KEY, v TEXT NOT NULL);
+CREATE TRIGGER IF NOT EXISTS meta_no_replace BEFORE INSERT ON meta
+WHEN EXISTS (SELECT 1 FROM meta WHERE k = NEW.k)
+BEGIN SELECT RAISE(ABORT, 'the log metadata is append-only'); END;
 CREATE TRIGGER IF NOT EXISTS meta_no_update BEFORE UPDATE ON meta
 BEGIN SELECT RAISE(ABORT, 'the log metadata is append-only'); END;
 CREATE TRIGGER IF NOT EXISTS meta_no_delete BEFORE DELETE ON meta
@@ -248,6 +260,30 @@ def _check_chain(key: bytes, rows: Iterable[_Row], heads: list[dict[str, Any]]) 
     return Verification(True, n, prev, checkpoints=hi)
 
 
+def _uncovered(last_seq: int, covered: list[int]) -> int | None:
+    """The first of two records in a row that no signed checkpoint covers (None if none).
+
+    A checkpoint follows every commit, so only a crash between a commit and its checkpoint
+    leaves a record uncovered, and the next commit after the restart is covered again. Two
+    in a row, the last two above all, mean the checkpoint file was deleted or cut."""
+    prev = 0
+    for seq in (*covered, last_seq + 1):  # last_seq + 1: the tail may end one uncovered
+        if seq - prev > 2:
+            return prev + 1
+        prev = seq
+    return None
+
+
+def _uncovered_reason(heads_name: str, first: int, last_seq: int, heads: list[dict[str, Any]]) -> str:
+    newer = [c["seq"] for c in heads if c["seq"] > first]
+    if not newer:
+        since = f"after seq {first - 1}" if first > 1 else "at all"
+        return (f"no signed checkpoint {since} in {heads_name}, but the log goes on to seq "
+                f"{last_seq}: records may have been deleted from the end and the checkpoints cut")
+    return (f"records {first}..{newer[0] - 1} have no signed checkpoint in {heads_name} "
+            "(the file was deleted or cut while the log went on)")
+
+
 class EventStore:
     """Append-only keyed hash chain in one SQLite file (created if missing).
 
@@ -270,7 +306,9 @@ class EventStore:
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.executescript(_SCHEMA)
             if writer:
-                self._db.execute("INSERT OR IGNORE INTO meta VALUES ('key_id', ?)", (key_id(self._key),))
+                # Not INSERT OR IGNORE: meta_no_replace would abort it once the id is there.
+                self._db.execute("INSERT INTO meta SELECT 'key_id', ? WHERE NOT EXISTS "
+                                 "(SELECT 1 FROM meta WHERE k = 'key_id')", (key_id(self._key),))
             mode = self._db.execute("PRAGMA journal_mode").fetchone()[0]
         except sqlite3.DatabaseError as exc:
             raise StoreError(f"{self.path}: cannot open the event log: {exc}") from exc
@@ -449,6 +487,15 @@ class EventStore:
         if v.ok and written_by is None and v.records:
             return Verification(False, 0, GENESIS_HASH, 1, "the log has no key id (made before "
                                 "keyed hashing, or its metadata was removed)")
+        if v.ok and v.records:
+            if not self.heads_path.exists():
+                return Verification(False, 0, GENESIS_HASH, 1, f"{self.heads_path.name} is missing: "
+                                    f"the log has {v.records} records and every commit writes a signed "
+                                    "checkpoint there (deleted, so records may have been cut from the end)")
+            uncovered = _uncovered(v.records, [c["seq"] for c in heads])
+            if uncovered is not None:
+                return Verification(False, uncovered - 1, GENESIS_HASH, uncovered, _uncovered_reason(
+                    self.heads_path.name, uncovered, v.records, heads), v.checkpoints)
         if v.ok and expected_head not in (None, GENESIS_HASH):
             known = {str(r[0]) for r in self._rows("SELECT hash FROM events")}
             if expected_head not in known:

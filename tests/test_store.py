@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import sqlite3
+from pathlib import Path
 
 import pytest
 
@@ -49,13 +50,14 @@ def test_update_and_delete_are_refused(store):
         db.execute("DELETE FROM events WHERE seq=2")
 
 
+EVENT_TRIGGERS = ("events_no_update", "events_no_delete", "events_append_only", "events_no_replace")
+NEW_TRIGGERS = ("events_no_replace", "meta_no_replace")  # what a log from before them lacks
+
+
 def _tamper(path, sql: str) -> None:
     """What someone with write access to the database file can do: drop the triggers."""
     db = sqlite3.connect(path)
-    db.executescript(
-        "DROP TRIGGER events_no_update; DROP TRIGGER events_no_delete; "
-        "DROP TRIGGER events_append_only;" + sql
-    )
+    db.executescript("".join(f"DROP TRIGGER IF EXISTS {t};" for t in EVENT_TRIGGERS) + sql)
     db.close()
 
 
@@ -95,6 +97,59 @@ def test_insert_or_replace_is_refused_with_the_triggers_in_place(store):
     assert [r.kind for r in store.records()] == ["phase"] * 3 and store.verify().ok
 
 
+def _refused_replaces(path) -> None:
+    """REPLACE deletes the row it collides with (the delete trigger does not fire): through
+    the UNIQUE hash with the next seq, and in meta. Every one must be refused."""
+    db = sqlite3.connect(path)
+    n = db.execute("SELECT MAX(seq) FROM events").fetchone()[0]
+    row = db.execute("SELECT * FROM events WHERE seq=2").fetchone()
+    for sql in ("INSERT OR REPLACE INTO events VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                "REPLACE INTO events VALUES (?, ?, ?, ?, ?, ?, ?, ?)"):
+        with pytest.raises(sqlite3.IntegrityError, match="already there"):
+            db.execute(sql, (n + 1, *row[1:]))  # the next seq, row 2's hash
+    key = db.execute("SELECT v FROM meta WHERE k='key_id'").fetchone()[0]
+    for sql in ("INSERT OR REPLACE INTO meta VALUES ('key_id', 'f0f0f0f0f0f0f0f0')",
+                "REPLACE INTO meta VALUES ('key_id', 'f0f0f0f0f0f0f0f0')",
+                "INSERT OR IGNORE INTO meta VALUES ('key_id', 'f0f0f0f0f0f0f0f0')"):
+        with pytest.raises(sqlite3.IntegrityError, match="append-only"):
+            db.execute(sql)
+    assert db.execute("SELECT COUNT(*), MAX(seq) FROM events").fetchone() == (n, n)
+    assert db.execute("SELECT v FROM meta WHERE k='key_id'").fetchone()[0] == key
+    db.close()
+
+
+def test_replace_through_the_unique_hash_or_in_meta_is_refused(store):
+    _fill(store, 3)
+    _refused_replaces(store.path)
+    assert [r.seq for r in store.records()] == [1, 2, 3] and store.verify().ok
+
+
+def test_a_log_from_the_older_schema_gets_the_new_triggers_when_opened(tmp_path):
+    db = tmp_path / "log.db"
+    s = EventStore(db)
+    _fill(s, 3)
+    s.close()
+    con = sqlite3.connect(db)
+    con.executescript("".join(f"DROP TRIGGER {t};" for t in NEW_TRIGGERS))  # the older schema
+    hole = sqlite3.connect(tmp_path / "copy.db")
+    con.backup(hole)
+    con.close()
+    hole.execute("REPLACE INTO events SELECT 4, run_id, t_wall, t_s, kind, data, prev_hash, hash "
+                 "FROM events WHERE seq=2")
+    assert [r[0] for r in hole.execute("SELECT seq FROM events")] == [1, 3, 4]  # what it let through
+    hole.close()
+    EventStore(db, writer=False).close()  # opening it, even to verify, adds the triggers
+    _refused_replaces(db)
+    for _ in range(2):  # the writer's key-id line must not trip meta_no_replace
+        s = EventStore(db)
+        s.append("run-2", "phase", {}, 0.0)
+        s.close()
+    s = EventStore(db, writer=False)
+    v = s.verify()
+    s.close()
+    assert v.ok and v.records == 5
+
+
 # Each way of rewriting history, done to a log of 5 records: the first bad seq it must name.
 TAMPER = {
     "edit": (lambda p: _tamper(p, "UPDATE events SET data='{\"i\":99,\"phase\":\"insert\"}' WHERE seq=3;"), 3),
@@ -112,7 +167,26 @@ TAMPER = {
                                                "t_s, 'forged', data, prev_hash, hash FROM events WHERE seq=4;"), 4),
     "reorder": (lambda p: _tamper(p, "UPDATE events SET seq=100 WHERE seq=2; UPDATE events SET seq=2 "
                                      "WHERE seq=3; UPDATE events SET seq=3 WHERE seq=100;"), 2),
+    # The checkpoints that would name the cut tail go too: no record may be left uncovered.
+    "delete_last_rows_and_the_heads_file": (lambda p: (_tamper(p, "DELETE FROM events WHERE seq>=4;"),
+                                                       _heads(p).unlink()), 1),
+    "delete_last_rows_and_empty_the_heads_file": (lambda p: (_tamper(p, "DELETE FROM events WHERE seq>=4;"),
+                                                             _heads(p).write_text("")), 1),
+    "delete_the_heads_file_and_go_on_writing": (lambda p: (_tamper(p, "DELETE FROM events WHERE seq>=4;"),
+                                                           _heads(p).unlink(), _append(p, 2)), 1),
 }
+
+
+def _heads(db) -> Path:
+    return db.with_name(db.name + ".heads")
+
+
+def _append(db, n: int) -> None:
+    """The console started again on the tampered log and wrote ``n`` records (covered)."""
+    s = EventStore(db)
+    for i in range(n):
+        s.append("run-2", "console.run_start", {"i": i}, 0.0)
+    s.close()
 
 
 @pytest.mark.parametrize("how", sorted(TAMPER))
@@ -130,6 +204,8 @@ def test_plain_log_verify_detects_every_rewrite(tmp_path, capsys, how):
     assert main(["log", "verify", "--db", str(db)]) == 1
     out = capsys.readouterr().out
     assert f"BROKEN at seq {first_bad}:" in out, out
+    if "heads" in how:  # the missing checkpoints are what it names
+        assert "log.db.heads" in out and ("is missing" in out or "no signed checkpoint" in out), out
 
 
 def test_a_damaged_row_is_a_clear_error_not_a_traceback(tmp_path, capsys):
@@ -193,6 +269,30 @@ def test_a_torn_checkpoint_line_after_a_crash_is_ignored(store):
     v = again.verify()
     assert v.ok and v.records == 3 and v.checkpoints == 3
     again.close()
+
+
+def _drop_last_checkpoints(store: EventStore, n: int) -> None:
+    lines = store.heads_path.read_text().splitlines(keepends=True)
+    store.heads_path.write_text("".join(lines[:-n]))
+
+
+def test_a_crash_between_commit_and_checkpoint_may_leave_one_record_uncovered(tmp_path):
+    """Killed after a COMMIT but before its checkpoint: that one record has none, at the end
+    or (once the console wrote on) in the middle. Two in a row are a cut checkpoint file."""
+    s = EventStore(tmp_path / "log.db")
+    _fill(s, 4)
+    _drop_last_checkpoints(s, 1)  # the crash
+    v = s.verify()
+    assert v.ok and v.checkpoints == 3
+    s.append("run-1", "phase", {}, 1.0)  # the restart writes on, covered again
+    assert s.verify().ok
+    _drop_last_checkpoints(s, 1)  # and crashes the same way once more: 4 and 5 uncovered
+    v = s.verify()
+    assert not v.ok and v.first_bad_seq == 4 and "after seq 3" in v.reason, v
+    s.close()
+    empty = EventStore(tmp_path / "new.db", writer=False)
+    assert empty.verify().ok and not empty.heads_path.exists()  # no records: nothing to cover
+    empty.close()
 
 
 def test_export_verifies_offline_and_detects_edits(tmp_path, capsys):
