@@ -36,6 +36,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationEr
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect
 
+from console.guard import PAUSE_PATH, SAFE_METHODS
 from console.session import CommandRejected, Request as SessionRequest, SeenApproval, Session, SetSpeed
 from console.store import StoreError
 from core.control import machine as m
@@ -137,12 +138,9 @@ def _err(description: str) -> dict[str, Any]:
     return {"model": ErrorReply, "description": description}
 
 
-_HOST = {400: _err("the Host header is not this console's (DNS rebinding guard)")}
-_READ = {**_HOST, 503: _err("the event log cannot be read (a damaged record)")}
+_READ = {503: _err("the event log cannot be read (a damaged record)")}
 _CONTROL = {
-    **_HOST,
     401: _err("the operator token is missing or wrong (checked before the body)"),
-    403: _err("a browser request from another origin"),
     409: _err("the run cannot take this command now (nothing changed); `read_only` in a replay"),
     500: _err("the command failed inside the console; the robot holds"),
     503: _err("the console is stopping"),
@@ -202,8 +200,7 @@ router = APIRouter(prefix="/api")
 control = APIRouter(prefix="/api", route_class=_TokenFirst)
 
 
-@router.get("/status", summary="live state: phase, suture i of n, robot, last estimate, plan",
-            responses=_HOST)
+@router.get("/status", summary="live state: phase, suture i of n, robot, last estimate, plan")
 async def status(session: SessionDep) -> dict[str, Any]:
     return session.status()
 
@@ -528,9 +525,39 @@ def api_docs_html(spec: dict[str, Any]) -> str:
     return f"<!doctype html><meta charset=utf-8><title>stitch API</title><style>{style}</style>" + "".join(parts)
 
 
+_ERROR_JSON = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorReply"}}}
+_GUARD_400 = "the Host header is not this console's (DNS rebinding guard; `bad_host`)"
+_GUARD_403 = "a browser request from another origin (`cross_origin`)"
+_WRONG_METHOD = "this path does not take that method (`method_not_allowed`)"
+
+
+def _document_guard(app: FastAPI) -> None:
+    """Document what answers before any route: :mod:`console.guard` (400 for a foreign Host,
+    403 for a foreign Origin on a state-changing request; never for pause, which always
+    holds) and the router (405 for a method the path lacks). They hold for every route of
+    the app, those of other modules too, so they are added here, to every operation."""
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        spec = generate()  # cached by FastAPI: the additions below are made once, in place
+        for path, ops in spec.get("paths", {}).items():
+            for method, op in ops.items():
+                responses = op.setdefault("responses", {})
+                if not (method == "post" and path == PAUSE_PATH):
+                    responses.setdefault("400", {"description": _GUARD_400, "content": _ERROR_JSON})
+                    if method.upper() not in SAFE_METHODS:
+                        responses.setdefault("403", {"description": _GUARD_403, "content": _ERROR_JSON})
+                responses.setdefault("405", {"description": _WRONG_METHOD, "content": _ERROR_JSON})
+                op["responses"] = dict(sorted(responses.items()))
+        return spec
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 def install(app: FastAPI) -> None:
     app.include_router(router)
     app.include_router(control)
+    _document_guard(app)
 
     @app.get("/docs", include_in_schema=False)
     async def docs() -> Response:

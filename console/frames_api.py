@@ -19,6 +19,7 @@ from fastapi import APIRouter, HTTPException, Query, Request, WebSocket
 from fastapi.responses import Response
 from starlette.websockets import WebSocketDisconnect
 
+from console.api import ErrorReply
 from console.live_camera import LAYERS, LiveCamera
 
 router = APIRouter(prefix="/api/frames", tags=["camera"])
@@ -44,11 +45,20 @@ def _layers(overlay: bool, layers: str | None) -> frozenset[str]:
     return names
 
 
+_JPEG = {"image/jpeg": {"schema": {"type": "string", "format": "binary"}}}
+_VALIDATION = {"type": "object", "required": ["detail"],  # FastAPI's list of field errors
+               "properties": {"detail": {"type": "array", "items": {"type": "object"}}}}
+
+
 @router.get("/left.jpg", summary="the newest camera frame (JPEG), overlays on request",
-            responses={200: {"content": {"image/jpeg": {}}}, 304: {"description": "unchanged"},
-                       400: {"description": "the Host header is not this console's"},
-                       404: {"description": "this run has no camera"},
-                       503: {"description": "no camera frame yet (Retry-After)"}})
+            response_class=Response,  # the 200 is JPEG only (FastAPI would also list JSON)
+            responses={200: {"content": _JPEG, "description": "the frame (ETag, X-Frame-Seq)"},
+                       304: {"description": "unchanged since the If-None-Match ETag"},
+                       404: {"model": ErrorReply, "description": "this run has no camera (`no_camera`)"},
+                       422: {"description": "a bad query, or an unknown overlay layer (`unknown_layer`)",
+                             "content": {"application/json": {"schema": {"anyOf": [
+                                 _VALIDATION, {"$ref": "#/components/schemas/ErrorReply"}]}}}},
+                       503: {"model": ErrorReply, "description": "no camera frame yet (`no_frame`, Retry-After)"}})
 async def left_jpg(
     request: Request,
     overlay: bool = False,

@@ -31,7 +31,7 @@ Scope = dict[str, Any]
 ASGIApp = Callable[[Scope, Callable[[], Awaitable[dict]], Callable[[dict], Awaitable[None]]], Awaitable[None]]
 
 ALWAYS_ALLOWED = ("localhost", "127.0.0.1", "::1")
-_SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 PAUSE_PATH = "/api/pause"
 
 
@@ -74,7 +74,7 @@ class SameOrigin:
     def problem(self, scope: Scope) -> str:
         """What is wrong with this request's Host or Origin ('' if nothing)."""
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
-        changes = scope["type"] == "websocket" or scope.get("method", "GET") not in _SAFE_METHODS
+        changes = scope["type"] == "websocket" or scope.get("method", "GET") not in SAFE_METHODS
         return check(self.hosts, headers.get("host", ""), headers.get("origin"), changes)
 
     async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
