@@ -206,9 +206,11 @@ async def status(session: SessionDep) -> dict[str, Any]:
 
 
 def _caller(request: Request) -> str:
-    """The server's own description of who sent a request (never what the caller claims)."""
+    """The server's own description of who sent a request (never what the caller claims),
+    with the guard's check it failed, if any: ``api:10.0.0.5 (cross-origin)``."""
     host = request.client.host if request.client else "unknown"
-    return f"api:{host}"
+    failed = request.scope.get("state", {}).get("guard_failed")
+    return f"api:{host} ({failed})" if failed else f"api:{host}"
 
 
 async def _read_capped(request: Request, limit: int) -> tuple[bytes, bool]:
@@ -273,9 +275,10 @@ async def pause(request: Request, session: SessionDep) -> Any:
     guard = request.scope.get("state", {}).get("guard_problem", "")
     if guard:
         problems.append(guard)
-    source = claimed if authenticated and claimed else caller
+    # A foreign page is logged as what it is, even if it had the token and named itself.
+    source = claimed if authenticated and claimed and not guard else caller
     extra: dict[str, Any] = {}
-    if claimed and not authenticated:
+    if claimed and claimed != source:
         extra["claimed_source"] = claimed
     if problems:
         extra["problems"] = problems

@@ -11,8 +11,13 @@ foreign ``Origin`` it could open the live WebSocket or post commands. So, as ASG
   Origin (``curl``, a foot pedal, a script) are not browsers and pass.
 
 ``POST /api/pause`` is the exception: a pause always holds (IEC 62443-3-3: nothing may
-hinder an emergency stop). A pause that fails these checks still goes through, with what
-was wrong in ``scope["state"]["guard_problem"]`` for the log.
+hinder an emergency stop; refusing one is the unsafe side, holding the safe one). A pause
+that fails these checks still goes through, with what was wrong in
+``scope["state"]["guard_problem"]`` and which check it failed (``"foreign host"`` or
+``"cross-origin"``) in ``scope["state"]["guard_failed"]``: the API logs the caller as such,
+and coalesces its repeats apart from those of the same address that passed, so a foreign
+page can hold the robot (as a bystander's hand on the e-stop could) but neither pass for
+the operator in the log nor fill it.
 
 viser's own server (the 3D view) has no hook for this, so :func:`guard_viser` wraps the
 ``process_request`` viser hands to ``websockets`` while it binds: the same checks, for its
@@ -84,7 +89,9 @@ class SameOrigin:
         if not problem:
             return await self.app(scope, receive, send)
         if scope["type"] == "http" and scope.get("method") == "POST" and scope.get("path") == PAUSE_PATH:
-            scope.setdefault("state", {})["guard_problem"] = problem
+            state = scope.setdefault("state", {})
+            state["guard_problem"] = problem
+            state["guard_failed"] = "foreign host" if problem.startswith("host") else "cross-origin"
             return await self.app(scope, receive, send)
         if scope["type"] == "websocket":
             await receive()  # websocket.connect

@@ -161,6 +161,26 @@ def test_pause_is_held_even_from_a_foreign_host_or_origin(client):
         assert any("evil.com" in p for p in r.json()["problems"])
 
 
+def test_a_cross_origin_pause_is_logged_as_such_and_coalesced_on_its_own(client):
+    """Held, never refused, but the log says where it came from (even with the token and a
+    name), and its flood is one record, kept apart from this address's own pauses."""
+    wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
+    evil = {"Origin": "http://evil.com", **AUTH}
+    replies = [client.post("/api/pause", headers=evil, json={"source": "surgeon"}).json() for _ in range(30)]
+    assert all(r["held"] for r in replies) and replies[-1]["coalesced"] == 29
+    own = client.post("/api/pause").json()  # the same address, same-origin: a record of its own
+    assert own["coalesced"] == 0 and own["seq"] != replies[0]["seq"]
+    recs = [e for e in client.get("/api/events").json()["events"] if e["kind"] == "console.pause_request"]
+    assert [e["data"]["source"] for e in recs] == ["api:testclient (cross-origin)", "api:testclient"]
+    assert recs[0]["data"]["claimed_source"] == "surgeon" and recs[0]["data"]["authenticated"] is True
+    assert any("cross-origin" in p for p in recs[0]["data"]["problems"])
+    r = client.post("/api/pause", headers={"Host": "evil.com"})
+    assert r.json()["coalesced"] == 0  # a foreign Host is a caller of its own too
+    last = client.get("/api/events").json()["events"]
+    assert [e["data"]["source"] for e in last if e["kind"] == "console.pause_request"][-1] == \
+        "api:testclient (foreign host)"
+
+
 def test_a_pause_flood_is_one_record_per_burst(client):
     wait_for(client, lambda s: s["phase"] == "AWAITING_APPROVAL")
     replies = [client.post("/api/pause").json() for _ in range(60)]
