@@ -1,4 +1,5 @@
-"""`stitch log export`: the event log and a signed head as JSON lines, checkable offline."""
+"""`stitch log export`: the event log and a signed head as JSON lines, checkable offline with
+the installation's key (the head is HMAC-signed: whoever can check it could also forge it)."""
 
 from __future__ import annotations
 

@@ -17,7 +17,8 @@ def register(add) -> None:
                    help="the log key file (default $STITCH_LOG_KEY or ~/.config/stitch/log.key)")
     p.add_argument("--head", default=None, help="a head hash exported earlier: must be in the log")
     p.add_argument("--export", default=None,
-                   help="check a `stitch log export` file instead of the database (offline)")
+                   help="check a `stitch log export` file instead of the database (offline, "
+                        "but with the installation's key: its head is an HMAC, not a public-key signature)")
     p.add_argument("--json", dest="json_out", default=None, help="write the result as JSON")
     p.set_defaults(func=run)
 
