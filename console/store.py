@@ -20,7 +20,7 @@ Why this shape (see FIELD-NOTES, "Durable logs", and 21 CFR Part 11's audit trai
   (even with the chain recomputed) leaves a checkpoint naming a record that is gone; deleting
   or emptying the file as well leaves records that no checkpoint covers (every record has
   one, but for the last one written before a crash), which :meth:`EventStore.verify` names.
-* :func:`export_log` writes the records and a signed head to JSON lines that
+* :meth:`EventStore.export` writes the records and a signed head to JSON lines that
   :func:`verify_export` checks without the database.
 
 One store is shared by the event loop and worker threads; a lock serialises its single
@@ -265,7 +265,8 @@ def _uncovered(last_seq: int, covered: list[int]) -> int | None:
 
     A checkpoint follows every commit, so only a crash between a commit and its checkpoint
     leaves a record uncovered, and the next commit after the restart is covered again. Two
-    in a row, the last two above all, mean the checkpoint file was deleted or cut."""
+    in a row (at the end, where a cut tail would be, or further back) mean the checkpoint
+    file was deleted or cut."""
     prev = 0
     for seq in (*covered, last_seq + 1):  # last_seq + 1: the tail may end one uncovered
         if seq - prev > 2:
