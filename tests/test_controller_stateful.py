@@ -1,40 +1,71 @@
 """Random operator command sequences against the real controller on the simulator.
 
-Every hand-back choice from every phase, approvals (right and stale), pauses, resumes,
-reviews and aborts in any order: no command raises anything but ``InvalidCommand`` (which
-changes nothing), nothing moves without a current approval, and a pause always holds.
+Every hand-back choice from every phase, approvals (right and stale), pauses (between steps
+and mid-motion), resumes, reviews and aborts in any order: no command raises anything but
+``InvalidCommand`` (which changes nothing), nothing moves without a current approval, and a
+pause always holds. ``advance`` drives the run on (approving, accepting reviews, resuming)
+to a target phase, and the perception double can be made to doubt (REVIEW) or lose the
+needle (FAILED), so the random commands meet every phase; the test asserts that they did.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
-from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
+from hypothesis.stateful import (RuleBasedStateMachine, initialize, invariant, precondition, rule,
+                                 run_state_machine_as_test)
 
 from core.control import machine as m
+from core.control.machine import Phase
+from core.metrics import table_row
 from core.robot import OperatingState
 from core.sim.bench import trial_config
 from core.sim.trial import SimTrial
-from test_trial import SCENARIO, TruthPerception, ideal_arms
+from perception_doubles import FaultyPerception
+from test_trial import SCENARIO, TruthPerception, ideal_arms, step_paused_mid_motion
 
 pytestmark = pytest.mark.slow
 
+# Where ``advance`` may be asked to go: every subtask, the doubt gate, a failure.
+TARGETS = (*m.SUBTASKS, Phase.REVIEW, Phase.FAILED)
+# Estimates lost before the subtask fails (g1 may first present the needle to the cameras).
+LOST_UNTIL_FAILED = 8
+ADVANCE_STEPS = 30  # ticks and approvals; one suture takes about 20
+# Hand-back choices, "end" rarer (it ends the example's trial).
+HANDBACK_WEIGHTED = tuple(c for c in m.HANDBACK_CHOICES if c != "end") * 3 + ("end",)
+# What the random runs met (printed with -s): phases seen between rules, where each take-over
+# was made, and the subtask each hand-back was applied for.
+REACHED: collections.Counter = collections.Counter()
+TAKEN_FROM: collections.Counter = collections.Counter()
+HANDED_BACK: collections.Counter = collections.Counter()
+
 
 class ControllerMachine(RuleBasedStateMachine):
-    def __init__(self) -> None:
-        super().__init__()
-        perc = TruthPerception()
-        self.trial = SimTrial(SCENARIO, trial_config("stitch2"), 11, perc, arm_errors=ideal_arms(), corrections=None)
-        perc.run = self.trial
+    start: Phase = Phase.IDLE  # where every example begins (advanced to it as a surgeon would)
+
+    @initialize(seed=st.integers(0, 7), doubt=st.sampled_from(["weak", "sigma"]))
+    def build(self, seed: int, doubt: str) -> None:
+        """A fresh trial, driven on to ``start``."""
+        self.perc = FaultyPerception()
+        self.trial = SimTrial(SCENARIO, trial_config("stitch2"), seed, self.perc, arm_errors=ideal_arms(),
+                              corrections=None)
+        self.perc.run = self.trial
         self.c = self.trial.controller
         self.dvrk = self.trial.sim.dvrk
+        if self.start is not Phase.IDLE:
+            self._advance(self.start, doubt, 1, steps=3 * ADVANCE_STEPS)
+            assert self.c.state.phase is self.start, f"{self.start} not reached: {self.c.state}"
 
     def _poses(self) -> np.ndarray:
         return np.stack([self.dvrk.true_T_world_tool(a) for a in ("g1", "g2")])
+
+    def _arms_paused(self) -> bool:
+        return all(self.c.robot.arm(a).operating_state() is OperatingState.PAUSED for a in ("g1", "g2"))
 
     def _submit(self, cmd: m.Command) -> None:
         before = self.c.state
@@ -45,39 +76,97 @@ class ControllerMachine(RuleBasedStateMachine):
             assert self.c.state == before, "a refused command changed the machine"
             return
         assert ok, f"{cmd} accepted outside allowed()"
+        if isinstance(cmd, m.TakeOver):
+            where = before.phase.value
+            TAKEN_FROM[where if before.interrupted is None else f"{where}({before.interrupted.value})"] += 1
+        if isinstance(cmd, m.HandBack):
+            assert before.failed_phase is not None
+            HANDED_BACK[before.failed_phase.value] += 1
+
+    def _tick(self) -> None:
+        """One controller step; nothing moves unless the suture's approval is current."""
+        s = self.c.state
+        moving_allowed = m.may_move(s) or s.phase in (Phase.IDLE, Phase.PLANNING)
+        before = self._poses()
+        self.c.step()
+        if not moving_allowed:
+            assert np.array_equal(before, self._poses()), f"motion in {s.phase}"
 
     @rule(n=st.integers(1, 3))
     def step(self, n: int) -> None:
         for _ in range(n):
-            moving_allowed = m.may_move(self.c.state) or self.c.state.phase in (m.Phase.IDLE, m.Phase.PLANNING)
-            before = self._poses()
-            self.c.step()
-            if not moving_allowed:
-                assert np.array_equal(before, self._poses()), f"motion in {self.c.state.phase}"
+            self._tick()
 
-    @rule()
-    def approve(self) -> None:
-        s = self.c.state
-        self._submit(m.Approve(s.suture_hash, "dr-a", s.suture))
+    @rule(goal=st.sampled_from(TARGETS), doubt=st.sampled_from(["weak", "sigma"]), n=st.integers(1, 3))
+    def advance(self, goal: Phase, doubt: str, n: int) -> None:
+        self._advance(goal, doubt, n)
 
-    @rule(wrong=st.sampled_from(["suture", "hash"]))
-    def stale_approve(self, wrong: str) -> None:
+    go_on = advance  # twice as likely as any other rule: most commands come while a suture goes on
+
+    def _advance(self, goal: Phase, doubt: str, n: int, steps: int = ADVANCE_STEPS) -> None:
+        """Go on as a surgeon who approves, accepts and resumes, until ``goal`` (bounded);
+        a person's decision (FAILED, TAKEN_OVER) or the trial's end stops it first. For
+        REVIEW the next ``n`` estimates doubt, for FAILED the needle is lost."""
+        if goal is Phase.REVIEW and not self.perc.faults:
+            self.perc.arm(doubt, n)
+        elif goal is Phase.FAILED and not self.perc.faults:
+            self.perc.arm("lost", LOST_UNTIL_FAILED)
+        for _ in range(steps):
+            s = self.c.state
+            if s.phase is goal or s.terminal or s.phase in (Phase.FAILED, Phase.TAKEN_OVER):
+                break
+            if s.phase is Phase.AWAITING_APPROVAL:
+                self._submit(m.Approve(s.suture_hash, "dr-a", s.suture))
+            elif s.phase is Phase.REVIEW:
+                self._submit(m.Accept("dr-a"))
+            elif s.phase is Phase.PAUSED:
+                self._submit(m.Resume("dr-a"))
+            else:
+                self._tick()
+        if goal is Phase.FAILED:
+            self.perc.faults.clear()  # found again once the failure happened
+
+    @rule(fault=st.sampled_from(["weak", "sigma", "lost"]), n=st.integers(1, 3))
+    def doubt(self, fault: str, n: int) -> None:
+        self.perc.arm(fault, n)  # type: ignore[arg-type]
+
+    @rule(view=st.sampled_from(["current", "current", "other suture", "other hash"]))
+    def approve(self, view: str) -> None:
+        """Approve what the run shows, or a stale view of it (always refused, changing nothing)."""
         s = self.c.state
-        cmd = m.Approve(s.suture_hash, "dr-a", s.suture + 1) if wrong == "suture" else \
+        if view == "current":
+            self._submit(m.Approve(s.suture_hash, "dr-a", s.suture))
+            return
+        cmd = m.Approve(s.suture_hash, "dr-a", s.suture + 1) if view == "other suture" else \
             m.Approve("0" * 64, "dr-a", s.suture)
-        before = s
         with pytest.raises(m.InvalidCommand):
             self.c.submit(cmd)
-        assert self.c.state == before
+        assert self.c.state == s
 
-    @rule()
-    def pause(self) -> None:
+    @rule(how=st.sampled_from(["request", "command"]))
+    def pause(self, how: str) -> None:
+        """The console's hold (any thread, any state) or the machine's Pause command."""
+        if how == "command":
+            self._submit(m.Pause("console"))
+            return
         self.c.request_pause("console")
-        assert all(self.c.robot.arm(a).operating_state() is OperatingState.PAUSED for a in ("g1", "g2"))
+        assert self._arms_paused()
 
-    @rule()
-    def pause_command(self) -> None:
-        self._submit(m.Pause("console"))
+    @precondition(lambda self: m.may_move(self.c.state))
+    @rule(at_wait=st.integers(1, 4))
+    def pause_mid_motion(self, at_wait: int) -> None:
+        """The console's pause arrives while the arms move: the step ends in PAUSED (or, when
+        it came as the subtask finished, the next one does) and nothing moves after."""
+        step_paused_mid_motion(self.c, at_wait)
+        if not self._arms_paused():
+            return  # the step made fewer waits: no pause came
+        if self.c.state.phase is not Phase.PAUSED and not self.c.state.terminal:
+            assert self.c.pause_pending is not None, "a pause was dropped"
+            self.c.step()
+            assert self.c.state.phase is Phase.PAUSED or self.c.state.terminal
+        held = self._poses()
+        self.dvrk.step(0.5)
+        assert np.allclose(held, self._poses(), atol=1e-9), "motion after a pause"
 
     @rule()
     def resume(self) -> None:
@@ -87,15 +176,21 @@ class ControllerMachine(RuleBasedStateMachine):
     def take_over(self) -> None:
         self._submit(m.TakeOver("dr-a"))
 
-    @rule(choice=st.sampled_from(m.HANDBACK_CHOICES), error=st.sampled_from(["", "A", "T", "I", "M"]))
+    @rule(choice=st.sampled_from(HANDBACK_WEIGHTED), error=st.sampled_from(["", "A", "T", "I", "M"]))
     def hand_back(self, choice: str, error: str) -> None:
-        self._submit(m.HandBack("dr-a", error, "random", choice))
+        self._submit(m.HandBack("dr-a", error, "random", choice))  # type: ignore[arg-type]
+
+    @rule(choice=st.sampled_from(HANDBACK_WEIGHTED), error=st.sampled_from(["", "A", "T", "I", "M"]))
+    def intervene(self, choice: str, error: str) -> None:
+        """Take over wherever the run is and hand back at once."""
+        self.take_over()
+        self.hand_back(choice, error)
 
     @rule(decision=st.sampled_from([m.Remeasure, m.Accept]))
     def review(self, decision) -> None:
         self._submit(decision("dr-a"))
 
-    @precondition(lambda self: self.c.state.suture > 1 or len(self.c.events) > 40)
+    @precondition(lambda self: len(self.c.events) > 120)  # late: an aborted trial ends the example
     @rule()
     def abort(self) -> None:
         self._submit(m.Abort("dr-a"))
@@ -103,19 +198,29 @@ class ControllerMachine(RuleBasedStateMachine):
     @invariant()
     def consistent(self) -> None:
         s = self.c.state
+        REACHED[s.phase.value] += 1
         if s.phase in m.ACTIVE:
             assert m.may_move(s), f"{s.phase} without an approval of suture {s.suture}"
         assert 1 <= s.suture <= s.n_sutures
         st_ = self.c.status()
         assert st_.phase is s.phase
-        if s.phase is m.Phase.PAUSED:
+        if s.phase is Phase.PAUSED:
             assert all(a.operating_state == "PAUSED" for a in st_.robot.values())
 
 
-ControllerMachine.TestCase.settings = settings(
-    max_examples=8, stateful_step_count=25, deadline=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-test_random_commands_on_the_real_controller = ControllerMachine.TestCase
+# Derandomised and without a database: a clean clone runs the same sequences as this machine.
+SETTINGS = settings(max_examples=6, stateful_step_count=30, deadline=None, derandomize=True, database=None,
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+@pytest.mark.parametrize("start", (Phase.IDLE, Phase.AWAITING_APPROVAL, *TARGETS), ids=lambda p: p.value)
+def test_random_commands_on_the_real_controller(start):
+    """Random commands from each phase: every example begins there (``build`` asserts it)."""
+    for counter in (REACHED, TAKEN_FROM, HANDED_BACK):
+        counter.clear()
+    run_state_machine_as_test(type(f"From{start.value}", (ControllerMachine,), {"start": start}), settings=SETTINGS)
+    print(f"from {start.value}: phases reached {dict(REACHED)}; take-overs from {dict(TAKEN_FROM)}; "
+          f"hand-backs for {dict(HANDED_BACK)}")
 
 
 def test_skip_means_skip_and_take_over_in_pre_insertion_then_skip_goes_on():
