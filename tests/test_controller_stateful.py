@@ -226,8 +226,6 @@ def test_random_commands_on_the_real_controller(start):
 def test_skip_means_skip_and_take_over_in_pre_insertion_then_skip_goes_on():
     """The issue's crash: take over during PRE_INSERTION, hand back "skip": the suture is not
     placed, counted as skipped, and the trial moves on to the next suture."""
-    from core.metrics import table_row
-
     perc = TruthPerception()
     trial = SimTrial(SCENARIO, trial_config("stitch2"), 4, perc, arm_errors=ideal_arms(), corrections=None)
     perc.run = trial
@@ -246,8 +244,7 @@ def test_skip_means_skip_and_take_over_in_pre_insertion_then_skip_goes_on():
     assert row["avg_sutures"] == 1 and row["skipped"] == 1 and row["corrections"] == 1
 
 
-@pytest.mark.parametrize("phase", [m.Phase.PRE_INSERTION, m.Phase.INSERTION, m.Phase.THREAD_SWEEP,
-                                   m.Phase.EXTRACTION])
+@pytest.mark.parametrize("phase", m.SUBTASKS, ids=lambda p: p.value)
 @pytest.mark.parametrize("choice", ["retry", "done", "skip", "end"])
 def test_take_over_in_each_phase_with_each_hand_back_choice(phase, choice):
     perc = TruthPerception()
@@ -269,3 +266,85 @@ def test_take_over_in_each_phase_with_each_hand_back_choice(phase, choice):
         assert c.state.phase is m.Phase.DONE, [e.data for e in evs if e.kind in ("failure", "transition")][-3:]
     kinds = [e.kind for e in evs]
     assert kinds.count("takeover") >= 1 and dataclasses.is_dataclass(c.status())
+
+
+# Where a person takes over while the robot waits or holds: (how to get there, the subtask the
+# hand-back returns to, its suture).
+WAITING_PLACES = {
+    "REVIEW": (Phase.PRE_INSERTION, 1),  # suture 1's first estimate is weak
+    "FAILED": (Phase.HANDOVER, 2),  # the needle is lost at suture 2's handover
+    "AWAITING_APPROVAL": (Phase.HANDOVER, 2),  # suture 2's plan shown, not yet approved
+    "PAUSED(HANDOVER)": (Phase.HANDOVER, 2),  # paused between steps
+    "PAUSED(INSERTION)": (Phase.INSERTION, 1),  # paused while the arms move
+}
+
+
+def _trial_at(place: str, seed: int = 5) -> SimTrial:
+    """A trial (truth perception but for the faults needed) stopped at ``place``."""
+    perc = FaultyPerception()
+    trial = SimTrial(SCENARIO, trial_config("stitch2"), seed, perc, arm_errors=ideal_arms(), corrections=None)
+    perc.run = trial
+    c = trial.controller
+    subtask, suture = WAITING_PLACES[place]
+    if place == "REVIEW":
+        perc.arm("weak")
+        until = lambda s: s.phase is Phase.REVIEW  # noqa: E731
+    elif place == "AWAITING_APPROVAL":
+        until = lambda s: s.phase is Phase.AWAITING_APPROVAL and s.suture == 2 and bool(s.suture_hash)  # noqa: E731
+    else:
+        until = lambda s: s.phase is subtask and s.suture == suture  # noqa: E731
+    for _ in range(80):
+        if until(c.state):
+            break
+        trial.step()  # the scripted surgeon approves; it never meets a failure or review here
+    assert until(c.state), c.state
+    if place == "FAILED":
+        perc.arm("lost", c.config.estimate_tries)
+        c.step()
+        assert c.state.phase is Phase.FAILED and c.state.failed_phase is Phase.HANDOVER, c.state
+    elif place == "PAUSED(HANDOVER)":
+        c.submit(m.Pause("console"))
+    elif place == "PAUSED(INSERTION)":
+        step_paused_mid_motion(c)
+        assert c.state.phase is Phase.PAUSED and c.state.interrupted is Phase.INSERTION, c.state
+    return trial
+
+
+@pytest.mark.parametrize("place", WAITING_PLACES)
+@pytest.mark.parametrize("choice", m.HANDBACK_CHOICES)
+def test_take_over_while_waiting_or_holding_with_each_hand_back_choice(place, choice):
+    """A take-over from a review, a failure, an approval wait or a pause, each hand-back choice:
+    nothing raises, the hand-back leads where the choice says, the trial goes on to its end,
+    a skip is logged as skipped (not a success) and the take-over is one intervention."""
+    from core.metrics import interventions
+
+    trial = _trial_at(place)
+    c = trial.controller
+    subtask, suture = WAITING_PLACES[place]
+    c.submit(m.TakeOver("dr-a"))
+    assert c.state.phase is Phase.TAKEN_OVER and c.state.failed_phase is subtask
+    c.submit(m.HandBack("dr-a", "I", "by hand", choice))
+    s = c.state
+    last = suture == s.n_sutures
+    if choice == "end":
+        assert s.phase is Phase.ABORTED
+    elif choice == "skip" and last:
+        assert s.phase is Phase.DONE
+    else:
+        assert s.phase is Phase.AWAITING_APPROVAL and s.approved is None  # a new approval is needed
+        want = {"retry": (subtask, suture), "done": (m.next_phase(dataclasses.replace(s, phase=subtask)), suture),
+                "skip": (Phase.PRE_INSERTION, suture + 1)}[choice]
+        assert (s.resume_phase, s.suture) == want
+    evs = trial.run_to_end()
+    assert evs[-1].kind == "trial_end"
+    assert c.state.phase is (Phase.ABORTED if choice == "end" else Phase.DONE), \
+        [e.data for e in evs if e.kind in ("failure", "transition")][-3:]
+    done = {e.data["index"]: e.data for e in evs if e.kind == "suture_done"}
+    if choice == "skip":
+        assert done[suture]["skipped"] and not done[suture]["success"]
+    ivs = [iv for _, iv in interventions(evs)]
+    assert len(ivs) == 1 and (ivs[0].subtask, ivs[0].suture, ivs[0].error_type) == (subtask.value, suture, "I")
+    assert ivs[0].corrected is (choice != "end")
+    row = table_row([evs])
+    assert row["corrections"] == (choice != "end") and row["skipped"] == (choice == "skip")
+    assert row["avg_sutures"] == sum(d["success"] for d in done.values())
