@@ -16,6 +16,7 @@ import dataclasses
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
+from hypothesis import Phase as HPhase
 from hypothesis import strategies as st
 from hypothesis.stateful import (RuleBasedStateMachine, initialize, invariant, precondition, rule,
                                  run_state_machine_as_test)
@@ -209,7 +210,9 @@ class ControllerMachine(RuleBasedStateMachine):
 
 
 # Derandomised and without a database: a clean clone runs the same sequences as this machine.
+# No shrinking: it re-runs the simulator for minutes; a failure shows its (<= 30 step) sequence.
 SETTINGS = settings(max_examples=6, stateful_step_count=30, deadline=None, derandomize=True, database=None,
+                    phases=[HPhase.explicit, HPhase.reuse, HPhase.generate],
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
