@@ -3,9 +3,10 @@
 Every hand-back choice from every phase, approvals (right and stale), pauses (between steps
 and mid-motion), resumes, reviews and aborts in any order: no command raises anything but
 ``InvalidCommand`` (which changes nothing), nothing moves without a current approval, and a
-pause always holds. ``advance`` drives the run on (approving, accepting reviews, resuming)
-to a target phase, and the perception double can be made to doubt (REVIEW) or lose the
-needle (FAILED), so the random commands meet every phase; the test asserts that they did.
+pause always holds. Each parametrized run starts its examples in one phase (IDLE, the first
+approval wait, each subtask, REVIEW, FAILED: ``build`` asserts it got there); ``advance``
+drives a run on (approving, accepting reviews, resuming) to a target phase, and the
+perception double can be made to doubt (REVIEW) or lose the needle (FAILED).
 """
 
 from __future__ import annotations
