@@ -205,15 +205,17 @@ def test_a_stitch_left_open_is_retensioned_by_the_supervisor_or_ends_the_trial_w
     bias = {"PRE_INSERTION": 0.010}  # the needle put 10 mm (> spacing / 4) along the wound
     plain = new_run("stitch2", perception=TruthPerception(normal_bias_m=bias)).run_to_end()
     # no correction left: the supervisor's take-over (an intervention) ends the trial there
-    assert [(e.data["choice"], e.data["error_type"]) for e in plain if e.kind == "handback"] == [("end", "")]
+    # an open stitch is the paper's T error (the thread improperly cinched over the wound)
+    assert [(e.data["choice"], e.data["error_type"]) for e in plain if e.kind == "handback"] == [("end", "T")]
     row = table_row([plain])
-    assert row["avg_sutures"] == 0 and row["closure_rate"] == 0.0 and row["errors"]["total"] == 0
+    assert row["avg_sutures"] == 0 and row["closure_rate"] == 0.0
+    assert row["errors"]["T"] == 1 and row["errors"]["total"] == 1 and row["single_suture_success_rate"] == 0.0
     assert row["per_trial"][0]["interventions"] == [
-        {"error_type": "", "typed_by": "surgeon", "subtask": "EXTRACTION", "suture": 1, "corrected": False}]
+        {"error_type": "T", "typed_by": "surgeon", "subtask": "EXTRACTION", "suture": 1, "corrected": False}]
     helped = new_run("stitch2+2", perception=TruthPerception(normal_bias_m=bias)).run_to_end()
     assert [e.data["note"] for e in helped if e.kind == "handback"] == ["stitch re-tensioned to close the gap"] * 2
     row = table_row([helped])
-    assert row["closure_rate"] == 100.0 and row["corrections_by"]["surgeon"]["none"] == 2
+    assert row["closure_rate"] == 100.0 and row["corrections_by"]["surgeon"]["T"] == 2
 
 
 class WeakAtFirst(TruthPerception):

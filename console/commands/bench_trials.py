@@ -49,7 +49,7 @@ EXTRA_KEYS = ("needle_estimate_success_rate_by_grasp", "refused", "corrections",
 # each paper row in the JSON (``paper_rows``)
 ROW_KEYS = JSON_KEYS + ("errors_by", "corrections", "corrections_by", "review_decisions")
 # the scripted supervisor's policy, in the partial file's header: a sweep's trials all ran under one
-SUPERVISOR = "re-measure twice then take over; open stitch re-tensioned; no correction left: ends there"
+SUPERVISOR = "re-measure twice then take over; open stitch a T error, re-tensioned; no correction left: ends there"
 BOOTSTRAP_SEED = 0  # the intervals' resampling is seeded: the same trials give the same JSON
 
 

@@ -5,7 +5,7 @@ simulated dVRK with its kinematic error and, optionally, the learned correction;
 world; the rendered camera). :class:`SimTrial` is the headless harness around that
 controller: it approves each plan as the surgeon would and lets the scripted supervisor
 (``core.sim.supervisor``) intervene where autonomy cannot go on: a failure, a stitch left
-open (re-tensioned), an estimate still doubtful after ``REVIEW_REMEASURES`` re-measures (a
+open (a T error, re-tensioned), an estimate still doubtful after ``REVIEW_REMEASURES`` re-measures (a
 take-over). The policy does not depend on the corrections left: with one left the
 intervention is a correction and the trial goes on, without, the trial ends at it (the
 paper's autonomous row: up to the first failure or take-over). So the runs of one method
@@ -221,9 +221,10 @@ class SimTrial:
         if c.state.phase is Phase.REVIEW:
             return self._review()
         if c.open_stitch:
-            # The stitch formed but does not close the gap: re-tensioned by hand (with two
-            # corrections the paper closes every gap).
-            return self._intervene("", "stitch re-tensioned to close the gap", "done")
+            # The stitch formed but does not close the gap: the paper's T error (the thread
+            # "improperly cinched over the wound"), re-tensioned by hand (with two corrections
+            # the paper closes every gap).
+            return self._intervene("T", "stitch re-tensioned to close the gap", "done")
         return c.step()
 
     def run_to_end(self, max_steps: int = 1000) -> list[Event]:
