@@ -7,32 +7,18 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import pytest
 
-from tests.test_api import AUTH, approval, wait_for
+from tests.test_api import AUTH, wait_for
 from tests.test_console_approvals import _awaiting, _console
+from tests.test_console_real_run import approve_and_wait_for_motion
 
 pytestmark = pytest.mark.slow
 
 
-def _true_poses(run) -> np.ndarray:
-    return np.stack([run.world.sim.true_cp(a).T for a in ("g1", "g2")])
-
-
 def _approve_and_take_over_moving(c, suture: int, typed: str, choice: str) -> None:
     """Approve suture ``suture``, take over once the arms move, hand back typed ``typed``."""
-    run = c.app.state.session.run
-    s = _awaiting(c, suture)
-    before = _true_poses(run)
-    r = c.post("/api/approve", json=approval(s, operator="dr-a"), headers=AUTH)
-    assert r.status_code == 200, r.text
-    end = time.monotonic() + 30
-    while np.abs(_true_poses(run) - before).max() < 1e-3 and time.monotonic() < end:
-        if c.get("/api/status").json()["phase"] == "REVIEW":  # a doubtful estimate: go ahead
-            c.post("/api/accept", json={"operator": "dr-a"}, headers=AUTH)
-        time.sleep(0.05)
-    assert np.abs(_true_poses(run) - before).max() >= 1e-3, "the arms did not move"
+    approve_and_wait_for_motion(c, c.app.state.session.run, _awaiting(c, suture))
     r = c.post("/api/takeover", json={"operator": "dr-a"}, headers=AUTH)
     assert r.status_code == 200 and r.json()["phase"] == "TAKEN_OVER", r.text
     r = c.post("/api/handback", headers=AUTH, json={"operator": "dr-a", "error_type": typed,

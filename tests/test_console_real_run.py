@@ -23,6 +23,22 @@ def _true_poses(run) -> np.ndarray:
 
 
 @pytest.mark.slow
+def approve_and_wait_for_motion(c, run, status: dict, operator: str = "dr-a") -> np.ndarray:
+    """Approve the suture ``status`` shows and wait until the simulated arms really move
+    (accepting a doubtful estimate on the way, as a surgeon going ahead would); returns the
+    arms' true poses before the approval."""
+    before = _true_poses(run)
+    r = c.post("/api/approve", json=approval(status, operator=operator), headers=AUTH)
+    assert r.status_code == 200, r.text
+    end = time.monotonic() + 30
+    while np.abs(_true_poses(run) - before).max() < 1e-3 and time.monotonic() < end:
+        if c.get("/api/status").json()["phase"] == "REVIEW":
+            c.post("/api/accept", json={"operator": operator}, headers=AUTH)
+        time.sleep(0.05)
+    assert np.abs(_true_poses(run) - before).max() >= 1e-3, "the arms did not move"
+    return before
+
+
 def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
     cfg = ConsoleConfig(db_path=tmp_path / "log.db", token=TOKEN, viser_port=None,
                         allow_hosts=("testserver",), speed=4.0,
@@ -39,15 +55,7 @@ def test_real_run_approve_move_pause_resume_takeover_handback(tmp_path):
         before = _true_poses(run)
         time.sleep(0.3)
         assert np.array_equal(_true_poses(run), before)  # no motion without an approval
-        r = c.post("/api/approve", json=approval(s, operator="dr-a"), headers=AUTH)
-        assert r.status_code == 200, r.text
-
-        end = time.monotonic() + 30
-        while np.abs(_true_poses(run) - before).max() < 1e-3 and time.monotonic() < end:
-            if c.get("/api/status").json()["phase"] == "REVIEW":  # a doubtful estimate: go ahead
-                c.post("/api/accept", json={"operator": "dr-a"}, headers=AUTH)
-            time.sleep(0.05)
-        assert np.abs(_true_poses(run) - before).max() >= 1e-3, "the arms did not move"
+        approve_and_wait_for_motion(c, run, s)
         assert c.get("/api/status").json()["phase"] in MOVING
 
         r = c.post("/api/pause")

@@ -156,7 +156,9 @@ def recorded():
     return sc, sim.camera.rig, pairs, poses, bases
 
 
-def test_one_whole_suture_through_the_ports_alone(recorded):
+def _ports_controller(recorded):
+    """The controller on CRTK test doubles, replayed frames, the real perception and a world
+    that does nothing: nothing of the simulator's behind its ports."""
     from console.weights import load_needle_segmenter
     from core.perception import PipelinePerception
 
@@ -167,6 +169,11 @@ def test_one_whole_suture_through_the_ports_alone(recorded):
     perception = PipelinePerception.default(rig, sc.camera.distance_m, load_needle_segmenter(), sc.needle.radius_m)
     ctrl = Controller(robot, ListCamera(rig, pairs), perception, NullWorld(), n_sutures=2,
                       rng=np.random.default_rng(0))
+    return ctrl, arms, perception
+
+
+def test_one_whole_suture_through_the_ports_alone(recorded):
+    ctrl, arms, _ = _ports_controller(recorded)
     for _ in range(10):
         ctrl.step()
         if ctrl.state.phase is m.Phase.AWAITING_APPROVAL:
@@ -200,16 +207,8 @@ def test_one_whole_suture_through_the_ports_alone(recorded):
 def test_a_hold_during_a_needle_estimate_stops_it_before_the_next_measurement(recorded):
     """The pause arrives as perception starts: the controller reaches PAUSED at once, without
     finishing the estimate (no needle_estimate event), and nothing moved."""
-    from console.weights import load_needle_segmenter
-    from core.perception import PipelinePerception
-
-    sc, rig, pairs, poses, bases = recorded
-    clock = Clock()
-    arms = {a: KinematicPSM(a, poses[a], clock) for a in ARM_NAMES}
-    robot = Bimanual(arms["g1"], arms["g2"], bases["g1"], bases["g2"], clock)
-    perception = PipelinePerception.default(rig, sc.camera.distance_m, load_needle_segmenter(), sc.needle.radius_m)
-    camera = ListCamera(rig, pairs)
-    ctrl = Controller(robot, camera, perception, NullWorld(), n_sutures=2, rng=np.random.default_rng(0))
+    ctrl, arms, _ = _ports_controller(recorded)
+    camera = ctrl.camera
     while ctrl.state.phase is not m.Phase.AWAITING_APPROVAL:
         ctrl.step()
     ctrl.submit(m.Approve(ctrl.state.suture_hash, "dr-a", 1))
@@ -250,16 +249,7 @@ def test_a_hold_during_planning_stops_it_before_the_next_stage(recorded, replan)
     to AWAITING_APPROVAL, no replan event, no full-resolution stereo); resumed, it plans again."""
     import dataclasses
 
-    from console.weights import load_needle_segmenter
-    from core.perception import PipelinePerception
-
-    sc, rig, pairs, poses, bases = recorded
-    clock = Clock()
-    arms = {a: KinematicPSM(a, poses[a], clock) for a in ARM_NAMES}
-    robot = Bimanual(arms["g1"], arms["g2"], bases["g1"], bases["g2"], clock)
-    perception = PipelinePerception.default(rig, sc.camera.distance_m, load_needle_segmenter(), sc.needle.radius_m)
-    ctrl = Controller(robot, ListCamera(rig, pairs), perception, NullWorld(), n_sutures=2,
-                      rng=np.random.default_rng(0))
+    ctrl, _, perception = _ports_controller(recorded)
     ctrl.step()  # IDLE -> PLANNING
     old = None
     if replan:  # planned once, then planning again (as before each later suture)
