@@ -479,20 +479,29 @@ def plan_from_images(
 
     With ``coarse_backend`` (a backend for the half-size rig, ``core.stereo.scaled_rig``) the
     wound is first located on half-size images and full-resolution stereo runs only on a
-    region around it: the same plan for a fraction of the matching cost. ``cancelled`` is
+    region around it: the same plan for a fraction of the matching cost (a wound the
+    half-size pass does not find is looked for on the whole full-size pair). ``cancelled`` is
     asked between the stages (locating, stereo, segmentation, alignment); once it returns
     True planning stops with :class:`PlanCancelled`.
     """
     check_stereo_pair(left_rgb, right_rgb, rig)
     _stop_if(cancelled, "the stereo matching")
     if coarse_backend is None:
-        left, right = to_gray(left_rgb), to_gray(right_rgb)
-        disparity = backend.compute(left, right)
-        disparity_right = right_view_disparity(backend, left, right)
-        return plan_from_disparity(left_rgb, disparity, rig, segmenter, n, rng, cfg, disparity_right, cancelled)
-    roi_l, roi_r, (d_lo, d_hi) = locate_wound(
-        left_rgb, right_rgb, rig, coarse_backend, segmenter, rng, n=n, cfg=cfg
-    )
+        return _plan_full_size(left_rgb, right_rgb, rig, backend, segmenter, n, rng, cfg, cancelled)
+    try:
+        roi_l, roi_r, (d_lo, d_hi) = locate_wound(left_rgb, right_rgb, rig, coarse_backend, segmenter, rng,
+                                                  n=n, cfg=cfg)
+    except AlignmentError as half:
+        # At half size a far camera's depth steps (z^2 / (f b) per pixel of disparity) can be
+        # coarser than the band that tells the wound's top from the pad: look for it on the
+        # full-size pair before saying there is none.
+        _stop_if(cancelled, "the full-resolution stereo matching")
+        try:
+            return _plan_full_size(left_rgb, right_rgb, rig, backend, segmenter, n, rng, cfg, cancelled)
+        except AlignmentError as full:
+            if str(full) == str(half):
+                raise
+            raise AlignmentError(f"{half}; at full resolution: {full}") from full
     _stop_if(cancelled, "the full-resolution stereo matching")
     backend = backend.narrowed(d_lo, d_hi)
     # Work on the crop holding both regions: the same rectified pair, with the principal
@@ -506,6 +515,16 @@ def plan_from_images(
     disparity = backend.compute(left, right, shift(roi_l))
     disparity_right = right_view_disparity(backend, left, right, shift(roi_r))
     return plan_from_disparity(left_rgb_c, disparity, crop, segmenter, n, rng, cfg, disparity_right, cancelled)
+
+
+def _plan_full_size(left_rgb: Array, right_rgb: Array, rig: StereoRig, backend: DisparityBackend,
+                    segmenter: WoundSegmenter, n: int, rng: np.random.Generator, cfg: AlignmentConfig,
+                    cancelled: Cancelled) -> SuturePlan:
+    """The chain with full-resolution stereo over the whole pair."""
+    left, right = to_gray(left_rgb), to_gray(right_rgb)
+    disparity = backend.compute(left, right)
+    disparity_right = right_view_disparity(backend, left, right)
+    return plan_from_disparity(left_rgb, disparity, rig, segmenter, n, rng, cfg, disparity_right, cancelled)
 
 
 def locate_wound(

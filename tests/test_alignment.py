@@ -325,3 +325,25 @@ def test_a_raised_region_too_short_to_be_elongated_is_named_against_n():
     # Few enough sutures for its length: still no linear wound, and it says so with sizes.
     with pytest.raises(AlignmentError, match="no linear wound in view: .* mm long"):
         planner.plan(pair.left, pair.right, rig, 2, np.random.default_rng(0))
+
+
+def test_a_wound_the_half_size_pass_misses_is_found_at_full_resolution():
+    """A far camera looking nearly straight down (a development-stream setup, 436 mm, 20 deg
+    of tilt): at half size the wound's top is not told from the pad, and the plan comes from
+    the full-size pair instead of "no wound" (the plan within 1.5 mm of the truth)."""
+    from core.alignment import locate_wound
+    from core.scenario import scenario_from_dict
+
+    sc = scenario_from_dict({"camera": {"focal_px": 1419.743, "baseline_mm": 77.43, "distance_mm": 435.58,
+                                        "tilt_deg": 20.028},
+                             "wound": {"length_mm": 58.247, "width_mm": 10.916, "height_mm": 10.875},
+                             "lighting": {"intensity": 1.348}, "noise": {"sensor_sigma": 2.704}})
+    rig, _, pair = _render(sc)
+    planner = _planner(sc, rig)
+    with pytest.raises(AlignmentError):  # what the half-size pass alone says
+        locate_wound(pair.left, pair.right, rig, planner.coarse_backend, planner.segmenter,
+                     np.random.default_rng(0), n=6)
+    plan = planner.plan(pair.left, pair.right, rig, 6, np.random.default_rng(0))
+    truth = pair.truth.plan
+    err = np.linalg.norm(np.vstack([plan.insertion - truth.insertion, plan.extraction - truth.extraction]), axis=1)
+    assert err.max() < 0.0015, err
