@@ -95,3 +95,56 @@ def test_a_view_of_the_previous_run_is_stale_after_a_restart(tmp_path):
         _refused_as_stale(c, new, run_id=old["run_id"])  # what is shown now, but named as the old run's
         r = _approve(c, new)
         assert r.status_code == 200, r.text
+
+
+def test_refused_commands_change_nothing_on_the_real_controller(tmp_path):
+    """Issue 11 on the real controller (the fake-run test covers every phase): waiting for
+    an approval, taken over and paused, every command the machine does not accept there is
+    409 before any effect: status (but its clocks), log and arms as before."""
+    from core.control import machine as m
+    from tests.test_api import _BODIES
+
+    volatile = ("t_s", "seconds_without_operator", "operators", "last_seq", "robot", "live")
+
+    def still(c):
+        return {k: v for k, v in c.get("/api/status").json().items() if k not in volatile}
+
+    def refuse_all_but_allowed(c) -> int:
+        s = c.get("/api/status").json()
+        allowed = set(s["allowed"])
+        before, log_before = still(c), _count_all(c)
+        run = c.app.state.session.run
+        poses = run.world.sim.true_cp("g1").T.copy(), run.world.sim.true_cp("g2").T.copy()
+        n = 0
+        for cls in m.COMMANDS:
+            if cls is m.Pause or cls.name in allowed:
+                continue
+            body = approval(s, operator="dr-a") if cls is m.Approve else _BODIES[cls.name]
+            r = c.post(f"/api/{cls.name}", json=body, headers=AUTH)
+            assert r.status_code == 409, (s["phase"], cls.name, r.text)
+            n += 1
+        assert still(c) == before and _count_all(c) == log_before, s["phase"]
+        assert all((a == run.world.sim.true_cp(g).T).all() for a, g in zip(poses, ("g1", "g2")))
+        return n
+
+    with _console(tmp_path / "log.db") as c:
+        view = _awaiting(c)
+        checked = refuse_all_but_allowed(c)  # waiting for the approval
+        assert _approve(c, view).status_code == 200
+        r = c.post("/api/takeover", json={"operator": "dr-a"}, headers=AUTH)
+        assert r.status_code == 200 and r.json()["phase"] == "TAKEN_OVER", r.text
+        wait_for(c, lambda s: s["machine_phase"] == "TAKEN_OVER")
+        checked += refuse_all_but_allowed(c)  # taken over
+        r = c.post("/api/handback", headers=AUTH, json={"operator": "dr-a", "error_type": "A", "note": "t",
+                                                         "choice": "retry"})
+        assert r.status_code == 200, r.text
+        view = _awaiting(c)
+        assert _approve(c, view).status_code == 200
+        assert c.post("/api/pause").status_code == 200
+        wait_for(c, lambda s: s["machine_phase"] == "PAUSED")
+        checked += refuse_all_but_allowed(c)  # paused
+        assert checked >= 12
+
+
+def _count_all(c: TestClient) -> int:
+    return len(c.get("/api/events").json()["events"])
