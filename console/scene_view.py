@@ -23,10 +23,24 @@ from core.control.ports import FrameSource
 from core.geometry import Array, transform_points
 from core.sim.task_world import WorldView
 from core.stereo import DisparityFactory
+from core.suture_plan import SuturePlan
 
 SCENE_VOXEL_M = 0.0015  # ~15k points over the 18 cm work site: light for the browser
 WORK_SITE_HALF_M = 0.09  # the cloud kept: the work site, not stereo outliers far off
 IMAGE_STEP = 4  # the camera image in the 3D view, every 4th pixel
+
+
+PIN_ABOVE_TOP_M = 0.003  # a bite's pin ends this far above the wound's top plane
+
+
+def plan_pins(plan: SuturePlan) -> np.ndarray:
+    """(2n, 2, 3) segments from each insertion, then each extraction point, up the top plane's
+    normal to ``PIN_ABOVE_TOP_M`` above it, in the plan's frame: the bites lie on the walls,
+    below the top, behind the wall from most views; a pin shows where each one is."""
+    normal, point = np.asarray(plan.top_plane.normal, float), np.asarray(plan.top_plane.point, float)
+    bites = np.vstack([plan.insertion, plan.extraction])
+    below = (point - bites) @ normal  # how far each bite lies below the top plane
+    return np.stack([bites, bites + (below + PIN_ABOVE_TOP_M)[:, None] * normal], axis=1)
 
 
 class SceneView:
@@ -93,6 +107,7 @@ class SceneView:
             extraction=None if plan is None else plan.extraction,
             next_index=s.suture - 1,
             centreline=None if plan is None else plan.centreline,
+            pins=None if plan is None else plan_pins(plan),
             scene_points=None if self._scene is None else self._scene[0],
             scene_colors=None if self._scene is None else self._scene[1],
             scene_version=self._scene_version,

@@ -82,6 +82,7 @@ class ViewFrame:
     extraction: np.ndarray | None = None  # (n, 3)
     next_index: int = 0  # 0-based suture to do next
     centreline: np.ndarray | None = None  # (2, 3)
+    pins: np.ndarray | None = None  # (2n, 2, 3) from each bite up above the wound's top (insertions first)
     scene_points: np.ndarray | None = None  # (N, 3), already downsampled
     scene_colors: np.ndarray | None = None  # (N, 3) uint8
     scene_version: int = 0
@@ -156,6 +157,7 @@ class _Scene:
     plan_in: "viser.PointCloudHandle"
     plan_out: "viser.PointCloudHandle"
     plan_next: "viser.IcosphereHandle"
+    plan_pins: "viser.LineSegmentsHandle"
     labels: list["viser.LabelHandle"]
     centreline: "viser.LineSegmentsHandle"
     thread: "viser.LineSegmentsHandle"
@@ -279,6 +281,8 @@ class Viewer:
             plan_out=sc.add_point_cloud("/plan/extraction", _one_point(), _PLAN_OUT, point_size=0.0016,
                                         precision="float32", point_shape="circle", visible=False),
             plan_next=sc.add_icosphere("/plan/next", radius=0.0015, color=_PLAN_NEXT, opacity=0.7, visible=False),
+            plan_pins=sc.add_line_segments("/plan/pins", _empty_segments(), _PLAN_IN, thickness=0.0003,
+                                           visible=False),
             labels=[sc.add_label(f"/plan/label/{i + 1}", f"{i + 1}", visible=False, font_screen_scale=0.8)
                     for i in range(MAX_SUTURE_LABELS)],
             centreline=sc.add_line_segments("/wound/centreline", _empty_segments(), _CENTRE, thickness=0.0005,
@@ -500,7 +504,7 @@ class Viewer:
         h = self._h
         self.shown_suture = (frame.suture_hash, frame.next_index + 1) if frame.insertion is not None else ("", 0)
         if frame.insertion is None or frame.extraction is None:
-            for node in (h.plan_in, h.plan_out, h.plan_next):
+            for node in (h.plan_in, h.plan_out, h.plan_next, h.plan_pins):
                 node.visible = False
             for lab in h.labels:
                 lab.visible = False
@@ -508,10 +512,18 @@ class Viewer:
         ins = np.asarray(frame.insertion, np.float32)
         h.plan_in.points, h.plan_in.visible = ins, True
         h.plan_out.points, h.plan_out.visible = np.asarray(frame.extraction, np.float32), True
+        # The bites sit on the walls below the top: each gets a pin up above it, labelled at its head.
+        pins = None if frame.pins is None else np.asarray(frame.pins, np.float32)
+        h.plan_pins.visible = pins is not None
+        if pins is not None:
+            h.plan_pins.points = pins
+            h.plan_pins.colors = np.array([_PLAN_IN] * len(ins) + [_PLAN_OUT] * (len(pins) - len(ins)),
+                                          np.uint8)[:, None, :].repeat(2, axis=1)
+        heads = ins if pins is None else pins[: len(ins), 1]
         for i, lab in enumerate(h.labels):
             lab.visible = i < len(ins)
             if i < len(ins):
-                lab.position = ins[i] + np.array([-0.002, 0.0, 0.002], np.float32)
+                lab.position = heads[i] + np.array([-0.002, 0.0, 0.002], np.float32)
         nxt = frame.next_index
         h.plan_next.visible = 0 <= nxt < len(ins)
         if 0 <= nxt < len(ins):

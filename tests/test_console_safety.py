@@ -651,10 +651,14 @@ def test_the_3d_view_takes_full_and_empty_frames():
                                 np.array([-0.0127, 0, 0]), 0.0005, "GOOD"),
             plan_hash="ab" * 32, suture_hash="cd" * 32, insertion=ins, extraction=ins + [0.009, 0, 0],
             next_index=1, centreline=np.array([[0, -0.03, 0.01], [0, 0.03, 0.01]]),
+            pins=np.stack([np.vstack([ins, ins + [0.009, 0, 0]])] * 2, axis=1) + [[0, 0, 0], [0, 0, 0.008]],
             scene_points=np.zeros((100, 3), np.float32), scene_colors=np.zeros((100, 3), np.uint8),
             scene_version=1, image=np.zeros((24, 32, 3), np.uint8), image_version=1, T_world_left=T)
         v.update(full)
         assert v.shown_suture == ("cd" * 32, 2)  # what an Approve click approves: the next suture
+        h = v._h
+        assert h.plan_pins.visible and np.asarray(h.plan_pins.points).shape == (4, 2, 3)
+        np.testing.assert_allclose(h.labels[0].position, ins[0] + [-0.002, 0, 0.010], atol=1e-6)  # at its pin's head
         v.update(ViewFrame())
         assert v.shown_suture == ("", 0)
     finally:

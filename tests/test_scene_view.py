@@ -52,8 +52,9 @@ class _FlatBackend:
 
 def _status(phase: Phase, suture: int = 1) -> RunStatus:
     pts = np.array([[-0.0045, 0.0, 0.1], [-0.0045, 0.01, 0.1]])
+    top = SimpleNamespace(point=(0.0, 0.0, 0.095), normal=(0.0, 0.0, -1.0))  # 5 mm above the bites, facing z-
     plan = SimpleNamespace(in_frame=lambda T, frame: SimpleNamespace(
-        insertion=pts, extraction=pts + [0.009, 0, 0], centreline=pts))
+        insertion=pts, extraction=pts + [0.009, 0, 0], centreline=pts, top_plane=top))
     return RunStatus(phase=phase, suture=suture, n_sutures=2, plan=plan, plan_hash="ab" * 32,
                      suture_hash="cd" * 32, needle=None, needle_found=None, pause_source="", robot={},
                      world=None, left_image=None, t_s=0.0)
@@ -104,3 +105,17 @@ def test_plan_and_needle_in_the_world_frame_through_in_frame():
     assert np.array_equal(needle_world(snap, None)["center_world"], est.center)
     assert needle_world({"needle": None, "needle_found": False}, None) == {"found": False}
     assert plan_world({"plan": None}, T_world_left) is None
+
+
+def test_each_bite_has_a_pin_up_above_the_wound_top():
+    """The bites lie on the walls below the top, hidden behind the wall from most views: the
+    view gives each a pin from the bite up the top plane's normal to 3 mm above the top."""
+    from console.scene_view import PIN_ABOVE_TOP_M, plan_pins
+
+    plan = _status(Phase.AWAITING_APPROVAL).plan.in_frame(np.eye(4), "world")
+    pins = plan_pins(plan)
+    assert pins.shape == (4, 2, 3)
+    np.testing.assert_allclose(pins[:, 0], np.vstack([plan.insertion, plan.extraction]))
+    # the top at z = 0.095 facing -z: each head 3 mm beyond it, straight along the normal
+    np.testing.assert_allclose(pins[:, 1, 2], 0.095 - PIN_ABOVE_TOP_M)
+    np.testing.assert_allclose(pins[:, 1, :2], pins[:, 0, :2])
