@@ -406,3 +406,94 @@ def test_a_crash_at_suture_3_resumes_there_and_the_trial_counts_once(tmp_path):
         op.close()
         proc.terminate()
         proc.wait(20)
+
+
+@pytest.mark.slow
+def test_kill9_cycles_of_the_real_console_during_motion_lose_nothing_and_come_back_holding(tmp_path):
+    """The kill -9 cycles above with the real controller (`stitch demo`: perception, the
+    simulated dVRK, real time): 10 times the console approves, moves (pauses and resumes
+    acknowledged meanwhile) and is killed at a random moment of the motion; every restart
+    holds without moving, every acknowledged record is in the log with its hash, the chain
+    verifies."""
+    import threading
+
+    import httpx
+
+    rng = np.random.default_rng(11)
+    db, token = tmp_path / "real-cycles.db", "crash-real-token"
+    env = {**os.environ, "STITCH_OPERATOR_TOKEN": token}
+    auth = {"Authorization": f"Bearer {token}"}
+    acked: dict[int, str] = {}
+    interrupted: str | None = None
+    restarts_held = 0
+
+    def wait_moving(base, before):
+        """Approve, accept a doubtful estimate, until the arms move."""
+        end = time.monotonic() + 180
+        while time.monotonic() < end:
+            s = httpx.get(f"{base}/api/status", timeout=5.0).json()
+            if s["phase"] in MOVING_PHASES and _positions(s) != before:
+                return s
+            if s["phase"] == "AWAITING_APPROVAL" and s["plan"]:
+                r = httpx.post(f"{base}/api/approve", json=approval(s), headers=auth, timeout=10.0)
+                if r.status_code == 200:
+                    acked[r.json()["seq"]] = ""
+            elif s["phase"] == "REVIEW":
+                httpx.post(f"{base}/api/accept", headers=auth, timeout=10.0)
+            elif s["phase"] == "FAILED":  # a person fixes it by hand and the trial goes on
+                httpx.post(f"{base}/api/takeover", headers=auth, timeout=10.0)
+            elif s["phase"] == "TAKEN_OVER":
+                httpx.post(f"{base}/api/handback", headers=auth, timeout=10.0,
+                           json={"error_type": "I", "note": "fixed by hand", "choice": "retry"})
+            time.sleep(0.05)
+        raise AssertionError(f"the arms did not move: {s['phase']}")
+
+    for _cycle in range(10):
+        proc, base = _start_demo(db, env)
+        op = _Operator(base, token)
+        stop = threading.Event()
+        try:
+            if interrupted is not None:  # every restart holds, never moving by itself
+                s = _wait(base, lambda s: s["phase"] == "PAUSED", timeout=60)
+                assert s["recovered_from"] == interrupted and s["hold_reason"] == "recovery", s
+                p = _positions(s)
+                time.sleep(0.3)
+                assert _positions(httpx.get(f"{base}/api/status").json()) == p
+                restarts_held += 1
+                r = httpx.post(f"{base}/api/resume", headers=auth)
+                assert r.status_code == 200, r.text
+                acked[r.json()["seq"]] = ""
+            s = _wait(base, lambda s: s["phase"] == "AWAITING_APPROVAL" and bool(s["plan"]), timeout=120)
+            s = wait_moving(base, _positions(s))
+            interrupted = s["run_id"]
+
+            def pause_resume() -> None:  # acknowledged writes while it moves
+                with httpx.Client(base_url=base, timeout=2.0) as http:
+                    while not stop.is_set():
+                        for path, h in (("/api/pause", {}), ("/api/resume", auth)):
+                            try:
+                                r = http.post(path, headers=h)
+                            except httpx.HTTPError:
+                                return  # killed
+                            if r.status_code == 200:
+                                acked[r.json()["seq"]] = ""
+                            time.sleep(float(rng.uniform(0.02, 0.1)))
+
+            writer = threading.Thread(target=pause_resume, daemon=True)
+            writer.start()
+            time.sleep(float(rng.uniform(0.1, 0.6)))
+            for e in httpx.get(f"{base}/api/events", params={"all_runs": True, "limit": 10000}).json()["events"]:
+                acked[e["seq"]] = e["hash"]
+        finally:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+            stop.set()
+            op.close()
+        store = EventStore(db, writer=False)
+        v = store.verify()
+        have = {r.seq: r.hash for r in store.records()}
+        store.close()
+        assert v.ok, v.describe()
+        lost = [q for q, h in acked.items() if q not in have or (h and have[q] != h)]
+        assert not lost, f"acknowledged records lost: {lost}"
+    assert restarts_held == 9 and len(acked) > 30
