@@ -268,6 +268,45 @@ def test_stitch_demo_killed_while_moving_comes_back_paused(tmp_path):
         proc.wait(20)
 
 
+def _acknowledge_while_moving(base: str, auth: dict, rng, acked: dict[int, str], stop, pace_s: tuple[float, float],
+                              run_s: tuple[float, float]) -> None:
+    """Pauses and resumes acknowledged (their seq into ``acked``) from a thread while the arms
+    move, for a random ``run_s`` time; then every record the console shows, with its hash. The
+    thread stops when ``stop`` is set or the console is gone (the caller kills it)."""
+    import threading
+
+    import httpx
+
+    def pause_resume() -> None:
+        with httpx.Client(base_url=base, timeout=2.0) as http:
+            while not stop.is_set():
+                for path, h in (("/api/pause", {}), ("/api/resume", auth)):
+                    try:
+                        r = http.post(path, headers=h)
+                    except httpx.HTTPError:
+                        return  # killed
+                    if r.status_code == 200:
+                        acked[r.json()["seq"]] = ""
+                    time.sleep(float(rng.uniform(*pace_s)))
+
+    threading.Thread(target=pause_resume, daemon=True).start()
+    time.sleep(float(rng.uniform(*run_s)))
+    for e in httpx.get(f"{base}/api/events", params={"all_runs": True, "limit": 10000}).json()["events"]:
+        acked[e["seq"]] = e["hash"]
+
+
+def _assert_nothing_acknowledged_lost(db: Path, acked: dict[int, str]) -> None:
+    """The killed console's log verifies and holds every acknowledged record (with the hash
+    it was shown with)."""
+    store = EventStore(db, writer=False)
+    v = store.verify()
+    have = {r.seq: r.hash for r in store.records()}
+    store.close()
+    assert v.ok, v.describe()
+    lost = [q for q, h in acked.items() if q not in have or (h and have[q] != h)]
+    assert not lost, f"acknowledged records lost: {lost}"
+
+
 @pytest.mark.slow
 def test_30_kill9_cycles_during_motion_lose_nothing_and_always_come_back_holding(tmp_path):
     """30 times: the console moves (pauses and resumes acknowledged meanwhile) and is killed
@@ -314,34 +353,12 @@ def test_30_kill9_cycles_during_motion_lose_nothing_and_always_come_back_holding
             s = _wait(base, lambda s: pos(s) != p0)  # moving
             interrupted = s["run_id"]
 
-            def pause_resume() -> None:  # acknowledged writes while it moves
-                with httpx.Client(base_url=base, timeout=2.0) as http:
-                    while not stop.is_set():
-                        for path, h in (("/api/pause", {}), ("/api/resume", auth)):
-                            try:
-                                r = http.post(path, headers=h)
-                            except httpx.HTTPError:
-                                return  # killed
-                            if r.status_code == 200:
-                                acked[r.json()["seq"]] = ""
-                            time.sleep(float(rng.uniform(0.0, 0.03)))
-
-            writer = threading.Thread(target=pause_resume, daemon=True)
-            writer.start()
-            time.sleep(float(rng.uniform(0.05, 0.4)))
-            for e in httpx.get(f"{base}/api/events", params={"all_runs": True, "limit": 10000}).json()["events"]:
-                acked[e["seq"]] = e["hash"]
+            _acknowledge_while_moving(base, auth, rng, acked, stop, pace_s=(0.0, 0.03), run_s=(0.05, 0.4))
         finally:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait()
             stop.set()
-        store = EventStore(db, writer=False)
-        v = store.verify()
-        have = {r.seq: r.hash for r in store.records()}
-        store.close()
-        assert v.ok, v.describe()
-        lost = [q for q, h in acked.items() if q not in have or (h and have[q] != h)]
-        assert not lost, f"acknowledged records lost: {lost}"
+        _assert_nothing_acknowledged_lost(db, acked)
     assert restarts_held == 29 and killed_holding >= 1 and len(acked) > 100
 
 
@@ -467,33 +484,11 @@ def test_kill9_cycles_of_the_real_console_during_motion_lose_nothing_and_come_ba
             s = wait_moving(base, _positions(s))
             interrupted = s["run_id"]
 
-            def pause_resume() -> None:  # acknowledged writes while it moves
-                with httpx.Client(base_url=base, timeout=2.0) as http:
-                    while not stop.is_set():
-                        for path, h in (("/api/pause", {}), ("/api/resume", auth)):
-                            try:
-                                r = http.post(path, headers=h)
-                            except httpx.HTTPError:
-                                return  # killed
-                            if r.status_code == 200:
-                                acked[r.json()["seq"]] = ""
-                            time.sleep(float(rng.uniform(0.02, 0.1)))
-
-            writer = threading.Thread(target=pause_resume, daemon=True)
-            writer.start()
-            time.sleep(float(rng.uniform(0.1, 0.6)))
-            for e in httpx.get(f"{base}/api/events", params={"all_runs": True, "limit": 10000}).json()["events"]:
-                acked[e["seq"]] = e["hash"]
+            _acknowledge_while_moving(base, auth, rng, acked, stop, pace_s=(0.02, 0.1), run_s=(0.1, 0.6))
         finally:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait()
             stop.set()
             op.close()
-        store = EventStore(db, writer=False)
-        v = store.verify()
-        have = {r.seq: r.hash for r in store.records()}
-        store.close()
-        assert v.ok, v.describe()
-        lost = [q for q, h in acked.items() if q not in have or (h and have[q] != h)]
-        assert not lost, f"acknowledged records lost: {lost}"
+        _assert_nothing_acknowledged_lost(db, acked)
     assert restarts_held == 9 and len(acked) > 30
