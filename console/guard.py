@@ -29,7 +29,8 @@ from __future__ import annotations
 import contextlib
 import json
 import threading
-from typing import Any, Awaitable, Callable, Iterable, Iterator
+from dataclasses import dataclass
+from typing import Any, Awaitable, Callable, Iterable, Iterator, Literal
 from urllib.parse import urlsplit
 
 Scope = dict[str, Any]
@@ -52,12 +53,29 @@ def allowed_hosts(hosts: Iterable[str]) -> frozenset[str]:
     return frozenset(h.lower().strip("[]") for h in (*ALWAYS_ALLOWED, *hosts) if h)
 
 
-def check(allowed: frozenset[str], host: str, origin: str | None, changes: bool) -> str:
-    """What is wrong with a request's ``Host`` and ``Origin`` ('' if nothing); ``changes``:
+@dataclass(frozen=True)
+class Problem:
+    """A check a request failed: which (``failed``) and what was wrong (``message``)."""
+
+    failed: Literal["foreign host", "cross-origin"]
+    message: str
+
+    @property
+    def status(self) -> int:
+        return 400 if self.failed == "foreign host" else 403
+
+    @property
+    def error(self) -> str:
+        return "bad_host" if self.failed == "foreign host" else "cross_origin"
+
+
+def check(allowed: frozenset[str], host: str, origin: str | None, changes: bool) -> Problem | None:
+    """What is wrong with a request's ``Host`` and ``Origin`` (None if nothing); ``changes``:
     a WebSocket or a state-changing request (the Origin is checked only for those)."""
     name = _hostname(host)
     if name is None or name not in allowed:
-        return f"host {host[:100]!r} is not this console (allowed: {', '.join(sorted(allowed))})"
+        return Problem("foreign host", f"host {host[:100]!r} is not this console "
+                                       f"(allowed: {', '.join(sorted(allowed))})")
     if origin is not None and changes:
         try:
             o = urlsplit(origin)
@@ -65,8 +83,8 @@ def check(allowed: frozenset[str], host: str, origin: str | None, changes: bool)
         except ValueError:
             same = False
         if not same:
-            return f"cross-origin request from {origin[:100]!r} refused"
-    return ""
+            return Problem("cross-origin", f"cross-origin request from {origin[:100]!r} refused")
+    return None
 
 
 class SameOrigin:
@@ -76,8 +94,8 @@ class SameOrigin:
         self.app = app
         self.hosts = allowed_hosts(hosts)
 
-    def problem(self, scope: Scope) -> str:
-        """What is wrong with this request's Host or Origin ('' if nothing)."""
+    def problem(self, scope: Scope) -> Problem | None:
+        """What is wrong with this request's Host or Origin (None if nothing)."""
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
         changes = scope["type"] == "websocket" or scope.get("method", "GET") not in SAFE_METHODS
         return check(self.hosts, headers.get("host", ""), headers.get("origin"), changes)
@@ -86,21 +104,18 @@ class SameOrigin:
         if scope["type"] not in ("http", "websocket"):
             return await self.app(scope, receive, send)
         problem = self.problem(scope)
-        if not problem:
+        if problem is None:
             return await self.app(scope, receive, send)
         if scope["type"] == "http" and scope.get("method") == "POST" and scope.get("path") == PAUSE_PATH:
             state = scope.setdefault("state", {})
-            state["guard_problem"] = problem
-            state["guard_failed"] = "foreign host" if problem.startswith("host") else "cross-origin"
+            state["guard_problem"], state["guard_failed"] = problem.message, problem.failed
             return await self.app(scope, receive, send)
         if scope["type"] == "websocket":
             await receive()  # websocket.connect
-            await send({"type": "websocket.close", "code": 1008, "reason": problem[:120]})
+            await send({"type": "websocket.close", "code": 1008, "reason": problem.message[:120]})
             return
-        status = 400 if problem.startswith("host") else 403
-        body = json.dumps({"detail": {"error": "bad_host" if status == 400 else "cross_origin",
-                                      "message": problem}}).encode()
-        await send({"type": "http.response.start", "status": status,
+        body = json.dumps({"detail": {"error": problem.error, "message": problem.message}}).encode()
+        await send({"type": "http.response.start", "status": problem.status,
                     "headers": [(b"content-type", b"application/json"),
                                 (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
@@ -125,8 +140,8 @@ def guard_viser(hosts: Iterable[str]) -> Iterator[None]:
         def checked(connection: Any, request: Any) -> Any:
             upgrade = request.headers.get("Upgrade", "").lower() == "websocket"
             problem = check(allowed, request.headers.get("Host", ""), request.headers.get("Origin"), upgrade)
-            if problem:
-                return connection.respond(403, problem + "\n")
+            if problem is not None:
+                return connection.respond(403, problem.message + "\n")
             return process_request(connection, request) if process_request is not None else None
 
         return real(handler, *args, process_request=checked, **kw)
