@@ -16,6 +16,7 @@ from core.alignment import PlanCancelled, SuturePlanner
 from core.suture_plan import SuturePlan
 from core.camera import StereoRig
 from core.frames import StereoFrame
+from core.needle.endpoints import HeldEnd
 from core.needle.pipeline import EstimateCancelled, Mapper
 from core.needle.pose import NeedleResult
 from core.stereo import DisparityFactory
@@ -72,14 +73,15 @@ class PipelinePerception:
         return pipeline_config(config, radius_m=self.radius_m).n_measurements
 
     def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
-               cancelled: Callable[[], bool] = lambda: False) -> NeedleReading:
-        """The estimate; ``EstimateCancelled`` before a measurement once ``cancelled()``."""
+               cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None) -> NeedleReading:
+        """The estimate; ``EstimateCancelled`` before a measurement once ``cancelled()``;
+        ``held``: the end a jaw holds (``core.needle.endpoints.HeldEnd``)."""
         from core.needle.pipeline import estimate_needle, pipeline_config
 
         cfg = pipeline_config(config, radius_m=self.radius_m)
         t0 = self.clock() if self.clock is not None else 0.0
         pairs = [(f.left, f.right) for f in frames]
         est = estimate_needle(pairs, self.rig, self.segmenter, cfg, rng, self.clock, self.backend_factory,
-                              cancelled=cancelled, mapper=self.mapper)
+                              cancelled=cancelled, mapper=self.mapper, held=held)
         dt = (self.clock() - t0) if self.clock is not None else 0.0
         return NeedleReading(est.result, cfg.n_measurements, dt, dict(est.timings_ms))

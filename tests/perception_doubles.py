@@ -31,8 +31,8 @@ class FaultyPerception(TruthPerception):
     def arm(self, fault: Fault, n: int = 1) -> None:
         self.faults = [fault] * n
 
-    def needle(self, frames, config, rng, cancelled=lambda: False):
-        reading = super().needle(frames, config, rng, cancelled)
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None):
+        reading = super().needle(frames, config, rng, cancelled, held)
         if not self.faults:
             return reading
         fault = self.faults.pop(0)

@@ -58,7 +58,7 @@ class ScriptedPerception:
             return pose_from_T(self.arms["g2"].T @ self.T_g2_needle)
         return pose_from_T(self.arms["g1"].T @ self.T_g1_needle)
 
-    def needle(self, frames, config, rng, cancelled=lambda: False) -> NeedleReading:
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None) -> NeedleReading:
         assert self.ctrl is not None
         phase = self.ctrl.state.phase
         est = self.truth()
@@ -193,3 +193,60 @@ def test_views_that_never_agree_stop_realigning_after_the_limit():
     d = _decisions(ctrl)
     assert len(d) == 3 and all(x.startswith("the views disagree: g2 aligns again") for x in d[:2])
     assert d[2].startswith("the views still disagree")
+
+
+class RecordingHeld(ScriptedPerception):
+    """Records, per estimate, the subtask and the grasp cue the controller passed."""
+
+    def __init__(self, *a) -> None:
+        super().__init__(*a)
+        self.held: list[tuple[m.Phase, int, object]] = []
+        self.jaws: list[dict[str, np.ndarray]] = []  # each arm's tool point then
+
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None) -> NeedleReading:
+        self.held.append((self.ctrl.state.phase, self.ctrl.state.suture, held))
+        self.jaws.append({k: a.T[:3, 3].copy() for k, a in self.arms.items()})
+        return super().needle(frames, config, rng, cancelled, held)
+
+
+def test_the_end_the_robots_own_grasp_holds_goes_with_each_estimate_until_a_person_takes_over():
+    clock = Clock()
+    g1 = make_T(axis_angle_to_R(np.array([1.0, 0, 0]), 2.5), np.array([-0.02, 0.005, 0.045]))
+    g2 = make_T(axis_angle_to_R(np.array([0, 1.0, 0]), 2.5), np.array([0.03, 0.0, 0.04]))
+    arms = {"g1": GraspingPSM("g1", g1, clock), "g2": GraspingPSM("g2", g2, clock)}
+    robot = Bimanual(arms["g1"], arms["g2"], np.eye(4), np.eye(4), clock)
+    perception = RecordingHeld(arms, ["true", "true"])
+    ctrl = Controller(robot, ListCamera(None, [None]), perception, NullWorld(), n_sutures=3,
+                      rng=np.random.default_rng(0), config=ControllerConfig())
+    perception.ctrl = ctrl
+    for _ in range(300):
+        if ctrl.state.phase is m.Phase.AWAITING_APPROVAL:
+            ctrl.submit(m.Approve(ctrl.state.suture_hash, "dr-a", ctrl.state.suture))
+        if [(p, i) for p, i, _ in perception.held][-1:] == [(m.Phase.PRE_INSERTION, 2)]:
+            break
+        ctrl.step()
+    seen = {(p, i): h for p, i, h in perception.held}
+    # the start: a person handed the needle over, which end g1 holds is not known; in the
+    # tissue at the extraction nothing holds it
+    assert seen[(m.Phase.PRE_INSERTION, 1)] is None and seen[(m.Phase.EXTRACTION, 1)] is None
+    # g2 took the tip at the extraction; g1 the swage end at the handover: each at its jaw
+    at_handover, at_pre = seen[(m.Phase.HANDOVER, 2)], seen[(m.Phase.PRE_INSERTION, 2)]
+    assert at_handover.end == "tip" and at_pre.end == "swage"
+    jaws = {(p, i): j for (p, i, _), j in zip(perception.held, perception.jaws)}
+    assert np.allclose(at_handover.jaw_left, jaws[(m.Phase.HANDOVER, 2)]["g2"])
+    assert np.allclose(at_pre.jaw_left, jaws[(m.Phase.PRE_INSERTION, 2)]["g1"])
+    logged = [e.data["held"] for e in ctrl.events if e.kind == "needle_estimate"]
+    assert logged[0] == "" and logged[-1] == "g1 swage"
+    # a person takes over: they may re-seat the needle, so the next estimate has no cue
+    n = len(perception.held)
+    ctrl.submit(m.TakeOver("dr-a"))
+    ctrl.submit(m.HandBack("dr-a", "", "re-seated the needle", "retry"))
+    for _ in range(20):
+        if len(perception.held) > n:
+            break
+        if ctrl.state.phase is m.Phase.AWAITING_APPROVAL:
+            ctrl.submit(m.Approve(ctrl.state.suture_hash, "dr-a", ctrl.state.suture))
+        ctrl.step()
+    assert len(perception.held) > n, [e.kind for e in ctrl.events[-5:]]
+    phase, suture, cue = perception.held[n]
+    assert phase in (m.Phase.PRE_INSERTION, m.Phase.INSERTION) and suture == 2 and cue is None

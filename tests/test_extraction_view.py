@@ -13,10 +13,10 @@ from test_trial import TruthPerception, new_run
 class BlindAtExtraction(TruthPerception):
     """The stand-in perception, except that it sees no needle at the extraction."""
 
-    def needle(self, frames, config, rng, cancelled=lambda: False):
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None):
         if self.run.state.phase is Phase.EXTRACTION:
             return NeedleReading(NeedleNotFound("no needle in view"), 1, 0.0)
-        return super().needle(frames, config, rng, cancelled)
+        return super().needle(frames, config, rng, cancelled, held)
 
 
 @pytest.mark.slow

@@ -1,6 +1,7 @@
 """Circle fit on synthetic needle pointclouds with known answers (property tests)."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -13,6 +14,7 @@ from core.needle.circle_fit import (
     fit_needle_circle,
     label_tip_and_swage,
 )
+from core.needle.endpoints import CircleMeasurement, HeldEnd, held_end_evidence, with_held_end
 
 
 def _needle_points(rng, R_needle, centre, radius, n=300, depth_sigma=0.0, lateral_sigma=0.0):
@@ -383,3 +385,23 @@ def test_the_thread_is_read_where_the_visible_arc_ended_and_a_jaw_two_steps_on_h
     assert np.allclose(m.swage, done.end_b) and m.swage_evidence == 1.0
     far = label_tip_and_swage(done, thread, K, radius_px=15)  # read at the put-back end
     assert far.swage_evidence < 1.0
+
+
+def test_the_end_a_grasp_holds_is_evidence_in_the_thread_cues_form():
+    c, r = np.array([0.0, 0.0, 0.3]), 0.01
+    a, b = c + [r, 0, 0], c + [-r, 0, 0]
+    m = CircleMeasurement(c, np.array([0, 0, 1.0]), r, tip=a, swage=b, swage_evidence=0.1,
+                          n_points=100, n_inliers=100, rms_m=0.0)
+    near_b = b + [0.0, 0.002, 0.0]  # a jaw 2 mm from b
+    # the jaw holds the swage at b: the labels agree, the evidence grows (d_far - d_near) / sum
+    agree = with_held_end(m, HeldEnd(near_b, "swage"))
+    d_near, d_far = 0.002, float(np.linalg.norm(a - near_b))
+    assert np.allclose(agree.swage, b) and agree.swage_evidence == pytest.approx(0.1 + (d_far - d_near) / (d_far + d_near))
+    # the jaw holds the tip at b: the labels were the wrong way round; swapped, normal reversed
+    swapped = with_held_end(m, HeldEnd(near_b, "tip"))
+    assert np.allclose(swapped.tip, b) and np.allclose(swapped.swage, a)
+    assert np.allclose(swapped.normal, -m.normal) and swapped.swage_evidence > 0.6
+    # a jaw midway between the ends is no evidence: the thread's labels and evidence stay
+    mid = with_held_end(m, HeldEnd(c + [0, r, 0], "tip"))
+    assert np.allclose(mid.tip, a) and mid.swage_evidence == pytest.approx(0.1)
+    assert held_end_evidence(m, HeldEnd(near_b, "swage")) == pytest.approx(-held_end_evidence(m, HeldEnd(near_b, "tip")))

@@ -12,6 +12,7 @@ import pytest
 
 import core.needle.pipeline as pl
 from core.geometry import angle_between
+from core.needle.endpoints import HeldEnd
 from core.needle.pose import Quality
 from core.scenario import Scenario
 from core.sim.needle_poses import sample_needle_scene
@@ -221,3 +222,20 @@ def test_the_half_resolution_extent_keeps_the_whole_needle_of_the_located_box(ki
         full[1][small_box[1] : small_box[3], small_box[0] : small_box[2]] = small
         iou = np.count_nonzero(full[0] & full[1]) / np.count_nonzero(full[0] | full[1])
         assert iou > 0.97, iou
+
+
+@pytest.mark.parametrize("end", ["tip", "swage"])
+def test_a_known_grasp_labels_the_ends_where_no_thread_is_seen(end, monkeypatch):
+    rig, sc, truth, frames = _frames("facing", 4, monkeypatch=monkeypatch)
+    segment = pl.segment_crop
+    monkeypatch.setattr(pl, "segment_crop", lambda *a: (lambda n, t, g: (n, np.zeros_like(t), g))(*segment(*a)))
+    cfg = pl.pipeline_config("stitch2", radius_m=sc.needle.radius_m)
+    blind = pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0)).result
+    assert blind.found and blind.quality is Quality.WEAK and "thread" in blind.note  # no thread: a guess
+    held_at = truth.tip if end == "tip" else truth.swage
+    jaw = HeldEnd(held_at + np.array([0.0, 0.0, -0.002]), end)  # a jaw 2 mm from that end
+    for name in ("stitch2", "no-ekf"):
+        cfg = pl.pipeline_config(name, radius_m=sc.needle.radius_m)
+        pose = pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0), held=jaw).result
+        assert pose.found and pose.quality is Quality.GOOD, (name, pose.note)
+        assert np.linalg.norm(pose.tip - truth.tip) < 1.5e-3 and np.linalg.norm(pose.swage - truth.swage) < 1.5e-3

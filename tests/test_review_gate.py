@@ -139,10 +139,10 @@ def test_a_take_over_from_review_is_counted_as_a_correction(typed):
 class DoubtfulUntilTakenOver(FaultyPerception):
     """Every estimate is weak until someone takes over (re-seats the needle)."""
 
-    def needle(self, frames, config, rng, cancelled=lambda: False):
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None):
         if not any(e.kind == "takeover" for e in self.run.events):
             self.arm("weak")
-        return super().needle(frames, config, rng, cancelled)
+        return super().needle(frames, config, rng, cancelled, held)
 
 
 def test_the_scripted_supervisor_re_measures_then_takes_over_at_the_gate():

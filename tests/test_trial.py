@@ -37,7 +37,7 @@ class TruthPerception:
     def n_frames(self, config):
         return 1
 
-    def needle(self, frames, config, rng, cancelled=lambda: False):
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None):
         self.calls += 1
         assert frames[0].left.dtype == np.uint8
         # the world as the camera sees it now (a motion without a world event moves it too)
@@ -225,8 +225,8 @@ class WeakAtFirst(TruthPerception):
         super().__init__(**kw)
         self.weak_left = n
 
-    def needle(self, frames, config, rng, cancelled=lambda: False):
-        reading = super().needle(frames, config, rng, cancelled)
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None):
+        reading = super().needle(frames, config, rng, cancelled, held)
         if self.weak_left <= 0:
             return reading
         self.weak_left -= 1

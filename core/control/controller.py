@@ -42,6 +42,7 @@ from core.control.reach import Refusal, predict, refusal_type
 from core.control.workspace import Reach, Workspace
 from core.events import ErrorType, Event, event
 from core.geometry import Array, invert_T
+from core.needle.endpoints import HeldEnd
 from core.needle.pose import NeedleNotFound, NeedlePose, NeedleResult, Quality
 from core.robot import Bimanual, GoalRejected, MotionOutcome, MotionRejected, OperatingState, RobotError, RobotFault
 
@@ -155,6 +156,10 @@ class _Present(Exception):
 
 # Where the needle is in g1's jaw when it is measured: a presentation can move it.
 _IN_G1 = (Phase.PRE_INSERTION, Phase.INSERTION)
+# The end each subtask's grasp takes (``core.control.subtasks``): g2 grasps 2 mm from the
+# tip at the extraction (``plan_extraction``), g1 2 mm below the swage end at the handover
+# (``plan_handover_grasp``).
+_GRASPED_END: dict[Phase, Literal["tip", "swage"]] = {Phase.EXTRACTION: "tip", Phase.HANDOVER: "swage"}
 
 
 class _Unplannable(Exception):
@@ -235,6 +240,10 @@ class Controller:
         # tissue: carried along g2's motion it predicts the needle at the handover, a view of
         # its own (kept until the handover is done or a person takes over)
         self._in_g2: tuple[NeedlePose, Array] | None = None
+        # the arm whose own grasp holds the needle and the end it took (``_GRASPED_END``): a
+        # cue for the next estimates besides the thread (None: not known, e.g. at the start
+        # or after a person took over)
+        self._held: tuple[str, Literal["tip", "swage"]] | None = None
         self._pause_request: str | None = None
         self._pauses = 0  # pause requests so far (a resume tells old ones from new ones)
         self.hold_problem = ""  # why the last pause could not be confirmed by an arm ('' = it was)
@@ -316,6 +325,7 @@ class Controller:
             self._carried = None
             self._in_tissue = None
             self._in_g2 = None
+            self._held = None  # the person may have re-seated the needle
             self._accepted = None
             self._presented.clear()  # the person may have re-seated the needle: its view is new
             self.open_stitch = False
@@ -454,12 +464,14 @@ class Controller:
         result: NeedleResult = NeedleNotFound("not measured")
         for _ in range(cfg.estimate_tries):
             frames = self.camera.grab(self.perception.n_frames(cfg.needle_config))
+            held = None if self._held is None else HeldEnd(self._tool_left(self._held[0])[:3, 3], self._held[1])
             reading = self.perception.needle(frames, cfg.needle_config, self._rng,
-                                             cancelled=lambda: self._pause_request is not None)
+                                             cancelled=lambda: self._pause_request is not None, held=held)
             result = reading.result
             evs.append(event(self.t_s, "needle_estimate", config=cfg.needle_config,
                              subtask=subtask, suture=self.state.suture, success=result.found,
                              n_measurements=reading.n_frames, compute_s=reading.compute_s,
+                             held="" if self._held is None else " ".join(self._held),
                              quality=result.quality.value if result.found else "",
                              confidence=float(result.confidence) if result.found else 0.0,
                              truth=self.world.estimate_truth(result)))
@@ -644,6 +656,7 @@ class Controller:
                 self._execute(stp)
                 self.world.after_step(stp)
                 prog.next_step += 1
+                self._track_grasp(phase, stp)
                 if phase is Phase.EXTRACTION and stp.event == "grasp" and self.needle_est is not None:
                     self._in_g2 = (self.needle_est, self._tool_left("g2"))
         except (_Interrupted, EstimateCancelled):
@@ -656,6 +669,13 @@ class Controller:
             self.request_pause(f"fault: {exc}")
             return out + self._pause_now()
         return out + self._finish_subtask(prog)
+
+    def _track_grasp(self, phase: Phase, stp: st.Step) -> None:
+        """Which end the robot's own grasp holds, after a grasp or a release step."""
+        if stp.event == "grasp" and phase in _GRASPED_END:
+            self._held = (stp.arm, _GRASPED_END[phase])
+        elif stp.event == "release" and self._held is not None and self._held[0] == stp.arm:
+            self._held = None
 
     def _remeasure_handover(self, prog: _Progress) -> list[Event]:
         """The handover's needle measured again where g2 aligned it; the rest of the subtask

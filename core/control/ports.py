@@ -37,6 +37,7 @@ from core.events import ErrorType
 from core.control.machine import HandBackChoice, Phase
 from core.control.subtasks import Step, SubtaskPlan
 from core.frames import StaleFrames, StereoFrame
+from core.needle.endpoints import HeldEnd
 from core.needle.pose import NeedleResult
 from core.perception import EstimateCancelled, NeedleReading, PlanCancelled
 
@@ -76,9 +77,10 @@ class Perception(Protocol):
         ...
 
     def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
-               cancelled: Callable[[], bool] = lambda: False) -> NeedleReading:
+               cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None) -> NeedleReading:
         """A needle estimate from pairs of the static scene; raises :class:`EstimateCancelled`
-        (between measurements) once ``cancelled()`` is true."""
+        (between measurements) once ``cancelled()`` is true. ``held``: the end a jaw holds, as
+        the controller knows from its own grasp (a cue besides the thread; None: not known)."""
         ...
 
 

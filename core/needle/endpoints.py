@@ -5,12 +5,17 @@ Where a jaw hides one end, the known half-circle arc puts that end back
 projection is nearer to the thread (the segmentation's thread channel) is the swage end: the
 thread starts there and touches it, while elsewhere it can only pass by. The normal's sign
 then follows the needle model's convention (``core.needle.pose``).
+
+The robot knows one more cue the images may lack: which end its own grasp holds (g2 takes
+the tip at the extraction, g1 the swage end at the handover). :class:`HeldEnd` says so, and
+:func:`with_held_end` adds it to a measurement's thread evidence in the same form.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -195,6 +200,37 @@ def label_tip_and_swage(
     return CircleMeasurement(
         fit.center, n, fit.radius_m, tip, swage, float(ev), fit.n_points, fit.n_inliers, fit.rms_m
     )
+
+
+@dataclass(frozen=True)
+class HeldEnd:
+    """A jaw holds the needle near one of its ends, known from the robot's own grasp (not
+    from the images): the jaw's grasp point ``jaw_left`` (3,) in the left camera frame (m,
+    through the arm's registration) and the end it holds."""
+
+    jaw_left: Array
+    end: Literal["tip", "swage"]
+
+
+def held_end_evidence(circle: CircleMeasurement, held: HeldEnd) -> float:
+    """How far the jaw's grasp agrees with the labels of ``circle``, in [-1, 1], in the thread
+    cue's form: (d_far - d_near) / (d_far + d_near) with d the distances (3D) of the end the
+    labels say is held and of the other one from the jaw. Near 1 when the labelled end is at
+    the jaw and the other a chord away; near 0 when the jaw is midway (no evidence)."""
+    held_p, other_p = (circle.tip, circle.swage) if held.end == "tip" else (circle.swage, circle.tip)
+    d_held = float(np.linalg.norm(held_p - held.jaw_left))
+    d_other = float(np.linalg.norm(other_p - held.jaw_left))
+    return (d_other - d_held) / max(d_other + d_held, 1e-12)
+
+
+def with_held_end(circle: CircleMeasurement, held: HeldEnd) -> CircleMeasurement:
+    """``circle`` with the grasp's evidence (:func:`held_end_evidence`) added to its thread
+    evidence (clipped to [-1, 1]); relabelled (tip and swage swapped, the normal reversed) when
+    the sum says the labels were the wrong way round."""
+    ev = float(np.clip(circle.swage_evidence + held_end_evidence(circle, held), -1.0, 1.0))
+    if ev >= 0.0:
+        return dataclasses.replace(circle, swage_evidence=ev)
+    return dataclasses.replace(circle, tip=circle.swage, swage=circle.tip, normal=-circle.normal, swage_evidence=-ev)
 
 
 def thread_passes_by(

@@ -51,7 +51,8 @@ from core.geometry import Array
 from core.needle.circle import circle_from_angles, within_arc
 from core.needle.circle_3d import fit_needle_circle
 from core.needle.ekf import EkfConfig, ekf_needle_estimate
-from core.needle.endpoints import ARC_TOLERANCE_RAD, CircleMeasurement, complete_arc, label_tip_and_swage
+from core.needle.endpoints import (ARC_TOLERANCE_RAD, CircleMeasurement, HeldEnd, complete_arc, label_tip_and_swage,
+                                   with_held_end)
 from core.needle.flood_fill import flood_fill_mean
 from core.needle.image_refine import refine_on_skeletons
 from core.needle.pose import L, N, R, RADIUS, NeedleNotFound, NeedlePose, NeedleResult, Quality
@@ -782,7 +783,9 @@ class NeedleEstimator:
     start, carried over from the last measurement if it found the needle), ``finish`` runs
     the EKF and the tip refinement: fed at camera rate, the estimate is ready about one
     measurement after the last frame. :func:`estimate_needle`
-    is the same on a list of pairs. ``mapper`` (like the builtin ``map``, e.g. a thread pool's
+    is the same on a list of pairs. ``held``: the end a jaw is known to hold (from the
+    robot's own grasp), evidence added to each measurement's thread cue
+    (``core.needle.endpoints.with_held_end``). ``mapper`` (like the builtin ``map``, e.g. a thread pool's
     ``map`` given by the caller) segments the two images of a pair side by side; core starts
     no threads itself.
     """
@@ -796,9 +799,10 @@ class NeedleEstimator:
         clock: Clock | None = None,
         backend_factory: DisparityFactory | None = None,
         mapper: Mapper = map,
+        held: HeldEnd | None = None,
     ) -> None:
         self.rig, self.segmenter, self.cfg, self.rng = rig, segmenter, cfg, rng
-        self.clock, self.backend_factory, self.mapper = clock, backend_factory, mapper
+        self.clock, self.backend_factory, self.mapper, self.held = clock, backend_factory, mapper, held
         self.measurements: list[Measurement] = []
         self._rois: NeedleRois | None = None
         self._prior: tuple[Array, Array] | None = None
@@ -825,9 +829,11 @@ class NeedleEstimator:
                            self.backend_factory, self.mapper, segmented, self._prior)
         sw.lap("measurements")
         self._measuring_ms += sw.ms.get("measurements", 0.0)
-        self.measurements.append(m)
         self._rois = m.rois if m.circle is not None else None
         self._prior = (m.circle.center, m.circle.normal) if m.circle is not None else None
+        if m.circle is not None and self.held is not None:
+            m = dataclasses.replace(m, circle=with_held_end(m.circle, self.held))
+        self.measurements.append(m)
         if m.circle is not None:
             self._last_good = (left, right, m)
         return m
@@ -887,6 +893,7 @@ def estimate_needle(
     backend_factory: DisparityFactory | None = None,
     cancelled: Callable[[], bool] | None = None,
     mapper: Mapper = map,
+    held: HeldEnd | None = None,
 ) -> Estimate:
     """A full estimate from stereo pairs of a stationary needle (``cfg.n_measurements`` used).
 
@@ -896,6 +903,7 @@ def estimate_needle(
     tip refinement (``finish``); when it returns True the estimate stops with :class:`EstimateCancelled` (a pause need not wait
     for the whole estimate). A parallel ``mapper`` (see :class:`NeedleEstimator`) also
     segments the next pair while the current one is measured: the same estimate, sooner.
+    ``held``: the end a jaw is known to hold (see :class:`NeedleEstimator`).
 
     Never returns a NaN pose: no usable measurement gives :class:`NeedleNotFound` with the
     commonest reason; all EKF updates gated out gives the initial average, marked weak.
@@ -903,7 +911,7 @@ def estimate_needle(
     need = cfg.n_measurements
     if len(frames) < need:
         raise ValueError(f"configuration {cfg.name} needs {need} stereo pairs, got {len(frames)}")
-    est = NeedleEstimator(rig, segmenter, cfg, rng, clock, backend_factory, mapper)
+    est = NeedleEstimator(rig, segmenter, cfg, rng, clock, backend_factory, mapper, held)
     ahead: tuple[NeedleRois, SegmentedPair] | None = None
     for k, (left, right) in enumerate(frames[:need]):
         if cancelled is not None and cancelled():

@@ -34,6 +34,7 @@ from core.control.controller import Controller
 from core.control.workspace import Workspace
 from core.control.machine import Phase
 from core.control.ports import EstimateCancelled, NeedleReading, Perception, PlanCancelled, StereoFrame
+from core.needle.endpoints import HeldEnd
 from core.control.subtasks import SubtaskParams
 from core.events import Event
 from core.geometry import invert_T
@@ -104,8 +105,8 @@ class ModelledPerception:
         return self.inner.n_frames(config)
 
     def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
-               cancelled: Callable[[], bool] = lambda: False) -> NeedleReading:
-        reading = self.inner.needle(frames, config, rng, cancelled)
+               cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None) -> NeedleReading:
+        reading = self.inner.needle(frames, config, rng, cancelled, held)
         compute_s = reading.n_frames * PERCEPTION_S_PER_FRAME
         if self.driver.wait_until(cancelled, compute_s):  # the compute time, cut short by a hold
             raise EstimateCancelled("needle estimate cancelled during its compute time")

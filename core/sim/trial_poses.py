@@ -24,6 +24,7 @@ import numpy as np
 
 from core.control.machine import Phase
 from core.control.ports import NeedleReading, StereoFrame
+from core.needle.endpoints import HeldEnd
 from core.needle.pose import NeedlePose, Quality
 from core.camera import StereoRig
 from core.scenario import ErrorsConfig, Scenario
@@ -99,7 +100,7 @@ class _Oracle:
         return 1
 
     def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
-               cancelled: Callable[[], bool] = lambda: False) -> NeedleReading:
+               cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None) -> NeedleReading:
         trial, w = self.trial, self.trial.sim.world
         phase, suture = trial.state.phase, trial.state.suture
         kind = next((k for k, p in TRIAL_POSE_PHASES.items() if p is phase), None)
