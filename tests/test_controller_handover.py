@@ -147,18 +147,26 @@ def test_views_that_agree_drive_the_grasp_from_the_aligned_view():
     assert true.tip[2] == pytest.approx(true.swage[2], abs=1e-6)
 
 
-def test_a_mirrored_first_view_is_caught_and_g2_aligns_again():
-    ctrl, true, T_g1, views = _run_to_handover_grasp(["mirror", "true", "true"])
-    assert views == ["mirror", "true", "true"]
+def test_a_mirrored_first_view_is_caught_before_g2_aligns_by_the_extraction_estimate_carried_along_g2():
+    ctrl, true, T_g1, views = _run_to_handover_grasp(["mirror", "true"])
+    assert views == ["mirror", "true"]
     d = _decisions(ctrl)
-    assert d[0].startswith("the views disagree") and d[-1].startswith("the views agree")
+    assert d[0].startswith("the first view disagrees with the extraction's estimate") and d[-1].startswith("the views agree")
     gap = next(e for e in ctrl.events if e.kind == "handover_check").data["gap_mm"]
     assert gap > 2.0
     depth = st.SubtaskParams().handover_grasp_depth_m
     assert np.allclose(_wire_in_jaw(true, T_g1), [0.0, 0.0, -depth], atol=1e-6)
-    # the estimate that drove g1's grasp is the last one before the subtask ended
-    kinds = [e.kind for e in ctrl.events]
-    assert kinds.count("needle_estimate") >= 3
+
+
+def test_aligned_from_a_wrong_extraction_estimate_the_new_view_is_aligned_from_again():
+    # the extraction's estimate 12 mm off: the true first view disagrees with it, g2 aligns from
+    # it; that is no third view, so the aligned view (true) wins and g2 aligns again from it
+    ctrl, true, T_g1, views = _run_to_handover_grasp(["true", "true", "true"], extraction_bias_m=0.012)
+    d = _decisions(ctrl)
+    assert d[0].startswith("the first view disagrees") and d[1] == "the views disagree: g2 aligns again from the new one"
+    assert d[-1].startswith("the views agree")
+    depth = st.SubtaskParams().handover_grasp_depth_m
+    assert np.allclose(_wire_in_jaw(true, T_g1), [0.0, 0.0, -depth], atol=1e-6)
 
 
 def test_without_the_re_measure_the_mirrored_view_sends_g1_off_the_needle():
@@ -168,11 +176,13 @@ def test_without_the_re_measure_the_mirrored_view_sends_g1_off_the_needle():
 
 
 def test_not_seen_once_aligned_g2_aligns_from_the_extraction_estimate_carried_along_g2():
-    ctrl, true, T_g1, views = _run_to_handover_grasp(["mirror", "none", "none", "true"])
-    assert views == ["mirror", "none", "none", "true"]
+    # the mirrored first view is caught, g2 aligns from the extraction's estimate; the aligned
+    # needle not seen, that alignment's prediction is used
+    ctrl, true, T_g1, views = _run_to_handover_grasp(["mirror", "none", "none"])
+    assert views == ["mirror", "none", "none"]
     d = _decisions(ctrl)
-    assert d[0].startswith("not seen once aligned") and "extraction's estimate" in d[0]
-    assert d[-1].startswith("the views agree")
+    assert d[0].startswith("the first view disagrees") and d[-1].startswith("not seen once aligned")
+    assert "the alignment's prediction is used" in d[-1]  # the prediction: the extraction's estimate
     depth = st.SubtaskParams().handover_grasp_depth_m
     assert np.allclose(_wire_in_jaw(true, T_g1), [0.0, 0.0, -depth], atol=1e-6)
 
@@ -191,8 +201,9 @@ def test_views_that_never_agree_stop_realigning_after_the_limit():
     ctrl, true, _, views = _run_to_handover_grasp(["mirror", "true", "mirror", "true"], extraction_bias_m=0.012,
                                                   handover_realigns=2)
     d = _decisions(ctrl)
-    assert len(d) == 3 and all(x.startswith("the views disagree: g2 aligns again") for x in d[:2])
-    assert d[2].startswith("the views still disagree")
+    assert len(d) == 4 and d[0].startswith("the first view disagrees")
+    assert all(x.startswith("the views disagree: g2 aligns again") for x in d[1:3])
+    assert d[3].startswith("the views still disagree")
 
 
 class RecordingHeld(ScriptedPerception):

@@ -554,9 +554,32 @@ class Controller:
             except st.Unreachable as exc:
                 raise _Unplannable(str(exc), evs) from exc
         else:
-            sub = st.plan_handover(plan, i, est, tools, p, align=cfg.align,
-                                   remeasure=cfg.align and cfg.handover_remeasure)
+            remeasure = cfg.align and cfg.handover_remeasure
+            prior = None if self._in_g2 is None else st.carried_estimate(*self._in_g2, tools["g2"])
+            from_prior = remeasure and prior is not None and not self._near(est, prior, cfg.handover_prior_tol_m)
+            if from_prior:
+                # A single view can fit a mirrored circle; aligned about it, g2 swings the real
+                # needle elsewhere (dev setup: into the pad, then seen nowhere). The extraction's
+                # estimate carried along g2 is a second view: g2 aligns from it, and the aligned
+                # needle's re-measure checks that alignment (the carried estimate is then no
+                # third view: ``info['aligned_from_prior']``).
+                gap_m, angle = st.handover_disagreement(est, prior, p)
+                evs.append(event(self.t_s, "handover_check", suture=i, realigns=0, gap_mm=round(1000 * gap_m, 2),
+                                 angle_deg=round(math.degrees(angle), 1),
+                                 decision="the first view disagrees with the extraction's estimate carried along "
+                                          "g2: g2 aligns from that estimate"))
+                est = prior
+                self.needle_est = prior
+            sub = st.plan_handover(plan, i, est, tools, p, align=cfg.align, remeasure=remeasure)
+            sub = dataclasses.replace(sub, info={**sub.info, "aligned_from_prior": from_prior})
         return sub, evs, "", ""
+
+    def _near(self, a: NeedlePose, b: NeedlePose | None, tol_m: float) -> bool:
+        """Two estimates put g1's handover grasp within ``tol_m`` and ``handover_agree_rad``."""
+        if b is None:
+            return False
+        gap, ang = st.handover_disagreement(a, b, self.params)
+        return gap <= tol_m and ang <= self.config.handover_agree_rad
 
     def _check_view(self, phase: Phase, evs: list[Event], reason: str, est: NeedlePose | None = None) -> None:
         """Raise ``_Present`` if g1 should present the needle and measure it again
@@ -688,8 +711,10 @@ class Controller:
         the extraction's estimate carried along g2's motion is used, else the newest), unless
         that carried extraction estimate sides with the first view and not the new one: then
         the prediction is used. Not seen once aligned: g2 aligns again from the carried
-        extraction estimate if the prediction is not near it (else the prediction is used). Raises ``EstimateCancelled`` on a hold (the re-measure runs again
-        on resume)."""
+        extraction estimate if the prediction is not near it (else the prediction is used).
+        Where g2 aligned from that carried estimate itself (the first view disagreed with it,
+        ``_new_subtask``), it is no third view: a new view that disagrees is aligned again from.
+        Raises ``EstimateCancelled`` on a hold (the re-measure runs again on resume)."""
         sub, k, cfg, p = prog.sub, prog.next_step, self.config, self.params
         before = self.needle_est
         assert before is not None and self.plan is not None
@@ -699,14 +724,11 @@ class Controller:
         tools = self._tools()
         i = self.state.suture
         check: dict[str, Any] = {"suture": i, "realigns": prog.realigns}
-        prior = None if self._in_g2 is None else st.carried_estimate(*self._in_g2, self._tool_left("g2"))
+        # the extraction's estimate carried along g2: a third view, unless g2 aligned from it
+        prior = None if self._in_g2 is None or sub.info.get("aligned_from_prior") else \
+            st.carried_estimate(*self._in_g2, self._tool_left("g2"))
         left = prog.realigns < cfg.handover_realigns
-
-        def near(a: NeedlePose, b: NeedlePose | None, tol_m: float) -> bool:
-            if b is None:
-                return False
-            gap, ang = st.handover_disagreement(a, b, p)
-            return gap <= tol_m and ang <= cfg.handover_agree_rad
+        near = self._near
 
         tol, prior_tol = cfg.grasp_tol_m, cfg.handover_prior_tol_m
         if not est.found:
@@ -752,7 +774,8 @@ class Controller:
         again = st.plan_handover(self.plan, self.state.suture, est, self._tools(), self.params, align=True,
                                  remeasure=True)
         prog.sub = dataclasses.replace(sub, steps=sub.steps[:k] + again.steps,
-                                       info={**sub.info, **again.info, "remeasure_at": k + 1})
+                                       info={**sub.info, **again.info, "remeasure_at": k + 1,
+                                             "aligned_from_prior": False})
         return self._emit([event(self.t_s, "handover_check", **check)])
 
     def _targets(self) -> dict[str, tuple[float, float, float]]:
