@@ -23,8 +23,9 @@ Kinds and their ``data`` (all JSON-able):
 * ``failure``      error_type (A/T/I/M), detail, suture, subtask (a later ``handback`` that
   does not end the run marks it corrected)
 * ``needle_estimate``  config, subtask, suture, success (the pipeline found a needle),
-  n_measurements, compute_s (modelled perception time), and ``truth`` (bench only: errors
-  against the simulator's ground truth, never read by the controller)
+  n_measurements, compute_s (modelled perception time), held (the arm and end its own grasp
+  holds, e.g. "g1 swage"; '' when not known), and ``truth`` (bench only: errors against the
+  simulator's ground truth, never read by the controller)
 * ``subtask``      name, suture, outcome (ok or the failure's detail), duration_s, measured
   (what the task physics measured: bite heights and angles, grasp offsets, pull; mm / deg)
 * ``suture_done``  index (1-based), success, closed, duration_s; ``skipped`` when a person
@@ -58,7 +59,7 @@ EventKind = Literal[
     "trial_end",
     "replan",  # a plan made again before a suture, and what moved
     "plan_check",  # sutures the arms cannot carry out, refused at planning with the reason
-    "handover_check",  # the aligned needle measured again: how far it was from the prediction, what was done
+    "handover_check",  # a handover view checked against another (the prediction, the carried extraction estimate): what was done
     "present",  # g1 carries the needle where both cameras see it before it is measured
 ]
 KINDS: frozenset[str] = frozenset(get_args(EventKind))
