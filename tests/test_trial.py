@@ -213,9 +213,13 @@ def test_a_stitch_left_open_is_retensioned_by_the_supervisor_or_ends_the_trial_w
     assert row["per_trial"][0]["interventions"] == [
         {"error_type": "T", "typed_by": "surgeon", "subtask": "EXTRACTION", "suture": 1, "corrected": False}]
     helped = new_run("stitch2+2", perception=TruthPerception(normal_bias_m=bias)).run_to_end()
-    assert [e.data["note"] for e in helped if e.kind == "handback"] == ["stitch re-tensioned to close the gap"] * 2
+    # suture 1 is re-tensioned; from suture 2 on the biased pre-insertion view disagrees with
+    # the handover's estimate carried along g1, which is used instead: those stitches close
+    assert [e.data["note"] for e in helped if e.kind == "handback"] == ["stitch re-tensioned to close the gap"]
+    checks = [e.data for e in helped if e.kind == "handover_check" and e.data.get("subtask") == "PRE_INSERTION"]
+    assert checks and all(c["gap_mm"] > 5.0 and "that estimate is used" in c["decision"] for c in checks)
     row = table_row([helped])
-    assert row["closure_rate"] == 100.0 and row["corrections_by"]["surgeon"]["T"] == 2
+    assert row["closure_rate"] == 100.0 and row["corrections_by"]["surgeon"]["T"] == 1
 
 
 class WeakAtFirst(TruthPerception):

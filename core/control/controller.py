@@ -244,6 +244,9 @@ class Controller:
         # cue for the next estimates besides the thread (None: not known, e.g. at the start
         # or after a person took over)
         self._held: tuple[str, Literal["tip", "swage"]] | None = None
+        # the estimate g1's handover grasp was planned from and g1's pose once it held the
+        # needle: carried along g1, a second view for the pre-insertion's estimate
+        self._handed: tuple[NeedlePose, Array] | None = None
         self._pause_request: str | None = None
         self._pauses = 0  # pause requests so far (a resume tells old ones from new ones)
         self.hold_problem = ""  # why the last pause could not be confirmed by an arm ('' = it was)
@@ -326,6 +329,7 @@ class Controller:
             self._in_tissue = None
             self._in_g2 = None
             self._held = None  # the person may have re-seated the needle
+            self._handed = None
             self._accepted = None
             self._presented.clear()  # the person may have re-seated the needle: its view is new
             self.open_stitch = False
@@ -512,7 +516,8 @@ class Controller:
             self._in_tissue_planned = (i, _released(sub, est, self._tool_left("g1")))
             return sub, [], "", ""
         accepted, self._accepted = self._accepted, None
-        if accepted is not None and accepted[0] is phase:
+        fresh = not (accepted is not None and accepted[0] is phase)
+        if not fresh:
             est, evs = accepted[1], []
         else:
             est, evs = self._estimate(phase.value)
@@ -536,6 +541,9 @@ class Controller:
         self.reviews = 0
         tools = self._tools()
         if phase is Phase.PRE_INSERTION:
+            handed, self._handed = self._handed, None
+            if handed is not None and fresh:
+                est = self._against_handover(est, st.carried_estimate(*handed, tools["g1"]), evs)
             sub = st.plan_pre_insertion(plan, i, est, tools, p)
             self._carried = (est, tools["g1"])
         elif phase is Phase.INSERTION:
@@ -573,6 +581,24 @@ class Controller:
             sub = st.plan_handover(plan, i, est, tools, p, align=cfg.align, remeasure=remeasure)
             sub = dataclasses.replace(sub, info={**sub.info, "aligned_from_prior": from_prior})
         return sub, evs, "", ""
+
+    def _against_handover(self, est: NeedlePose, handed: NeedlePose, evs: list[Event]) -> NeedlePose:
+        """The pre-insertion estimate checked against the handover's estimate carried along g1
+        (two views agreed on it, or the carried extraction estimate did): a view whose circle
+        lies more than ``handover_prior_tol_m`` or ``handover_agree_rad`` from it is a mirrored
+        circle (dev trials: centre 8-11 mm, normal 107-119 deg off, marked good), and the carried
+        estimate is used instead (a ``handover_check`` event with ``subtask``)."""
+        cfg = self.config
+        gap = float(np.linalg.norm(est.center - handed.center))
+        angle = float(np.arccos(np.clip(float(est.normal @ handed.normal), -1.0, 1.0)))
+        if gap <= cfg.handover_prior_tol_m and angle <= cfg.handover_agree_rad:
+            return est
+        evs.append(event(self.t_s, "handover_check", suture=self.state.suture, subtask=Phase.PRE_INSERTION.value,
+                         gap_mm=round(1000 * gap, 2), angle_deg=round(math.degrees(angle), 1),
+                         decision="the pre-insertion view disagrees with the handover's estimate carried along g1: "
+                                  "that estimate is used"))
+        self.needle_est = handed
+        return handed
 
     def _near(self, a: NeedlePose, b: NeedlePose | None, tol_m: float) -> bool:
         """Two estimates put g1's handover grasp within ``tol_m`` and ``handover_agree_rad``."""
@@ -871,6 +897,8 @@ class Controller:
             self._in_tissue = None
         elif phase is Phase.HANDOVER:
             self._in_g2 = None
+            self._handed = None if report.failure or self.needle_est is None else (
+                self.needle_est, self._tool_left("g1"))
         if report.failure:
             return out + self._fail(*report.failure)
         if phase is Phase.EXTRACTION:
