@@ -40,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from console.weights import keep_onednn_shapes
+
+    keep_onednn_shapes()  # before any command touches torch
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

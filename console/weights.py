@@ -7,6 +7,7 @@ the user names.
 
 from __future__ import annotations
 
+import os
 from importlib import resources
 from pathlib import Path
 
@@ -14,6 +15,18 @@ from console.errors import UserError
 from core.calibration_model import SHIPPED_WEIGHTS
 
 NEEDLE_UNET = "segmentation/weights/needle_unet.pt"  # package resource in ``core``
+# oneDNN compiles each convolution for each input shape it meets (~6 ms a U-Net call here)
+# and keeps 1024 of them: about 50 shapes of the U-Net, fewer than one suturing trial's
+# needle crops, so a long run compiled the same shapes again. 8192 keep a run's shapes
+# (no measurable memory). Read when oneDNN makes its first primitive: set before that.
+ONEDNN_CACHE_ENV, ONEDNN_CACHE_CAPACITY = "ONEDNN_PRIMITIVE_CACHE_CAPACITY", "8192"
+
+
+def keep_onednn_shapes() -> None:
+    """Raise oneDNN's primitive cache to :data:`ONEDNN_CACHE_CAPACITY` unless the environment
+    sets it; effective only before this process's first oneDNN primitive (and inherited by
+    the worker processes it starts)."""
+    os.environ.setdefault(ONEDNN_CACHE_ENV, ONEDNN_CACHE_CAPACITY)
 
 
 def read_shipped_kinematics() -> bytes:
@@ -38,7 +51,10 @@ def load_needle_segmenter(path: Path | None = None):
 
     A missing, unreadable, damaged or foreign file is a UserError naming it; nothing in the
     file is executed (``core.segmentation.unet.load_unet`` reads tensors and plain data only).
+    Calls :func:`keep_onednn_shapes` first (the load traces the network: often oneDNN's
+    first use in a process).
     """
+    keep_onednn_shapes()
     from core.segmentation.unet import load_unet
 
     name = "the shipped needle U-Net weights" if path is None else str(path)

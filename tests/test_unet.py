@@ -153,3 +153,18 @@ def test_the_frozen_segmenter_gives_the_eager_networks_output_on_any_size_and_th
         with torch.no_grad():
             want = torch.sigmoid(eager(x))[0, 0, :h, :w].numpy()
         assert np.allclose(m.needle, want, atol=1e-5)
+
+
+def test_a_run_keeps_oneDNNs_compiled_shapes_unless_the_environment_says_otherwise(monkeypatch):
+    """Loading the segmenter raises oneDNN's primitive cache (one shape per needle crop would
+    otherwise be compiled again within a trial) and keeps a capacity the user set."""
+    import os
+
+    from console.weights import ONEDNN_CACHE_CAPACITY, ONEDNN_CACHE_ENV
+
+    monkeypatch.delenv(ONEDNN_CACHE_ENV, raising=False)
+    load_needle_segmenter()
+    assert os.environ[ONEDNN_CACHE_ENV] == ONEDNN_CACHE_CAPACITY
+    monkeypatch.setenv(ONEDNN_CACHE_ENV, "100")
+    load_needle_segmenter()
+    assert os.environ[ONEDNN_CACHE_ENV] == "100"
