@@ -210,9 +210,10 @@ def test_a_wrong_previous_circle_falls_back_to_the_full_search():
 
 
 def test_the_located_search_in_two_halves_gives_the_whole_images_needle_probabilities():
-    """Row bands overlapping by the U-Net's reach, run side by side, give its outputs on the
-    whole image (to float rounding: oneDNN sums in a shape's own order) and the same mask; a
-    shorter overlap does not (the reach is not overstated much)."""
+    """Halves of the longer side (columns of a wide image, rows of a tall one) overlapping by
+    the U-Net's reach, run side by side, give its outputs on the whole image (to float
+    rounding: oneDNN sums in a shape's own order) and the same mask; a shorter overlap does
+    not (the reach is not overstated much)."""
     from concurrent.futures import ThreadPoolExecutor
 
     import cv2
@@ -223,7 +224,7 @@ def test_the_located_search_in_two_halves_gives_the_whole_images_needle_probabil
     seg = load_needle_segmenter()
     rng = np.random.default_rng(5)
     with ThreadPoolExecutor(2) as pool:
-        for h, w in ((240, 320), (232, 200), (120, 96)):
+        for h, w in ((240, 320), (232, 200), (120, 96), (64, 248)):
             image = rng.integers(60, 200, (h, w, 3)).astype(np.uint8)
             cv2.ellipse(image, (w // 2, h // 2), (w // 3, h // 3), 20.0, 0, 180, (230, 230, 230), 2)
             whole = seg(image).needle
@@ -274,3 +275,28 @@ def test_the_tip_window_filled_from_the_crop_masks_matches_the_pasted_full_masks
     got = roi_disparity(left, right, win, (24, 32), backend, tuple(masks), 5)
     want = roi_disparity(left, right, win, (24, 32), backend, tuple(full), 5)
     assert np.array_equal(got, want, equal_nan=True)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 319), st.integers(0, 239), st.integers(1, 320), st.integers(1, 240), st.integers(0, 2**31 - 1))
+def test_the_grown_search_window_downscales_to_the_windows_own_pixels(x, y, w, h, seed):
+    """The right band's grid window (``coarse_box``'s ``grid``) holds the window, lies in the
+    image with sides of the grid's multiples (or the image's), and its 4x downscaled pixels
+    cut back to the window are exactly the window's own downscaled pixels."""
+    import cv2
+
+    from core.needle.pipeline import COARSE_SCALE as F, _BAND_GRID, _grid_window
+
+    x1, y1 = min(x + w, 320), min(y + h, 240)
+    window = (F * x, F * y, F * x1, F * y1)
+    image = np.random.default_rng(seed).integers(0, 256, (960, 1280, 3)).astype(np.uint8)
+    s0, t0, s1, t1 = _grid_window(window, image.shape[:2], _BAND_GRID)
+    assert 0 <= s0 <= window[0] and window[2] <= s1 <= 1280 and 0 <= t0 <= window[1] and window[3] <= t1 <= 960
+    assert (s1 - s0) % (F * _BAND_GRID[1]) == 0 or s1 - s0 == 1280
+    assert (t1 - t0) % (F * _BAND_GRID[0]) == 0 or t1 - t0 == 960
+    def down(b):
+        return cv2.resize(image[b[1]:b[3], b[0]:b[2]], ((b[2] - b[0]) // F, (b[3] - b[1]) // F),
+                          interpolation=cv2.INTER_AREA)
+    a, b = (window[0] - s0) // F, (window[1] - t0) // F
+    assert np.array_equal(down((s0, t0, s1, t1))[b : b + y1 - y, a : a + x1 - x], down(window))
+    assert _grid_window((1, 0, 9, 8), image.shape[:2], _BAND_GRID) == (1, 0, 9, 8)  # off the grid: itself

@@ -65,6 +65,9 @@ CropMask = tuple[NDArray[np.bool_], Box]  # a (v1 - v0, u1 - u0) mask and the bo
 
 COARSE_SCALE = 4
 EXTENT_SCALE = 2  # the located boxes are searched at half resolution for the needle's extent
+# The right image's search band is segmented on a window of these multiples (rows, columns
+# of the 4x downscaled image; a 1280x960 image's 320x240 is a multiple): :func:`coarse_box`.
+_BAND_GRID = (16, 64)
 _COARSE_SHARE, _FINE_SHARE = 0.2, 0.02  # smaller mask components (share of the largest) are noise
 _MIN_POINTS = 15
 # Mask pieces farther apart than the needle's diameter (2.5 radii allows for a depth read
@@ -245,17 +248,25 @@ def bounding_box(mask: NDArray[np.bool_], margin: int, shape: tuple[int, int], s
 
 
 def coarse_box(image: Image, window: Box, segmenter: Segmenter, cfg: PipelineConfig,
-               mapper: Mapper = map) -> Box | None:
+               mapper: Mapper = map, grid: tuple[int, int] | None = None) -> Box | None:
     """Full-resolution box of the needle found by the U-Net in ``window`` downscaled 4x
     (with a parallel ``mapper``, its two halves side by side: :func:`needle_probabilities`).
 
+    ``grid`` (rows, columns of the downscaled image): the U-Net runs on the window grown to
+    multiples of these within the image (more of the image around it, rather than the
+    network's zero padding) and its output is cut back to the window: a handful of input
+    shapes, so oneDNN compiles each once instead of one per search (~6 ms each).
     A region larger than any needle in view (``max_roi_px``) keeps only the largest piece;
     if that is still too large, nothing was found.
     """
     u0, v0, u1, v1 = window
-    small = cv2.resize(image[v0:v1, u0:u1], ((u1 - u0) // COARSE_SCALE, (v1 - v0) // COARSE_SCALE),
+    w, h = (u1 - u0) // COARSE_SCALE, (v1 - v0) // COARSE_SCALE
+    s0, t0, s1, t1 = _grid_window(window, image.shape[:2], grid) if grid else window
+    small = cv2.resize(image[t0:t1, s0:s1], ((s1 - s0) // COARSE_SCALE, (t1 - t0) // COARSE_SCALE),
                        interpolation=cv2.INTER_AREA)
-    mask = mask_components(needle_probabilities(small, segmenter, mapper), cfg.mask_threshold, 3, _COARSE_SHARE)
+    a, b = (u0 - s0) // COARSE_SCALE, (v0 - t0) // COARSE_SCALE
+    prob = needle_probabilities(small, segmenter, mapper)[b : b + h, a : a + w]
+    mask = mask_components(prob, cfg.mask_threshold, 3, _COARSE_SHARE)
     shape = (v1 - v0, u1 - u0)
     margin = cfg.roi_margin_px + COARSE_SCALE
     box = bounding_box(mask, margin, shape, COARSE_SCALE)
@@ -267,21 +278,51 @@ def coarse_box(image: Image, window: Box, segmenter: Segmenter, cfg: PipelineCon
     return (box[0] + u0, box[1] + v0, box[2] + u0, box[3] + v0)
 
 
+def _grid_window(window: Box, shape: tuple[int, int], grid: tuple[int, int]) -> Box:
+    """``window`` grown to sides of multiples of ``grid`` (rows, columns) downscaled pixels,
+    shifted inwards at the image's edge and clipped to it; ``window`` itself unless it lies
+    on the downscaling's pixel grid (the grown window's downscaled pixels are then the
+    window's own, exactly: INTER_AREA at an integer scale averages aligned blocks)."""
+    f = COARSE_SCALE
+    if any(v % f for v in window):
+        return window
+
+    def side(lo: int, hi: int, step: int, size: int) -> tuple[int, int]:
+        top = size // f * f
+        n = min(-(-(hi - lo) // step) * step, top)
+        start = max(min(lo, top - n), 0)
+        return start, start + n
+
+    (u0, u1), (v0, v1) = (side(window[0], window[2], grid[1] * f, shape[1]),
+                          side(window[1], window[3], grid[0] * f, shape[0]))
+    if u0 > window[0] or u1 < window[2] or v0 > window[1] or v1 < window[3]:
+        return window
+    return (u0, v0, u1, v1)
+
+
 def needle_probabilities(image: Image, segmenter: Segmenter, mapper: Mapper = map) -> NDArray[np.float32]:
     """The segmenter's needle channel of ``image``. With a parallel ``mapper`` and a segmenter
-    that says how far its outputs reach (``reach_px``, ``multiple``: the U-Net's), the top
-    and bottom halves run side by side, each with that many rows of the other: the same
-    values (to float rounding), sooner on two cores (locating is the one step with nothing
-    to run beside it).
+    that says how far its outputs reach (``reach_px``, ``multiple``: the U-Net's), the two
+    halves of the image's longer side run side by side, each with that many pixels of the
+    other: the same values (to float rounding), sooner on two cores (locating is the one step
+    with nothing to run beside it). Halves across the longer side overlap least, and let a
+    short wide band (the right image's search) be split too.
     """
     reach, multiple = getattr(segmenter, "reach_px", None), getattr(segmenter, "multiple", None)
-    h = image.shape[0]
-    cut = None if multiple is None else (h // 2) // multiple * multiple
-    if mapper is map or reach is None or cut is None or cut < reach or h - cut < reach:
+    axis = 1 if image.shape[1] > image.shape[0] else 0
+    n = image.shape[axis]
+    cut = None if multiple is None else (n // 2) // multiple * multiple
+    if mapper is map or reach is None or cut is None or cut < reach or n - cut < reach:
         return segmenter(image).needle
-    top, bottom = mapper(lambda rows: segmenter(np.ascontiguousarray(image[rows])).needle,
-                         (slice(0, cut + reach), slice(cut - reach, h)))
-    return np.vstack([top[:cut], bottom[reach:]])
+
+    def part(span: slice) -> NDArray[np.float32]:
+        window = (slice(None), span) if axis else (span, slice(None))
+        return segmenter(np.ascontiguousarray(image[window])).needle
+
+    first, second = mapper(part, (slice(0, cut + reach), slice(cut - reach, n)))
+    if axis:
+        return np.hstack([first[:, :cut], second[:, reach:]])
+    return np.vstack([first[:cut], second[reach:]])
 
 
 def locate_needle(
@@ -292,8 +333,9 @@ def locate_needle(
 
     The right image is searched only where the left box allows: the same rows (rectified)
     and columns left of its right edge (disparity is positive). With a known radius both
-    boxes grow by one needle radius. A parallel ``mapper`` segments the left image's halves
-    side by side (:func:`needle_probabilities`).
+    boxes grow by one needle radius. A parallel ``mapper`` segments each image's halves side
+    by side (:func:`needle_probabilities`); the right band on a window of :data:`_BAND_GRID`
+    multiples (:func:`coarse_box`).
     """
     h, w = left.shape[:2]
     lbox = coarse_box(left, (0, 0, w, h), segmenter, cfg, mapper)
@@ -302,7 +344,7 @@ def locate_needle(
     band = (0, lbox[1], lbox[2], lbox[3])
     if band[2] - band[0] < 2 * COARSE_SCALE or band[3] - band[1] < 2 * COARSE_SCALE:
         return None
-    rbox = coarse_box(right, band, segmenter, cfg)
+    rbox = coarse_box(right, band, segmenter, cfg, mapper, _BAND_GRID)
     if rbox is None:
         return None
     if cfg.radius_m is not None:
