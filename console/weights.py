@@ -16,9 +16,10 @@ from core.calibration_model import SHIPPED_WEIGHTS
 
 NEEDLE_UNET = "segmentation/weights/needle_unet.pt"  # package resource in ``core``
 # oneDNN compiles each convolution for each input shape it meets (~6 ms a U-Net call here)
-# and keeps 1024 of them: about 50 shapes of the U-Net, fewer than one suturing trial's
-# needle crops, so a long run compiled the same shapes again. 8192 keep a run's shapes
-# (no measurable memory). Read when oneDNN makes its first primitive: set before that.
+# and keeps 1024 of them, about 50 of the U-Net's shapes: a run meeting more (100 bench
+# scenes of needles of every size) compiled evicted shapes again. 8192 keep them (no
+# measurable memory; within one trial, 56 shapes, no measurable change). Read when oneDNN
+# makes its first primitive: set before that.
 ONEDNN_CACHE_ENV, ONEDNN_CACHE_CAPACITY = "ONEDNN_PRIMITIVE_CACHE_CAPACITY", "8192"
 
 
