@@ -237,9 +237,11 @@ def test_the_end_the_robots_own_grasp_holds_goes_with_each_estimate_until_a_pers
             break
         ctrl.step()
     seen = {(p, i): h for p, i, h in perception.held}
-    # the start: a person handed the needle over, which end g1 holds is not known; in the
-    # tissue at the extraction nothing holds it
-    assert seen[(m.Phase.PRE_INSERTION, 1)] is None and seen[(m.Phase.EXTRACTION, 1)] is None
+    # the start: a person handed the needle over, which end g1 holds is not known; at the
+    # extraction the tissue holds it where the insertion left it, its tip out where it was planned
+    assert seen[(m.Phase.PRE_INSERTION, 1)] is None
+    in_tissue = seen[(m.Phase.EXTRACTION, 1)]
+    assert in_tissue.end == "tip" and np.allclose(in_tissue.jaw_left, ctrl._in_tissue_planned[1].tip)
     # g2 took the tip at the extraction; g1 the swage end at the handover: each at its jaw
     at_handover, at_pre = seen[(m.Phase.HANDOVER, 2)], seen[(m.Phase.PRE_INSERTION, 2)]
     assert at_handover.end == "tip" and at_pre.end == "swage"
@@ -247,7 +249,7 @@ def test_the_end_the_robots_own_grasp_holds_goes_with_each_estimate_until_a_pers
     assert np.allclose(at_handover.jaw_left, jaws[(m.Phase.HANDOVER, 2)]["g2"])
     assert np.allclose(at_pre.jaw_left, jaws[(m.Phase.PRE_INSERTION, 2)]["g1"])
     logged = [e.data["held"] for e in ctrl.events if e.kind == "needle_estimate"]
-    assert logged[0] == "" and logged[-1] == "g1 swage"
+    assert logged[0] == "" and "tissue tip" in logged and logged[-1] == "g1 swage"
     # a person takes over: they may re-seat the needle, so the next estimate has no cue
     n = len(perception.held)
     ctrl.submit(m.TakeOver("dr-a"))

@@ -468,14 +468,14 @@ class Controller:
         result: NeedleResult = NeedleNotFound("not measured")
         for _ in range(cfg.estimate_tries):
             frames = self.camera.grab(self.perception.n_frames(cfg.needle_config))
-            held = None if self._held is None else HeldEnd(self._tool_left(self._held[0])[:3, 3], self._held[1])
+            held, held_by = self._held_cue(subtask)
             reading = self.perception.needle(frames, cfg.needle_config, self._rng,
                                              cancelled=lambda: self._pause_request is not None, held=held)
             result = reading.result
             evs.append(event(self.t_s, "needle_estimate", config=cfg.needle_config,
                              subtask=subtask, suture=self.state.suture, success=result.found,
                              n_measurements=reading.n_frames, compute_s=reading.compute_s,
-                             held="" if self._held is None else " ".join(self._held),
+                             held=held_by,
                              quality=result.quality.value if result.found else "",
                              confidence=float(result.confidence) if result.found else 0.0,
                              truth=self.world.estimate_truth(result)))
@@ -484,6 +484,19 @@ class Controller:
                 self.needle_est = result
                 break
         return result, evs
+
+    def _held_cue(self, subtask: str) -> tuple[HeldEnd | None, str]:
+        """Where one end of the needle is known to be, from the robot's own actions, and what
+        holds it (for the log): a jaw's own grasp (``_held``), or at the extraction the tissue,
+        where the insertion left the needle (its estimate carried to g1's release: the tip
+        came out there). None when neither is known."""
+        if self._held is not None:
+            arm, end = self._held
+            return HeldEnd(self._tool_left(arm)[:3, 3], end), f"{arm} {end}"
+        left = self._in_tissue
+        if subtask == Phase.EXTRACTION.value and left is not None and left[0] == self.state.suture:
+            return HeldEnd(left[1].tip, "tip"), "tissue tip"
+        return None, ""
 
     def doubt(self, est: NeedlePose) -> str:
         """Why an estimate should not drive a grasp unasked ('' when it may)."""

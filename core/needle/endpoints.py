@@ -204,9 +204,10 @@ def label_tip_and_swage(
 
 @dataclass(frozen=True)
 class HeldEnd:
-    """A jaw holds the needle near one of its ends, known from the robot's own grasp (not
-    from the images): the jaw's grasp point ``jaw_left`` (3,) in the left camera frame (m,
-    through the arm's registration) and the end it holds."""
+    """Something holds the needle near one of its ends, known from the robot's own actions
+    (not from the images): a jaw's grasp (``jaw_left``: its grasp point through the arm's
+    registration), or the tissue the robot left the needle in (the point: where the tip went
+    out). ``jaw_left`` (3,) is in the left camera frame (m); ``end`` is the end held there."""
 
     jaw_left: Array
     end: Literal["tip", "swage"]
