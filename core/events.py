@@ -23,8 +23,8 @@ Kinds and their ``data`` (all JSON-able):
 * ``failure``      error_type (A/T/I/M), detail, suture, subtask (a later ``handback`` that
   does not end the run marks it corrected)
 * ``needle_estimate``  config, subtask, suture, success (the pipeline found a needle),
-  n_measurements, compute_s (modelled perception time), held (the arm and end its own grasp
-  holds, e.g. "g1 swage"; '' when not known), and ``truth`` (bench only: errors against the
+  n_measurements, compute_s (modelled perception time), held (what holds which end, known from
+  the robot's own actions: "g1 swage", "g2 tip", "tissue tip"; '' when not known), and ``truth`` (bench only: errors against the
   simulator's ground truth, never read by the controller)
 * ``subtask``      name, suture, outcome (ok or the failure's detail), duration_s, measured
   (what the task physics measured: bite heights and angles, grasp offsets, pull; mm / deg)
