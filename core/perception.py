@@ -75,7 +75,7 @@ class PipelinePerception:
     def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
                cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None) -> NeedleReading:
         """The estimate; ``EstimateCancelled`` before a measurement once ``cancelled()``;
-        ``held``: the end a jaw holds (``core.needle.endpoints.HeldEnd``)."""
+        ``held``: where one end is known to be (``core.needle.endpoints.HeldEnd``)."""
         from core.needle.pipeline import estimate_needle, pipeline_config
 
         cfg = pipeline_config(config, radius_m=self.radius_m)

@@ -241,13 +241,13 @@ def test_the_end_the_robots_own_grasp_holds_goes_with_each_estimate_until_a_pers
     # extraction the tissue holds it where the insertion left it, its tip out where it was planned
     assert seen[(m.Phase.PRE_INSERTION, 1)] is None
     in_tissue = seen[(m.Phase.EXTRACTION, 1)]
-    assert in_tissue.end == "tip" and np.allclose(in_tissue.jaw_left, ctrl._in_tissue_planned[1].tip)
+    assert in_tissue.end == "tip" and np.allclose(in_tissue.point_left, ctrl._in_tissue_planned[1].tip)
     # g2 took the tip at the extraction; g1 the swage end at the handover: each at its jaw
     at_handover, at_pre = seen[(m.Phase.HANDOVER, 2)], seen[(m.Phase.PRE_INSERTION, 2)]
     assert at_handover.end == "tip" and at_pre.end == "swage"
     jaws = {(p, i): j for (p, i, _), j in zip(perception.held, perception.jaws)}
-    assert np.allclose(at_handover.jaw_left, jaws[(m.Phase.HANDOVER, 2)]["g2"])
-    assert np.allclose(at_pre.jaw_left, jaws[(m.Phase.PRE_INSERTION, 2)]["g1"])
+    assert np.allclose(at_handover.point_left, jaws[(m.Phase.HANDOVER, 2)]["g2"])
+    assert np.allclose(at_pre.point_left, jaws[(m.Phase.PRE_INSERTION, 2)]["g1"])
     logged = [e.data["held"] for e in ctrl.events if e.kind == "needle_estimate"]
     assert logged[0] == "" and "tissue tip" in logged and logged[-1] == "g1 swage"
     # a person takes over: they may re-seat the needle, so the next estimate has no cue

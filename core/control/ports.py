@@ -79,8 +79,9 @@ class Perception(Protocol):
     def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
                cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None) -> NeedleReading:
         """A needle estimate from pairs of the static scene; raises :class:`EstimateCancelled`
-        (between measurements) once ``cancelled()`` is true. ``held``: the end a jaw holds, as
-        the controller knows from its own grasp (a cue besides the thread; None: not known)."""
+        (between measurements) once ``cancelled()`` is true. ``held``: where one end is, as the
+        controller knows from its own actions (its grasp, or where it left the needle in the
+        tissue): a cue besides the thread (None: not known)."""
         ...
 
 

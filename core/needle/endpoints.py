@@ -205,27 +205,27 @@ def label_tip_and_swage(
 @dataclass(frozen=True)
 class HeldEnd:
     """Something holds the needle near one of its ends, known from the robot's own actions
-    (not from the images): a jaw's grasp (``jaw_left``: its grasp point through the arm's
+    (not from the images): a jaw's grasp (``point_left``: its grasp point through the arm's
     registration), or the tissue the robot left the needle in (the point: where the tip went
-    out). ``jaw_left`` (3,) is in the left camera frame (m); ``end`` is the end held there."""
+    out). ``point_left`` (3,) is in the left camera frame (m); ``end`` is the end held there."""
 
-    jaw_left: Array
+    point_left: Array
     end: Literal["tip", "swage"]
 
 
 def held_end_evidence(circle: CircleMeasurement, held: HeldEnd) -> float:
-    """How far the jaw's grasp agrees with the labels of ``circle``, in [-1, 1], in the thread
-    cue's form: (d_far - d_near) / (d_far + d_near) with d the distances (3D) of the end the
-    labels say is held and of the other one from the jaw. Near 1 when the labelled end is at
-    the jaw and the other a chord away; near 0 when the jaw is midway (no evidence)."""
+    """How far ``held`` agrees with the labels of ``circle``, in [-1, 1], in the thread cue's
+    form: (d_far - d_near) / (d_far + d_near) with d the distances (3D) from ``held``'s point
+    of the end the labels say is held and of the other one. Near 1 when the labelled end is
+    at the point and the other a chord away; near 0 when the point is midway (no evidence)."""
     held_p, other_p = (circle.tip, circle.swage) if held.end == "tip" else (circle.swage, circle.tip)
-    d_held = float(np.linalg.norm(held_p - held.jaw_left))
-    d_other = float(np.linalg.norm(other_p - held.jaw_left))
+    d_held = float(np.linalg.norm(held_p - held.point_left))
+    d_other = float(np.linalg.norm(other_p - held.point_left))
     return (d_other - d_held) / max(d_other + d_held, 1e-12)
 
 
 def with_held_end(circle: CircleMeasurement, held: HeldEnd) -> CircleMeasurement:
-    """``circle`` with the grasp's evidence (:func:`held_end_evidence`) added to its thread
+    """``circle`` with ``held``'s evidence (:func:`held_end_evidence`) added to its thread
     evidence (clipped to [-1, 1]); relabelled (tip and swage swapped, the normal reversed) when
     the sum says the labels were the wrong way round."""
     ev = float(np.clip(circle.swage_evidence + held_end_evidence(circle, held), -1.0, 1.0))

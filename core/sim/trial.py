@@ -34,10 +34,10 @@ from core.control.controller import Controller
 from core.control.workspace import Workspace
 from core.control.machine import Phase
 from core.control.ports import EstimateCancelled, NeedleReading, Perception, PlanCancelled, StereoFrame
-from core.needle.endpoints import HeldEnd
 from core.control.subtasks import SubtaskParams
 from core.events import Event
 from core.geometry import invert_T
+from core.needle.endpoints import HeldEnd
 from core.robot import Bimanual, TimeDriver
 from core.scenario import Scenario
 from core.sim.bench import TrialConfig
