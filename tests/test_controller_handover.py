@@ -263,3 +263,25 @@ def test_the_end_the_robots_own_grasp_holds_goes_with_each_estimate_until_a_pers
     assert len(perception.held) > n, [e.kind for e in ctrl.events[-5:]]
     phase, suture, cue = perception.held[n]
     assert phase in (m.Phase.PRE_INSERTION, m.Phase.INSERTION) and suture == 2 and cue is None
+
+
+def test_without_the_aligned_re_measure_the_handover_estimate_is_no_check_on_the_pre_insertion():
+    # g2 aligns the needle after its only handover estimate: that estimate no longer says where
+    # the needle is when g1 takes it, so a true pre-insertion view is not overruled by it
+    clock = Clock()
+    g1 = make_T(axis_angle_to_R(np.array([1.0, 0, 0]), 2.5), np.array([-0.02, 0.005, 0.045]))
+    g2 = make_T(axis_angle_to_R(np.array([0, 1.0, 0]), 2.5), np.array([0.03, 0.0, 0.04]))
+    arms = {"g1": GraspingPSM("g1", g1, clock), "g2": GraspingPSM("g2", g2, clock)}
+    robot = Bimanual(arms["g1"], arms["g2"], np.eye(4), np.eye(4), clock)
+    perception = RecordingHeld(arms, ["true"])
+    ctrl = Controller(robot, ListCamera(None, [None]), perception, NullWorld(), n_sutures=3,
+                      rng=np.random.default_rng(0), config=ControllerConfig(handover_remeasure=False))
+    perception.ctrl = ctrl
+    for _ in range(300):
+        if ctrl.state.phase is m.Phase.AWAITING_APPROVAL:
+            ctrl.submit(m.Approve(ctrl.state.suture_hash, "dr-a", ctrl.state.suture))
+        if [(p, i) for p, i, _ in perception.held][-1:] == [(m.Phase.PRE_INSERTION, 2)]:
+            break
+        ctrl.step()
+    assert [(p, i) for p, i, _ in perception.held][-1] == (m.Phase.PRE_INSERTION, 2)
+    assert not [e for e in ctrl.events if e.kind == "handover_check"]

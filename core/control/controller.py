@@ -603,6 +603,7 @@ class Controller:
         estimate is used instead (a ``handover_check`` event with ``subtask``)."""
         cfg = self.config
         gap = float(np.linalg.norm(est.center - handed.center))
+        # the normals signed by each estimate's labels: tip and swage swapped also disagree
         angle = float(np.arccos(np.clip(float(est.normal @ handed.normal), -1.0, 1.0)))
         if gap <= cfg.handover_prior_tol_m and angle <= cfg.handover_agree_rad:
             return est
@@ -910,7 +911,10 @@ class Controller:
             self._in_tissue = None
         elif phase is Phase.HANDOVER:
             self._in_g2 = None
-            self._handed = None if report.failure or self.needle_est is None else (
+            # the estimate g1's grasp was planned from says where the needle was as g1 took it,
+            # unless g2 aligned the needle after it with no re-measure
+            seen_as_taken = not self.config.align or self.config.handover_remeasure
+            self._handed = None if report.failure or self.needle_est is None or not seen_as_taken else (
                 self.needle_est, self._tool_left("g1"))
         if report.failure:
             return out + self._fail(*report.failure)
