@@ -227,6 +227,26 @@ def test_killed_stand_in_is_stale_within_one_second(tmp_path):
         _stop(proc)
 
 
+def test_pause_sent_just_before_the_feed_goes_stale_ends_at_the_stale_limit(tmp_path):
+    """The robot dies just after its last sample: the pause cannot be confirmed, and says so
+    once the feed is stale (0.5 s), not after the 5 s confirmation timeout."""
+    domain = _domain()
+    reg = tmp_path / "reg.json"
+    proc = start_stand_in(domain, "--camera-hz", "0", "--registration-out", str(reg))
+    try:
+        robot = connect(DdsRobotConfig(domain_id=domain, connect_timeout_s=30.0, confirm_timeout_s=5.0))
+        psm = robot.arms["g1"]
+        proc.kill()
+        proc.wait(10)
+        t0 = time.monotonic()
+        with pytest.raises(StaleData, match="measured_cp"):
+            psm.state_command("pause")  # sent while the last sample is still young (or already stale)
+        assert time.monotonic() - t0 < 1.5
+        robot.close()
+    finally:
+        _stop(proc)
+
+
 def test_namespace_and_arm_names_are_options():
     domain = _domain()
     proc = start_stand_in(domain, "--camera-hz", "0", "--namespace", "lab1")

@@ -250,7 +250,7 @@ def test_real_run_frame_is_live_while_moving_and_still_while_paused(tmp_path):
         # >= 5 Hz on a quiet machine (README: 5.6-7.9 Hz measured); a loaded one renders slower.
         # The 5 Hz itself is checked exactly, on a fake clock: the test above.
         assert rate >= 2.0, f"only {rate:.1f} new frames per second during motion"
-        assert len(seqs) >= 10
+        assert len(seqs) >= 4, seqs  # the camera's sequence advances: the 2 Hz floor over 2 s
         diffs = [np.abs(_small(a[3]) - _small(b[3])).max() for a, b in zip(moving[::5], moving[5::5])]
         assert max(diffs) > 8.0, f"the picture does not change while the arms move ({diffs})"
 

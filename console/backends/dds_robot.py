@@ -36,7 +36,8 @@ What the contracts of :mod:`core.robot` become over a network:
   motion under way; a new arm motion stops only the arm's handle, a jaw motion the jaw's.
 * ``state_command`` publishes and waits (``confirm_timeout_s``) until ``operating_state``
   shows the result, so the next motion command sees it; an error from the robot or no
-  confirmation raises :class:`CommandRejected`.
+  confirmation raises :class:`CommandRejected`, a feed that goes stale while it waits
+  :class:`StaleData` at once (a dead robot cannot confirm).
 * Time: :class:`WallClock` is the TimeDriver (wall seconds, the stamps' clock).
 """
 
@@ -431,14 +432,17 @@ class DdsPSM:
                     return
                 if self._error.t_mono > sent_mono:
                     raise CommandRejected(f"{self._name}: {cmd!r} refused by the robot: {self._error.value.data}")
-                left = end - time.monotonic()
+                self.check_fresh()  # a robot that dies while it confirms: known at once, not at the timeout
+                t = time.monotonic()
+                left = end - t
                 if left <= 0:
                     now = st.value.state if st.value is not None else "unknown"
                     raise CommandRejected(
                         f"{self._name} ({self.ros_name}): {cmd!r} sent but not confirmed within "
                         f"{self.config.confirm_timeout_s:.1f} s (operating_state {now})"
                     )
-                self._lock.wait(left)
+                stale_in = self._measured.t_mono + self.config.stale_after_s - t
+                self._lock.wait(max(0.001, min(left, stale_in + 0.001)))
 
 
 # The dVRK console's teleoperation topics (the real one publishes ``enabled``), and the
