@@ -73,15 +73,18 @@ class PipelinePerception:
         return pipeline_config(config, radius_m=self.radius_m).n_measurements
 
     def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
-               cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None) -> NeedleReading:
+               cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None,
+               more: Callable[[int], Sequence[StereoFrame]] | None = None) -> NeedleReading:
         """The estimate; ``EstimateCancelled`` before a measurement once ``cancelled()``;
-        ``held``: where one end is known to be (``core.needle.endpoints.HeldEnd``)."""
+        ``held``: where one end is known to be (``core.needle.endpoints.HeldEnd``); ``more``:
+        fresh pairs when the filter wants more than ``frames``."""
         from core.needle.pipeline import estimate_needle, pipeline_config
 
         cfg = pipeline_config(config, radius_m=self.radius_m)
         t0 = self.clock() if self.clock is not None else 0.0
         pairs = [(f.left, f.right) for f in frames]
+        extra = None if more is None else (lambda k: [(f.left, f.right) for f in more(k)])
         est = estimate_needle(pairs, self.rig, self.segmenter, cfg, rng, self.clock, self.backend_factory,
-                              cancelled=cancelled, mapper=self.mapper, held=held)
+                              cancelled=cancelled, mapper=self.mapper, held=held, more=extra)
         dt = (self.clock() - t0) if self.clock is not None else 0.0
-        return NeedleReading(est.result, cfg.n_measurements, dt, dict(est.timings_ms))
+        return NeedleReading(est.result, len(est.measurements), dt, dict(est.timings_ms))

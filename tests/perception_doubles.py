@@ -31,7 +31,7 @@ class FaultyPerception(TruthPerception):
     def arm(self, fault: Fault, n: int = 1) -> None:
         self.faults = [fault] * n
 
-    def needle(self, frames, config, rng, cancelled=lambda: False, held=None):
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None, more=None):
         reading = super().needle(frames, config, rng, cancelled, held)
         if not self.faults:
             return reading

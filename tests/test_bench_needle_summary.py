@@ -9,6 +9,7 @@ from console.commands import bench_needle as bn
 
 def _row(scene, kind, *, first, kept, success, tip=0.5):
     return {"scene": scene, "kind": kind, "first_draw": first, "kept": kept, "success": success,
+            "n_measurements": 10, "n_first": 10,
             "found": True, "quality": "good", "tip": tip, "swage": 0.5, "center": 0.3, "normal": 1.0,
             "estimate_s": 1.0, "estimate_cpu_s": 1.0, "latency_s": math.nan, "visible_share": 0.9,
             "radius_mm": 12.0, "distance_mm": 300.0, "baseline_mm": 60.0, "lighting": 1.0, "specularity": 0.5,

@@ -8,8 +8,9 @@ import pytest
 from console.commands.bench_needle import _camera_paced_latency, _summary
 
 
-def _row(first: float, rest: float, paced_first: float, paced_rest: float) -> dict:
+def _row(first: float, rest: float, paced_first: float, paced_rest: float, n: int = 10) -> dict:
     return {"kind": "held", "scene": 0, "draw": 0, "first_draw": True, "kept": True, "suture": 0,
+            "n_measurements": n, "n_first": 10,
             "estimate_s": 0.3, "estimate_cpu_s": 0.5, "latency_s": 0.04, "visible_share": 1.0,
             "radius_mm": 12.0, "distance_mm": 300.0, "baseline_mm": 60.0, "lighting": 1.0, "specularity": 0.5,
             "measurements_ms": [first] + [rest] * 9, "paced_measurements_ms": [paced_first] + [paced_rest] * 9,
@@ -20,7 +21,9 @@ def _row(first: float, rest: float, paced_first: float, paced_rest: float) -> di
 
 
 def test_summary_reports_first_median_paced_latency_cpu_and_stages():
-    s = _summary([_row(70.0, 20.0, 75.0, 22.0), _row(90.0, 24.0, 95.0, 26.0)])
+    s = _summary([_row(70.0, 20.0, 75.0, 22.0), _row(90.0, 24.0, 95.0, 26.0, n=13)])
+    per = s["measurements_per_estimate"]
+    assert per["median"] == 11.5 and per["max"] == 13 and per["more_than_first"] == 1
     assert s["measurement_ms"]["median"] == 24.0 and s["measurement_ms"]["first_with_locate_median"] == 80.0
     assert s["measurement_paced_ms"]["median"] == 26.0
     assert s["measurement_paced_ms"]["first_with_locate_median"] == 85.0

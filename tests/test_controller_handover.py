@@ -58,7 +58,7 @@ class ScriptedPerception:
             return pose_from_T(self.arms["g2"].T @ self.T_g2_needle)
         return pose_from_T(self.arms["g1"].T @ self.T_g1_needle)
 
-    def needle(self, frames, config, rng, cancelled=lambda: False, held=None) -> NeedleReading:
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None, more=None) -> NeedleReading:
         assert self.ctrl is not None
         phase = self.ctrl.state.phase
         est = self.truth()
@@ -214,7 +214,7 @@ class RecordingHeld(ScriptedPerception):
         self.held: list[tuple[m.Phase, int, object]] = []
         self.jaws: list[dict[str, np.ndarray]] = []  # each arm's tool point then
 
-    def needle(self, frames, config, rng, cancelled=lambda: False, held=None) -> NeedleReading:
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None, more=None) -> NeedleReading:
         self.held.append((self.ctrl.state.phase, self.ctrl.state.suture, held))
         self.jaws.append({k: a.T[:3, 3].copy() for k, a in self.arms.items()})
         return super().needle(frames, config, rng, cancelled, held)

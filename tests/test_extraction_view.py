@@ -13,7 +13,7 @@ from test_trial import TruthPerception, new_run
 class BlindAtExtraction(TruthPerception):
     """The stand-in perception, except that it sees no needle at the extraction."""
 
-    def needle(self, frames, config, rng, cancelled=lambda: False, held=None):
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None, more=None):
         if self.run.state.phase is Phase.EXTRACTION:
             return NeedleReading(NeedleNotFound("no needle in view"), 1, 0.0)
         return super().needle(frames, config, rng, cancelled, held)

@@ -153,7 +153,7 @@ def test_a_pause_during_the_presentation_holds_and_resume_presents_again():
     from test_trial import TruthPerception
 
     class MissesFirst(TruthPerception):  # the first estimate finds no needle
-        def needle(self, frames, config, rng, cancelled=lambda: False, held=None):
+        def needle(self, frames, config, rng, cancelled=lambda: False, held=None, more=None):
             reading = super().needle(frames, config, rng, cancelled, held)
             return reading if self.calls > 1 else dataclasses.replace(reading, result=NeedleNotFound("not seen"))
 

@@ -139,7 +139,7 @@ def test_a_take_over_from_review_is_counted_as_a_correction(typed):
 class DoubtfulUntilTakenOver(FaultyPerception):
     """Every estimate is weak until someone takes over (re-seats the needle)."""
 
-    def needle(self, frames, config, rng, cancelled=lambda: False, held=None):
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None, more=None):
         if not any(e.kind == "takeover" for e in self.run.events):
             self.arm("weak")
         return super().needle(frames, config, rng, cancelled, held)

@@ -37,7 +37,7 @@ class TruthPerception:
     def n_frames(self, config):
         return 1
 
-    def needle(self, frames, config, rng, cancelled=lambda: False, held=None):
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None, more=None):
         self.calls += 1
         assert frames[0].left.dtype == np.uint8
         # the world as the camera sees it now (a motion without a world event moves it too)
@@ -229,7 +229,7 @@ class WeakAtFirst(TruthPerception):
         super().__init__(**kw)
         self.weak_left = n
 
-    def needle(self, frames, config, rng, cancelled=lambda: False, held=None):
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None, more=None):
         reading = super().needle(frames, config, rng, cancelled, held)
         if self.weak_left <= 0:
             return reading

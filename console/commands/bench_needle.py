@@ -162,6 +162,9 @@ def run(args: argparse.Namespace) -> int:
         for draw, posed, clean, share in scored:
             frames = [(p.left, p.right) for p in
                       (add_sensor_noise(clean, clean.sensor_sigma, rng) for _ in range(n_frames))]
+            # pairs an estimate wants beyond those (the paper's 10-15), the same for every
+            # configuration and from their own generator: the scenes after this one stay as drawn
+            extra = _ExtraPairs(clean, np.random.default_rng([base_seed, i, draw]))
             truth = clean.truth.needle
             values = {"scene": i, "draw": draw, "first_draw": draw == 0, "kept": draw == len(draws) - 1,
                       "suture": posed.suture, "visible_share": round(share, 3),
@@ -170,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
                       "specularity": sc.needle.specularity}
             for name in names:
                 rows[name].append(_estimate_row(name, kind, values, frames, rig, segmenter, truth, sc,
-                                                base_seed + i, args.camera_fps, mapper, stage_clock))
+                                                base_seed + i, args.camera_fps, mapper, stage_clock, extra))
     report = {"scenes": args.scenarios, "stream": args.stream, "seed": args.seed, "base_seed": base_seed,
               "stage_clock": args.stage_clock, "workers": args.workers,
               "scenario": str(args.scenario) if args.scenario else f"random per scene ({args.setups} ranges)",
@@ -203,8 +206,33 @@ def pose_kinds(arg: str, known: tuple[str, ...]) -> tuple[str, ...]:
     return kinds
 
 
+class _ExtraPairs:
+    """Noisy pairs of one rendered scene beyond the first ones, drawn once and shared: each
+    :meth:`feed` hands them out from the first (``more`` of ``estimate_needle``)."""
+
+    def __init__(self, clean, rng: np.random.Generator) -> None:
+        self.clean, self.rng, self.pairs = clean, rng, []
+
+    def pair(self, j: int):
+        from core.sim.render import add_sensor_noise
+
+        while len(self.pairs) <= j:
+            p = add_sensor_noise(self.clean, self.clean.sensor_sigma, self.rng)
+            self.pairs.append((p.left, p.right))
+        return self.pairs[j]
+
+    def feed(self):
+        taken = [0]
+
+        def more(k: int) -> list:
+            out = [self.pair(taken[0] + j) for j in range(k)]
+            taken[0] += k
+            return out
+        return more
+
+
 def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, camera_fps, mapper,
-                  stage_clock=time.perf_counter) -> dict:
+                  stage_clock=time.perf_counter, extra: _ExtraPairs | None = None) -> dict:
     """One configuration's estimate of one scored scene, with its errors against the truth."""
     from core.geometry import angle_between
     from core.needle.pipeline import NeedleEstimator, estimate_needle, pipeline_config
@@ -212,15 +240,16 @@ def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, c
     cfg = pipeline_config(name, radius_m=sc.needle.radius_m)
     t0, c0 = time.perf_counter(), time.process_time()
     est = estimate_needle(frames, rig, segmenter, cfg, np.random.default_rng(seed),
-                          clock=stage_clock, mapper=mapper)
+                          clock=stage_clock, mapper=mapper, more=extra.feed() if extra else None)
     estimate_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     latency_s, paced_ms = np.nan, []
     if camera_fps > 0 and values["kept"]:  # the summary reads the paced figures of kept draws only
         paced = NeedleEstimator(rig, segmenter, cfg, np.random.default_rng(seed), clock=time.perf_counter,
                                 mapper=mapper)
-        latency_s, paced_ms = _camera_paced_latency(paced, frames, camera_fps)
+        latency_s, paced_ms = _camera_paced_latency(paced, frames, camera_fps,
+                                                    more=extra.feed() if extra else None)
     row = {"kind": kind, "estimate_s": estimate_s, "estimate_cpu_s": cpu_s, "latency_s": latency_s,
-           **values,
+           "n_measurements": len(est.measurements), "n_first": cfg.n_measurements, **values,
            "measurements_ms": [sum(m.timings_ms.values()) for m in est.measurements],
            "paced_measurements_ms": paced_ms,
            "stages_ms": [m.timings_ms for m in est.measurements], "timings_ms": est.timings_ms}
@@ -240,23 +269,30 @@ def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, c
 
 
 def _camera_paced_latency(estimator, frames: list, fps: float, clock=time.perf_counter,
-                          sleep=time.sleep) -> tuple[float, list[float]]:
+                          sleep=time.sleep, more=None) -> tuple[float, list[float]]:
     """Seconds from the arrival of the last pair to the estimate, pairs arriving at ``fps``
-    and each measured as it arrives (a camera feeding the estimator); and each measurement's
-    milliseconds from its pair's arrival (or from the end of the one before, if that ran
-    late) to its circle."""
-    n = estimator.remaining
+    and each measured as it arrives (a camera feeding the estimator, from ``frames`` and then
+    ``more(1)`` while it wants pairs); and each measurement's milliseconds from its pair's
+    arrival (or from the end of the one before, if that ran late) to its circle."""
     t0 = clock()
     each = []
-    for k, (left, right) in enumerate(frames[:n]):
+    k = 0
+    while estimator.remaining > 0:
+        if k < len(frames):
+            left, right = frames[k]
+        elif more is not None:
+            left, right = more(1)[0]
+        else:
+            break
         wait = t0 + k / fps - clock()
         if wait > 0:
             sleep(wait)
         t = clock()
         estimator.add(left, right)
         each.append(1000.0 * (clock() - t))
+        k += 1
     estimator.finish()
-    return clock() - (t0 + (n - 1) / fps), each
+    return clock() - (t0 + (k - 1) / fps), each
 
 
 def _load_segmenter(path: Path | None, threads: int):
@@ -317,6 +353,11 @@ def _summary(scored: list[dict]) -> dict:
         # per measurement fed at camera rate: from its pair's arrival to its circle
         "measurement_paced_ms": {**_stats(paced), "first_with_locate_median": _stats(paced_first)["median"]},
         "estimate_s": _stats([r["estimate_s"] for r in rows]),
+        # pairs per estimate: 10, up to 15 while the filter's update measurements fail its gate
+        "measurements_per_estimate": {**_stats([r["n_measurements"] for r in rows]),
+                                      "max": max((r["n_measurements"] for r in rows), default=None),
+                                      "more_than_first": int(sum(r["n_measurements"] > r["n_first"]
+                                                                 for r in rows))},
         "latency_after_last_frame_s": _stats([r["latency_s"] for r in rows]),
         # CPU seconds of this process (all its threads) per estimate: less sensitive than the
         # wall time to other processes sharing the machine
@@ -368,6 +409,10 @@ def _print_table(report: dict) -> None:
     for name, s in report["configs"].items():
         stages = ", ".join(f"{k} {v:.1f}" for k, v in s["stage_ms_median"].items())
         print(f"  {name} stage medians (ms): {stages}")
+        per = s["measurements_per_estimate"]
+        if per["median"] is not None:
+            print(f"  {name} pairs per estimate: median {per['median']:.0f}, most {per['max']}; "
+                  f"{per['more_than_first']} estimates took more than the first ones")
         paced = s["measurement_paced_ms"]
         if paced["median"] is not None:
             print(f"  {name} fed at camera rate: measurement {f(paced['median'])} ms median, first "

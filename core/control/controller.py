@@ -470,7 +470,8 @@ class Controller:
             frames = self.camera.grab(self.perception.n_frames(cfg.needle_config))
             held, held_by = self._held_cue(subtask)
             reading = self.perception.needle(frames, cfg.needle_config, self._rng,
-                                             cancelled=lambda: self._pause_request is not None, held=held)
+                                             cancelled=lambda: self._pause_request is not None, held=held,
+                                             more=self.camera.grab)
             result = reading.result
             evs.append(event(self.t_s, "needle_estimate", config=cfg.needle_config,
                              subtask=subtask, suture=self.state.suture, success=result.found,

@@ -73,15 +73,18 @@ class Perception(Protocol):
         ...
 
     def n_frames(self, config: str) -> int:
-        """How many stereo pairs a needle estimate under ``config`` takes."""
+        """How many stereo pairs a needle estimate under ``config`` takes at least."""
         ...
 
     def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
-               cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None) -> NeedleReading:
+               cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None,
+               more: Callable[[int], Sequence[StereoFrame]] | None = None) -> NeedleReading:
         """A needle estimate from pairs of the static scene; raises :class:`EstimateCancelled`
         (between measurements) once ``cancelled()`` is true. ``held``: where one end is, as the
         controller knows from its own actions (its grasp, or where it left the needle in the
-        tissue): a cue besides the thread (None: not known)."""
+        tissue): a cue besides the thread (None: not known). ``more(k)``: ``k`` fresh pairs,
+        for an estimate that wants more than ``frames`` (the paper's 10-15 measurements; None:
+        it makes do with ``frames``). The reading's ``n_frames`` counts the pairs used."""
         ...
 
 

@@ -129,6 +129,9 @@ class PipelineConfig:
     complete_arc: bool = True
     n_init: int = 7
     n_update: int = 3
+    # The paper's 10-15 measurements: more pairs (up to this many) while fewer than
+    # n_update measurements after the initial ones passed the gate
+    max_measurements: int = 15
     radius_m: float | None = None  # the needle's known radius (the paper assumes it)
     arc_rad: float = float(np.pi)  # the needle's arc: a half circle
     mask_threshold: float = 0.5
@@ -146,7 +149,13 @@ class PipelineConfig:
 
     @property
     def n_measurements(self) -> int:
+        """The pairs every estimate takes."""
         return self.n_init + self.n_update if self.ekf else 1
+
+    @property
+    def measurement_limit(self) -> int:
+        """The most pairs an estimate takes (:attr:`max_measurements` with the EKF)."""
+        return max(self.max_measurements, self.n_measurements) if self.ekf else 1
 
     @property
     def ekf_config(self) -> EkfConfig:
@@ -824,7 +833,10 @@ class NeedleEstimator:
     ``add`` measures a pair (the regions of interest, and the circle as the refinement's first
     start, carried over from the last measurement if it found the needle), ``finish`` runs
     the EKF and the tip refinement: fed at camera rate, the estimate is ready about one
-    measurement after the last frame. :func:`estimate_needle`
+    measurement after the last frame. :attr:`remaining` says how many more pairs it wants:
+    ``n_measurements`` first, then one at a time (up to ``measurement_limit``) while the
+    filter has fewer than ``n_update`` measurements within its gate, as the paper's "10-15
+    measurements depending on the state confidence". :func:`estimate_needle`
     is the same on a list of pairs. ``held``: the end a jaw is known to hold (from the
     robot's own grasp), evidence added to each measurement's thread cue
     (``core.needle.endpoints.with_held_end``). ``mapper`` (like the builtin ``map``, e.g. a thread pool's
@@ -850,11 +862,23 @@ class NeedleEstimator:
         self._prior: tuple[Array, Array] | None = None
         self._last_good: tuple[Image, Image, Measurement] | None = None
         self._measuring_ms = 0.0
+        self._settled = False  # the filter has its n_update measurements within the gate
 
     @property
     def remaining(self) -> int:
-        """Pairs still to add before :meth:`finish`."""
-        return self.cfg.n_measurements - len(self.measurements)
+        """Pairs still to add before :meth:`finish` (0: it may finish)."""
+        cfg, k = self.cfg, len(self.measurements)
+        if k < cfg.n_measurements:
+            return cfg.n_measurements - k
+        if k >= cfg.measurement_limit or self._settled:
+            return 0
+        Z = [m.circle for m in self.measurements if m.circle is not None]
+        if not Z:
+            return 0  # no needle in any pair: more pairs of the same scene will not find it
+        est = ekf_needle_estimate(np.stack([c.state for c in Z]), np.array([c.swage_evidence for c in Z]),
+                                  cfg.ekf_config)
+        self._settled = len(Z) >= cfg.n_init and est.n_updates >= cfg.n_update
+        return 0 if self._settled else 1
 
     @property
     def rois(self) -> NeedleRois | None:
@@ -865,7 +889,8 @@ class NeedleEstimator:
         """Measure the next pair; raises ValueError once every pair is in. ``segmented``: the
         pair's :func:`segment_pair` at :attr:`rois`, if already done (e.g. ahead, in parallel)."""
         if self.remaining <= 0:
-            raise ValueError(f"configuration {self.cfg.name} takes {self.cfg.n_measurements} stereo pairs")
+            raise ValueError(f"configuration {self.cfg.name} wants no more stereo pairs "
+                             f"(it took {len(self.measurements)})")
         sw = _Stopwatch(self.clock)
         m = measure_needle(left, right, self.rig, self.segmenter, self.cfg, self.rng, self._rois, self.clock,
                            self.backend_factory, self.mapper, segmented, self._prior)
@@ -887,16 +912,16 @@ class NeedleEstimator:
         commonest reason; all EKF updates gated out gives the initial average, marked weak.
         """
         cfg, need = self.cfg, self.cfg.n_measurements
-        if self.remaining > 0:
+        if len(self.measurements) < need:
             raise ValueError(f"configuration {cfg.name} needs {need} stereo pairs, got {len(self.measurements)}")
-        measurements = self.measurements
+        measurements, taken = self.measurements, len(self.measurements)
         sw = _Stopwatch(self.clock)
         if self.clock is not None:
             sw.ms["measurements"] = self._measuring_ms
         good = [m for m in measurements if m.circle is not None]
         if not good:
             reason = Counter(m.reason for m in measurements).most_common(1)[0][0]
-            return Estimate(NeedleNotFound(reason, need), tuple(measurements), sw.ms)
+            return Estimate(NeedleNotFound(reason, taken), tuple(measurements), sw.ms)
         if not cfg.ekf:
             pose = single_measurement_pose(good[0].circle)
         else:
@@ -910,8 +935,8 @@ class NeedleEstimator:
             notes = []
             if est.n_updates == 0 and est.n_gated_out > 0:
                 notes.append("every update measurement was gated out; the initial average is used")
-            if len(good) < need:
-                notes.append(f"{need - len(good)} of {need} measurements found no needle")
+            if len(good) < taken:
+                notes.append(f"{taken - len(good)} of {taken} measurements found no needle")
             if est.tip_agreement < 0.3:
                 notes.append("the thread did not clearly mark the swage end")
             quality = Quality.WEAK if notes or est.n_updates == 0 else Quality.GOOD
@@ -936,8 +961,13 @@ def estimate_needle(
     cancelled: Callable[[], bool] | None = None,
     mapper: Mapper = map,
     held: HeldEnd | None = None,
+    more: Callable[[int], Sequence[tuple[Image, Image]]] | None = None,
 ) -> Estimate:
-    """A full estimate from stereo pairs of a stationary needle (``cfg.n_measurements`` used).
+    """A full estimate from stereo pairs of a stationary needle: ``cfg.n_measurements`` of
+    them, and more (up to ``cfg.measurement_limit``) while the filter wants them
+    (:attr:`NeedleEstimator.remaining`): from ``frames`` while it has them, then from
+    ``more(k)`` (``k`` fresh pairs of the same scene; None: the estimate ends with the pairs
+    given).
 
     ``backend_factory`` builds every disparity backend of the estimate (the measurements'
     and the tip refinement's); by default SGBM tuned for needle crops
@@ -954,11 +984,20 @@ def estimate_needle(
     if len(frames) < need:
         raise ValueError(f"configuration {cfg.name} needs {need} stereo pairs, got {len(frames)}")
     est = NeedleEstimator(rig, segmenter, cfg, rng, clock, backend_factory, mapper, held)
+    frames = list(frames)
     ahead: tuple[NeedleRois, SegmentedPair] | None = None
-    for k, (left, right) in enumerate(frames[:need]):
+    k = 0
+    while est.remaining > 0:
+        if k == len(frames):  # the filter wants another pair
+            extra = list(more(1)) if more is not None else []
+            if not extra:
+                break
+            frames.extend(extra)
         if cancelled is not None and cancelled():
-            raise EstimateCancelled(f"needle estimate cancelled after {k} of {need} measurements")
-        if mapper is map:
+            raise EstimateCancelled(f"needle estimate cancelled after {k} of {max(need, k)} measurements")
+        left, right = frames[k]
+        k += 1
+        if mapper is map or k > need:  # (a pair beyond the first ones is measured on its own)
             est.add(left, right)
             continue
         # In parallel: this measurement's geometry beside the next pair's two U-Net crops, at
@@ -967,19 +1006,19 @@ def estimate_needle(
         # caller's workers: whichever finishes first takes the third.
         here = ahead[1] if ahead is not None and est.rois is not None and ahead[0] == est.rois else None
         here = here or segment_pair(left, right, rig, segmenter, cfg, est.rois, clock, mapper)
-        nxt = here.next_rois if k + 1 < need and not here.reason else None
+        nxt = here.next_rois if k < need and not here.reason else None
         if nxt is None or nxt.left is None or nxt.right is None:
             est.add(left, right, here)
             ahead = None
             continue
-        left_next, right_next = frames[k + 1]
+        left_next, right_next = frames[k]
         jobs = (lambda: est.add(left, right, here),
                 lambda: segment_crop_timed(left_next, nxt.left, segmenter, cfg, clock),
                 lambda: segment_crop_timed(right_next, nxt.right, segmenter, cfg, clock))
         _, crop_l, crop_r = mapper(_run, jobs)
         ahead = (nxt, segment_pair(left_next, right_next, rig, segmenter, cfg, nxt, clock, crops=(crop_l, crop_r)))
     if cancelled is not None and cancelled():  # the tip refinement is a stereo pass of its own
-        raise EstimateCancelled(f"needle estimate cancelled after its {need} measurements, before the tip refinement")
+        raise EstimateCancelled(f"needle estimate cancelled after its {k} measurements, before the tip refinement")
     return est.finish()
 
 

@@ -105,8 +105,9 @@ class ModelledPerception:
         return self.inner.n_frames(config)
 
     def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
-               cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None) -> NeedleReading:
-        reading = self.inner.needle(frames, config, rng, cancelled, held)
+               cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None,
+               more: Callable[[int], Sequence[StereoFrame]] | None = None) -> NeedleReading:
+        reading = self.inner.needle(frames, config, rng, cancelled, held, more)
         compute_s = reading.n_frames * PERCEPTION_S_PER_FRAME
         if self.driver.wait_until(cancelled, compute_s):  # the compute time, cut short by a hold
             raise EstimateCancelled("needle estimate cancelled during its compute time")

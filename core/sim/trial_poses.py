@@ -100,7 +100,8 @@ class _Oracle:
         return 1
 
     def needle(self, frames: Sequence[StereoFrame], config: str, rng: np.random.Generator,
-               cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None) -> NeedleReading:
+               cancelled: Callable[[], bool] = lambda: False, held: HeldEnd | None = None,
+               more: Callable[[int], Sequence[StereoFrame]] | None = None) -> NeedleReading:
         trial, w = self.trial, self.trial.sim.world
         phase, suture = trial.state.phase, trial.state.suture
         kind = next((k for k, p in TRIAL_POSE_PHASES.items() if p is phase), None)
