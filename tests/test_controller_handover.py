@@ -220,15 +220,16 @@ class RecordingHeld(ScriptedPerception):
         return super().needle(frames, config, rng, cancelled, held)
 
 
-def test_the_end_the_robots_own_grasp_holds_goes_with_each_estimate_until_a_person_takes_over():
+def _to_the_second_pre_insertion(views: list[str], config: ControllerConfig) -> tuple[Controller, RecordingHeld]:
+    """A controller on grasping arms, run until its estimate at suture 2's pre-insertion."""
     clock = Clock()
     g1 = make_T(axis_angle_to_R(np.array([1.0, 0, 0]), 2.5), np.array([-0.02, 0.005, 0.045]))
     g2 = make_T(axis_angle_to_R(np.array([0, 1.0, 0]), 2.5), np.array([0.03, 0.0, 0.04]))
     arms = {"g1": GraspingPSM("g1", g1, clock), "g2": GraspingPSM("g2", g2, clock)}
     robot = Bimanual(arms["g1"], arms["g2"], np.eye(4), np.eye(4), clock)
-    perception = RecordingHeld(arms, ["true", "true"])
+    perception = RecordingHeld(arms, views)
     ctrl = Controller(robot, ListCamera(None, [None]), perception, NullWorld(), n_sutures=3,
-                      rng=np.random.default_rng(0), config=ControllerConfig())
+                      rng=np.random.default_rng(0), config=config)
     perception.ctrl = ctrl
     for _ in range(300):
         if ctrl.state.phase is m.Phase.AWAITING_APPROVAL:
@@ -236,6 +237,11 @@ def test_the_end_the_robots_own_grasp_holds_goes_with_each_estimate_until_a_pers
         if [(p, i) for p, i, _ in perception.held][-1:] == [(m.Phase.PRE_INSERTION, 2)]:
             break
         ctrl.step()
+    return ctrl, perception
+
+
+def test_the_end_the_robots_own_grasp_holds_goes_with_each_estimate_until_a_person_takes_over():
+    ctrl, perception = _to_the_second_pre_insertion(["true", "true"], ControllerConfig())
     seen = {(p, i): h for p, i, h in perception.held}
     # the start: a person handed the needle over, which end g1 holds is not known; at the
     # extraction the tissue holds it where the insertion left it, its tip out where it was planned
@@ -268,20 +274,6 @@ def test_the_end_the_robots_own_grasp_holds_goes_with_each_estimate_until_a_pers
 def test_without_the_aligned_re_measure_the_handover_estimate_is_no_check_on_the_pre_insertion():
     # g2 aligns the needle after its only handover estimate: that estimate no longer says where
     # the needle is when g1 takes it, so a true pre-insertion view is not overruled by it
-    clock = Clock()
-    g1 = make_T(axis_angle_to_R(np.array([1.0, 0, 0]), 2.5), np.array([-0.02, 0.005, 0.045]))
-    g2 = make_T(axis_angle_to_R(np.array([0, 1.0, 0]), 2.5), np.array([0.03, 0.0, 0.04]))
-    arms = {"g1": GraspingPSM("g1", g1, clock), "g2": GraspingPSM("g2", g2, clock)}
-    robot = Bimanual(arms["g1"], arms["g2"], np.eye(4), np.eye(4), clock)
-    perception = RecordingHeld(arms, ["true"])
-    ctrl = Controller(robot, ListCamera(None, [None]), perception, NullWorld(), n_sutures=3,
-                      rng=np.random.default_rng(0), config=ControllerConfig(handover_remeasure=False))
-    perception.ctrl = ctrl
-    for _ in range(300):
-        if ctrl.state.phase is m.Phase.AWAITING_APPROVAL:
-            ctrl.submit(m.Approve(ctrl.state.suture_hash, "dr-a", ctrl.state.suture))
-        if [(p, i) for p, i, _ in perception.held][-1:] == [(m.Phase.PRE_INSERTION, 2)]:
-            break
-        ctrl.step()
+    ctrl, perception = _to_the_second_pre_insertion(["true"], ControllerConfig(handover_remeasure=False))
     assert [(p, i) for p, i, _ in perception.held][-1] == (m.Phase.PRE_INSERTION, 2)
     assert not [e for e in ctrl.events if e.kind == "handover_check"]
