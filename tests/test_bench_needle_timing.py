@@ -82,3 +82,27 @@ def test_cpu_stage_timings_refuse_parallel_workers(capsys):
 
     assert main(["bench", "needle", "--scenarios", "1", "--stage-clock", "cpu", "--workers", "2"]) == 2
     assert "use --workers 1" in capsys.readouterr().err
+
+
+def test_extra_pairs_are_drawn_once_and_fed_alike_to_every_estimate(monkeypatch):
+    """The pairs beyond the first ten come from the scene's own generator, drawn when first
+    asked for, and each estimate of the scene (every configuration, paced or not) gets the same."""
+    import core.sim.render as render
+    from console.commands.bench_needle import _ExtraPairs
+
+    drawn = []
+
+    class _Pair:
+        def __init__(self, k):
+            self.left, self.right = f"L{k}", f"R{k}"
+
+    def noise(clean, sigma, rng):
+        drawn.append(rng.integers(1000))
+        return _Pair(len(drawn))
+
+    monkeypatch.setattr(render, "add_sensor_noise", noise)
+    extra = _ExtraPairs(type("Clean", (), {"sensor_sigma": 2.0})(), np.random.default_rng(0))
+    first, second = extra.feed(), extra.feed()
+    assert first(1) == [("L1", "R1")] and first(2) == [("L2", "R2"), ("L3", "R3")]
+    assert second(3) == [("L1", "R1"), ("L2", "R2"), ("L3", "R3")] and len(drawn) == 3
+    assert second(1) == [("L4", "R4")] and len(drawn) == 4

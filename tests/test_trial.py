@@ -293,3 +293,31 @@ def test_a_failed_alignment_check_is_an_A_error_whatever_the_method(config):
     fail = next(e for e in evs if e.kind == "failure")
     assert fail.data["subtask"] == "INSERTION" and fail.data["error_type"] == "A", fail.data
     assert fail.data["detail"] == "insertion: needle tilt wrong for the wall"
+
+
+class _WantsMore(TruthPerception):
+    """The truth, after asking the controller's camera for ``extra`` more pairs per estimate
+    (as the pipeline does when its filter's updates fail the gate)."""
+
+    def __init__(self, extra: int) -> None:
+        super().__init__()
+        self.extra, self.got = extra, []
+
+    def needle(self, frames, config, rng, cancelled=lambda: False, held=None, more=None):
+        reading = super().needle(frames, config, rng, cancelled, held)
+        fresh = more(self.extra)
+        assert all(f.left.dtype == np.uint8 for f in fresh)
+        self.got.append(len(fresh))
+        return dataclasses.replace(reading, n_frames=len(frames) + len(fresh))
+
+
+def test_an_estimate_that_wants_more_pairs_gets_them_from_the_camera_and_they_are_counted():
+    from core.sim.trial import PERCEPTION_S_PER_FRAME
+
+    perception = _WantsMore(extra=4)
+    run = new_run(seed=4, perception=perception)
+    events = run.run_to_end()
+    estimates = [e.data for e in events if e.kind == "needle_estimate"]
+    assert estimates and perception.got == [4] * len(estimates)
+    assert all(d["n_measurements"] == 5 for d in estimates)  # its 1 pair and the 4 more
+    assert all(d["compute_s"] == pytest.approx(5 * PERCEPTION_S_PER_FRAME) for d in estimates)

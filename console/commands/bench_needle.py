@@ -30,6 +30,7 @@ counts CPU too).
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
 from pathlib import Path
@@ -222,13 +223,8 @@ class _ExtraPairs:
         return self.pairs[j]
 
     def feed(self):
-        taken = [0]
-
-        def more(k: int) -> list:
-            out = [self.pair(taken[0] + j) for j in range(k)]
-            taken[0] += k
-            return out
-        return more
+        index = itertools.count()
+        return lambda k: [self.pair(next(index)) for _ in range(k)]
 
 
 def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, camera_fps, mapper,
