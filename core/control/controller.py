@@ -41,7 +41,7 @@ from core.control.ports import EstimateCancelled, FrameSource, Perception, PlanC
 from core.control.reach import Refusal, predict, refusal_type
 from core.control.workspace import Reach, Workspace
 from core.events import ErrorType, Event, event
-from core.geometry import Array, invert_T
+from core.geometry import Array, angle_between, invert_T
 from core.needle.endpoints import HeldEnd
 from core.needle.pose import NeedleNotFound, NeedlePose, NeedleResult, Quality
 from core.robot import Bimanual, GoalRejected, MotionOutcome, MotionRejected, OperatingState, RobotError, RobotFault
@@ -605,7 +605,7 @@ class Controller:
         cfg = self.config
         gap = float(np.linalg.norm(est.center - handed.center))
         # the normals signed by each estimate's labels: tip and swage swapped also disagree
-        angle = float(np.arccos(np.clip(float(est.normal @ handed.normal), -1.0, 1.0)))
+        angle = angle_between(est.normal, handed.normal)
         if gap <= cfg.handover_prior_tol_m and angle <= cfg.handover_agree_rad:
             return est
         evs.append(event(self.t_s, "handover_check", suture=self.state.suture, subtask=Phase.PRE_INSERTION.value,
@@ -769,11 +769,10 @@ class Controller:
         prior = None if self._in_g2 is None or sub.info.get("aligned_from_prior") else \
             st.carried_estimate(*self._in_g2, self._tool_left("g2"))
         left = prog.realigns < cfg.handover_realigns
-        near = self._near
 
         tol, prior_tol = cfg.grasp_tol_m, cfg.handover_prior_tol_m
         if not est.found:
-            if left and prior is not None and not near(predicted, prior, prior_tol):
+            if left and prior is not None and not self._near(predicted, prior, prior_tol):
                 # Not seen where the alignment should have put it, and not where the extraction
                 # left it either: align from the extraction's estimate carried along g2.
                 self.needle_est = prior
@@ -786,8 +785,8 @@ class Controller:
             gap_m, angle = st.handover_disagreement(est, predicted, p)
             check |= {"gap_mm": round(1000 * gap_m, 2), "angle_deg": round(math.degrees(angle), 1)}
             use, decision = est, "the views agree: g1's grasp planned from the aligned view"
-            if not near(est, predicted, tol):
-                if near(predicted, prior, prior_tol) and not near(est, prior, prior_tol):
+            if not self._near(est, predicted, tol):
+                if self._near(predicted, prior, prior_tol) and not self._near(est, prior, prior_tol):
                     # the extraction's estimate sides with the first view: the new one is wrong
                     use, decision = predicted, ("the views disagree; the extraction's estimate carried along g2 "
                                                 "sides with the first: the alignment's prediction is used")
@@ -795,7 +794,7 @@ class Controller:
                 elif left:
                     return out + self._realign(prog, est, check | {
                         "decision": "the views disagree: g2 aligns again from the new one"})
-                elif near(predicted, prior, prior_tol) or (
+                elif self._near(predicted, prior, prior_tol) or (
                         prior is not None and st.handover_disagreement(predicted, prior, p)[0]
                         < st.handover_disagreement(est, prior, p)[0]):
                     use, decision = predicted, "the views still disagree: the one nearer the extraction's estimate is used"

@@ -50,7 +50,7 @@ from core.camera import StereoRig
 from core.geometry import Array
 from core.needle.circle import circle_from_angles, within_arc
 from core.needle.circle_3d import fit_needle_circle
-from core.needle.ekf import EkfConfig, ekf_needle_estimate
+from core.needle.ekf import EkfConfig, EkfEstimate, ekf_needle_estimate
 from core.needle.endpoints import (ARC_TOLERANCE_RAD, CircleMeasurement, HeldEnd, complete_arc, label_tip_and_swage,
                                    with_held_end)
 from core.needle.flood_fill import flood_fill_mean
@@ -872,13 +872,16 @@ class NeedleEstimator:
             return cfg.n_measurements - k
         if k >= cfg.measurement_limit or self._settled:
             return 0
-        Z = [m.circle for m in self.measurements if m.circle is not None]
-        if not Z:
+        good = [m for m in self.measurements if m.circle is not None]
+        if not good:
             return 0  # no needle in any pair: more pairs of the same scene will not find it
-        est = ekf_needle_estimate(np.stack([c.state for c in Z]), np.array([c.swage_evidence for c in Z]),
-                                  cfg.ekf_config)
-        self._settled = len(Z) >= cfg.n_init and est.n_updates >= cfg.n_update
+        self._settled = self._filter(good).n_updates >= cfg.n_update
         return 0 if self._settled else 1
+
+    def _filter(self, good: list[Measurement]) -> EkfEstimate:
+        """The EKF over the measurements that found the needle."""
+        return ekf_needle_estimate(np.stack([m.circle.state for m in good]),
+                                   np.array([m.circle.swage_evidence for m in good]), self.cfg.ekf_config)
 
     @property
     def rois(self) -> NeedleRois | None:
@@ -925,11 +928,9 @@ class NeedleEstimator:
         if not cfg.ekf:
             pose = single_measurement_pose(good[0].circle)
         else:
-            Z = np.stack([m.circle.state for m in good])
-            ev = np.array([m.circle.swage_evidence for m in good])
-            est = ekf_needle_estimate(Z, ev, cfg.ekf_config)
+            est = self._filter(good)
             sw.lap("ekf")
-            attempted = min(len(Z), cfg.n_init) + est.n_updates + est.n_gated_out
+            attempted = min(len(good), cfg.n_init) + est.n_updates + est.n_gated_out
             used = est.n_init_used + est.n_updates
             confidence = (used / max(attempted, 1)) * max(est.tip_agreement, 0.0)
             notes = []
