@@ -331,6 +331,13 @@ def test_jaws_at_both_ends_centre_the_arc_and_a_hidden_end_marks_the_swage():
     assert np.isclose(np.mod(angle_on(c, n, done.end_a), 2 * np.pi), a - (np.pi - 2.6) / 2)
     assert np.isclose(np.mod(angle_on(c, n, done.end_b) - angle_on(c, n, done.end_a), 2 * np.pi), np.pi)
     assert done.hidden_a and done.hidden_b
+    # the robot's own grasp holds the needle near end b: one jaw, so end a is where it is seen
+    held = complete_arc(fit, np.pi, jaws, K, radius_px=8, held_point=circle_at(c, n, r, b + 0.2))
+    assert held.hidden_b and not held.hidden_a
+    assert np.allclose(held.end_a, fit.end_a)
+    assert np.isclose(np.mod(angle_on(c, n, held.end_b) - angle_on(c, n, held.end_a), 2 * np.pi), np.pi)
+    held = complete_arc(fit, np.pi, jaws, K, radius_px=8, held_point=circle_at(c, n, r, a - 0.2))
+    assert held.hidden_a and not held.hidden_b and np.allclose(held.end_b, fit.end_b)
     # one jaw, at end b; no thread near either end: the hidden end is taken for the swage
     uv_b = K.project(circle_at(c, n, r, b + 0.15)[None])[0].astype(int)
     one = np.zeros_like(jaws)

@@ -5,6 +5,7 @@ wired in where the pipeline segments), so they check the geometry and the contro
 do not depend on trained weights; the slow test at the end runs the shipped U-Net.
 """
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -239,3 +240,46 @@ def test_a_known_grasp_labels_the_ends_where_no_thread_is_seen(end, monkeypatch)
         pose = pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0), held=jaw).result
         assert pose.found and pose.quality is Quality.GOOD, (name, pose.note)
         assert np.linalg.norm(pose.tip - truth.tip) < 1.5e-3 and np.linalg.norm(pose.swage - truth.swage) < 1.5e-3
+
+
+@pytest.mark.parametrize("seed", [3, 6])
+def test_a_known_grasp_keeps_a_false_jaw_beside_the_free_end_from_moving_it(seed, monkeypatch):
+    """A jaw hides the last 20 degrees of the held end (in the left image), and gripper
+    pixels (a shadow's edge read as metal) lie just past the free end: without the robot's
+    grasp both ends look hidden and the arc is centred, the free end moved 10 degrees off;
+    with it only the held end is put back and the free end stays where it is seen."""
+    from core.geometry import transform_points
+
+    rig, sc, truth, frames = _frames("held", seed, monkeypatch=monkeypatch)
+    K, r = rig.intrinsics, truth.radius
+    wire = lambda t: transform_points(truth.T_left_needle, r * np.stack([np.cos(t), np.sin(t), 0 * t], -1))
+    t_tip, t_swage = (0.0, truth.arc_rad) if np.allclose(wire(np.array([0.0]))[0], truth.tip) else (truth.arc_rad, 0.0)
+    inward = np.sign(t_swage - t_tip)  # along the wire from the tip to the swage end
+    v, u = np.mgrid[0 : K.height, 0 : K.width]
+
+    def discs(ts, px):
+        out = np.zeros((K.height, K.width), bool)
+        for q in K.project(wire(np.asarray(ts, float))):
+            out |= (u - q[0]) ** 2 + (v - q[1]) ** 2 <= px**2
+        return out
+
+    hidden = discs(t_tip + inward * np.radians(np.arange(0.0, 20.5, 1.0)), 6)  # the jaw over the tip
+    false_jaw = discs([t_swage + inward * 0.003 / r], 4)  # past the swage end, off the wire
+    lefts = {id(left) for left, _ in frames}
+    seg = pl.segment_crop
+
+    def segment(image, box, segmenter, cfg):
+        needle, thread, gripper = seg(image, box, segmenter, cfg)
+        if id(image) in lefts:
+            win = (slice(box[1], box[3]), slice(box[0], box[2]))
+            needle, gripper = needle & ~hidden[win], gripper | hidden[win] | false_jaw[win]
+        return needle, thread, gripper
+
+    monkeypatch.setattr(pl, "segment_crop", segment)
+    cfg = dataclasses.replace(pl.pipeline_config("stitch2", radius_m=sc.needle.radius_m), refine_tip=False)
+    blind = pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0)).result
+    known = pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0),
+                               held=HeldEnd(truth.tip, "tip")).result
+    assert blind.found and known.found
+    assert np.linalg.norm(known.swage - truth.swage) < 1.0e-3 and np.linalg.norm(known.tip - truth.tip) < 1.5e-3
+    assert np.linalg.norm(blind.swage - truth.swage) > 2.0 * np.linalg.norm(known.swage - truth.swage) + 0.5e-3

@@ -63,6 +63,7 @@ def complete_arc(
     origin_uv: tuple[int, int] = (0, 0),
     tolerance_rad: float = ARC_TOLERANCE_RAD,
     beyond_m: float = 0.0015,
+    held_point: Array | None = None,
 ) -> CircleFit:
     """The ends of a needle of known arc (a half circle in the paper), seen partly hidden.
 
@@ -73,7 +74,10 @@ def complete_arc(
     gripper pixels where the wire would continue): hidden at one end, that end is put one
     arc length from the other; at both ends, the arc is centred (each end gets half of what
     is missing). Otherwise (no jaw at either end, or a longer arc) the fit is returned as
-    it is.
+    it is. ``held_point`` (3,): where the robot's own grasp holds the needle (left frame, m;
+    :class:`HeldEnd`), if it does: one jaw holds a needle, so where both ends look hidden
+    only the end nearer that point is (measured in trials: a shadow's edge beside the free
+    end, read as gripper, centred the arc and put both ends 9 degrees off).
     """
     c, n, r = fit.center, fit.normal, fit.radius_m
     ta = angle_on(c, n, fit.end_a)
@@ -93,6 +97,9 @@ def complete_arc(
                        for p in intrinsics.project(pts))
 
         ha, hb = jaw_past(ta, -1.0), jaw_past(ta + extent, 1.0)
+        if ha and hb and held_point is not None:
+            ha = bool(np.linalg.norm(fit.end_a - held_point) <= np.linalg.norm(fit.end_b - held_point))
+            hb = not ha
         if not (ha or hb):
             return fit
         tb = ta + extent

@@ -668,6 +668,7 @@ def measure_needle(
     mapper: Mapper = map,
     segmented: SegmentedPair | None = None,
     prior: tuple[Array, Array] | None = None,
+    held: HeldEnd | None = None,
 ) -> Measurement:
     """One measurement: stereo pair in, labelled circle (or the reason for none) out.
 
@@ -676,6 +677,8 @@ def measure_needle(
     ``segmented``: this pair's :func:`segment_pair` with these ``rois``, if already done.
     ``prior``: (centre, normal) of the previous measurement's circle of this stationary
     needle, the first start where the refinement would search (``refine_on_skeletons``).
+    ``held``: where the robot's own grasp holds the needle, if it does: only that end can be
+    hidden in a jaw when both look hidden (:func:`complete_arc`).
     """
     K = rig.intrinsics
     if segmented is None:
@@ -726,7 +729,8 @@ def measure_needle(
     origin = rois.left[:2]
     if cfg.complete_arc:
         seen = (fit.end_a, fit.end_b)
-        fit = complete_arc(fit, cfg.arc_rad, lgripper, K, _JAW_RADIUS_M * K.fx / z, origin)
+        fit = complete_arc(fit, cfg.arc_rad, lgripper, K, _JAW_RADIUS_M * K.fx / z, origin,
+                           held_point=None if held is None else held.point_left)
     else:
         seen = None
     far = None if cfg.radius_m is None else cfg.radius_m * K.fx / z
@@ -839,7 +843,7 @@ class NeedleEstimator:
     measurements depending on the state confidence". :func:`estimate_needle`
     is the same on a list of pairs. ``held``: the end a jaw is known to hold (from the
     robot's own grasp), evidence added to each measurement's thread cue
-    (``core.needle.endpoints.with_held_end``). ``mapper`` (like the builtin ``map``, e.g. a thread pool's
+    (``core.needle.endpoints.with_held_end``) and the one end a jaw may hide (``complete_arc``). ``mapper`` (like the builtin ``map``, e.g. a thread pool's
     ``map`` given by the caller) segments the two images of a pair side by side; core starts
     no threads itself.
     """
@@ -896,7 +900,7 @@ class NeedleEstimator:
                              f"(it took {len(self.measurements)})")
         sw = _Stopwatch(self.clock)
         m = measure_needle(left, right, self.rig, self.segmenter, self.cfg, self.rng, self._rois, self.clock,
-                           self.backend_factory, self.mapper, segmented, self._prior)
+                           self.backend_factory, self.mapper, segmented, self._prior, self.held)
         sw.lap("measurements")
         self._measuring_ms += sw.ms.get("measurements", 0.0)
         self._rois = m.rois if m.circle is not None else None
