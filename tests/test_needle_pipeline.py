@@ -276,6 +276,7 @@ def test_a_known_grasp_keeps_a_false_jaw_beside_the_free_end_from_moving_it(seed
         return needle, thread, gripper
 
     monkeypatch.setattr(pl, "segment_crop", segment)
+    # (no tip refinement: the ends as the arc puts them, not as the tip's own search moves them)
     cfg = dataclasses.replace(pl.pipeline_config("stitch2", radius_m=sc.needle.radius_m), refine_tip=False)
     blind = pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0)).result
     known = pl.estimate_needle(frames, rig, _no_segmenter, cfg, np.random.default_rng(0),
