@@ -62,4 +62,7 @@ def test_a_tiny_bench_reports_the_trials_poses_by_kind(tmp_path):
     scenes = s["scenes"]
     pre, handover = [x for x in scenes if x["first_draw"]]
     assert pre["suture"] in (1, 2) and handover["suture"] == 2  # the first handover opens suture 2
+    # each estimated with the trial's own cue: g2 holds the tip at the handover, g1 the swage
+    # end at suture 2's pre-insertion, and the first estimate has none
+    assert handover["held"] == "tip" and pre["held"] == ("" if pre["suture"] == 1 else "swage")
     assert all(x["first_draw"] or x["kept"] for x in scenes)

@@ -28,6 +28,14 @@ def test_a_trial_records_its_estimates_in_order_where_the_arms_put_the_needle():
         ("trial_pre_insertion", 2)]
     first, extraction, handover, aligned, second = poses
     assert [p.holder for p in poses] == ["g1", "tissue", "g2", "g2", "g1"]
+    # the cue each estimate had: none at the start (a person handed the needle over), then
+    # the tissue's tip, g2's grasp of the tip, g1's of the swage end; each near that end
+    assert [None if p.held is None else p.held.end for p in poses] == [None, "tip", "tip", "tip", "swage"]
+    T_left_world = rig_from_camera(SC.camera).T_left_world
+    for p in poses[1:]:
+        end = p.scene.needle.tip if p.held.end == "tip" else p.scene.needle.swage
+        end_left = T_left_world[:3, :3] @ end + T_left_world[:3, 3]
+        assert np.linalg.norm(p.held.point_left - end_left) < 0.005
     assert _jaw_to_needle_m(aligned.scene, "g2") < 0.002
     # the first estimate: g1 holds the needle at the trial's start, beside the wound on g1's
     # side (build_sim moves make_scene's grasp by START_ASIDE_WORLD; the arms are exact here)

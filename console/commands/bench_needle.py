@@ -4,7 +4,8 @@ Each scene draws a scenario (or uses ``--scenario FILE``'s values) and a needle 
 kind, the kinds taken in turn (``--poses``; default all): four drawn by hand (held and partly
 hidden by a jaw, hovering at handover, facing the camera, turned away) and three a trial makes
 (``core.sim.trial_poses``: the world at a trial's pre-insertion, extraction and handover
-estimates, from the trial's own controller and kinematics). It renders the scene once and
+estimates, from the trial's own controller and kinematics; each estimated with the cue the
+trial's controller gave it, the end its grasp or the tissue holds). It renders the scene once and
 draws 10 noisy stereo pairs of the stationary needle; every configuration estimates the needle
 from those pairs with the shipped U-Net. Success is defined in 3D: both endpoints within
 2 mm and the normal within 5 degrees of the truth.
@@ -174,7 +175,8 @@ def run(args: argparse.Namespace) -> int:
                       "specularity": sc.needle.specularity}
             for name in names:
                 rows[name].append(_estimate_row(name, kind, values, frames, rig, segmenter, truth, sc,
-                                                base_seed + i, args.camera_fps, mapper, stage_clock, extra))
+                                                base_seed + i, args.camera_fps, mapper, stage_clock, extra,
+                                                posed.held))
     report = {"scenes": args.scenarios, "stream": args.stream, "seed": args.seed, "base_seed": base_seed,
               "stage_clock": args.stage_clock, "workers": args.workers,
               "scenario": str(args.scenario) if args.scenario else f"random per scene ({args.setups} ranges)",
@@ -228,23 +230,24 @@ class _ExtraPairs:
 
 
 def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, camera_fps, mapper,
-                  stage_clock=time.perf_counter, extra: _ExtraPairs | None = None) -> dict:
-    """One configuration's estimate of one scored scene, with its errors against the truth."""
+                  stage_clock=time.perf_counter, extra: _ExtraPairs | None = None, held=None) -> dict:
+    """One configuration's estimate of one scored scene, with its errors against the truth
+    (``held``: the trial's cue for a trial pose, as its controller gives it)."""
     from core.geometry import angle_between
     from core.needle.pipeline import NeedleEstimator, estimate_needle, pipeline_config
 
     cfg = pipeline_config(name, radius_m=sc.needle.radius_m)
     t0, c0 = time.perf_counter(), time.process_time()
     est = estimate_needle(frames, rig, segmenter, cfg, np.random.default_rng(seed),
-                          clock=stage_clock, mapper=mapper, more=extra.feed() if extra else None)
+                          clock=stage_clock, mapper=mapper, held=held, more=extra.feed() if extra else None)
     estimate_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     latency_s, paced_ms = np.nan, []
     if camera_fps > 0 and values["kept"]:  # the summary reads the paced figures of kept draws only
         paced = NeedleEstimator(rig, segmenter, cfg, np.random.default_rng(seed), clock=time.perf_counter,
-                                mapper=mapper)
+                                mapper=mapper, held=held)
         latency_s, paced_ms = _camera_paced_latency(paced, frames, camera_fps,
                                                     more=extra.feed() if extra else None)
-    row = {"kind": kind, "estimate_s": estimate_s, "estimate_cpu_s": cpu_s, "latency_s": latency_s,
+    row = {"kind": kind, "held": "" if held is None else held.end, "estimate_s": estimate_s, "estimate_cpu_s": cpu_s, "latency_s": latency_s,
            "n_measurements": len(est.measurements), "n_first": cfg.n_measurements, **values,
            "measurements_ms": [sum(m.timings_ms.values()) for m in est.measurements],
            "paced_measurements_ms": paced_ms,

@@ -48,13 +48,16 @@ _MAX_STEPS = 400
 @dataclass(frozen=True)
 class PosedScene:
     """A scene with the needle posed. From a trial: the world at one needle estimate
-    (``suture`` 1-based), its thread and stitches laid for the renderer, and who holds the
-    needle (``core.sim.world_state.WorldState.holder``); hand-drawn: ``suture`` 0, holder ''."""
+    (``suture`` 1-based), its thread and stitches laid for the renderer, who holds the
+    needle (``core.sim.world_state.WorldState.holder``) and the cue the controller gave that
+    estimate (``held``: the end its own grasp or the tissue holds, left frame; None if it
+    had none); hand-drawn: ``suture`` 0, holder '', no cue."""
 
     kind: str
     suture: int
     scene: Scene
     holder: str = ""
+    held: HeldEnd | None = None
 
 
 def _exact_arms() -> dict[str, ke.KinematicErrorParams]:
@@ -107,7 +110,7 @@ class _Oracle:
         kind = next((k for k, p in TRIAL_POSE_PHASES.items() if p is phase), None)
         if kind is not None and self.wanted(kind, suture):
             scene = ph.with_rendered_thread(w.synced()).scene
-            self.poses.append(PosedScene(kind, suture, scene, w.state.holder))
+            self.poses.append(PosedScene(kind, suture, scene, w.state.holder, held))
         t = needle_truth(w.synced().needle, w.rig.T_left_world)  # where it is now (after any motion)
         pose = NeedlePose(center=t.center, normal=t.normal, radius_m=t.radius, tip=t.tip, swage=t.swage,
                           covariance=np.eye(13) * 1e-8, n_measurements=1, confidence=1.0, quality=Quality.GOOD)
