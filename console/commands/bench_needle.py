@@ -247,7 +247,8 @@ def _estimate_row(name, kind, values, frames, rig, segmenter, truth, sc, seed, c
                                 mapper=mapper, held=held)
         latency_s, paced_ms = _camera_paced_latency(paced, frames, camera_fps,
                                                     more=extra.feed() if extra else None)
-    row = {"kind": kind, "held": "" if held is None else held.end, "estimate_s": estimate_s, "estimate_cpu_s": cpu_s, "latency_s": latency_s,
+    row = {"kind": kind, "held": "" if held is None else held.end,
+           "estimate_s": estimate_s, "estimate_cpu_s": cpu_s, "latency_s": latency_s,
            "n_measurements": len(est.measurements), "n_first": cfg.n_measurements, **values,
            "measurements_ms": [sum(m.timings_ms.values()) for m in est.measurements],
            "paced_measurements_ms": paced_ms,

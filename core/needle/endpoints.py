@@ -74,10 +74,11 @@ def complete_arc(
     gripper pixels where the wire would continue): hidden at one end, that end is put one
     arc length from the other; at both ends, the arc is centred (each end gets half of what
     is missing). Otherwise (no jaw at either end, or a longer arc) the fit is returned as
-    it is. ``held_point`` (3,): where the robot's own grasp holds the needle (left frame, m;
-    :class:`HeldEnd`), if it does: one jaw holds a needle, so where both ends look hidden
-    only the end nearer that point is (measured in trials: a shadow's edge beside the free
-    end, read as gripper, centred the arc and put both ends 9 degrees off).
+    it is. ``held_point`` (3,): where one end is known to be held (left frame, m;
+    :class:`HeldEnd`: the robot's own grasp, or the tissue it left the tip in), if it is:
+    one thing holds the needle there, so where both ends look hidden only the end nearer
+    that point is (measured in trials: a shadow's edge beside the free end, read as
+    gripper, centred the arc and put both ends 9 degrees off).
     """
     c, n, r = fit.center, fit.normal, fit.radius_m
     ta = angle_on(c, n, fit.end_a)

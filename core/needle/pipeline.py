@@ -677,8 +677,8 @@ def measure_needle(
     ``segmented``: this pair's :func:`segment_pair` with these ``rois``, if already done.
     ``prior``: (centre, normal) of the previous measurement's circle of this stationary
     needle, the first start where the refinement would search (``refine_on_skeletons``).
-    ``held``: where the robot's own grasp holds the needle, if it does: only that end can be
-    hidden in a jaw when both look hidden (:func:`complete_arc`).
+    ``held``: where one end is known to be held (:class:`HeldEnd`), if it is: only that end
+    is put back when both look hidden behind a jaw (:func:`complete_arc`).
     """
     K = rig.intrinsics
     if segmented is None:
@@ -843,7 +843,8 @@ class NeedleEstimator:
     measurements depending on the state confidence". :func:`estimate_needle`
     is the same on a list of pairs. ``held``: the end a jaw is known to hold (from the
     robot's own grasp), evidence added to each measurement's thread cue
-    (``core.needle.endpoints.with_held_end``) and the one end a jaw may hide (``complete_arc``). ``mapper`` (like the builtin ``map``, e.g. a thread pool's
+    (``core.needle.endpoints.with_held_end``), and the one end put back where both look
+    hidden (``complete_arc``). ``mapper`` (like the builtin ``map``, e.g. a thread pool's
     ``map`` given by the caller) segments the two images of a pair side by side; core starts
     no threads itself.
     """
