@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from core.geometry import transform_points
 from core.scenario import Scenario, WoundConfig
 from core.sim.trial import START_ASIDE_WORLD
 from core.sim.trial_poses import ALL_POSE_KINDS, TRIAL_POSE_PHASES, posed_scene, sample_trial_pose, trial_poses
@@ -34,8 +35,7 @@ def test_a_trial_records_its_estimates_in_order_where_the_arms_put_the_needle():
     T_left_world = rig_from_camera(SC.camera).T_left_world
     for p in poses[1:]:
         end = p.scene.needle.tip if p.held.end == "tip" else p.scene.needle.swage
-        end_left = T_left_world[:3, :3] @ end + T_left_world[:3, 3]
-        assert np.linalg.norm(p.held.point_left - end_left) < 0.005
+        assert np.linalg.norm(p.held.point_left - transform_points(T_left_world, end)) < 0.005
     assert _jaw_to_needle_m(aligned.scene, "g2") < 0.002
     # the first estimate: g1 holds the needle at the trial's start, beside the wound on g1's
     # side (build_sim moves make_scene's grasp by START_ASIDE_WORLD; the arms are exact here)
