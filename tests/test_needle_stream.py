@@ -119,7 +119,11 @@ def test_update_measurements_outside_the_gate_bring_more_pairs_until_three_pass(
     """The paper's 10-15 measurements: 7 to start the filter, then pairs until 3 updates
     lie within its 3-sigma gate (three 5 mm outliers: 13 pairs)."""
     offsets = [0.0] * 7 + [0.005] * 3 + [0.0] * 5
+    ekf = pl.ekf_needle_estimate
+    runs = []
+    monkeypatch.setattr(pl, "ekf_needle_estimate", lambda Z, *a: runs.append(len(Z)) or ekf(Z, *a))
     est, seen, asked = _estimate(monkeypatch, offsets)
+    assert runs == [10, 11, 12, 13]  # the filter once per set of measurements, its last reused at the end
     assert len(seen) == 13 and asked == [1, 1, 1]
     assert est.result.found and est.result.n_measurements == 10  # 7 averaged + 3 updates
     assert est.result.quality.value == "good" and len(est.measurements) == 13

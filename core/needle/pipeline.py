@@ -868,6 +868,7 @@ class NeedleEstimator:
         self._last_good: tuple[Image, Image, Measurement] | None = None
         self._measuring_ms = 0.0
         self._settled = False  # the filter has its n_update measurements within the gate
+        self._filtered: tuple[int, EkfEstimate, float] | None = None  # (good measurements, EKF, ms)
 
     @property
     def remaining(self) -> int:
@@ -884,9 +885,16 @@ class NeedleEstimator:
         return 0 if self._settled else 1
 
     def _filter(self, good: list[Measurement]) -> EkfEstimate:
-        """The EKF over the measurements that found the needle."""
-        return ekf_needle_estimate(np.stack([m.circle.state for m in good]),
-                                   np.array([m.circle.swage_evidence for m in good]), self.cfg.ekf_config)
+        """The EKF over the measurements that found the needle, run once per set of them
+        (:attr:`remaining` asks before each pair and :meth:`add` again, :meth:`finish` at the
+        end; measurements are only appended, so their count names the set)."""
+        if self._filtered is None or self._filtered[0] != len(good):
+            sw = _Stopwatch(self.clock)
+            est = ekf_needle_estimate(np.stack([m.circle.state for m in good]),
+                                      np.array([m.circle.swage_evidence for m in good]), self.cfg.ekf_config)
+            sw.lap("ekf")
+            self._filtered = (len(good), est, sw.ms.get("ekf", 0.0))
+        return self._filtered[1]
 
     @property
     def rois(self) -> NeedleRois | None:
@@ -935,6 +943,8 @@ class NeedleEstimator:
         else:
             est = self._filter(good)
             sw.lap("ekf")
+            if self.clock is not None:
+                sw.ms["ekf"] = self._filtered[2]  # the filter's own time, wherever it ran
             attempted = min(len(good), cfg.n_init) + est.n_updates + est.n_gated_out
             used = est.n_init_used + est.n_updates
             confidence = (used / max(attempted, 1)) * max(est.tip_agreement, 0.0)
